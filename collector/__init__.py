@@ -1,0 +1,1 @@
+"""Runs collection sessions: background pass, object rounds, operator prompts, resume."""

@@ -1,0 +1,364 @@
+"""The session archive: a folder a person can read with an image viewer.
+
+    session.json     schema, workcell, camera (K, depth_scale), T_tool_camera, grid, objects
+    journal.jsonl    append-only, one line per finished capture; the journal is the truth
+    background/view-00/{color,depth}.png
+    rounds/round-000/round.json   rounds/round-000/view-00/{color,depth}.png
+    labels/<run>/...              written by the labeler, one folder per run
+    gt/round-000/view-00/mask.png simulator sessions only
+
+A capture exists when its journal line exists. Files are written atomically before their
+journal line, so a crash leaves at worst an orphan file that the resumed session rewrites.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from datasets.atomic import (
+    atomic_write_json,
+    decode_png,
+    depth_to_png16,
+    png16_to_depth,
+    read_png,
+    sha256_bytes,
+    write_png,
+)
+from datasets.errors import SessionError
+from robot_io.types import Intrinsics, RGBDFrame
+
+SCHEMA = "robolabel.session/1"
+BACKGROUND = "background"
+DEFAULT_DEPTH_SCALE = 0.0001  # meters per unit: 0.1 mm steps, 6.5 m range
+
+
+def round_pass(index: int) -> str:
+    """Pass name of object round `index`, e.g. "round-000"."""
+    return f"round-{index:03d}"
+
+
+def round_index(pass_name: str) -> int:
+    if not pass_name.startswith("round-"):
+        raise SessionError(f"expected a pass named round-NNN, got {pass_name!r}")
+    return int(pass_name[6:])
+
+
+def view_dir(view: int) -> str:
+    return f"view-{view:02d}"
+
+
+def capture_dir(pass_name: str, view: int) -> str:
+    """Relative folder of a capture: background/view-00 or rounds/round-000/view-00."""
+    if pass_name == BACKGROUND:
+        return f"{BACKGROUND}/{view_dir(view)}"
+    return f"rounds/{pass_name}/{view_dir(view)}"
+
+
+@dataclass
+class Capture:
+    """One journal line: a finished capture of (pass, view)."""
+
+    pass_name: str
+    view: int
+    files: dict[str, str]
+    sha256: dict[str, str]
+    T_world_tool: np.ndarray | None
+    T_world_camera: np.ndarray
+    time: float
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def key(self) -> tuple[str, int]:
+        return (self.pass_name, self.view)
+
+    @property
+    def is_background(self) -> bool:
+        return self.pass_name == BACKGROUND
+
+    def to_json(self) -> dict[str, Any]:
+        d = {
+            "pass": self.pass_name,
+            "view": self.view,
+            "files": self.files,
+            "sha256": self.sha256,
+            "T_world_tool": None if self.T_world_tool is None else self.T_world_tool.tolist(),
+            "T_world_camera": self.T_world_camera.tolist(),
+            "time": self.time,
+        }
+        d.update(self.extra)
+        return d
+
+    @classmethod
+    def from_json(cls, d: dict[str, Any]) -> Capture:
+        known = {"pass", "view", "files", "sha256", "T_world_tool", "T_world_camera", "time"}
+        T_tool = d.get("T_world_tool")
+        T_cam = np.array(d["T_world_camera"], dtype=np.float64)
+        if T_cam.shape != (4, 4):
+            raise ValueError(f"T_world_camera has shape {T_cam.shape}, expected (4, 4)")
+        return cls(
+            pass_name=str(d["pass"]),
+            view=int(d["view"]),
+            files=dict(d["files"]),
+            sha256=dict(d.get("sha256", {})),
+            T_world_tool=None if T_tool is None else np.array(T_tool, dtype=np.float64),
+            T_world_camera=T_cam,
+            time=float(d.get("time", 0.0)),
+            extra={k: v for k, v in d.items() if k not in known},
+        )
+
+
+class Session:
+    """Read and write one session archive. Use Session.create() or Session.open()."""
+
+    def __init__(self, path: Path, meta: dict[str, Any], captures: dict[tuple[str, int], Capture]):
+        self.path = Path(path)
+        self.meta = meta
+        self._captures = captures
+
+    # ---- opening -------------------------------------------------------------------------
+
+    @classmethod
+    def create(cls, path: Path, meta: dict[str, Any]) -> Session:
+        """Start a new session folder; refuses a folder that already holds files."""
+        path = Path(path)
+        if path.exists() and any(path.iterdir()):
+            raise SessionError(
+                f"{path} already exists and is not empty; choose a new --out or use --resume"
+            )
+        for key in ("workcell", "camera", "T_tool_camera", "grid"):
+            if key not in meta:
+                raise SessionError(f"session metadata needs {key!r}")
+        meta = {"schema": SCHEMA, "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"), **meta}
+        meta["camera"].setdefault("depth_scale", DEFAULT_DEPTH_SCALE)
+        path.mkdir(parents=True, exist_ok=True)
+        atomic_write_json(path / "session.json", meta)
+        (path / "journal.jsonl").touch()
+        return cls(path, meta, {})
+
+    @classmethod
+    def open(cls, path: Path, repair: bool = False) -> Session:
+        """Open an existing session and replay its journal; `repair` (for resuming a
+        collection) cuts off a torn last journal line so appends start clean."""
+        path = Path(path)
+        meta_path = path / "session.json"
+        if not meta_path.is_file():
+            raise SessionError(f"{path} is not a session: no session.json in it")
+        try:
+            meta = json.loads(meta_path.read_text())
+        except (json.JSONDecodeError, UnicodeDecodeError) as e:
+            raise SessionError(f"{meta_path}: not valid JSON ({e})") from None
+        if not isinstance(meta, dict) or not str(meta.get("schema", "")).startswith(
+            "robolabel.session/"
+        ):
+            raise SessionError(f"{meta_path}: expected schema {SCHEMA!r}, got {meta.get('schema')!r}")
+        return cls(path, meta, _replay_journal(path / "journal.jsonl", repair))
+
+    @staticmethod
+    def is_session(path: Path) -> bool:
+        return (Path(path) / "session.json").is_file()
+
+    # ---- metadata ------------------------------------------------------------------------
+
+    @property
+    def intrinsics(self) -> Intrinsics:
+        cam = self.meta["camera"]
+        return Intrinsics.from_K(cam["K"], int(cam["width"]), int(cam["height"]))
+
+    @property
+    def depth_scale(self) -> float:
+        return float(self.meta["camera"].get("depth_scale", DEFAULT_DEPTH_SCALE))
+
+    @property
+    def view_ids(self) -> list[int]:
+        return [int(v["id"]) for v in self.meta["grid"]["viewpoints"]]
+
+    @property
+    def simulated(self) -> bool:
+        return bool(self.meta.get("simulated", False))
+
+    @property
+    def T_tool_camera(self) -> np.ndarray:
+        return np.array(self.meta["T_tool_camera"], dtype=np.float64)
+
+    # ---- captures ------------------------------------------------------------------------
+
+    def captures(self, pass_name: str | None = None) -> list[Capture]:
+        """Journaled captures in journal order, optionally of one pass."""
+        return [c for c in self._captures.values() if pass_name in (None, c.pass_name)]
+
+    def has(self, pass_name: str, view: int) -> bool:
+        return (pass_name, view) in self._captures
+
+    def get(self, pass_name: str, view: int) -> Capture:
+        try:
+            return self._captures[(pass_name, view)]
+        except KeyError:
+            raise SessionError(
+                f"{self.path}: no capture of {pass_name} {view_dir(view)} in journal.jsonl"
+            ) from None
+
+    def background(self, view: int) -> Capture:
+        return self.get(BACKGROUND, view)
+
+    def object_captures(self) -> list[Capture]:
+        """All captures of object rounds, in journal order."""
+        return [c for c in self._captures.values() if not c.is_background]
+
+    def round_passes(self) -> list[str]:
+        return sorted({c.pass_name for c in self.object_captures()})
+
+    def write_capture(
+        self, pass_name: str, view: int, frame: RGBDFrame, T_world_tool: np.ndarray | None
+    ) -> Capture:
+        """Write color, depth (and simulator ground truth), then append the journal line."""
+        if self.has(pass_name, view):
+            raise SessionError(f"{self.path}: {pass_name} {view_dir(view)} is already captured")
+        if frame.T_world_camera is None:
+            raise SessionError("a capture needs T_world_camera; compose it from the arm pose")
+        rel = capture_dir(pass_name, view)
+        files = {"color": f"{rel}/color.png", "depth": f"{rel}/depth.png"}
+        sha = {
+            "color": write_png(self.path / files["color"], frame.color),
+            "depth": write_png(
+                self.path / files["depth"], depth_to_png16(frame.depth, self.depth_scale)
+            ),
+        }
+        if frame.ground_truth is not None and "mask" in frame.ground_truth:
+            gt_rel = f"gt/{pass_name}/{view_dir(view)}/mask.png"
+            files["gt_mask"] = gt_rel
+            sha["gt_mask"] = write_png(self.path / gt_rel, frame.ground_truth["mask"])
+        capture = Capture(
+            pass_name=pass_name,
+            view=view,
+            files=files,
+            sha256=sha,
+            T_world_tool=None if T_world_tool is None else np.asarray(T_world_tool, np.float64),
+            T_world_camera=np.asarray(frame.T_world_camera, np.float64),
+            time=time.time(),
+            extra={"timestamp": frame.timestamp},
+        )
+        self._append_journal(capture)
+        self._captures[capture.key] = capture
+        return capture
+
+    def _append_journal(self, capture: Capture) -> None:
+        line = (json.dumps(capture.to_json(), separators=(",", ":")) + "\n").encode()
+        with open(self.path / "journal.jsonl", "ab") as f:
+            f.write(line)
+            f.flush()
+            os.fsync(f.fileno())
+
+    def write_round(self, pass_name: str, objects: list[dict[str, Any]], note: str = "") -> None:
+        """rounds/round-NNN/round.json: which objects were placed (and, in sim, where)."""
+        atomic_write_json(
+            self.path / "rounds" / pass_name / "round.json",
+            {"round": pass_name, "objects": objects, "note": note},
+        )
+
+    def round_info(self, pass_name: str) -> dict[str, Any]:
+        p = self.path / "rounds" / pass_name / "round.json"
+        if not p.is_file():
+            raise SessionError(f"{p}: round record is missing")
+        return json.loads(p.read_text())
+
+    # ---- reading frames ------------------------------------------------------------------
+
+    def read_bytes(self, capture: Capture, key: str, verify: bool = True) -> bytes:
+        path = self.path / capture.files[key]
+        try:
+            data = path.read_bytes()
+        except FileNotFoundError:
+            raise SessionError(f"{path}: file is missing (journaled in journal.jsonl)") from None
+        want = capture.sha256.get(key)
+        if verify and want and sha256_bytes(data) != want:
+            raise SessionError(f"{path}: sha256 differs from journal.jsonl (file changed or corrupt)")
+        return data
+
+    def read_frame(self, capture: Capture, verify: bool = True) -> RGBDFrame:
+        """Decode one capture into an RGBDFrame (depth in meters, T_world_camera set)."""
+        color = decode_png(self.read_bytes(capture, "color", verify), self.path / capture.files["color"], "color")
+        units = decode_png(self.read_bytes(capture, "depth", verify), self.path / capture.files["depth"], "depth")
+        K = self.intrinsics
+        if color.shape[:2] != (K.height, K.width) or units.shape != (K.height, K.width):
+            raise SessionError(
+                f"{self.path / capture.files['color']}: expected {K.width}x{K.height} as in "
+                f"session.json, got color {color.shape[1]}x{color.shape[0]}, "
+                f"depth {units.shape[1]}x{units.shape[0]}"
+            )
+        return RGBDFrame(
+            color=color,
+            depth=png16_to_depth(units, self.depth_scale),
+            intrinsics=K,
+            T_world_camera=capture.T_world_camera,
+            timestamp=float(capture.extra.get("timestamp", capture.time)),
+            device={"model": self.meta["camera"].get("model", ""), "serial": self.meta["camera"].get("serial", "")},
+        )
+
+    def read_gt_mask(self, capture: Capture) -> np.ndarray | None:
+        """Simulator ground-truth mask, or None when the session has none for this capture."""
+        if "gt_mask" not in capture.files:
+            return None
+        return read_png(self.path / capture.files["gt_mask"], "mask")
+
+    # ---- labels runs ---------------------------------------------------------------------
+
+    def labels_root(self) -> Path:
+        return self.path / "labels"
+
+    def label_runs(self) -> list[str]:
+        root = self.labels_root()
+        return sorted(p.name for p in root.iterdir() if p.is_dir()) if root.is_dir() else []
+
+    def label_dir(self, run: str, capture: Capture) -> Path:
+        return self.labels_root() / run / capture.pass_name / view_dir(capture.view)
+
+
+def _replay_journal(path: Path, repair: bool) -> dict[tuple[str, int], Capture]:
+    """Replay journal.jsonl. A torn last line (a crash mid-append) is cut off; any other
+    unreadable line is an error naming it."""
+    if not path.is_file():
+        raise SessionError(f"{path}: journal is missing")
+    data = path.read_bytes()
+    captures: dict[tuple[str, int], Capture] = {}
+    lines = data.split(b"\n")
+    torn_tail = lines[-1]  # b"" when the file ends with a newline
+    for number, raw in enumerate(lines[:-1], start=1):
+        if not raw.strip():
+            continue
+        try:
+            capture = Capture.from_json(json.loads(raw))
+        except (ValueError, KeyError, TypeError) as e:
+            raise SessionError(f"{path} line {number}: not a valid capture record ({e})") from None
+        if capture.key in captures:
+            raise SessionError(
+                f"{path} line {number}: {capture.pass_name} {view_dir(capture.view)} is journaled twice"
+            )
+        captures[capture.key] = capture
+    if torn_tail and repair:
+        # Written without its newline: the process died mid-append. Drop it so the next
+        # append starts on a clean line; the capture is redone on resume.
+        with open(path, "r+b") as f:
+            f.truncate(len(data) - len(torn_tail))
+    return captures
+
+
+def iter_sessions(paths: list[Path]) -> Iterator[Path]:
+    """Each path that is a session, or each session folder directly inside a path."""
+    for p in map(Path, paths):
+        if Session.is_session(p):
+            yield p
+        elif p.is_dir():
+            found = sorted(c for c in p.iterdir() if Session.is_session(c))
+            if not found:
+                raise SessionError(f"{p} is neither a session nor a folder of sessions")
+            yield from found
+        else:
+            raise SessionError(f"{p}: no such session or folder")

@@ -1,0 +1,5 @@
+"""Command line of labeler (the only module of labeler that knows Typer)."""
+
+import typer
+
+app = typer.Typer()

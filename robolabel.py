@@ -1,0 +1,114 @@
+"""The robolabel command line: one root Typer app that mounts each package's cli.py.
+
+Each package's cli.py exposes `app` (its commands, merged at the top level), optionally
+`bench` (commands merged under `robolabel bench`) and `config_sections()` (the config
+dataclasses `robolabel config show` prints). Errors of our packages become one red line
+and exit code 1, never a traceback.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib
+import json
+from pathlib import Path
+from typing import Annotated, Any
+
+import click
+import numpy as np
+import typer
+from rich.console import Console
+from typer.core import TyperGroup
+
+from calibration.errors import CalibrationError
+from datasets.errors import SessionError
+from labeler.errors import LabelError
+from robot_io.errors import RobotIOError
+
+PACKAGE_CLIS = ("robot_io.cli", "calibration.cli", "collector.cli", "labeler.cli", "datasets.cli")
+OUR_ERRORS = (RobotIOError, CalibrationError, SessionError, LabelError)
+err_console = Console(stderr=True, highlight=False)
+
+
+class _Group(TyperGroup):
+    """Root group: our packages' errors become one red line and a non-zero exit."""
+
+    def invoke(self, ctx: click.Context) -> Any:
+        try:
+            return super().invoke(ctx)
+        except OUR_ERRORS as e:
+            err_console.print(f"[bold red]error:[/] {e}", markup=True, soft_wrap=True, emoji=False)
+            raise typer.Exit(code=1) from None
+        except KeyboardInterrupt:
+            err_console.print("[yellow]interrupted; `--resume` continues where this stopped[/]")
+            raise typer.Exit(code=130) from None
+
+
+app = typer.Typer(
+    cls=_Group,
+    no_args_is_help=True,
+    rich_markup_mode="rich",
+    help=(
+        "Let a robot label its own training data: collect RGB-D sessions over a viewpoint "
+        "grid (empty workcell, then one placed object per round), label every frame with "
+        "fused 2D + 3D masks, and export training shards.\n\n"
+        "Start with [bold]robolabel demo --out demo-out[/]: a simulated session, no hardware."
+    ),
+)
+bench_app = typer.Typer(no_args_is_help=True, help="Benchmarks that print measured figures.")
+config_app = typer.Typer(no_args_is_help=True, help="Show the configuration and its defaults.")
+
+_modules = [importlib.import_module(name) for name in PACKAGE_CLIS]
+for _mod in _modules:
+    if hasattr(_mod, "app"):
+        app.add_typer(_mod.app)
+    if hasattr(_mod, "bench"):
+        bench_app.add_typer(_mod.bench)
+app.add_typer(bench_app, name="bench")
+app.add_typer(config_app, name="config")
+
+
+def _plain(obj: Any) -> Any:
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        return {f.name: _plain(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, tuple | list):
+        return [_plain(v) for v in obj]
+    if isinstance(obj, dict):
+        return {k: _plain(v) for k, v in obj.items()}
+    if isinstance(obj, Path):
+        return str(obj)
+    return obj
+
+
+def all_config_sections() -> dict[str, Any]:
+    sections: dict[str, Any] = {}
+    for mod in _modules:
+        if hasattr(mod, "config_sections"):
+            sections.update(mod.config_sections())
+    return sections
+
+
+@config_app.command("show")
+def config_show(
+    as_json: Annotated[bool, typer.Option("--json", help="Print JSON instead of TOML.")] = False,
+) -> None:
+    """Print every config section with its defaults (copy it into a file to change one)."""
+    sections = {name: _plain(cfg) for name, cfg in all_config_sections().items()}
+    if as_json:
+        typer.echo(json.dumps(sections, indent=2))
+        return
+    for name, values in sections.items():
+        typer.echo(f"[{name}]")
+        for key, value in values.items():
+            typer.echo(f"{key} = {json.dumps(value)}")
+        typer.echo("")
+
+
+def main() -> None:
+    app()
+
+
+if __name__ == "__main__":
+    main()

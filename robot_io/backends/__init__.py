@@ -1,0 +1,1 @@
+"""Real hardware backends; each imports its vendor SDK lazily in connect()."""

@@ -1,0 +1,159 @@
+"""Plain data that crosses the hardware boundary: intrinsics, RGB-D frames, workcells.
+
+Images in memory: color uint8 (H, W, 3) RGB; depth float32 (H, W) meters, 0 = no return,
+registered to the color camera.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from robot_io.errors import RobotIOError
+from robot_io.poses import make_pose
+
+
+@dataclass(frozen=True)
+class Intrinsics:
+    """Pinhole intrinsics of the color camera (pixels), OpenCV convention."""
+
+    width: int
+    height: int
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+
+    @property
+    def K(self) -> np.ndarray:
+        """(3, 3) camera matrix."""
+        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
+
+    @classmethod
+    def from_K(cls, K: np.ndarray | list, width: int, height: int) -> Intrinsics:
+        K = np.asarray(K, dtype=np.float64)
+        return cls(width, height, float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]))
+
+    @classmethod
+    def f200_like(cls) -> Intrinsics:
+        """A RealSense F200-like color camera at 640x480 (the APC 2016 sensor)."""
+        return cls(640, 480, 615.0, 615.0, 319.5, 239.5)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> Intrinsics:
+        return cls(int(d["width"]), int(d["height"]), *(float(d[k]) for k in ("fx", "fy", "cx", "cy")))
+
+    def rays(self) -> np.ndarray:
+        """(H, W, 3) camera-frame directions with z = 1 for every pixel center."""
+        u, v = np.meshgrid(np.arange(self.width), np.arange(self.height))
+        return np.stack(
+            [(u - self.cx) / self.fx, (v - self.cy) / self.fy, np.ones_like(u, dtype=np.float64)],
+            axis=-1,
+        )
+
+
+@dataclass
+class RGBDFrame:
+    """One registered RGB-D capture.
+
+    color: (H, W, 3) uint8 RGB. depth: (H, W) float32 meters, 0 = no return.
+    T_world_camera: (4, 4) camera-to-world pose, or None when the camera alone took it
+    (the collector fills it from the arm's reported pose and the hand-eye calibration).
+    ground_truth: simulator only, e.g. {"mask": (H, W) uint8, 0 = background, k = k-th
+    object of the round}; never read by the labeler.
+    """
+
+    color: np.ndarray
+    depth: np.ndarray
+    intrinsics: Intrinsics
+    T_world_camera: np.ndarray | None = None
+    timestamp: float = 0.0
+    device: dict[str, str] = field(default_factory=dict)
+    ground_truth: dict[str, np.ndarray] | None = None
+
+    def __post_init__(self) -> None:
+        h, w = self.intrinsics.height, self.intrinsics.width
+        if self.color.shape != (h, w, 3) or self.color.dtype != np.uint8:
+            raise RobotIOError(
+                f"expected color uint8 ({h}, {w}, 3), got {self.color.dtype} {self.color.shape}"
+            )
+        if self.depth.shape != (h, w) or self.depth.dtype != np.float32:
+            raise RobotIOError(
+                f"expected depth float32 ({h}, {w}) in meters, got {self.depth.dtype} {self.depth.shape}"
+            )
+
+    def points_camera(self) -> tuple[np.ndarray, np.ndarray]:
+        """(N, 3) camera-frame points of the valid depth pixels, and their (N,) flat indices."""
+        idx = np.flatnonzero(self.depth > 0)
+        z = self.depth.ravel()[idx].astype(np.float64)
+        v, u = np.divmod(idx, self.intrinsics.width)
+        K = self.intrinsics
+        pts = np.column_stack([(u - K.cx) / K.fx * z, (v - K.cy) / K.fy * z, z])
+        return pts, idx
+
+
+WORKCELL_KINDS = ("shelf_bin", "tote")
+
+
+@dataclass(frozen=True)
+class WorkcellSpec:
+    """A shelf bin or a tote, as an axis-aligned interior box placed in the world.
+
+    Workcell frame: origin at the center of the interior floor, x across the width (to the
+    right seen from the robot), y away from the robot, z up. A shelf bin opens toward the
+    robot (the y = -depth/2 face); a tote opens upward (the z = height face).
+    size: interior (width, depth, height) in meters.
+    """
+
+    kind: str
+    id: str
+    size: tuple[float, float, float]
+    T_world_workcell: np.ndarray = field(compare=False)
+
+    def __post_init__(self) -> None:
+        if self.kind not in WORKCELL_KINDS:
+            raise RobotIOError(f"expected workcell kind in {WORKCELL_KINDS}, got {self.kind!r}")
+
+    @classmethod
+    def shelf_bin(cls, id: str = "bin_B") -> WorkcellSpec:
+        """An APC-style shelf bin: 0.27 m wide, 0.43 m deep, 0.22 m high, front open."""
+        return cls("shelf_bin", id, (0.27, 0.43, 0.22), make_pose(t=[0.0, 0.80, 0.30]))
+
+    @classmethod
+    def tote(cls, id: str = "tote") -> WorkcellSpec:
+        """An APC-style tote: 0.60 x 0.40 x 0.20 m, top open, on a table below the base."""
+        return cls("tote", id, (0.60, 0.40, 0.20), make_pose(t=[0.0, 0.55, -0.25]))
+
+    @classmethod
+    def default(cls, kind: str) -> WorkcellSpec:
+        if kind == "shelf_bin":
+            return cls.shelf_bin()
+        if kind == "tote":
+            return cls.tote()
+        raise RobotIOError(f"expected workcell kind in {WORKCELL_KINDS}, got {kind!r}")
+
+    @property
+    def opening_center_workcell(self) -> np.ndarray:
+        """(3,) center of the open face, in workcell coordinates."""
+        w, d, h = self.size
+        return np.array([0.0, -d / 2, h / 2]) if self.kind == "shelf_bin" else np.array([0, 0, h])
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "kind": self.kind,
+            "id": self.id,
+            "size": list(self.size),
+            "T_world_workcell": np.asarray(self.T_world_workcell).tolist(),
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> WorkcellSpec:
+        return cls(
+            d["kind"], d["id"], tuple(float(s) for s in d["size"]), np.array(d["T_world_workcell"])
+        )
