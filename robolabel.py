@@ -25,7 +25,14 @@ from datasets.errors import SessionError
 from labeler.errors import LabelError
 from robot_io.errors import RobotIOError
 
-PACKAGE_CLIS = ("robot_io.cli", "calibration.cli", "collector.cli", "labeler.cli", "datasets.cli")
+PACKAGE_CLIS = (
+    "robot_io.cli",
+    "calibration.cli",
+    "collector.cli",
+    "labeler.cli",
+    "datasets.cli",
+    "benchmarks.cli",
+)
 OUR_ERRORS = (RobotIOError, CalibrationError, SessionError, LabelError)
 err_console = Console(stderr=True, highlight=False)
 
