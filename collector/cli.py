@@ -1,5 +1,118 @@
-"""Command line of collector (the only module of collector that knows Typer)."""
+"""Command line of collector: `robolabel collect` (new session or --resume)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
 
 import typer
+from rich.console import Console
+
+from collector.config import CollectConfig, load_config_file
+from collector.progress import RichProgress
 
 app = typer.Typer()
+console = Console()
+
+
+def _ask(message: str) -> None:
+    typer.prompt(message, default="", show_default=False, prompt_suffix=" ")
+
+
+def _split(value: str | None) -> list[str]:
+    return [v.strip() for v in (value or "").split(",") if v.strip()]
+
+
+@app.command("collect")
+def collect_cmd(
+    out: Annotated[Path | None, typer.Option(help="New session folder to write.")] = None,
+    resume: Annotated[
+        Path | None,
+        typer.Option(help="Continue this interrupted session at its first missing capture."),
+    ] = None,
+    objects: Annotated[
+        str | None,
+        typer.Option(
+            help="Comma-separated object names, one round set each (`robolabel sim objects`)."
+        ),
+    ] = None,
+    rounds: Annotated[
+        int | None, typer.Option(help="Object rounds per object (re-arranged each round).")
+    ] = None,
+    workcell: Annotated[str | None, typer.Option(help="shelf_bin or tote.")] = None,
+    grid: Annotated[
+        str | None,
+        typer.Option(
+            help="Viewpoint subset: full, five, center (shelf); full, ten, two (tote); or ids '0,7'."
+        ),
+    ] = None,
+    robot: Annotated[str | None, typer.Option(help="Arm backend: sim or ur.")] = None,
+    robot_host: Annotated[
+        str | None, typer.Option(help="UR controller address (with --robot ur).")
+    ] = None,
+    camera: Annotated[
+        str | None, typer.Option(help="Camera backend: sim, realsense or openni2.")
+    ] = None,
+    camera_file: Annotated[
+        Path | None,
+        typer.Option(help="Play back a recording (.bag/.db3 for realsense, .oni for openni2)."),
+    ] = None,
+    serial: Annotated[str | None, typer.Option(help="RealSense serial number to open.")] = None,
+    uri: Annotated[str | None, typer.Option(help="OpenNI2 device URI to open.")] = None,
+    auto_place: Annotated[
+        bool,
+        typer.Option("--auto-place", help="Let the simulator place each object (sim camera only)."),
+    ] = False,
+    seed: Annotated[int | None, typer.Option(help="Seed for the simulator and placements.")] = None,
+    config: Annotated[
+        Path | None, typer.Option(help="TOML file with [collect], [robot.*], [camera.*].")
+    ] = None,
+) -> None:
+    """Collect a session: background pass over the grid, then one pass per object round.
+
+    Without --auto-place you are prompted to empty the workcell and to place each object.
+    Example (no hardware): robolabel collect --objects crayola_box,envelope --auto-place --out s1
+    """
+    from collector.runner import collect
+    from collector.runner import resume as resume_session
+
+    if resume is not None:
+        robot_options = {"host": robot_host} if robot_host else {}
+        session = resume_session(
+            resume, ask=_ask, progress=RichProgress(console), robot_options=robot_options
+        )
+        console.print(
+            f"[green]session complete:[/] {session.path} ({len(session.captures())} captures)"
+        )
+        return
+    if out is None:
+        raise typer.BadParameter(
+            "give --out for a new session, or --resume SESSION", param_hint="--out"
+        )
+    cfg = load_config_file(config) if config else CollectConfig()
+    for key, value in {
+        "robot": robot,
+        "camera": camera,
+        "workcell": workcell,
+        "grid": grid,
+        "rounds": rounds,
+        "seed": seed,
+    }.items():
+        if value is not None:
+            setattr(cfg, key, value)
+    if objects is not None:
+        cfg.objects = _split(objects)
+    cfg.auto_place = cfg.auto_place or auto_place
+    if robot_host:
+        cfg.robot_options["host"] = robot_host
+    for key, value in {"file": camera_file, "serial": serial, "uri": uri}.items():
+        if value is not None:
+            cfg.camera_options[key] = str(value)
+    session = collect(cfg, out, ask=_ask, progress=RichProgress(console))
+    console.print(
+        f"[green]session complete:[/] {session.path} ({len(session.captures())} captures)"
+    )
+
+
+def config_sections() -> dict[str, object]:
+    return {"collect": CollectConfig()}

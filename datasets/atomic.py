@@ -83,7 +83,9 @@ def decode_png(data: bytes, source: Path | str, expect: str) -> np.ndarray:
             )
         return arr
     if arr.ndim != 2 or arr.dtype != np.uint8:
-        raise SessionError(f"{source}: expected an 8-bit single-channel PNG, got {arr.dtype} {arr.shape}")
+        raise SessionError(
+            f"{source}: expected an 8-bit single-channel PNG, got {arr.dtype} {arr.shape}"
+        )
     return arr
 
 

@@ -158,7 +158,9 @@ class Session:
         if not isinstance(meta, dict) or not str(meta.get("schema", "")).startswith(
             "robolabel.session/"
         ):
-            raise SessionError(f"{meta_path}: expected schema {SCHEMA!r}, got {meta.get('schema')!r}")
+            raise SessionError(
+                f"{meta_path}: expected schema {SCHEMA!r}, got {meta.get('schema')!r}"
+            )
         return cls(path, meta, _replay_journal(path / "journal.jsonl", repair))
 
     @staticmethod
@@ -279,13 +281,19 @@ class Session:
             raise SessionError(f"{path}: file is missing (journaled in journal.jsonl)") from None
         want = capture.sha256.get(key)
         if verify and want and sha256_bytes(data) != want:
-            raise SessionError(f"{path}: sha256 differs from journal.jsonl (file changed or corrupt)")
+            raise SessionError(
+                f"{path}: sha256 differs from journal.jsonl (file changed or corrupt)"
+            )
         return data
 
     def read_frame(self, capture: Capture, verify: bool = True) -> RGBDFrame:
         """Decode one capture into an RGBDFrame (depth in meters, T_world_camera set)."""
-        color = decode_png(self.read_bytes(capture, "color", verify), self.path / capture.files["color"], "color")
-        units = decode_png(self.read_bytes(capture, "depth", verify), self.path / capture.files["depth"], "depth")
+        color = decode_png(
+            self.read_bytes(capture, "color", verify), self.path / capture.files["color"], "color"
+        )
+        units = decode_png(
+            self.read_bytes(capture, "depth", verify), self.path / capture.files["depth"], "depth"
+        )
         K = self.intrinsics
         if color.shape[:2] != (K.height, K.width) or units.shape != (K.height, K.width):
             raise SessionError(
@@ -299,7 +307,10 @@ class Session:
             intrinsics=K,
             T_world_camera=capture.T_world_camera,
             timestamp=float(capture.extra.get("timestamp", capture.time)),
-            device={"model": self.meta["camera"].get("model", ""), "serial": self.meta["camera"].get("serial", "")},
+            device={
+                "model": self.meta["camera"].get("model", ""),
+                "serial": self.meta["camera"].get("serial", ""),
+            },
         )
 
     def read_gt_mask(self, capture: Capture) -> np.ndarray | None:

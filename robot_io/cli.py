@@ -13,7 +13,9 @@ from rich.console import Console
 from rich.table import Table
 
 app = typer.Typer()
-sim_app = typer.Typer(no_args_is_help=True, help="The embedded simulator: objects, a UR controller.")
+sim_app = typer.Typer(
+    no_args_is_help=True, help="The embedded simulator: objects, a UR controller."
+)
 app.add_typer(sim_app, name="sim")
 bench = typer.Typer()
 console = Console()
@@ -38,7 +40,9 @@ def sim_objects(
 
 @sim_app.command("controller")
 def sim_controller(
-    host: Annotated[str, typer.Option(help="Address to listen on (loopback only by default).")] = "127.0.0.1",
+    host: Annotated[
+        str, typer.Option(help="Address to listen on (loopback only by default).")
+    ] = "127.0.0.1",
     frequency: Annotated[float, typer.Option(help="RTDE output rate in Hz.")] = 500.0,
 ) -> None:
     """Run a protocol-level UR controller (RTDE 30004, dashboard 29999, script 30003)
@@ -79,7 +83,11 @@ def bench_sim(
     if as_json:
         typer.echo(json.dumps(result, indent=2))
         return
-    table = Table("stage", "ms / frame", title=f"simulated frame, {result['width']}x{result['height']}, 1 core")
+    table = Table(
+        "stage",
+        "ms / frame",
+        title=f"simulated frame, {result['width']}x{result['height']}, 1 core",
+    )
     for stage, ms in result["ms_per_frame"].items():
         table.add_row(stage, f"{ms:.1f}")
     console.print(table)

@@ -47,7 +47,9 @@ class Intrinsics:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> Intrinsics:
-        return cls(int(d["width"]), int(d["height"]), *(float(d[k]) for k in ("fx", "fy", "cx", "cy")))
+        return cls(
+            int(d["width"]), int(d["height"]), *(float(d[k]) for k in ("fx", "fy", "cx", "cy"))
+        )
 
     def rays(self) -> np.ndarray:
         """(H, W, 3) camera-frame directions with z = 1 for every pixel center."""

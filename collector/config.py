@@ -1,0 +1,62 @@
+"""The collection config: which devices, which workcell and grid, which objects and rounds.
+
+Loaded from a TOML file's `[collect]`, `[robot.<type>]` and `[camera.<type>]` sections
+(`robolabel config show` prints them all with their defaults), then overridden by flags.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from datasets.errors import SessionError
+
+
+@dataclass
+class CollectConfig:
+    """One collection session. Rounds are per object: objects x rounds object rounds."""
+
+    robot: str = "sim"
+    camera: str = "sim"
+    workcell: str = "shelf_bin"
+    workcell_id: str = ""
+    grid: str = "full"
+    objects: list[str] = field(default_factory=list)
+    rounds: int = 1
+    auto_place: bool = False
+    seed: int = 0
+    robot_options: dict[str, Any] = field(default_factory=dict)
+    camera_options: dict[str, Any] = field(default_factory=dict)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> CollectConfig:
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise SessionError(f"unknown [collect] key(s) {unknown}; known: {sorted(known)}")
+        return cls(**d)
+
+    def round_objects(self) -> list[str]:
+        """Object placed in each round, in round order."""
+        return [name for name in self.objects for _ in range(self.rounds)]
+
+
+def load_config_file(path: Path) -> CollectConfig:
+    """Read [collect] and the [robot.<type>] / [camera.<type>] sections of a TOML file."""
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise SessionError(f"{path}: config file not found") from None
+    except tomllib.TOMLDecodeError as e:
+        raise SessionError(f"{path}: not valid TOML ({e})") from None
+    cfg = CollectConfig.from_dict(dict(data.get("collect", {})))
+    cfg.robot_options = {**data.get("robot", {}).get(cfg.robot, {}), **cfg.robot_options}
+    cfg.camera_options = {**data.get("camera", {}).get(cfg.camera, {}), **cfg.camera_options}
+    return cfg
