@@ -137,7 +137,18 @@ def _config(cls: type, options: dict[str, Any] | None) -> Any:
         raise RobotIOError(
             f"unknown option(s) {unknown} for {cls.__name__}; known: {', '.join(sorted(known))}"
         )
-    return cls.Config(**options)
+    # Nested dataclass options (e.g. workspace = {min_xyz = [...], max_xyz = [...]} in TOML)
+    # arrive as dicts; build them into their dataclass.
+    for f in dataclasses.fields(cls.Config):
+        value = options.get(f.name)
+        if isinstance(value, dict) and f.default_factory is not dataclasses.MISSING:
+            default = f.default_factory()
+            if dataclasses.is_dataclass(default):
+                options[f.name] = type(default)(**value)
+    try:
+        return cls.Config(**options)
+    except TypeError as e:
+        raise RobotIOError(f"bad option for {cls.__name__}: {e}") from None
 
 
 def make_arm(type_name: str, options: dict[str, Any] | None = None) -> Arm:
