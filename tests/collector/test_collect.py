@@ -1,0 +1,166 @@
+"""Collection sessions on the simulator: complete runs, resume after SIGKILL, bad input."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+from typer.testing import CliRunner
+
+from collector.runner import collect_sim_session
+from datasets.atomic import sha256_file
+from datasets.session import BACKGROUND, Session
+from robolabel import app
+
+runner = CliRunner()
+
+
+def two_objects() -> list[str]:
+    from robot_io.sim.objects import CATALOG
+
+    return list(CATALOG)[:2]
+
+
+def journal_keys(path: Path) -> list[tuple[str, int]]:
+    lines = (path / "journal.jsonl").read_text().splitlines()
+    return [(json.loads(line)["pass"], json.loads(line)["view"]) for line in lines if line.strip()]
+
+
+def assert_archive_intact(path: Path) -> None:
+    """Every journaled file exists with the journaled sha256; no temp files are left."""
+    s = Session.open(path)
+    for cap in s.captures():
+        for key, rel in cap.files.items():
+            assert sha256_file(path / rel) == cap.sha256[key], rel
+    assert not list(path.rglob(".*.tmp-*"))
+
+
+def test_sim_session_two_objects_fifteen_views(tmp_path):
+    objects = two_objects()
+    out = collect_sim_session(tmp_path / "s", objects=objects, rounds=1, grid="full", seed=3)
+    s = Session.open(out)
+    assert len(s.view_ids) == 15
+    assert len(s.captures(BACKGROUND)) == 15
+    assert s.round_passes() == ["round-000", "round-001"]
+    assert len(s.object_captures()) == 30
+    assert [s.round_info(p)["objects"][0]["name"] for p in s.round_passes()] == objects
+    # the placed object is visible from most viewpoints, per the ground truth
+    visible = [int(np.count_nonzero(s.read_gt_mask(c))) for c in s.object_captures()]
+    assert sum(v > 50 for v in visible) >= 24, visible
+    # poses in the journal compose the arm's reported pose with the hand-eye calibration
+    for cap in s.captures():
+        np.testing.assert_allclose(
+            cap.T_world_camera, cap.T_world_tool @ s.T_tool_camera, atol=1e-12
+        )
+    assert_archive_intact(out)
+
+
+def _collect_cmd(out: Path, objects: list[str]) -> list[str]:
+    return [
+        sys.executable,
+        "-c",
+        "import robolabel; robolabel.main()",
+        "collect",
+        "--out",
+        str(out),
+        "--objects",
+        ",".join(objects),
+        "--grid",
+        "five",
+        "--rounds",
+        "2",
+        "--auto-place",
+        "--seed",
+        "7",
+    ]
+
+
+def test_killed_session_resumes_to_the_same_captures(tmp_path):
+    objects = two_objects()
+    reference = tmp_path / "reference"
+    subprocess.run(_collect_cmd(reference, objects), check=True, capture_output=True, timeout=300)
+    expected = journal_keys(reference)
+    assert len(expected) == 5 * (1 + 2 * 2)
+
+    killed = tmp_path / "killed"
+    proc = subprocess.Popen(
+        _collect_cmd(killed, objects), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+    )
+    deadline = time.time() + 240
+    while time.time() < deadline:
+        if (killed / "journal.jsonl").exists() and len(journal_keys(killed)) >= 8:
+            break
+        time.sleep(0.01)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    partial = journal_keys(killed)
+    assert 8 <= len(partial) < len(expected), "the kill must land mid-session"
+
+    result = runner.invoke(app, ["collect", "--resume", str(killed)])
+    assert result.exit_code == 0, result.output
+    resumed = journal_keys(killed)
+    assert resumed[: len(partial)] == partial  # nothing rewritten
+    assert sorted(resumed) == sorted(expected)  # nothing lost
+    assert len(resumed) == len(set(resumed))  # nothing repeated
+    assert_archive_intact(killed)
+    # the resumed round keeps the placement recorded before the kill
+    for p in Session.open(killed).round_passes():
+        ref = Session.open(reference).round_info(p)["objects"]
+        assert Session.open(killed).round_info(p)["objects"][0]["name"] == ref[0]["name"]
+
+
+def test_unknown_object_lists_the_known_ones(tmp_path):
+    result = runner.invoke(
+        app, ["collect", "--out", str(tmp_path / "s"), "--objects", "unicorn", "--auto-place"]
+    )
+    assert result.exit_code == 1
+    assert "unicorn" in result.output
+    assert two_objects()[0] in result.output
+    assert "Traceback" not in result.output
+    assert not (tmp_path / "s").exists()
+
+
+def test_viewpoint_outside_workspace_is_refused_before_motion(tmp_path):
+    config = tmp_path / "small-box.toml"
+    config.write_text(
+        "[robot.sim.workspace]\nmin_xyz = [-0.6, -0.1, -0.2]\nmax_xyz = [0.6, 0.8, 0.35]\n"
+    )
+    result = runner.invoke(
+        app,
+        [
+            "collect",
+            "--out",
+            str(tmp_path / "s"),
+            "--objects",
+            two_objects()[0],
+            "--auto-place",
+            "--config",
+            str(config),
+        ],
+    )
+    assert result.exit_code == 1, result.output
+    assert "viewpoint" in result.output and "workspace box" in result.output
+    assert not (tmp_path / "s").exists()  # refused before any motion or file
+
+
+def test_resume_of_a_folder_that_is_not_a_session(tmp_path):
+    result = runner.invoke(app, ["collect", "--resume", str(tmp_path)])
+    assert result.exit_code == 1
+    assert "not a session" in result.output
+
+
+def test_resume_names_a_corrupt_journal_line(tmp_path):
+    out = collect_sim_session(tmp_path / "s", objects=two_objects()[:1], grid="center")
+    journal = out / "journal.jsonl"
+    lines = journal.read_text().splitlines()
+    lines[1] = "{not json"
+    journal.write_text("\n".join(lines) + "\n")
+    result = runner.invoke(app, ["collect", "--resume", str(out)])
+    assert result.exit_code == 1
+    assert "journal.jsonl line 2" in result.output
