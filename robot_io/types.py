@@ -125,12 +125,12 @@ class WorkcellSpec:
     @classmethod
     def shelf_bin(cls, id: str = "bin_B") -> WorkcellSpec:
         """An APC-style shelf bin: 0.27 m wide, 0.43 m deep, 0.22 m high, front open."""
-        return cls("shelf_bin", id, (0.27, 0.43, 0.22), make_pose(t=[0.0, 0.80, 0.30]))
+        return cls("shelf_bin", id, (0.27, 0.43, 0.22), make_pose(t=[0.0, 1.00, 0.30]))
 
     @classmethod
     def tote(cls, id: str = "tote") -> WorkcellSpec:
         """An APC-style tote: 0.60 x 0.40 x 0.20 m, top open, on a table below the base."""
-        return cls("tote", id, (0.60, 0.40, 0.20), make_pose(t=[0.0, 0.55, -0.25]))
+        return cls("tote", id, (0.60, 0.40, 0.20), make_pose(t=[0.0, 0.50, -0.25]))
 
     @classmethod
     def default(cls, kind: str) -> WorkcellSpec:

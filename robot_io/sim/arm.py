@@ -1,0 +1,221 @@
+"""The simulated UR5e: kinematics, joint limits, motion time and pose repeatability error.
+
+`tool_pose()` is what the arm reports (forward kinematics of its joints, i.e. the commanded
+pose); `true_tool_pose()` is where the flange really is: the reported pose composed with a
+fresh random repeatability error drawn at every move. The sim camera renders from the true
+pose, the collector records the reported one, so the labeler sees realistic pose error.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from robot_io.devices import Arm, WorkspaceBox
+from robot_io.errors import OutsideWorkspaceError, RobotIOError, UnreachableTargetError
+from robot_io.poses import small_perturbation, translation_distance
+from robot_io.sim.kinematics import UR5E_JOINT_LIMIT, UR5eKinematics
+
+# The usual UR "ready" pose: flange at about (-0.13, 0.49, 0.49) m above the default tote,
+# tool z pointing down, tool x along world +x.
+DEFAULT_HOME_JOINTS = (-math.pi / 2, -math.pi / 2, math.pi / 2, -math.pi / 2, -math.pi / 2, 0.0)
+
+
+def trapezoid_time(distance: float, max_speed: float, max_accel: float) -> float:
+    """Seconds to travel `distance` from rest to rest under a trapezoidal velocity profile."""
+    distance = abs(float(distance))
+    if distance == 0.0:
+        return 0.0
+    if distance >= max_speed * max_speed / max_accel:  # reaches cruise speed
+        return distance / max_speed + max_speed / max_accel
+    return 2.0 * math.sqrt(distance / max_accel)  # triangular profile
+
+
+@dataclass
+class SimArmConfig:
+    """Options of the simulated UR5e (meters, radians, seconds).
+
+    repeatability_m: position repeatability (about 3 sigma per axis) of the flange; the UR5e
+    spec is +-0.03 mm. repeatability_rad: the same for orientation; None derives it from
+    repeatability_m over a 0.3 m lever (a point 0.3 m in front of the flange moves about as
+    much from the rotation error as from the translation error).
+    """
+
+    workspace: WorkspaceBox = field(default_factory=WorkspaceBox)
+    max_linear_speed: float = 0.25
+    max_linear_accel: float = 1.2
+    max_joint_speed: float = math.pi  # UR5e: 180 deg/s on every joint
+    max_joint_accel: float = 4.0
+    repeatability_m: float = 3e-5
+    repeatability_rad: float | None = None
+    seed: int = 0
+    realtime: bool = False
+    home_joints: tuple[float, ...] = DEFAULT_HOME_JOINTS
+    joint_limit: float = UR5E_JOINT_LIMIT  # +- on every joint
+
+    def __post_init__(self) -> None:
+        if isinstance(self.workspace, dict):  # from a TOML/JSON config
+            self.workspace = WorkspaceBox(**{k: tuple(v) for k, v in self.workspace.items()})
+        self.home_joints = tuple(float(v) for v in self.home_joints)
+        if len(self.home_joints) != 6:
+            raise RobotIOError(f"expected 6 home_joints, got {len(self.home_joints)}")
+        for name in ("max_linear_speed", "max_linear_accel", "max_joint_speed", "max_joint_accel"):
+            if getattr(self, name) <= 0:
+                raise RobotIOError(f"expected {name} > 0, got {getattr(self, name)}")
+        if self.repeatability_m < 0 or (self.repeatability_rad or 0.0) < 0:
+            raise RobotIOError(
+                f"expected repeatability >= 0, got {self.repeatability_m=} {self.repeatability_rad=}"
+            )
+
+    @property
+    def sigma_t(self) -> float:
+        """Per-axis standard deviation of the flange position error (m)."""
+        return self.repeatability_m / 3.0
+
+    @property
+    def sigma_r(self) -> float:
+        """Per-axis standard deviation of the flange rotation error (rad)."""
+        rep = (
+            self.repeatability_m / 0.3 if self.repeatability_rad is None else self.repeatability_rad
+        )
+        return rep / 3.0
+
+
+class SimArm(Arm):
+    """A UR5e that moves instantly (or in real time) and reports its commanded pose.
+
+    move_to checks the workspace box first, then inverse kinematics nearest to the current
+    joints; nothing moves when either fails.
+    """
+
+    Config = SimArmConfig
+
+    def __init__(self, config: SimArmConfig | None = None, **options: Any) -> None:
+        if config is None:
+            config = SimArmConfig(**options)
+        elif options:
+            config = dataclasses.replace(config, **options)
+        self.config = config
+        self.workspace = config.workspace
+        lim = config.joint_limit
+        self.kinematics = UR5eKinematics(joint_limits=((-lim,) * 6, (lim,) * 6))
+        self._rng = np.random.default_rng(config.seed)
+        self._q = np.array(config.home_joints, dtype=np.float64)
+        if not self.kinematics.within_limits(self._q):
+            raise RobotIOError(f"home_joints {list(config.home_joints)} are outside +-{lim} rad")
+        self._error = self._draw_error()
+        self._connected = False
+        self.last_motion_time = 0.0
+        self.motion_time_total = 0.0
+        self.moves = 0
+
+    def __repr__(self) -> str:
+        return f"SimArm(seed={self.config.seed}, repeatability_m={self.config.repeatability_m})"
+
+    # ---- Device ------------------------------------------------------------------------
+
+    def connect(self) -> None:
+        self._connected = True
+
+    def disconnect(self) -> None:
+        self._connected = False
+
+    @property
+    def is_connected(self) -> bool:
+        return self._connected
+
+    # ---- state -------------------------------------------------------------------------
+
+    def joints(self) -> np.ndarray:
+        """(6,) joint angles in radians."""
+        return self._q.copy()
+
+    def tool_pose(self) -> np.ndarray:
+        """(4, 4) T_world_tool as reported: forward kinematics of the joints."""
+        return self.kinematics.fk(self._q)
+
+    def true_tool_pose(self) -> np.ndarray:
+        """(4, 4) T_world_tool where the flange really is (reported pose @ this move's error)."""
+        return self.tool_pose() @ self._error
+
+    def _draw_error(self) -> np.ndarray:
+        return small_perturbation(self._rng, self.config.sigma_t, self.config.sigma_r)
+
+    # ---- planning ----------------------------------------------------------------------
+
+    def solve(self, T_world_tool: np.ndarray, what: str = "target") -> np.ndarray:
+        """(6,) joints for a (4, 4) flange pose: box check, then IK nearest to the joints.
+
+        Raises OutsideWorkspaceError or UnreachableTargetError; moves nothing.
+        """
+        T = np.asarray(T_world_tool, dtype=np.float64)
+        if T.shape != (4, 4):
+            raise RobotIOError(f"expected a (4, 4) {what} pose, got shape {T.shape}")
+        self.workspace.check(T, what)
+        try:
+            return self.kinematics.ik_nearest(T, self._q)
+        except UnreachableTargetError as e:
+            raise UnreachableTargetError(f"{what}: {e}") from None
+
+    def check_reachable(self, T_world_tool: np.ndarray, what: str = "target") -> None:
+        """Raise OutsideWorkspaceError / UnreachableTargetError without moving."""
+        self.solve(T_world_tool, what)
+
+    def motion_time(self, q_target: np.ndarray) -> float:
+        """Seconds from the current joints to q_target: the slowest of the linear tool path
+        and every joint, each under its own trapezoidal profile."""
+        q_target = np.asarray(q_target, dtype=np.float64)
+        c = self.config
+        linear = translation_distance(self.kinematics.fk(self._q), self.kinematics.fk(q_target))
+        times = [trapezoid_time(linear, c.max_linear_speed, c.max_linear_accel)]
+        times += [
+            trapezoid_time(dq, c.max_joint_speed, c.max_joint_accel)
+            for dq in np.abs(q_target - self._q)
+        ]
+        return max(times)
+
+    # ---- motion ------------------------------------------------------------------------
+
+    def move_to(self, T_world_tool: np.ndarray) -> float:
+        """Move the flange to a (4, 4) pose; return the motion time in seconds."""
+        self._require_connected()
+        return self._execute(self.solve(T_world_tool))
+
+    def move_joints(self, q: np.ndarray | list[float]) -> float:
+        """Move to (6,) joint angles (checked against limits and the box); return seconds."""
+        self._require_connected()
+        q = np.asarray(q, dtype=np.float64).reshape(6)
+        if not self.kinematics.within_limits(q):
+            raise UnreachableTargetError(
+                f"expected joints within +-{self.config.joint_limit:.4f} rad, got "
+                f"{np.round(q, 4).tolist()}; nothing moved"
+            )
+        T = self.kinematics.fk(q)
+        if not self.workspace.contains(T):
+            raise OutsideWorkspaceError(
+                f"joints {np.round(q, 4).tolist()} put the tool at "
+                f"{np.round(T[:3, 3], 4).tolist()} m, outside the workspace box "
+                f"min={list(self.workspace.min_xyz)} max={list(self.workspace.max_xyz)}; "
+                "nothing moved"
+            )
+        return self._execute(q)
+
+    def home(self) -> float:
+        """Move to the configured home joints."""
+        return self.move_joints(np.array(self.config.home_joints))
+
+    def _execute(self, q: np.ndarray) -> float:
+        seconds = self.motion_time(q)
+        if self.config.realtime and seconds > 0:
+            time.sleep(seconds)
+        self._q = np.array(q, dtype=np.float64)
+        self._error = self._draw_error()
+        self.last_motion_time = seconds
+        self.motion_time_total += seconds
+        self.moves += 1
+        return seconds
