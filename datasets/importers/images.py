@@ -1,0 +1,252 @@
+"""Importer of a plain folder of color/depth PNG pairs, for users with their own rigs.
+
+    SRC/camera.json (or camera.yaml, intrinsics.json, intrinsics.yaml)
+        {"width": 640, "height": 480, "fx": .., "fy": .., "cx": .., "cy": ..}   or "K": 3x3
+        "depth_scale": 0.001        meters per unit of the depth PNGs (default 0.001 = mm)
+        optional: "model", "serial", "objects": ["name", ...] (placed in the frames),
+                  "workcell": {"kind": "shelf_bin" | "tote", "id": .., "T_world_workcell": 4x4}
+    SRC/color/NAME.png + SRC/depth/NAME.png     or   SRC/NAME.color.png + SRC/NAME.depth.png
+        color: 8-bit RGB(A) PNG; depth: 16-bit PNG registered to the color camera, 0 = no return
+    SRC/poses.json (or .yaml), optional: {"NAME": 4x4 T_world_camera (camera-to-world, m)}
+    SRC/background/, optional: the empty workcell from the same viewpoints, same layout,
+        paired with the object frames by NAME (its own poses.json, else the frame's pose)
+
+Frames sorted by NAME become views 0, 1, ...; all of them form one object round
+`round-000`. Without poses every T_world_camera is the identity (session.json says so in
+"source"), which is enough to label with the 2D pipeline and to export, not for 3D fusion.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from datasets.atomic import png16_to_depth, read_png
+from datasets.errors import SessionError
+from datasets.importers import register_importer
+from datasets.session import BACKGROUND, DEFAULT_DEPTH_SCALE, Session, round_pass
+from robot_io.types import WORKCELL_KINDS, Intrinsics, RGBDFrame, WorkcellSpec
+
+CAMERA_FILES = (
+    "camera.json",
+    "camera.yaml",
+    "camera.yml",
+    "intrinsics.json",
+    "intrinsics.yaml",
+    "intrinsics.yml",
+)
+POSE_FILES = ("poses.json", "poses.yaml", "poses.yml")
+DEFAULT_IMAGE_DEPTH_SCALE = 0.001
+
+
+def _load_mapping(path: Path) -> dict[str, Any]:
+    try:
+        text = path.read_text()
+    except UnicodeDecodeError:
+        raise SessionError(f"{path}: expected a text file, got binary data") from None
+    try:
+        if path.suffix == ".json":
+            data = json.loads(text)
+        else:
+            import yaml
+
+            data = yaml.safe_load(text)
+    except Exception as e:  # json and yaml raise their own types
+        raise SessionError(
+            f"{path}: not valid {path.suffix[1:].upper()} ({str(e).splitlines()[0]})"
+        ) from None
+    if not isinstance(data, dict):
+        raise SessionError(
+            f"{path}: expected a mapping at the top level, got {type(data).__name__}"
+        )
+    return data
+
+
+def _first(folder: Path, names: tuple[str, ...]) -> Path | None:
+    return next((folder / n for n in names if (folder / n).is_file()), None)
+
+
+def read_camera(path: Path) -> tuple[Intrinsics, dict[str, Any]]:
+    """Intrinsics and the rest of a camera.json / intrinsics.yaml."""
+    d = _load_mapping(path)
+    try:
+        w, h = int(d["width"]), int(d["height"])
+        if "K" in d:
+            K = np.asarray(d["K"], dtype=np.float64)
+            if K.shape != (3, 3):
+                raise SessionError(f"{path}: 'K' must be 3x3, got shape {K.shape}")
+            intr = Intrinsics.from_K(K, w, h)
+        else:
+            intr = Intrinsics(w, h, *(float(d[k]) for k in ("fx", "fy", "cx", "cy")))
+    except KeyError as e:
+        raise SessionError(
+            f"{path}: expected width, height and either K or fx, fy, cx, cy; {e.args[0]!r} is missing"
+        ) from None
+    except (TypeError, ValueError) as e:
+        raise SessionError(f"{path}: intrinsics must be numbers ({e})") from None
+    return intr, d
+
+
+def frame_files(folder: Path) -> dict[str, tuple[Path, Path]]:
+    """NAME -> (color path, depth path) of a folder in either layout. A color image without
+    its depth image keeps the depth path (the read reports it missing)."""
+    folder = Path(folder)
+    pairs: dict[str, tuple[Path, Path]] = {}
+    if (folder / "color").is_dir():
+        for p in sorted((folder / "color").glob("*.png")):
+            pairs[p.stem] = (p, folder / "depth" / p.name)
+    for p in sorted(folder.glob("*.color.png")):
+        name = p.name[: -len(".color.png")]
+        pairs[name] = (p, folder / f"{name}.depth.png")
+    return pairs
+
+
+def _poses(
+    folder: Path, names: list[str], fallback: dict[str, np.ndarray] | None
+) -> dict[str, np.ndarray]:
+    path = _first(folder, POSE_FILES)
+    if path is None:
+        return fallback if fallback is not None else {n: np.eye(4) for n in names}
+    data = _load_mapping(path)
+    poses = {}
+    for n in names:
+        if n not in data:
+            if fallback is not None:
+                poses[n] = fallback[n]
+                continue
+            raise SessionError(f"{path}: no pose for frame {n!r}")
+        T = np.asarray(data[n], dtype=np.float64)
+        if T.shape != (4, 4) or not np.allclose(T[3], [0, 0, 0, 1]):
+            raise SessionError(f"{path}: pose of {n!r} must be a 4x4 matrix with last row 0 0 0 1")
+        poses[n] = T
+    return poses
+
+
+def _read(color: Path, depth: Path, K: Intrinsics, scale: float, pose: np.ndarray) -> RGBDFrame:
+    if not depth.is_file():
+        raise SessionError(f"{depth}: depth file is missing (its color image {color.name} exists)")
+    c = read_png(color, "color")
+    units = read_png(depth, "depth")
+    for path, img in ((color, c), (depth, units)):
+        if img.shape[:2] != (K.height, K.width):
+            raise SessionError(
+                f"{path}: expected {K.width}x{K.height} as in the camera file, got {img.shape[1]}x{img.shape[0]}"
+            )
+    return RGBDFrame(color=c, depth=png16_to_depth(units, scale), intrinsics=K, T_world_camera=pose)
+
+
+def import_images(
+    src: Path, out: Path, background: Path | None = None, objects: list[str] | None = None
+) -> Path:
+    """Import a folder of color/depth PNG pairs as the session `out`; return `out`."""
+    src, out = Path(src), Path(out)
+    cam_path = _first(src, CAMERA_FILES)
+    if cam_path is None:
+        raise SessionError(f"{src}: expected one of {', '.join(CAMERA_FILES)} with the intrinsics")
+    K, cam = read_camera(cam_path)
+    scale = float(cam.get("depth_scale", DEFAULT_IMAGE_DEPTH_SCALE))
+    if not scale > 0:
+        raise SessionError(f"{cam_path}: depth_scale must be > 0 meters per unit, got {scale}")
+    pairs = frame_files(src)
+    if not pairs:
+        raise SessionError(
+            f"{src}: expected color/NAME.png + depth/NAME.png or NAME.color.png + NAME.depth.png"
+        )
+    names = sorted(pairs)
+    poses = _poses(src, names, None)
+    bg_dir = (
+        Path(background)
+        if background is not None
+        else (src / BACKGROUND if (src / BACKGROUND).is_dir() else None)
+    )
+    bg_pairs: dict[str, tuple[Path, Path]] = {}
+    if bg_dir is not None:
+        bg_pairs = frame_files(bg_dir)
+        missing = [n for n in names if n not in bg_pairs]
+        if missing:
+            raise SessionError(
+                f"{bg_dir}: expected a background image for every frame, missing {', '.join(missing[:5])}"
+            )
+        bg_poses = _poses(bg_dir, names, poses)
+    objects = list(objects if objects is not None else cam.get("objects", []))
+    wc = dict(cam.get("workcell", {}))
+    kind = wc.get("kind", "shelf_bin")
+    if kind not in WORKCELL_KINDS:
+        raise SessionError(
+            f"{cam_path}: workcell kind must be one of {WORKCELL_KINDS}, got {kind!r}"
+        )
+    spec = WorkcellSpec.default(kind)
+    meta = {
+        "workcell": {
+            "kind": kind,
+            "id": str(wc.get("id", spec.id)),
+            "size": list(wc.get("size", spec.size)),
+            "T_world_workcell": np.asarray(
+                wc.get("T_world_workcell", spec.T_world_workcell), float
+            ).tolist(),
+        },
+        "camera": {
+            "model": str(cam.get("model", "")),
+            "serial": str(cam.get("serial", "")),
+            "width": K.width,
+            "height": K.height,
+            "K": K.K.tolist(),
+            "depth_scale": DEFAULT_DEPTH_SCALE,
+        },
+        "T_tool_camera": np.eye(4).tolist(),
+        "grid": {
+            "name": "images",
+            "viewpoints": [
+                {"id": i, "T_world_camera": poses[n].tolist()} for i, n in enumerate(names)
+            ],
+        },
+        "objects": objects,
+        "simulated": False,
+        "source": {
+            "format": "images",
+            "path": str(src.resolve()),
+            "frames": {str(i): n for i, n in enumerate(names)},
+            "poses_known": _first(src, POSE_FILES) is not None,
+            "depth_scale": scale,
+        },
+    }
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        raise SessionError(f"{out} already exists and is not empty; choose a new --out")
+    tmp = out.with_name(f".{out.name}.importing-{os.getpid()}")
+    shutil.rmtree(tmp, ignore_errors=True)
+    try:
+        session = Session.create(tmp, meta)
+        if bg_dir is not None:
+            for view, n in enumerate(names):
+                session.write_capture(
+                    BACKGROUND, view, _read(*bg_pairs[n], K, scale, bg_poses[n]), None
+                )
+        pass_name = round_pass(0)
+        session.write_round(pass_name, [{"name": o} for o in objects], note=f"imported from {src}")
+        for view, n in enumerate(names):
+            session.write_capture(pass_name, view, _read(*pairs[n], K, scale, poses[n]), None)
+        if out.is_dir():
+            out.rmdir()
+        out.parent.mkdir(parents=True, exist_ok=True)
+        os.replace(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return out
+
+
+@register_importer("images")
+class ImagesImporter:
+    description = "folder of color/depth PNG pairs + camera.json|yaml (+ poses, background/)"
+
+    def detect(self, src: Path) -> bool:
+        src = Path(src)
+        return src.is_dir() and _first(src, CAMERA_FILES) is not None
+
+    def run(self, src: Path, out: Path, **options: Any) -> Path:
+        return import_images(src, out, **options)
