@@ -60,7 +60,11 @@ class SimArmConfig:
 
     def __post_init__(self) -> None:
         if isinstance(self.workspace, dict):  # from a TOML/JSON config
-            self.workspace = WorkspaceBox(**{k: tuple(v) for k, v in self.workspace.items()})
+            self.workspace = WorkspaceBox(**self.workspace)
+        self.workspace = WorkspaceBox(
+            tuple(float(v) for v in self.workspace.min_xyz),
+            tuple(float(v) for v in self.workspace.max_xyz),
+        )
         self.home_joints = tuple(float(v) for v in self.home_joints)
         if len(self.home_joints) != 6:
             raise RobotIOError(f"expected 6 home_joints, got {len(self.home_joints)}")
