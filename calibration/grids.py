@@ -225,9 +225,8 @@ def check_grid(grid: ViewpointGrid, arm: Arm, T_tool_camera: np.ndarray) -> None
     T_tool_camera = np.asarray(T_tool_camera, dtype=np.float64)
     failures: list[str] = []
     for vp in grid:
-        what = f"viewpoint {vp.id}"
         try:
-            arm.check_reachable(vp.T_world_tool(T_tool_camera), what)
+            arm.check_reachable(vp.T_world_tool(T_tool_camera), "target")
         except RobotIOError as e:
             failures.append(f"viewpoint {vp.id} (row {vp.row}, col {vp.col}): {e}")
     if failures:

@@ -14,8 +14,10 @@ import math
 from collections.abc import Sequence
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from robot_io.errors import UnreachableTargetError
+from robot_io.poses import invert
 
 UR5E_D = (0.1625, 0.0, 0.0, 0.1333, 0.0997, 0.0996)
 UR5E_A = (0.0, -0.425, -0.3922, 0.0, 0.0, 0.0)
@@ -126,7 +128,7 @@ class UR5eKinematics:
                 T01 = _dh(q1, d1, 0.0, self.alpha[0])
                 T45 = _dh(q5, d5, 0.0, self.alpha[4])
                 T56 = _dh(q6, d6, 0.0, self.alpha[5])
-                T14 = np.linalg.inv(T01) @ T @ np.linalg.inv(T45 @ T56)
+                T14 = invert(T01) @ T @ invert(T45 @ T56)
                 px, py = T14[0, 3], T14[1, 3]  # frame 3 origin in the joint-2 plane
                 c3 = (px * px + py * py - a2 * a2 - a3 * a3) / (2.0 * a2 * a3)
                 if abs(c3) > 1.0 + 1e-9:
@@ -182,13 +184,19 @@ class UR5eKinematics:
 
         Raises UnreachableTargetError with the pose when there is none.
         """
-        cands = self.ik_candidates(T_base_tool, np.asarray(q_ref, dtype=np.float64))
+        T = np.asarray(T_base_tool, dtype=np.float64)
+        q_ref = np.asarray(q_ref, dtype=np.float64).reshape(6)
+        sols = self.ik(T)
+        cands = [c for c in (self._unwrap_near(q, q_ref) for q in sols) if c is not None]
         if not cands:
-            T = np.asarray(T_base_tool)
+            why = (
+                f"all {len(sols)} inverse-kinematics solutions are outside the joint limits"
+                if sols
+                else f"no inverse-kinematics solution (reach {self.reach:.3f} m from the shoulder)"
+            )
             raise UnreachableTargetError(
                 f"expected a reachable UR5e flange pose, got position "
-                f"{np.round(T[:3, 3], 4).tolist()} m with rotation "
-                f"{np.round(T[:3, :3], 4).tolist()}: no inverse-kinematics solution inside "
-                f"the joint limits (reach {self.reach:.3f} m from the shoulder)"
+                f"{np.round(T[:3, 3], 4).tolist()} m, rotation vector "
+                f"{np.round(Rotation.from_matrix(T[:3, :3]).as_rotvec(), 4).tolist()} rad: {why}"
             )
-        return cands[0]
+        return min(cands, key=lambda q: float(np.sum((q - q_ref) ** 2)))
