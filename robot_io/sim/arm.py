@@ -40,10 +40,11 @@ def trapezoid_time(distance: float, max_speed: float, max_accel: float) -> float
 class SimArmConfig:
     """Options of the simulated UR5e (meters, radians, seconds).
 
-    repeatability_m: position repeatability (about 3 sigma per axis) of the flange; the UR5e
-    spec is +-0.03 mm. repeatability_rad: the same for orientation; None derives it from
-    repeatability_m over a 0.3 m lever (a point 0.3 m in front of the flange moves about as
-    much from the rotation error as from the translation error).
+    repeatability_m: position repeatability of the flange, 3 sigma per axis; the UR5e spec is
+    +-0.03 mm. The orientation repeatability is repeatability_m / rotation_lever_m radians
+    (3 sigma per axis): a point rotation_lever_m in front of the flange moves about as much
+    from the rotation error as from the translation error. Raising repeatability_m (e.g. to
+    simulate a worn arm or a bad hand-eye) scales both.
     """
 
     workspace: WorkspaceBox = field(default_factory=WorkspaceBox)
@@ -52,7 +53,7 @@ class SimArmConfig:
     max_joint_speed: float = math.pi  # UR5e: 180 deg/s on every joint
     max_joint_accel: float = 4.0
     repeatability_m: float = 3e-5
-    repeatability_rad: float | None = None
+    rotation_lever_m: float = 0.3
     seed: int = 0
     realtime: bool = False
     home_joints: tuple[float, ...] = DEFAULT_HOME_JOINTS
@@ -68,13 +69,12 @@ class SimArmConfig:
         self.home_joints = tuple(float(v) for v in self.home_joints)
         if len(self.home_joints) != 6:
             raise RobotIOError(f"expected 6 home_joints, got {len(self.home_joints)}")
-        for name in ("max_linear_speed", "max_linear_accel", "max_joint_speed", "max_joint_accel"):
+        positive = ("max_linear_speed", "max_linear_accel", "max_joint_speed", "max_joint_accel")
+        for name in (*positive, "rotation_lever_m"):
             if getattr(self, name) <= 0:
                 raise RobotIOError(f"expected {name} > 0, got {getattr(self, name)}")
-        if self.repeatability_m < 0 or (self.repeatability_rad or 0.0) < 0:
-            raise RobotIOError(
-                f"expected repeatability >= 0, got {self.repeatability_m=} {self.repeatability_rad=}"
-            )
+        if self.repeatability_m < 0:
+            raise RobotIOError(f"expected repeatability_m >= 0, got {self.repeatability_m}")
 
     @property
     def sigma_t(self) -> float:
@@ -84,10 +84,7 @@ class SimArmConfig:
     @property
     def sigma_r(self) -> float:
         """Per-axis standard deviation of the flange rotation error (rad)."""
-        rep = (
-            self.repeatability_m / 0.3 if self.repeatability_rad is None else self.repeatability_rad
-        )
-        return rep / 3.0
+        return self.repeatability_m / self.rotation_lever_m / 3.0
 
 
 class SimArm(Arm):

@@ -215,7 +215,7 @@ def test_repeatability_statistics_match_the_config():
     arm = SimArm(cfg)
     with arm:
         dt, dr = _pose_errors(arm, 1500)
-    assert cfg.sigma_t == pytest.approx(1e-5)
+    assert cfg.sigma_t == pytest.approx(1e-5) and cfg.sigma_r == pytest.approx(1e-5 / 0.3)
     std_t = dt.std(axis=0)
     np.testing.assert_allclose(std_t, cfg.sigma_t, rtol=0.1)
     np.testing.assert_allclose(dt.mean(axis=0), 0.0, atol=4 * cfg.sigma_t / math.sqrt(1500))
@@ -229,7 +229,7 @@ def test_repeatability_statistics_match_the_config():
 
 
 def test_repeatability_is_configurable_and_zero_means_exact():
-    big = SimArm(SimArmConfig(repeatability_m=3e-3, repeatability_rad=3e-3, seed=1))
+    big = SimArm(SimArmConfig(repeatability_m=3e-3, rotation_lever_m=1.0, seed=1))
     with big:
         dt, dr = _pose_errors(big, 400)
     np.testing.assert_allclose(dt.std(axis=0), 1e-3, rtol=0.15)
