@@ -196,6 +196,7 @@ def _review_frame(
         label = labels.load(capture)
     except SessionError as e:
         fr.problems.append(str(e))
+        fr.status = UNREADABLE
     if label is not None:
         fr.status = ACCEPTED if label.accepted else REJECTED
         fr.quality = None if np.isnan(label.quality) else label.quality
@@ -208,6 +209,8 @@ def _review_frame(
         except SessionError as e:
             fr.problems.append(str(e))
             mask = confidence = None
+        if label.accepted and not label.has_mask:
+            fr.problems.append(f"{label.mask_path}: accepted in label.json but no mask file")
         want = capture.sha256.get("color")
         used = ((label.label.get("provenance") or {}).get("inputs") or {}).get("color")
         if want and used and want != used:
@@ -243,9 +246,6 @@ def _review_frame(
                 fr.problems.append(
                     f"{capture.files['gt_mask']}: shape {gt.shape} differs from mask {mask.shape}"
                 )
-    if fr.problems and label is None and color is None:
-        fr.status = UNREADABLE
-
     # Pictures: the full-size overlay (or the bare frame), framed by status.
     if color is None:
         full = np.full((120, 160, 3), 235, np.uint8)

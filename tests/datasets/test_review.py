@@ -296,6 +296,8 @@ def test_unreadable_and_stale_labels_are_shown_not_fatal(session: Session, tmp_p
     label = json.loads((d.parent / "view-02" / "label.json").read_text())
     label["provenance"]["inputs"]["color"] = "0" * 64
     atomic_write_json(d.parent / "view-02" / "label.json", label)
+    torn = session.label_dir("run-a", session.get("round-000", 1)) / "label.json"
+    torn.write_text('{"pass": "round-000", "acc')
     summary = json.loads(
         (build_report(session.path, tmp_path / "r").parent / "summary.json").read_text()
     )
@@ -303,7 +305,11 @@ def test_unreadable_and_stale_labels_are_shown_not_fatal(session: Session, tmp_p
     assert frames[("round-001", 0)]["has_mask"] is False
     assert "not a readable PNG" in frames[("round-001", 0)]["problems"][0]
     assert "stale label" in frames[("round-001", 2)]["problems"][0]
-    assert summary["session_stats"]["with_problems"] == 2
+    assert frames[("round-000", 1)]["status"] == "unreadable"
+    assert "label.json: not valid JSON" in frames[("round-000", 1)]["problems"][0]
+    assert summary["session_stats"]["with_problems"] == 3
+    page = (tmp_path / "r" / "index.html").read_text()
+    assert "3 problem(s)" in page and "not a readable PNG" in page
 
 
 def test_cli_review(session: Session, tmp_path: Path):
