@@ -267,7 +267,19 @@ def _review_frame(
     rel = f"frames/{capture.pass_name}/{view_dir(capture.view)}"
     fr.image = f"{rel}.jpg"
     _write_jpeg(out / fr.image, full)
-    small = thumbnail(full, thumb_width)
+    if color is not None and mask is not None and color.shape[1] > thumb_width:
+        # overlay at thumbnail size, so the outline stays one crisp pixel
+        small_color = thumbnail(color, thumb_width)
+        size = (small_color.shape[1], small_color.shape[0])
+        small_mask = cv2.resize(mask, size, interpolation=cv2.INTER_NEAREST)
+        small_conf = (
+            None
+            if confidence is None
+            else cv2.resize(confidence, size, interpolation=cv2.INTER_AREA)
+        )
+        small = overlay(small_color, small_mask, small_conf)
+    else:
+        small = thumbnail(full, thumb_width)
     if border is not None:
         small = frame_border(small, border, max(3, small.shape[1] // 60))
     fr.thumb = f"{rel}.thumb.jpg"
