@@ -539,7 +539,7 @@ def _region(
 
 
 def test_report_in_headless_chromium_shows_overlays(session: Session, tmp_path: Path):
-    index = build_report(session.path, tmp_path / "report")
+    index = build_report(session.path, tmp_path / "report", thumb_width=128)  # thumbnails shrink
     got = load_in_chromium(index, tmp_path)
     assert got["errors"] == [], got["errors"]
     assert len(got["images"]) == 6 and all(i["ok"] for i in got["images"]), got["images"]
@@ -552,7 +552,7 @@ def test_report_in_headless_chromium_shows_overlays(session: Session, tmp_path: 
     by_src = {i["src"]: i for i in got["images"]}
     for src in ("frames/round-000/view-00.thumb.jpg", "frames/round-001/view-00.thumb.jpg"):
         r = by_src[src]["r"]
-        assert r["width"] > 100 and r["height"] > 70, r  # the thumbnail is shown at a readable size
+        assert r["width"] >= 128 and r["height"] >= 96, r  # shown at least at thumbnail size
         inside = _region(shot, r, (x + 8) / W, (y + 8) / H, (x + w - 8) / W, (y + h - 8) / H)
         assert np.abs(inside.mean(0) - tint).max() < 12, (src, inside.mean(0), tint)
         assert (np.abs(inside - tint).max(1) < 25).mean() > 0.95
