@@ -1,4 +1,5 @@
-"""Command line of datasets (the only module of datasets that knows Typer)."""
+"""Command line of datasets (the only module of datasets that knows Typer): import, export,
+review. Commands parse, call the library and print."""
 
 from pathlib import Path
 from typing import Annotated
@@ -6,6 +7,137 @@ from typing import Annotated
 import typer
 
 app = typer.Typer()
+
+
+@app.command("import")
+def import_cmd(
+    fmt: Annotated[str, typer.Argument(metavar="FORMAT", help="apc2016 or images.")],
+    src: Annotated[Path, typer.Argument(help="The folder to import.")],
+    out: Annotated[Path, typer.Option("--out", help="The new session folder.")],
+    background: Annotated[
+        Path | None,
+        typer.Option(
+            help="Folder of empty-workcell frames of the same viewpoints (the background pass)."
+        ),
+    ] = None,
+    objects: Annotated[
+        list[str] | None,
+        typer.Option("--object", help="images: an object placed in the frames (repeat)."),
+    ] = None,
+) -> None:
+    """Import another archive as a session: an APC 2016 scene (or a folder of scenes), or a
+    folder of color/depth PNG pairs with a camera.json."""
+    from datasets.errors import SessionError
+    from datasets.importers import import_archive
+    from datasets.session import Session
+
+    options = {}
+    if background is not None:
+        options["background"] = background
+    if objects:
+        if fmt != "images":
+            raise SessionError(
+                f"--object applies to the images format; {fmt} reads its object list from the source"
+            )
+        options["objects"] = list(objects)
+    path = import_archive(fmt, src, out, **options)
+    sessions = (
+        [path]
+        if Session.is_session(path)
+        else sorted(p for p in path.iterdir() if Session.is_session(p))
+    )
+    for p in sessions:
+        s = Session.open(p)
+        n_bg = len(s.captures("background"))
+        typer.echo(
+            f"{p}: {len(s.object_captures())} object frames in {len(s.round_passes())} round(s), "
+            f"{n_bg} background frames, objects: {', '.join(s.meta.get('objects', [])) or 'none'}"
+        )
+
+
+@app.command("export")
+def export_cmd(
+    sessions: Annotated[
+        list[Path], typer.Argument(help="Session folders, or folders of sessions.")
+    ],
+    fmt: Annotated[str, typer.Option("--format", help="hdf5, webdataset, bop or coco.")],
+    out: Annotated[Path, typer.Option("--out", help="A new (or empty) folder for the shards.")],
+    run: Annotated[
+        str | None, typer.Option(help="Labels run; default the newest of each session.")
+    ] = None,
+    min_quality: Annotated[
+        float | None,
+        typer.Option("--min-quality", help="Leave out accepted frames of lower quality."),
+    ] = None,
+    split: Annotated[
+        str,
+        typer.Option(
+            help="Fractions of rounds per split, e.g. train=0.9,val=0.1 (split by round)."
+        ),
+    ] = "train=1",
+    shard_size: Annotated[int, typer.Option("--shard-size", help="Frames per shard.")] = 1000,
+    skip_bad: Annotated[
+        bool,
+        typer.Option("--skip-bad", help="Go on past unreadable frames or sessions and list them."),
+    ] = False,
+) -> None:
+    """Export the accepted frames of labeled sessions as training shards (streaming)."""
+    from rich.console import Console
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        TextColumn,
+        TimeRemainingColumn,
+    )
+
+    from datasets.exporters import ExportOptions, export, get_exporter, parse_split
+
+    get_exporter(fmt)  # an unknown format fails before any work
+    options = ExportOptions(
+        run=run,
+        min_quality=min_quality,
+        split=parse_split(split),
+        shard_size=shard_size,
+        skip_bad=skip_bad,
+    )
+
+    class _Bar:
+        def __init__(self) -> None:
+            self.p = Progress(
+                TextColumn(f"export {fmt}"),
+                BarColumn(),
+                MofNCompleteColumn(),
+                TimeRemainingColumn(),
+                console=Console(stderr=True),
+                transient=True,
+            )
+
+        def start(self, total: int) -> None:
+            self.p.start()
+            self.task = self.p.add_task("frames", total=total)
+
+        def advance(self, n: int = 1) -> None:
+            self.p.advance(self.task, n)
+
+        def stop(self) -> None:
+            self.p.stop()
+
+    result = export(sessions, fmt, out, options, _Bar())
+    index = result.index
+    for name, info in index["splits"].items():
+        typer.echo(
+            f"{name}: {info['frames']} frames from {len(info['rounds'])} rounds in {len(info['shards'])} shards"
+        )
+    f = index["filtered"]
+    typer.echo(
+        f"left out: {f['rejected']} rejected, {f['below_min_quality']} below --min-quality, {f['unlabeled']} unlabeled"
+    )
+    if index["skipped"]:
+        typer.echo(f"skipped {len(index['skipped'])} bad input(s):")
+        for s in index["skipped"]:
+            typer.echo(f"  {s['what']}: {s['reason']}")
+    typer.echo(f"wrote {out / 'index.json'}")
 
 
 @app.command("review")
