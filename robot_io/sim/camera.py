@@ -1,0 +1,169 @@
+"""The simulated RGB-D camera: renders `SimWorld` from the arm's true pose with a sensor model.
+
+    cam = SimCamera(SimCameraConfig(workcell="tote", lighting_change=0.3))
+    with cam:
+        cam.follow(arm, T_tool_camera)     # or cam.set_pose(T_world_camera)
+        cam.world.begin_pass("round"); cam.world.place(["soda_can"])
+        frame = cam.read()                 # frame.ground_truth["mask"], ["depth"]
+
+With a `SimArm` the camera renders from `arm.true_tool_pose() @ T_tool_camera` (the pose
+with the arm's repeatability error) while the collector records the reported pose, so the
+labeler sees a realistic pose error. `frame.T_world_camera` is left None, like a real camera.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from robot_io.devices import Arm, Camera
+from robot_io.errors import RobotIOError
+from robot_io.sim.sensor import SensorModel, SensorParams, exact_color
+from robot_io.sim.world import SimWorld
+from robot_io.types import Intrinsics, RGBDFrame, WorkcellSpec
+
+
+@dataclass
+class SimCameraConfig:
+    """Options of the simulated camera; every condition the labeler benchmark toggles.
+
+    workcell: "shelf_bin" or "tote" (its default WorkcellSpec). Intrinsics default to a
+    RealSense F200-like 640x480 color camera. noise=False turns the whole sensor model off
+    (exact depth everywhere, no holes, no range limit, noise-free color); lighting changes
+    stay, they are the world's. depth_noise_scale multiplies the depth noise (2.0 = "depth
+    noise doubled"). lighting_change: 0 = none, ~0.3 = a clear exposure/light change in the
+    object rounds. background_shift_m / background_shift_deg: rigid displacement of the
+    workcell and its objects in the object rounds (0 = none). threads: ray-casting threads
+    (1 = one core, 0 = all). The remaining fields tune the sensor model (see SensorParams).
+    """
+
+    workcell: str = "shelf_bin"
+    width: int = 640
+    height: int = 480
+    fx: float = 615.0
+    fy: float = 615.0
+    cx: float = 319.5
+    cy: float = 239.5
+    seed: int = 0
+    noise: bool = True
+    depth_noise_scale: float = 1.0
+    lighting_change: float = 0.0
+    background_shift_m: float = 0.0
+    background_shift_deg: float = 1.0
+    min_range: float = 0.2
+    max_range: float = 1.2
+    depth_sigma_m: float = 0.001
+    edge_hole_prob: float = 0.7
+    dropout: float = 0.003
+    transparent_return_prob: float = 0.6
+    color_sigma: float = 2.0
+    blur_sigma: float = 0.6
+    threads: int = 1
+
+    def sensor_params(self) -> SensorParams:
+        names = {f.name for f in dataclasses.fields(SensorParams)}
+        return SensorParams(**{k: v for k, v in dataclasses.asdict(self).items() if k in names})
+
+    @property
+    def intrinsics(self) -> Intrinsics:
+        return Intrinsics(self.width, self.height, self.fx, self.fy, self.cx, self.cy)
+
+
+class SimCamera(Camera):
+    """A ray-cast RGB-D camera over a `SimWorld`; see the module docstring."""
+
+    Config = SimCameraConfig
+
+    def __init__(self, config: SimCameraConfig | None = None, **options: Any) -> None:
+        self.config = dataclasses.replace(config or SimCameraConfig(), **options)
+        c = self.config
+        if c.width <= 0 or c.height <= 0:
+            raise RobotIOError(f"expected a positive image size, got {c.width}x{c.height}")
+        if not 0 < c.min_range < c.max_range:
+            raise RobotIOError(
+                f"expected 0 < min_range < max_range, got {c.min_range}, {c.max_range}"
+            )
+        self.world = SimWorld(
+            WorkcellSpec.default(c.workcell),
+            seed=c.seed,
+            lighting_change=c.lighting_change,
+            background_shift_m=c.background_shift_m,
+            background_shift_deg=c.background_shift_deg,
+            threads=c.threads,
+        )
+        self.sensor = SensorModel(c.sensor_params(), c.width, c.height, seed=c.seed)
+        self._connected = False
+        self._arm: Arm | None = None
+        self._T_tool_camera: np.ndarray | None = None
+        self._T_world_camera: np.ndarray | None = None
+        self.frames_read = 0
+
+    def __repr__(self) -> str:
+        return f"SimCamera(workcell={self.config.workcell!r}, seed={self.config.seed})"
+
+    def connect(self) -> None:
+        self._connected = True
+
+    def disconnect(self) -> None:
+        self._connected = False
+
+    @property
+    def is_connected(self) -> bool:
+        return self._connected
+
+    @property
+    def intrinsics(self) -> Intrinsics:
+        return self.config.intrinsics
+
+    def info(self) -> dict[str, str]:
+        return {"model": "robolabel-sim", "serial": "sim-0000"}
+
+    def follow(self, arm: Arm, T_tool_camera: np.ndarray) -> None:
+        """Render from the arm's true tool pose (SimArm) or its reported one, @ T_tool_camera."""
+        self._arm = arm
+        self._T_tool_camera = np.asarray(T_tool_camera, dtype=np.float64)
+        self._T_world_camera = None
+
+    def set_pose(self, T_world_camera: np.ndarray) -> None:
+        """Render from a fixed (4, 4) camera pose instead of following an arm."""
+        self._T_world_camera = np.asarray(T_world_camera, dtype=np.float64)
+        self._arm = None
+
+    def current_pose(self) -> np.ndarray:
+        """(4, 4) T_world_camera the next read() renders from."""
+        if self._T_world_camera is not None:
+            return self._T_world_camera
+        if self._arm is None or self._T_tool_camera is None:
+            raise RobotIOError(
+                "SimCamera has no pose: call follow(arm, T_tool_camera) or set_pose(T_world_camera)"
+            )
+        true_pose = getattr(self._arm, "true_tool_pose", None)
+        T_world_tool = true_pose() if callable(true_pose) else self._arm.tool_pose()
+        return T_world_tool @ self._T_tool_camera
+
+    def read(self) -> RGBDFrame:
+        """One frame with the sensor model; ground_truth = {"mask": visible instance mask
+        (uint8, k = k-th placed object), "depth": exact depth}."""
+        self._require_connected()
+        T = self.current_pose()
+        r = self.world.render_full(T, self.intrinsics)
+        if self.config.noise:
+            depth = self.sensor.depth(r)
+            color = self.sensor.color(r)
+        else:
+            depth = r.depth.copy()
+            color = exact_color(r)
+        self.frames_read += 1
+        return RGBDFrame(
+            color=color,
+            depth=depth,
+            intrinsics=self.intrinsics,
+            T_world_camera=None,
+            timestamp=time.time(),
+            device=self.info(),
+            ground_truth={"mask": r.instance, "depth": r.depth},
+        )

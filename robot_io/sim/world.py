@@ -1,0 +1,599 @@
+"""The simulated world: a workcell, the objects placed in it, the light, and the renderer.
+
+Rendering ray-casts every pixel once with Open3D's `RaycastingScene` and shades the hit from
+the triangle's texture (one atlas of 256 x 256 tiles, sampled with `cv2.remap`) times
+(ambient + diffuse) of one directional light, plus a Blinn-Phong highlight on shiny
+materials; rays through a transparent object are bent and cast again into the opaque part
+of the scene, so the pixel shows (tinted, distorted) what lies behind it.
+
+Passes: `begin_pass("background")` restores the nominal workcell pose and light;
+`begin_pass("round")` applies the configured conditions, drawn fresh for every round from
+the world's seeded generator: `lighting_change` (global gain, color temperature and light
+direction change) and `background_shift_m` / `background_shift_deg` (a rigid displacement
+of the whole workcell and its objects about the workcell's floor center). The displacement
+is rendered by moving the camera by its inverse, so the scene is built once per placement.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from functools import cache
+from typing import Any
+
+import cv2
+import numpy as np
+import open3d as o3d
+from scipy.spatial.transform import Rotation
+
+from robot_io.errors import RobotIOError
+from robot_io.poses import invert, make_pose
+from robot_io.sim.objects import (
+    DEPTH_TRANSPARENT,
+    MATERIAL_IDS,
+    MATERIALS,
+    REST_ROTATIONS,
+    TILE,
+    TILE_GENERATORS,
+    Mesh,
+    ObjectSpec,
+    get_object,
+    tile_image,
+)
+from robot_io.sim.workcells import WorkcellModel, build_workcell
+from robot_io.types import Intrinsics, WorkcellSpec
+
+INVALID_ID = 0xFFFFFFFF  # RaycastingScene's id of "no hit"
+SKY_RGB = (92.0, 92.0, 98.0)  # what a ray that leaves the scene sees
+ATLAS_COLS = 16
+PLACE_GAP = 0.005  # minimum clearance between objects and from the walls (m)
+
+
+@dataclass
+class Light:
+    """One directional light plus ambient. direction: (3,) unit vector toward the light in
+    world coordinates; gain: exposure-like global factor; rgb: (3,) color temperature."""
+
+    direction: np.ndarray
+    gain: float = 1.0
+    rgb: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    ambient: float = 0.45
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "direction": np.asarray(self.direction).tolist(),
+            "gain": float(self.gain),
+            "rgb": [float(c) for c in self.rgb],
+            "ambient": float(self.ambient),
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> Light:
+        return cls(
+            np.asarray(d["direction"], float),
+            float(d["gain"]),
+            tuple(d["rgb"]),
+            float(d["ambient"]),
+        )
+
+
+@dataclass
+class Render:
+    """Everything one ray cast gives, before the sensor model (H, W = image size).
+
+    color: (H, W, 3) float32 RGB in 0..255 (may exceed 255 in highlights); depth: (H, W)
+    float32 exact z-depth in meters of the first surface, 0 where the ray hit nothing;
+    instance: (H, W) uint8, k = k-th placed object, 0 = workcell or nothing; material: (H, W)
+    uint8 index into MATERIALS; highlight_idx / highlight: flat pixel indices and (n,)
+    specular intensity (0..~1) of shiny pixels; behind_idx / behind_depth: flat indices of
+    pixels whose first surface is transparent and the z-depth of what the bent ray hit
+    behind it (0 = nothing).
+    """
+
+    color: np.ndarray
+    depth: np.ndarray
+    instance: np.ndarray
+    material: np.ndarray
+    highlight_idx: np.ndarray
+    highlight: np.ndarray
+    behind_idx: np.ndarray
+    behind_depth: np.ndarray
+
+
+@dataclass
+class _Placed:
+    spec: ObjectSpec
+    T_workcell_object: np.ndarray
+    rest: str
+    shape_seed: int | None
+    mesh: Mesh = field(repr=False)
+
+
+@cache
+def _atlas() -> tuple[np.ndarray, dict[str, int]]:
+    """One (rows*TILE, ATLAS_COLS*TILE, 3) uint8 image holding every registered tile."""
+    names = sorted(TILE_GENERATORS) + ["__sky__"]
+    rows = (len(names) + ATLAS_COLS - 1) // ATLAS_COLS
+    atlas = np.zeros((rows * TILE, ATLAS_COLS * TILE, 3), np.uint8)
+    index = {}
+    for i, name in enumerate(names):
+        r, c = divmod(i, ATLAS_COLS)
+        img = np.full((TILE, TILE, 3), SKY_RGB, np.uint8) if name == "__sky__" else tile_image(name)
+        atlas[r * TILE : (r + 1) * TILE, c * TILE : (c + 1) * TILE] = img
+        index[name] = i
+    return atlas, index
+
+
+@cache
+def _camera_dirs(width: int, height: int, fx: float, fy: float, cx: float, cy: float) -> np.ndarray:
+    """(H*W, 1, 3) float32 camera-frame ray directions with z = 1 (so t_hit = z-depth)."""
+    u, v = np.meshgrid(np.arange(width, dtype=np.float64), np.arange(height, dtype=np.float64))
+    d = np.stack([(u - cx) / fx, (v - cy) / fy, np.ones_like(u)], axis=-1)
+    return np.ascontiguousarray(d.reshape(-1, 1, 3).astype(np.float32))
+
+
+def _obb_overlap(c1, h1, yaw1, c2, h2, yaw2, gap: float) -> bool:
+    """Separating-axis test of two 2D rectangles (center, half sizes, yaw) grown by gap/2."""
+    axes = []
+    for yaw in (yaw1, yaw2):
+        axes += [np.array([np.cos(yaw), np.sin(yaw)]), np.array([-np.sin(yaw), np.cos(yaw)])]
+
+    def radius(h, yaw, axis):
+        ex = np.array([np.cos(yaw), np.sin(yaw)]) * (h[0] + gap / 2)
+        ey = np.array([-np.sin(yaw), np.cos(yaw)]) * (h[1] + gap / 2)
+        return abs(ex @ axis) + abs(ey @ axis)
+
+    d = np.asarray(c2) - np.asarray(c1)
+    return all(abs(d @ a) <= radius(h1, yaw1, a) + radius(h2, yaw2, a) for a in axes)
+
+
+class SimWorld:
+    """A workcell with objects, lit, rendered by ray casting.
+
+    conditions (all default off): lighting_change (0..1, strength of the light change of
+    object rounds), background_shift_m (translation of the workcell in rounds, m),
+    background_shift_deg (its rotation, degrees, applied only when background_shift_m > 0),
+    threads (ray-casting threads, 0 = all cores).
+    """
+
+    CONDITIONS: dict[str, Any] = {
+        "lighting_change": 0.0,
+        "background_shift_m": 0.0,
+        "background_shift_deg": 1.0,
+        "threads": 1,
+    }
+
+    def __init__(self, workcell: WorkcellSpec, seed: int = 0, **conditions: Any) -> None:
+        unknown = sorted(set(conditions) - set(self.CONDITIONS))
+        if unknown:
+            raise RobotIOError(
+                f"unknown SimWorld condition(s) {unknown}; known: {', '.join(self.CONDITIONS)}"
+            )
+        self.conditions = {**self.CONDITIONS, **conditions}
+        self.workcell = workcell
+        self.model: WorkcellModel = build_workcell(workcell)
+        self.seed = seed
+        self._rng = np.random.default_rng(seed)
+        self._objects: list[_Placed] = []
+        self.pass_kind = "background"
+        self.displacement = np.eye(4)  # T_world_world': applied to workcell and objects
+        self.nominal_light = Light(workcell.T_world_workcell[:3, :3] @ self.model.light_dir)
+        self.light = dataclasses.replace(self.nominal_light)
+        self._dirty = True
+        self._tri_shade_light: Light | None = None
+
+    # ------------------------------------------------------------------ conditions
+
+    @property
+    def T_world_workcell(self) -> np.ndarray:
+        """(4, 4) where the workcell really is now (nominal pose moved by the displacement)."""
+        return self.displacement @ self.workcell.T_world_workcell
+
+    def begin_pass(self, kind: str) -> None:
+        """ "background": nominal workcell pose and light. "round": draw this round's
+        conditions (light change, workcell displacement) from the seeded generator."""
+        if kind not in ("background", "round"):
+            raise RobotIOError(f"expected pass kind 'background' or 'round', got {kind!r}")
+        self.pass_kind = kind
+        self.displacement = np.eye(4)
+        self.light = dataclasses.replace(self.nominal_light)
+        if kind == "background":
+            return
+        c = self.conditions
+        if c["background_shift_m"] > 0:
+            u = self._rng.normal(size=3) * np.array([1.0, 1.0, 0.3])
+            t = c["background_shift_m"] * u / np.linalg.norm(u)
+            axis = self._rng.normal(size=3) * np.array([0.3, 0.3, 1.0])
+            angle = np.deg2rad(c["background_shift_deg"]) * self._rng.choice([-1.0, 1.0])
+            delta = make_pose(
+                Rotation.from_rotvec(angle * axis / np.linalg.norm(axis)).as_matrix(), t
+            )
+            Twc = self.workcell.T_world_workcell
+            self.displacement = Twc @ delta @ invert(Twc)
+        L = c["lighting_change"]
+        if L > 0:
+            gain = 1.0 + L * self._rng.choice([-1.0, 1.0]) * self._rng.uniform(0.6, 1.0)
+            warm = L * 0.15 * self._rng.uniform(-1.0, 1.0)
+            axis = np.cross(self.nominal_light.direction, self._rng.normal(size=3))
+            axis /= np.linalg.norm(axis)
+            R = Rotation.from_rotvec(np.deg2rad(35.0 * L) * axis).as_matrix()
+            self.light = Light(
+                R @ self.nominal_light.direction,
+                max(gain, 0.2),
+                (1.0 + warm, 1.0, 1.0 - warm),
+                self.nominal_light.ambient * (1.0 + 0.2 * L * self._rng.uniform(-1.0, 1.0)),
+            )
+
+    def pass_state(self) -> dict[str, Any]:
+        """JSON-able light and displacement of the current pass (restore() re-applies it)."""
+        return {
+            "kind": self.pass_kind,
+            "T_displacement": self.displacement.tolist(),
+            "light": self.light.to_dict(),
+        }
+
+    def _apply_pass_state(self, state: dict[str, Any]) -> None:
+        self.pass_kind = state.get("kind", "round")
+        self.displacement = np.asarray(state["T_displacement"], dtype=np.float64)
+        self.light = Light.from_dict(state["light"])
+
+    # ------------------------------------------------------------------ objects
+
+    def clear(self) -> None:
+        """Remove every object."""
+        self._objects = []
+        self._dirty = True
+
+    def place(self, names: list[str], rng: np.random.Generator | None = None) -> list[dict]:
+        """Clear the workcell, then put each named object in a random resting pose on the
+        floor (random yaw; flat things flat), fully inside, not touching the others, near the
+        middle when it fits. Returns one JSON-able record per object; record k-1 is mask
+        value k."""
+        rng = self._rng if rng is None else rng
+        specs = [get_object(n) for n in names]
+        if len(specs) > 254:
+            raise RobotIOError(f"expected at most 254 objects per round, got {len(specs)}")
+        z1 = self.model.interior[1, 2]
+        rests = []
+        for spec in specs:
+            rest = str(rng.choice(spec.rests))
+            ext = spec.rest_extent(rest)
+            if ext[2] > z1 - 0.01:
+                raise RobotIOError(
+                    f"{spec.name} is {ext[2] * 1000:.0f} mm tall resting {rest}; the "
+                    f"{self.workcell.kind} interior is {z1 * 1000:.0f} mm high"
+                )
+            rests.append((rest, ext))
+        # biggest footprint first; retry the whole arrangement when one does not fit
+        order = sorted(range(len(specs)), key=lambda i: -rests[i][1][0] * rests[i][1][1])
+        poses = None
+        for _ in range(30):
+            poses = self._arrange([rests[i][1][:2] / 2 for i in order], rng)
+            if poses is not None:
+                break
+        if poses is None:
+            raise RobotIOError(
+                f"could not place {names} in the {self.workcell.kind} "
+                f"({self.workcell.size[0]:.2f} x {self.workcell.size[1]:.2f} m floor) without "
+                "overlap; place fewer or smaller objects"
+            )
+        by_index = dict(zip(order, poses, strict=True))
+        self._objects = []
+        for i, spec in enumerate(specs):
+            (c, yaw), (rest, ext) = by_index[i], rests[i]
+            shape_seed = int(rng.integers(2**31)) if spec.deformable else None
+            R = Rotation.from_euler("z", yaw).as_matrix() @ REST_ROTATIONS[rest]
+            T = make_pose(R, [c[0], c[1], ext[2] / 2])
+            self._objects.append(_Placed(spec, T, rest, shape_seed, spec.mesh(shape_seed)))
+        self._dirty = True
+        return self.records()
+
+    def _arrange(self, halves: list[np.ndarray], rng: np.random.Generator):
+        """Greedy random footprints (center, yaw) for rectangles of half sizes `halves`, all
+        inside the interior with PLACE_GAP clearance, none overlapping; None if stuck."""
+        (x0, y0, _), (x1, y1, _) = self.model.interior
+        out: list[tuple[np.ndarray, float]] = []
+        for half in halves:
+            placed = None
+            for attempt in range(400):
+                yaw = float(rng.uniform(0.0, 2 * np.pi))
+                ax = abs(np.cos(yaw)) * half[0] + abs(np.sin(yaw)) * half[1] + PLACE_GAP
+                ay = abs(np.sin(yaw)) * half[0] + abs(np.cos(yaw)) * half[1] + PLACE_GAP
+                lo = np.array([x0 + ax, y0 + ay])
+                hi = np.array([x1 - ax, y1 - ay])
+                if attempt < 200:  # prefer centers in view of the grid's middle viewpoint
+                    region = self.model.center_region
+                    lo, hi = np.maximum(lo, region[:, 0]), np.minimum(hi, region[:, 1])
+                if np.any(lo > hi):
+                    continue
+                c = rng.uniform(lo, hi)
+                if any(
+                    _obb_overlap(c, half, yaw, c2, h2, y2, PLACE_GAP)
+                    for (c2, y2), h2 in zip(out, halves, strict=False)
+                ):
+                    continue
+                placed = (c, yaw)
+                break
+            if placed is None:
+                return None
+            out.append(placed)
+        return out
+
+    def restore(self, records: list[dict]) -> None:
+        """Re-place exactly the objects of `records` (as returned by place()), and the pass
+        conditions they were captured under (used when a session resumes)."""
+        self._objects = []
+        state = next((r["sim_pass"] for r in records if "sim_pass" in r), None)
+        if state is not None:
+            self._apply_pass_state(state)
+        for r in records:
+            spec = get_object(r["name"])
+            if "T_workcell_object" in r:
+                T = np.asarray(r["T_workcell_object"], dtype=np.float64)
+            elif "T_world_object" in r:
+                T = invert(self.T_world_workcell) @ np.asarray(
+                    r["T_world_object"], dtype=np.float64
+                )
+            else:
+                raise RobotIOError(
+                    f"expected a placement record with T_workcell_object or T_world_object for "
+                    f"{r['name']!r}, got keys {sorted(r)}"
+                )
+            seed = r.get("shape_seed")
+            self._objects.append(_Placed(spec, T, r.get("rest", "z_up"), seed, spec.mesh(seed)))
+        self._dirty = True
+
+    def records(self) -> list[dict]:
+        """JSON-able records of the placed objects (record k-1 = mask value k)."""
+        state = self.pass_state()
+        out = []
+        for k, p in enumerate(self._objects, start=1):
+            out.append(
+                {
+                    "name": p.spec.name,
+                    "mask_value": k,
+                    "categories": list(p.spec.categories),
+                    "material": p.spec.material,
+                    "T_world_object": (self.T_world_workcell @ p.T_workcell_object).tolist(),
+                    "T_workcell_object": p.T_workcell_object.tolist(),
+                    "rest": p.rest,
+                    "shape_seed": p.shape_seed,
+                    "sim_pass": state,
+                }
+            )
+        return out
+
+    @property
+    def triangle_count(self) -> int:
+        """Triangles in the ray-casting scene (workcell + objects)."""
+        return self.model.mesh.n_triangles + sum(p.mesh.n_triangles for p in self._objects)
+
+    @property
+    def objects(self) -> list[str]:
+        return [p.spec.name for p in self._objects]
+
+    # ------------------------------------------------------------------ scene
+
+    def meshes(self) -> list[tuple[int, Mesh]]:
+        """(instance, mesh) pairs in world coordinates as they are now (displacement
+        included); instance 0 is the workcell, k the k-th placed object."""
+        Twc = self.T_world_workcell
+        out = [(0, self.model.mesh.transformed(Twc))]
+        out += [
+            (k, p.mesh.transformed(Twc @ p.T_workcell_object))
+            for k, p in enumerate(self._objects, 1)
+        ]
+        return out
+
+    def _build(self) -> None:
+        """Ray-casting scenes and per-triangle tables, in nominal world coordinates."""
+        atlas, index = _atlas()
+        Twc = self.workcell.T_world_workcell
+        geoms = [(0, self.model.mesh.transformed(Twc))]
+        geoms += [
+            (k, p.mesh.transformed(Twc @ p.T_workcell_object))
+            for k, p in enumerate(self._objects, 1)
+        ]
+        scene = o3d.t.geometry.RaycastingScene()
+        opaque = None
+        transparent = [
+            any(MATERIALS[m].depth == DEPTH_TRANSPARENT for m in mesh.materials)
+            for _, mesh in geoms
+        ]
+        if any(transparent):
+            opaque = o3d.t.geometry.RaycastingScene()
+        offsets, inst, parts_uv, parts_tile, parts_mat, parts_vn, normals = (
+            [],
+            [],
+            [],
+            [],
+            [],
+            [],
+            [],
+        )
+        opaque_offsets = []
+        n = 0
+        for (k, mesh), is_t in zip(geoms, transparent, strict=True):
+            v = o3d.core.Tensor(mesh.vertices.astype(np.float32))
+            t = o3d.core.Tensor(mesh.triangles.astype(np.uint32))
+            gid = scene.add_triangles(v, t)
+            assert gid == len(offsets)
+            offsets.append(n)
+            inst.append(k)
+            if opaque is not None and not is_t:
+                opaque.add_triangles(v, t)
+                opaque_offsets.append(n)
+            tile_ids = np.array([index[name] for name in mesh.tiles])[mesh.tri_tile]
+            parts_uv.append(mesh.uv)
+            parts_tile.append(tile_ids)
+            parts_mat.append(np.array([MATERIAL_IDS[m] for m in mesh.materials])[mesh.tri_mat])
+            parts_vn.append(mesh.vnormals)
+            normals.append(mesh.face_normals())
+            n += mesh.n_triangles
+        # one extra "sky" triangle at index n for rays that hit nothing
+        uv = np.concatenate(parts_uv + [np.full((1, 3, 2), TILE / 2, np.float32)])
+        tile = np.concatenate(parts_tile + [[index["__sky__"]]])
+        tile_xy = (
+            np.stack([tile % ATLAS_COLS, tile // ATLAS_COLS], axis=1).astype(np.float32) * TILE
+        )
+        uv = uv + tile_xy[:, None, :]
+        self._u0 = np.ascontiguousarray(uv[:, 0, 0])
+        self._v0 = np.ascontiguousarray(uv[:, 0, 1])
+        self._du1 = np.ascontiguousarray(uv[:, 1, 0] - uv[:, 0, 0])
+        self._dv1 = np.ascontiguousarray(uv[:, 1, 1] - uv[:, 0, 1])
+        self._du2 = np.ascontiguousarray(uv[:, 2, 0] - uv[:, 0, 0])
+        self._dv2 = np.ascontiguousarray(uv[:, 2, 1] - uv[:, 0, 1])
+        self._mat = np.concatenate(parts_mat + [[MATERIAL_IDS["sky"]]]).astype(np.uint8)
+        self._vn = np.concatenate(parts_vn + [np.zeros((1, 3, 3), np.float32)]).astype(np.float32)
+        self._normals = np.concatenate(normals + [np.zeros((1, 3))])
+        # geometry id -> first triangle; INVALID_ID (clipped to the last entry) + INVALID_ID
+        # primitive id wraps around (uint32) to the sky triangle n.
+        self._geom_offset = np.array(offsets + [(n + 1) & 0xFFFFFFFF], dtype=np.uint32)
+        self._geom_inst = np.array(inst + [0], dtype=np.uint8)
+        self._opaque_offset = np.array(opaque_offsets + [(n + 1) & 0xFFFFFFFF], dtype=np.uint32)
+        self._n_tri = n
+        self._scene = scene
+        self._opaque = opaque
+        self._atlas = atlas
+        self._spec = np.array([MATERIALS[m].specular for m in MATERIALS], np.float32)
+        self._shin = np.array([MATERIALS[m].shininess for m in MATERIALS], np.float32)
+        self._is_transparent = np.array(
+            [MATERIALS[m].depth == DEPTH_TRANSPARENT for m in MATERIALS]
+        )
+        self._tint = np.array([MATERIALS[m].tint for m in MATERIALS], np.float32)
+        self._dirty = False
+        self._tri_shade_light = None
+
+    def _shade_table(self, light_dir_scene: np.ndarray) -> np.ndarray:
+        """(T+1,) ambient + diffuse factor per triangle for the current light."""
+        key = (self.light.ambient, *np.round(light_dir_scene, 9))
+        if self._tri_shade_light != key:
+            a = self.light.ambient
+            cos = np.clip(self._normals @ light_dir_scene, 0.0, None)
+            shade = (a + (1.0 - a) * cos).astype(np.float32)
+            shade[-1] = 1.0  # sky
+            self._tri_shade = shade
+            self._tri_shade_light = key
+        return self._tri_shade
+
+    def render(self, T_world_camera: np.ndarray, intrinsics: Intrinsics):
+        """(color uint8 (H, W, 3), exact depth float32 (H, W) m, instance uint8 (H, W))."""
+        r = self.render_full(T_world_camera, intrinsics)
+        color = np.clip(r.color, 0, 255, out=r.color).astype(np.uint8)
+        return color, r.depth, r.instance
+
+    def render_full(self, T_world_camera: np.ndarray, intrinsics: Intrinsics) -> Render:
+        """Ray-cast one frame and shade it; see `Render`. T_world_camera: (4, 4) OpenCV camera."""
+        if self._dirty:
+            self._build()
+        K = intrinsics
+        H, W = K.height, K.width
+        T = invert(self.displacement) @ np.asarray(T_world_camera, dtype=np.float64)
+        R = T[:3, :3].astype(np.float32)
+        origin = T[:3, 3].astype(np.float32)
+        dirs = cv2.transform(_camera_dirs(W, H, K.fx, K.fy, K.cx, K.cy), R).reshape(-1, 3)
+        rays = np.empty((H * W, 6), np.float32)
+        rays[:, :3] = origin
+        rays[:, 3:] = dirs
+        ans = self._scene.cast_rays(
+            o3d.core.Tensor.from_numpy(rays), nthreads=int(self.conditions["threads"])
+        )
+        t_hit = ans["t_hit"].numpy()
+        gid = ans["geometry_ids"].numpy()
+        tri = self._geom_offset.take(gid, mode="clip")
+        tri += ans["primitive_ids"].numpy()
+        bary = ans["primitive_uvs"].numpy()
+        b1, b2 = bary[:, 0], bary[:, 1]
+        depth = t_hit.reshape(H, W)
+        depth[~np.isfinite(depth)] = 0.0
+        instance = self._geom_inst.take(gid, mode="clip").reshape(H, W)
+        material = self._mat.take(tri).reshape(H, W)
+
+        mapx = self._u0.take(tri)
+        mapx += b1 * self._du1.take(tri)
+        mapx += b2 * self._du2.take(tri)
+        mapy = self._v0.take(tri)
+        mapy += b1 * self._dv1.take(tri)
+        mapy += b2 * self._dv2.take(tri)
+        albedo = cv2.remap(self._atlas, mapx.reshape(H, W), mapy.reshape(H, W), cv2.INTER_LINEAR)
+
+        light = self.light
+        Ls = invert(self.displacement)[:3, :3] @ light.direction
+        shade = self._shade_table(Ls).take(tri).reshape(H, W, 1)
+        gain = np.asarray(light.rgb, np.float32) * np.float32(light.gain)
+        color = albedo.astype(np.float32)
+        color *= shade
+        color *= gain
+
+        flat = color.reshape(-1, 3)
+        mats = material.ravel()
+        # transparent: bend the ray, look behind (before highlights, which sit on top)
+        trans = np.flatnonzero(self._is_transparent.take(mats))
+        behind = np.zeros(0, np.float32)
+        if len(trans) and self._opaque is not None:
+            behind = self._see_through(trans, tri, b1, b2, dirs, t_hit, origin, T, flat, gain)
+        # highlights on shiny materials
+        shiny = np.flatnonzero(self._spec.take(mats) > 0)
+        hl = np.zeros(0, np.float32)
+        if len(shiny):
+            n = self._smooth_normals(tri[shiny], b1[shiny], b2[shiny])
+            d = dirs[shiny].astype(np.float64)
+            v = -d / np.linalg.norm(d, axis=1, keepdims=True)
+            n *= np.where(np.sum(n * v, axis=1, keepdims=True) < 0, -1.0, 1.0)
+            h = v + Ls
+            h /= np.linalg.norm(h, axis=1, keepdims=True)
+            m = mats[shiny]
+            hl = (self._spec[m] * np.clip(np.sum(n * h, axis=1), 0, 1) ** self._shin[m]).astype(
+                np.float32
+            )
+            flat[shiny] += (hl * 255.0 * light.gain)[:, None] * np.asarray(light.rgb, np.float32)
+        return Render(color, depth, instance, material, shiny, hl, trans, behind)
+
+    def _smooth_normals(self, tri: np.ndarray, b1: np.ndarray, b2: np.ndarray) -> np.ndarray:
+        vn = self._vn[tri]  # (n, 3, 3)
+        w0 = (1.0 - b1 - b2)[:, None]
+        n = vn[:, 0] * w0 + vn[:, 1] * b1[:, None] + vn[:, 2] * b2[:, None]
+        n = n.astype(np.float64)
+        n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-9)
+        return n
+
+    def _see_through(self, idx, tri, b1, b2, dirs, t_hit, origin, T, flat, gain) -> np.ndarray:
+        """Shade transparent pixels `idx` from a bent secondary ray into the opaque scene;
+        returns the z-depth (camera frame) of what it hit, 0 if nothing."""
+        n = self._smooth_normals(tri[idx], b1[idx], b2[idx])
+        d = dirs[idx].astype(np.float64)
+        dn = d / np.linalg.norm(d, axis=1, keepdims=True)
+        cos = np.sum(n * dn, axis=1, keepdims=True)
+        n = np.where(cos > 0, -n, n)
+        cos = np.abs(cos)
+        n_perp = n + cos * dn  # normal's part across the ray
+        d2 = dn - 0.35 * n_perp
+        d2 /= np.linalg.norm(d2, axis=1, keepdims=True)
+        p = origin + d * t_hit[idx][:, None]
+        rays = np.concatenate([p + 1e-4 * d2, d2], axis=1).astype(np.float32)
+        ans = self._opaque.cast_rays(
+            o3d.core.Tensor(rays), nthreads=int(self.conditions["threads"])
+        )
+        t2 = ans["t_hit"].numpy()
+        tri2 = (
+            self._opaque_offset.take(ans["geometry_ids"].numpy(), mode="clip")
+            + ans["primitive_ids"].numpy()
+        )
+        uv = ans["primitive_uvs"].numpy()
+        c1, c2 = uv[:, 0], uv[:, 1]
+        mx = self._u0[tri2] + c1 * self._du1[tri2] + c2 * self._du2[tri2]
+        my = self._v0[tri2] + c1 * self._dv1[tri2] + c2 * self._dv2[tri2]
+        behind = cv2.remap(
+            self._atlas, mx.reshape(-1, 1), my.reshape(-1, 1), cv2.INTER_LINEAR
+        ).reshape(-1, 3)
+        shade = self._tri_shade.take(tri2)[:, None]
+        mats = self._mat[tri[idx]]
+        tint = self._tint[mats]
+        fresnel = 0.04 + 0.96 * (1.0 - cos) ** 5
+        col = behind.astype(np.float32) * shade * gain * tint * 0.92
+        col += (fresnel * 200.0 * self.light.gain).astype(np.float32)
+        flat[idx] = col
+        hit = np.isfinite(t2)
+        p2 = p + d2 * np.where(hit, t2, 0.0)[:, None]
+        z = (p2 - T[:3, 3]) @ T[:3, 2]
+        return np.where(hit, z, 0.0).astype(np.float32)
