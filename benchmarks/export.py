@@ -14,6 +14,7 @@ pinned to one CPU (sched_setaffinity, one OpenCV thread), so its peak RSS is its
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 from typing import Any
 
@@ -46,6 +47,59 @@ def synthetic_image(rng: np.random.Generator, width: int, height: int, boxes: li
     return np.clip(color, 0, 255).astype(np.uint8), depth.astype(np.float32), mask
 
 
+def write_labels_run(
+    session: Session,
+    masks: dict[tuple[str, int], np.ndarray],
+    run: str = "run-a",
+    quality: Any = None,
+    rejected: set[tuple[str, int]] | None = None,
+    confidence: bool = True,
+) -> Path:
+    """Write a labels run following the labels-run contract: for each (pass, view) in
+    `masks` a mask.png, a confidence.png and, last, label.json with the round's objects
+    (mask value k = k-th object of round.json). `quality(pass, view)` gives each frame's
+    quality (default 0.9); frames in `rejected` are rejected (their mask is still written)."""
+    run_dir = session.labels_root() / run
+    atomic_write_json(
+        run_dir / "run.json",
+        {
+            "run": run,
+            "labeler_version": "0.1.0",
+            "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+            "config": {},
+            "config_hash": "0" * 64,
+            "background_model": {},
+        },
+    )
+    rejected = rejected or set()
+    for (pass_name, view), mask in masks.items():
+        names = [o["name"] for o in session.round_info(pass_name)["objects"]]
+        d = run_dir / pass_name / f"view-{view:02d}"
+        write_png(d / "mask.png", mask)
+        if confidence:
+            write_png(d / "confidence.png", np.where(mask > 0, 200, 240).astype(np.uint8))
+        q = 0.9 if quality is None else float(quality(pass_name, view))
+        accepted = (pass_name, view) not in rejected
+        atomic_write_json(
+            d / "label.json",
+            {
+                "pass": pass_name,
+                "view": view,
+                "accepted": accepted,
+                "quality": q,
+                "reason": None if accepted else "synthetic rejection",
+                "objects": [
+                    {"value": k, "name": n, "pixels": int((mask == k).sum())}
+                    for k, n in enumerate(names, start=1)
+                ],
+                "stats": {},
+                "provenance": {"labeler_version": "0.1.0", "config_hash": "0" * 64, "inputs": {}},
+                "timing_ms": {},
+            },
+        )
+    return run_dir
+
+
 def write_synthetic_session(
     out: Path,
     rounds: int = 2,
@@ -61,8 +115,7 @@ def write_synthetic_session(
     confidence: bool = True,
 ) -> Path:
     """A session with a background pass, `rounds` rounds of `views` views and a labels run
-    `run` with one mask per frame (objects[k-1] = mask value k). `quality(pass, view)` gives
-    each frame's quality (default 0.9); frames in `rejected` are rejected (with a mask)."""
+    `run` with one mask per frame (objects[k-1] = mask value k); see write_labels_run."""
     rng = np.random.default_rng(seed)
     K = Intrinsics(width, height, 0.9 * width, 0.9 * width, width / 2 - 0.5, height / 2 - 0.5)
     poses = {v: make_pose(t=[0.1 * v, 0.02 * v, 0.5]) for v in range(views)}
@@ -92,19 +145,7 @@ def write_synthetic_session(
         for v in range(views):
             c, d, _ = synthetic_image(rng, width, height, [])
             s.write_capture(BACKGROUND, v, RGBDFrame(c, d, K, poses[v]), poses[v])
-    run_dir = s.labels_root() / run
-    atomic_write_json(
-        run_dir / "run.json",
-        {
-            "run": run,
-            "labeler_version": "0.1.0",
-            "created": "2025-01-01T00:00:00",
-            "config": {},
-            "config_hash": "0" * 64,
-            "background_model": {},
-        },
-    )
-    rejected = rejected or set()
+    masks = {}
     for r in range(rounds):
         pass_name = round_pass(r)
         s.write_round(pass_name, [{"name": n} for n in objects])
@@ -116,33 +157,7 @@ def write_synthetic_session(
                 boxes.append(
                     (x0, y0, min(width, x0 + width // 5 + k), min(height, y0 + height // 5 + k))
                 )
-            c, d, mask = synthetic_image(rng, width, height, boxes)
+            c, d, masks[(pass_name, v)] = synthetic_image(rng, width, height, boxes)
             s.write_capture(pass_name, v, RGBDFrame(c, d, K, poses[v]), poses[v])
-            d_ = run_dir / pass_name / f"view-{v:02d}"
-            write_png(d_ / "mask.png", mask)
-            if confidence:
-                write_png(d_ / "confidence.png", np.where(mask > 0, 200, 240).astype(np.uint8))
-            q = 0.9 if quality is None else float(quality(pass_name, v))
-            acc = (pass_name, v) not in rejected
-            atomic_write_json(
-                d_ / "label.json",
-                {
-                    "pass": pass_name,
-                    "view": v,
-                    "accepted": acc,
-                    "quality": q,
-                    "reason": None if acc else "synthetic rejection",
-                    "objects": [
-                        {"value": k + 1, "name": n, "pixels": int((mask == k + 1).sum())}
-                        for k, n in enumerate(objects)
-                    ],
-                    "stats": {},
-                    "provenance": {
-                        "labeler_version": "0.1.0",
-                        "config_hash": "0" * 64,
-                        "inputs": {},
-                    },
-                    "timing_ms": {},
-                },
-            )
+    write_labels_run(s, masks, run, quality, rejected, confidence)
     return Path(out)

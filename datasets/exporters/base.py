@@ -282,15 +282,29 @@ class Sample:
     def _path(self, key: str) -> Path:
         return self.session.path / self.lf.capture.files[key]
 
+    def _bytes(self, key: str) -> bytes:
+        """A capture file's bytes, unverified (the caller checks the PNG first, so that a
+        truncated file is reported as such, then the journal's sha256)."""
+        return self.session.read_bytes(self.lf.capture, key, verify=False)
+
+    def _verify(self, key: str, data: bytes) -> None:
+        want = self.lf.capture.sha256.get(key)
+        if self.verify and want and hashlib.sha256(data).hexdigest() != want:
+            raise SessionError(
+                f"{self._path(key)}: sha256 differs from journal.jsonl (file changed or corrupt)"
+            )
+
     def color_png(self) -> bytes:
-        data = self.session.read_bytes(self.lf.capture, "color", self.verify)
+        data = self._bytes("color")
         check_png(data, self._path("color"), self.width, self.height, 8, 2)
+        self._verify("color", data)
         return data
 
     def depth_png(self) -> bytes:
         """16-bit PNG in units of `depth_scale` meters, 0 = no return."""
-        data = self.session.read_bytes(self.lf.capture, "depth", self.verify)
+        data = self._bytes("depth")
         check_png(data, self._path("depth"), self.width, self.height, 16, 0)
+        self._verify("depth", data)
         return data
 
     def mask_png(self) -> bytes:
@@ -301,19 +315,25 @@ class Sample:
 
     def color(self) -> np.ndarray:
         """(H, W, 3) uint8 RGB."""
-        return decode_png(
-            self.session.read_bytes(self.lf.capture, "color", self.verify),
-            self._path("color"),
-            "color",
-        )
+        data = self._bytes("color")
+        img = decode_png(data, self._path("color"), "color")
+        self._verify("color", data)
+        return self._sized(img, "color")
 
     def depth_units(self) -> np.ndarray:
         """(H, W) uint16 in units of depth_scale meters."""
-        return decode_png(
-            self.session.read_bytes(self.lf.capture, "depth", self.verify),
-            self._path("depth"),
-            "depth",
-        )
+        data = self._bytes("depth")
+        img = decode_png(data, self._path("depth"), "depth")
+        self._verify("depth", data)
+        return self._sized(img, "depth")
+
+    def _sized(self, img: np.ndarray, key: str) -> np.ndarray:
+        if img.shape[:2] != (self.height, self.width):
+            raise SessionError(
+                f"{self._path(key)}: expected {self.width}x{self.height} as in session.json, "
+                f"got {img.shape[1]}x{img.shape[0]}"
+            )
+        return img
 
     def mask(self) -> np.ndarray:
         """(H, W) uint8, 0 = background, k = objects[k-1] (value k)."""

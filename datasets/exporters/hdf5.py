@@ -9,7 +9,7 @@ datasets/torch_dataset.py for an example):
     confidence      (N, H, W)    uint8    0..255 confidence of the mask decision
     K               (N, 3, 3)    float64  color intrinsics (pixels)
     T_world_camera  (N, 4, 4)    float64  camera-to-world pose (meters)
-    quality         (N,)         float32  the labeler's quality score
+    quality         (N,)         float64  the labeler's quality score
     object_ids      (N,)         vlen int32: object_ids[n][k-1] = export-wide id of mask value k
     key             (N,)         str      "<session>__<round>__view-XX"
     session, pass   (N,)         str;     view (N,) int16
@@ -102,7 +102,7 @@ class HDF5Writer:
         f.create_dataset(
             "T_world_camera", (cap, 4, 4), np.float64, maxshape=(None, 4, 4), chunks=(64, 4, 4)
         )
-        f.create_dataset("quality", (cap,), np.float32, **small)
+        f.create_dataset("quality", (cap,), np.float64, **small)
         f.create_dataset("object_ids", (cap,), h5py.vlen_dtype(np.int32), **small)
         for name in ("key", "session", "pass"):
             f.create_dataset(name, (cap,), h5py.string_dtype(), **small)

@@ -1,0 +1,205 @@
+"""Exporters on bad input: one line naming the file or cause; --skip-bad goes on and lists
+what it skipped; a shard is written completely or not at all (also when the process dies)."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import h5py
+import pytest
+from typer.testing import CliRunner
+
+from benchmarks.export import write_synthetic_session
+from datasets.errors import SessionError
+from datasets.exporters import ExportOptions, export
+from datasets.session import Session
+from robolabel import app
+
+ROOT = Path(__file__).resolve().parents[2]
+FORMATS = ["hdf5", "webdataset", "bop", "coco"]
+
+
+def one_line(result) -> str:
+    lines = [line for line in result.output.splitlines() if line.strip()]
+    assert len(lines) == 1, result.output
+    return lines[0]
+
+
+@pytest.fixture
+def damaged(tmp_path) -> dict[str, Path]:
+    """A labeled session with a truncated color PNG, a missing depth file, a corrupt
+    label.json and a truncated mask, and a second session with no labels run."""
+    s = write_synthetic_session(tmp_path / "sessions" / "good", rounds=3, views=3)
+    files = {}
+    files["color"] = s / "rounds/round-000/view-01/color.png"
+    files["color"].write_bytes(files["color"].read_bytes()[:200])
+    files["depth"] = s / "rounds/round-001/view-00/depth.png"
+    files["depth"].unlink()
+    files["label"] = s / "labels/run-a/round-001/view-02/label.json"
+    files["label"].write_text('{"accepted": tr')
+    files["mask"] = s / "labels/run-a/round-002/view-01/mask.png"
+    files["mask"].write_bytes(files["mask"].read_bytes()[:60])
+    unlabeled = write_synthetic_session(tmp_path / "sessions" / "nolabels", rounds=1, views=2)
+    for p in sorted((unlabeled / "labels").rglob("*"), reverse=True):
+        p.unlink() if p.is_file() else p.rmdir()
+    (unlabeled / "labels").rmdir()
+    return {"session": s, "unlabeled": unlabeled, **files}
+
+
+@pytest.mark.parametrize("fmt", FORMATS)
+def test_truncated_png_stops_with_one_line_naming_it(damaged, tmp_path, fmt):
+    r = CliRunner().invoke(
+        app, ["export", str(damaged["session"]), "--format", fmt, "--out", str(tmp_path / "o")]
+    )
+    assert r.exit_code == 1
+    line = one_line(r)
+    assert line.startswith("error: ") and "Traceback" not in r.output
+    assert str(damaged["color"]) in line and "not a readable PNG (truncated or corrupt)" in line
+    # Nothing half-written is left: no temporary shard, no index.
+    assert not (tmp_path / "o" / "index.json").exists()
+    assert not [p for p in (tmp_path / "o").rglob("*") if ".tmp-" in p.name]
+
+
+def test_each_bad_input_names_its_file(damaged, tmp_path):
+    s = damaged["session"]
+    cases = {
+        "depth": (s, f"{damaged['depth']}: file is missing"),
+        "label": (s, f"{damaged['label']}: not valid JSON"),
+        "mask": (s, f"{damaged['mask']}: not a readable PNG"),
+    }
+    for what, (session, message) in cases.items():
+        # Repair the others so that this one is hit first.
+        work = tmp_path / what
+        subprocess.run(["cp", "-r", str(session), str(work)], check=True)
+        for other in ("color", "depth", "label", "mask"):
+            if other != what:
+                rel = damaged[other].relative_to(s)
+                _restore(work, rel)
+        r = CliRunner().invoke(
+            app, ["export", str(work), "--format", "hdf5", "--out", str(tmp_path / f"o-{what}")]
+        )
+        assert r.exit_code == 1, r.output
+        assert message.replace(str(s), str(work)) in one_line(r)
+
+
+def _restore(session: Path, rel: Path) -> None:
+    """Stand-in for a repair: drop the bad frame from the labels run (or, for a capture
+    file, its label) so the export no longer reads it."""
+    parts = rel.parts
+    if parts[0] == "labels":
+        label_dir = session / Path(*parts[:-1])
+    else:  # rounds/round-NNN/view-XX/file.png
+        label_dir = session / "labels" / "run-a" / parts[1] / parts[2]
+    for p in label_dir.iterdir():
+        p.unlink()
+    label_dir.rmdir()
+
+
+def test_session_without_labels_run(damaged, tmp_path):
+    r = CliRunner().invoke(
+        app, ["export", str(damaged["unlabeled"]), "--format", "coco", "--out", str(tmp_path / "o")]
+    )
+    assert r.exit_code == 1
+    assert one_line(r) == (
+        f"error: no labels run in {damaged['unlabeled']}; run `robolabel label {damaged['unlabeled']}` first"
+    )
+    assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.parametrize("fmt", FORMATS)
+def test_skip_bad_goes_on_and_lists_what_it_skipped(damaged, tmp_path, fmt):
+    out = tmp_path / "o"
+    r = CliRunner().invoke(
+        app,
+        [
+            "export",
+            str(damaged["session"].parent),
+            "--format",
+            fmt,
+            "--out",
+            str(out),
+            "--skip-bad",
+            "--shard-size",
+            "2",
+        ],
+    )
+    assert r.exit_code == 0, r.output
+    index = json.loads((out / "index.json").read_text())
+    skipped = {s["what"]: s["reason"] for s in index["skipped"]}
+    assert len(skipped) == 5
+    assert str(damaged["unlabeled"]) in skipped
+    assert "no labels run" in skipped[str(damaged["unlabeled"])]
+    reasons = " | ".join(skipped.values())
+    for key in ("color", "depth", "label", "mask"):
+        assert str(damaged[key]) in reasons
+    assert "skipped 5 bad input(s):" in r.output
+    for what in skipped:
+        assert what in r.output
+    assert sum(i["frames"] for i in index["splits"].values()) == 9 - 4
+
+
+def test_atomic_shard_on_error(tmp_path):
+    """The 5th frame is bad, shards hold 3: shard 0 is complete, shard 1 never appears."""
+    s = write_synthetic_session(tmp_path / "s", rounds=3, views=3)
+    bad = Session.open(s).captures("round-001")[1]
+    p = s / bad.files["color"]
+    p.write_bytes(p.read_bytes()[:-30])
+    out = tmp_path / "o"
+    with pytest.raises(SessionError, match="truncated"):
+        export([s], "hdf5", out, ExportOptions(shard_size=3))
+    assert sorted(p.name for p in (out / "train").iterdir()) == ["shard-000000.h5"]
+    with h5py.File(out / "train" / "shard-000000.h5") as f:
+        assert f.attrs["frames"] == 3 and f["rgb"].shape[0] == 3
+
+
+@pytest.mark.parametrize("fmt", ["hdf5", "webdataset", "coco"])
+def test_atomic_shard_when_the_process_dies(tmp_path, fmt):
+    """Kill the exporting process (os._exit, no cleanup) in the middle of its 3rd shard:
+    every shard under a final name is complete; the torn one exists only as a temp name."""
+    s = write_synthetic_session(tmp_path / "s", rounds=3, views=3)
+    out = tmp_path / "o"
+    script = textwrap.dedent(
+        f"""
+        import os
+        from pathlib import Path
+        from datasets.exporters import ExportOptions, export, get_exporter
+        cls = get_exporter({fmt!r})
+        real = cls.write
+        count = [0]
+        def dying_write(self, prepared):
+            count[0] += 1
+            if count[0] == 6:
+                os._exit(9)
+            real(self, prepared)
+        cls.write = dying_write
+        export([Path({str(s)!r})], {fmt!r}, Path({str(out)!r}), ExportOptions(shard_size=2))
+        """
+    )
+    proc = subprocess.run(
+        [sys.executable, "-c", script], cwd=ROOT, env={**os.environ, "PYTHONPATH": str(ROOT)}
+    )
+    assert proc.returncode == 9
+    assert not (out / "index.json").exists()
+    names = sorted(p.name for p in (out / "train").iterdir())
+    final = [n for n in names if not n.startswith(".")]
+    assert len(final) == 2 and all(n.startswith("shard-00000") for n in final)
+    assert any(".tmp-" in n for n in names)  # the torn third shard, never renamed
+    if fmt == "hdf5":
+        for n in final:
+            with h5py.File(out / "train" / n) as f:
+                assert f.attrs["frames"] == 2
+    elif fmt == "webdataset":
+        import tarfile
+
+        for n in final:
+            with tarfile.open(out / "train" / n) as t:
+                assert len(t.getnames()) == 2 * 5
+    else:
+        for n in final:
+            doc = json.loads((out / "train" / n / "annotations.json").read_text())
+            assert len(doc["images"]) == 2
