@@ -1,0 +1,143 @@
+"""The `images` importer: both folder layouts, YAML intrinsics, poses, background pairs,
+bad input."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from datasets.errors import SessionError
+from datasets.importers import detect_format, import_archive
+from datasets.session import BACKGROUND, Session
+from robolabel import app
+
+W, H = 40, 30
+
+
+def write_pair(
+    folder: Path, name: str, rng, flat: bool, depth_mm=None
+) -> tuple[np.ndarray, np.ndarray]:
+    color = rng.integers(0, 256, (H, W, 3), dtype=np.uint8)
+    depth = depth_mm if depth_mm is not None else rng.integers(0, 3000, (H, W)).astype(np.uint16)
+    if flat:
+        folder.mkdir(parents=True, exist_ok=True)
+        cp, dp = folder / f"{name}.color.png", folder / f"{name}.depth.png"
+    else:
+        (folder / "color").mkdir(parents=True, exist_ok=True)
+        (folder / "depth").mkdir(exist_ok=True)
+        cp, dp = folder / "color" / f"{name}.png", folder / "depth" / f"{name}.png"
+    cv2.imwrite(str(cp), cv2.cvtColor(color, cv2.COLOR_RGB2BGR))
+    cv2.imwrite(str(dp), depth)
+    return color, depth
+
+
+def test_flat_layout_yaml_camera_and_background(tmp_path):
+    rng = np.random.default_rng(0)
+    src = tmp_path / "rig"
+    src.mkdir()
+    (src / "camera.yaml").write_text(
+        f"width: {W}\nheight: {H}\nfx: 30.5\nfy: 31\ncx: 19.5\ncy: 14.5\ndepth_scale: 0.0005\n"
+        "objects: [mug]\nworkcell: {kind: tote, id: tote_1}\n"
+    )
+    frames = {n: write_pair(src, n, rng, flat=True) for n in ("v10", "v02")}
+    backgrounds = {n: write_pair(src / "background", n, rng, flat=False) for n in ("v10", "v02")}
+    s = Session.open(import_archive("images", src, tmp_path / "s"))
+    assert s.intrinsics.K.tolist() == [[30.5, 0, 19.5], [0, 31, 14.5], [0, 0, 1]]
+    assert s.meta["workcell"]["kind"] == "tote" and s.meta["workcell"]["id"] == "tote_1"
+    assert s.meta["objects"] == ["mug"]
+    assert s.meta["source"]["frames"] == {"0": "v02", "1": "v10"}  # sorted names = views
+    assert s.meta["source"]["poses_known"] is False
+    for view, name in enumerate(("v02", "v10")):
+        obj, bg = s.read_frame(s.get("round-000", view)), s.read_frame(s.background(view))
+        np.testing.assert_array_equal(obj.color, frames[name][0])
+        np.testing.assert_allclose(obj.depth, frames[name][1] * 0.0005, atol=0.00005)
+        np.testing.assert_array_equal(bg.color, backgrounds[name][0])
+        np.testing.assert_array_equal(obj.T_world_camera, np.eye(4))
+    assert len(s.captures(BACKGROUND)) == 2
+
+
+def test_subfolder_layout_with_poses(tmp_path):
+    rng = np.random.default_rng(1)
+    src = tmp_path / "rig"
+    src.mkdir()
+    (src / "intrinsics.json").write_text(
+        json.dumps({"width": W, "height": H, "K": [[30, 0, 20], [0, 30, 15], [0, 0, 1]]})
+    )
+    write_pair(src, "a", rng, flat=False, depth_mm=np.full((H, W), 7000, np.uint16))
+    T = np.eye(4)
+    T[:3, 3] = [0.5, -0.1, 0.9]
+    (src / "poses.json").write_text(json.dumps({"a": T.tolist()}))
+    assert detect_format(src) == "images"
+    s = Session.open(import_archive("images", src, tmp_path / "s"))
+    f = s.read_frame(s.get("round-000", 0))
+    np.testing.assert_allclose(f.T_world_camera, T)
+    # 7 m does not fit the session's 16-bit 0.1 mm units (6.5535 m): it becomes "no return".
+    assert (f.depth == 0).all()
+    assert s.meta["source"]["poses_known"] is True
+
+
+def test_bad_input(tmp_path):
+    rng = np.random.default_rng(2)
+    src = tmp_path / "rig"
+    write_pair(src, "a", rng, flat=True)
+    with pytest.raises(SessionError, match="not in the images format"):
+        import_archive("images", src, tmp_path / "s")  # no camera file: not recognised
+    (src / "camera.json").write_text(json.dumps({"width": W, "height": H, "fx": 1}))
+    with pytest.raises(
+        SessionError,
+        match=r"camera.json: expected width, height and either K or fx, fy, cx, cy; 'fy' is missing",
+    ):
+        import_archive("images", src, tmp_path / "s")
+    (src / "camera.json").write_text(
+        json.dumps({"width": W, "height": H, "fx": 1, "fy": 1, "cx": 1, "cy": 1})
+    )
+    (src / "b.color.png").write_bytes((src / "a.color.png").read_bytes()[:100])
+    (src / "b.depth.png").write_bytes((src / "a.depth.png").read_bytes())
+    with pytest.raises(SessionError, match=r"b\.color\.png: not a readable PNG"):
+        import_archive("images", src, tmp_path / "s")
+    (src / "b.color.png").unlink()
+    (src / "b.depth.png").unlink()
+    (src / "a.depth.png").unlink()
+    with pytest.raises(SessionError, match=r"a\.depth\.png: depth file is missing"):
+        import_archive("images", src, tmp_path / "s")
+    assert not (tmp_path / "s").exists()
+    r = CliRunner().invoke(app, ["import", "images", str(src), "--out", str(tmp_path / "s")])
+    assert (
+        r.exit_code == 1
+        and r.output.count("\n") == 1
+        and "a.depth.png: depth file is missing" in r.output
+    )
+
+
+def test_cli_objects_option(tmp_path):
+    rng = np.random.default_rng(3)
+    src = tmp_path / "rig"
+    write_pair(src, "a", rng, flat=True)
+    (src / "camera.json").write_text(
+        json.dumps({"width": W, "height": H, "fx": 1, "fy": 1, "cx": 1, "cy": 1})
+    )
+    r = CliRunner().invoke(
+        app,
+        [
+            "import",
+            "images",
+            str(src),
+            "--out",
+            str(tmp_path / "s"),
+            "--object",
+            "mug",
+            "--object",
+            "cup",
+        ],
+    )
+    assert r.exit_code == 0, r.output
+    assert "objects: mug, cup" in r.output
+    assert [o["name"] for o in Session.open(tmp_path / "s").round_info("round-000")["objects"]] == [
+        "mug",
+        "cup",
+    ]
