@@ -42,6 +42,7 @@ import socket
 import struct
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from dataclasses import dataclass, field
@@ -58,6 +59,7 @@ SCRIPT_PORT = 30003
 
 CONTROLLER_VERSION = (5, 11, 1, 108318)  # PolyScope 5.11: minor >= 4 keeps ur_rtde happy
 SERIAL_NUMBER = "20235500001"
+MAX_LOG = 10000  # commands and errors kept for inspection
 
 # RTDE message types (ASCII letters).
 RTDE_REQUEST_PROTOCOL_VERSION = 86  # V
@@ -605,14 +607,17 @@ class URControllerSim:
 
     def _process(self, cmd: int) -> None:
         name = CMD_NAMES.get(cmd, f"cmd{cmd}")
-        self.commands.append(
-            {"id": cmd, "name": name, "doubles": self._in_double[:14], "int1": self._in_int[1]}
-        )
+        if cmd not in REALTIME_CMDS:  # servo/speed streams would flood the log
+            self.commands.append(
+                {"id": cmd, "name": name, "doubles": self._in_double[:14], "int1": self._in_int[1]}
+            )
+            del self.commands[:-MAX_LOG]
         try:
             done = self._execute(cmd)
         except (UnreachableTargetError, RobotIOError, ValueError) as e:
             # URScript raises a runtime error and the program stops (as on the real arm)
             self.errors.append(f"{name}: {e}")
+            del self.errors[:-MAX_LOG]
             self._stop_program(f"{name}: {e}")
             return
         if cmd == 255:
@@ -1138,6 +1143,7 @@ class URControllerProcess:
         self._proc: subprocess.Popen | None = None
         self._dash: socket.socket | None = None
         self._dash_buf = b""
+        self._log: Any = None
 
     def start(self) -> URControllerProcess:
         if self._proc is not None and self._proc.poll() is None:
@@ -1156,17 +1162,17 @@ class URControllerProcess:
         env = dict(os.environ)
         root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
         env["PYTHONPATH"] = root + os.pathsep + env.get("PYTHONPATH", "")
+        self._log = tempfile.TemporaryFile()  # noqa: SIM115 - the child's stderr, kept open
         self._proc = subprocess.Popen(
-            cmd, env=env, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.PIPE
+            cmd, env=env, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=self._log
         )
         deadline = time.monotonic() + self.start_timeout_s
         while True:
             if self._proc.poll() is not None:
-                _, err = self._proc.communicate()
                 self._proc = None
+                lines = self.stderr_text().strip().splitlines() or ["(no output)"]
                 raise RobotIOError(
-                    "simulated UR controller process exited during start-up: "
-                    + err.decode(errors="replace").strip().splitlines()[-1:].__str__()
+                    f"simulated UR controller process exited during start-up: {lines[-1]}"
                 )
             try:
                 self._connect_dashboard()
@@ -1253,10 +1259,14 @@ class URControllerProcess:
             except subprocess.TimeoutExpired:
                 self._proc.kill()
                 self._proc.wait(timeout=timeout_s)
-        for stream in (self._proc.stdout, self._proc.stderr):
-            if stream is not None:
-                stream.close()
         self._proc = None
+
+    def stderr_text(self) -> str:
+        """What the child process wrote to stderr so far (tracebacks, if any)."""
+        if self._log is None:
+            return ""
+        self._log.seek(0)
+        return self._log.read().decode(errors="replace")
 
     def __enter__(self) -> URControllerProcess:
         return self.start()

@@ -75,7 +75,8 @@ def sim(controller):
     controller.set_joints(HOME)
     controller.clear_commands()
     time.sleep(0.02)  # let one RTDE sample carry the reset state
-    return controller
+    yield controller
+    assert "Traceback" not in controller.stderr_text(), controller.stderr_text()
 
 
 @pytest.fixture
@@ -201,6 +202,22 @@ def test_unreachable_target_uses_the_controllers_ik(sim, arm):
     names = [c["name"] for c in sim.commands()]
     assert names and set(names) == {"getInverseKinematicsHasSolution"}
     arm.check_reachable(arm.tool_pose())  # where it is is reachable
+
+
+@pytest.mark.timeout(60)
+def test_failed_movel_raises_and_next_move_recovers(sim, arm):
+    down = arm.tool_pose()[:3, :3]
+    a = make_pose(down, [-0.3, 0.05, 0.4])
+    b = make_pose(down, [0.3, 0.05, 0.4])  # reachable, but the line passes over the base
+    arm.move_to(a)
+    arm.check_reachable(b)
+    with pytest.raises(RobotIOError, match=r"moveL on the UR controller at 127\.0\.0\.1 failed"):
+        arm.move_to(b)
+    assert sim.state()["errors"] and "moveL" in sim.state()["errors"][-1]
+    assert translation_distance(arm.tool_pose(), a) < 1e-6  # nothing moved
+    home = KIN.fk(HOME)
+    arm.move_to(home)  # the stopped control script is uploaded again
+    assert translation_distance(arm.tool_pose(), home) < 1e-6
 
 
 @pytest.mark.timeout(60)
