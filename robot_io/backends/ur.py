@@ -260,6 +260,7 @@ class URArm(Arm):
                 version_text = ask("PolyscopeVersion")
                 safety = ask("safetystatus")
                 mode = ask("robotmode")
+                remote = ask("is in remote control")
         except OSError as e:
             raise ConnectionLostError(
                 f"no UR controller answers at {host}:{DASHBOARD_PORT} (dashboard server): {e}; "
@@ -277,6 +278,12 @@ class URArm(Arm):
             raise ProtectiveStopError(
                 f"the UR arm at {host} reports {safety!r}; clear it on the pendant (or "
                 "dashboard `unlock protective stop`), then connect again"
+            )
+        local = host in ("localhost", "127.0.0.1", "::1")
+        if not local and v[0] == 5 and v[1] >= 6 and remote.strip().lower() == "false":
+            raise RobotIOError(
+                f"the UR arm at {host} is in local control; switch it to remote control on "
+                "the pendant (PolyScope 5.6+ requires it for scripts sent over the network)"
             )
         if mode.startswith("Robotmode:") and "RUNNING" not in mode:
             raise RobotIOError(

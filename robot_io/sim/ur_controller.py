@@ -506,6 +506,7 @@ class URControllerSim:
         """A JSON-friendly snapshot: joints, TCP pose vector, modes, registers in use."""
         with self._lock:
             return {
+                "pid": os.getpid(),
                 "q": self._q.tolist(),
                 "tcp_pose": self._pose_vec.tolist(),
                 "runtime_state": self._runtime_state,
@@ -1176,10 +1177,13 @@ class URControllerProcess:
                 )
             try:
                 self._connect_dashboard()
-                if self.command("sim state").startswith("{"):
+                answer = self.command("sim state")
+                # the ports may belong to another controller while this child fails to bind
+                if answer.startswith("{") and json.loads(answer).get("pid") == self._proc.pid:
                     return self
-            except OSError:
-                pass
+                self._close_dashboard()
+            except (OSError, ValueError):
+                self._close_dashboard()
             if time.monotonic() > deadline:
                 self.stop()
                 raise RobotIOError(

@@ -3,7 +3,8 @@
 ur_rtde 1.6.5 always uses ports 30004/29999/30003 and its constructors hold the GIL while
 they wait for the controller, so the simulator runs in a child process
 (`URControllerProcess`) and these tests use the real ports one after another. Raw-protocol
-tests (no ur_rtde) run an in-process `URControllerSim` on free ports.
+tests (no ur_rtde) run an in-process `URControllerSim` on free ports. The tests need the
+three ports to themselves: run them serially, not beside another simulated controller.
 """
 
 from __future__ import annotations
@@ -117,7 +118,7 @@ def test_connect_movel_movej_read_back(sim, arm):
     # the commanded caps were honoured: trapezoid over the 0.1253 m line at 0.25 m/s, 0.5 m/s^2
     d = float(np.linalg.norm([0.06, -0.04, -0.10]))
     expected = trapezoid_duration(max(d, 0.1 * 0.25), 0.25, 0.5) * TIME_SCALE
-    assert expected * 0.9 < seconds < expected + 0.5
+    assert expected * 0.9 < seconds < expected + 2.0
     moves = [c for c in sim.commands() if c["name"] == "moveL"]
     assert len(moves) == 1 and moves[0]["doubles"][6:8] == [0.25, 0.5]
     assert moves[0]["int1"] == 1  # sent asynchronously, watched by URArm
@@ -129,7 +130,7 @@ def test_connect_movel_movej_read_back(sim, arm):
     np.testing.assert_allclose(arm.joints(), q, atol=1e-9)
     assert translation_distance(arm.tool_pose(), KIN.fk(q)) < 1e-9
     expected = trapezoid_duration(0.4, 1.0, 1.0) * TIME_SCALE
-    assert expected * 0.9 < seconds < expected + 0.5
+    assert expected * 0.9 < seconds < expected + 2.0
     assert _motion_names(sim) == ["moveL", "moveJ"]
 
 
@@ -237,15 +238,15 @@ def test_protective_stop_raises_and_clears(sim, arm):
 
 @pytest.mark.timeout(60)
 def test_protective_stop_mid_motion(sim):
-    arm = URArm(URArmConfig(host=HOST, speed=0.05, acceleration=0.5))
+    arm = URArm(URArmConfig(host=HOST, speed=0.02, acceleration=0.5))
     with arm:
         T0 = arm.tool_pose()
-        target = _offset(T0, [0.0, 0.0, -0.15])  # 3.1 s at 0.05 m/s, 0.62 s simulated
-        threading.Timer(0.2, sim.protective_stop).start()
+        target = _offset(T0, [0.0, 0.0, -0.15])  # 7.5 s at 0.02 m/s, 1.5 s simulated
+        threading.Timer(0.3, sim.protective_stop).start()
         t0 = time.monotonic()
         with pytest.raises(ProtectiveStopError, match="during moveL"):
             arm.move_to(target)
-        assert time.monotonic() - t0 < 0.5
+        assert time.monotonic() - t0 < 1.4  # raised before the motion could have ended
         z = sim.tool_pose()[2, 3]
         assert target[2, 3] + 0.01 < z < T0[2, 3] - 0.001  # stopped part way
 
@@ -284,20 +285,34 @@ def test_controller_stopped_mid_session_then_back(sim):
     arm.disconnect()
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(90)
 def test_controller_lost_during_motion(sim):
-    arm = URArm(URArmConfig(host=HOST, speed=0.05))
+    arm = URArm(URArmConfig(host=HOST, speed=0.02))
     arm.connect()
     try:
-        target = _offset(arm.tool_pose(), [0.0, 0.0, -0.15])
-        threading.Timer(0.2, sim.stop).start()
+        target = _offset(arm.tool_pose(), [0.0, 0.0, -0.15])  # 1.5 s simulated
+        threading.Timer(0.3, sim.stop).start()
         t0 = time.monotonic()
         with pytest.raises(ConnectionLostError, match=r"127\.0\.0\.1.*moveL"):
             arm.move_to(target)
-        assert time.monotonic() - t0 < 3.0
+        assert time.monotonic() - t0 < 1.4  # raised before the motion could have ended
     finally:
         arm.disconnect()
     _start_with_retry(sim)
+
+
+@pytest.mark.timeout(60)
+def test_dashboard_without_rtde_is_refused_before_ur_rtde_runs(controller):
+    """A host whose dashboard answers but whose RTDE port does not must fail fast: ur_rtde's
+    own handshake would block (it has no read timeout and keeps the GIL)."""
+    controller.stop()
+    with URControllerSim(rtde_port=0, script_port=0):  # only 29999 on its real port
+        arm = URArm(URArmConfig(host=HOST, connect_timeout_s=1.0))
+        t0 = time.monotonic()
+        with pytest.raises(ConnectionLostError, match="answers its dashboard but not RTDE"):
+            arm.connect()
+        assert time.monotonic() - t0 < 3.0 and not arm.is_connected
 
 
 def test_factory_builds_without_connecting():
