@@ -149,6 +149,41 @@ def _parse_version(text: str) -> tuple[int, ...] | None:
     return tuple(int(g) for g in m.groups()) if m else None
 
 
+def probe_controller(
+    host: str, timeout_s: float = 1.0, port: int = DASHBOARD_PORT
+) -> dict[str, str]:
+    """Ask a UR controller's dashboard server (29999) who it is, with plain sockets.
+
+    Returns {"host", "version_text", "serial", "safety", "robot_mode", "remote_control"}
+    (the raw answer lines); raises ConnectionLostError when nothing answers in timeout_s.
+    Needs no ur_rtde, so `robolabel devices` can list controllers with it.
+    """
+    try:
+        with socket.create_connection((host, port), timeout=timeout_s) as s:
+            f = s.makefile("rwb")
+            if not f.readline():
+                raise OSError("closed before its welcome line")
+
+            def ask(line: str) -> str:
+                f.write(line.encode() + b"\n")
+                f.flush()
+                return f.readline().decode(errors="replace").strip()
+
+            return {
+                "host": host,
+                "version_text": ask("PolyscopeVersion"),
+                "serial": ask("get serial number"),
+                "safety": ask("safetystatus"),
+                "robot_mode": ask("robotmode"),
+                "remote_control": ask("is in remote control"),
+            }
+    except OSError as e:
+        raise ConnectionLostError(
+            f"no UR controller answers at {host}:{port} (dashboard server): {e}; "
+            "check the address, the network and that the controller is on"
+        ) from e
+
+
 class URArm(Arm):
     """A UR arm driven by ur_rtde: moveL/moveJ with the configured caps, pose and joints
     read back over RTDE, protective stops and lost connections as RobotIOError subclasses.
@@ -245,27 +280,9 @@ class URArm(Arm):
     def _preflight(self) -> None:
         """Dashboard: version, safety status, robot mode; RTDE: protocol version answer."""
         host, timeout = self.host, self.config.connect_timeout_s
-        try:
-            with socket.create_connection((host, DASHBOARD_PORT), timeout=timeout) as s:
-                f = s.makefile("rwb")
-                welcome = f.readline()
-                if not welcome:
-                    raise OSError("closed before its welcome line")
-
-                def ask(line: str) -> str:
-                    f.write(line.encode() + b"\n")
-                    f.flush()
-                    return f.readline().decode(errors="replace").strip()
-
-                version_text = ask("PolyscopeVersion")
-                safety = ask("safetystatus")
-                mode = ask("robotmode")
-                remote = ask("is in remote control")
-        except OSError as e:
-            raise ConnectionLostError(
-                f"no UR controller answers at {host}:{DASHBOARD_PORT} (dashboard server): {e}; "
-                "check the address, the network and that the controller is on"
-            ) from e
+        info = probe_controller(host, timeout)
+        version_text, safety = info["version_text"], info["safety"]
+        mode, remote = info["robot_mode"], info["remote_control"]
         self.controller_version = _parse_version(version_text)
         if self.controller_version is None:
             raise RobotIOError(

@@ -38,7 +38,7 @@ from robot_io.sim.ur_controller import (
 
 pytest.importorskip("rtde_control", reason="ur_rtde is not installed (pip install 'robolabel[ur]')")
 
-from robot_io.backends.ur import URArm, URArmConfig  # noqa: E402
+from robot_io.backends.ur import URArm, URArmConfig, probe_controller  # noqa: E402
 
 HOST = "127.0.0.1"
 TIME_SCALE = 0.2  # simulated motions take a fifth of their real duration
@@ -398,6 +398,16 @@ def test_raw_rtde_handshake_stream_and_dashboard():
             assert len(stamps) > 150, len(stamps)
             assert gaps.max() < 0.25, gaps.max()
             _send_msg(s, ord("P"))
+
+
+def test_probe_controller_without_ur_rtde():
+    with URControllerSim(rtde_port=0, dashboard_port=0, script_port=0) as sim:
+        info = probe_controller(HOST, 2.0, port=sim.ports["dashboard"])
+        port = sim.ports["dashboard"]
+    assert info["version_text"].startswith("URSoftware 5.11.1")
+    assert info["serial"].isdigit() and info["safety"] == "Safetystatus: NORMAL"
+    with pytest.raises(ConnectionLostError, match=f"no UR controller answers at 127.0.0.1:{port}"):
+        probe_controller(HOST, 0.5, port=port)  # that simulator is gone
 
 
 def test_trapezoid_profile():
