@@ -1,5 +1,57 @@
 """`robolabel bench ...` commands that need the whole stack; each prints a table or JSON."""
 
+import json
+from typing import Annotated
+
 import typer
 
 bench = typer.Typer()
+
+
+@bench.command("export")
+def bench_export_cmd(
+    frames: Annotated[int, typer.Option(help="Frames per throughput run.")] = 150,
+    memory_frames: Annotated[
+        str, typer.Option("--memory-frames", help="Two archive sizes for the peak-RSS runs.")
+    ] = "60,600",
+    shard_size: Annotated[int, typer.Option("--shard-size", help="Frames per shard.")] = 50,
+    as_json: Annotated[bool, typer.Option("--json", help="Print JSON.")] = False,
+) -> None:
+    """Export frames/s per format on one core at 640x480 (whole export and writer alone),
+    and peak RSS for two archive sizes (memory must not grow with the frame count)."""
+    from benchmarks.export import bench_export
+
+    try:
+        small, large = (int(v) for v in memory_frames.split(","))
+    except ValueError:
+        raise typer.BadParameter(
+            "expected two frame counts like 60,600", param_hint="--memory-frames"
+        ) from None
+    result = bench_export(frames=frames, memory_frames=(small, large), shard_size=shard_size)
+    if as_json:
+        typer.echo(json.dumps(result, indent=2))
+        return
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table("format", "fps (export)", "fps (writer)", "bytes/frame", "peak RSS MB", "growth MB",
+                  title=f"export, one core, {result['width']}x{result['height']}: {result['input']}")  # fmt: skip
+    for name, r in result["formats"].items():
+        m = result["memory"].get(name)
+        rss = (
+            " -> ".join(
+                f"{v:.0f} ({n} fr)" for v, n in zip(m["peak_rss_mb"], m["frames"], strict=True)
+            )
+            if m
+            else ""
+        )
+        growth = f"{m['growth_mb']:+.1f}" if m else ""
+        table.add_row(
+            name,
+            f"{r['fps']:.0f}",
+            f"{r['write_fps']:.0f}",
+            f"{r['bytes_per_frame']:,}",
+            rss,
+            growth,
+        )
+    Console().print(table)

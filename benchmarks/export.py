@@ -1,19 +1,29 @@
 """`robolabel bench export`: export throughput per format on one core, and peak memory.
 
-Input: a synthetic labeled session (written here, following the labels-run contract) of
-640x480 frames whose color has smooth structure plus sensor-like noise, depth in 0.1 mm
-units with holes, masks with two objects. Each measurement runs in a fresh child process
-pinned to one CPU (sched_setaffinity, one OpenCV thread), so its peak RSS is its own:
+Input: the real APC 2016 sample scene shipped in tests/data/apc2016 (15 frames of 640x480,
+imported as a session, labeled with the sample's segm/ masks as a stand-in labels run), its
+round copied to make larger archives; without the sample, a synthetic labeled session of
+640x480 frames (smooth structure plus sensor-like noise, depth with holes, two objects).
+Each measurement runs in a fresh child process pinned to one CPU (sched_setaffinity, one
+OpenCV thread), so its timing is one core's and its peak RSS is its own:
 
 - fps:        frames/s of the whole export (read + check the session files, decode where the
-              format stores pixels, encode, write shards), what `robolabel export` achieves.
-- write_fps:  frames/s of the format's writer alone, on frames already in memory (the
-              exporter's own cost; the session's PNG decode is excluded).
-- peak RSS of the export for two archive sizes: it must not grow with the frame count.
+              format stores pixels, encode, write shards): what `robolabel export` achieves.
+- write_fps:  frames/s of the format's writer alone, on frames already in memory (encoding,
+              compression, RLE, file writes; the session's PNG reads and decodes excluded).
+- memory:     peak RSS of the export of two archive sizes, and of the process after its
+              imports (the baseline): the export's own memory must not grow with frames.
 """
 
 from __future__ import annotations
 
+import json
+import os
+import resource
+import shutil
+import subprocess
+import sys
+import tempfile
 import time
 from pathlib import Path
 from typing import Any
@@ -161,3 +171,253 @@ def write_synthetic_session(
             s.write_capture(pass_name, v, RGBDFrame(c, d, K, poses[v]), poses[v])
     write_labels_run(s, masks, run, quality, rejected, confidence)
     return Path(out)
+
+
+def replicate_rounds(session_path: Path, rounds: int) -> None:
+    """Grow a session to `rounds` object rounds by copying round-000 (captures, round.json,
+    labels, journal lines): a large archive for the memory measurement, written fast."""
+    s = Session.open(session_path)
+    base = s.captures(round_pass(0))
+    runs = s.label_runs()
+    lines = []
+    for r in range(1, rounds):
+        p = round_pass(r)
+        if s.has(p, base[0].view):
+            continue
+        shutil.copytree(session_path / "rounds" / round_pass(0), session_path / "rounds" / p)
+        for run in runs:
+            src = session_path / "labels" / run / round_pass(0)
+            dst = session_path / "labels" / run / p
+            shutil.copytree(src, dst)
+            for label in dst.glob("view-*/label.json"):
+                d = json.loads(label.read_text())
+                d["pass"] = p
+                label.write_text(json.dumps(d))
+        for c in base:
+            d = c.to_json()
+            d["pass"] = p
+            d["files"] = {k: v.replace(f"/{round_pass(0)}/", f"/{p}/") for k, v in c.files.items()}
+            lines.append(json.dumps(d, separators=(",", ":")) + "\n")
+    with open(session_path / "journal.jsonl", "a") as f:
+        f.writelines(lines)
+
+
+class _CachedSample:
+    """A Sample whose reads are served from memory: what a writer costs by itself."""
+
+    def __init__(self, sample: Any):
+        self.__dict__.update(sample.__dict__)
+        self._data = {
+            "color_png": sample.color_png(),
+            "depth_png": sample.depth_png(),
+            "mask_png": sample.mask_png(),
+            "confidence_png": sample.confidence_png(),
+            "color": sample.color(),
+            "depth_units": sample.depth_units(),
+            "mask": sample.mask(),
+            "confidence": sample.confidence(),
+            "meta": sample.meta(),
+            "round_objects": sample.round_objects(),
+        }
+
+    def __getattribute__(self, name: str) -> Any:
+        if name in ("color_png", "depth_png", "mask_png", "confidence_png", "color", "depth_units", "mask",
+                    "confidence", "meta", "round_objects"):  # fmt: skip
+            data = object.__getattribute__(self, "_data")
+            return lambda: data[name]
+        return object.__getattribute__(self, name)
+
+
+APC_SCENE = Path(__file__).resolve().parents[1] / "tests" / "data" / "apc2016" / "scene-0000"
+
+
+def bench_session(out: Path, width: int = 640, height: int = 480) -> str:
+    """The bench's one-round labeled session: the real APC sample when it is there (and the
+    size is 640x480), else synthetic. Returns a description of the input."""
+    if (APC_SCENE / "cam.info.txt").is_file() and (width, height) == (640, 480):
+        import cv2
+
+        from datasets.importers.apc2016 import import_scene
+
+        s = Session.open(import_scene(APC_SCENE, out, find_empty=False))
+        masks = {}
+        for c in s.captures(round_pass(0)):
+            frame = s.meta["source"]["frames"][str(c.view)]
+            segm = cv2.imread(str(APC_SCENE / "segm" / f"{frame}.segm.png"), cv2.IMREAD_UNCHANGED)
+            m = np.zeros(segm.shape, np.uint8)
+            for k, value in enumerate(sorted(set(np.unique(segm).tolist()) - {0}), start=1):
+                m[segm == value] = min(k, len(s.round_info(round_pass(0))["objects"]))
+            masks[c.key] = m
+        write_labels_run(s, masks)
+        return f"real APC 2016 scene-0000 ({len(masks)} frames, 640x480), round copied"
+    write_synthetic_session(out, rounds=1, views=15, width=width, height=height, background=False)
+    return f"synthetic ({width}x{height}, 15 frames), round copied"
+
+
+def _pin_one_core() -> int:
+    cpu = max(os.sched_getaffinity(0))
+    os.sched_setaffinity(0, {cpu})
+    import cv2
+
+    cv2.setNumThreads(1)
+    return cpu
+
+
+def child_export(
+    session: str, fmt: str, out: str, shard_size: int, format_options: dict | None = None
+) -> dict[str, Any]:
+    """One export in this (fresh) process: frames/s and this process's peak RSS."""
+    cpu = _pin_one_core()
+    from datasets.exporters import ExportOptions, export
+    from datasets.exporters import get_exporter as _get
+
+    _get(fmt)  # import the writer (and h5py, pycocotools ...) before the baseline
+    baseline = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    t0 = time.perf_counter()
+    options = ExportOptions(shard_size=shard_size, format_options=format_options or {})
+    result = export([Path(session)], fmt, Path(out), options)
+    dt = time.perf_counter() - t0
+    size = sum(p.stat().st_size for p in Path(out).rglob("*") if p.is_file())
+    return {
+        "cpu": cpu,
+        "frames": result.frames,
+        "seconds": dt,
+        "fps": result.frames / dt,
+        "bytes_per_frame": size / max(result.frames, 1),
+        "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
+        "baseline_rss_mb": baseline,
+    }
+
+
+def child_write(
+    session: str,
+    fmt: str,
+    out: str,
+    frames: int,
+    distinct: int = 15,
+    format_options: dict | None = None,
+) -> dict[str, Any]:
+    """The writer alone: `frames` writes of `distinct` samples held in memory (prepare +
+    write, i.e. encoding, compression, RLE and file writes; no session reads)."""
+    cpu = _pin_one_core()
+    from datasets.exporters import ExportOptions, get_exporter
+    from datasets.exporters.base import Sample, make_plan
+    from datasets.labels import open_run
+
+    options = ExportOptions(shard_size=frames, format_options=format_options or {})
+    plan = make_plan([Path(session)], options)
+    unit = plan.splits["train"][0]
+    run = open_run(Session.open(unit.session_path), unit.run)
+    samples = [
+        _CachedSample(Sample(lf, unit, "train", plan.objects, True))
+        for lf in run.frames(pass_name=unit.pass_name, accepted=True)
+    ][:distinct]
+    writer = get_exporter(fmt)(Path(out), plan.objects, options)
+    writer.open_shard("train", 0)
+    t0 = time.perf_counter()
+    for i in range(frames):
+        writer.write(writer.prepare(samples[i % len(samples)]))
+    writer.close_shard()
+    dt = time.perf_counter() - t0
+    return {"cpu": cpu, "frames": frames, "seconds": dt, "write_fps": frames / dt}
+
+
+def _run_child(func: str, **kwargs: Any) -> dict[str, Any]:
+    code = f"import json, sys; from benchmarks.export import {func}; print(json.dumps({func}(**json.loads(sys.argv[1]))))"
+    env = {
+        **os.environ,
+        "OMP_NUM_THREADS": "1",
+        "OPENBLAS_NUM_THREADS": "1",
+        "MKL_NUM_THREADS": "1",
+    }
+    root = Path(__file__).resolve().parents[1]
+    env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(root), env.get("PYTHONPATH", "")]))
+    r = subprocess.run(
+        [sys.executable, "-c", code, json.dumps(kwargs)],
+        capture_output=True,
+        text=True,
+        env=env,
+        cwd=root,
+    )
+    if r.returncode != 0:
+        raise RuntimeError(f"bench child {func} failed:\n{r.stderr[-2000:]}")
+    return json.loads(r.stdout.strip().splitlines()[-1])
+
+
+def bench_export(
+    frames: int = 150,
+    memory_frames: tuple[int, int] = (60, 600),
+    shard_size: int = 50,
+    width: int = 640,
+    height: int = 480,
+    formats: tuple[str, ...] = FORMATS,
+    workdir: Path | None = None,
+) -> dict[str, Any]:
+    """frames/s per format (whole export and writer alone) on one core, and peak RSS of the
+    export for two archive sizes (memory_frames), with shards of `shard_size` frames."""
+    tmp = Path(tempfile.mkdtemp(prefix="bench-export-", dir=workdir))
+    try:
+        small = tmp / "small"
+        source = bench_session(small, width, height)
+        views = len(Session.open(small).captures(round_pass(0)))
+        sizes = {}
+        for n in sorted({frames, *memory_frames}):
+            path = tmp / f"session-{n}"
+            shutil.copytree(small, path)
+            replicate_rounds(path, -(-n // views))
+            sizes[n] = path
+        report: dict[str, Any] = {
+            "width": width,
+            "height": height,
+            "shard_size": shard_size,
+            "input": source,
+            "one_core": "each run in a fresh process pinned to one CPU, one OpenCV thread",
+            "formats": {},
+            "memory": {},
+        }
+        variants = [(f, f, {}) for f in formats]
+        if "hdf5" in formats:  # the same exporter with uncompressed rgb (depth/masks still LZF)
+            variants.insert(
+                formats.index("hdf5") + 1, ("hdf5 rgb=none", "hdf5", {"rgb_compression": "none"})
+            )
+        for name, fmt, fo in variants:
+            e = _run_child("child_export", session=str(sizes[frames]), fmt=fmt, out=str(tmp / "o"),
+                           shard_size=shard_size, format_options=fo)  # fmt: skip
+            w = _run_child("child_write", session=str(small), fmt=fmt, out=str(tmp / "w"), frames=frames,
+                           format_options=fo)  # fmt: skip
+            report["formats"][name] = {
+                "frames": e["frames"],
+                "fps": round(e["fps"], 1),
+                "write_fps": round(w["write_fps"], 1),
+                "bytes_per_frame": int(e["bytes_per_frame"]),
+            }
+            shutil.rmtree(tmp / "o")
+            shutil.rmtree(tmp / "w")
+            if fo:
+                continue
+            rss = []
+            for n in memory_frames:
+                m = _run_child("child_export", session=str(sizes[n]), fmt=fmt, out=str(tmp / "m"),
+                               shard_size=shard_size)  # fmt: skip
+                rss.append(
+                    (m["frames"], round(m["peak_rss_mb"], 1), round(m["baseline_rss_mb"], 1))
+                )
+                shutil.rmtree(tmp / "m")
+            report["memory"][name] = {
+                "frames": [f for f, _, _ in rss],
+                "peak_rss_mb": [r for _, r, _ in rss],
+                "baseline_rss_mb": [b for _, _, b in rss],
+                "export_mb": [round(r - b, 1) for _, r, b in rss],
+                "growth_mb": round(rss[-1][1] - rss[0][1], 1),
+            }
+        hdf5 = report["formats"].get("hdf5", {})
+        fast = report["formats"].get("hdf5 rgb=none", {})
+        report["target"] = {
+            "hdf5_fps": 150,
+            "met_by_export_fps": hdf5.get("fps", 0) >= 150,
+            "met_by_writer_fps": hdf5.get("write_fps", 0) >= 150,
+            "met_by_writer_fps_rgb_none": fast.get("write_fps", 0) >= 150,
+        }
+        return report
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)

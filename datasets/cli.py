@@ -80,6 +80,14 @@ def export_cmd(
         bool,
         typer.Option("--skip-bad", help="Go on past unreadable frames or sessions and list them."),
     ] = False,
+    rgb_compression: Annotated[
+        str,
+        typer.Option(
+            "--rgb-compression",
+            help="hdf5 rgb: lzf (default), gzip (smaller, slower), none (fastest; sensor RGB "
+            "compresses ~10%).",
+        ),
+    ] = "lzf",
 ) -> None:
     """Export the accepted frames of labeled sessions as training shards (streaming)."""
     from rich.console import Console
@@ -100,6 +108,7 @@ def export_cmd(
         split=parse_split(split),
         shard_size=shard_size,
         skip_bad=skip_bad,
+        format_options={"rgb_compression": rgb_compression} if fmt == "hdf5" else {},
     )
 
     class _Bar:

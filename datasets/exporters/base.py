@@ -75,6 +75,7 @@ class ExportOptions:
     shard_size: int = DEFAULT_SHARD_SIZE  # frames per shard
     skip_bad: bool = False  # go on past unreadable frames / sessions, and list them
     verify: bool = True  # check capture files against their journal sha256
+    format_options: dict[str, Any] = field(default_factory=dict)  # e.g. hdf5 rgb_compression
 
     def __post_init__(self) -> None:
         if self.shard_size < 1:
@@ -89,6 +90,7 @@ class ExportOptions:
             "split": self.split,
             "shard_size": self.shard_size,
             "skip_bad": self.skip_bad,
+            "format_options": self.format_options,
         }
 
 

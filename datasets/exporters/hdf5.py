@@ -16,8 +16,12 @@ datasets/torch_dataset.py for an example):
     object_names    (M + 1,)     str      object_names[id]; object_names[0] = "background"
     attrs: schema, split, depth_scale, width, height, frames, objects (JSON {id: name})
 
-rgb/depth/mask/confidence are LZF-compressed (depth with the shuffle filter): LZF is what
-keeps writing near memory speed; gzip would halve throughput for ~20% smaller rgb.
+Images are chunked one frame per chunk. depth, mask and confidence are LZF-compressed (depth
+with the shuffle filter): ~3.5x smaller depth, ~30x smaller masks, at ~1 ms/frame. rgb is
+LZF-compressed by default; sensor RGB compresses little (real APC frames: 11% with LZF at
+~7 ms/frame, 27% with gzip-1 at ~17 ms/frame), so `rgb_compression` (export option, CLI
+`--rgb-compression`) picks lzf (default), gzip or none (fastest; attrs["rgb_compression"]
+says which). Every HDF5 reader decodes LZF through h5py; gzip works in any HDF5 tool.
 """
 
 from __future__ import annotations
@@ -30,10 +34,13 @@ from typing import Any
 import h5py
 import numpy as np
 
+from datasets.errors import SessionError
 from datasets.exporters import register_exporter
 from datasets.exporters.base import ExportOptions, ObjectTable, Sample, discard, publish, tmp_name
 
 SCHEMA = "robolabel.hdf5/1"
+RGB_COMPRESSIONS = ("lzf", "gzip", "none")
+_META = ("K", "T_world_camera", "quality", "object_ids", "key", "session", "pass", "view")
 
 
 @register_exporter("hdf5")
@@ -44,6 +51,14 @@ class HDF5Writer:
         self.out = Path(out)
         self.objects = objects
         self.capacity = options.shard_size
+        rgb = options.format_options.get("rgb_compression", "lzf")
+        if rgb not in RGB_COMPRESSIONS:
+            raise SessionError(
+                f"hdf5 rgb compression must be one of {', '.join(RGB_COMPRESSIONS)}, got {rgb!r}"
+            )
+        self.rgb_compression = None if rgb == "none" else rgb
+        self._images: dict[str, Any] = {}
+        self._meta: dict[str, list] = {k: [] for k in _META}
         self._file: h5py.File | None = None
         self._tmp: Path | None = None
         self._final: Path | None = None
@@ -77,67 +92,67 @@ class HDF5Writer:
         d.mkdir(parents=True, exist_ok=True)
         self._final = d / f"shard-{index:06d}.h5"
         self._tmp = tmp_name(self._final)
-        self._file = h5py.File(self._tmp, "w")
+        # No chunk cache: each frame's chunks are compressed and written as they come.
+        self._file = h5py.File(self._tmp, "w", rdcc_nbytes=0)
         self._n = 0
         self._shape = None
         self._split = split
+        self._meta = {k: [] for k in _META}
 
     def _create(self, p: dict[str, Any]) -> None:
         f = self._file
         h, w = p["mask"].shape
         cap = self.capacity
 
-        def ds(name, shape, dtype, compress=False, shuffle=False):
-            kw = {"compression": "lzf", "shuffle": shuffle} if compress else {}
-            f.create_dataset(
+        def image(name, shape, dtype, compression, shuffle=False):
+            kw = {"compression": compression, "shuffle": shuffle} if compression else {}
+            if compression == "gzip":
+                kw["compression_opts"] = 1
+            return f.create_dataset(
                 name, (cap, *shape), dtype, maxshape=(None, *shape), chunks=(1, *shape), **kw
             )
 
-        ds("rgb", (h, w, 3), np.uint8, True)
-        ds("depth", (h, w), np.uint16, True, True)
-        ds("mask", (h, w), np.uint8, True)
-        ds("confidence", (h, w), np.uint8, True)
-        small = {"chunks": True, "maxshape": (None,)}
-        f.create_dataset("K", (cap, 3, 3), np.float64, maxshape=(None, 3, 3), chunks=(64, 3, 3))
-        f.create_dataset(
-            "T_world_camera", (cap, 4, 4), np.float64, maxshape=(None, 4, 4), chunks=(64, 4, 4)
-        )
-        f.create_dataset("quality", (cap,), np.float64, **small)
-        f.create_dataset("object_ids", (cap,), h5py.vlen_dtype(np.int32), **small)
-        for name in ("key", "session", "pass"):
-            f.create_dataset(name, (cap,), h5py.string_dtype(), **small)
-        f.create_dataset("view", (cap,), np.int16, **small)
+        self._images = {
+            "rgb": image("rgb", (h, w, 3), np.uint8, self.rgb_compression),
+            "depth": image("depth", (h, w), np.uint16, "lzf", True),
+            "mask": image("mask", (h, w), np.uint8, "lzf"),
+            "confidence": image("confidence", (h, w), np.uint8, "lzf"),
+        }
         self._shape = (h, w)
         self._depth_scale = p["depth_scale"]
 
     def write(self, p: dict[str, Any]) -> None:
         if self._shape is None:
             self._create(p)
-        f, i = self._file, self._n
-        if i >= f["rgb"].shape[0]:
-            for name in f:
-                f[name].resize(i + 64, axis=0)
-        f["rgb"][i] = p["rgb"]
-        f["depth"][i] = p["depth"]
-        f["mask"][i] = p["mask"]
-        f["confidence"][i] = p["confidence"]
-        f["K"][i] = p["K"]
-        f["T_world_camera"][i] = p["T_world_camera"]
-        f["quality"][i] = p["quality"]
-        f["object_ids"][i] = p["object_ids"]
-        f["key"][i] = p["key"]
-        f["session"][i] = p["session"]
-        f["pass"][i] = p["pass"]
-        f["view"][i] = p["view"]
+        i = self._n
+        if i >= self._images["rgb"].shape[0]:
+            for d in self._images.values():
+                d.resize(i + 64, axis=0)
+        for name, d in self._images.items():
+            d[i] = p[name]
+        for k in _META:  # small per-frame fields: written once per shard, at close
+            self._meta[k].append(p[k])
         self._n += 1
 
     def close_shard(self) -> dict[str, Any]:
-        f, n = self._file, self._n
-        for name in list(f):
-            f[name].resize(n, axis=0)
-        names = self.objects.names()
+        f, n, m = self._file, self._n, self._meta
+        for d in self._images.values():
+            d.resize(n, axis=0)
+        f.create_dataset("K", data=np.array(m["K"], np.float64).reshape(n, 3, 3))
         f.create_dataset(
-            "object_names", data=np.array(names, dtype=object), dtype=h5py.string_dtype()
+            "T_world_camera", data=np.array(m["T_world_camera"], np.float64).reshape(n, 4, 4)
+        )
+        f.create_dataset("quality", data=np.array(m["quality"], np.float64))
+        ids = f.create_dataset("object_ids", (n,), h5py.vlen_dtype(np.int32))
+        for i, v in enumerate(m["object_ids"]):
+            ids[i] = v
+        for k in ("key", "session", "pass"):
+            f.create_dataset(k, data=np.array(m[k], dtype=object), dtype=h5py.string_dtype())
+        f.create_dataset("view", data=np.array(m["view"], np.int16))
+        f.create_dataset(
+            "object_names",
+            data=np.array(self.objects.names(), dtype=object),
+            dtype=h5py.string_dtype(),
         )
         f.attrs["schema"] = SCHEMA
         f.attrs["split"] = self._split
@@ -145,6 +160,7 @@ class HDF5Writer:
         f.attrs["depth_scale"] = float(self._depth_scale)
         f.attrs["height"], f.attrs["width"] = self._shape
         f.attrs["objects"] = json.dumps(self.objects.to_json())
+        f.attrs["rgb_compression"] = self.rgb_compression or "none"
         f.close()
         self._file = None
         publish(self._tmp, self._final)
@@ -154,6 +170,7 @@ class HDF5Writer:
             "bytes": self._final.stat().st_size,
         }
         self._tmp = None
+        self._meta = {k: [] for k in _META}
         return rec
 
     def abort_shard(self) -> None:
