@@ -267,6 +267,18 @@ class _Motion:
 
 
 @dataclass
+class _PlanJob:
+    """A move command waiting to be planned: command id, start joints, target, caps."""
+
+    cmd: int
+    q0: np.ndarray
+    target: np.ndarray
+    v: float
+    a: float
+    asynchronous: bool
+
+
+@dataclass
 class _OutputRecipe:
     names: list[str]
     fmt: struct.Struct
@@ -344,6 +356,7 @@ class URControllerSim:
         self._protective_stop = False
         self._executing = False
         self._motion: _Motion | None = None
+        self._plan_job: _PlanJob | None = None
         self._blocking = False
         self._async_op_id = 0
         self._async_wr_count = 0
@@ -408,7 +421,8 @@ class URControllerSim:
     def _spawn(self, name: str, target, *args) -> None:
         th = threading.Thread(target=target, args=args, name=name, daemon=True)
         th.start()
-        self._threads.append(th)
+        with self._lock:
+            self._threads = [t for t in self._threads if t.is_alive()] + [th]
 
     def stop(self) -> None:
         """Close every listening and connected socket and join the threads."""
@@ -424,7 +438,9 @@ class URControllerSim:
             with contextlib.suppress(OSError):
                 c.close()
         current = threading.current_thread()
-        for th in self._threads:
+        with self._lock:
+            threads = list(self._threads)
+        for th in threads:
             if th is not current:
                 th.join(timeout=5.0)
         self._threads = [th for th in self._threads if th.is_alive()]
@@ -476,7 +492,9 @@ class URControllerSim:
     def set_joints(self, q: np.ndarray | list[float]) -> None:
         """Teleport the arm (no motion, no command); for test set-up."""
         with self._lock:
-            self._motion = None
+            if self._blocking:  # a synchronous move in progress ends here
+                self._out_int[0] = 2
+            self._halt_motion()
             self._q = np.asarray(q, dtype=np.float64).reshape(6).copy()
             self._qd[:] = 0.0
             self._update_pose()
@@ -516,9 +534,11 @@ class URControllerSim:
                 "scripts_received": self.scripts_received,
                 "commands": len(self.commands),
                 "errors": list(self.errors),
+                "stop_reason": self._stop_reason,
             }
 
     def _halt_motion(self) -> None:
+        self._plan_job = None
         if self._motion is not None:
             self._q, _ = self._motion.joints_at(self._now())
             self._motion = None
@@ -527,6 +547,7 @@ class URControllerSim:
         self._blocking = False
 
     def _stop_program(self, why: str) -> None:
+        self._plan_job = None
         if self._runtime_state == RUNTIME_PLAYING and self._motion is not None:
             self._halt_motion()
         if self._runtime_state == RUNTIME_PLAYING:
@@ -569,6 +590,9 @@ class URControllerSim:
         while not self._stopping.is_set():
             with self._lock:
                 self._step(self._now())
+                job = self._plan_job
+            if job is not None:
+                self._run_plan(job)  # IK along the path, without holding up the streams
             next_t += period
             delay = next_t - self._now()
             if delay < -10 * period:
@@ -632,20 +656,11 @@ class URControllerSim:
             asynchronous = self._in_int[1] == 1
             target = self._args(6)
             v, a = self._in_double[6], self._in_double[7]
-            target_T = from_xyz_rotvec(target) if cmd in (2, 3) else None
             self._stop_async_move()
-            if cmd in (1, 2):
-                q1 = target if cmd == 1 else self._ik(target_T, self._q)
-                self._plan_movej(q1, v, a, asynchronous)
-            elif cmd == 3:
-                self._plan_movel(target_T, v, a, asynchronous)
-            else:
-                self._plan_movel(self._fk(target), v, a, asynchronous)
-            if asynchronous:
-                self._signal_async(0)
-                return True
-            self._blocking = self._motion is not None
-            return not self._blocking
+            # planned by the controller loop outside the lock; the script is busy meanwhile
+            self._plan_job = _PlanJob(cmd, self._q.copy(), target, v, a, asynchronous)
+            self._blocking = True
+            return False
         if cmd in (33, 34):  # stopL / stopJ: stop now (deceleration not simulated)
             self._stop_async_move()
             return True
@@ -724,13 +739,50 @@ class URControllerSim:
             return False
         return True
 
-    def _plan_movej(self, q1: np.ndarray, v: float, a: float, asynchronous: bool) -> None:
-        q0 = self._q.copy()
-        length = float(np.max(np.abs(q1 - q0)))  # leading axis, rad
-        self._set_motion("moveJ", np.stack([q0, q1]), length, v, a, asynchronous)
+    def _run_plan(self, job: _PlanJob) -> None:
+        """Plan a queued move (no lock held), then start it, unless it was cancelled."""
+        name = CMD_NAMES[job.cmd]
+        try:
+            if job.cmd in (1, 2):
+                q1 = job.target if job.cmd == 1 else self._ik(from_xyz_rotvec(job.target), job.q0)
+                kind, q_samples = "moveJ", np.stack([job.q0, q1])
+                length = float(np.max(np.abs(q1 - job.q0)))  # leading axis, rad
+            else:
+                T1 = from_xyz_rotvec(job.target) if job.cmd == 3 else self._fk(job.target)
+                kind = "moveL"
+                q_samples, length = self._plan_line(job.q0, T1)
+            error = None
+        except (RobotIOError, ValueError) as e:
+            error = e
+        with self._lock:
+            if self._plan_job is not job:
+                return  # stopped, protective-stopped or replaced meanwhile
+            self._plan_job = None
+            if error is not None:
+                # URScript raises a runtime error and the program stops (as on the real arm)
+                self.errors.append(f"{name}: {error}")
+                del self.errors[:-MAX_LOG]
+                self._stop_program(f"{name}: {error}")
+                return
+            duration = trapezoid_duration(length, job.v, job.a) * self.time_scale
+            self._motion = _Motion(
+                kind,
+                q_samples,
+                length,
+                job.v,
+                job.a,
+                self._now(),
+                duration,
+                self.time_scale,
+                job.asynchronous,
+            )
+            if job.asynchronous:
+                self._signal_async(0)
+                self._blocking = False
+                self._out_int[0] = 2  # done: the move runs on in the background
 
-    def _plan_movel(self, T1: np.ndarray, v: float, a: float, asynchronous: bool) -> None:
-        q0 = self._q.copy()
+    def _plan_line(self, q0: np.ndarray, T1: np.ndarray) -> tuple[np.ndarray, float]:
+        """(K, 6) joints along the straight tool path from fk(q0) to T1, and its length."""
         T0 = self._fk(q0)
         d = float(np.linalg.norm(T1[:3, 3] - T0[:3, 3]))
         angle = rotation_angle(T0, T1)
@@ -756,13 +808,7 @@ class URControllerSim:
                 f"moveL to {p}: the linear path needs a {jump:.2f} rad joint jump between "
                 "waypoints (singularity); use moveJ"
             )
-        self._set_motion("moveL", q_samples, length, v, a, asynchronous)
-
-    def _set_motion(self, kind, q_samples, length, v, a, asynchronous) -> None:
-        duration = trapezoid_duration(length, v, a) * self.time_scale
-        self._motion = _Motion(
-            kind, q_samples, length, v, a, self._now(), duration, self.time_scale, asynchronous
-        )
+        return q_samples, length
 
     # ---------------------------------------------------------------- servers
 
@@ -782,7 +828,6 @@ class URControllerSim:
                     return
                 self._conns.add(conn)
             self._spawn(f"{threading.current_thread().name}-conn", self._run_conn, conn, handler)
-            self._threads = [th for th in self._threads if th.is_alive()]
 
     def _run_conn(self, conn: socket.socket, handler) -> None:
         try:
