@@ -22,7 +22,7 @@ import numpy as np
 
 from robot_io.devices import Arm, Camera
 from robot_io.errors import RobotIOError
-from robot_io.sim.sensor import SensorModel, SensorParams, exact_color
+from robot_io.sim.sensor import SensorModel, SensorParams
 from robot_io.sim.world import SimWorld
 from robot_io.types import Intrinsics, RGBDFrame, WorkcellSpec
 
@@ -156,7 +156,7 @@ class SimCamera(Camera):
             color = self.sensor.color(r)
         else:
             depth = r.depth.copy()
-            color = exact_color(r)
+            color = r.color
         self.frames_read += 1
         return RGBDFrame(
             color=color,

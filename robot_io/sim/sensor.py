@@ -1,15 +1,16 @@
 """A RealSense-like RGB-D sensor model applied to a ray-cast `Render`, vectorized and seeded.
 
-Depth: holes along depth edges (where the exact depth of neighbouring pixels jumps), no
-return on black materials, what lies behind (or nothing) through transparent ones, holes
-and outliers in strong specular highlights, Gaussian noise whose sigma grows with the
+Depth: holes along depth edges (where the exact depth within a 3x3 neighbourhood jumps),
+no return on black materials, what lies behind (or nothing) through transparent ones,
+holes and outliers in strong specular highlights, Gaussian noise whose sigma grows with the
 square of the range (`depth_sigma_m` at 0.5 m, times `depth_noise_scale`), random dropout,
 and a valid range [min_range, max_range] (0 outside). Color: a slight optical blur and
 Gaussian noise. Lighting and exposure changes between passes belong to the world's light
 (`SimWorld.begin_pass`), so they remain when the sensor model is off.
 
 Random numbers come from tables drawn once from the seed and read at a random offset per
-frame: a frame costs a few milliseconds, not the 10 ms that drawing 1.2 M normals takes.
+frame: a frame costs a few milliseconds, not the ~15 ms that drawing 1.2 M fresh normals
+and uniforms would.
 """
 
 from __future__ import annotations
@@ -19,8 +20,10 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from robot_io.sim.objects import DEPTH_NONE, DEPTH_SPECULAR, DEPTH_TRANSPARENT, MATERIALS
+from robot_io.sim.objects import DEPTH_NONE, DEPTH_SPECULAR, MATERIALS
 from robot_io.sim.world import Render
+
+_KERNEL3 = np.ones((3, 3), np.uint8)
 
 
 @dataclass
@@ -28,13 +31,13 @@ class SensorParams:
     """Sensor model options (meters, 8-bit color levels).
 
     depth_sigma_m: depth noise sigma at 0.5 m (grows with range squared); depth_noise_scale
-    multiplies it. edge_jump_m (+ edge_jump_rel * depth): a neighbour differing by more is a
-    depth edge; edge_hole_prob: share of edge-band pixels (1 px on each side, dilated) that
-    lose their depth. specular_threshold: highlight intensity above which depth goes bad;
-    specular_outlier_prob: share of those given a wrong (farther) depth instead of a hole.
-    transparent_return_prob: share of transparent pixels that report what lies behind
-    (the others: no return). dropout: random isolated holes. color_sigma: Gaussian color
-    noise; blur_sigma: optical blur (0 = none).
+    multiplies it. edge_jump_m (+ edge_jump_rel * depth): a jump larger than this within a
+    pixel's 3x3 neighbourhood makes it an edge pixel; edge_hole_prob: share of edge pixels
+    that lose their depth. specular_threshold: highlight intensity above which depth goes
+    bad on DEPTH_SPECULAR materials; specular_outlier_prob: share of those given a wrong
+    (5-30 % farther, a reflection) depth instead of a hole. transparent_return_prob: share of
+    transparent pixels that report what lies behind (the others: no return). dropout:
+    random isolated holes. color_sigma: Gaussian color noise; blur_sigma: optical blur.
     """
 
     depth_sigma_m: float = 0.001
@@ -51,83 +54,78 @@ class SensorParams:
     color_sigma: float = 2.0
     blur_sigma: float = 0.6
 
+    def depth_sigma(self, z: np.ndarray | float) -> np.ndarray | float:
+        """Depth noise sigma in meters at range z (meters)."""
+        return self.depth_sigma_m * self.depth_noise_scale * (np.asarray(z) / 0.5) ** 2
+
 
 _DEPTH_MODE = np.array([m.depth for m in MATERIALS.values()], np.uint8)
 
 
 class SensorModel:
-    """Turns a `Render` into what the camera reports: (color uint8 (H, W, 3), depth float32)."""
+    """Turns a `Render` into what the camera reports: depth() and color()."""
 
     def __init__(self, params: SensorParams, width: int, height: int, seed: int = 0) -> None:
         self.params = params
         self.width, self.height = width, height
         self.rng = np.random.default_rng([seed, 0x5E5])
         n = width * height
-        self._normal = self.rng.standard_normal(8 * n, dtype=np.float32)
-        self._uniform = self.rng.random(4 * n, dtype=np.float32)
+        self._normal = self.rng.standard_normal(3 * n, dtype=np.float32)
+        self._uniform = self.rng.random(3 * n, dtype=np.float32)
+        noise = self.rng.normal(0.0, params.color_sigma, 6 * n)
+        self._color_noise = np.clip(np.rint(noise), -127, 127).astype(np.int16)
+        self._blur_kernel = cv2.getGaussianKernel(3, max(params.blur_sigma, 1e-3))
+        # a smooth field with uniform marginals: blotchy (not salt-and-pepper) holes
+        g = self.rng.standard_normal((height // 16 + 2, width // 16 + 2)).astype(np.float32)
+        field = cv2.resize(g, (width, height), interpolation=cv2.INTER_CUBIC).ravel()
+        self._blotch = np.empty(n, np.float32)
+        self._blotch[np.argsort(field, kind="stable")] = (np.arange(n) + 0.5) / n
 
-    def _normals(self, count: int) -> np.ndarray:
-        o = int(self.rng.integers(0, len(self._normal) - count))
-        return self._normal[o : o + count]
-
-    def _uniforms(self, count: int) -> np.ndarray:
-        o = int(self.rng.integers(0, len(self._uniform) - count))
-        return self._uniform[o : o + count]
+    def _slice(self, table: np.ndarray, count: int) -> np.ndarray:
+        o = int(self.rng.integers(0, len(table) - count + 1))
+        return table[o : o + count]
 
     def depth(self, r: Render) -> np.ndarray:
         """(H, W) float32 measured depth in meters, 0 = no return."""
         p = self.params
         H, W = r.depth.shape
         exact = r.depth
-        z = exact.copy()
-        flat = z.ravel()
-        # edges: exact depth jumps between neighbours (including to "no hit")
-        thr = p.edge_jump_m + p.edge_jump_rel * exact
-        edge = np.zeros((H, W), np.uint8)
-        jx = np.abs(exact[:, 1:] - exact[:, :-1]) > np.minimum(thr[:, 1:], thr[:, :-1])
-        jy = np.abs(exact[1:] - exact[:-1]) > np.minimum(thr[1:], thr[:-1])
-        edge[:, 1:] |= jx
-        edge[:, :-1] |= jx
-        edge[1:] |= jy
-        edge[:-1] |= jy
-        edge = cv2.dilate(edge, np.ones((2, 2), np.uint8))
-        u = self._uniforms(H * W).reshape(H, W)
-        z[(edge > 0) & (u < p.edge_hole_prob)] = 0.0
-        # materials
+        # edges: the exact depth jumps inside the 3x3 neighbourhood (also to "no hit")
+        jump = cv2.morphologyEx(exact, cv2.MORPH_GRADIENT, _KERNEL3)
+        u = self._slice(self._uniform, H * W).reshape(H, W)
+        bad = jump > p.edge_jump_m + p.edge_jump_rel * exact
+        bad &= u < p.edge_hole_prob
+        bad |= u > 1.0 - p.dropout
         mode = _DEPTH_MODE.take(r.material)
-        z[mode == DEPTH_NONE] = 0.0
-        if len(r.behind_idx):
-            keep = self._uniforms(len(r.behind_idx)) < p.transparent_return_prob
-            flat[r.behind_idx] = np.where(keep, r.behind_depth, 0.0)
-        if len(r.highlight_idx):
-            bad = r.highlight > p.specular_threshold
-            bad &= mode.ravel()[r.highlight_idx] == DEPTH_SPECULAR
-            idx = r.highlight_idx[bad]
+        bad |= mode == DEPTH_NONE
+        z = exact * exact
+        z *= self._slice(self._normal, H * W).reshape(H, W)
+        z *= np.float32(p.depth_sigma_m * p.depth_noise_scale / 0.25)
+        z += exact  # exact + sigma(exact) * N(0, 1), sigma ~ exact^2
+        z[bad] = 0.0
+        flat = z.ravel()
+        o = int(self.rng.integers(0, H * W))
+        if len(r.behind_idx):  # transparent: what lies behind, or nothing (in blotches)
+            keep = self._blotch.take((r.behind_idx + o) % (H * W)) < p.transparent_return_prob
+            zb = r.behind_depth
+            noisy = zb + p.depth_sigma(zb) * self._slice(self._normal, len(zb))
+            flat[r.behind_idx] = np.where(keep & (zb > 0), noisy, 0.0)
+        if len(r.highlight_idx):  # strong highlights on specular materials
+            sel = r.highlight > p.specular_threshold
+            sel &= mode.ravel()[r.highlight_idx] == DEPTH_SPECULAR
+            idx = r.highlight_idx[sel]
             if len(idx):
-                uu = self._uniforms(len(idx))
-                wrong = flat[idx] * (1.0 + 0.05 + 0.25 * uu)  # a reflection: farther away
+                uu = self._blotch.take((idx + o) % (H * W))
+                wrong = flat[idx] * (1.05 + 0.25 * uu / max(p.specular_outlier_prob, 1e-6))
                 flat[idx] = np.where(uu < p.specular_outlier_prob, wrong, 0.0)
-        # range-dependent noise (sigma ~ z^2), then random dropout and the valid range
-        sigma = np.float32(p.depth_sigma_m * p.depth_noise_scale / 0.25)
-        z += (z * z) * sigma * self._normals(H * W).reshape(H, W)
-        z[u > 1.0 - p.dropout] = 0.0
         z[(z < p.min_range) | (z > p.max_range)] = 0.0
         return z
 
     def color(self, r: Render) -> np.ndarray:
-        """(H, W, 3) uint8 RGB: blur, noise, clip."""
+        """(H, W, 3) uint8 RGB: slight blur, Gaussian noise, saturated."""
         p = self.params
         c = r.color
         if p.blur_sigma > 0:
-            c = cv2.GaussianBlur(c, (3, 3), p.blur_sigma)
-        c += np.float32(p.color_sigma) * self._normals(c.size).reshape(c.shape)
-        np.clip(c, 0, 255, out=c)
-        return c.astype(np.uint8)
-
-
-def exact_color(r: Render) -> np.ndarray:
-    """The rendered color without sensor noise, as uint8."""
-    return np.clip(r.color, 0, 255).astype(np.uint8)
-
-
-__all__ = ["DEPTH_TRANSPARENT", "SensorModel", "SensorParams", "exact_color"]
+            c = cv2.sepFilter2D(c, -1, self._blur_kernel, self._blur_kernel)
+        noise = self._slice(self._color_noise, c.size).reshape(c.shape)
+        return cv2.add(c, noise, dtype=cv2.CV_8U)

@@ -2,9 +2,9 @@
 
 Built from a `WorkcellSpec` (robot_io/types.py): workcell frame origin at the center of the
 interior floor, x across, y away from the robot, z up. The shelf bin opens toward the robot
-(y = -depth/2) and sits in a 3 x 3 block of identical bins (its neighbours show at the edge
-of the image), with a lip along the front edge of every floor; the tote opens upward and
-stands on a table. Textures are procedural (wood for the shelf, molded plastic for the tote)
+(y = -depth/2), has a lip along the front edge of its floor and sits in the shelf's front
+face (posts and beams around the opening); the tote opens upward, has a rim, and stands on
+a table. Textures are procedural (wood for the shelf, molded plastic for the tote)
 with a little ambient occlusion baked in toward edges and corners.
 """
 
@@ -17,7 +17,7 @@ import numpy as np
 from robot_io.sim.objects import (
     TILE,
     Mesh,
-    box_mesh,
+    _quad,
     register_tile,
     smooth_noise,
     tex_cardboard,
@@ -27,8 +27,7 @@ from robot_io.sim.objects import (
 )
 from robot_io.types import WorkcellSpec
 
-SHELF_WALL = 0.012  # divider thickness between neighbouring bins (m)
-SHELF_SLAB = 0.02  # floor/ceiling slab thickness (m)
+SHELF_PANEL = 0.45  # how far the shelf's front face extends around the opening (m)
 SHELF_LIP = (0.012, 0.018)  # lip along the front edge of each floor: (depth, height) in m
 TOTE_WALL = 0.008  # tote wall and floor thickness (m)
 TOTE_RIM = 0.02  # outward rim along the top edge (m)
@@ -66,10 +65,22 @@ T_SHELF_BACK = register_tile(
 T_SHELF_EDGE = register_tile(
     "wc:shelf_edge", lambda: _stain(tex_cardboard(15, (205, 175, 130)), 16)
 )
+T_SHELF_FRONT = register_tile("wc:shelf_front", lambda: _shelf_front(17))
 T_TOTE_FLOOR = register_tile("wc:tote_floor", lambda: _ao(tex_plastic(21), 0.3))
 T_TOTE_WALL = register_tile("wc:tote_wall", lambda: _ao(tex_plastic(22), 0.3))
 T_TOTE_OUT = register_tile("wc:tote_outside", lambda: tex_plastic(23, base=(52, 82, 130)))
 T_TABLE = register_tile("wc:table", lambda: tex_wood(24, base=(120, 96, 72)))
+
+
+def _shelf_front(seed: int) -> np.ndarray:
+    """The shelf's front face: light wood posts and beams framing darker bin fronts."""
+    img = tex_wood(seed, base=(196, 160, 112)).astype(np.float32)
+    rng = np.random.default_rng(seed)
+    yy, xx = np.mgrid[0:TILE, 0:TILE]
+    grooves = ((xx % 128) < 4) | ((yy % 96) < 4)
+    img[grooves] *= 0.72
+    img *= (1.0 + 0.04 * smooth_noise(rng, (TILE, TILE), 4))[..., None]
+    return np.clip(img, 0, 255).astype(np.uint8)
 
 
 @dataclass
@@ -94,37 +105,34 @@ def build_workcell(spec: WorkcellSpec) -> WorkcellModel:
     return _tote(spec)
 
 
-def _bin_cell(W: float, D: float, H: float, dx: float, dz: float) -> list[Mesh]:
-    """One bin of the shelf block, offset by (dx, 0, dz); walls half as thick as between bins
-    so that neighbouring cells meet without overlapping."""
-    w2, s2 = SHELF_WALL / 2, SHELF_SLAB / 2
-    ox = W / 2 + w2 / 2
-    parts = [
-        box_mesh((W + SHELF_WALL, D, s2), (dx, 0, dz - s2 / 2),
-                 {"top": T_SHELF_FLOOR, "front": T_SHELF_EDGE, "sides": T_SHELF_EDGE}, "wood"),
-        box_mesh((W + SHELF_WALL, D, s2), (dx, 0, dz + H + s2 / 2),
-                 {"bottom": T_SHELF_CEIL, "front": T_SHELF_EDGE, "sides": T_SHELF_EDGE}, "wood"),
-        box_mesh((w2, D, H), (dx - ox, 0, dz + H / 2),
-                 {"right": T_SHELF_WALL, "front": T_SHELF_EDGE, "sides": T_SHELF_EDGE}, "wood"),
-        box_mesh((w2, D, H), (dx + ox, 0, dz + H / 2),
-                 {"left": T_SHELF_WALL, "front": T_SHELF_EDGE, "sides": T_SHELF_EDGE}, "wood"),
-        box_mesh((W, 0.01, H), (dx, D / 2 + 0.005, dz + H / 2),
-                 {"front": T_SHELF_BACK, "sides": T_SHELF_EDGE}, "fabric"),
-        box_mesh((W, SHELF_LIP[0], SHELF_LIP[1]), (dx, -D / 2 + SHELF_LIP[0] / 2, dz + SHELF_LIP[1] / 2),
-                 {"sides": T_SHELF_EDGE}, "wood", skip=("-z",)),
-    ]  # fmt: skip
-    return parts
-
-
 def _shelf_bin(spec: WorkcellSpec) -> WorkcellModel:
+    """The bin's five interior faces, the lip along the front of its floor, and the shelf's
+    front face around the opening (posts, beams and the neighbouring bins' fronts), all as
+    single quads: ray-casting cost grows with every surface a ray passes near, so the
+    structure a camera in front of the bin never sees is left out."""
     W, D, H = spec.size
-    px, pz = W + SHELF_WALL, H + SHELF_SLAB
-    parts: list[Mesh] = []
-    for i in (-1, 0, 1):
-        for k in (-1, 0, 1):
-            parts += _bin_cell(W, D, H, i * px, k * pz)
+    X, Y, Z = np.eye(3)
+    ld, lh = SHELF_LIP
+    ext = SHELF_PANEL
+    y = -D / 2
+    parts = [
+        _quad((0, 0, 0), W / 2 * X, D / 2 * Y, T_SHELF_FLOOR, "wood"),
+        _quad((0, 0, H), W / 2 * X, -D / 2 * Y, T_SHELF_CEIL, "wood"),
+        _quad((-W / 2, 0, H / 2), D / 2 * Y, H / 2 * Z, T_SHELF_WALL, "wood"),
+        _quad((W / 2, 0, H / 2), -D / 2 * Y, H / 2 * Z, T_SHELF_WALL, "wood"),
+        _quad((0, D / 2, H / 2), -W / 2 * X, H / 2 * Z, T_SHELF_BACK, "fabric"),
+        # the lip: top, front and back faces of a bar along the front edge of the floor
+        _quad((0, y + ld / 2, lh), W / 2 * X, ld / 2 * Y, T_SHELF_EDGE, "wood"),
+        _quad((0, y, lh / 2), W / 2 * X, lh / 2 * Z, T_SHELF_EDGE, "wood"),
+        _quad((0, y + ld, lh / 2), -W / 2 * X, lh / 2 * Z, T_SHELF_EDGE, "wood"),
+        # the shelf's front face around the opening (normal toward the robot, -y)
+        _quad((0, y, H + ext / 2), (W / 2 + ext) * X, ext / 2 * Z, T_SHELF_FRONT, "wood"),
+        _quad((0, y, -ext / 2), (W / 2 + ext) * X, ext / 2 * Z, T_SHELF_FRONT, "wood"),
+        _quad((-W / 2 - ext / 2, y, H / 2), ext / 2 * X, H / 2 * Z, T_SHELF_FRONT, "wood"),
+        _quad((W / 2 + ext / 2, y, H / 2), ext / 2 * X, H / 2 * Z, T_SHELF_FRONT, "wood"),
+    ]
     light = np.array([0.15, -0.7, 0.7])
-    margin_front = SHELF_LIP[0] + 0.04
+    margin_front = ld + 0.04
     return WorkcellModel(
         spec,
         Mesh.concat(parts),
@@ -135,21 +143,29 @@ def _shelf_bin(spec: WorkcellSpec) -> WorkcellModel:
 
 
 def _tote(spec: WorkcellSpec) -> WorkcellModel:
+    """Floor and four inner walls, the rim, the outer walls and the table, as quads."""
     W, D, H = spec.size
-    t = TOTE_WALL
+    X, Y, Z = np.eye(3)
+    t, rim = TOTE_WALL, TOTE_RIM
+    Wo, Do = W / 2 + t + rim, D / 2 + t + rim  # outer half sizes of the rim
     parts = [
-        box_mesh((W + 2 * t, D + 2 * t, t), (0, 0, -t / 2), {"top": T_TOTE_FLOOR, "sides": T_TOTE_OUT}, "plastic_tote"),
-        box_mesh((t, D + 2 * t, H), (-W / 2 - t / 2, 0, H / 2), {"right": T_TOTE_WALL, "sides": T_TOTE_OUT}, "plastic_tote"),
-        box_mesh((t, D + 2 * t, H), (W / 2 + t / 2, 0, H / 2), {"left": T_TOTE_WALL, "sides": T_TOTE_OUT}, "plastic_tote"),
-        box_mesh((W, t, H), (0, -D / 2 - t / 2, H / 2), {"back": T_TOTE_WALL, "sides": T_TOTE_OUT}, "plastic_tote"),
-        box_mesh((W, t, H), (0, D / 2 + t / 2, H / 2), {"front": T_TOTE_WALL, "sides": T_TOTE_OUT}, "plastic_tote"),
-        # rim: four flat bars around the top edge
-        box_mesh((W + 2 * t + 2 * TOTE_RIM, TOTE_RIM, t), (0, -D / 2 - t - TOTE_RIM / 2, H - t / 2), T_TOTE_OUT, "plastic_tote"),
-        box_mesh((W + 2 * t + 2 * TOTE_RIM, TOTE_RIM, t), (0, D / 2 + t + TOTE_RIM / 2, H - t / 2), T_TOTE_OUT, "plastic_tote"),
-        box_mesh((TOTE_RIM, D + 2 * t, t), (-W / 2 - t - TOTE_RIM / 2, 0, H - t / 2), T_TOTE_OUT, "plastic_tote"),
-        box_mesh((TOTE_RIM, D + 2 * t, t), (W / 2 + t + TOTE_RIM / 2, 0, H - t / 2), T_TOTE_OUT, "plastic_tote"),
-        # the table it stands on
-        box_mesh((W + 0.8, D + 0.6, 0.03), (0, 0, -t - 0.015), T_TABLE, "wood"),
+        _quad((0, 0, 0), W / 2 * X, D / 2 * Y, T_TOTE_FLOOR, "plastic_tote"),
+        _quad((-W / 2, 0, H / 2), D / 2 * Y, H / 2 * Z, T_TOTE_WALL, "plastic_tote"),
+        _quad((W / 2, 0, H / 2), -D / 2 * Y, H / 2 * Z, T_TOTE_WALL, "plastic_tote"),
+        _quad((0, -D / 2, H / 2), W / 2 * X, H / 2 * Z, T_TOTE_WALL, "plastic_tote"),
+        _quad((0, D / 2, H / 2), -W / 2 * X, H / 2 * Z, T_TOTE_WALL, "plastic_tote"),
+        # rim: a flat frame at z = H around the opening
+        _quad((0, -(D / 2 + Do) / 2, H), Wo * X, (Do - D / 2) / 2 * Y, T_TOTE_OUT, "plastic_tote"),
+        _quad((0, (D / 2 + Do) / 2, H), Wo * X, (Do - D / 2) / 2 * Y, T_TOTE_OUT, "plastic_tote"),
+        _quad((-(W / 2 + Wo) / 2, 0, H), (Wo - W / 2) / 2 * X, D / 2 * Y, T_TOTE_OUT, "plastic_tote"),
+        _quad(((W / 2 + Wo) / 2, 0, H), (Wo - W / 2) / 2 * X, D / 2 * Y, T_TOTE_OUT, "plastic_tote"),
+        # outer walls below the rim, down to the table
+        _quad((0, -Do, H / 2 - t), Wo * X, (H / 2 + t) * Z, T_TOTE_OUT, "plastic_tote"),
+        _quad((0, Do, H / 2 - t), -Wo * X, (H / 2 + t) * Z, T_TOTE_OUT, "plastic_tote"),
+        _quad((-Wo, 0, H / 2 - t), -Do * Y, (H / 2 + t) * Z, T_TOTE_OUT, "plastic_tote"),
+        _quad((Wo, 0, H / 2 - t), Do * Y, (H / 2 + t) * Z, T_TOTE_OUT, "plastic_tote"),
+        # the table
+        _quad((0, 0, -t), (W / 2 + 0.5) * X, (D / 2 + 0.4) * Y, T_TABLE, "wood"),
     ]  # fmt: skip
     light = np.array([0.25, -0.35, 0.9])
     return WorkcellModel(

@@ -46,7 +46,8 @@ from robot_io.types import Intrinsics, WorkcellSpec
 INVALID_ID = 0xFFFFFFFF  # RaycastingScene's id of "no hit"
 SKY_RGB = (92.0, 92.0, 98.0)  # what a ray that leaves the scene sees
 ATLAS_COLS = 16
-PLACE_GAP = 0.005  # minimum clearance between objects and from the walls (m)
+PLACE_GAP = 0.005
+SHINY = 0.3  # materials with at least this specular weight get per-pixel highlights  # minimum clearance between objects and from the walls (m)
 
 
 @dataclass
@@ -81,7 +82,7 @@ class Light:
 class Render:
     """Everything one ray cast gives, before the sensor model (H, W = image size).
 
-    color: (H, W, 3) float32 RGB in 0..255 (may exceed 255 in highlights); depth: (H, W)
+    color: (H, W, 3) uint8 RGB, noise-free; depth: (H, W)
     float32 exact z-depth in meters of the first surface, 0 where the ray hit nothing;
     instance: (H, W) uint8, k = k-th placed object, 0 = workcell or nothing; material: (H, W)
     uint8 index into MATERIALS; highlight_idx / highlight: flat pixel indices and (n,)
@@ -111,15 +112,15 @@ class _Placed:
 
 @cache
 def _atlas() -> tuple[np.ndarray, dict[str, int]]:
-    """One (rows*TILE, ATLAS_COLS*TILE, 3) uint8 image holding every registered tile."""
+    """One (rows*TILE, ATLAS_COLS*TILE, 4) uint8 RGBA image (alpha 0) holding every tile."""
     names = sorted(TILE_GENERATORS) + ["__sky__"]
     rows = (len(names) + ATLAS_COLS - 1) // ATLAS_COLS
-    atlas = np.zeros((rows * TILE, ATLAS_COLS * TILE, 3), np.uint8)
+    atlas = np.zeros((rows * TILE, ATLAS_COLS * TILE, 4), np.uint8)
     index = {}
     for i, name in enumerate(names):
         r, c = divmod(i, ATLAS_COLS)
         img = np.full((TILE, TILE, 3), SKY_RGB, np.uint8) if name == "__sky__" else tile_image(name)
-        atlas[r * TILE : (r + 1) * TILE, c * TILE : (c + 1) * TILE] = img
+        atlas[r * TILE : (r + 1) * TILE, c * TILE : (c + 1) * TILE, :3] = img
         index[name] = i
     return atlas, index
 
@@ -180,7 +181,8 @@ class SimWorld:
         self.nominal_light = Light(workcell.T_world_workcell[:3, :3] @ self.model.light_dir)
         self.light = dataclasses.replace(self.nominal_light)
         self._dirty = True
-        self._tri_shade_light: Light | None = None
+        self._shade_key: tuple | None = None
+        self._origins: np.ndarray | None = None
 
     # ------------------------------------------------------------------ conditions
 
@@ -386,7 +388,11 @@ class SimWorld:
         return out
 
     def _build(self) -> None:
-        """Ray-casting scenes and per-triangle tables, in nominal world coordinates."""
+        """Ray-casting scene(s) and per-triangle tables, in nominal world coordinates.
+
+        All triangles go into one geometry, so a hit's primitive id is the index into the
+        tables; index n (one past the last triangle) is the "sky" entry that misses map to.
+        """
         atlas, index = _atlas()
         Twc = self.workcell.T_world_workcell
         geoms = [(0, self.model.mesh.transformed(Twc))]
@@ -394,93 +400,67 @@ class SimWorld:
             (k, p.mesh.transformed(Twc @ p.T_workcell_object))
             for k, p in enumerate(self._objects, 1)
         ]
-        scene = o3d.t.geometry.RaycastingScene()
-        opaque = None
-        transparent = [
-            any(MATERIALS[m].depth == DEPTH_TRANSPARENT for m in mesh.materials)
-            for _, mesh in geoms
-        ]
-        if any(transparent):
-            opaque = o3d.t.geometry.RaycastingScene()
-        offsets, inst, parts_uv, parts_tile, parts_mat, parts_vn, normals = (
-            [],
-            [],
-            [],
-            [],
-            [],
-            [],
-            [],
-        )
-        opaque_offsets = []
-        n = 0
-        for (k, mesh), is_t in zip(geoms, transparent, strict=True):
-            v = o3d.core.Tensor(mesh.vertices.astype(np.float32))
-            t = o3d.core.Tensor(mesh.triangles.astype(np.uint32))
-            gid = scene.add_triangles(v, t)
-            assert gid == len(offsets)
-            offsets.append(n)
-            inst.append(k)
-            if opaque is not None and not is_t:
-                opaque.add_triangles(v, t)
-                opaque_offsets.append(n)
-            tile_ids = np.array([index[name] for name in mesh.tiles])[mesh.tri_tile]
-            parts_uv.append(mesh.uv)
-            parts_tile.append(tile_ids)
-            parts_mat.append(np.array([MATERIAL_IDS[m] for m in mesh.materials])[mesh.tri_mat])
-            parts_vn.append(mesh.vnormals)
-            normals.append(mesh.face_normals())
-            n += mesh.n_triangles
-        # one extra "sky" triangle at index n for rays that hit nothing
-        uv = np.concatenate(parts_uv + [np.full((1, 3, 2), TILE / 2, np.float32)])
-        tile = np.concatenate(parts_tile + [[index["__sky__"]]])
-        tile_xy = (
-            np.stack([tile % ATLAS_COLS, tile // ATLAS_COLS], axis=1).astype(np.float32) * TILE
-        )
-        uv = uv + tile_xy[:, None, :]
-        self._u0 = np.ascontiguousarray(uv[:, 0, 0])
-        self._v0 = np.ascontiguousarray(uv[:, 0, 1])
-        self._du1 = np.ascontiguousarray(uv[:, 1, 0] - uv[:, 0, 0])
-        self._dv1 = np.ascontiguousarray(uv[:, 1, 1] - uv[:, 0, 1])
-        self._du2 = np.ascontiguousarray(uv[:, 2, 0] - uv[:, 0, 0])
-        self._dv2 = np.ascontiguousarray(uv[:, 2, 1] - uv[:, 0, 1])
-        self._mat = np.concatenate(parts_mat + [[MATERIAL_IDS["sky"]]]).astype(np.uint8)
-        self._vn = np.concatenate(parts_vn + [np.zeros((1, 3, 3), np.float32)]).astype(np.float32)
-        self._normals = np.concatenate(normals + [np.zeros((1, 3))])
-        # geometry id -> first triangle; INVALID_ID (clipped to the last entry) + INVALID_ID
-        # primitive id wraps around (uint32) to the sky triangle n.
-        self._geom_offset = np.array(offsets + [(n + 1) & 0xFFFFFFFF], dtype=np.uint32)
-        self._geom_inst = np.array(inst + [0], dtype=np.uint8)
-        self._opaque_offset = np.array(opaque_offsets + [(n + 1) & 0xFFFFFFFF], dtype=np.uint32)
+        mesh = Mesh.concat([m for _, m in geoms])
+        inst = np.concatenate([np.full(m.n_triangles, k, np.uint8) for k, m in geoms])
+        n = mesh.n_triangles
+        mat = np.array([MATERIAL_IDS[m] for m in mesh.materials])[mesh.tri_mat]
+        vertices = o3d.core.Tensor(mesh.vertices.astype(np.float32))
+        self._scene = o3d.t.geometry.RaycastingScene()
+        self._scene.add_triangles(vertices, o3d.core.Tensor(mesh.triangles.astype(np.uint32)))
+        is_transparent = np.array([MATERIALS[m].depth == DEPTH_TRANSPARENT for m in MATERIALS])
+        opaque = np.flatnonzero(~is_transparent[mat])
+        self._opaque = None
+        if len(opaque) < n:  # a second scene without the transparent triangles
+            self._opaque = o3d.t.geometry.RaycastingScene()
+            self._opaque.add_triangles(
+                vertices, o3d.core.Tensor(mesh.triangles[opaque].astype(np.uint32))
+            )
+            self._opaque_tri = np.append(opaque, n).astype(np.intp)
+        tile = np.array([index[name] for name in mesh.tiles])[mesh.tri_tile]
+        tile = np.append(tile, index["__sky__"])
+        uv = np.concatenate([mesh.uv, np.full((1, 3, 2), TILE / 2, np.float32)])
+        tile_xy = np.stack([tile % ATLAS_COLS, tile // ATLAS_COLS], axis=1) * TILE
+        uv = (uv + tile_xy[:, None, :]).astype(np.float32)
+        c = uv[..., 0] + 1j * uv[..., 1]  # (n+1, 3) texel coordinates as complex numbers
+        self._uv0 = c[:, 0].astype(np.complex64)
+        self._uv1 = (c[:, 1] - c[:, 0]).astype(np.complex64)
+        self._uv2 = (c[:, 2] - c[:, 0]).astype(np.complex64)
+        self._mat = np.append(mat, MATERIAL_IDS["sky"]).astype(np.uint8)
+        self._inst = np.append(inst, 0).astype(np.uint8)
+        spec = np.array([MATERIALS[m].specular for m in MATERIALS], np.float32)
+        flags = np.where(spec >= SHINY, 1, 0) | np.where(is_transparent, 2, 0)
+        self._flags = flags.astype(np.uint8)[self._mat]
+        self._vn = np.concatenate([mesh.vnormals, np.zeros((1, 3, 3), np.float32)])
+        self._normals = np.concatenate([mesh.face_normals(), np.zeros((1, 3))])
         self._n_tri = n
-        self._scene = scene
-        self._opaque = opaque
         self._atlas = atlas
-        self._spec = np.array([MATERIALS[m].specular for m in MATERIALS], np.float32)
+        self._spec = spec
         self._shin = np.array([MATERIALS[m].shininess for m in MATERIALS], np.float32)
-        self._is_transparent = np.array(
-            [MATERIALS[m].depth == DEPTH_TRANSPARENT for m in MATERIALS]
-        )
         self._tint = np.array([MATERIALS[m].tint for m in MATERIALS], np.float32)
         self._dirty = False
-        self._tri_shade_light = None
+        self._shade_key = None
 
     def _shade_table(self, light_dir_scene: np.ndarray) -> np.ndarray:
-        """(T+1,) ambient + diffuse factor per triangle for the current light."""
-        key = (self.light.ambient, *np.round(light_dir_scene, 9))
-        if self._tri_shade_light != key:
-            a = self.light.ambient
+        """(T+1,) uint32 = 4 uint8 per triangle: (ambient + diffuse) x gain x rgb, x128."""
+        L = self.light
+        key = (L.ambient, L.gain, *L.rgb, *np.round(light_dir_scene, 9))
+        if self._shade_key != key:
+            a = L.ambient
             cos = np.clip(self._normals @ light_dir_scene, 0.0, None)
-            shade = (a + (1.0 - a) * cos).astype(np.float32)
-            shade[-1] = 1.0  # sky
-            self._tri_shade = shade
-            self._tri_shade_light = key
-        return self._tri_shade
+            shade = a + (1.0 - a) * cos
+            shade[-1] = 1.0  # sky: not lit, but exposure still applies
+            rgba = np.zeros((len(shade), 4), np.float64)
+            rgba[:, :3] = shade[:, None] * (L.gain * np.asarray(L.rgb))[None, :]
+            self._shade_u32 = np.clip(np.rint(rgba * 128), 0, 255).astype(np.uint8).view(np.uint32)
+            self._shade_u32 = self._shade_u32.ravel()
+            self._shade_f = shade.astype(np.float32)
+            self._shade_key = key
+        return self._shade_u32
 
     def render(self, T_world_camera: np.ndarray, intrinsics: Intrinsics):
         """(color uint8 (H, W, 3), exact depth float32 (H, W) m, instance uint8 (H, W))."""
         r = self.render_full(T_world_camera, intrinsics)
-        color = np.clip(r.color, 0, 255, out=r.color).astype(np.uint8)
-        return color, r.depth, r.instance
+        return r.color, r.depth, r.instance
 
     def render_full(self, T_world_camera: np.ndarray, intrinsics: Intrinsics) -> Render:
         """Ray-cast one frame and shade it; see `Render`. T_world_camera: (4, 4) OpenCV camera."""
@@ -488,68 +468,75 @@ class SimWorld:
             self._build()
         K = intrinsics
         H, W = K.height, K.width
+        # the world moved by `displacement` == the camera moved by its inverse
         T = invert(self.displacement) @ np.asarray(T_world_camera, dtype=np.float64)
-        R = T[:3, :3].astype(np.float32)
         origin = T[:3, 3].astype(np.float32)
-        dirs = cv2.transform(_camera_dirs(W, H, K.fx, K.fy, K.cx, K.cy), R).reshape(-1, 3)
-        rays = np.empty((H * W, 6), np.float32)
-        rays[:, :3] = origin
-        rays[:, 3:] = dirs
+        dirs = cv2.transform(
+            _camera_dirs(W, H, K.fx, K.fy, K.cx, K.cy), T[:3, :3].astype(np.float32)
+        )
+        if self._origins is None or self._origins.shape != dirs.shape:
+            self._origins = np.empty_like(dirs)
+        self._origins[:] = origin
+        rays = cv2.merge([self._origins, dirs]).reshape(-1, 6)
+        dirs = dirs.reshape(-1, 3)
         ans = self._scene.cast_rays(
             o3d.core.Tensor.from_numpy(rays), nthreads=int(self.conditions["threads"])
         )
         t_hit = ans["t_hit"].numpy()
-        gid = ans["geometry_ids"].numpy()
-        tri = self._geom_offset.take(gid, mode="clip")
-        tri += ans["primitive_ids"].numpy()
+        tri = ans["primitive_ids"].numpy().astype(np.intp)
+        np.minimum(tri, self._n_tri, out=tri)  # misses -> the sky entry
         bary = ans["primitive_uvs"].numpy()
-        b1, b2 = bary[:, 0], bary[:, 1]
+        b1, b2 = bary[:, 0], bary[:, 1]  # strided views: cheaper than splitting
         depth = t_hit.reshape(H, W)
-        depth[~np.isfinite(depth)] = 0.0
-        instance = self._geom_inst.take(gid, mode="clip").reshape(H, W)
+        cv2.threshold(depth, 1e6, 0.0, cv2.THRESH_TOZERO_INV, dst=depth)  # misses (inf) -> 0
+        instance = self._inst.take(tri).reshape(H, W)
         material = self._mat.take(tri).reshape(H, W)
 
-        mapx = self._u0.take(tri)
-        mapx += b1 * self._du1.take(tri)
-        mapx += b2 * self._du2.take(tri)
-        mapy = self._v0.take(tri)
-        mapy += b1 * self._dv1.take(tri)
-        mapy += b2 * self._dv2.take(tri)
-        albedo = cv2.remap(self._atlas, mapx.reshape(H, W), mapy.reshape(H, W), cv2.INTER_LINEAR)
-
+        uv = self._uv0.take(tri)
+        uv += b1 * self._uv1.take(tri)
+        uv += b2 * self._uv2.take(tri)
+        albedo = cv2.remap(
+            self._atlas, uv.view(np.float32).reshape(H, W, 2), None, cv2.INTER_NEAREST
+        )
         light = self.light
         Ls = invert(self.displacement)[:3, :3] @ light.direction
-        shade = self._shade_table(Ls).take(tri).reshape(H, W, 1)
-        gain = np.asarray(light.rgb, np.float32) * np.float32(light.gain)
-        color = albedo.astype(np.float32)
-        color *= shade
-        color *= gain
+        shade = self._shade_table(Ls).take(tri).view(np.uint8).reshape(H, W, 4)
+        color4 = cv2.multiply(albedo, shade, scale=1.0 / 128)
+        color = cv2.cvtColor(color4, cv2.COLOR_RGBA2RGB)
 
+        special = np.flatnonzero(self._flags.take(tri))
         flat = color.reshape(-1, 3)
-        mats = material.ravel()
-        # transparent: bend the ray, look behind (before highlights, which sit on top)
-        trans = np.flatnonzero(self._is_transparent.take(mats))
+        behind_idx = np.zeros(0, np.intp)
         behind = np.zeros(0, np.float32)
-        if len(trans) and self._opaque is not None:
-            behind = self._see_through(trans, tri, b1, b2, dirs, t_hit, origin, T, flat, gain)
-        # highlights on shiny materials
-        shiny = np.flatnonzero(self._spec.take(mats) > 0)
+        hl_idx = np.zeros(0, np.intp)
         hl = np.zeros(0, np.float32)
-        if len(shiny):
-            n = self._smooth_normals(tri[shiny], b1[shiny], b2[shiny])
-            d = dirs[shiny].astype(np.float64)
-            v = -d / np.linalg.norm(d, axis=1, keepdims=True)
-            n *= np.where(np.sum(n * v, axis=1, keepdims=True) < 0, -1.0, 1.0)
-            h = v + Ls
-            h /= np.linalg.norm(h, axis=1, keepdims=True)
-            m = mats[shiny]
-            hl = (self._spec[m] * np.clip(np.sum(n * h, axis=1), 0, 1) ** self._shin[m]).astype(
-                np.float32
-            )
-            flat[shiny] += (hl * 255.0 * light.gain)[:, None] * np.asarray(light.rgb, np.float32)
-        return Render(color, depth, instance, material, shiny, hl, trans, behind)
+        if len(special):
+            f = self._flags[tri[special]]
+            behind_idx = special[(f & 2) > 0]
+            hl_idx = special[(f & 1) > 0]
+            gain = np.asarray(light.rgb, np.float32) * np.float32(light.gain)
+            if len(behind_idx) and self._opaque is not None:
+                # transparent first: bend the ray and look behind; highlights sit on top
+                col, behind = self._see_through(
+                    behind_idx, tri, b1, b2, dirs, t_hit, origin, T, gain
+                )
+                flat[behind_idx] = col
+            if len(hl_idx):
+                n = self._smooth_normals(tri[hl_idx], b1[hl_idx], b2[hl_idx])
+                d = dirs[hl_idx].astype(np.float64)
+                v = -d / np.linalg.norm(d, axis=1, keepdims=True)
+                n *= np.where(np.sum(n * v, axis=1, keepdims=True) < 0, -1.0, 1.0)
+                h = v + Ls
+                h /= np.linalg.norm(h, axis=1, keepdims=True)
+                m = self._mat[tri[hl_idx]]
+                cos = np.clip(np.sum(n * h, axis=1), 0.0, 1.0)
+                hl = (self._spec[m] * cos ** self._shin[m]).astype(np.float32)
+                add = (hl * 255.0)[:, None] * gain
+                flat[hl_idx] = np.clip(flat[hl_idx] + add, 0, 255).astype(np.uint8)
+        return Render(color, depth, instance, material, hl_idx, hl, behind_idx, behind)
 
     def _smooth_normals(self, tri: np.ndarray, b1: np.ndarray, b2: np.ndarray) -> np.ndarray:
+        """(n, 3) unit normals interpolated from the vertex normals at barycentrics (b1, b2)."""
         vn = self._vn[tri]  # (n, 3, 3)
         w0 = (1.0 - b1 - b2)[:, None]
         n = vn[:, 0] * w0 + vn[:, 1] * b1[:, None] + vn[:, 2] * b2[:, None]
@@ -557,17 +544,16 @@ class SimWorld:
         n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-9)
         return n
 
-    def _see_through(self, idx, tri, b1, b2, dirs, t_hit, origin, T, flat, gain) -> np.ndarray:
-        """Shade transparent pixels `idx` from a bent secondary ray into the opaque scene;
-        returns the z-depth (camera frame) of what it hit, 0 if nothing."""
+    def _see_through(self, idx, tri, b1, b2, dirs, t_hit, origin, T, gain):
+        """Color of transparent pixels `idx` from a bent secondary ray into the opaque scene,
+        and the z-depth (camera frame) of what that ray hit (0 if nothing)."""
         n = self._smooth_normals(tri[idx], b1[idx], b2[idx])
         d = dirs[idx].astype(np.float64)
         dn = d / np.linalg.norm(d, axis=1, keepdims=True)
         cos = np.sum(n * dn, axis=1, keepdims=True)
         n = np.where(cos > 0, -n, n)
         cos = np.abs(cos)
-        n_perp = n + cos * dn  # normal's part across the ray
-        d2 = dn - 0.35 * n_perp
+        d2 = dn - 0.35 * (n + cos * dn)  # bend by the normal's part across the ray
         d2 /= np.linalg.norm(d2, axis=1, keepdims=True)
         p = origin + d * t_hit[idx][:, None]
         rays = np.concatenate([p + 1e-4 * d2, d2], axis=1).astype(np.float32)
@@ -575,25 +561,18 @@ class SimWorld:
             o3d.core.Tensor(rays), nthreads=int(self.conditions["threads"])
         )
         t2 = ans["t_hit"].numpy()
-        tri2 = (
-            self._opaque_offset.take(ans["geometry_ids"].numpy(), mode="clip")
-            + ans["primitive_ids"].numpy()
-        )
-        uv = ans["primitive_uvs"].numpy()
-        c1, c2 = uv[:, 0], uv[:, 1]
-        mx = self._u0[tri2] + c1 * self._du1[tri2] + c2 * self._du2[tri2]
-        my = self._v0[tri2] + c1 * self._dv1[tri2] + c2 * self._dv2[tri2]
-        behind = cv2.remap(
-            self._atlas, mx.reshape(-1, 1), my.reshape(-1, 1), cv2.INTER_LINEAR
-        ).reshape(-1, 3)
-        shade = self._tri_shade.take(tri2)[:, None]
-        mats = self._mat[tri[idx]]
-        tint = self._tint[mats]
+        pid = np.minimum(ans["primitive_ids"].numpy().astype(np.intp), len(self._opaque_tri) - 1)
+        tri2 = self._opaque_tri[pid]
+        c1, c2 = ans["primitive_uvs"].numpy().T
+        uv = self._uv0[tri2] + c1 * self._uv1[tri2] + c2 * self._uv2[tri2]
+        m = uv.view(np.float32).reshape(-1, 1, 2)
+        behind = cv2.remap(self._atlas, m, None, cv2.INTER_NEAREST).reshape(-1, 4)[:, :3]
+        shade = self._shade_f[tri2][:, None]
+        tint = self._tint[self._mat[tri[idx]]]
         fresnel = 0.04 + 0.96 * (1.0 - cos) ** 5
         col = behind.astype(np.float32) * shade * gain * tint * 0.92
-        col += (fresnel * 200.0 * self.light.gain).astype(np.float32)
-        flat[idx] = col
+        col += fresnel * 200.0 * self.light.gain
         hit = np.isfinite(t2)
         p2 = p + d2 * np.where(hit, t2, 0.0)[:, None]
         z = (p2 - T[:3, 3]) @ T[:3, 2]
-        return np.where(hit, z, 0.0).astype(np.float32)
+        return np.clip(col, 0, 255).astype(np.uint8), np.where(hit, z, 0.0).astype(np.float32)
