@@ -221,6 +221,40 @@ def test_failed_movel_raises_and_next_move_recovers(sim, arm):
     assert translation_distance(arm.tool_pose(), home) < 1e-6
 
 
+@pytest.mark.slow
+@pytest.mark.timeout(60)
+def test_stream_keeps_flowing_while_long_moves_are_planned(sim, arm):
+    """A 0.9 m moveL is planned with ~180 IK solutions; the RTDE stream must not wait."""
+    with socket.create_connection((HOST, 30004), timeout=5) as s:
+        _send_msg(s, ord("V"), struct.pack(">H", 2))
+        _recv_msg(s)
+        _send_msg(s, ord("O"), struct.pack(">d", 500.0) + b"timestamp,actual_q,")
+        _recv_msg(s)
+        _send_msg(s, ord("S"))
+        _recv_msg(s)
+        stamps: list[float] = []
+        done = threading.Event()
+
+        def read() -> None:
+            while not done.is_set():
+                kind, body = _recv_msg(s)
+                if kind == ord("U"):
+                    stamps.append(struct.unpack_from(">d", body, 1)[0])
+
+        reader = threading.Thread(target=read, daemon=True)
+        reader.start()
+        down = arm.tool_pose()[:3, :3]
+        t0 = time.monotonic()
+        for p in ([-0.45, 0.6, 0.3], [0.45, 0.6, 0.3]):
+            arm.move_to(make_pose(down, p))
+        elapsed = time.monotonic() - t0
+        done.set()
+        reader.join(2.0)
+    gaps = np.diff(stamps)
+    assert len(stamps) > 100 * elapsed, (len(stamps), elapsed)
+    assert gaps.max() < 0.25, gaps.max()  # ur_rtde gives up after 2.5 s
+
+
 @pytest.mark.timeout(60)
 def test_protective_stop_raises_and_clears(sim, arm):
     sim.protective_stop()
