@@ -63,12 +63,15 @@ def devices(
     from robot_io.discovery import discover
 
     found = discover(robot_hosts=robot_host or [])
+    notes = found.pop("notes", [])
     for kind, entries in found.items():
         if entries:
             for e in entries:
                 console.print(f"[green]{kind}[/]: {e}")
         else:
             console.print(f"[yellow]{kind}[/]: none found")
+    for note in notes:
+        console.print(f"[dim]note[/]: {note}", highlight=False)
 
 
 @bench.command("sim")

@@ -1,0 +1,388 @@
+"""RealSenseCamera: an Intel RealSense RGB-D camera, live or from a recording, via pyrealsense2.
+
+    cam = make_camera("realsense", {"serial": "728612070259"})        # live
+    cam = make_camera("realsense", {"file": "session.db3"})           # a recording
+    with cam:
+        frame = cam.read()   # color uint8 RGB, depth float32 m registered to color
+
+Live and playback share one code path: an `rs.pipeline` started from an `rs.config`
+(`enable_device(serial)` or `enable_device_from_file(path, repeat_playback=False)`), every
+frameset passed through `rs.align(rs.stream.color)`, so depth leaves this module in the
+color camera's pixels; intrinsics are the color stream's (distortion coefficients are
+dropped: D400 color streams report Brown-Conrady with zero or negligible coefficients), the
+depth scale is the depth sensor's (`get_depth_scale()`), depth = z16 * depth_scale, 0 = no
+return. Timestamps are the color frame's, in seconds.
+
+What differs between the two:
+- live: depth z16 and color rgb8 at (width, height, fps) from the config; after
+  `warmup_frames` frames (auto-exposure converging), the color sensor's auto-exposure and
+  auto white balance are switched off and the exposure / white balance held at the config's
+  values, or at the values the camera converged to (read from the last warm-up frame's
+  metadata when it carries them) when the config leaves them at 0, so the background pass
+  and the object rounds see the same exposure. `settings` reports what was locked.
+- playback: streams, resolution and rate are the recording's (width/height/fps are not
+  applied; the color stream may be rgb8, bgr8, rgba8 or bgra8); playback runs with
+  `set_real_time(False)`, set on the resolved device *before* the pipeline starts (set after
+  start, the first framesets are sometimes lost), so every recorded frameset comes out,
+  none skipped and none waited for; options are read-only, so nothing is locked. After the
+  last frameset, read() raises RobotIOError("... end of recording FILE").
+pyrealsense2 is imported in connect() only.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import os
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from robot_io.devices import Camera
+from robot_io.errors import ConnectionLostError, RobotIOError
+from robot_io.types import Intrinsics, RGBDFrame
+
+_POLL_MS = 100  # playback: how long one wait lasts before checking whether the file ended
+
+
+@dataclass
+class RealSenseConfig:
+    """Options of a RealSense camera.
+
+    serial: the camera to open ("" = the first one found). file: a recording (.bag, .db3) to
+    play instead of a live camera. width, height, fps: live stream mode of both depth and
+    color. lock_exposure: hold color exposure and white balance fixed after warm-up.
+    exposure: color exposure in the SDK's unit for the color sensor (`rs.option.exposure`;
+    a D435 RGB camera defaults to 156), 0 = keep the converged value. white_balance: Kelvin,
+    0 = keep the converged value. warmup_frames: live frames dropped before locking. timeout_s: longest
+    wait for one frameset.
+    """
+
+    serial: str = ""
+    file: str = ""
+    width: int = 640
+    height: int = 480
+    fps: int = 30
+    lock_exposure: bool = True
+    exposure: float = 0.0
+    white_balance: float = 0.0
+    warmup_frames: int = 30
+    timeout_s: float = 5.0
+
+
+def _import_rs():
+    try:
+        import pyrealsense2 as rs
+    except ImportError as e:  # pragma: no cover - depends on the environment
+        raise RobotIOError(
+            f"RealSenseCamera needs pyrealsense2 ({e}); install it with `pip install robolabel[realsense]`"
+        ) from e
+    return rs
+
+
+def _same_geometry(depth: Any, color: Any) -> bool:
+    """Whether depth pixels already are color pixels: equal intrinsics, identity extrinsics."""
+    a, b = depth.get_intrinsics(), color.get_intrinsics()
+    same_k = (a.width, a.height, a.fx, a.fy, a.ppx, a.ppy, a.model, list(a.coeffs)) == (
+        b.width,
+        b.height,
+        b.fx,
+        b.fy,
+        b.ppx,
+        b.ppy,
+        b.model,
+        list(b.coeffs),
+    )
+    e = depth.get_extrinsics_to(color)
+    return same_k and list(e.rotation) == [1, 0, 0, 0, 1, 0, 0, 0, 1] and not any(e.translation)
+
+
+class RealSenseCamera(Camera):
+    """A RealSense camera or recording; see the module docstring.
+
+    context: an `rs.context` to look devices up in (default: a fresh one). A software
+    device added to a context (`rs.software_device().add_to(ctx)`) streams through the
+    live path this way.
+    """
+
+    Config = RealSenseConfig
+
+    def __init__(
+        self, config: RealSenseConfig | None = None, *, context: Any = None, **options: Any
+    ) -> None:
+        self.config = dataclasses.replace(config or RealSenseConfig(), **options)
+        c = self.config
+        if not c.file and (c.width <= 0 or c.height <= 0 or c.fps <= 0):
+            raise RobotIOError(
+                f"expected a positive live mode, got {c.width}x{c.height} @ {c.fps} fps"
+            )
+        self._context = context
+        self._pipeline: Any = None
+        self._align: Any = None
+        self._playback: Any = None
+        self._intrinsics: Intrinsics | None = None
+        self._depth_scale = 0.0
+        self._color_format = ""
+        self._info: dict[str, str] = {}
+        self.settings: dict[str, Any] = {}
+        self._ended = False
+        self.frames_read = 0
+
+    def __repr__(self) -> str:
+        what = (
+            f"file={self.config.file!r}" if self.config.file else f"serial={self.config.serial!r}"
+        )
+        return f"RealSenseCamera({what})"
+
+    # -- connection ---------------------------------------------------------------------
+
+    def connect(self) -> None:
+        if self.is_connected:
+            return
+        rs = _import_rs()
+        c = self.config
+        try:
+            self._start(rs)
+            if not c.file:
+                self._warm_up_and_lock(rs)
+        except Exception as e:
+            self.disconnect()
+            if isinstance(e, RobotIOError):
+                raise
+            raise RobotIOError(f"{self} failed to start: {e}") from e
+
+    def _start(self, rs: Any) -> None:
+        c = self.config
+        cfg = rs.config()
+        if c.file:
+            if not os.path.isfile(c.file):
+                raise RobotIOError(
+                    f"expected a RealSense recording (.bag/.db3) at {c.file}, found no file"
+                )
+            cfg.enable_device_from_file(c.file, repeat_playback=False)
+            cfg.enable_stream(rs.stream.depth)
+            cfg.enable_stream(rs.stream.color)
+        else:
+            if c.serial:
+                cfg.enable_device(c.serial)
+            cfg.enable_stream(rs.stream.depth, c.width, c.height, rs.format.z16, c.fps)
+            cfg.enable_stream(rs.stream.color, c.width, c.height, rs.format.rgb8, c.fps)
+        pipeline = rs.pipeline(self._context) if self._context is not None else rs.pipeline()
+        try:
+            resolved = cfg.resolve(rs.pipeline_wrapper(pipeline))
+        except RuntimeError as e:
+            raise RobotIOError(self._resolve_error(rs, e)) from e
+        device = resolved.get_device()
+        if c.file:
+            self._playback = device.as_playback()
+            self._playback.set_real_time(False)
+        profile = pipeline.start(cfg)
+        self._pipeline = pipeline
+        device = profile.get_device()
+
+        color = profile.get_stream(rs.stream.color).as_video_stream_profile()
+        depth = profile.get_stream(rs.stream.depth).as_video_stream_profile()
+        if depth.format() != rs.format.z16:
+            raise RobotIOError(
+                f"expected a z16 depth stream, got {depth.format()} in {self._source()}"
+            )
+        fmt = str(color.format()).rsplit(".", 1)[-1]
+        if fmt not in ("rgb8", "bgr8", "rgba8", "bgra8"):
+            raise RobotIOError(
+                f"expected an rgb8/bgr8/rgba8/bgra8 color stream, got {fmt} in {self._source()}"
+            )
+        self._color_format = fmt
+        k = color.get_intrinsics()
+        self._intrinsics = Intrinsics(
+            k.width, k.height, float(k.fx), float(k.fy), float(k.ppx), float(k.ppy)
+        )
+        self._depth_scale = float(device.first_depth_sensor().get_depth_scale())
+        if not self._depth_scale > 0:
+            raise RobotIOError(
+                f"expected a positive depth scale, got {self._depth_scale} from {self._source()}"
+            )
+
+        def info(field: Any) -> str:
+            return device.get_info(field) if device.supports(field) else ""
+
+        self._info = {
+            "model": info(rs.camera_info.name),
+            "serial": info(rs.camera_info.serial_number),
+        }
+        self._firmware = info(rs.camera_info.firmware_version)
+        # Depth already in the color camera's geometry (same intrinsics, identity extrinsics)
+        # passes through unchanged: rs.align would still move some pixels by one, through
+        # float rounding at pixel borders.
+        self._align = None if _same_geometry(depth, color) else rs.align(rs.stream.color)
+        self._ended = False
+        self.frames_read = 0
+        self.settings = (
+            {"locked": False, "reason": "playback: options are the recording's"} if c.file else {}
+        )
+
+    def _resolve_error(self, rs: Any, e: Exception) -> str:
+        c = self.config
+        if c.file:
+            return f"could not open {c.file} as a RealSense recording with depth and color streams ({e})"
+        ctx = self._context if self._context is not None else rs.context()
+        found = [
+            f"{d.get_info(rs.camera_info.name)} {d.get_info(rs.camera_info.serial_number)}"
+            for d in ctx.query_devices()
+        ]
+        want = f"serial {c.serial!r}" if c.serial else "any camera"
+        return (
+            f"no RealSense device streams depth z16 + color rgb8 at {c.width}x{c.height} @ {c.fps} fps "
+            f"({want}); found {found or 'no devices'} ({e})"
+        )
+
+    def _warm_up_and_lock(self, rs: Any) -> None:
+        c = self.config
+        last = None
+        for _ in range(max(c.warmup_frames, 1 if c.lock_exposure else 0)):
+            ok, fs = self._pipeline.try_wait_for_frames(int(c.timeout_s * 1000))
+            if not ok:
+                raise ConnectionLostError(
+                    f"{self} sent no frames within {c.timeout_s} s during warm-up"
+                )
+            last = fs
+        if not c.lock_exposure:
+            self.settings = {"locked": False, "reason": "lock_exposure=False"}
+            return
+        sensor = self._pipeline.get_active_profile().get_device().first_color_sensor()
+        color = last.get_color_frame() if last is not None else None
+        self.settings = {"locked": True}
+        for auto, value, meta, wanted, name in (
+            (
+                rs.option.enable_auto_exposure,
+                rs.option.exposure,
+                rs.frame_metadata_value.actual_exposure,
+                c.exposure,
+                "exposure",
+            ),
+            (
+                rs.option.enable_auto_white_balance,
+                rs.option.white_balance,
+                rs.frame_metadata_value.white_balance,
+                c.white_balance,
+                "white_balance",
+            ),
+        ):
+            if not sensor.supports(value):
+                self.settings[name] = None
+                continue
+            if wanted > 0:
+                target = float(wanted)
+            elif color and color.supports_frame_metadata(meta):
+                target = float(color.get_frame_metadata(meta))
+            else:
+                target = float(sensor.get_option(value))
+            if sensor.supports(auto):
+                sensor.set_option(auto, 0)
+            r = sensor.get_option_range(value)
+            target = float(min(max(target, r.min), r.max))
+            try:
+                sensor.set_option(value, target)
+            except RuntimeError as e:
+                raise RobotIOError(
+                    f"{self} failed to set {name}={target} (range {r.min}..{r.max}): {e}"
+                ) from e
+            self.settings[name] = float(sensor.get_option(value))
+
+    def disconnect(self) -> None:
+        pipeline, self._pipeline = self._pipeline, None
+        self._align = None
+        self._playback = None
+        if pipeline is not None:
+            with contextlib.suppress(RuntimeError):
+                pipeline.stop()
+
+    @property
+    def is_connected(self) -> bool:
+        return self._pipeline is not None
+
+    # -- data ---------------------------------------------------------------------------
+
+    @property
+    def intrinsics(self) -> Intrinsics:
+        self._require_connected()
+        assert self._intrinsics is not None
+        return self._intrinsics
+
+    @property
+    def depth_scale(self) -> float:
+        """Meters per z16 unit, as the depth sensor reports it."""
+        self._require_connected()
+        return self._depth_scale
+
+    def info(self) -> dict[str, str]:
+        out = (
+            dict(self._info) if self._info else {"model": "RealSense", "serial": self.config.serial}
+        )
+        if self.config.file:
+            out["file"] = str(self.config.file)
+        return out
+
+    def _source(self) -> str:
+        return (
+            f"recording {self.config.file}"
+            if self.config.file
+            else f"camera {self._info.get('serial') or self.config.serial or '(first found)'}"
+        )
+
+    def _wait(self) -> Any:
+        c = self.config
+        if self._playback is None:
+            ok, fs = self._pipeline.try_wait_for_frames(int(c.timeout_s * 1000))
+            if not ok:
+                raise ConnectionLostError(
+                    f"{self} sent no frameset within {c.timeout_s} s; check the USB 3 connection"
+                )
+            return fs
+        rs = _import_rs()
+        deadline = time.monotonic() + c.timeout_s
+        while True:
+            ok, fs = self._pipeline.try_wait_for_frames(_POLL_MS)
+            if ok:
+                return fs
+            if self._playback.current_status() == rs.playback_status.stopped:
+                self._ended = True
+                raise RobotIOError(
+                    f"no more frames: end of recording {c.file} after {self.frames_read} frameset(s)"
+                )
+            if time.monotonic() > deadline:
+                raise RobotIOError(
+                    f"{self} produced no frameset within {c.timeout_s} s from {c.file}"
+                )
+
+    def read(self) -> RGBDFrame:
+        """The next frameset, depth aligned to color (see the module docstring)."""
+        self._require_connected()
+        if self._ended:
+            raise RobotIOError(
+                f"no more frames: end of recording {self.config.file} after {self.frames_read} frameset(s)"
+            )
+        frames = self._wait()
+        aligned = self._align.process(frames) if self._align is not None else frames
+        depth_frame = aligned.get_depth_frame()
+        color_frame = aligned.get_color_frame()
+        if not depth_frame or not color_frame:
+            raise RobotIOError(
+                f"expected a depth and a color frame from {self._source()}, got {aligned.size()} frame(s)"
+            )
+        z16 = np.asanyarray(depth_frame.get_data())
+        depth = z16.astype(np.float32) * np.float32(self._depth_scale)
+        color = np.array(np.asanyarray(color_frame.get_data()), dtype=np.uint8, copy=True)
+        fmt = self._color_format
+        if fmt.startswith("bgr"):
+            color = color[..., 2::-1]
+        color = np.ascontiguousarray(color[..., :3])
+        self.frames_read += 1
+        return RGBDFrame(
+            color=color,
+            depth=depth,
+            intrinsics=self.intrinsics,
+            timestamp=color_frame.get_timestamp() / 1000.0,
+            device={"model": self._info.get("model", ""), "serial": self._info.get("serial", "")},
+        )
