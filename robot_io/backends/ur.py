@@ -365,8 +365,9 @@ class URArm(Arm):
             self._raise_state(what, f"ur_rtde raised {type(e).__name__}: {e}")
         return box.get("value")
 
-    def _check_link(self, what: str) -> None:
-        """RobotIOError when never connected; ConnectionLostError when the link died."""
+    def _check_link(self, what: str, moving: bool = False) -> None:
+        """RobotIOError when never connected; ConnectionLostError when the link died
+        (before `what` was sent, or while it was running when `moving`)."""
         if self._ctrl is None or self._recv is None:
             raise RobotIOError(f"URArm({self.host}) is not connected; call connect() before {what}")
         ctrl_ok = recv_ok = False
@@ -376,11 +377,17 @@ class URArm(Arm):
             recv_ok = bool(self._recv.isConnected())
         if not (ctrl_ok and recv_ok):
             self._teardown()
+            when = (
+                f"during {what}; the arm stopped somewhere on its way"
+                if moving
+                else f"before {what}"
+            )
+            sent = "" if moving else "; nothing was sent"
             raise ConnectionLostError(
-                f"lost the connection to the UR controller at {self.host} before {what} "
+                f"lost the connection to the UR controller at {self.host} {when} "
                 f"(control interface {'up' if ctrl_ok else 'down'}, receive interface "
-                f"{'up' if recv_ok else 'down'}); nothing was sent. Check the controller, "
-                "then connect again (or resume the session)"
+                f"{'up' if recv_ok else 'down'}){sent}. Check the controller, then connect "
+                "again (or resume the session)"
             )
 
     def _check_safety(self, what: str) -> None:
@@ -463,6 +470,11 @@ class URArm(Arm):
             lambda: self._ctrl.getInverseKinematicsHasSolution(pose),
         )
         if not ok:
+            # False also means "the command failed": rule out the link, a stop, the script
+            self._check_link(step)
+            self._check_safety(step)
+            if not self._ctrl.isProgramRunning():
+                self._raise_state(step, "no answer from the control script")
             raise UnreachableTargetError(
                 f"{what}: the UR controller at {self.host} finds no inverse-kinematics "
                 f"solution for the tool at {np.round(T[:3, 3], 4).tolist()} m "
@@ -567,7 +579,7 @@ class URArm(Arm):
         deadline = t0 + 2.0 * expected_s + self.config.motion_margin_s
         last_ts, last_change = None, time.monotonic()
         while True:
-            self._check_link(what)
+            self._check_link(what, moving=True)
             self._check_safety(what)
             status = self._ctrl.getAsyncOperationProgressEx()
             if status.operationId() != op_before and not status.isAsyncOperationRunning():
