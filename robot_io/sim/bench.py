@@ -1,8 +1,8 @@
 """`robolabel bench sim`: the cost of one simulated 640x480 RGB-D frame on one core.
 
-Renders a shelf bin (or tote) with one object from viewpoints spread like the paper's grid
-in front of the opening (robot_io may not import calibration, so the poses are made here
-with `look_at`), ray casting with one thread and OpenCV limited to one thread.
+Renders a shelf bin (or tote) with one object from the 15 (18) viewpoints of the paper's grid
+(the poses calibration/grids.py makes, rebuilt here with `look_at` because robot_io may not
+import calibration), ray casting with one thread and OpenCV limited to one thread.
 """
 
 from __future__ import annotations
@@ -16,25 +16,29 @@ import numpy as np
 from robot_io.poses import look_at
 from robot_io.sim.camera import SimCamera
 
+# The paper's grids as calibration/grids.py builds them (robot_io may not import calibration):
+# (rows, cols, standoff m, half spread across, half spread along), aim shrink 0.5.
+_GRIDS = {"shelf_bin": (3, 5, 0.38, 0.12, 0.06), "tote": (3, 6, 0.35, 0.20, 0.09)}
 
-def bench_viewpoints(camera: SimCamera, n: int) -> list[np.ndarray]:
-    """n camera poses on a 3 x 5 grid in front of the workcell's opening, looking inside."""
+
+def bench_viewpoints(camera: SimCamera, n: int = 15) -> list[np.ndarray]:
+    """n T_world_camera poses cycling over the workcell's viewpoint grid (row-major), each
+    looking at the interior center (tote: floor center) moved by half its grid offset."""
     spec = camera.world.workcell
     T = spec.T_world_workcell
     w, d, h = spec.size
+    rows, cols, standoff, sx, sy = _GRIDS[spec.kind]
     poses = []
     for i in range(n):
-        row, col = divmod(i % 15, 5)
-        dx, dz = (col - 2) * 0.06, (1 - row) * 0.05
+        r, c = divmod(i % (rows * cols), cols)
+        a = np.linspace(-sx, sx, cols)[c]
+        b = np.linspace(sy, -sy, rows)[r]
         if spec.kind == "shelf_bin":
-            eye = [dx, -d / 2 - 0.38, h / 2 + 0.04 + dz]
-            target = [dx * 0.3, 0.02, 0.04]
+            eye, aim, up = [a, -d / 2 - standoff, h / 2 + b], [a / 2, 0.0, h / 2 + b / 2], [0, 0, 1]
         else:
-            eye = [dx * 2, -0.05 + dz, h + 0.55]
-            target = [dx * 0.5, 0.0, 0.0]
-        eye_w = T[:3, :3] @ eye + T[:3, 3]
-        target_w = T[:3, :3] @ target + T[:3, 3]
-        poses.append(look_at(eye_w, target_w))
+            eye, aim, up = [a, b, h + standoff], [a / 2, b / 2, 0.0], [0, 1, 0]
+        R = T[:3, :3]
+        poses.append(look_at(R @ eye + T[:3, 3], R @ aim + T[:3, 3], R @ np.asarray(up, float)))
     return poses
 
 

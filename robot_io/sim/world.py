@@ -175,6 +175,7 @@ class SimWorld:
         self.model: WorkcellModel = build_workcell(workcell)
         self.seed = seed
         self._rng = np.random.default_rng(seed)
+        self._rounds_begun = 0
         self._objects: list[_Placed] = []
         self.pass_kind = "background"
         self.displacement = np.eye(4)  # T_world_world': applied to workcell and objects
@@ -191,9 +192,11 @@ class SimWorld:
         """(4, 4) where the workcell really is now (nominal pose moved by the displacement)."""
         return self.displacement @ self.workcell.T_world_workcell
 
-    def begin_pass(self, kind: str) -> None:
+    def begin_pass(self, kind: str, index: int | None = None) -> None:
         """ "background": nominal workcell pose and light. "round": draw this round's
-        conditions (light change, workcell displacement) from the seeded generator."""
+        conditions (light change, workcell displacement). With `index` (the round number)
+        they are a function of (seed, index) alone, so a resumed session sees the same
+        conditions as an uninterrupted one; without it, rounds are counted from 0."""
         if kind not in ("background", "round"):
             raise RobotIOError(f"expected pass kind 'background' or 'round', got {kind!r}")
         self.pass_kind = kind
@@ -201,12 +204,16 @@ class SimWorld:
         self.light = dataclasses.replace(self.nominal_light)
         if kind == "background":
             return
+        if index is None:
+            index = self._rounds_begun
+        self._rounds_begun = index + 1
+        rng = np.random.default_rng([self.seed, 0xC0D, index])
         c = self.conditions
         if c["background_shift_m"] > 0:
-            u = self._rng.normal(size=3) * np.array([1.0, 1.0, 0.3])
+            u = rng.normal(size=3) * np.array([1.0, 1.0, 0.3])
             t = c["background_shift_m"] * u / np.linalg.norm(u)
-            axis = self._rng.normal(size=3) * np.array([0.3, 0.3, 1.0])
-            angle = np.deg2rad(c["background_shift_deg"]) * self._rng.choice([-1.0, 1.0])
+            axis = rng.normal(size=3) * np.array([0.3, 0.3, 1.0])
+            angle = np.deg2rad(c["background_shift_deg"]) * rng.choice([-1.0, 1.0])
             delta = make_pose(
                 Rotation.from_rotvec(angle * axis / np.linalg.norm(axis)).as_matrix(), t
             )
@@ -214,16 +221,16 @@ class SimWorld:
             self.displacement = Twc @ delta @ invert(Twc)
         L = c["lighting_change"]
         if L > 0:
-            gain = 1.0 + L * self._rng.choice([-1.0, 1.0]) * self._rng.uniform(0.6, 1.0)
-            warm = L * 0.15 * self._rng.uniform(-1.0, 1.0)
-            axis = np.cross(self.nominal_light.direction, self._rng.normal(size=3))
+            gain = 1.0 + L * rng.choice([-1.0, 1.0]) * rng.uniform(0.6, 1.0)
+            warm = L * 0.15 * rng.uniform(-1.0, 1.0)
+            axis = np.cross(self.nominal_light.direction, rng.normal(size=3))
             axis /= np.linalg.norm(axis)
             R = Rotation.from_rotvec(np.deg2rad(35.0 * L) * axis).as_matrix()
             self.light = Light(
                 R @ self.nominal_light.direction,
                 max(gain, 0.2),
                 (1.0 + warm, 1.0, 1.0 - warm),
-                self.nominal_light.ambient * (1.0 + 0.2 * L * self._rng.uniform(-1.0, 1.0)),
+                self.nominal_light.ambient * (1.0 + 0.2 * L * rng.uniform(-1.0, 1.0)),
             )
 
     def pass_state(self) -> dict[str, Any]:
