@@ -57,11 +57,11 @@ class SimAutoPlacer:
         self.world.begin_pass("background")
 
     def prepare_round(self, pass_name, objects, previous):
-        self.world.begin_pass("round")
+        index = int(pass_name.rsplit("-", 1)[-1])
+        self.world.begin_pass("round", index=index)
         if previous is not None:
             self.world.restore(previous)
             return previous
-        index = int(pass_name.rsplit("-", 1)[-1])
         rng = np.random.default_rng([self.seed, index])
         return self.world.place(objects, rng=rng)
 
