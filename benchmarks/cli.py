@@ -34,24 +34,14 @@ def bench_export_cmd(
     from rich.console import Console
     from rich.table import Table
 
-    table = Table("format", "fps (export)", "fps (writer)", "bytes/frame", "peak RSS MB", "growth MB",
-                  title=f"export, one core, {result['width']}x{result['height']}: {result['input']}")  # fmt: skip
+    table = Table("format", "fps (export)", "fps (writer)", "bytes/frame", title=(
+        f"export, one core, {result['width']}x{result['height']}: {result['input']}"))  # fmt: skip
     for name, r in result["formats"].items():
-        m = result["memory"].get(name)
-        rss = (
-            " -> ".join(
-                f"{v:.0f} ({n} fr)" for v, n in zip(m["peak_rss_mb"], m["frames"], strict=True)
-            )
-            if m
-            else ""
-        )
-        growth = f"{m['growth_mb']:+.1f}" if m else ""
-        table.add_row(
-            name,
-            f"{r['fps']:.0f}",
-            f"{r['write_fps']:.0f}",
-            f"{r['bytes_per_frame']:,}",
-            rss,
-            growth,
-        )
-    Console().print(table)
+        table.add_row(name, f"{r['fps']:.0f}", f"{r['write_fps']:.0f}", f"{r['bytes_per_frame']:,}")
+    console = Console()
+    console.print(table)
+    runs = next(iter(result["memory"].values()), {})
+    mem = Table("format", *runs, title="export memory: peak RSS MB (export's own MB)")
+    for name, m in result["memory"].items():
+        mem.add_row(name, *(f"{v['peak_rss_mb']:.0f} ({v['export_mb']:+.1f})" for v in m.values()))
+    console.print(mem)

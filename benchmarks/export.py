@@ -11,8 +11,11 @@ OpenCV thread), so its timing is one core's and its peak RSS is its own:
               format stores pixels, encode, write shards): what `robolabel export` achieves.
 - write_fps:  frames/s of the format's writer alone, on frames already in memory (encoding,
               compression, RLE, file writes; the session's PNG reads and decodes excluded).
-- memory:     peak RSS of the export of two archive sizes, and of the process after its
-              imports (the baseline): the export's own memory must not grow with frames.
+- memory:     peak RSS during the export (the peak is reset after the imports, so it is the
+              export's) and export_mb = peak - RSS after imports, for the small and the large
+              archive in one session, and the large one as many small sessions: the export's
+              memory must not grow with the frame count. (A Session holds its own journal,
+              ~2 KB per capture, so the one-session case may grow by that much.)
 """
 
 from __future__ import annotations
@@ -254,6 +257,24 @@ def bench_session(out: Path, width: int = 640, height: int = 480) -> str:
     return f"synthetic ({width}x{height}, 15 frames), round copied"
 
 
+def _status_mb(field: str) -> float:
+    """VmRSS (current) or VmHWM (peak) of this process from /proc/self/status, in MB."""
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith(field + ":"):
+            return int(line.split()[1]) / 1024.0
+    return float("nan")
+
+
+def _reset_peak_rss() -> bool:
+    """Reset this process's peak RSS (VmHWM) to its current RSS (Linux clear_refs 5), so the
+    peak measured afterwards is the export's, not the imports'."""
+    try:
+        Path("/proc/self/clear_refs").write_text("5")
+        return True
+    except OSError:
+        return False
+
+
 def _pin_one_core() -> int:
     cpu = max(os.sched_getaffinity(0))
     os.sched_setaffinity(0, {cpu})
@@ -272,7 +293,8 @@ def child_export(
     from datasets.exporters import get_exporter as _get
 
     _get(fmt)  # import the writer (and h5py, pycocotools ...) before the baseline
-    baseline = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    reset = _reset_peak_rss()
+    baseline = _status_mb("VmRSS")
     t0 = time.perf_counter()
     options = ExportOptions(shard_size=shard_size, format_options=format_options or {})
     result = export([Path(session)], fmt, Path(out), options)
@@ -284,7 +306,9 @@ def child_export(
         "seconds": dt,
         "fps": result.frames / dt,
         "bytes_per_frame": size / max(result.frames, 1),
-        "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
+        "peak_rss_mb": _status_mb("VmHWM")
+        if reset
+        else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
         "baseline_rss_mb": baseline,
     }
 
@@ -366,6 +390,16 @@ def bench_export(
             shutil.copytree(small, path)
             replicate_rounds(path, -(-n // views))
             sizes[n] = path
+        # The large size again, as sessions of the small size: a Session keeps its own journal
+        # in memory (~2 KB per capture), so memory may grow with the largest session, never
+        # with the number of sessions.
+        small_n, large_n = memory_frames
+        many = tmp / "many-sessions"
+        many.mkdir()
+        for i in range(max(1, large_n // small_n)):
+            shutil.copytree(sizes[small_n], many / f"s{i:03d}")
+        runs = [(f"{small_n} frames, 1 session", sizes[small_n]), (f"{large_n} frames, 1 session", sizes[large_n]),
+                (f"{large_n} frames, {max(1, large_n // small_n)} sessions", many)]  # fmt: skip
         report: dict[str, Any] = {
             "width": width,
             "height": height,
@@ -395,21 +429,16 @@ def bench_export(
             shutil.rmtree(tmp / "w")
             if fo:
                 continue
-            rss = []
-            for n in memory_frames:
-                m = _run_child("child_export", session=str(sizes[n]), fmt=fmt, out=str(tmp / "m"),
+            report["memory"][name] = mem = {}
+            for label, path in runs:
+                m = _run_child("child_export", session=str(path), fmt=fmt, out=str(tmp / "m"),
                                shard_size=shard_size)  # fmt: skip
-                rss.append(
-                    (m["frames"], round(m["peak_rss_mb"], 1), round(m["baseline_rss_mb"], 1))
-                )
                 shutil.rmtree(tmp / "m")
-            report["memory"][name] = {
-                "frames": [f for f, _, _ in rss],
-                "peak_rss_mb": [r for _, r, _ in rss],
-                "baseline_rss_mb": [b for _, _, b in rss],
-                "export_mb": [round(r - b, 1) for _, r, b in rss],
-                "growth_mb": round(rss[-1][1] - rss[0][1], 1),
-            }
+                mem[label] = {
+                    "frames": m["frames"],
+                    "peak_rss_mb": round(m["peak_rss_mb"], 1),
+                    "export_mb": round(m["peak_rss_mb"] - m["baseline_rss_mb"], 1),
+                }
         hdf5 = report["formats"].get("hdf5", {})
         fast = report["formats"].get("hdf5 rgb=none", {})
         report["target"] = {

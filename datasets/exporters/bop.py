@@ -51,18 +51,6 @@ def bop_json(obj: dict[int, Any]) -> str:
     return "{\n" + ",\n".join(lines) + "\n}"
 
 
-def _bbox(binary: np.ndarray) -> list[int]:
-    ys, xs = np.nonzero(binary)
-    if not len(ys):
-        return [-1, -1, -1, -1]
-    return [
-        int(xs.min()),
-        int(ys.min()),
-        int(xs.max() - xs.min() + 1),
-        int(ys.max() - ys.min() + 1),
-    ]
-
-
 @register_exporter("bop")
 class BOPWriter:
     shard_per_round = True
@@ -96,29 +84,30 @@ class BOPWriter:
         gts, infos, masks = [], [], []
         insts = instances(mask, s.objects)
         T_camera_world = invert(s.T_world_camera)
+        valid = np.bincount(mask[depth > 0], minlength=256)  # per mask value: pixels with depth
+        lut = np.zeros(256, np.uint8)
         for o, inst in zip(s.objects, insts, strict=True):
-            binary = mask == o["value"]
+            lut[:] = 0
+            lut[o["value"]] = 255
             gt: dict[str, Any] = {"obj_id": o["id"]}
             if o["value"] in poses:
                 T = T_camera_world @ poses[o["value"]]
                 gt["cam_R_m2c"] = T[:3, :3].ravel().tolist()
                 gt["cam_t_m2c"] = (T[:3, 3] * MM).tolist()
             n = inst["area"]
-            bbox = _bbox(binary)
+            bbox = inst["bbox"]  # pycocotools' [x, y, w, h] of the visible mask
             gts.append(gt)
             infos.append(
                 {
                     "bbox_obj": bbox,
                     "bbox_visib": bbox,
                     "px_count_all": n,
-                    "px_count_valid": int(np.count_nonzero(binary & (depth > 0))),
+                    "px_count_valid": int(valid[o["value"]]),
                     "px_count_visib": n,
                     "visib_fract": 1.0 if n else 0.0,
                 }
             )
-            ok, buf = cv2.imencode(
-                ".png", binary.astype(np.uint8) * 255, [cv2.IMWRITE_PNG_COMPRESSION, 1]
-            )
+            ok, buf = cv2.imencode(".png", cv2.LUT(mask, lut), [cv2.IMWRITE_PNG_COMPRESSION, 1])
             masks.append(buf.tobytes())
         return {
             "rgb": rgb,
