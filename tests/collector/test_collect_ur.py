@@ -1,0 +1,83 @@
+"""A whole session through the real ur_rtde client against the shipped UR controller
+simulator (its own process: ur_rtde's constructors hold the GIL while they wait)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from calibration.grids import ViewpointGrid
+from datasets.session import Session
+from robolabel import app
+
+pytest.importorskip("rtde_control", reason="ur_rtde is installed by `make setup` (extra 'ur')")
+from robot_io.sim.ur_controller import URControllerProcess  # noqa: E402
+
+runner = CliRunner()
+OBJECT = "crayola_box"
+
+
+def collect_args(out: Path) -> list[str]:
+    return [
+        "collect", "--robot", "ur", "--robot-host", "127.0.0.1", "--camera", "sim",
+        "--objects", OBJECT, "--rounds", "2", "--grid", "five", "--auto-place", "--out", str(out),
+    ]  # fmt: skip
+
+
+def journal_keys(path: Path) -> list[tuple[str, int]]:
+    rows = [json.loads(line) for line in (path / "journal.jsonl").read_text().splitlines() if line]
+    return [(r["pass"], r["view"]) for r in rows]
+
+
+@pytest.mark.timeout(240)
+def test_collect_through_ur_rtde_end_to_end(tmp_path):
+    with URControllerProcess(time_scale=0.05).start() as controller:
+        result = runner.invoke(app, collect_args(tmp_path / "s"))
+        assert result.exit_code == 0, result.output
+        commands = controller.commands()
+    s = Session.open(tmp_path / "s")
+    assert len(s.captures()) == 5 * 3
+    grid = ViewpointGrid.from_dict(s.meta["grid"])
+    targets = {vp.id: vp.T_world_camera for vp in grid.viewpoints}
+    for cap in s.captures():  # the arm reported where it was sent, the camera rendered from there
+        np.testing.assert_allclose(cap.T_world_camera, targets[cap.view], atol=1e-6)
+    assert sum(c.get("name") == "moveL" for c in commands) >= 15
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(300)
+def test_controller_stopped_mid_session_then_resume(tmp_path):
+    out = tmp_path / "s"
+    controller = URControllerProcess(time_scale=0.3).start()
+    cmd = [sys.executable, "-c", "import robolabel; robolabel.main()", *collect_args(out)]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.time() + 120
+        while time.time() < deadline and not (
+            (out / "journal.jsonl").exists() and len(journal_keys(out)) >= 4
+        ):
+            time.sleep(0.05)
+        controller.stop()
+        _, stderr = proc.communicate(timeout=60)
+    finally:
+        controller.stop()
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 1, stderr
+    assert "127.0.0.1" in stderr and "--resume" in stderr and "Traceback" not in stderr
+    partial = journal_keys(out)
+    assert 4 <= len(partial) < 15
+
+    with URControllerProcess(time_scale=0.05).start():
+        result = runner.invoke(app, ["collect", "--resume", str(out)])
+    assert result.exit_code == 0, result.output
+    keys = journal_keys(out)
+    assert keys[: len(partial)] == partial
+    assert len(keys) == len(set(keys)) == 15
