@@ -89,6 +89,17 @@ def _plain(obj: Any) -> Any:
     return obj
 
 
+def _toml(value: Any) -> str:
+    """A TOML value (inline tables for nested sections) of a plain JSON-like value."""
+    if isinstance(value, dict):
+        return "{ " + ", ".join(f"{k} = {_toml(v)}" for k, v in value.items()) + " }"
+    if isinstance(value, list):
+        return "[" + ", ".join(_toml(v) for v in value) + "]"
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    return json.dumps(value)
+
+
 def all_config_sections() -> dict[str, Any]:
     sections: dict[str, Any] = {}
     for mod in _modules:
@@ -109,7 +120,10 @@ def config_show(
     for name, values in sections.items():
         typer.echo(f"[{name}]")
         for key, value in values.items():
-            typer.echo(f"{key} = {json.dumps(value)}")
+            if value is None:
+                typer.echo(f"# {key} = (unset)")
+            else:
+                typer.echo(f"{key} = {_toml(value)}")
         typer.echo("")
 
 
