@@ -378,7 +378,8 @@ def bench_export(
     workdir: Path | None = None,
 ) -> dict[str, Any]:
     """frames/s per format (whole export and writer alone) on one core, and peak RSS of the
-    export for two archive sizes (memory_frames), with shards of `shard_size` frames."""
+    export for two archive sizes (memory_frames), with shards of `shard_size` frames. Frame
+    counts are rounded up to whole rounds (15 frames for the APC scene)."""
     tmp = Path(tempfile.mkdtemp(prefix="bench-export-", dir=workdir))
     try:
         small = tmp / "small"
