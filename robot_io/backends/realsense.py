@@ -8,7 +8,9 @@
 Live and playback share one code path: an `rs.pipeline` started from an `rs.config`
 (`enable_device(serial)` or `enable_device_from_file(path, repeat_playback=False)`), every
 frameset passed through `rs.align(rs.stream.color)`, so depth leaves this module in the
-color camera's pixels; intrinsics are the color stream's (distortion coefficients are
+color camera's pixels. (Depth that already has the color stream's intrinsics and identity
+extrinsics passes unchanged: rs.align would still move some pixels by one through float
+rounding at pixel borders.) Intrinsics are the color stream's (distortion coefficients are
 dropped: D400 color streams report Brown-Conrady with zero or negligible coefficients), the
 depth scale is the depth sensor's (`get_depth_scale()`), depth = z16 * depth_scale, 0 = no
 return. Timestamps are the color frame's, in seconds.
@@ -99,26 +101,70 @@ def _same_geometry(depth: Any, color: Any) -> bool:
     return same_k and list(e.rotation) == [1, 0, 0, 0, 1, 0, 0, 0, 1] and not any(e.translation)
 
 
-class RealSenseCamera(Camera):
-    """A RealSense camera or recording; see the module docstring.
+def lock_color_settings(
+    sensor: Any, frame: Any = None, exposure: float = 0.0, white_balance: float = 0.0
+) -> dict[str, Any]:
+    """Switch a color sensor's auto-exposure and auto white balance off and hold them.
 
-    context: an `rs.context` to look devices up in (default: a fresh one). A software
-    device added to a context (`rs.software_device().add_to(ctx)`) streams through the
-    live path this way.
+    Each value is `exposure` / `white_balance` when > 0, else what the camera converged to:
+    the frame's metadata (actual_exposure, white_balance) when `frame` carries it, else the
+    sensor's current option value; clipped to the option's range. Options the sensor lacks
+    are reported as None. Returns {"locked": True, "exposure": ..., "white_balance": ...}
+    with the values read back from the sensor.
     """
+    rs = _import_rs()
+    out: dict[str, Any] = {"locked": True}
+    for auto, option, meta, wanted, name in (
+        (
+            rs.option.enable_auto_exposure,
+            rs.option.exposure,
+            rs.frame_metadata_value.actual_exposure,
+            exposure,
+            "exposure",
+        ),
+        (
+            rs.option.enable_auto_white_balance,
+            rs.option.white_balance,
+            rs.frame_metadata_value.white_balance,
+            white_balance,
+            "white_balance",
+        ),
+    ):
+        if not sensor.supports(option):
+            out[name] = None
+            continue
+        if wanted > 0:
+            target = float(wanted)
+        elif frame and frame.supports_frame_metadata(meta):
+            target = float(frame.get_frame_metadata(meta))
+        else:
+            target = float(sensor.get_option(option))
+        if sensor.supports(auto):
+            sensor.set_option(auto, 0)
+        r = sensor.get_option_range(option)
+        target = float(min(max(target, r.min), r.max))
+        try:
+            sensor.set_option(option, target)
+        except RuntimeError as e:
+            raise RobotIOError(
+                f"failed to set color {name}={target} (range {r.min}..{r.max}): {e}"
+            ) from e
+        out[name] = float(sensor.get_option(option))
+    return out
+
+
+class RealSenseCamera(Camera):
+    """A RealSense camera or recording; see the module docstring."""
 
     Config = RealSenseConfig
 
-    def __init__(
-        self, config: RealSenseConfig | None = None, *, context: Any = None, **options: Any
-    ) -> None:
+    def __init__(self, config: RealSenseConfig | None = None, **options: Any) -> None:
         self.config = dataclasses.replace(config or RealSenseConfig(), **options)
         c = self.config
         if not c.file and (c.width <= 0 or c.height <= 0 or c.fps <= 0):
             raise RobotIOError(
                 f"expected a positive live mode, got {c.width}x{c.height} @ {c.fps} fps"
             )
-        self._context = context
         self._pipeline: Any = None
         self._align: Any = None
         self._playback: Any = None
@@ -146,7 +192,7 @@ class RealSenseCamera(Camera):
         try:
             self._start(rs)
             if not c.file:
-                self._warm_up_and_lock(rs)
+                self._warm_up_and_lock()
         except Exception as e:
             self.disconnect()
             if isinstance(e, RobotIOError):
@@ -169,7 +215,7 @@ class RealSenseCamera(Camera):
                 cfg.enable_device(c.serial)
             cfg.enable_stream(rs.stream.depth, c.width, c.height, rs.format.z16, c.fps)
             cfg.enable_stream(rs.stream.color, c.width, c.height, rs.format.rgb8, c.fps)
-        pipeline = rs.pipeline(self._context) if self._context is not None else rs.pipeline()
+        pipeline = rs.pipeline()
         try:
             resolved = cfg.resolve(rs.pipeline_wrapper(pipeline))
         except RuntimeError as e:
@@ -226,10 +272,9 @@ class RealSenseCamera(Camera):
         c = self.config
         if c.file:
             return f"could not open {c.file} as a RealSense recording with depth and color streams ({e})"
-        ctx = self._context if self._context is not None else rs.context()
         found = [
             f"{d.get_info(rs.camera_info.name)} {d.get_info(rs.camera_info.serial_number)}"
-            for d in ctx.query_devices()
+            for d in rs.context().query_devices()
         ]
         want = f"serial {c.serial!r}" if c.serial else "any camera"
         return (
@@ -237,7 +282,7 @@ class RealSenseCamera(Camera):
             f"({want}); found {found or 'no devices'} ({e})"
         )
 
-    def _warm_up_and_lock(self, rs: Any) -> None:
+    def _warm_up_and_lock(self) -> None:
         c = self.config
         last = None
         for _ in range(max(c.warmup_frames, 1 if c.lock_exposure else 0)):
@@ -252,43 +297,7 @@ class RealSenseCamera(Camera):
             return
         sensor = self._pipeline.get_active_profile().get_device().first_color_sensor()
         color = last.get_color_frame() if last is not None else None
-        self.settings = {"locked": True}
-        for auto, value, meta, wanted, name in (
-            (
-                rs.option.enable_auto_exposure,
-                rs.option.exposure,
-                rs.frame_metadata_value.actual_exposure,
-                c.exposure,
-                "exposure",
-            ),
-            (
-                rs.option.enable_auto_white_balance,
-                rs.option.white_balance,
-                rs.frame_metadata_value.white_balance,
-                c.white_balance,
-                "white_balance",
-            ),
-        ):
-            if not sensor.supports(value):
-                self.settings[name] = None
-                continue
-            if wanted > 0:
-                target = float(wanted)
-            elif color and color.supports_frame_metadata(meta):
-                target = float(color.get_frame_metadata(meta))
-            else:
-                target = float(sensor.get_option(value))
-            if sensor.supports(auto):
-                sensor.set_option(auto, 0)
-            r = sensor.get_option_range(value)
-            target = float(min(max(target, r.min), r.max))
-            try:
-                sensor.set_option(value, target)
-            except RuntimeError as e:
-                raise RobotIOError(
-                    f"{self} failed to set {name}={target} (range {r.min}..{r.max}): {e}"
-                ) from e
-            self.settings[name] = float(sensor.get_option(value))
+        self.settings = lock_color_settings(sensor, color, c.exposure, c.white_balance)
 
     def disconnect(self) -> None:
         pipeline, self._pipeline = self._pipeline, None

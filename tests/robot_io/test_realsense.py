@@ -1,0 +1,243 @@
+"""RealSenseCamera against real librealsense playback: recordings written here through
+`rs.software_device` + `rs.recorder`, and a real D435 recording (tests/data/realsense)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from robot_io.devices import make_camera
+from robot_io.errors import RobotIOError
+from robot_io.types import Intrinsics
+
+rs = pytest.importorskip("pyrealsense2", reason="pyrealsense2 (the RealSense SDK) is not installed")
+
+from robot_io.backends.realsense import RealSenseCamera, lock_color_settings  # noqa: E402
+from robot_io.backends.rs_recording import frame_timestamps_ms, write_rs_recording  # noqa: E402
+
+D435_BAG = Path(__file__).parents[1] / "data" / "realsense" / "single_depth_color_640x480.bag"
+FPS = 30
+
+
+def _read_all(cam: RealSenseCamera, limit: int = 50) -> list:
+    frames = []
+    for _ in range(limit):
+        try:
+            frames.append(cam.read())
+        except RobotIOError as e:
+            assert "end of recording" in str(e)
+            return frames
+    raise AssertionError(f"no end of recording after {limit} frames")
+
+
+@pytest.fixture(scope="module")
+def registered_recording(tmp_path_factory):
+    """5 frames 80x60, depth already in color geometry, depth scale 0.5 mm, holes included."""
+    n, h, w = 5, 60, 80
+    rng = np.random.default_rng(7)
+    depth = rng.integers(200, 6000, (n, h, w), dtype=np.uint16)
+    depth[:, 10:20, 30:45] = 0  # no return
+    color = rng.integers(0, 256, (n, h, w, 3), dtype=np.uint8)
+    K = Intrinsics(w, h, 70.5, 71.25, 39.75, 29.5)  # float32-exact values
+    path = tmp_path_factory.mktemp("rs") / "registered.db3"
+    write_rs_recording(path, depth, color, K, K, depth_scale=0.0005, fps=FPS, serial="5551234")
+    return path, depth, color, K
+
+
+def test_generated_recording_plays_back_exactly(registered_recording):
+    path, depth, color, K = registered_recording
+    cam = make_camera("realsense", {"file": str(path)})
+    assert isinstance(cam, RealSenseCamera)
+    with cam:
+        assert cam.intrinsics == K
+        assert cam.depth_scale == pytest.approx(0.0005, rel=1e-6)
+        assert cam.info()["serial"] == "5551234"
+        assert cam.info()["model"] == "Synthetic RealSense"
+        assert cam.settings["locked"] is False  # a recording's options are read-only
+        frames = _read_all(cam)
+        with pytest.raises(RobotIOError, match=f"end of recording {path}"):
+            cam.read()  # still the end, not a hang
+    assert len(frames) == len(depth)
+    scale = np.float32(cam._depth_scale)
+    for k, f in enumerate(frames):
+        assert f.color.dtype == np.uint8 and f.color.shape == (60, 80, 3)
+        np.testing.assert_array_equal(f.color, color[k])
+        np.testing.assert_array_equal(f.depth, depth[k].astype(np.float32) * scale)
+        assert np.all(f.depth[10:20, 30:45] == 0)
+        assert f.timestamp == pytest.approx(frame_timestamps_ms(5, FPS)[k] / 1000.0, abs=1e-9)
+        assert f.device == {"model": "Synthetic RealSense", "serial": "5551234"}
+        assert f.intrinsics == K
+
+
+def test_depth_is_aligned_to_color_with_both_intrinsics_and_the_baseline(tmp_path):
+    """A depth camera with twice the field of view, 5 cm to the left of the color camera,
+    sees a far plane (1.0 m) left of depth column 40 and a near one (0.8 m) right of it.
+    In color pixels the edge moves to column ~51 (computed below), not 40."""
+    h, w = 60, 64
+    Kd = Intrinsics(w, h, 30.0, 30.0, 31.5, 29.5)
+    Kc = Intrinsics(w, h, 60.0, 60.0, 31.5, 29.5)
+    scale = 0.0005
+    z16 = np.full((h, w), int(1.0 / scale), np.uint16)
+    z16[:, 40:] = int(0.8 / scale)
+    color = np.zeros((h, w, 3), np.uint8)
+    color[:, :, 1] = np.arange(w, dtype=np.uint8)[None, :]
+    T_color_depth = np.eye(4)
+    T_color_depth[0, 3] = 0.05  # p_color = p_depth + (5 cm, 0, 0)
+    path = write_rs_recording(
+        tmp_path / "baseline.db3",
+        np.stack([z16] * 3),
+        np.stack([color] * 3),
+        Kd,
+        Kc,
+        depth_scale=scale,
+        fps=FPS,
+        T_color_depth=T_color_depth,
+    )
+
+    def u_color(u_depth_edge: float, z: float) -> float:
+        x = (u_depth_edge - Kd.cx) / Kd.fx * z + 0.05
+        return Kc.fx * x / z + Kc.cx
+
+    far_right_edge = u_color(39.5, 1.0)  # right edge of the far plane's last column
+    near_left_edge = u_color(39.5, 0.8)
+    assert 50.0 < far_right_edge < near_left_edge < 52.0
+
+    with make_camera("realsense", {"file": str(path)}) as cam:
+        assert cam.intrinsics == Kc  # the color camera's, not the depth camera's
+        frames = _read_all(cam)
+    assert len(frames) == 3
+    for f in frames:
+        np.testing.assert_array_equal(f.color, color)  # color is never resampled
+        rows = slice(8, h - 8)  # clear of the top/bottom borders
+        far = f.depth[rows, 1 : int(far_right_edge) - 1]
+        near = f.depth[rows, int(near_left_edge) + 2 : w - 1]
+        assert far.size and near.size
+        np.testing.assert_allclose(far, 1.0, atol=1e-6)
+        np.testing.assert_allclose(near, 0.8, atol=1e-6)
+        # Unaligned depth would put the edge at column 40: columns 41..49 must read far.
+        assert np.all(np.isclose(f.depth[rows, 41:50], 1.0, atol=1e-6))
+
+
+# Intrinsics of the D435 sample's color stream as pyrealsense2 2.59 reads them from the
+# file (rs-enumerate-devices style: "640x480 p[319.939 239.183] f[613.204 613.419]
+# Brown Conrady [0 0 0 0 0]"), read once and hard-coded here; depth scale 0.001 m.
+D435_COLOR = Intrinsics(
+    640, 480, 613.2036743164062, 613.4193115234375, 319.9388427734375, 239.18299865722656
+)
+
+
+def test_real_d435_recording_plays_back_with_its_intrinsics():
+    assert D435_BAG.is_file(), f"missing test data {D435_BAG}"
+    with make_camera("realsense", {"file": str(D435_BAG)}) as cam:
+        k = cam.intrinsics
+        for name in ("fx", "fy", "cx", "cy"):
+            assert getattr(k, name) == pytest.approx(getattr(D435_COLOR, name), abs=1e-6), name
+        assert (k.width, k.height) == (640, 480)
+        assert cam.depth_scale == pytest.approx(0.001, rel=1e-6)
+        assert cam.info()["model"] == "Intel RealSense D435"
+        assert cam.info()["serial"] == "728612070259"
+        assert cam._align is not None  # depth (fx 390.4) and color (fx 613.2) differ: rs.align runs
+        frames = _read_all(cam)
+    assert len(frames) == 1
+    f = frames[0]
+    assert f.timestamp == pytest.approx(360.713523, abs=1e-6)  # the color frame's, in seconds
+    valid = f.depth > 0
+    assert 0.9 < valid.mean() < 1.0  # aligned depth covers the color image, with a few holes
+    assert 1.3 < float(np.median(f.depth[valid])) < 1.8  # a scene ~1.5 m away
+    assert float(f.depth.max()) < 10.0
+    assert 60 < float(f.color.mean()) < 200 and f.color.std() > 10  # a real image, not blank
+
+
+def test_missing_recording_is_a_clear_error(tmp_path):
+    cam = make_camera("realsense", {"file": str(tmp_path / "nope.db3")})
+    with pytest.raises(RobotIOError, match="nope.db3"):
+        cam.connect()
+    assert not cam.is_connected
+
+
+def test_recorder_refuses_bag_names(tmp_path):
+    K = Intrinsics(8, 6, 5.0, 5.0, 4.0, 3.0)
+    with pytest.raises(RobotIOError, match=r"\.db3"):
+        write_rs_recording(
+            tmp_path / "x.bag",
+            np.zeros((1, 6, 8), np.uint16),
+            np.zeros((1, 6, 8, 3), np.uint8),
+            K,
+            K,
+        )
+
+
+def _software_color_sensor(exposure_meta: int | None, wb_meta: int | None):
+    """A librealsense software color sensor with auto exposure / white balance on, and one
+    frame it produced (carrying the given metadata)."""
+    dev = rs.software_device()
+    sensor = dev.add_sensor("RGB Camera")
+    v = rs.video_stream()
+    v.type, v.index, v.uid, v.width, v.height, v.fps, v.bpp, v.fmt = (
+        rs.stream.color,
+        0,
+        1,
+        8,
+        6,
+        30,
+        3,
+        rs.format.rgb8,
+    )
+    k = rs.intrinsics()
+    k.width, k.height, k.fx, k.fy, k.ppx, k.ppy = 8, 6, 5.0, 5.0, 4.0, 3.0
+    v.intrinsics = k
+    profile = sensor.add_video_stream(v)
+    # rs.option_range(min, max, default, step) in pyrealsense2 2.59's positional order
+    # (it prints as "min-max/default [step]"); ranges of a D435 RGB camera.
+    sensor.add_option(rs.option.enable_auto_exposure, rs.option_range(0, 1, 1, 1), True)
+    sensor.add_option(rs.option.exposure, rs.option_range(1, 10000, 156, 1), True)
+    sensor.add_option(rs.option.enable_auto_white_balance, rs.option_range(0, 1, 1, 1), True)
+    sensor.add_option(rs.option.white_balance, rs.option_range(2800, 6500, 4600, 10), True)
+    sensor.set_option(rs.option.enable_auto_exposure, 1)
+    sensor.set_option(rs.option.enable_auto_white_balance, 1)
+    if exposure_meta is not None:
+        sensor.set_metadata(rs.frame_metadata_value.actual_exposure, exposure_meta)
+    if wb_meta is not None:
+        sensor.set_metadata(rs.frame_metadata_value.white_balance, wb_meta)
+    queue = rs.frame_queue(4, keep_frames=True)
+    sensor.open(profile)
+    sensor.start(queue)
+    pixels = np.zeros((6, 8, 3), np.uint8)
+    f = rs.software_video_frame()
+    f.pixels, f.stride, f.bpp, f.timestamp, f.frame_number = pixels, 24, 3, 33.3, 1
+    f.domain = rs.timestamp_domain.hardware_clock
+    f.profile = profile.as_video_stream_profile()
+    sensor.on_video_frame(f)
+    frame = queue.wait_for_frame(2000)
+    return dev, sensor, frame, pixels
+
+
+@pytest.mark.parametrize(
+    "meta, wanted, expect",
+    [
+        ((333, 5100), (0.0, 0.0), (333.0, 5100.0)),  # hold what auto-exposure converged to
+        ((333, 5100), (200.0, 3900.0), (200.0, 3900.0)),  # the config's values win
+        ((None, None), (0.0, 0.0), (156.0, 4600.0)),  # no metadata: the sensor's current values
+    ],
+)
+def test_lock_color_settings_switches_auto_off_and_holds_values(meta, wanted, expect):
+    dev, sensor, frame, _pixels = _software_color_sensor(*meta)
+    try:
+        settings = lock_color_settings(sensor, frame, *wanted)
+        assert sensor.get_option(rs.option.enable_auto_exposure) == 0
+        assert sensor.get_option(rs.option.enable_auto_white_balance) == 0
+        assert sensor.get_option(rs.option.exposure) == expect[0]
+        assert sensor.get_option(rs.option.white_balance) == expect[1]
+        assert settings == {"locked": True, "exposure": expect[0], "white_balance": expect[1]}
+    finally:
+        sensor.stop()
+        sensor.close()
+
+
+def test_live_camera_absent_is_a_clear_error():
+    cam = make_camera("realsense", {"serial": "000000000000"})
+    with pytest.raises(RobotIOError, match="000000000000"):
+        cam.connect()
+    assert not cam.is_connected
