@@ -19,7 +19,7 @@ $(STAMP): pyproject.toml scripts/setup-system.sh
 	touch $(STAMP)
 
 demo: setup
-	$(BIN)/robolabel demo --out $(DEMO)
+	$(BIN)/robolabel demo --out $(DEMO) --force
 
 # Default suite, then the slow-marked checks.
 test: setup

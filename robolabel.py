@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 import importlib
 import json
+import shutil
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -138,6 +139,9 @@ def demo(
     objects: Annotated[str, typer.Option(help="Comma-separated objects to place.")] = DEMO_OBJECTS,
     rounds: Annotated[int, typer.Option(help="Rounds per object.")] = 2,
     seed: Annotated[int, typer.Option(help="Simulator seed.")] = 0,
+    force: Annotated[
+        bool, typer.Option("--force", help="Replace the output of an earlier demo in --out.")
+    ] = False,
 ) -> None:
     """Run the whole pipeline on the simulator: collect a shelf-bin session, then the later
     stages, and print where everything is. Needs no hardware."""
@@ -147,7 +151,14 @@ def demo(
     from collector.runner import CollectConfig, collect
 
     console = Console()
+    marker = out / ".robolabel-demo"
+    if out.exists() and any(out.iterdir()):
+        if not (force and marker.exists()):
+            hint = "pass --force to replace it" if marker.exists() else "choose another --out"
+            raise SessionError(f"{out} already holds files; {hint}")
+        shutil.rmtree(out)
     out.mkdir(parents=True, exist_ok=True)
+    marker.write_text("written by `robolabel demo`; --force may replace this folder\n")
     session_dir = out / "session"
     cfg = CollectConfig(
         objects=[o.strip() for o in objects.split(",") if o.strip()],
