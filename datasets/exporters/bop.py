@@ -80,7 +80,7 @@ class BOPWriter:
         poses = {}
         for k, rec in enumerate(s.round_objects(), start=1):
             if isinstance(rec, dict) and "T_world_object" in rec:
-                poses[k] = np.asarray(rec["T_world_object"], np.float64)
+                poses[int(rec.get("mask_value", k))] = np.asarray(rec["T_world_object"], np.float64)
         gts, infos, masks = [], [], []
         insts = instances(mask, s.objects)
         T_camera_world = invert(s.T_world_camera)
