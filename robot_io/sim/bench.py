@@ -55,7 +55,7 @@ def bench_sim_frames(
         cam.world.place(list(objects), rng=np.random.default_rng(0))
         poses = bench_viewpoints(cam, max(frames, 1))
         cam.world.render_full(poses[0], cam.intrinsics)  # build the scene outside the timing
-        render_ms, sensor_ms, total_ms = [], [], []
+        render_ms, sensor_ms, total_ms, cast_ms = [], [], [], []
         for T in poses:
             t0 = time.perf_counter()
             r = cam.world.render_full(T, cam.intrinsics)
@@ -64,6 +64,7 @@ def bench_sim_frames(
             cam.sensor.color(r)
             t2 = time.perf_counter()
             render_ms.append((t1 - t0) * 1e3)
+            cast_ms.append(cam.world.last_raycast_s * 1e3)
             sensor_ms.append((t2 - t1) * 1e3)
             total_ms.append((t2 - t0) * 1e3)
     finally:
@@ -81,6 +82,7 @@ def bench_sim_frames(
             "sensor": float(np.median(sensor_ms)),
             "total": float(np.median(total_ms)),
         },
+        "raycast_ms": float(np.median(cast_ms)),  # the primary cast_rays call, part of render
         "ms_total_p90": float(np.percentile(total_ms, 90)),
         "target_ms": 30.0,
     }

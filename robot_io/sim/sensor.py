@@ -60,6 +60,7 @@ class SensorParams:
 
 
 _DEPTH_MODE = np.array([m.depth for m in MATERIALS.values()], np.uint8)
+_NO_RETURN = _DEPTH_MODE == DEPTH_NONE
 
 
 class SensorModel:
@@ -72,6 +73,7 @@ class SensorModel:
         n = width * height
         self._normal = self.rng.standard_normal(3 * n, dtype=np.float32)
         self._uniform = self.rng.random(3 * n, dtype=np.float32)
+        self._scaled_normal = self._normal * np.float32(params.depth_sigma(1.0))
         noise = self.rng.normal(0.0, params.color_sigma, 6 * n)
         self._color_noise = np.clip(np.rint(noise), -127, 127).astype(np.int16)
         self._blur_kernel = cv2.getGaussianKernel(3, max(params.blur_sigma, 1e-3))
@@ -93,16 +95,14 @@ class SensorModel:
         # edges: the exact depth jumps inside the 3x3 neighbourhood (also to "no hit")
         jump = cv2.morphologyEx(exact, cv2.MORPH_GRADIENT, _KERNEL3)
         u = self._slice(self._uniform, H * W).reshape(H, W)
-        bad = jump > p.edge_jump_m + p.edge_jump_rel * exact
+        bad = cv2.scaleAdd(exact, -p.edge_jump_rel, jump) > p.edge_jump_m
         bad &= u < p.edge_hole_prob
         bad |= u > 1.0 - p.dropout
-        mode = _DEPTH_MODE.take(r.material)
-        bad |= mode == DEPTH_NONE
-        z = exact * exact
-        z *= self._slice(self._normal, H * W).reshape(H, W)
-        z *= np.float32(p.depth_sigma_m * p.depth_noise_scale / 0.25)
-        z += exact  # exact + sigma(exact) * N(0, 1), sigma ~ exact^2
-        z[bad] = 0.0
+        bad |= _NO_RETURN.take(r.material)
+        z = exact * exact  # exact + sigma(exact) * N(0, 1), sigma ~ exact^2
+        z *= self._slice(self._scaled_normal, H * W).reshape(H, W)
+        z += exact
+        np.copyto(z, 0.0, where=bad)
         flat = z.ravel()
         o = int(self.rng.integers(0, H * W))
         if len(r.behind_idx):  # transparent: what lies behind, or nothing (in blotches)
@@ -112,13 +112,14 @@ class SensorModel:
             flat[r.behind_idx] = np.where(keep & (zb > 0), noisy, 0.0)
         if len(r.highlight_idx):  # strong highlights on specular materials
             sel = r.highlight > p.specular_threshold
-            sel &= mode.ravel()[r.highlight_idx] == DEPTH_SPECULAR
+            sel &= _DEPTH_MODE[r.material.ravel()[r.highlight_idx]] == DEPTH_SPECULAR
             idx = r.highlight_idx[sel]
             if len(idx):
                 uu = self._blotch.take((idx + o) % (H * W))
                 wrong = flat[idx] * (1.05 + 0.25 * uu / max(p.specular_outlier_prob, 1e-6))
                 flat[idx] = np.where(uu < p.specular_outlier_prob, wrong, 0.0)
-        z[(z < p.min_range) | (z > p.max_range)] = 0.0
+        cv2.threshold(z, p.min_range, 0.0, cv2.THRESH_TOZERO, dst=z)  # z <= min -> 0
+        cv2.threshold(z, p.max_range, 0.0, cv2.THRESH_TOZERO_INV, dst=z)  # z > max -> 0
         return z
 
     def color(self, r: Render) -> np.ndarray:

@@ -11,12 +11,17 @@ Passes: `begin_pass("background")` restores the nominal workcell pose and light;
 the world's seeded generator: `lighting_change` (global gain, color temperature and light
 direction change) and `background_shift_m` / `background_shift_deg` (a rigid displacement
 of the whole workcell and its objects about the workcell's floor center). The displacement
-is rendered by moving the camera by its inverse, so the scene is built once per placement.
+is rendered by moving the camera by its inverse.
+
+For speed the scene is rebuilt for every frame in camera coordinates (a few hundred
+triangles: well under a millisecond), so the 640x480 rays are one cached tensor instead of
+300k world-frame rays to compute; t_hit is then the z-depth (ray directions have z = 1).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import time
 from dataclasses import dataclass, field
 from functools import cache
 from typing import Any
@@ -126,6 +131,17 @@ def _atlas() -> tuple[np.ndarray, dict[str, int]]:
 
 
 @cache
+def _camera_rays(
+    width: int, height: int, fx: float, fy: float, cx: float, cy: float
+) -> tuple[o3d.core.Tensor, np.ndarray]:
+    """Rays from the camera center (camera frame) as an Open3D tensor (H*W, 6), and their
+    (H*W, 3) directions with z = 1, so t_hit is the z-depth."""
+    d = _camera_dirs(width, height, fx, fy, cx, cy).reshape(-1, 3)
+    rays = np.concatenate([np.zeros_like(d), d], axis=1)
+    return o3d.core.Tensor(rays), d
+
+
+@cache
 def _camera_dirs(width: int, height: int, fx: float, fy: float, cx: float, cy: float) -> np.ndarray:
     """(H*W, 1, 3) float32 camera-frame ray directions with z = 1 (so t_hit = z-depth)."""
     u, v = np.meshgrid(np.arange(width, dtype=np.float64), np.arange(height, dtype=np.float64))
@@ -183,7 +199,7 @@ class SimWorld:
         self.light = dataclasses.replace(self.nominal_light)
         self._dirty = True
         self._shade_key: tuple | None = None
-        self._origins: np.ndarray | None = None
+        self.last_raycast_s = 0.0  # seconds the last primary ray cast took
 
     # ------------------------------------------------------------------ conditions
 
@@ -411,17 +427,15 @@ class SimWorld:
         inst = np.concatenate([np.full(m.n_triangles, k, np.uint8) for k, m in geoms])
         n = mesh.n_triangles
         mat = np.array([MATERIAL_IDS[m] for m in mesh.materials])[mesh.tri_mat]
-        vertices = o3d.core.Tensor(mesh.vertices.astype(np.float32))
-        self._scene = o3d.t.geometry.RaycastingScene()
-        self._scene.add_triangles(vertices, o3d.core.Tensor(mesh.triangles.astype(np.uint32)))
+        # the scene is rebuilt in camera coordinates for every frame (cheaper than building
+        # 300k world-frame rays): keep the vertices and the triangle index tensors
+        self._vertices = mesh.vertices
+        self._triangles = o3d.core.Tensor(mesh.triangles.astype(np.uint32))
         is_transparent = np.array([MATERIALS[m].depth == DEPTH_TRANSPARENT for m in MATERIALS])
         opaque = np.flatnonzero(~is_transparent[mat])
-        self._opaque = None
+        self._opaque_triangles = None
         if len(opaque) < n:  # a second scene without the transparent triangles
-            self._opaque = o3d.t.geometry.RaycastingScene()
-            self._opaque.add_triangles(
-                vertices, o3d.core.Tensor(mesh.triangles[opaque].astype(np.uint32))
-            )
+            self._opaque_triangles = o3d.core.Tensor(mesh.triangles[opaque].astype(np.uint32))
             self._opaque_tri = np.append(opaque, n).astype(np.intp)
         tile = np.array([index[name] for name in mesh.tiles])[mesh.tri_tile]
         tile = np.append(tile, index["__sky__"])
@@ -477,60 +491,60 @@ class SimWorld:
         H, W = K.height, K.width
         # the world moved by `displacement` == the camera moved by its inverse
         T = invert(self.displacement) @ np.asarray(T_world_camera, dtype=np.float64)
-        origin = T[:3, 3].astype(np.float32)
-        dirs = cv2.transform(
-            _camera_dirs(W, H, K.fx, K.fy, K.cx, K.cy), T[:3, :3].astype(np.float32)
+        Tinv = invert(T)
+        vertices = o3d.core.Tensor(
+            (self._vertices @ Tinv[:3, :3].T + Tinv[:3, 3]).astype(np.float32)
         )
-        if self._origins is None or self._origins.shape != dirs.shape:
-            self._origins = np.empty_like(dirs)
-        self._origins[:] = origin
-        rays = cv2.merge([self._origins, dirs]).reshape(-1, 6)
-        dirs = dirs.reshape(-1, 3)
-        ans = self._scene.cast_rays(
-            o3d.core.Tensor.from_numpy(rays), nthreads=int(self.conditions["threads"])
-        )
+        scene = o3d.t.geometry.RaycastingScene()
+        scene.add_triangles(vertices, self._triangles)
+        self._scene = scene
+        self._opaque = None
+        if self._opaque_triangles is not None:
+            self._opaque = o3d.t.geometry.RaycastingScene()
+            self._opaque.add_triangles(vertices, self._opaque_triangles)
+        rays, dirs_cam = _camera_rays(W, H, K.fx, K.fy, K.cx, K.cy)
+        t0 = time.perf_counter()
+        ans = scene.cast_rays(rays, nthreads=int(self.conditions["threads"]))
+        self.last_raycast_s = time.perf_counter() - t0
         t_hit = ans["t_hit"].numpy()
-        tri = ans["primitive_ids"].numpy().astype(np.intp)
-        np.minimum(tri, self._n_tri, out=tri)  # misses -> the sky entry
+        tri = ans["primitive_ids"].numpy().astype(np.intp)  # misses: 2**32-1, clipped to sky
         bary = ans["primitive_uvs"].numpy()
         b1, b2 = bary[:, 0], bary[:, 1]  # strided views: cheaper than splitting
         depth = t_hit.reshape(H, W)
         cv2.threshold(depth, 1e6, 0.0, cv2.THRESH_TOZERO_INV, dst=depth)  # misses (inf) -> 0
-        instance = self._inst.take(tri).reshape(H, W)
-        material = self._mat.take(tri).reshape(H, W)
+        instance = self._inst.take(tri, mode="clip").reshape(H, W)
+        material = self._mat.take(tri, mode="clip").reshape(H, W)
 
-        uv = self._uv0.take(tri)
-        uv += b1 * self._uv1.take(tri)
-        uv += b2 * self._uv2.take(tri)
+        uv = self._uv0.take(tri, mode="clip")
+        uv += b1 * self._uv1.take(tri, mode="clip")
+        uv += b2 * self._uv2.take(tri, mode="clip")
         albedo = cv2.remap(
             self._atlas, uv.view(np.float32).reshape(H, W, 2), None, cv2.INTER_NEAREST
         )
         light = self.light
         Ls = invert(self.displacement)[:3, :3] @ light.direction
-        shade = self._shade_table(Ls).take(tri).view(np.uint8).reshape(H, W, 4)
+        shade = self._shade_table(Ls).take(tri, mode="clip").view(np.uint8).reshape(H, W, 4)
         color4 = cv2.multiply(albedo, shade, scale=1.0 / 128)
         color = cv2.cvtColor(color4, cv2.COLOR_RGBA2RGB)
 
-        special = np.flatnonzero(self._flags.take(tri))
+        special = np.flatnonzero(self._flags.take(tri, mode="clip"))
         flat = color.reshape(-1, 3)
         behind_idx = np.zeros(0, np.intp)
         behind = np.zeros(0, np.float32)
         hl_idx = np.zeros(0, np.intp)
         hl = np.zeros(0, np.float32)
         if len(special):
-            f = self._flags[tri[special]]
+            f = self._flags[tri[special]]  # never a miss: the sky has no flags
             behind_idx = special[(f & 2) > 0]
             hl_idx = special[(f & 1) > 0]
             gain = np.asarray(light.rgb, np.float32) * np.float32(light.gain)
             if len(behind_idx) and self._opaque is not None:
                 # transparent first: bend the ray and look behind; highlights sit on top
-                col, behind = self._see_through(
-                    behind_idx, tri, b1, b2, dirs, t_hit, origin, T, gain
-                )
+                col, behind = self._see_through(behind_idx, tri, b1, b2, dirs_cam, t_hit, T, gain)
                 flat[behind_idx] = col
             if len(hl_idx):
                 n = self._smooth_normals(tri[hl_idx], b1[hl_idx], b2[hl_idx])
-                d = dirs[hl_idx].astype(np.float64)
+                d = dirs_cam[hl_idx].astype(np.float64) @ T[:3, :3].T  # scene frame
                 v = -d / np.linalg.norm(d, axis=1, keepdims=True)
                 n *= np.where(np.sum(n * v, axis=1, keepdims=True) < 0, -1.0, 1.0)
                 h = v + Ls
@@ -551,18 +565,18 @@ class SimWorld:
         n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-9)
         return n
 
-    def _see_through(self, idx, tri, b1, b2, dirs, t_hit, origin, T, gain):
-        """Color of transparent pixels `idx` from a bent secondary ray into the opaque scene,
-        and the z-depth (camera frame) of what that ray hit (0 if nothing)."""
-        n = self._smooth_normals(tri[idx], b1[idx], b2[idx])
-        d = dirs[idx].astype(np.float64)
+    def _see_through(self, idx, tri, b1, b2, dirs_cam, t_hit, T, gain):
+        """Color of transparent pixels `idx` from a bent secondary ray into the opaque scene
+        (camera frame), and the z-depth of what that ray hit (0 if nothing)."""
+        n = self._smooth_normals(tri[idx], b1[idx], b2[idx]) @ T[:3, :3]  # to camera frame
+        d = dirs_cam[idx].astype(np.float64)
         dn = d / np.linalg.norm(d, axis=1, keepdims=True)
         cos = np.sum(n * dn, axis=1, keepdims=True)
         n = np.where(cos > 0, -n, n)
         cos = np.abs(cos)
         d2 = dn - 0.35 * (n + cos * dn)  # bend by the normal's part across the ray
         d2 /= np.linalg.norm(d2, axis=1, keepdims=True)
-        p = origin + d * t_hit[idx][:, None]
+        p = d * t_hit[idx][:, None]
         rays = np.concatenate([p + 1e-4 * d2, d2], axis=1).astype(np.float32)
         ans = self._opaque.cast_rays(
             o3d.core.Tensor(rays), nthreads=int(self.conditions["threads"])
@@ -580,6 +594,5 @@ class SimWorld:
         col = behind.astype(np.float32) * shade * gain * tint * 0.92
         col += fresnel * 200.0 * self.light.gain
         hit = np.isfinite(t2)
-        p2 = p + d2 * np.where(hit, t2, 0.0)[:, None]
-        z = (p2 - T[:3, 3]) @ T[:3, 2]
+        z = p[:, 2] + d2[:, 2] * np.where(hit, t2, 0.0)
         return np.clip(col, 0, 255).astype(np.uint8), np.where(hit, z, 0.0).astype(np.float32)
