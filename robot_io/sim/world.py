@@ -7,8 +7,8 @@ materials; rays through a transparent object are bent and cast again into the op
 of the scene, so the pixel shows (tinted, distorted) what lies behind it.
 
 Passes: `begin_pass("background")` restores the nominal workcell pose and light;
-`begin_pass("round")` applies the configured conditions, drawn fresh for every round from
-the world's seeded generator: `lighting_change` (global gain, color temperature and light
+`begin_pass("round", index)` applies the configured conditions, drawn for every round from
+(seed, round index): `lighting_change` (global gain, color temperature and light
 direction change) and `background_shift_m` / `background_shift_deg` (a rigid displacement
 of the whole workcell and its objects about the workcell's floor center). The displacement
 is rendered by moving the camera by its inverse.
@@ -48,11 +48,10 @@ from robot_io.sim.objects import (
 from robot_io.sim.workcells import WorkcellModel, build_workcell
 from robot_io.types import Intrinsics, WorkcellSpec
 
-INVALID_ID = 0xFFFFFFFF  # RaycastingScene's id of "no hit"
 SKY_RGB = (92.0, 92.0, 98.0)  # what a ray that leaves the scene sees
 ATLAS_COLS = 16
-PLACE_GAP = 0.005
-SHINY = 0.3  # materials with at least this specular weight get per-pixel highlights  # minimum clearance between objects and from the walls (m)
+PLACE_GAP = 0.005  # minimum clearance between objects and from the walls (m)
+SHINY = 0.3  # materials with at least this specular weight get per-pixel highlights
 
 
 @dataclass
@@ -478,7 +477,9 @@ class SimWorld:
             self._shade_key = key
         return self._shade_u32
 
-    def render(self, T_world_camera: np.ndarray, intrinsics: Intrinsics):
+    def render(
+        self, T_world_camera: np.ndarray, intrinsics: Intrinsics
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(color uint8 (H, W, 3), exact depth float32 (H, W) m, instance uint8 (H, W))."""
         r = self.render_full(T_world_camera, intrinsics)
         return r.color, r.depth, r.instance
@@ -497,7 +498,6 @@ class SimWorld:
         )
         scene = o3d.t.geometry.RaycastingScene()
         scene.add_triangles(vertices, self._triangles)
-        self._scene = scene
         self._opaque = None
         if self._opaque_triangles is not None:
             self._opaque = o3d.t.geometry.RaycastingScene()
