@@ -29,8 +29,12 @@ millimeters (or 100 um units) and leaves as float32 meters, 0 = no return.
   RobotIOError("... end of recording FILE"). Repeat stays on inside the player: without it,
   OpenNI2 2.2's player thread spins a core after the end of file. Seeking is never used
   (it deadlocks in playback).
-- disconnect() waits 0.2 s between stopping the streams and closing them (closing right
-  after stop() can crash the Dummy driver).
+- uri "" opens the first device OpenNI2 lists, leaving out recordings and `Dummy`, which
+  OpenNI2 keeps listing once a process opened them (see `device_uris`).
+- disconnect() waits 0.2 s between stopping the streams and closing them (as the Dummy
+  driver needs), and closes a file device no sooner than 0.25 s after opening it: OpenNI2
+  2.2's player thread, closed before it started, is killed instead of joined, and the
+  runtime then segfaults at exit (seen here in about half of the runs of an open+close).
 """
 
 from __future__ import annotations
@@ -401,7 +405,9 @@ class OpenNI2Camera(Camera):
             if ready is None:
                 if c.file:
                     raise RobotIOError(
-                        f"{self} produced no {'/'.join(need)} frame within {c.timeout_s} s from {c.file}"
+                        f"{self} produced no {'/'.join(need)} frame within {c.timeout_s} s from {c.file} "
+                        "(OpenNI2's player hands out no frames for a stream recorded without a "
+                        "cropping property, e.g. the Dummy device's)"
                     )
                 raise ConnectionLostError(
                     f"{self} sent no {'/'.join(need)} frame within {c.timeout_s} s"
