@@ -187,8 +187,8 @@ def collect(
     with arm, camera:
         camera.follow(arm, T_tool_camera)
         check_grid(grid, arm, T_tool_camera)  # refuse before creating anything
-        session = Session.create(out, _session_meta(cfg, workcell, camera, grid, T_tool_camera))
         operator = make_operator(cfg.auto_place, camera, cfg.seed, ask)
+        session = Session.create(out, _session_meta(cfg, workcell, camera, grid, T_tool_camera))
         return SessionRunner(
             session, arm, camera, operator, grid, Plan.from_config(cfg, grid), progress
         ).run()
