@@ -1,0 +1,205 @@
+"""The labeler config: typed dataclasses, loaded from TOML ([label] sections), hashed.
+
+    [label.pipeline2d]  image registration and colour/depth differencing
+    [label.pipeline3d]  background model, distance field, ICP, distance threshold
+    [label.fuse]        how the two masks become one
+    [label.quality]     the per-frame score and the rejection threshold
+
+`robolabel config show` prints every default. The config hash (sha256 of the canonical JSON
+of the whole config) goes into run.json and every label.json, so a relabel can tell
+whether a label was made with the same settings.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from labeler.errors import LabelError
+
+LABELER_VERSION = "0.1.0"
+
+
+@dataclass
+class Pipeline2DConfig:
+    """Register the object frame to its background frame, then difference them."""
+
+    # ECC registration, coarse to fine: image widths of the pyramid levels (the last one is
+    # the finest level ECC runs on; the warp is scaled up to full resolution).
+    ecc_levels: list[int] = field(default_factory=lambda: [160, 320])
+    ecc_motion: str = "affine"  # translation, euclidean, affine
+    ecc_iterations: int = 40
+    ecc_eps: float = 1e-5
+    ecc_gauss: int = 3
+    ecc_max_shift_px: float = 30.0  # a larger full-resolution shift is a failed registration
+    ecc_min_cc: float = 0.6  # ECC correlation below this: registration failed
+    # colour differencing: per-pixel distances divided by their robust (MAD) spread over the
+    # frame; a pixel is foreground above `color_k` spreads (and above the absolute floors)
+    color_k: float = 6.0
+    # residual misregistration (px) tolerated: each frame pixel is compared with the range of
+    # background values in this radius (one more after a background-motion compensation)
+    tolerance_px: int = 1
+    chroma_min: float = 0.035  # rg-chromaticity distance floor
+    value_min: float = 0.10  # relative brightness change floor (after gain compensation)
+    alpha_min: float = 0.5  # colour change below this share of the local max is blur spill
+    # depth differencing: |d - d_bg| above max(depth_k * sigma(z), depth_min_m)
+    depth_k: float = 4.0
+    depth_min_m: float = 0.004
+    depth_noise_a: float = 0.0008  # sigma(z) floor = a + b z^2 (m); raised by the measured noise
+    depth_noise_b: float = 0.002
+    depth_slope_px: float = 1.0  # residual misregistration tolerated on steep surfaces (px)
+    # depth that vanished where the background had it (objects with no return): weight of
+    # that cue relative to a colour change at threshold
+    vanished_weight: float = 0.8
+    open_px: int = 1
+    close_px: int = 2
+    min_component_frac: float = 0.00015  # components smaller than this fraction of the image go
+
+
+@dataclass
+class Pipeline3DConfig:
+    """Points to the workcell frame, align to the background model, distance, project."""
+
+    model_voxel_m: float = 0.003  # voxel filter of the fused background model
+    field_voxel_m: float = 0.002  # distance field resolution
+    field_margin_m: float = 0.04  # field box = model interior box grown by this
+    field_clamp_m: float = 0.03  # distances beyond this are stored as this
+    fg_distance_m: float = 0.006  # a point farther than this from the model is foreground
+    noise_k: float = 3.0  # ... and farther than noise_k * sigma(z) of the depth noise
+    # the workcell interior box (workcell frame) grown by this is where objects may be
+    interior_margin_m: float = 0.01
+    # ICP: run only when the frame disagrees with the model at the arm's pose
+    icp: str = "auto"  # auto, always, never
+    icp_trigger_m: float = 0.0025  # median background residual that triggers ICP
+    icp_voxel_m: float = 0.01
+    icp_max_corr_m: list[float] = field(default_factory=lambda: [0.04, 0.02, 0.008])
+    icp_iterations: int = 30
+    icp_min_fitness: float = 0.5  # fraction of frame points with a model point near them
+    icp_max_rmse_m: float = 0.006
+    icp_max_motion_m: float = 0.05
+    icp_degenerate_eig: float = 0.04  # smallest eigenvalue of the scaled normal matrix
+    densify_px: int = 5  # holes in the depth: the 3D mask is a vote in this window
+    densify_vote: float = 0.5  # fraction of the window's valid pixels that must be foreground
+    open_px: int = 1
+    close_px: int = 2
+    min_component_frac: float = 0.00015
+
+
+@dataclass
+class FuseConfig:
+    """Where depth is valid the 3D decision leads; where it is missing, 2D decides."""
+
+    # 3D evidence counts this much more than 2D evidence when both exist
+    weight3d: float = 2.0
+    # after ICP moved the background by more than this, 2D differencing is not trusted
+    # where depth is valid (the background frame no longer matches)
+    moved_m: float = 0.006
+    # thin objects: where 3D sees a small positive offset from the model and 2D sees a
+    # change, the pixel is foreground
+    thin_max_m: float = 0.012
+    # a component is kept when 3D supports this share of it, or it is mostly without depth,
+    # or its points sit lift above the model (max(lift_min_m, lift_factor x the mean
+    # distance of background points)), or (background not moved) its mean chroma score is
+    # at least strong_chroma
+    support3d_frac: float = 0.05
+    lift_min_m: float = 0.0018
+    lift_factor: float = 2.2
+    strong_chroma: float = 1.5
+    min_component_frac: float = 0.0002
+    fill_holes: bool = True
+
+
+@dataclass
+class QualityConfig:
+    """Per-frame score in [0, 1]; frames below `min_quality` are rejected, not trained on."""
+
+    min_quality: float = 0.5
+    min_pixels: int = 60  # a mask smaller than this is 'no object found'
+    max_fraction: float = 0.5  # a mask larger than this fraction of the image is implausible
+    agreement_floor: float = 0.5  # 2D/3D agreement IoU that maps to a score of 0
+    min_valid_depth: float = 0.02  # fraction of pixels with depth
+
+
+@dataclass
+class LabelerConfig:
+    pipeline2d: Pipeline2DConfig = field(default_factory=Pipeline2DConfig)
+    pipeline3d: Pipeline3DConfig = field(default_factory=Pipeline3DConfig)
+    fuse: FuseConfig = field(default_factory=FuseConfig)
+    quality: QualityConfig = field(default_factory=QualityConfig)
+    # pre-scanned background model (a .ply point cloud in workcell coordinates) instead of
+    # the one fused from the background pass; None = fuse from the session
+    model_file: str | None = None
+    # interior box of the workcell, [[xmin, ymin, zmin], [xmax, ymax, zmax]] in workcell
+    # coordinates; None = from session.json's workcell size. A pre-scanned model that lacks
+    # faces (APC bin models have no floor or back wall) says which here:
+    interior: list[list[float]] | None = None
+    open_faces_margin_m: dict[str, float] = field(default_factory=dict)  # e.g. {"zmin": 0.01}
+    # without a background frame only the 3D pipeline can run: reject such frames (True), or
+    # accept 3D-only labels (sessions with a pre-scanned model and no background pass)
+    require_background_frame: bool = True
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    def hash(self) -> str:
+        return config_hash(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> LabelerConfig:
+        d = dict(d)
+        sections = {
+            "pipeline2d": Pipeline2DConfig,
+            "pipeline3d": Pipeline3DConfig,
+            "fuse": FuseConfig,
+            "quality": QualityConfig,
+        }
+        kwargs: dict[str, Any] = {}
+        for name, typ in sections.items():
+            kwargs[name] = _section(typ, d.pop(name, {}), f"label.{name}")
+        known = {f.name for f in dataclasses.fields(cls)} - set(sections)
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise LabelError(
+                f"unknown [label] key(s) {unknown}; known: {sorted(known | set(sections))}"
+            )
+        kwargs.update(d)
+        return cls(**kwargs)
+
+
+def _section(typ: type, values: dict[str, Any], name: str) -> Any:
+    if not isinstance(values, dict):
+        raise LabelError(f"[{name}] must be a table of settings, got {values!r}")
+    known = {f.name for f in dataclasses.fields(typ)}
+    unknown = sorted(set(values) - known)
+    if unknown:
+        raise LabelError(f"unknown [{name}] key(s) {unknown}; known: {sorted(known)}")
+    return typ(**values)
+
+
+def canonical_json(obj: Any) -> str:
+    return json.dumps(obj, sort_keys=True, separators=(",", ":"), default=str)
+
+
+def config_hash(config: LabelerConfig) -> str:
+    """sha256 hex of the canonical JSON of the full config."""
+    return hashlib.sha256(canonical_json(config.to_dict()).encode()).hexdigest()
+
+
+def load_config(path: Path | None) -> LabelerConfig:
+    """The defaults, updated by the [label] table of a TOML file (when given)."""
+    if path is None:
+        return LabelerConfig()
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise LabelError(f"{path}: config file not found") from None
+    except tomllib.TOMLDecodeError as e:
+        raise LabelError(f"{path}: not valid TOML ({e})") from None
+    section = data.get("label", data)
+    return LabelerConfig.from_dict(section)

@@ -1,0 +1,144 @@
+"""fuse: one mask from the 2D and 3D evidence, with a per-pixel confidence.
+
+- Where depth is valid the 3D decision leads: a point off the background model (inside the
+  workcell) is foreground whatever 2D says.
+- A valid-depth point the 3D pipeline calls background is still foreground when 2D sees a
+  change that shading cannot explain (chromaticity, or a depth step against the background
+  frame of the same view): thin objects lying flat (3D cannot separate 3 mm from noise),
+  the bottom of an object where it touches the floor, transparent objects (the sensor sees
+  through them, so 3D sees the background behind). A brightness-only change there is
+  shading (a changed light) and is ignored.
+- Where depth is missing, 2D decides (including brightness and vanished depth); where 2D is
+  silent, the 3D vote of the valid pixels around the hole fills it (holes along edges).
+- If the background moved and 2D could not be compensated for it, 2D only fills holes next
+  to 3D foreground.
+- Keep the components that belong to the placed object: inside the projected workcell
+  interior, above a minimum size; fill holes inside them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import cv2
+import numpy as np
+
+from labeler.config import FuseConfig
+from labeler.pipeline2d import Result2D
+from labeler.pipeline3d import Result3D, _disk, clean_mask, densify
+
+
+@dataclass
+class Fused:
+    mask: np.ndarray  # (H, W) bool
+    confidence: np.ndarray  # (H, W) uint8 0..255
+    stats: dict[str, Any] = field(default_factory=dict)
+
+
+def fill_holes(mask: np.ndarray) -> np.ndarray:
+    """Fill background regions fully enclosed by the mask."""
+    m = mask.astype(np.uint8)
+    n, lab, st, _ = cv2.connectedComponentsWithStats(1 - m, connectivity=4)
+    if n <= 2:
+        return mask
+    H, W = mask.shape
+    x, y, w, h = (st[:, i] for i in range(4))
+    border = (x == 0) | (y == 0) | (x + w == W) | (y + h == H)
+    hole = ~border
+    hole[0] = False
+    # label 0 is the mask itself (it was 0 in the inverted image)
+    return mask | hole[lab]
+
+
+def keep_components(
+    mask: np.ndarray, roi: np.ndarray | None, min_area: int
+) -> tuple[np.ndarray, int]:
+    """Components of at least min_area pixels that lie mostly inside the ROI."""
+    n, lab, st, _ = cv2.connectedComponentsWithStats(mask.astype(np.uint8), connectivity=8)
+    if n <= 1:
+        return mask, 0
+    keep = np.zeros(n, bool)
+    keep[1:] = st[1:, cv2.CC_STAT_AREA] >= min_area
+    if roi is not None:
+        inside = np.bincount(lab[roi].ravel(), minlength=n)
+        keep &= inside >= 0.5 * st[:, cv2.CC_STAT_AREA]
+    return keep[lab], int(keep.sum())
+
+
+def fuse(
+    r2: Result2D | None,
+    r3: Result3D,
+    roi: np.ndarray | None,
+    cfg: FuseConfig,
+    moved_uncompensated: bool = False,
+    compensated: bool = False,
+) -> Fused:
+    H, W = r3.mask.shape
+    valid = r3.valid
+    pos3 = r3.evidence > 0
+    min_area = max(int(cfg.min_component_frac * H * W), 1)
+    if r2 is None:
+        raw = r3.mask.copy()
+        conf = np.clip(np.abs(r3.evidence) * 255, 0, 255).astype(np.uint8)
+        conf[~valid] = 0
+        mask, n = keep_components(raw, roi, min_area)
+    else:
+        # where depth is missing: 2D (any cue), else the 3D vote of the surrounding points
+        hole_fill = densify(pos3, valid, 5)
+        if moved_uncompensated:
+            near3 = cv2.dilate(r3.mask.astype(np.uint8), _disk(3)) > 0
+            two_d_valid = np.zeros_like(valid)
+            two_d_missing = (r2.score > 1.0) & near3
+        else:
+            two_d_valid = np.maximum(r2.chroma_score, r2.depth_score) > 1.0
+            two_d_missing = r2.score > 1.0
+        raw = np.where(valid, pos3 | two_d_valid, two_d_missing | hole_fill)
+        if roi is not None:
+            raw &= roi
+        raw = clean_mask(raw, 1, 2, 0)
+        # confidence: margin of the deciding cue
+        c3 = np.clip(np.abs(r3.evidence), 0, 1)
+        c2 = np.clip(np.abs(r2.score - 1.0), 0, 1)
+        conf_f = np.where(
+            valid & pos3, np.maximum(c3, 0.5), np.where(valid, np.maximum(c3, c2), c2)
+        )
+        conf = (conf_f * 255).astype(np.uint8)
+        mask, n = keep_components(raw, roi, min_area)
+        mask, n = _supported(mask, r2, r3, cfg, compensated)
+    if cfg.fill_holes:
+        mask = fill_holes(mask)
+    conf = np.where(mask, np.maximum(conf, 1), conf).astype(np.uint8)
+    return Fused(mask, conf, {"components": n, "pixels": int(mask.sum())})
+
+
+def _supported(
+    mask: np.ndarray, r2: Result2D, r3: Result3D, cfg: FuseConfig, compensated: bool
+) -> tuple[np.ndarray, int]:
+    """Keep the components that belong to a placed object: those the 3D pipeline supports,
+    those mostly without depth (2D's domain), those lifted off the background surface
+    (thin objects: their points sit a few mm off the model, background points do not), and
+    unless the background moved, those with a strong colour change (transparent objects:
+    the sensor sees the background through them)."""
+    n, lab, st, _ = cv2.connectedComponentsWithStats(mask.astype(np.uint8), connectivity=8)
+    if n <= 1:
+        return mask, 0
+    valid = r3.valid
+    area = st[:, cv2.CC_STAT_AREA].astype(np.float64)
+    flat = lab.ravel()
+    n_valid = np.bincount(flat, weights=valid.ravel(), minlength=n)
+    n_pos3 = np.bincount(flat, weights=(r3.evidence > 0).ravel(), minlength=n)
+    sum_d = np.bincount(flat, weights=np.where(valid, r3.distance, 0).ravel(), minlength=n)
+    sum_c = np.bincount(flat, weights=r2.chroma_score.ravel(), minlength=n)
+    bg = valid & ~mask
+    bg_d = float(r3.distance[bg].mean()) if bg.any() else 0.0
+    lift = max(cfg.lift_min_m, cfg.lift_factor * bg_d)
+    mean_d = sum_d / np.maximum(n_valid, 1)
+    keep = (
+        (n_pos3 >= np.maximum(cfg.support3d_frac * area, 5))
+        | (n_valid < 0.5 * area)
+        | ((mean_d >= lift) & (n_valid > 0))
+    )
+    keep |= sum_c / area >= (cfg.strong_chroma * (1.5 if compensated else 1.0))
+    keep[0] = False
+    return keep[lab], int(keep.sum())

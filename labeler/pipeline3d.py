@@ -1,0 +1,350 @@
+"""pipeline3d: frame points to the workcell frame, ICP to the background model when the
+background moved, distance to the model from the precomputed field, back to a mask.
+
+The frame's points go to workcell coordinates with T_workcell_camera = inv(T_world_workcell)
+@ T_world_camera. If their median distance to the model (over the points that are near it)
+is above the noise, the background moved: point-to-plane ICP (legacy Open3D, Tukey loss,
+coarse-to-fine correspondence distances) seeded with the arm's pose aligns them. The
+alignment is checked: enough overlap (fitness), a small residual (RMSE), a plausible motion,
+and a well-conditioned normal matrix (a model that is mostly two parallel walls lets ICP
+slide along them; then the alignment is refused and the arm's pose kept). A point farther
+from the model than max(fg_distance_m, noise_k * sigma) and inside the keep box is
+foreground; the points are pixels, so the mask comes directly from them.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from functools import lru_cache
+from typing import Any
+
+import cv2
+import numpy as np
+
+from labeler.background import BackgroundModel
+from labeler.config import Pipeline3DConfig
+from robot_io.types import Intrinsics, RGBDFrame
+
+
+@dataclass
+class Result3D:
+    """mask: (H, W) bool foreground (densified over depth holes, cleaned).
+    evidence: (H, W) float32, > 0 foreground, < 0 background, 0 = no depth (undecided);
+    in units of the threshold: (distance - thr) / thr, -1 outside the keep box.
+    valid: (H, W) bool pixels with depth. distance: (H, W) float32 m (0 without depth).
+    T_correction: (4, 4) ICP correction in the workcell frame (identity if not run/refused).
+    """
+
+    mask: np.ndarray
+    evidence: np.ndarray
+    valid: np.ndarray
+    distance: np.ndarray
+    T_correction: np.ndarray
+    stats: dict[str, Any] = field(default_factory=dict)
+    failure: str | None = None
+    timing_ms: dict[str, float] = field(default_factory=dict)
+
+
+@lru_cache(maxsize=8)
+def _rays(K: Intrinsics) -> tuple[np.ndarray, np.ndarray]:
+    """(H*W,) float32 x/z and y/z of every pixel center, row-major."""
+    u, v = np.meshgrid(np.arange(K.width), np.arange(K.height))
+    rx = ((u - K.cx) / K.fx).astype(np.float32).ravel()
+    ry = ((v - K.cy) / K.fy).astype(np.float32).ravel()
+    return rx, ry
+
+
+def camera_points(depth: np.ndarray, K: Intrinsics) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(N, 1, 3) float32 camera-frame points of the valid-depth pixels, their (N,) flat pixel
+    indices and (N,) depths (m)."""
+    flat = depth.ravel()
+    idx = np.flatnonzero(flat > 0)
+    z = flat[idx]
+    rx, ry = _rays(K)
+    cam = np.empty((len(idx), 1, 3), np.float32)
+    cam[:, 0, 0] = rx[idx] * z
+    cam[:, 0, 1] = ry[idx] * z
+    cam[:, 0, 2] = z
+    return cam, idx, z
+
+
+def transform_points(pts: np.ndarray, T: np.ndarray) -> np.ndarray:
+    """(N, 3) float32 points moved by a (4, 4) pose (cv2.transform: much faster than a
+    NumPy (N, 3) @ (3, 3) product)."""
+    if len(pts) == 0:
+        return np.zeros((0, 3), np.float32)
+    out = cv2.transform(
+        np.ascontiguousarray(pts, np.float32).reshape(-1, 1, 3), T[:3].astype(np.float32)
+    )
+    return out.reshape(-1, 3)
+
+
+def frame_points(
+    depth: np.ndarray, K: Intrinsics, T_model_camera: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(N, 3) float32 model-frame points of the valid-depth pixels, their (N,) flat pixel
+    indices and (N,) depths (m)."""
+    cam, idx, z = camera_points(depth, K)
+    return transform_points(cam, T_model_camera), idx, z
+
+
+def inside_box(pts: np.ndarray, box: np.ndarray) -> np.ndarray:
+    """(N,) bool: (N, 3) or (N, 1, 3) points strictly inside the (2, 3) box."""
+    q = np.ascontiguousarray(pts, np.float32).reshape(-1, 1, 3)
+    lo = tuple(float(v) for v in np.nextafter(box[0].astype(np.float32), np.float32(np.inf)))
+    hi = tuple(float(v) for v in np.nextafter(box[1].astype(np.float32), np.float32(-np.inf)))
+    return cv2.inRange(q, lo, hi).reshape(-1) > 0
+
+
+def background_residual(dist: np.ndarray, near: float) -> tuple[float, float]:
+    """(median distance of the points within `near` of the model, fraction of such points)."""
+    m = dist < near
+    if not m.any():
+        return float("inf"), 0.0
+    return float(np.median(dist[m])), float(m.mean())
+
+
+def normal_matrix_eigs(src: np.ndarray, normals: np.ndarray) -> np.ndarray:
+    """Eigenvalues (ascending) of the scaled point-to-plane normal matrix (6x6, trace 2).
+
+    Each correspondence contributes J = [((p - c) x n) / L, n] with c the centroid and L the
+    RMS radius of the points: rotation and translation in comparable units. A direction
+    the correspondences do not constrain (sliding along parallel walls) gives an eigenvalue
+    near 0; a well-constrained alignment has every eigenvalue a fair share of the trace.
+    """
+    if len(src) < 6:
+        return np.zeros(6)
+    c = src.mean(axis=0)
+    q = src - c
+    L = float(np.sqrt((q**2).sum(axis=1).mean())) or 1.0
+    J = np.hstack([np.cross(q, normals) / L, normals])
+    H = J.T @ J / len(src)
+    return np.linalg.eigvalsh(H)
+
+
+def run_icp(
+    pts: np.ndarray, model: BackgroundModel, cfg: Pipeline3DConfig
+) -> tuple[np.ndarray, dict[str, Any], str | None]:
+    """Align (N, 3) model-frame frame points to the model. Returns (T_correction, stats,
+    failure reason or None). T_correction is the identity when the alignment is refused."""
+    import open3d as o3d
+
+    reg = o3d.pipelines.registration
+    target = model.icp_target(cfg.icp_voxel_m)
+    lo, hi = model.field.origin, model.field.upper
+    near = pts[np.all((pts > lo) & (pts < hi), axis=1)]
+    source = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(near.astype(np.float64)))
+    source = source.voxel_down_sample(cfg.icp_voxel_m)
+    stats: dict[str, Any] = {"icp_ran": True, "icp_points": len(source.points)}
+    if len(source.points) < 50:
+        return (
+            np.eye(4),
+            stats,
+            f"ICP did not converge: only {len(source.points)} frame points near the model",
+        )
+    T = np.eye(4)
+    result = None
+    for max_corr in cfg.icp_max_corr_m:
+        est = reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=max_corr))
+        result = reg.registration_icp(
+            source,
+            target,
+            max_corr,
+            T,
+            est,
+            reg.ICPConvergenceCriteria(
+                relative_fitness=1e-6, relative_rmse=1e-6, max_iteration=cfg.icp_iterations
+            ),
+        )
+        T = np.asarray(result.transformation)
+    assert result is not None
+    corr = np.asarray(result.correspondence_set)
+    src = np.asarray(source.points)
+    src_t = src @ T[:3, :3].T + T[:3, 3]
+    eig = (
+        normal_matrix_eigs(src_t[corr[:, 0]], np.asarray(target.normals)[corr[:, 1]])
+        if len(corr)
+        else np.zeros(6)
+    )
+    motion = float(np.linalg.norm(T[:3, 3]))
+    angle = float(np.degrees(np.arccos(np.clip((np.trace(T[:3, :3]) - 1) / 2, -1, 1))))
+    stats.update(
+        icp_fitness=round(float(result.fitness), 4),
+        icp_rmse=round(float(result.inlier_rmse), 5),
+        icp_translation_m=[round(float(v), 5) for v in T[:3, 3]],
+        icp_rotation_deg=round(angle, 3),
+        icp_min_eig=round(float(eig[0]), 4),
+    )
+    if result.fitness < cfg.icp_min_fitness or result.inlier_rmse > cfg.icp_max_rmse_m:
+        return (
+            np.eye(4),
+            stats,
+            f"ICP did not converge: fitness {result.fitness:.2f} (need >= {cfg.icp_min_fitness}), "
+            f"rmse {result.inlier_rmse * 1000:.1f} mm (need <= {cfg.icp_max_rmse_m * 1000:.1f} mm)",
+        )
+    if motion > cfg.icp_max_motion_m:
+        return (
+            np.eye(4),
+            stats,
+            f"ICP did not converge: it moved the frame {motion * 1000:.0f} mm (expected at most "
+            f"{cfg.icp_max_motion_m * 1000:.0f} mm)",
+        )
+    if eig[0] < cfg.icp_degenerate_eig:
+        stats["icp_degenerate"] = True
+        return (
+            np.eye(4),
+            stats,
+            f"ICP alignment refused as degenerate: smallest normal-matrix eigenvalue "
+            f"{eig[0]:.3f} < {cfg.icp_degenerate_eig} (the model cannot pin the motion down, "
+            "e.g. two parallel walls)",
+        )
+    stats["icp_degenerate"] = False
+    return T, stats, None
+
+
+def densify(sparse: np.ndarray, valid: np.ndarray, k: int, vote: float = 0.5) -> np.ndarray:
+    """(H, W) bool: at least `vote` of the valid pixels in a k x k window are foreground
+    (fills the holes of sparse depth; a median-like smoothing of dense depth)."""
+    if k <= 1:
+        return sparse.copy()
+    f = sparse.astype(np.float32)
+    v = valid.astype(np.float32)
+    num = cv2.boxFilter(f, -1, (k, k), normalize=False)
+    den = cv2.boxFilter(v, -1, (k, k), normalize=False)
+    return (num > np.float32(vote) * den) & (den > 0)
+
+
+def clean_mask(mask: np.ndarray, open_px: int, close_px: int, min_area: int) -> np.ndarray:
+    """Opening, closing, then drop components below min_area pixels."""
+    m = mask.astype(np.uint8)
+    if open_px > 0:
+        m = cv2.morphologyEx(m, cv2.MORPH_OPEN, _disk(open_px))
+    if close_px > 0:
+        m = cv2.morphologyEx(m, cv2.MORPH_CLOSE, _disk(close_px))
+    if min_area > 1:
+        n, lab, st, _ = cv2.connectedComponentsWithStats(m, connectivity=8)
+        if n > 1:
+            keep = np.zeros(n, bool)
+            keep[1:] = st[1:, cv2.CC_STAT_AREA] >= min_area
+            return keep[lab]
+    return m.astype(bool)
+
+
+@lru_cache(maxsize=16)
+def _disk(r: int) -> np.ndarray:
+    return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+
+
+def depth_sigma(z: np.ndarray, a: float, b: float) -> np.ndarray:
+    """RealSense-like depth noise (m): a + b z^2."""
+    return a + b * z * z
+
+
+@dataclass
+class Aligned3D:
+    """The frame's points against the model, before the foreground decision: idx (N,) flat
+    pixel indices, z (N,) depths, q (N, 1, 3) padded-voxel coordinates, dist (N,) m."""
+
+    shape: tuple[int, int]
+    idx: np.ndarray
+    z: np.ndarray
+    q: np.ndarray
+    dist: np.ndarray
+    T_correction: np.ndarray
+    stats: dict[str, Any]
+    failure: str | None
+    timing_ms: dict[str, float]
+
+
+def align3d(frame: RGBDFrame, model: BackgroundModel, cfg: Pipeline3DConfig) -> Aligned3D:
+    """Frame points to the model frame (ICP when the background moved), their distances."""
+    t0 = time.perf_counter()
+    timing: dict[str, float] = {}
+    K = frame.intrinsics
+    if frame.T_world_camera is None:
+        raise ValueError("pipeline3d needs the frame's T_world_camera")
+    T_model_camera = model.T_workcell_world @ frame.T_world_camera
+    S = model.field.T_voxel_model
+    cam, idx, z = camera_points(frame.depth, K)
+    q = cv2.transform(cam, (S @ T_model_camera)[:3].astype(np.float32))
+    t1 = time.perf_counter()
+    timing["points"] = (t1 - t0) * 1000
+    dist = model.field.lookup_voxels(q)
+    t2 = time.perf_counter()
+    timing["distance"] = (t2 - t1) * 1000
+    near = min(2.5 * cfg.fg_distance_m, 0.9 * model.field.clamp)
+    res0, frac0 = background_residual(dist, near)
+    stats: dict[str, Any] = {
+        "points": int(len(idx)),
+        "residual_m": round(res0, 5),
+        "near_fraction": round(frac0, 4),
+        "icp_ran": False,
+    }
+    failure = None
+    T_corr = np.eye(4)
+    run = cfg.icp == "always" or (cfg.icp == "auto" and res0 > cfg.icp_trigger_m)
+    if run and len(idx):
+        pts = transform_points(cam, T_model_camera)
+        T_corr, icp_stats, failure = run_icp(pts, model, cfg)
+        stats.update(icp_stats)
+        if failure is None:
+            q = cv2.transform(cam, (S @ T_corr @ T_model_camera)[:3].astype(np.float32))
+            dist = model.field.lookup_voxels(q)
+            res1, frac1 = background_residual(dist, near)
+            stats.update(residual_after_m=round(res1, 5), near_fraction_after=round(frac1, 4))
+        timing["icp"] = (time.perf_counter() - t2) * 1000
+    return Aligned3D((K.height, K.width), idx, z, q, dist, T_corr, stats, failure, timing)
+
+
+def decide3d(
+    a: Aligned3D,
+    model: BackgroundModel,
+    cfg: Pipeline3DConfig,
+    noise: tuple[float, float] = (0.0008, 0.002),
+) -> Result3D:
+    """Foreground points: inside the keep box and farther from the model than
+    max(fg_distance_m, noise_k * sigma(z)); then the mask (densified, cleaned)."""
+    t3 = time.perf_counter()
+    H, W = a.shape
+    S = model.field.T_voxel_model
+    thr = np.maximum(
+        np.float32(cfg.fg_distance_m),
+        np.float32(cfg.noise_k) * depth_sigma(a.z, noise[0], noise[1]).astype(np.float32),
+    )
+    kb = model.keep_box
+    inside = inside_box(a.q, np.array([S[:3, :3] @ kb[0] + S[:3, 3], S[:3, :3] @ kb[1] + S[:3, 3]]))
+    ev = np.where(inside, (a.dist - thr) / thr, np.float32(-1.0))
+    evidence = np.zeros(H * W, np.float32)
+    evidence[a.idx] = np.clip(ev, -1.0, 4.0)
+    evidence = evidence.reshape(H, W)
+    dist_img = np.zeros(H * W, np.float32)
+    dist_img[a.idx] = np.where(inside, a.dist, 0.0)
+    dist_img = dist_img.reshape(H, W)
+    valid = np.zeros(H * W, bool)
+    valid[a.idx] = True
+    valid = valid.reshape(H, W)
+    sparse = evidence > 0
+    holes = 1.0 - float(valid.mean())
+    k = cfg.densify_px if holes > 0.05 else min(cfg.densify_px, 3)
+    mask = densify(sparse, valid, k, cfg.densify_vote)
+    mask = clean_mask(mask, cfg.open_px, cfg.close_px, int(cfg.min_component_frac * H * W))
+    timing = dict(a.timing_ms)
+    timing["mask"] = (time.perf_counter() - t3) * 1000
+    stats = {**a.stats, "pixels": int(mask.sum())}
+    return Result3D(mask, evidence, valid, dist_img, a.T_correction, stats, a.failure, timing)
+
+
+def pipeline3d(
+    frame: RGBDFrame,
+    model: BackgroundModel,
+    cfg: Pipeline3DConfig,
+    noise: tuple[float, float] = (0.0008, 0.002),
+) -> Result3D:
+    """The 3D foreground of one frame against the background model."""
+    return decide3d(align3d(frame, model, cfg), model, cfg, noise)
+
+
+def T_correction_world(model: BackgroundModel, T_corr: np.ndarray) -> np.ndarray:
+    """The ICP correction expressed in the world frame (for reports)."""
+    return model.T_world_workcell @ T_corr @ model.T_workcell_world

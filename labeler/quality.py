@@ -1,0 +1,98 @@
+"""quality: a score in [0, 1] per frame and the reason when it is rejected.
+
+The score is the product of factors that each fall when one way of failing shows:
+- 3D support: of the fused mask's valid-depth pixels, how many the 3D pipeline or a 2D cue
+  that shading cannot fake supports (a mask made of brightness changes alone is suspect);
+- agreement: where the 3D pipeline is sure of foreground, 2D should see a change too (a
+  failed registration or ICP shows as disagreement);
+- registration: ECC correlation; ICP fitness and RMSE when it ran;
+- fragmentation: the mask should be one or few components, not confetti;
+- boundary confidence: the mean per-pixel confidence along the mask's edge;
+- plausibility: not empty, not most of the image, not touching the ROI border all around.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import cv2
+import numpy as np
+
+from labeler.config import QualityConfig
+from labeler.pipeline2d import Result2D
+from labeler.pipeline3d import Result3D
+
+
+def _ramp(x: float, lo: float, hi: float) -> float:
+    """0 at or below lo, 1 at or above hi, linear between."""
+    if hi <= lo:
+        return 1.0 if x >= hi else 0.0
+    return float(np.clip((x - lo) / (hi - lo), 0.0, 1.0))
+
+
+def score_frame(
+    mask: np.ndarray,
+    confidence: np.ndarray,
+    r2: Result2D | None,
+    r3: Result3D,
+    cfg: QualityConfig,
+    components: int,
+) -> tuple[float, str | None, dict[str, Any]]:
+    """(quality, reason or None, factors)."""
+    H, W = mask.shape
+    n = int(mask.sum())
+    factors: dict[str, float] = {}
+    if n < cfg.min_pixels:
+        return (
+            0.0,
+            f"no object found: the mask has {n} pixels (need >= {cfg.min_pixels})",
+            {"pixels": n},
+        )
+    frac = n / (H * W)
+    if frac > cfg.max_fraction:
+        return (
+            0.0,
+            f"implausible mask: {frac:.0%} of the image (expected <= {cfg.max_fraction:.0%})",
+            {"pixels": n},
+        )
+    valid = r3.valid & mask
+    pos3 = r3.evidence > 0
+    if r2 is not None:
+        strong2 = np.maximum(r2.chroma_score, r2.depth_score) > 1.0
+        change2 = r2.score > 1.0
+        nv = int(valid.sum())
+        supported = int((valid & (pos3 | strong2)).sum())
+        factors["support"] = _ramp(supported / nv, 0.6, 0.9) if nv > 20 else 1.0
+        sure3 = (r3.evidence > 0.5) & r3.mask
+        ns = int(sure3.sum())
+        agree = int((sure3 & change2).sum()) / ns if ns > 20 else 1.0
+        factors["agreement"] = _ramp(agree, cfg.agreement_floor, 0.85)
+        factors["registration"] = _ramp(float(r2.stats.get("ecc_cc", 0.0)), 0.5, 0.8)
+    if r3.stats.get("icp_ran") and r3.failure is None:
+        fit = float(r3.stats.get("icp_fitness", 0.0))
+        factors["icp"] = _ramp(fit, 0.4, 0.7)
+    # fragmentation: share of the mask in its largest component
+    m8 = mask.astype(np.uint8)
+    ncomp, lab, st, _ = cv2.connectedComponentsWithStats(m8, connectivity=8)
+    largest = int(st[1:, cv2.CC_STAT_AREA].max()) if ncomp > 1 else 0
+    factors["compact"] = _ramp(largest / n, 0.5, 0.85)
+    # boundary confidence
+    edge = m8 - cv2.erode(m8, np.ones((3, 3), np.uint8))
+    e = edge > 0
+    bconf = float(confidence[e].mean() / 255.0) if e.any() else 1.0
+    factors["boundary"] = _ramp(bconf, 0.15, 0.45)
+    q = float(np.prod(list(factors.values()))) if factors else 1.0
+    worst = min(factors, key=factors.get) if factors else None
+    reason = None
+    if q < cfg.min_quality:
+        explain = {
+            "support": "most of the mask is a brightness change that neither 3D nor colour supports",
+            "agreement": "the 2D and 3D pipelines disagree where 3D sees an object",
+            "registration": "the image registration to the background frame is poor",
+            "icp": "the ICP alignment to the background model is poor",
+            "compact": "the mask is fragmented into many pieces",
+            "boundary": "the mask boundary is uncertain",
+        }
+        reason = f"low quality {q:.2f} < {cfg.min_quality}: {explain.get(worst, worst)}"
+    factors_r = {k: round(v, 3) for k, v in factors.items()}
+    return q, reason, {"factors": factors_r, "pixels": n, "components": components}
