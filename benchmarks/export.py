@@ -9,6 +9,8 @@ OpenCV thread), so its timing is one core's and its peak RSS is its own:
 
 - fps:        frames/s of the whole export (read + check the session files, decode where the
               format stores pixels, encode, write shards): what `robolabel export` achieves.
+              hdf5 runs in its default png layout (the session's PNG bytes copied, no pixel
+              work) and as "hdf5 array" (decoded pixels, LZF; "rgb=none": rgb unfiltered).
 - write_fps:  frames/s of the format's writer alone, on frames already in memory (encoding,
               compression, RLE, file writes; the session's PNG reads and decodes excluded).
 - memory:     peak RSS during the export (the peak is reset after the imports, so it is the
@@ -39,6 +41,11 @@ from robot_io.poses import make_pose
 from robot_io.types import Intrinsics, RGBDFrame
 
 FORMATS = ("hdf5", "webdataset", "bop", "coco")
+# hdf5 runs besides the default (layout png): the array layout, with LZF rgb and with none.
+HDF5_VARIANTS = {
+    "hdf5 array": {"layout": "array"},
+    "hdf5 array rgb=none": {"layout": "array", "rgb_compression": "none"},
+}
 
 
 def synthetic_image(rng: np.random.Generator, width: int, height: int, boxes: list[tuple]) -> tuple:
@@ -411,10 +418,9 @@ def bench_export(
             "memory": {},
         }
         variants = [(f, f, {}) for f in formats]
-        if "hdf5" in formats:  # the same exporter with uncompressed rgb (depth/masks still LZF)
-            variants.insert(
-                formats.index("hdf5") + 1, ("hdf5 rgb=none", "hdf5", {"rgb_compression": "none"})
-            )
+        if "hdf5" in formats:  # the default png layout, then the array layout (lzf, no rgb filter)
+            at = [v[0] for v in variants].index("hdf5") + 1
+            variants[at:at] = [(name, "hdf5", fo) for name, fo in HDF5_VARIANTS.items()]
         for name, fmt, fo in variants:
             e = _run_child("child_export", session=str(sizes[frames]), fmt=fmt, out=str(tmp / "o"),
                            shard_size=shard_size, format_options=fo)  # fmt: skip
@@ -441,12 +447,13 @@ def bench_export(
                     "export_mb": round(m["peak_rss_mb"] - m["baseline_rss_mb"], 1),
                 }
         hdf5 = report["formats"].get("hdf5", {})
-        fast = report["formats"].get("hdf5 rgb=none", {})
+        array = report["formats"].get("hdf5 array", {})
         report["target"] = {
             "hdf5_fps": 150,
+            "layout": "png",  # the default layout, what `robolabel export --format hdf5` writes
             "met_by_export_fps": hdf5.get("fps", 0) >= 150,
             "met_by_writer_fps": hdf5.get("write_fps", 0) >= 150,
-            "met_by_writer_fps_rgb_none": fast.get("write_fps", 0) >= 150,
+            "met_by_array_layout_export_fps": array.get("fps", 0) >= 150,
         }
         return report
     finally:

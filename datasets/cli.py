@@ -80,14 +80,22 @@ def export_cmd(
         bool,
         typer.Option("--skip-bad", help="Go on past unreadable frames or sessions and list them."),
     ] = False,
+    hdf5_layout: Annotated[
+        str | None,
+        typer.Option(
+            "--hdf5-layout",
+            help="hdf5 images: png (default; the session's PNG bytes as they are, fastest) or "
+            "array (decoded pixels, no decode on read).",
+        ),
+    ] = None,
     rgb_compression: Annotated[
-        str,
+        str | None,
         typer.Option(
             "--rgb-compression",
-            help="hdf5 rgb: lzf (default), gzip (smaller, slower), none (fastest; sensor RGB "
-            "compresses ~10%).",
+            help="hdf5 --hdf5-layout array rgb: lzf (default), gzip (smaller, slower), none "
+            "(fastest; sensor RGB compresses ~10%).",
         ),
-    ] = "lzf",
+    ] = None,
 ) -> None:
     """Export the accepted frames of labeled sessions as training shards (streaming)."""
     from rich.console import Console
@@ -108,7 +116,11 @@ def export_cmd(
         split=parse_split(split),
         shard_size=shard_size,
         skip_bad=skip_bad,
-        format_options={"rgb_compression": rgb_compression} if fmt == "hdf5" else {},
+        format_options={
+            k: v
+            for k, v in (("layout", hdf5_layout), ("rgb_compression", rgb_compression))
+            if v is not None and fmt == "hdf5"
+        },
     )
 
     class _Bar:

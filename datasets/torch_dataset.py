@@ -15,19 +15,31 @@ torch is optional: this module imports without it, and only building a dataset n
     sample["quality"]         float;  sample["object_ids"] (n,) int64 (export-wide ids)
     sample["object_names"]    list of n names;  sample["key"] "<session>__<round>__view-XX"
 
-Shards are opened lazily in each worker process (h5py handles do not survive a fork).
+Shards are opened lazily in each worker process (h5py handles do not survive a fork). Shards
+of the png layout are decoded here, in the worker (cv2.imdecode: ~20 ms per 640x480 APC frame
+on one core, against ~9 ms to read the LZF array layout): use DataLoader workers.
 
-Reading the shards with plain h5py, no torch (layout: datasets/exporters/hdf5.py):
+Reading the shards with plain h5py and OpenCV, no torch (layouts: datasets/exporters/hdf5.py).
+A shard's attrs["layout"] says how its images are stored: "png" (the default) keeps the
+session's PNG bytes, one vlen uint8 entry per frame, decoded with cv2.imdecode; "array"
+holds decoded pixels (older shards without the attribute are "array").
 
-    import json, h5py
+    import json, cv2, h5py, numpy as np
     index = json.load(open("shards/index.json"))
     for shard in index["splits"]["train"]["shards"]:
         with h5py.File("shards/" + shard["path"]) as f:
+            png = f.attrs.get("layout", "array") == "png"
+            def image(name, i):
+                if not png:
+                    return f[name][i]
+                img = cv2.imdecode(f[name][i], cv2.IMREAD_UNCHANGED)
+                return cv2.cvtColor(img, cv2.COLOR_BGR2RGB) if img.ndim == 3 else img
             names = f["object_names"].asstr()[:]          # names[id], names[0] = "background"
             for i in range(f.attrs["frames"]):
-                rgb = f["rgb"][i]                          # (H, W, 3) uint8
-                depth_m = f["depth"][i] * f.attrs["depth_scale"]   # (H, W) float meters
-                mask = f["mask"][i]                        # (H, W) uint8
+                rgb = image("rgb", i)                      # (H, W, 3) uint8 RGB
+                depth_m = image("depth", i) * f.attrs["depth_scale"]   # (H, W) float meters
+                mask = image("mask", i)                    # (H, W) uint8
+                confidence = image("confidence", i)        # (H, W) uint8 0..255
                 ids = f["object_ids"][i]                   # mask value k -> ids[k - 1]
                 K, T = f["K"][i], f["T_world_camera"][i]
 """
@@ -114,18 +126,36 @@ class H5FrameDataset(_TorchDataset):
         shard = int(np.searchsorted(self._starts, i, side="right") - 1)
         return shard, int(i - self._starts[shard])
 
+    def _image(self, f: Any, shard: int, name: str, j: int) -> np.ndarray:
+        """Frame j of image dataset `name`, decoded when the shard stores PNG bytes: (H, W, 3)
+        uint8 RGB for rgb, (H, W) uint16 for depth, (H, W) uint8 for mask and confidence."""
+        if f.attrs.get("layout", "array") != "png":
+            return f[name][j]
+        import cv2
+
+        img = cv2.imdecode(f[name][j], cv2.IMREAD_UNCHANGED)
+        if img is None:
+            raise SessionError(
+                f"{self.shards[shard][0]}: {name}[{j}] is not a readable PNG (shard corrupt?)"
+            )
+        return cv2.cvtColor(img, cv2.COLOR_BGR2RGB) if img.ndim == 3 else img
+
     def __getitem__(self, i: int) -> dict[str, Any]:
         shard, j = self.locate(int(i))
         f = self._file(shard)
         names = f["object_names"].asstr()
         ids = np.asarray(f["object_ids"][j], np.int64)
+        rgb = self._image(f, shard, "rgb", j)
+        depth = self._image(f, shard, "depth", j)
         sample = {
-            "rgb": torch.from_numpy(np.ascontiguousarray(f["rgb"][j].transpose(2, 0, 1))),
+            "rgb": torch.from_numpy(np.ascontiguousarray(rgb.transpose(2, 0, 1))),
             "depth": torch.from_numpy(
-                (f["depth"][j].astype(np.float32) * np.float32(f.attrs["depth_scale"]))[None]
+                (depth.astype(np.float32) * np.float32(f.attrs["depth_scale"]))[None]
             ),
-            "mask": torch.from_numpy(f["mask"][j].astype(np.int64)),
-            "confidence": torch.from_numpy(f["confidence"][j].astype(np.float32) / 255.0),
+            "mask": torch.from_numpy(self._image(f, shard, "mask", j).astype(np.int64)),
+            "confidence": torch.from_numpy(
+                self._image(f, shard, "confidence", j).astype(np.float32) / 255.0
+            ),
             "K": torch.from_numpy(f["K"][j].astype(np.float32)),
             "T_world_camera": torch.from_numpy(f["T_world_camera"][j]),
             "quality": float(f["quality"][j]),

@@ -30,7 +30,9 @@ def test_bench_export_json_small():
     assert r.exit_code == 0, r.output
     result = json.loads(r.output)
     assert result["width"] == 640 and result["height"] == 480
-    assert set(result["formats"]) == {"hdf5", "hdf5 rgb=none", "webdataset", "bop", "coco"}
+    assert set(result["formats"]) == {
+        "hdf5", "hdf5 array", "hdf5 array rgb=none", "webdataset", "bop", "coco"
+    }  # fmt: skip
     for name, f in result["formats"].items():
         assert f["frames"] == 15, name
         assert f["fps"] > 0 and f["write_fps"] > 0
@@ -40,6 +42,12 @@ def test_bench_export_json_small():
         for v in runs.values():
             assert 0 <= v["export_mb"] < 100
     assert set(result["target"]) >= {"hdf5_fps", "met_by_export_fps", "met_by_writer_fps"}
+    # The png layout copies the session's PNGs; the array layout decodes and LZF-compresses
+    # them (~10x slower on real frames: a factor 2 survives a busy machine) into larger shards.
+    png, array = result["formats"]["hdf5"], result["formats"]["hdf5 array"]
+    assert png["fps"] > 2 * array["fps"] and png["write_fps"] > 2 * array["write_fps"]
+    assert png["bytes_per_frame"] < 0.9 * array["bytes_per_frame"]
+    assert set(result["memory"]) >= {"hdf5", "webdataset"}
 
 
 def test_bench_export_bad_memory_frames():

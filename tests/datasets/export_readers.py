@@ -19,23 +19,36 @@ def _png(path: Path) -> np.ndarray:
 
 
 def read_hdf5(out: Path) -> dict[str, dict]:
+    """Plain h5py + cv2, as documented in datasets/torch_dataset.py, for either layout."""
     index = json.loads((out / "index.json").read_text())
     frames = {}
     for split, info in index["splits"].items():
         for shard in info["shards"]:
             with h5py.File(out / shard["path"], "r") as f:
+                png = f.attrs.get("layout", "array") == "png"
+                assert f.attrs["layout"] == shard["layout"] == index["hdf5"]["layout"]
+                assert f.attrs["depth_scale"] == shard["depth_scale"]
+
+                def image(name, i, f=f, png=png, path=shard["path"]):
+                    if not png:
+                        return f[name][i]
+                    img = cv2.imdecode(f[name][i], cv2.IMREAD_UNCHANGED)
+                    assert img is not None, (path, name, i)
+                    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB) if img.ndim == 3 else img
+
                 names = f["object_names"].asstr()[:]
                 for i in range(f.attrs["frames"]):
                     frames[f["key"].asstr()[i]] = {
-                        "rgb": f["rgb"][i],
-                        "depth_m": f["depth"][i] * f.attrs["depth_scale"],
-                        "mask": f["mask"][i],
-                        "confidence": f["confidence"][i],
+                        "rgb": image("rgb", i),
+                        "depth_m": image("depth", i) * f.attrs["depth_scale"],
+                        "mask": image("mask", i),
+                        "confidence": image("confidence", i),
                         "K": f["K"][i],
                         "T_world_camera": f["T_world_camera"][i],
                         "names": [str(names[k]) for k in f["object_ids"][i]],
                         "split": split,
                         "quality": float(f["quality"][i]),
+                        "layout": "png" if png else "array",
                     }
     return frames
 

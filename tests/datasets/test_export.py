@@ -23,6 +23,15 @@ from robolabel import app
 from tests.datasets.export_readers import READERS
 
 FORMATS = ["hdf5", "webdataset", "bop", "coco"]
+# Every export variant a round trip covers: (format, format_options); hdf5 in both layouts.
+EXPORTS = {
+    "hdf5": ("hdf5", {}),  # the default layout, png
+    "hdf5-array": ("hdf5", {"layout": "array"}),
+    "hdf5-array-gzip": ("hdf5", {"layout": "array", "rgb_compression": "gzip"}),
+    "webdataset": ("webdataset", {}),
+    "bop": ("bop", {}),
+    "coco": ("coco", {}),
+}
 APC = Path(__file__).resolve().parents[1] / "data" / "apc2016" / "scene-0000"
 
 
@@ -84,14 +93,24 @@ def test_registry_lists_formats():
         export([Path("x")], "tfrecord", Path("y"))
 
 
-@pytest.mark.parametrize("fmt", FORMATS)
-def test_round_trip_synthetic(labeled, tmp_path, fmt):
-    result = export([labeled], fmt, tmp_path / fmt, ExportOptions(shard_size=4))
+@pytest.mark.parametrize("variant", EXPORTS)
+def test_round_trip_synthetic(labeled, tmp_path, variant):
+    fmt, fo = EXPORTS[variant]
+    result = export([labeled], fmt, tmp_path / fmt, ExportOptions(shard_size=4, format_options=fo))
     want = expected_frames(labeled)
     assert len(want) == 11  # 12 frames, one rejected
     assert result.frames == 11
     assert result.index["filtered"] == {"rejected": 1, "below_min_quality": 0, "unlabeled": 0}
-    assert_same(READERS[fmt](tmp_path / fmt), want, fmt)
+    got = READERS[fmt](tmp_path / fmt)
+    assert_same(got, want, fmt)
+    if fmt == "hdf5":
+        assert {g["layout"] for g in got.values()} == {fo.get("layout", "png")}
+        for key, g in got.items():  # the labels run's confidence maps, pixel for pixel
+            session, pass_name, view = key.split("__")
+            conf = cv2.imread(
+                str(labeled / "labels/run-a" / pass_name / view / "confidence.png"), 0
+            )
+            np.testing.assert_array_equal(g["confidence"], conf)
 
 
 def make_images_folder(root: Path, rng) -> dict:
@@ -122,8 +141,8 @@ def make_images_folder(root: Path, rng) -> dict:
     return src
 
 
-@pytest.mark.parametrize("fmt", FORMATS)
-def test_round_trip_from_imported_images(tmp_path, fmt):
+@pytest.mark.parametrize("variant", EXPORTS)
+def test_round_trip_from_imported_images(tmp_path, variant):
     """import -> session -> export -> read back gives the source's pixels, depth (to the
     session's 0.1 mm), intrinsics and poses, and the labels' masks."""
     src = make_images_folder(tmp_path / "rig", np.random.default_rng(3))
@@ -136,7 +155,8 @@ def test_round_trip_from_imported_images(tmp_path, fmt):
         m[25:40, 35 + v : 60] = 2
         masks[("round-000", v)] = m
     write_labels_run(s, masks)
-    export([session_path], fmt, tmp_path / "out", ExportOptions())
+    fmt, fo = EXPORTS[variant]
+    export([session_path], fmt, tmp_path / "out", ExportOptions(format_options=fo))
     got = READERS[fmt](tmp_path / "out")
     assert len(got) == 3
     for v in range(3):
@@ -172,9 +192,10 @@ def apc_labeled(tmp_path_factory) -> Path:
     return s.path
 
 
-@pytest.mark.parametrize("fmt", FORMATS)
-def test_round_trip_real_apc_frames(apc_labeled, tmp_path, fmt):
-    export([apc_labeled], fmt, tmp_path / "out", ExportOptions())
+@pytest.mark.parametrize("variant", EXPORTS)
+def test_round_trip_real_apc_frames(apc_labeled, tmp_path, variant):
+    fmt, fo = EXPORTS[variant]
+    export([apc_labeled], fmt, tmp_path / "out", ExportOptions(format_options=fo))
     got = READERS[fmt](tmp_path / "out")
     info = parse_cam_info(APC / "cam.info.txt")
     assert len(got) == 3
@@ -238,21 +259,42 @@ def test_parse_split_errors():
             parse_split(bad)
 
 
-def test_shard_size_and_index(labeled, tmp_path):
-    r = export([labeled], "hdf5", tmp_path / "s", ExportOptions(shard_size=4))
+@pytest.mark.parametrize("layout", ["png", "array"])
+def test_shard_size_and_index(labeled, tmp_path, layout):
+    r = export(
+        [labeled], "hdf5", tmp_path / "s",
+        ExportOptions(shard_size=4, format_options={"layout": layout}),
+    )  # fmt: skip
     shards = r.index["splits"]["train"]["shards"]
     assert [s["frames"] for s in shards] == [4, 4, 3]
     assert [s["path"] for s in shards] == [f"train/shard-{i:06d}.h5" for i in range(3)]
+    assert {(s["layout"], s["depth_scale"]) for s in shards} == {(layout, 0.0001)}
+    assert r.index["hdf5"]["layout"] == layout and r.index["hdf5"]["depth_scale"] == 0.0001
     assert r.index["objects"] == {"1": "bottle", "2": "box"}
     assert r.index["sources"][0]["run"] == "run-a"
     assert json.loads((tmp_path / "s" / "index.json").read_text()) == r.index
     import h5py
 
     with h5py.File(tmp_path / "s" / shards[0]["path"]) as f:
-        assert f["rgb"].chunks == (1, 48, 64, 3) and f["rgb"].compression == "lzf"
-        assert f["depth"].compression == "lzf" and f["depth"].shuffle
+        assert f.attrs["layout"] == layout and f.attrs["schema"] == "robolabel.hdf5/2"
+        assert f.attrs["depth_scale"] == 0.0001 and f.attrs["frames"] == 4
+        if layout == "array":
+            assert f["rgb"].chunks == (1, 48, 64, 3) and f["rgb"].compression == "lzf"
+            assert f["depth"].compression == "lzf" and f["depth"].shuffle
+            assert f.attrs["rgb_compression"] == "lzf"
+        else:
+            for name in ("rgb", "depth", "mask", "confidence"):
+                assert f[name].shape == (4,)
+                assert h5py.check_vlen_dtype(f[name].dtype) == np.uint8
+            assert "rgb_compression" not in f.attrs
+        for name in ("K", "T_world_camera", "quality", "view", "key"):
+            assert f[name].chunks is not None and f[name].compression == "gzip", name
+        assert f["K"].shape == (4, 3, 3) and f["T_world_camera"].shape == (4, 4, 4)
         assert list(f["object_names"].asstr()[:]) == ["background", "bottle", "box"]
-    # BOP: one scene per round (and at most --shard-size frames per scene).
+
+
+def test_bop_scene_per_round(labeled, tmp_path):
+    """BOP: one scene per round (and at most --shard-size frames per scene)."""
     rb = export([labeled], "bop", tmp_path / "b", ExportOptions(shard_size=2))
     scenes = rb.index["splits"]["train"]["shards"]
     assert [(s["pass"], s["frames"]) for s in scenes] == [
@@ -287,3 +329,103 @@ def test_cli_export_and_import(labeled, tmp_path):
     r = runner.invoke(app, ["import", "apc2016", str(APC), "--out", str(tmp_path / "apc")])
     assert r.exit_code == 0, r.output
     assert "15 object frames in 1 round(s), 0 background frames" in r.output
+
+
+def test_hdf5_png_layout_stores_the_session_files_as_they_are(labeled, tmp_path):
+    """The default hdf5 layout copies each frame's PNG files byte for byte: no decode, no
+    re-encode (the captures were checked against their journal sha256)."""
+    import h5py
+
+    r = export([labeled], "hdf5", tmp_path / "o", ExportOptions(shard_size=5))
+    assert r.index["hdf5"]["layout"] == "png" and r.index["options"]["format_options"] == {}
+    s = Session.open(labeled)
+    run = open_run(s)
+    seen = 0
+    for shard in r.index["splits"]["train"]["shards"]:
+        with h5py.File(tmp_path / "o" / shard["path"]) as f:
+            for i in range(f.attrs["frames"]):
+                _, pass_name, view = f["key"].asstr()[i].split("__")
+                capture = s.get(pass_name, int(view[5:]))
+                labels = run.label_dir(capture)
+                assert f["rgb"][i].tobytes() == (labeled / capture.files["color"]).read_bytes()
+                assert f["depth"][i].tobytes() == (labeled / capture.files["depth"]).read_bytes()
+                assert f["mask"][i].tobytes() == (labels / "mask.png").read_bytes()
+                assert f["confidence"][i].tobytes() == (labels / "confidence.png").read_bytes()
+                seen += 1
+    assert seen == 11
+    # The shards hold the PNG files plus a fixed HDF5 overhead per shard (object headers,
+    # B-trees, the metadata; ~40 KB), nothing per pixel.
+    png_bytes = 0
+    for lf in run.frames(accepted=True):
+        png_bytes += sum((labeled / lf.capture.files[k]).stat().st_size for k in ("color", "depth"))
+        png_bytes += lf.mask_path.stat().st_size + lf.confidence_path.stat().st_size
+    shards = r.index["splits"]["train"]["shards"]
+    shard_bytes = sum(sh["bytes"] for sh in shards)
+    assert png_bytes < shard_bytes < png_bytes + 64_000 * len(shards)
+
+
+@pytest.mark.parametrize("layout", ["png", "array"])
+def test_hdf5_without_confidence_maps(tmp_path, layout):
+    """A labels run without confidence.png exports confidence 255 everywhere in both layouts."""
+    s = write_synthetic_session(tmp_path / "s", rounds=1, views=2, confidence=False)
+    export([s], "hdf5", tmp_path / "o", ExportOptions(format_options={"layout": layout}))
+    got = READERS["hdf5"](tmp_path / "o")
+    assert len(got) == 2
+    for g in got.values():
+        assert g["confidence"].shape == (48, 64) and g["confidence"].dtype == np.uint8
+        assert (g["confidence"] == 255).all()
+    assert_same(got, expected_frames(s), "hdf5")
+
+
+@pytest.mark.parametrize("layout", ["png", "array"])
+def test_hdf5_sessions_with_different_depth_scales(tmp_path, layout):
+    """Each shard holds one depth_scale (recorded in its attrs and index record); the index
+    says there are several. Depth reads back in meters either way."""
+    a = write_synthetic_session(tmp_path / "in" / "a", rounds=1, views=2, seed=1)
+    b = write_synthetic_session(tmp_path / "in" / "b", rounds=1, views=2, seed=2)
+    meta = json.loads((b / "session.json").read_text())
+    meta["camera"]["depth_scale"] = 0.0002  # same units on disk, twice the meters
+    (b / "session.json").write_text(json.dumps(meta))
+    r = export(
+        [tmp_path / "in"], "hdf5", tmp_path / "o",
+        ExportOptions(shard_size=100, format_options={"layout": layout}),
+    )  # fmt: skip
+    shards = r.index["splits"]["train"]["shards"]
+    assert [(s["frames"], s["depth_scale"]) for s in shards] == [(2, 0.0001), (2, 0.0002)]
+    assert r.index["hdf5"]["depth_scale"] is None
+    assert r.index["hdf5"]["depth_scales"] == [0.0001, 0.0002]
+    want = {**expected_frames(a), **expected_frames(b)}
+    assert_same(READERS["hdf5"](tmp_path / "o"), want, "hdf5")
+
+
+def test_hdf5_layout_options(labeled, tmp_path):
+    runner = CliRunner()
+    r = runner.invoke(
+        app,
+        ["export", str(labeled), "--format", "hdf5", "--out", str(tmp_path / "a"), "--hdf5-layout", "array",
+         "--rgb-compression", "none"],
+    )  # fmt: skip
+    assert r.exit_code == 0, r.output
+    index = json.loads((tmp_path / "a" / "index.json").read_text())
+    assert index["options"]["format_options"] == {"layout": "array", "rgb_compression": "none"}
+    import h5py
+
+    with h5py.File(tmp_path / "a" / index["splits"]["train"]["shards"][0]["path"]) as f:
+        assert f.attrs["layout"] == "array" and f.attrs["rgb_compression"] == "none"
+        assert f["rgb"].compression is None and f["rgb"].shape == (11, 48, 64, 3)
+    for args, message in (
+        (["--rgb-compression", "gzip"], "--rgb-compression gzip applies to --hdf5-layout array"),
+        (["--hdf5-layout", "tiff"], "--hdf5-layout must be one of png, array, got 'tiff'"),
+        (["--hdf5-layout", "array", "--rgb-compression", "zstd"], "must be one of lzf, gzip, none"),
+    ):
+        out = tmp_path / "x"
+        r = runner.invoke(
+            app, ["export", str(labeled), "--format", "hdf5", "--out", str(out), *args]
+        )
+        assert r.exit_code == 1, r.output
+        lines = [line for line in r.output.splitlines() if line.strip()]
+        assert len(lines) == 1 and message in lines[0], r.output
+        assert not (out / "index.json").exists()
+        assert not [p for p in out.rglob("*") if p.is_file()]
+    with pytest.raises(SessionError, match="unknown format option"):
+        export([labeled], "hdf5", tmp_path / "y", ExportOptions(format_options={"level": 3}))

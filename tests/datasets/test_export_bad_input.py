@@ -22,6 +22,15 @@ from robolabel import app
 
 ROOT = Path(__file__).resolve().parents[2]
 FORMATS = ["hdf5", "webdataset", "bop", "coco"]
+# CLI arguments of every export variant: hdf5 in both layouts.
+VARIANTS = {
+    "hdf5": ["--format", "hdf5"],  # the default layout, png
+    "hdf5-array": ["--format", "hdf5", "--hdf5-layout", "array"],
+    "webdataset": ["--format", "webdataset"],
+    "bop": ["--format", "bop"],
+    "coco": ["--format", "coco"],
+}
+LAYOUTS = ["png", "array"]
 
 
 def one_line(result) -> str:
@@ -51,10 +60,10 @@ def damaged(tmp_path) -> dict[str, Path]:
     return {"session": s, "unlabeled": unlabeled, **files}
 
 
-@pytest.mark.parametrize("fmt", FORMATS)
-def test_truncated_png_stops_with_one_line_naming_it(damaged, tmp_path, fmt):
+@pytest.mark.parametrize("variant", VARIANTS)
+def test_truncated_png_stops_with_one_line_naming_it(damaged, tmp_path, variant):
     r = CliRunner().invoke(
-        app, ["export", str(damaged["session"]), "--format", fmt, "--out", str(tmp_path / "o")]
+        app, ["export", str(damaged["session"]), *VARIANTS[variant], "--out", str(tmp_path / "o")]
     )
     assert r.exit_code == 1
     line = one_line(r)
@@ -65,7 +74,8 @@ def test_truncated_png_stops_with_one_line_naming_it(damaged, tmp_path, fmt):
     assert not [p for p in (tmp_path / "o").rglob("*") if ".tmp-" in p.name]
 
 
-def test_each_bad_input_names_its_file(damaged, tmp_path):
+@pytest.mark.parametrize("layout", LAYOUTS)
+def test_each_bad_input_names_its_file(damaged, tmp_path, layout):
     s = damaged["session"]
     cases = {
         "depth": (s, f"{damaged['depth']}: file is missing"),
@@ -81,8 +91,10 @@ def test_each_bad_input_names_its_file(damaged, tmp_path):
                 rel = damaged[other].relative_to(s)
                 _restore(work, rel)
         r = CliRunner().invoke(
-            app, ["export", str(work), "--format", "hdf5", "--out", str(tmp_path / f"o-{what}")]
-        )
+            app,
+            ["export", str(work), "--format", "hdf5", "--hdf5-layout", layout, "--out",
+             str(tmp_path / f"o-{what}")],
+        )  # fmt: skip
         assert r.exit_code == 1, r.output
         assert message.replace(str(s), str(work)) in one_line(r)
 
@@ -111,16 +123,15 @@ def test_session_without_labels_run(damaged, tmp_path):
     assert not (tmp_path / "o").exists()
 
 
-@pytest.mark.parametrize("fmt", FORMATS)
-def test_skip_bad_goes_on_and_lists_what_it_skipped(damaged, tmp_path, fmt):
+@pytest.mark.parametrize("variant", VARIANTS)
+def test_skip_bad_goes_on_and_lists_what_it_skipped(damaged, tmp_path, variant):
     out = tmp_path / "o"
     r = CliRunner().invoke(
         app,
         [
             "export",
             str(damaged["session"].parent),
-            "--format",
-            fmt,
+            *VARIANTS[variant],
             "--out",
             str(out),
             "--skip-bad",
@@ -143,7 +154,8 @@ def test_skip_bad_goes_on_and_lists_what_it_skipped(damaged, tmp_path, fmt):
     assert sum(i["frames"] for i in index["splits"].values()) == 9 - 4
 
 
-def test_atomic_shard_on_error(tmp_path):
+@pytest.mark.parametrize("layout", LAYOUTS)
+def test_atomic_shard_on_error(tmp_path, layout):
     """The 5th frame is bad, shards hold 3: shard 0 is complete, shard 1 never appears."""
     s = write_synthetic_session(tmp_path / "s", rounds=3, views=3)
     bad = Session.open(s).captures("round-001")[1]
@@ -151,16 +163,18 @@ def test_atomic_shard_on_error(tmp_path):
     p.write_bytes(p.read_bytes()[:-30])
     out = tmp_path / "o"
     with pytest.raises(SessionError, match="truncated"):
-        export([s], "hdf5", out, ExportOptions(shard_size=3))
+        export([s], "hdf5", out, ExportOptions(shard_size=3, format_options={"layout": layout}))
     assert sorted(p.name for p in (out / "train").iterdir()) == ["shard-000000.h5"]
     with h5py.File(out / "train" / "shard-000000.h5") as f:
         assert f.attrs["frames"] == 3 and f["rgb"].shape[0] == 3
 
 
-@pytest.mark.parametrize("fmt", ["hdf5", "webdataset", "coco"])
-def test_atomic_shard_when_the_process_dies(tmp_path, fmt):
+@pytest.mark.parametrize("variant", ["hdf5", "hdf5-array", "webdataset", "coco"])
+def test_atomic_shard_when_the_process_dies(tmp_path, variant):
     """Kill the exporting process (os._exit, no cleanup) in the middle of its 3rd shard:
     every shard under a final name is complete; the torn one exists only as a temp name."""
+    fmt = variant.split("-")[0]
+    fo = {"layout": "array"} if variant == "hdf5-array" else {}
     s = write_synthetic_session(tmp_path / "s", rounds=3, views=3)
     out = tmp_path / "o"
     script = textwrap.dedent(
@@ -177,7 +191,8 @@ def test_atomic_shard_when_the_process_dies(tmp_path, fmt):
                 os._exit(9)
             real(self, prepared)
         cls.write = dying_write
-        export([Path({str(s)!r})], {fmt!r}, Path({str(out)!r}), ExportOptions(shard_size=2))
+        options = ExportOptions(shard_size=2, format_options={fo!r})
+        export([Path({str(s)!r})], {fmt!r}, Path({str(out)!r}), options)
         """
     )
     proc = subprocess.run(
@@ -192,7 +207,8 @@ def test_atomic_shard_when_the_process_dies(tmp_path, fmt):
     if fmt == "hdf5":
         for n in final:
             with h5py.File(out / "train" / n) as f:
-                assert f.attrs["frames"] == 2
+                assert f.attrs["frames"] == 2 and f.attrs["layout"] == (fo.get("layout") or "png")
+                assert all(f[k].shape[0] == 2 for k in ("rgb", "depth", "mask", "confidence"))
     elif fmt == "webdataset":
         import tarfile
 
@@ -203,3 +219,17 @@ def test_atomic_shard_when_the_process_dies(tmp_path, fmt):
         for n in final:
             doc = json.loads((out / "train" / n / "annotations.json").read_text())
             assert len(doc["images"]) == 2
+
+
+def test_png_layout_catches_a_corrupt_mask_it_does_not_decode(tmp_path):
+    """The png layout passes the labeler's mask through undecoded: a flipped byte inside it
+    (size and trailer intact) is caught by the PNG chunk CRCs, naming the file."""
+    s = write_synthetic_session(tmp_path / "s", rounds=1, views=2)
+    mask = s / "labels/run-a/round-000/view-01/mask.png"
+    data = bytearray(mask.read_bytes())
+    data[len(data) // 2] ^= 0x55
+    mask.write_bytes(bytes(data))
+    with pytest.raises(SessionError, match=f"{mask}: not a readable PNG .*CRC"):
+        export([s], "hdf5", tmp_path / "o", ExportOptions())
+    r = export([s], "hdf5", tmp_path / "o2", ExportOptions(skip_bad=True))
+    assert r.frames == 1 and str(mask) in r.skipped[0]["reason"]

@@ -12,6 +12,7 @@ import pytest
 from benchmarks.export import write_synthetic_session
 from datasets.errors import SessionError
 from datasets.exporters import ExportOptions, export
+from datasets.session import Session
 from tests.datasets.export_readers import read_hdf5
 
 torch = pytest.importorskip("torch")  # an optional dependency of this module only
@@ -19,12 +20,15 @@ torch = pytest.importorskip("torch")  # an optional dependency of this module on
 ROOT = Path(__file__).resolve().parents[2]
 
 
-@pytest.fixture(scope="module")
-def shards(tmp_path_factory) -> Path:
-    root = tmp_path_factory.mktemp("torch")
+@pytest.fixture(scope="module", params=["png", "array"])
+def shards(tmp_path_factory, request) -> Path:
+    root = tmp_path_factory.mktemp(f"torch-{request.param}")
     s = write_synthetic_session(root / "s", rounds=4, views=3)
     out = root / "out"
-    export([s], "hdf5", out, ExportOptions(split={"train": 0.75, "val": 0.25}, shard_size=4))
+    options = ExportOptions(
+        split={"train": 0.75, "val": 0.25}, shard_size=4, format_options={"layout": request.param}
+    )
+    export([s], "hdf5", out, options)
     return out
 
 
@@ -34,9 +38,15 @@ def test_items_match_the_shards(shards):
     ds = H5FrameDataset(shards, "train")
     plain = read_hdf5(shards)
     assert len(ds) == 9 == sum(1 for g in plain.values() if g["split"] == "train")
+    session = Session.open(shards.parent / "s")
     for i in range(len(ds)):
         item = ds[i]
         g = plain[item["key"]]
+        # ... and the session's own pixels (the plain reader could share a decoding mistake)
+        _, pass_name, view = item["key"].split("__")
+        frame = session.read_frame(session.get(pass_name, int(view[5:])))
+        np.testing.assert_array_equal(item["rgb"].permute(1, 2, 0).numpy(), frame.color)
+        np.testing.assert_allclose(item["depth"][0].numpy(), frame.depth, atol=1e-6)
         assert item["rgb"].shape == (3, 48, 64) and item["rgb"].dtype == torch.uint8
         np.testing.assert_array_equal(item["rgb"].permute(1, 2, 0).numpy(), g["rgb"])
         assert item["depth"].shape == (1, 48, 64) and item["depth"].dtype == torch.float32
@@ -72,6 +82,22 @@ def test_bad_root_and_split(shards, tmp_path):
         H5FrameDataset(tmp_path)
     with pytest.raises(SessionError, match="no split 'test' \\(splits: train, val\\)"):
         H5FrameDataset(shards, "test")
+
+
+def test_corrupt_png_entry_names_the_shard(tmp_path):
+    import h5py
+
+    from datasets.torch_dataset import H5FrameDataset
+
+    s = write_synthetic_session(tmp_path / "s", rounds=1, views=2)
+    export([s], "hdf5", tmp_path / "o", ExportOptions())
+    shard = tmp_path / "o" / "train" / "shard-000000.h5"
+    with h5py.File(shard, "r+") as f:
+        f["mask"][1] = np.zeros(40, np.uint8)
+    ds = H5FrameDataset(tmp_path / "o")
+    assert ds[0]["mask"].shape == (48, 64)
+    with pytest.raises(SessionError, match=f"{shard}: mask\\[1\\] is not a readable PNG"):
+        ds[1]
 
 
 def test_module_imports_without_torch():
