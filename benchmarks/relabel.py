@@ -1,0 +1,186 @@
+"""`robolabel bench relabel`: batch relabeling throughput on this machine, in one run.
+
+Input: a generated archive of simulated shelf-bin sessions (the paper's 15-view grid, five
+object rounds each: 75 object frames per session, 640x480), enough sessions for `frames`
+object frames; built once and cached (default ~/.cache/robolabel/bench-relabel/, or
+--archive DIR). The background models are built into the sessions' caches before the
+first measurement, so every configuration starts from the same state (the model build is
+once per session and is reported on its own).
+
+Measured, each as a fresh labels run of the whole archive through `labeler.batch.relabel`
+(the command's code path, start-up of the workers included):
+
+- 1 local worker process, 2 local worker processes, a 2-worker `distributed.LocalCluster`;
+- frames/s (wall time of the whole relabel), the ratio 2 workers / 1 worker (target >= 1.8)
+  and LocalCluster / 2-worker pool (target within 10%);
+- memory: peak RSS of each worker during its first task and during its last task, and the
+  largest over the run (VmHWM, reset at the start of each task): flat = last ~ first;
+- the projected wall time to relabel 136,575 frames here at the best measured rate.
+
+The runs are removed afterwards; the archive (and its model caches) stay for the next run.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import time
+from pathlib import Path
+from typing import Any
+
+PAPER_FRAMES = 136_575
+ROUNDS_PER_SESSION = 5
+VIEWS = 15
+ARCHIVE_KEY = "shelf15-r5-v1"
+
+
+def default_archive_root() -> Path:
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(base) / "robolabel" / "bench-relabel"
+
+
+def _objects(i: int) -> list[str]:
+    from robot_io.sim.objects import CATALOG
+
+    names = list(CATALOG)
+    return [names[(i * ROUNDS_PER_SESSION + k) % len(names)] for k in range(ROUNDS_PER_SESSION)]
+
+
+def bench_archive(root: Path, frames: int = 600) -> Path:
+    """A folder of simulated sessions with >= `frames` object frames (cached: sessions that
+    are complete are reused; an incomplete one is rebuilt)."""
+    from collector.runner import collect_sim_session
+    from datasets.session import Session
+
+    folder = Path(root) / ARCHIVE_KEY
+    folder.mkdir(parents=True, exist_ok=True)
+    n_sessions = -(-frames // (ROUNDS_PER_SESSION * VIEWS))
+    for i in range(n_sessions):
+        path = folder / f"session-{i:03d}"
+        want = ROUNDS_PER_SESSION * VIEWS
+        if Session.is_session(path):
+            try:
+                if len(Session.open(path).object_captures()) == want:
+                    continue
+            except Exception:
+                pass
+            shutil.rmtree(path)
+        tmp = folder / f".tmp-session-{i:03d}-{os.getpid()}"
+        shutil.rmtree(tmp, ignore_errors=True)
+        collect_sim_session(tmp, objects=_objects(i), rounds=1, grid="full", seed=100 + i)
+        tmp.rename(path)
+    return folder
+
+
+def _sessions(folder: Path, n: int) -> list[Path]:
+    return sorted(p for p in folder.iterdir() if p.name.startswith("session-"))[:n]
+
+
+def warm_models(sessions: list[Path]) -> float:
+    """Build (or load) every session's background model into its cache; seconds taken."""
+    from datasets.session import Session
+    from labeler.background import load_background_model
+    from labeler.config import LabelerConfig
+
+    t0 = time.perf_counter()
+    cfg = LabelerConfig()
+    for p in sessions:
+        load_background_model(Session.open(p), cfg)
+    return time.perf_counter() - t0
+
+
+def _memory(summary: Any) -> list[dict[str, Any]]:
+    return [
+        {
+            "worker": key,
+            "tasks": m["tasks"],
+            "first_task_peak_mb": m["first_peak_mb"],
+            "last_task_peak_mb": m["last_peak_mb"],
+            "max_peak_mb": m["max_peak_mb"],
+            "growth_mb": round(m["last_peak_mb"] - m["first_peak_mb"], 1),
+            "threads": m["threads"],
+            "cv2_threads": m["cv2_threads"],
+        }
+        for key, m in sorted(summary.worker_memory.items())
+    ]
+
+
+def bench_relabel(
+    frames: int = 600, archive: Path | None = None, keep_runs: bool = False
+) -> dict[str, Any]:
+    """Run the three configurations on the same archive; see the module docstring."""
+    from labeler.batch import relabel, sweep_partial
+
+    t0 = time.perf_counter()
+    folder = bench_archive(archive or default_archive_root(), frames)
+    archive_s = time.perf_counter() - t0
+    sessions = _sessions(folder, -(-frames // (ROUNDS_PER_SESSION * VIEWS)))
+    model_s = warm_models(sessions)
+    configs = [
+        ("pool-1", {"workers": 1}),
+        ("pool-2", {"workers": 2}),
+        ("local-cluster-2", {"workers": 2, "local_cluster": True}),
+    ]
+    report: dict[str, Any] = {
+        "archive": str(folder),
+        "sessions": len(sessions),
+        "frames": 0,
+        "resolution": "640x480",
+        "cpus": os.cpu_count(),
+        "loadavg_at_start": [round(v, 2) for v in os.getloadavg()],
+        "archive_build_s": round(archive_s, 1),
+        "model_warmup_s": round(model_s, 1),
+        "runs": {},
+    }
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    for name, kwargs in configs:
+        run = f"bench-{name}-{stamp}"
+        try:
+            s = relabel(sessions, run=run, **kwargs)
+        finally:
+            if not keep_runs:
+                for p in sessions:
+                    shutil.rmtree(p / "labels" / run, ignore_errors=True)
+                    sweep_partial(p / "labels" / run)
+        report["frames"] = s.frames
+        report["runs"][name] = {
+            "executor": s.executor,
+            "workers": s.workers,
+            "labeled": s.labeled,
+            "rejected": s.rejected,
+            "bad": len(s.bad),
+            "wall_s": s.wall_s,
+            "prepare_s": s.prepare_s,
+            "fps": round(s.fps, 2),
+            "memory": _memory(s),
+        }
+    runs = report["runs"]
+    r_pool = runs["pool-2"]["fps"] / runs["pool-1"]["fps"]
+    r_cluster = runs["local-cluster-2"]["fps"] / runs["pool-2"]["fps"]
+    best = max(r["fps"] for r in runs.values())
+    report["ratios"] = {
+        "pool2_over_pool1": round(r_pool, 3),
+        "cluster2_over_pool2": round(r_cluster, 3),
+    }
+    report["targets"] = {
+        "pool2_over_pool1_ge_1.8": r_pool >= 1.8,
+        "cluster_within_10pct_of_pool": abs(r_cluster - 1.0) <= 0.10,
+    }
+    growth = [m["growth_mb"] for r in runs.values() for m in r["memory"]]
+    report["memory_flat"] = {
+        "max_growth_mb": max(growth) if growth else None,
+        "note": "growth = peak RSS of a worker's last task - peak RSS of its first task",
+    }
+    seconds = PAPER_FRAMES / best if best > 0 else float("inf")
+    report["projection"] = {
+        "frames": PAPER_FRAMES,
+        "at_fps": best,
+        "seconds": round(seconds),
+        "hours": round(seconds / 3600, 2),
+    }
+    return report
+
+
+def format_report(report: dict[str, Any]) -> str:
+    return json.dumps(report, indent=2)
