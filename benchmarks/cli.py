@@ -45,3 +45,43 @@ def bench_export_cmd(
     for name, m in result["memory"].items():
         mem.add_row(name, *(f"{v['peak_rss_mb']:.0f} ({v['export_mb']:+.1f})" for v in m.values()))
     console.print(mem)
+
+
+@bench.command("relabel")
+def bench_relabel_cmd(
+    frames: Annotated[int, typer.Option(help="Object frames in the generated archive.")] = 600,
+    archive: Annotated[
+        str | None, typer.Option(help="Folder for the cached archive (default ~/.cache/robolabel).")
+    ] = None,
+    as_json: Annotated[bool, typer.Option("--json", help="Print JSON.")] = False,
+) -> None:
+    """Relabel frames/s with 1 and 2 local worker processes and a 2-worker Dask
+    LocalCluster (one run, same archive), the ratios, peak RSS per worker, and the
+    projected time for the paper's 136,575 frames."""
+    from pathlib import Path
+
+    from benchmarks.relabel import bench_relabel
+
+    if frames < 1:
+        raise typer.BadParameter(f"expected >= 1 frames, got {frames}", param_hint="--frames")
+    result = bench_relabel(frames=frames, archive=Path(archive) if archive else None)
+    if as_json:
+        typer.echo(json.dumps(result, indent=2))
+        return
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table("run", "workers", "frames/s", "wall s", "peak RSS MB / worker (first -> last task)",
+                  title=f"relabel {result['frames']} frames, {result['sessions']} sessions, "
+                  f"{result['resolution']}, {result['cpus']} CPUs")  # fmt: skip
+    for name, r in result["runs"].items():
+        mem = ", ".join(
+            f"{m['first_task_peak_mb']:.0f}->{m['last_task_peak_mb']:.0f}" for m in r["memory"]
+        )
+        table.add_row(name, str(r["workers"]), f"{r['fps']:.2f}", f"{r['wall_s']:.1f}", mem)
+    console = Console()
+    console.print(table)
+    ratios, proj = result["ratios"], result["projection"]
+    console.print(f"2 workers / 1 worker: {ratios['pool2_over_pool1']:.2f}x (target >= 1.8); "
+                  f"LocalCluster / pool: {ratios['cluster2_over_pool2']:.2f} (target within 10%)")  # fmt: skip
+    console.print(f"136,575 frames here at {proj['at_fps']:.2f} frames/s: {proj['hours']:.1f} h")
