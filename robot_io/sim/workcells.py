@@ -10,7 +10,7 @@ with a little ambient occlusion baked in toward edges and corners.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -83,20 +83,63 @@ def _shelf_front(seed: int) -> np.ndarray:
     return np.clip(img, 0, 255).astype(np.uint8)
 
 
+class Face:
+    """An axis-aligned rectangle of the workcell, seen from the side its normal points to.
+
+    Given like `_quad`: center c, half-axes a (texture u) and b (texture v, up in the
+    image), normal a x b, all in workcell coordinates. The renderer intersects rays with it
+    analytically (see `SimWorld`); `quad()` is the same rectangle as two triangles.
+    axis/pos/side: the normal's axis, the plane's coordinate on it and the normal's sign;
+    uv_axes: the in-plane axes that texture u and v run along; lo/hi: the rectangle's
+    bounds on those two axes; tex_scale/tex_offset: texel = scale * coordinate + offset.
+    """
+
+    def __init__(self, c, a, b, tile: str, material: str) -> None:
+        self.c, self.a, self.b = (np.asarray(x, dtype=np.float64) for x in (c, a, b))
+        self.tile, self.material = tile, material
+        n = np.cross(self.a, self.b)
+        self.axis = int(np.argmax(np.abs(n)))
+        self.side = float(np.sign(n[self.axis]))
+        self.pos = float(self.c[self.axis])
+        ua, va = int(np.argmax(np.abs(self.a))), int(np.argmax(np.abs(self.b)))
+        self.uv_axes = (ua, va)
+        ha, hb = float(self.a[ua]), float(self.b[va])  # signed half sizes
+        self.lo = np.array([self.c[ua] - abs(ha), self.c[va] - abs(hb)])
+        self.hi = np.array([self.c[ua] + abs(ha), self.c[va] + abs(hb)])
+        # _quad maps c - a - b to texel (0, TILE) and c + a + b to (TILE, 0), scaled by
+        # (TILE - 0.01): u = k (1 + (p_ua - c_ua) / ha) / 2, v = k (1 - (p_va - c_va) / hb) / 2
+        k = (TILE - 0.01) / 2
+        self.tex_scale = np.array([k / ha, -k / hb])
+        self.tex_offset = np.array([k - k * self.c[ua] / ha, k + k * self.c[va] / hb])
+
+    def quad(self) -> Mesh:
+        return _quad(self.c, self.a, self.b, self.tile, self.material)
+
+    def corners(self) -> np.ndarray:
+        """(4, 3) corners in workcell coordinates."""
+        c, a, b = self.c, self.a, self.b
+        return np.array([c - a - b, c + a - b, c + a + b, c - a + b])
+
+
 @dataclass
 class WorkcellModel:
-    """The triangles of a workcell in its own frame, its light, and where objects may go.
+    """The faces of a workcell in its own frame, its light, and where objects may go.
 
+    faces: axis-aligned rectangles (mesh: the same as triangles, two per face in order).
     light_dir: (3,) unit vector toward the main light, workcell frame. interior: (2, 3)
     min/max corners of the interior box. center_region: (2, 2) x/y range preferred for
     object centers (in view of the grid's center viewpoint, clear of the lip and the back).
     """
 
     spec: WorkcellSpec
-    mesh: Mesh
+    faces: list[Face]
     light_dir: np.ndarray
     interior: np.ndarray
     center_region: np.ndarray
+    mesh: Mesh = field(init=False)
+
+    def __post_init__(self) -> None:
+        self.mesh = Mesh.concat([f.quad() for f in self.faces])
 
 
 def build_workcell(spec: WorkcellSpec) -> WorkcellModel:
@@ -115,27 +158,27 @@ def _shelf_bin(spec: WorkcellSpec) -> WorkcellModel:
     ld, lh = SHELF_LIP
     ext = SHELF_PANEL
     y = -D / 2
-    parts = [
-        _quad((0, 0, 0), W / 2 * X, D / 2 * Y, T_SHELF_FLOOR, "wood"),
-        _quad((0, 0, H), W / 2 * X, -D / 2 * Y, T_SHELF_CEIL, "wood"),
-        _quad((-W / 2, 0, H / 2), D / 2 * Y, H / 2 * Z, T_SHELF_WALL, "wood"),
-        _quad((W / 2, 0, H / 2), -D / 2 * Y, H / 2 * Z, T_SHELF_WALL, "wood"),
-        _quad((0, D / 2, H / 2), -W / 2 * X, H / 2 * Z, T_SHELF_BACK, "fabric"),
+    faces = [
+        Face((0, 0, 0), W / 2 * X, D / 2 * Y, T_SHELF_FLOOR, "wood"),
+        Face((0, 0, H), W / 2 * X, -D / 2 * Y, T_SHELF_CEIL, "wood"),
+        Face((-W / 2, 0, H / 2), D / 2 * Y, H / 2 * Z, T_SHELF_WALL, "wood"),
+        Face((W / 2, 0, H / 2), -D / 2 * Y, H / 2 * Z, T_SHELF_WALL, "wood"),
+        Face((0, D / 2, H / 2), W / 2 * X, H / 2 * Z, T_SHELF_BACK, "fabric"),
         # the lip: top, front and back faces of a bar along the front edge of the floor
-        _quad((0, y + ld / 2, lh), W / 2 * X, ld / 2 * Y, T_SHELF_EDGE, "wood"),
-        _quad((0, y, lh / 2), W / 2 * X, lh / 2 * Z, T_SHELF_EDGE, "wood"),
-        _quad((0, y + ld, lh / 2), -W / 2 * X, lh / 2 * Z, T_SHELF_EDGE, "wood"),
+        Face((0, y + ld / 2, lh), W / 2 * X, ld / 2 * Y, T_SHELF_EDGE, "wood"),
+        Face((0, y, lh / 2), W / 2 * X, lh / 2 * Z, T_SHELF_EDGE, "wood"),
+        Face((0, y + ld, lh / 2), -W / 2 * X, lh / 2 * Z, T_SHELF_EDGE, "wood"),
         # the shelf's front face around the opening (normal toward the robot, -y)
-        _quad((0, y, H + ext / 2), (W / 2 + ext) * X, ext / 2 * Z, T_SHELF_FRONT, "wood"),
-        _quad((0, y, -ext / 2), (W / 2 + ext) * X, ext / 2 * Z, T_SHELF_FRONT, "wood"),
-        _quad((-W / 2 - ext / 2, y, H / 2), ext / 2 * X, H / 2 * Z, T_SHELF_FRONT, "wood"),
-        _quad((W / 2 + ext / 2, y, H / 2), ext / 2 * X, H / 2 * Z, T_SHELF_FRONT, "wood"),
+        Face((0, y, H + ext / 2), (W / 2 + ext) * X, ext / 2 * Z, T_SHELF_FRONT, "wood"),
+        Face((0, y, -ext / 2), (W / 2 + ext) * X, ext / 2 * Z, T_SHELF_FRONT, "wood"),
+        Face((-W / 2 - ext / 2, y, H / 2), ext / 2 * X, H / 2 * Z, T_SHELF_FRONT, "wood"),
+        Face((W / 2 + ext / 2, y, H / 2), ext / 2 * X, H / 2 * Z, T_SHELF_FRONT, "wood"),
     ]
     light = np.array([0.15, -0.7, 0.7])
     margin_front = ld + 0.04
     return WorkcellModel(
         spec,
-        Mesh.concat(parts),
+        faces,
         light / np.linalg.norm(light),
         np.array([[-W / 2, -D / 2, 0.0], [W / 2, D / 2, H]]),
         np.array([[-0.3 * W, 0.3 * W], [-D / 2 + margin_front, 0.15 * D]]),
@@ -148,29 +191,29 @@ def _tote(spec: WorkcellSpec) -> WorkcellModel:
     X, Y, Z = np.eye(3)
     t, rim = TOTE_WALL, TOTE_RIM
     Wo, Do = W / 2 + t + rim, D / 2 + t + rim  # outer half sizes of the rim
-    parts = [
-        _quad((0, 0, 0), W / 2 * X, D / 2 * Y, T_TOTE_FLOOR, "plastic_tote"),
-        _quad((-W / 2, 0, H / 2), D / 2 * Y, H / 2 * Z, T_TOTE_WALL, "plastic_tote"),
-        _quad((W / 2, 0, H / 2), -D / 2 * Y, H / 2 * Z, T_TOTE_WALL, "plastic_tote"),
-        _quad((0, -D / 2, H / 2), W / 2 * X, H / 2 * Z, T_TOTE_WALL, "plastic_tote"),
-        _quad((0, D / 2, H / 2), -W / 2 * X, H / 2 * Z, T_TOTE_WALL, "plastic_tote"),
+    faces = [
+        Face((0, 0, 0), W / 2 * X, D / 2 * Y, T_TOTE_FLOOR, "plastic_tote"),
+        Face((-W / 2, 0, H / 2), D / 2 * Y, H / 2 * Z, T_TOTE_WALL, "plastic_tote"),
+        Face((W / 2, 0, H / 2), -D / 2 * Y, H / 2 * Z, T_TOTE_WALL, "plastic_tote"),
+        Face((0, -D / 2, H / 2), -W / 2 * X, H / 2 * Z, T_TOTE_WALL, "plastic_tote"),
+        Face((0, D / 2, H / 2), W / 2 * X, H / 2 * Z, T_TOTE_WALL, "plastic_tote"),
         # rim: a flat frame at z = H around the opening
-        _quad((0, -(D / 2 + Do) / 2, H), Wo * X, (Do - D / 2) / 2 * Y, T_TOTE_OUT, "plastic_tote"),
-        _quad((0, (D / 2 + Do) / 2, H), Wo * X, (Do - D / 2) / 2 * Y, T_TOTE_OUT, "plastic_tote"),
-        _quad((-(W / 2 + Wo) / 2, 0, H), (Wo - W / 2) / 2 * X, D / 2 * Y, T_TOTE_OUT, "plastic_tote"),
-        _quad(((W / 2 + Wo) / 2, 0, H), (Wo - W / 2) / 2 * X, D / 2 * Y, T_TOTE_OUT, "plastic_tote"),
+        Face((0, -(D / 2 + Do) / 2, H), Wo * X, (Do - D / 2) / 2 * Y, T_TOTE_OUT, "plastic_tote"),
+        Face((0, (D / 2 + Do) / 2, H), Wo * X, (Do - D / 2) / 2 * Y, T_TOTE_OUT, "plastic_tote"),
+        Face((-(W / 2 + Wo) / 2, 0, H), (Wo - W / 2) / 2 * X, D / 2 * Y, T_TOTE_OUT, "plastic_tote"),
+        Face(((W / 2 + Wo) / 2, 0, H), (Wo - W / 2) / 2 * X, D / 2 * Y, T_TOTE_OUT, "plastic_tote"),
         # outer walls below the rim, down to the table
-        _quad((0, -Do, H / 2 - t), Wo * X, (H / 2 + t) * Z, T_TOTE_OUT, "plastic_tote"),
-        _quad((0, Do, H / 2 - t), -Wo * X, (H / 2 + t) * Z, T_TOTE_OUT, "plastic_tote"),
-        _quad((-Wo, 0, H / 2 - t), -Do * Y, (H / 2 + t) * Z, T_TOTE_OUT, "plastic_tote"),
-        _quad((Wo, 0, H / 2 - t), Do * Y, (H / 2 + t) * Z, T_TOTE_OUT, "plastic_tote"),
+        Face((0, -Do, H / 2 - t), Wo * X, (H / 2 + t) * Z, T_TOTE_OUT, "plastic_tote"),
+        Face((0, Do, H / 2 - t), -Wo * X, (H / 2 + t) * Z, T_TOTE_OUT, "plastic_tote"),
+        Face((-Wo, 0, H / 2 - t), -Do * Y, (H / 2 + t) * Z, T_TOTE_OUT, "plastic_tote"),
+        Face((Wo, 0, H / 2 - t), Do * Y, (H / 2 + t) * Z, T_TOTE_OUT, "plastic_tote"),
         # the table
-        _quad((0, 0, -t), (W / 2 + 0.5) * X, (D / 2 + 0.4) * Y, T_TABLE, "wood"),
+        Face((0, 0, -t), (W / 2 + 0.5) * X, (D / 2 + 0.4) * Y, T_TABLE, "wood"),
     ]  # fmt: skip
     light = np.array([0.25, -0.35, 0.9])
     return WorkcellModel(
         spec,
-        Mesh.concat(parts),
+        faces,
         light / np.linalg.norm(light),
         np.array([[-W / 2, -D / 2, 0.0], [W / 2, D / 2, H]]),
         np.array([[-0.3 * W, 0.3 * W], [-0.3 * D, 0.3 * D]]),

@@ -177,6 +177,7 @@ class SimWorld:
         "background_shift_m": 0.0,
         "background_shift_deg": 1.0,
         "threads": 1,
+        "analytic_workcell": True,
     }
 
     def __init__(self, workcell: WorkcellSpec, seed: int = 0, **conditions: Any) -> None:
@@ -410,10 +411,14 @@ class SimWorld:
         return out
 
     def _build(self) -> None:
-        """Ray-casting scene(s) and per-triangle tables, in nominal world coordinates.
+        """Per-triangle tables and the geometry the renderer casts against.
 
-        All triangles go into one geometry, so a hit's primitive id is the index into the
-        tables; index n (one past the last triangle) is the "sky" entry that misses map to.
+        Triangle table: the workcell's triangles (two per face, in face order), then each
+        object's; index n (one past the last) is the "sky" entry that misses map to. The
+        workcell's faces are axis-aligned rectangles intersected analytically; the objects'
+        triangles go to Open3D's RaycastingScene (rebuilt per frame in camera coordinates).
+        With the condition analytic_workcell=False everything goes to the RaycastingScene
+        (the reference path the tests compare against).
         """
         atlas, index = _atlas()
         Twc = self.workcell.T_world_workcell
@@ -425,17 +430,37 @@ class SimWorld:
         mesh = Mesh.concat([m for _, m in geoms])
         inst = np.concatenate([np.full(m.n_triangles, k, np.uint8) for k, m in geoms])
         n = mesh.n_triangles
+        n_wc = self.model.mesh.n_triangles
         mat = np.array([MATERIAL_IDS[m] for m in mesh.materials])[mesh.tri_mat]
-        # the scene is rebuilt in camera coordinates for every frame (cheaper than building
-        # 300k world-frame rays): keep the vertices and the triangle index tensors
-        self._vertices = mesh.vertices
-        self._triangles = o3d.core.Tensor(mesh.triangles.astype(np.uint32))
         is_transparent = np.array([MATERIALS[m].depth == DEPTH_TRANSPARENT for m in MATERIALS])
+        self._n_tri, self._n_wc = n, n_wc
+        self._vertices = mesh.vertices  # nominal world coordinates
+        tris = mesh.triangles
+        self._all_triangles = o3d.core.Tensor(tris.astype(np.uint32))
         opaque = np.flatnonzero(~is_transparent[mat])
-        self._opaque_triangles = None
-        if len(opaque) < n:  # a second scene without the transparent triangles
-            self._opaque_triangles = o3d.core.Tensor(mesh.triangles[opaque].astype(np.uint32))
-            self._opaque_tri = np.append(opaque, n).astype(np.intp)
+        self._opaque_all = None
+        if len(opaque) < n:
+            self._opaque_all = (
+                o3d.core.Tensor(tris[opaque].astype(np.uint32)),
+                np.append(opaque, n).astype(np.intp),
+            )
+        # objects only (vertices re-indexed), and their opaque part
+        obj_tris = tris[n_wc:]
+        v0 = int(obj_tris.min()) if len(obj_tris) else 0
+        self._obj_vertices = mesh.vertices[v0:]
+        self._obj_triangles = (
+            o3d.core.Tensor((obj_tris - v0).astype(np.uint32)) if len(obj_tris) else None
+        )
+        obj_opaque = opaque[opaque >= n_wc]
+        self._obj_opaque = None
+        if len(obj_opaque) and len(obj_opaque) < len(obj_tris):
+            self._obj_opaque = (
+                o3d.core.Tensor((tris[obj_opaque] - v0).astype(np.uint32)),
+                np.append(obj_opaque, n).astype(np.intp),
+            )
+        elif len(obj_opaque):
+            self._obj_opaque = (self._obj_triangles, np.append(obj_opaque, n).astype(np.intp))
+
         tile = np.array([index[name] for name in mesh.tiles])[mesh.tri_tile]
         tile = np.append(tile, index["__sky__"])
         uv = np.concatenate([mesh.uv, np.full((1, 3, 2), TILE / 2, np.float32)])
@@ -445,6 +470,9 @@ class SimWorld:
         self._uv0 = c[:, 0].astype(np.complex64)
         self._uv1 = (c[:, 1] - c[:, 0]).astype(np.complex64)
         self._uv2 = (c[:, 2] - c[:, 0]).astype(np.complex64)
+        # analytic faces: texel = scale * in-plane coordinate + offset (+ the tile's place)
+        faces = self.model.faces
+        self._face_tex = [(f.tex_scale, f.tex_offset + tile_xy[2 * i]) for i, f in enumerate(faces)]
         self._mat = np.append(mat, MATERIAL_IDS["sky"]).astype(np.uint8)
         self._inst = np.append(inst, 0).astype(np.uint8)
         spec = np.array([MATERIALS[m].specular for m in MATERIALS], np.float32)
@@ -452,7 +480,6 @@ class SimWorld:
         self._flags = flags.astype(np.uint8)[self._mat]
         self._vn = np.concatenate([mesh.vnormals, np.zeros((1, 3, 3), np.float32)])
         self._normals = np.concatenate([mesh.face_normals(), np.zeros((1, 3))])
-        self._n_tri = n
         self._atlas = atlas
         self._spec = spec
         self._shin = np.array([MATERIALS[m].shininess for m in MATERIALS], np.float32)
@@ -484,6 +511,175 @@ class SimWorld:
         r = self.render_full(T_world_camera, intrinsics)
         return r.color, r.depth, r.instance
 
+    # ------------------------------------------------------------------ ray casting
+
+    def _scene(self, T_cam_scene: np.ndarray, vertices: np.ndarray, triangles):
+        """A RaycastingScene of `triangles` over `vertices` (nominal world) in camera frame."""
+        v = vertices @ T_cam_scene[:3, :3].T + T_cam_scene[:3, 3]
+        scene = o3d.t.geometry.RaycastingScene()
+        scene.add_triangles(o3d.core.Tensor(v.astype(np.float32)), triangles)
+        return scene
+
+    def _cast(self, scene, rays: np.ndarray | o3d.core.Tensor) -> dict[str, np.ndarray]:
+        if isinstance(rays, np.ndarray):
+            rays = o3d.core.Tensor(np.ascontiguousarray(rays, dtype=np.float32))
+        ans = scene.cast_rays(rays, nthreads=int(self.conditions["threads"]))
+        return {k: v.numpy() for k, v in ans.items()}
+
+    def _hits_embree(self, T: np.ndarray, K: Intrinsics):
+        """Reference path: every triangle in one RaycastingScene, every pixel cast."""
+        H, W = K.height, K.width
+        scene = self._scene(invert(T), self._vertices, self._all_triangles)
+        rays, _ = _camera_rays(W, H, K.fx, K.fy, K.cx, K.cy)
+        t0 = time.perf_counter()
+        ans = self._cast(scene, rays)
+        self.last_raycast_s = time.perf_counter() - t0
+        depth = ans["t_hit"].reshape(H, W)
+        tri = ans["primitive_ids"].astype(np.intp)  # misses: 2**32-1, clipped to the sky
+        np.minimum(tri, self._n_tri, out=tri)
+        bary = ans["primitive_uvs"]
+        b1, b2 = bary[:, 0], bary[:, 1]
+        uv = self._uv0.take(tri)
+        uv += b1 * self._uv1.take(tri)
+        uv += b2 * self._uv2.take(tri)
+        return depth, tri, b1, b2, uv
+
+    def _face_rect(
+        self, corners_cam: np.ndarray, K: Intrinsics
+    ) -> tuple[int, int, int, int] | None:
+        """Image rows/cols (r0, r1, c0, c1) that (N, 3) camera-frame points can cover; the
+        whole image if one is behind the camera, None if they are all out of view."""
+        H, W = K.height, K.width
+        z = corners_cam[:, 2]
+        if np.any(z <= 1e-6):
+            return (0, H, 0, W) if np.any(z > 0) else None
+        u = K.fx * corners_cam[:, 0] / z + K.cx
+        v = K.fy * corners_cam[:, 1] / z + K.cy
+        r0, r1 = max(0, int(np.floor(v.min())) - 1), min(H, int(np.ceil(v.max())) + 2)
+        c0, c1 = max(0, int(np.floor(u.min())) - 1), min(W, int(np.ceil(u.max())) + 2)
+        if r0 >= r1 or c0 >= c1:
+            return None
+        return r0, r1, c0, c1
+
+    def _hits_analytic(self, T: np.ndarray, K: Intrinsics):
+        """Workcell faces by exact ray-rectangle tests over each face's image rectangle;
+        objects by RaycastingScene over the image rectangle they can cover."""
+        H, W = K.height, K.width
+        Twc = self.workcell.T_world_workcell
+        T_wc_cam = invert(Twc) @ T
+        T_cam_wc = invert(T_wc_cam)
+        o = T_wc_cam[:3, 3]
+        dirs = cv2.transform(
+            _camera_dirs(W, H, K.fx, K.fy, K.cx, K.cy), T_wc_cam[:3, :3].astype(np.float32)
+        )
+        D = cv2.split(dirs.reshape(H, W, 3))  # ray directions in workcell coordinates
+        depth = np.full((H, W), np.inf, np.float32)
+        tri = np.full((H, W), self._n_tri, np.intp)
+        uv = np.full((H, W), self._uv0[-1], np.complex64)  # the sky's texel
+        uvf = uv.view(np.float32).reshape(H, W, 2)
+        t0 = time.perf_counter()
+        for i, face in enumerate(self.model.faces):
+            if (o[face.axis] - face.pos) * face.side <= 0:
+                continue  # seen from behind
+            rect = self._face_rect(face.corners() @ T_cam_wc[:3, :3].T + T_cam_wc[:3, 3], K)
+            if rect is None:
+                continue
+            rs = np.s_[rect[0] : rect[1], rect[2] : rect[3]]
+            ua, va = face.uv_axes
+            with np.errstate(divide="ignore", invalid="ignore"):
+                t = np.float32(face.pos - o[face.axis]) / D[face.axis][rs]
+                pu = D[ua][rs] * t
+                pu += np.float32(o[ua])
+                pv = D[va][rs] * t
+                pv += np.float32(o[va])
+                m = t < depth[rs]
+                m &= t > 0
+                m &= pu >= float(face.lo[0])
+                m &= pu <= float(face.hi[0])
+                m &= pv >= float(face.lo[1])
+                m &= pv <= float(face.hi[1])
+            np.copyto(depth[rs], t, where=m)
+            np.copyto(tri[rs], 2 * i, where=m)
+            scale, offset = self._face_tex[i]
+            pu *= np.float32(scale[0])
+            pu += np.float32(offset[0])
+            pv *= np.float32(scale[1])
+            pv += np.float32(offset[1])
+            np.copyto(uvf[rs][..., 0], pu, where=m)
+            np.copyto(uvf[rs][..., 1], pv, where=m)
+        b1 = np.zeros((H, W), np.float32)
+        b2 = np.zeros((H, W), np.float32)
+        if self._obj_triangles is not None:
+            T_cam_scene = invert(T)
+            rect = self._face_rect(
+                self._obj_vertices @ T_cam_scene[:3, :3].T + T_cam_scene[:3, 3], K
+            )
+            if rect is not None:
+                rs = np.s_[rect[0] : rect[1], rect[2] : rect[3]]
+                _, dirs_cam = _camera_rays(W, H, K.fx, K.fy, K.cx, K.cy)
+                d = dirs_cam.reshape(H, W, 3)[rs].reshape(-1, 3)
+                h, w = rect[1] - rect[0], rect[3] - rect[2]
+                scene = self._scene(T_cam_scene, self._obj_vertices, self._obj_triangles)
+                ans = self._cast(scene, np.concatenate([np.zeros_like(d), d], axis=1))
+                t = ans["t_hit"].reshape(h, w)
+                m = t < depth[rs]
+                if m.any():
+                    pid = ans["primitive_ids"].reshape(h, w).astype(np.intp) + self._n_wc
+                    bary = ans["primitive_uvs"].reshape(h, w, 2)
+                    np.copyto(depth[rs], t, where=m)
+                    np.copyto(tri[rs], pid, where=m)
+                    c1, c2 = bary[..., 0][m], bary[..., 1][m]
+                    b1[rs][m], b2[rs][m] = c1, c2
+                    k = pid[m]
+                    c = self._uv0[k]
+                    c += c1 * self._uv1[k]
+                    c += c2 * self._uv2[k]
+                    uv[rs][m] = c
+        self.last_raycast_s = time.perf_counter() - t0
+        return depth, tri.ravel(), b1.ravel(), b2.ravel(), uv.ravel()
+
+    def _cast_opaque(self, T: np.ndarray, origins: np.ndarray, dirs: np.ndarray):
+        """Secondary rays (camera frame) against everything opaque: (t, tri, b1, b2, uv)."""
+        n = len(origins)
+        t = np.full(n, np.inf)
+        tri = np.full(n, self._n_tri, np.intp)
+        b1, b2 = np.zeros(n), np.zeros(n)
+        uv = np.zeros(n, np.complex128)
+        if self.conditions["analytic_workcell"]:
+            T_wc_cam = invert(self.workcell.T_world_workcell) @ T
+            o = origins @ T_wc_cam[:3, :3].T + T_wc_cam[:3, 3]
+            d = dirs @ T_wc_cam[:3, :3].T
+            for i, face in enumerate(self.model.faces):
+                ua, va = face.uv_axes
+                with np.errstate(divide="ignore", invalid="ignore"):
+                    ti = (face.pos - o[:, face.axis]) / d[:, face.axis]
+                    pu = o[:, ua] + ti * d[:, ua]
+                    pv = o[:, va] + ti * d[:, va]
+                    facing = (o[:, face.axis] - face.pos) * face.side > 0
+                    m = facing & (ti > 0) & (ti < t) & (pu >= face.lo[0]) & (pu <= face.hi[0])
+                    m &= (pv >= face.lo[1]) & (pv <= face.hi[1])
+                scale, offset = self._face_tex[i]
+                t[m] = ti[m]
+                tri[m] = 2 * i
+                uv[m] = (scale[0] * pu[m] + offset[0]) + 1j * (scale[1] * pv[m] + offset[1])
+            objects = self._obj_opaque
+            vertices = self._obj_vertices
+        else:
+            objects = self._opaque_all
+            vertices = self._vertices
+        if objects is not None:
+            scene = self._scene(invert(T), vertices, objects[0])
+            ans = self._cast(scene, np.concatenate([origins, dirs], axis=1))
+            to = ans["t_hit"]
+            m = to < t
+            pid = np.minimum(ans["primitive_ids"].astype(np.intp), len(objects[1]) - 1)
+            k = objects[1][pid]
+            t[m], tri[m] = to[m], k[m]
+            c1, c2 = ans["primitive_uvs"][:, 0], ans["primitive_uvs"][:, 1]
+            b1[m], b2[m] = c1[m], c2[m]
+            uv[m] = self._uv0[k[m]] + c1[m] * self._uv1[k[m]] + c2[m] * self._uv2[k[m]]
+        return t, tri, b1, b2, uv
+
     def render_full(self, T_world_camera: np.ndarray, intrinsics: Intrinsics) -> Render:
         """Ray-cast one frame and shade it; see `Render`. T_world_camera: (4, 4) OpenCV camera."""
         if self._dirty:
@@ -492,43 +688,26 @@ class SimWorld:
         H, W = K.height, K.width
         # the world moved by `displacement` == the camera moved by its inverse
         T = invert(self.displacement) @ np.asarray(T_world_camera, dtype=np.float64)
-        Tinv = invert(T)
-        vertices = o3d.core.Tensor(
-            (self._vertices @ Tinv[:3, :3].T + Tinv[:3, 3]).astype(np.float32)
-        )
-        scene = o3d.t.geometry.RaycastingScene()
-        scene.add_triangles(vertices, self._triangles)
-        self._opaque = None
-        if self._opaque_triangles is not None:
-            self._opaque = o3d.t.geometry.RaycastingScene()
-            self._opaque.add_triangles(vertices, self._opaque_triangles)
-        rays, dirs_cam = _camera_rays(W, H, K.fx, K.fy, K.cx, K.cy)
-        t0 = time.perf_counter()
-        ans = scene.cast_rays(rays, nthreads=int(self.conditions["threads"]))
-        self.last_raycast_s = time.perf_counter() - t0
-        t_hit = ans["t_hit"].numpy()
-        tri = ans["primitive_ids"].numpy().astype(np.intp)  # misses: 2**32-1, clipped to sky
-        bary = ans["primitive_uvs"].numpy()
-        b1, b2 = bary[:, 0], bary[:, 1]  # strided views: cheaper than splitting
-        depth = t_hit.reshape(H, W)
+        if self.conditions["analytic_workcell"]:
+            depth, tri, b1, b2, uv = self._hits_analytic(T, K)
+        else:
+            depth, tri, b1, b2, uv = self._hits_embree(T, K)
         cv2.threshold(depth, 1e6, 0.0, cv2.THRESH_TOZERO_INV, dst=depth)  # misses (inf) -> 0
-        instance = self._inst.take(tri, mode="clip").reshape(H, W)
-        material = self._mat.take(tri, mode="clip").reshape(H, W)
-
-        uv = self._uv0.take(tri, mode="clip")
-        uv += b1 * self._uv1.take(tri, mode="clip")
-        uv += b2 * self._uv2.take(tri, mode="clip")
+        _, dirs_cam = _camera_rays(W, H, K.fx, K.fy, K.cx, K.cy)
+        instance = self._inst.take(tri).reshape(H, W)
+        material = self._mat.take(tri).reshape(H, W)
         albedo = cv2.remap(
             self._atlas, uv.view(np.float32).reshape(H, W, 2), None, cv2.INTER_NEAREST
         )
         light = self.light
         Ls = invert(self.displacement)[:3, :3] @ light.direction
-        shade = self._shade_table(Ls).take(tri, mode="clip").view(np.uint8).reshape(H, W, 4)
+        shade = self._shade_table(Ls).take(tri).view(np.uint8).reshape(H, W, 4)
         color4 = cv2.multiply(albedo, shade, scale=1.0 / 128)
         color = cv2.cvtColor(color4, cv2.COLOR_RGBA2RGB)
 
-        special = np.flatnonzero(self._flags.take(tri, mode="clip"))
+        special = np.flatnonzero(self._flags.take(tri))
         flat = color.reshape(-1, 3)
+        t_hit = depth.ravel()
         behind_idx = np.zeros(0, np.intp)
         behind = np.zeros(0, np.float32)
         hl_idx = np.zeros(0, np.intp)
@@ -538,7 +717,7 @@ class SimWorld:
             behind_idx = special[(f & 2) > 0]
             hl_idx = special[(f & 1) > 0]
             gain = np.asarray(light.rgb, np.float32) * np.float32(light.gain)
-            if len(behind_idx) and self._opaque is not None:
+            if len(behind_idx):
                 # transparent first: bend the ray and look behind; highlights sit on top
                 col, behind = self._see_through(behind_idx, tri, b1, b2, dirs_cam, t_hit, T, gain)
                 flat[behind_idx] = col
@@ -566,8 +745,8 @@ class SimWorld:
         return n
 
     def _see_through(self, idx, tri, b1, b2, dirs_cam, t_hit, T, gain):
-        """Color of transparent pixels `idx` from a bent secondary ray into the opaque scene
-        (camera frame), and the z-depth of what that ray hit (0 if nothing)."""
+        """Color of transparent pixels `idx` from a bent secondary ray into the opaque part
+        of the scene (camera frame), and the z-depth of what that ray hit (0 if nothing)."""
         n = self._smooth_normals(tri[idx], b1[idx], b2[idx]) @ T[:3, :3]  # to camera frame
         d = dirs_cam[idx].astype(np.float64)
         dn = d / np.linalg.norm(d, axis=1, keepdims=True)
@@ -577,16 +756,8 @@ class SimWorld:
         d2 = dn - 0.35 * (n + cos * dn)  # bend by the normal's part across the ray
         d2 /= np.linalg.norm(d2, axis=1, keepdims=True)
         p = d * t_hit[idx][:, None]
-        rays = np.concatenate([p + 1e-4 * d2, d2], axis=1).astype(np.float32)
-        ans = self._opaque.cast_rays(
-            o3d.core.Tensor(rays), nthreads=int(self.conditions["threads"])
-        )
-        t2 = ans["t_hit"].numpy()
-        pid = np.minimum(ans["primitive_ids"].numpy().astype(np.intp), len(self._opaque_tri) - 1)
-        tri2 = self._opaque_tri[pid]
-        c1, c2 = ans["primitive_uvs"].numpy().T
-        uv = self._uv0[tri2] + c1 * self._uv1[tri2] + c2 * self._uv2[tri2]
-        m = uv.view(np.float32).reshape(-1, 1, 2)
+        t2, tri2, _, _, uv = self._cast_opaque(T, p + 1e-4 * d2, d2)
+        m = uv.astype(np.complex64).view(np.float32).reshape(-1, 1, 2)
         behind = cv2.remap(self._atlas, m, None, cv2.INTER_NEAREST).reshape(-1, 4)[:, :3]
         shade = self._shade_f[tri2][:, None]
         tint = self._tint[self._mat[tri[idx]]]

@@ -67,6 +67,34 @@ def test_exact_depth_lies_on_the_mesh(workcell, objects):
     np.testing.assert_array_equal(frame.depth, frame.ground_truth["depth"])
 
 
+@pytest.mark.parametrize(
+    "workcell, objects",
+    [
+        ("shelf_bin", ["water_bottle", "dice", "soda_can"]),
+        ("tote", ["cloth", "water_bottle", "black_foam_block", "chips_tube"]),
+    ],
+)
+def test_analytic_workcell_matches_casting_every_triangle(workcell, objects):
+    """The fast path (workcell faces intersected analytically, objects ray cast over their
+    image rectangle) renders what one RaycastingScene of every triangle renders."""
+    cam = _camera(workcell, noise=False, lighting_change=0.4, background_shift_m=0.02)
+    cam.world.begin_pass("round", index=1)
+    records = cam.world.place(objects, rng=np.random.default_rng(8))
+    ref = SimWorld(cam.world.workcell, seed=cam.config.seed, analytic_workcell=False)
+    ref.restore(records)
+    for T in bench_viewpoints(cam, 18)[::4]:
+        a = cam.world.render_full(T, cam.intrinsics)
+        b = ref.render_full(T, cam.intrinsics)
+        assert (a.depth > 0).mean() > 0.9
+        np.testing.assert_allclose(a.depth, b.depth, atol=2e-5)
+        assert (a.instance != b.instance).mean() < 1e-4  # at most a few silhouette pixels
+        np.testing.assert_array_equal(a.material == b.material, True)
+        diff = np.abs(a.color.astype(int) - b.color.astype(int)).max(axis=-1)
+        assert (diff > 12).mean() < 0.002  # texel rounding at a few pixels, nothing more
+        np.testing.assert_array_equal(a.behind_idx, b.behind_idx)
+        np.testing.assert_allclose(a.behind_depth, b.behind_depth, atol=1e-4)
+
+
 def test_noisy_depth_lies_on_the_mesh_within_the_noise_bound():
     cam = _camera("shelf_bin")
     cam.world.place(["kraft_box", "envelope"], rng=np.random.default_rng(5))

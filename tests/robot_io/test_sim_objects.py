@@ -150,3 +150,16 @@ def test_workcell_interior_is_the_spec(kind):
         assert not inside.any()
     assert v[:, 2].min() < 0.0 + 1e-9
     assert np.isclose(np.linalg.norm(model.light_dir), 1)
+    # faces on the interior box face into it; the faces of the mesh are the faces
+    center = (lo + hi) / 2
+    n_interior = 0
+    for i, f in enumerate(model.faces):
+        on_box = np.isclose(f.pos, lo[f.axis]) or np.isclose(f.pos, hi[f.axis])
+        spans = np.all(f.lo <= np.delete(center, f.axis)) and np.all(
+            f.hi >= np.delete(center, f.axis)
+        )
+        if on_box and spans:
+            n_interior += 1
+            assert f.side * (center[f.axis] - f.pos) > 0, f"face {i} faces away from the interior"
+        np.testing.assert_allclose(model.mesh.face_normals()[2 * i, f.axis], f.side)
+    assert n_interior == 5  # floor, back or ceiling, and walls: the open face has none
