@@ -42,47 +42,67 @@ def bench_viewpoints(camera: SimCamera, n: int = 15) -> list[np.ndarray]:
     return poses
 
 
+def _time_frames(cam: SimCamera, poses: list[np.ndarray]) -> dict[str, list[float]]:
+    cam.world.render_full(poses[0], cam.intrinsics)  # build the scene outside the timing
+    out: dict[str, list[float]] = {"render": [], "sensor": [], "total": [], "raycast": []}
+    for T in poses:
+        t0 = time.perf_counter()
+        r = cam.world.render_full(T, cam.intrinsics)
+        t1 = time.perf_counter()
+        cam.sensor.depth(r)
+        cam.sensor.color(r)
+        t2 = time.perf_counter()
+        out["render"].append((t1 - t0) * 1e3)
+        out["sensor"].append((t2 - t1) * 1e3)
+        out["total"].append((t2 - t0) * 1e3)
+        out["raycast"].append(cam.world.last_raycast_s * 1e3)
+    return out
+
+
 def bench_sim_frames(
-    frames: int = 30, workcell: str = "shelf_bin", objects: tuple[str, ...] = ("crayola_box",)
+    frames: int = 30,
+    workcell: str = "shelf_bin",
+    objects: tuple[str, ...] = ("crayola_box",),
+    reference_frames: int = 10,
 ) -> dict[str, Any]:
-    """Median ms per frame for render (ray cast + shading), sensor model and their total."""
+    """Median ms per frame for render (first-surface search + shading), sensor model and
+    their total, on one core; plus the same for the reference path that ray casts every
+    triangle of the workcell too (`analytic_workcell=False`), over `reference_frames`."""
     prev_threads = cv2.getNumThreads()
     cv2.setNumThreads(1)
     try:
-        cam = SimCamera(workcell=workcell, threads=1, seed=0)
-        cam.connect()
-        cam.world.begin_pass("round")
-        cam.world.place(list(objects), rng=np.random.default_rng(0))
-        poses = bench_viewpoints(cam, max(frames, 1))
-        cam.world.render_full(poses[0], cam.intrinsics)  # build the scene outside the timing
-        render_ms, sensor_ms, total_ms, cast_ms = [], [], [], []
-        for T in poses:
-            t0 = time.perf_counter()
-            r = cam.world.render_full(T, cam.intrinsics)
-            t1 = time.perf_counter()
-            cam.sensor.depth(r)
-            cam.sensor.color(r)
-            t2 = time.perf_counter()
-            render_ms.append((t1 - t0) * 1e3)
-            cast_ms.append(cam.world.last_raycast_s * 1e3)
-            sensor_ms.append((t2 - t1) * 1e3)
-            total_ms.append((t2 - t0) * 1e3)
+        cams = {}
+        for analytic in (True, False):
+            cam = SimCamera(workcell=workcell, threads=1, seed=0, analytic_workcell=analytic)
+            cam.world.begin_pass("round", index=0)
+            cam.world.place(list(objects), rng=np.random.default_rng(0))
+            cams[analytic] = cam
+        poses = bench_viewpoints(cams[True], max(frames, 1))
+        fast = _time_frames(cams[True], poses)
+        ref = _time_frames(cams[False], poses[: max(reference_frames, 1)])
     finally:
         cv2.setNumThreads(prev_threads)
+
+    def med(t: dict[str, list[float]]) -> dict[str, float]:
+        return {k: float(np.median(t[k])) for k in ("render", "sensor", "total")}
+
     return {
-        "width": cam.intrinsics.width,
-        "height": cam.intrinsics.height,
+        "width": cams[True].intrinsics.width,
+        "height": cams[True].intrinsics.height,
         "frames": len(poses),
         "workcell": workcell,
         "objects": list(objects),
-        "triangles": int(cam.world.triangle_count),
+        "triangles": int(cams[True].world.triangle_count),
         "threads": 1,
-        "ms_per_frame": {
-            "render": float(np.median(render_ms)),
-            "sensor": float(np.median(sensor_ms)),
-            "total": float(np.median(total_ms)),
+        "ms_per_frame": med(fast),
+        # finding the first surface of every pixel (analytic workcell faces + RaycastingScene
+        # for the objects), part of render
+        "raycast_ms": float(np.median(fast["raycast"])),
+        "ms_total_p90": float(np.percentile(fast["total"], 90)),
+        "reference_all_triangles": {
+            "frames": len(ref["total"]),
+            "ms_per_frame": med(ref),
+            "raycast_ms": float(np.median(ref["raycast"])),
         },
-        "raycast_ms": float(np.median(cast_ms)),  # the primary cast_rays call, part of render
-        "ms_total_p90": float(np.percentile(total_ms, 90)),
         "target_ms": 30.0,
     }

@@ -38,7 +38,9 @@ class SimCameraConfig:
     noise doubled"). lighting_change: 0 = none, ~0.3 = a clear exposure/light change in the
     object rounds. background_shift_m / background_shift_deg: rigid displacement of the
     workcell and its objects in the object rounds (0 = none). threads: ray-casting threads
-    (1 = one core, 0 = all). The remaining fields tune the sensor model (see SensorParams).
+    (1 = one core, 0 = all). analytic_workcell: intersect the workcell's faces exactly in
+    numpy (fast) instead of ray casting them too (reference; see robot_io.sim.world). The
+    remaining fields tune the sensor model (see SensorParams).
     """
 
     workcell: str = "shelf_bin"
@@ -63,6 +65,7 @@ class SimCameraConfig:
     color_sigma: float = 2.0
     blur_sigma: float = 0.6
     threads: int = 1
+    analytic_workcell: bool = True
 
     def sensor_params(self) -> SensorParams:
         names = {f.name for f in dataclasses.fields(SensorParams)}
@@ -94,6 +97,7 @@ class SimCamera(Camera):
             background_shift_m=c.background_shift_m,
             background_shift_deg=c.background_shift_deg,
             threads=c.threads,
+            analytic_workcell=c.analytic_workcell,
         )
         self.sensor = SensorModel(c.sensor_params(), c.width, c.height, seed=c.seed)
         self._connected = False

@@ -1,10 +1,20 @@
 """The simulated world: a workcell, the objects placed in it, the light, and the renderer.
 
-Rendering ray-casts every pixel once with Open3D's `RaycastingScene` and shades the hit from
-the triangle's texture (one atlas of 256 x 256 tiles, sampled with `cv2.remap`) times
-(ambient + diffuse) of one directional light, plus a Blinn-Phong highlight on shiny
-materials; rays through a transparent object are bent and cast again into the opaque part
-of the scene, so the pixel shows (tinted, distorted) what lies behind it.
+Rendering finds every pixel's first surface once, then shades it from the triangle's
+texture (one atlas of 256 x 256 tiles, sampled with `cv2.remap`) times (ambient + diffuse)
+of one directional light, plus a Blinn-Phong highlight on shiny materials; rays through a
+transparent object are bent and cast again into the opaque part of the scene, so the pixel
+shows (tinted, distorted) what lies behind it.
+
+Intersection: the objects' triangles go to Open3D's `RaycastingScene`, rebuilt per frame
+in camera coordinates (a few hundred triangles: well under a millisecond) and cast only
+over the image rectangle the objects can cover. The workcell is made of large
+axis-aligned rectangles (`workcells.Face`), and Embree, through Open3D, spends ~100 ns per
+ray inside a box of five of them (~29 ms a frame here) plus ~35 ns of fixed cost per ray
+even when it misses; so those faces are intersected exactly in numpy, each over its own
+image rectangle (~5 ms). `analytic_workcell=False` casts every triangle with one
+RaycastingScene instead: the reference the tests compare the fast path against. Ray
+directions have z = 1 in the camera frame, so a hit's ray parameter is its z-depth.
 
 Passes: `begin_pass("background")` restores the nominal workcell pose and light;
 `begin_pass("round", index)` applies the configured conditions, drawn for every round from
@@ -12,10 +22,6 @@ Passes: `begin_pass("background")` restores the nominal workcell pose and light;
 direction change) and `background_shift_m` / `background_shift_deg` (a rigid displacement
 of the whole workcell and its objects about the workcell's floor center). The displacement
 is rendered by moving the camera by its inverse.
-
-For speed the scene is rebuilt for every frame in camera coordinates (a few hundred
-triangles: well under a millisecond), so the 640x480 rays are one cached tensor instead of
-300k world-frame rays to compute; t_hit is then the z-depth (ray directions have z = 1).
 """
 
 from __future__ import annotations
@@ -169,7 +175,8 @@ class SimWorld:
     conditions (all default off): lighting_change (0..1, strength of the light change of
     object rounds), background_shift_m (translation of the workcell in rounds, m),
     background_shift_deg (its rotation, degrees, applied only when background_shift_m > 0),
-    threads (ray-casting threads, 0 = all cores).
+    threads (ray-casting threads, 0 = all cores), analytic_workcell (see the module
+    docstring; False = the slower all-triangles reference path).
     """
 
     CONDITIONS: dict[str, Any] = {
