@@ -206,7 +206,8 @@ class SimWorld:
         self.light = dataclasses.replace(self.nominal_light)
         self._dirty = True
         self._shade_key: tuple | None = None
-        self.last_raycast_s = 0.0  # seconds the last primary ray cast took
+        self.last_raycast_s = 0.0  # seconds the last first-surface search took
+        self._buffers: dict[str, np.ndarray] = {}
 
     # ------------------------------------------------------------------ conditions
 
@@ -455,6 +456,8 @@ class SimWorld:
         obj_tris = tris[n_wc:]
         v0 = int(obj_tris.min()) if len(obj_tris) else 0
         self._obj_vertices = mesh.vertices[v0:]
+        sizes = np.cumsum([0] + [len(m.vertices) for _, m in geoms[1:]])
+        self._obj_vranges = list(zip(sizes[:-1], sizes[1:], strict=True))
         self._obj_triangles = (
             o3d.core.Tensor((obj_tris - v0).astype(np.uint32)) if len(obj_tris) else None
         )
@@ -551,6 +554,15 @@ class SimWorld:
         uv += b2 * self._uv2.take(tri)
         return depth, tri, b1, b2, uv
 
+    def _buffer(self, name: str, shape: tuple[int, ...], dtype, fill) -> np.ndarray:
+        """A per-world scratch array reused between frames (allocating 2.5 MB per frame
+        costs more than filling it), filled with `fill`."""
+        buf = self._buffers.get(name)
+        if buf is None or buf.shape != shape:
+            buf = self._buffers[name] = np.empty(shape, dtype)
+        buf.fill(fill)
+        return buf
+
     def _face_rect(
         self, corners_cam: np.ndarray, K: Intrinsics
     ) -> tuple[int, int, int, int] | None:
@@ -580,9 +592,9 @@ class SimWorld:
             _camera_dirs(W, H, K.fx, K.fy, K.cx, K.cy), T_wc_cam[:3, :3].astype(np.float32)
         )
         D = cv2.split(dirs.reshape(H, W, 3))  # ray directions in workcell coordinates
-        depth = np.full((H, W), np.inf, np.float32)
-        tri = np.full((H, W), self._n_tri, np.intp)
-        uv = np.full((H, W), self._uv0[-1], np.complex64)  # the sky's texel
+        depth = np.full((H, W), np.inf, np.float32)  # returned: a fresh array every frame
+        tri = self._buffer("tri", (H, W), np.intp, self._n_tri)
+        uv = self._buffer("uv", (H, W), np.complex64, self._uv0[-1])  # the sky's texel
         uvf = uv.view(np.float32).reshape(H, W, 2)
         t0 = time.perf_counter()
         for i, face in enumerate(self.model.faces):
@@ -614,36 +626,37 @@ class SimWorld:
             pv += np.float32(offset[1])
             np.copyto(uvf[rs][..., 0], pu, where=m)
             np.copyto(uvf[rs][..., 1], pv, where=m)
-        b1 = np.zeros((H, W), np.float32)
-        b2 = np.zeros((H, W), np.float32)
+        b1 = self._buffer("b1", (H * W,), np.float32, 0.0)
+        b2 = self._buffer("b2", (H * W,), np.float32, 0.0)
         if self._obj_triangles is not None:
             T_cam_scene = invert(T)
-            rect = self._face_rect(
-                self._obj_vertices @ T_cam_scene[:3, :3].T + T_cam_scene[:3, 3], K
-            )
-            if rect is not None:
+            v_cam = self._obj_vertices @ T_cam_scene[:3, :3].T + T_cam_scene[:3, 3]
+            rects = [self._face_rect(v_cam[a:b], K) for a, b in self._obj_vranges]
+            scene = None
+            _, dirs_cam = _camera_rays(W, H, K.fx, K.fy, K.cx, K.cy)
+            flat_depth, flat_tri, flat_uv = depth.ravel(), tri.ravel(), uv.ravel()
+            for rect in rects:  # one cast per object's image rectangle
+                if rect is None:
+                    continue
+                if scene is None:
+                    scene = self._scene(T_cam_scene, self._obj_vertices, self._obj_triangles)
                 rs = np.s_[rect[0] : rect[1], rect[2] : rect[3]]
-                _, dirs_cam = _camera_rays(W, H, K.fx, K.fy, K.cx, K.cy)
+                w = rect[3] - rect[2]
                 d = dirs_cam.reshape(H, W, 3)[rs].reshape(-1, 3)
-                h, w = rect[1] - rect[0], rect[3] - rect[2]
-                scene = self._scene(T_cam_scene, self._obj_vertices, self._obj_triangles)
                 ans = self._cast(scene, np.concatenate([np.zeros_like(d), d], axis=1))
-                t = ans["t_hit"].reshape(h, w)
-                m = t < depth[rs]
-                if m.any():
-                    pid = ans["primitive_ids"].reshape(h, w).astype(np.intp) + self._n_wc
-                    bary = ans["primitive_uvs"].reshape(h, w, 2)
-                    np.copyto(depth[rs], t, where=m)
-                    np.copyto(tri[rs], pid, where=m)
-                    c1, c2 = bary[..., 0][m], bary[..., 1][m]
-                    b1[rs][m], b2[rs][m] = c1, c2
-                    k = pid[m]
-                    c = self._uv0[k]
-                    c += c1 * self._uv1[k]
-                    c += c2 * self._uv2[k]
-                    uv[rs][m] = c
+                t = ans["t_hit"]
+                hit = np.flatnonzero(t < depth[rs].ravel())
+                if not len(hit):
+                    continue
+                g = (rect[0] + hit // w) * W + (rect[2] + hit % w)  # flat pixel indices
+                k = ans["primitive_ids"][hit].astype(np.intp) + self._n_wc
+                c1, c2 = ans["primitive_uvs"][hit, 0], ans["primitive_uvs"][hit, 1]
+                flat_depth[g] = t[hit]
+                flat_tri[g] = k
+                b1[g], b2[g] = c1, c2
+                flat_uv[g] = self._uv0[k] + c1 * self._uv1[k] + c2 * self._uv2[k]
         self.last_raycast_s = time.perf_counter() - t0
-        return depth, tri.ravel(), b1.ravel(), b2.ravel(), uv.ravel()
+        return depth, tri.ravel(), b1, b2, uv.ravel()
 
     def _cast_opaque(self, T: np.ndarray, origins: np.ndarray, dirs: np.ndarray):
         """Secondary rays (camera frame) against everything opaque: (t, tri, b1, b2, uv)."""
@@ -744,12 +757,12 @@ class SimWorld:
 
     def _smooth_normals(self, tri: np.ndarray, b1: np.ndarray, b2: np.ndarray) -> np.ndarray:
         """(n, 3) unit normals interpolated from the vertex normals at barycentrics (b1, b2)."""
-        vn = self._vn[tri]  # (n, 3, 3)
-        w0 = (1.0 - b1 - b2)[:, None]
-        n = vn[:, 0] * w0 + vn[:, 1] * b1[:, None] + vn[:, 2] * b2[:, None]
-        n = n.astype(np.float64)
-        n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-9)
-        return n
+        vn = self._vn[tri]  # (n, 3, 3) float32
+        b1 = b1.astype(np.float32)[:, None]
+        b2 = b2.astype(np.float32)[:, None]
+        n = vn[:, 0] * (1.0 - b1 - b2) + vn[:, 1] * b1 + vn[:, 2] * b2
+        n /= np.maximum(np.sqrt(np.einsum("ij,ij->i", n, n)), 1e-9)[:, None]
+        return n.astype(np.float64)
 
     def _see_through(self, idx, tri, b1, b2, dirs_cam, t_hit, T, gain):
         """Color of transparent pixels `idx` from a bent secondary ray into the opaque part
