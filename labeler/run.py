@@ -1,0 +1,270 @@
+"""Labels runs: label the object captures of a session into <session>/labels/<run>/.
+
+    run_dir = start_run(session, run, config, model)        # run.json, refuses a config change
+    result = label_capture(session, capture, model, config, run_dir)   # idempotent per frame
+    summary = label_session(session_path, run=None, config=None)       # `robolabel label`
+
+A label is current when its label.json names the same config hash and the same input
+hashes (frame and background sha256 from the journal, background model sha256); such a
+frame is skipped. mask.png and confidence.png are written first and label.json last, each
+atomically, so a killed run leaves whole labels or none. Captures and other runs are never
+touched. The batch relabeler (labeler.batch) calls the same functions.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections import Counter
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from datasets.atomic import atomic_write_json, write_png
+from datasets.errors import SessionError
+from datasets.session import BACKGROUND, Capture, Session
+from labeler.background import BackgroundModel, load_background_model
+from labeler.config import LABELER_VERSION, LabelerConfig, config_hash
+from labeler.errors import LabelError
+from labeler.label import Label, label_frame
+
+RUN_FILE = "run.json"
+
+
+def default_run_name() -> str:
+    return time.strftime("run-%Y%m%d-%H%M%S")
+
+
+def run_dir_of(session: Session, run: str) -> Path:
+    if not run or "/" in run or run.startswith("."):
+        raise LabelError(f"expected a plain run name like 'run-1', got {run!r}")
+    return session.labels_root() / run
+
+
+def start_run(
+    session: Session, run: str, config: LabelerConfig, model: BackgroundModel, new: bool = False
+) -> Path:
+    """Create the run (run.json) or reopen it. A run is tied to one config: reopening it with
+    another config is refused, so relabeling never mixes configs in one run. `new` refuses an
+    existing run (`robolabel label` never overwrites one)."""
+    run_dir = run_dir_of(session, run)
+    digest = config_hash(config)
+    record = run_dir / RUN_FILE
+    if record.is_file():
+        if new:
+            raise LabelError(
+                f"{run_dir} already exists; labels runs are never overwritten: choose another "
+                "--run, or use `robolabel relabel` to fill in a run"
+            )
+        existing = json.loads(record.read_text())
+        if existing.get("config_hash") != digest:
+            raise LabelError(
+                f"{record}: run {run!r} was made with config {existing.get('config_hash', '?')[:12]}, "
+                f"this config is {digest[:12]}; use a new --run for a new config"
+            )
+        return run_dir
+    atomic_write_json(
+        record,
+        {
+            "run": run,
+            "labeler_version": LABELER_VERSION,
+            "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+            "config": config.to_dict(),
+            "config_hash": digest,
+            "background_model": model.describe(),
+        },
+    )
+    return run_dir
+
+
+def input_hashes(session: Session, capture: Capture, model: BackgroundModel) -> dict[str, str]:
+    """sha256 of every input of a label, from the journal (no re-hashing of images)."""
+    inputs = {"color": capture.sha256.get("color", ""), "depth": capture.sha256.get("depth", "")}
+    if session.has(BACKGROUND, capture.view):
+        bg = session.background(capture.view)
+        inputs["background_color"] = bg.sha256.get("color", "")
+        inputs["background_depth"] = bg.sha256.get("depth", "")
+    inputs["background_model"] = model.sha256
+    return inputs
+
+
+def label_path(session: Session, capture: Capture, run_dir: Path) -> Path:
+    return session.label_dir(run_dir.name, capture) / "label.json"
+
+
+def label_is_current(
+    session: Session, capture: Capture, model: BackgroundModel, config: LabelerConfig, run_dir: Path
+) -> bool:
+    path = label_path(session, capture, run_dir)
+    if not path.is_file():
+        return False
+    try:
+        prov = json.loads(path.read_text())["provenance"]
+    except (json.JSONDecodeError, KeyError, TypeError):
+        return False  # unreadable label: redo it
+    return prov.get("config_hash") == config_hash(config) and prov.get("inputs") == input_hashes(
+        session, capture, model
+    )
+
+
+@dataclass
+class CaptureResult:
+    pass_name: str
+    view: int
+    skipped: bool = False  # already current in the run
+    accepted: bool = False
+    quality: float = 0.0
+    reason: str | None = None
+    bad_input: str | None = None  # an unreadable capture file: no label written
+    seconds: float = 0.0
+
+
+def _objects(session: Session, capture: Capture, mask: np.ndarray | None) -> list[dict[str, Any]]:
+    try:
+        placed = session.round_info(capture.pass_name)["objects"]
+    except SessionError:
+        placed = []
+    return [
+        {
+            "value": k,
+            "name": obj.get("name", f"object-{k}"),
+            "pixels": 0 if mask is None else int(np.count_nonzero(mask == k)),
+        }
+        for k, obj in enumerate(placed, start=1)
+    ]
+
+
+def write_label(
+    session: Session, capture: Capture, label: Label, run_dir: Path, provenance: dict[str, Any]
+) -> None:
+    """mask.png and confidence.png, then label.json (the completion mark), each atomically."""
+    folder = session.label_dir(run_dir.name, capture)
+    if label.mask is not None:
+        write_png(folder / "mask.png", label.mask)
+    if label.confidence is not None:
+        write_png(folder / "confidence.png", label.confidence)
+    atomic_write_json(
+        folder / "label.json",
+        {
+            "pass": capture.pass_name,
+            "view": capture.view,
+            "accepted": bool(label.accepted),
+            "quality": float(label.quality),
+            "reason": label.reason,
+            "objects": _objects(session, capture, label.mask),
+            "stats": label.stats,
+            "provenance": provenance,
+            "timing_ms": {k: round(v, 3) for k, v in label.timing_ms.items()},
+        },
+    )
+
+
+def label_capture(
+    session: Session,
+    capture: Capture,
+    model: BackgroundModel,
+    config: LabelerConfig,
+    run_dir: Path,
+) -> CaptureResult:
+    """Label one object capture into the run unless its label is already current.
+
+    Unreadable capture files are reported (bad_input) and get no label, so a fixed file is
+    labeled by the next run; every other problem is a rejected label with its reason."""
+    t0 = time.perf_counter()
+    result = CaptureResult(capture.pass_name, capture.view)
+    if label_is_current(session, capture, model, config, run_dir):
+        result.skipped = True
+        prev = json.loads(label_path(session, capture, run_dir).read_text())
+        result.accepted, result.quality, result.reason = (
+            prev["accepted"],
+            prev["quality"],
+            prev["reason"],
+        )
+        return result
+    try:
+        frame = session.read_frame(capture)
+    except SessionError as e:
+        result.bad_input = str(e)
+        return result
+    background = None
+    if session.has(BACKGROUND, capture.view):
+        try:
+            background = session.read_frame(session.background(capture.view))
+        except SessionError as e:
+            result.bad_input = str(e)
+            return result
+    if background is None and config.require_background_frame:
+        label = Label(
+            None, None, False, 0.0, f"no background frame of view-{capture.view:02d} in the session"
+        )
+    else:
+        label = label_frame(frame, background, model, config)
+    provenance = {
+        "labeler_version": LABELER_VERSION,
+        "config_hash": config_hash(config),
+        "inputs": input_hashes(session, capture, model),
+    }
+    write_label(session, capture, label, run_dir, provenance)
+    result.accepted, result.quality, result.reason = label.accepted, label.quality, label.reason
+    result.seconds = time.perf_counter() - t0
+    return result
+
+
+@dataclass
+class RunSummary:
+    session: Path
+    run: str
+    run_dir: Path
+    results: list[CaptureResult] = field(default_factory=list)
+    seconds: float = 0.0
+
+    @property
+    def labeled(self) -> int:
+        return sum(not r.skipped and r.bad_input is None for r in self.results)
+
+    @property
+    def accepted(self) -> int:
+        return sum(r.accepted for r in self.results if r.bad_input is None)
+
+    @property
+    def rejected(self) -> list[CaptureResult]:
+        return [r for r in self.results if r.bad_input is None and not r.accepted]
+
+    @property
+    def bad_inputs(self) -> list[CaptureResult]:
+        return [r for r in self.results if r.bad_input is not None]
+
+    def reasons(self) -> Counter:
+        return Counter(r.reason for r in self.rejected)
+
+
+def label_session(
+    session_path: Path,
+    run: str | None = None,
+    config: LabelerConfig | None = None,
+    on_frame: Callable[[CaptureResult, int, int], None] | None = None,
+) -> RunSummary:
+    """Label every object capture of a session into a NEW run (never overwriting one)."""
+    t0 = time.perf_counter()
+    session = Session.open(Path(session_path))
+    config = config or LabelerConfig()
+    captures = session.object_captures()
+    if not captures:
+        raise LabelError(f"{session.path}: the session has no object captures to label")
+    run = run or default_run_name()
+    run_dir_of(session, run)  # validate the name before the (slow) model build
+    if (session.labels_root() / run / RUN_FILE).exists():
+        start_run(session, run, config, None, new=True)  # type: ignore[arg-type]  (raises)
+    model = load_background_model(session, config)
+    run_dir = start_run(session, run, config, model, new=True)
+    summary = RunSummary(session.path, run, run_dir)
+    for i, capture in enumerate(captures, start=1):
+        result = label_capture(session, capture, model, config, run_dir)
+        summary.results.append(result)
+        if on_frame is not None:
+            on_frame(result, i, len(captures))
+    summary.seconds = time.perf_counter() - t0
+    return summary
