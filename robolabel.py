@@ -12,6 +12,7 @@ import dataclasses
 import importlib
 import json
 import shutil
+from collections import Counter
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -166,12 +167,51 @@ def demo(
         auto_place=True,
         seed=seed,
     )
-    console.rule("collect (simulated UR5e + RGB-D camera, shelf bin)")
+    console.rule("1/4 collect (simulated UR5e + RGB-D camera, shelf bin)")
     session = collect(cfg, session_dir, progress=RichProgress(console))
-    summary = {"session": session.path, "captures": len(session.captures())}
-    console.rule("summary")
-    for key, value in summary.items():
-        console.print(f"[bold]{key}[/]: {value}")
+
+    console.rule("2/4 label (fused 2D + 3D masks, quality score)")
+    from labeler.run import label_session
+
+    with console.status("labeling ...") as status:
+        labels = label_session(
+            session.path,
+            run="demo",
+            on_frame=lambda r, i, n: status.update(
+                f"labeling {i}/{n} ({r.pass_name} view-{r.view:02d})"
+            ),
+        )
+    why = Counter(str(r.reason).split(": ")[-1] for r in labels.rejected)  # drop the figures
+    console.print(f"{labels.accepted} of {len(labels.results)} frames accepted")
+    for reason, n in why.most_common():
+        console.print(f"  rejected {n}: {reason}")
+
+    console.rule("3/4 export (HDF5 shards, split by round)")
+    from datasets.exporters import export
+    from datasets.exporters.base import ExportOptions, parse_split
+
+    shards = export(
+        [session.path],
+        "hdf5",
+        out / "shards",
+        ExportOptions(run="demo", split=parse_split("train=0.75,val=0.25")),
+    )
+
+    console.rule("4/4 review (static HTML report)")
+    from datasets.review import build_report, summary_line
+
+    report = build_report(session.path, out / "review", run="demo")
+    console.print(summary_line(report))
+
+    console.rule("where to look")
+    rows = {
+        "session (captures, journal, gt masks)": session.path,
+        "labels run (mask.png, confidence.png, label.json)": labels.run_dir,
+        f"training shards ({shards.frames} frames, index.json)": shards.out,
+        "review report: open in a browser": report,
+    }
+    for what, where in rows.items():
+        console.print(f"[bold]{what}[/]\n    {where}")
 
 
 def main() -> None:
