@@ -211,7 +211,7 @@ def demo(
         "review report: open in a browser": report,
     }
     for what, where in rows.items():
-        console.print(f"[bold]{what}[/]\n    {where}")
+        console.print(f"[bold]{what}[/]\n    {where}", soft_wrap=True)
 
 
 def main() -> None:
