@@ -71,17 +71,22 @@ def bench_relabel_cmd(
     from rich.console import Console
     from rich.table import Table
 
-    table = Table("run", "workers", "frames/s", "wall s", "peak RSS MB / worker (first -> last task)",
+    table = Table("run", "workers", "frames/s", "steady frames/s", "CPU ms/frame", "wall s",
+                  "load after", "peak RSS MB / worker (first -> last task)",
                   title=f"relabel {result['frames']} frames, {result['sessions']} sessions, "
                   f"{result['resolution']}, {result['cpus']} CPUs")  # fmt: skip
     for name, r in result["runs"].items():
         mem = ", ".join(
             f"{m['first_task_peak_mb']:.0f}->{m['last_task_peak_mb']:.0f}" for m in r["memory"]
         )
-        table.add_row(name, str(r["workers"]), f"{r['fps']:.2f}", f"{r['wall_s']:.1f}", mem)
+        table.add_row(name, str(r["workers"]), f"{r['fps']:.2f}", f"{r['label_fps']:.2f}",
+                      f"{r['cpu_ms_per_frame']:.0f}", f"{r['wall_s']:.1f}",
+                      f"{r['loadavg_1min_after']:.1f}", mem)  # fmt: skip
     console = Console()
     console.print(table)
     ratios, proj = result["ratios"], result["projection"]
-    console.print(f"2 workers / 1 worker: {ratios['pool2_over_pool1']:.2f}x (target >= 1.8); "
-                  f"LocalCluster / pool: {ratios['cluster2_over_pool2']:.2f} (target within 10%)")  # fmt: skip
+    console.print(f"2 workers / 1 worker: {ratios['pool2_over_pool1']:.2f}x, steady "
+                  f"{ratios['steady_pool2_over_pool1']:.2f}x (target >= 1.8)")  # fmt: skip
+    console.print(f"LocalCluster / pool: {ratios['cluster2_over_pool2']:.2f}, steady "
+                  f"{ratios['steady_cluster2_over_pool2']:.2f} (target within 10%)")  # fmt: skip
     console.print(f"136,575 frames here at {proj['at_fps']:.2f} frames/s: {proj['hours']:.1f} h")

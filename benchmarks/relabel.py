@@ -11,18 +11,21 @@ Measured, each as a fresh labels run of the whole archive through `labeler.batch
 (the command's code path, start-up of the workers included):
 
 - 1 local worker process, 2 local worker processes, a 2-worker `distributed.LocalCluster`;
-- frames/s (wall time of the whole relabel), the ratio 2 workers / 1 worker (target >= 1.8)
-  and LocalCluster / 2-worker pool (target within 10%);
+- frames/s over the wall time of the whole relabel (start-up, model loading and the run
+  scan included) and the steady rate (from the first batch sent to the last batch back);
+  the ratios 2 workers / 1 worker (target >= 1.8) and LocalCluster / 2-worker pool (target
+  within 10%) of both; worker CPU ms per frame (independent of other load on the machine:
+  equal for 1 and 2 workers = no oversubscription) and the 1-minute load average after
+  each run (the machine may be shared: a load above the worker count slows the wall rates);
 - memory: peak RSS of each worker during its first task and during its last task, and the
   largest over the run (VmHWM, reset at the start of each task): flat = last ~ first;
-- the projected wall time to relabel 136,575 frames here at the best measured rate.
+- the projected wall time to relabel 136,575 frames here at the best steady rate.
 
 The runs are removed afterwards; the archive (and its model caches) stay for the next run.
 """
 
 from __future__ import annotations
 
-import json
 import os
 import shutil
 import time
@@ -153,20 +156,31 @@ def bench_relabel(
             "wall_s": s.wall_s,
             "prepare_s": s.prepare_s,
             "fps": round(s.fps, 2),
+            "label_fps": round(s.label_fps, 2),
+            "cpu_ms_per_frame": s.cpu_ms_per_frame,
+            "loadavg_1min_after": round(os.getloadavg()[0], 2),
             "memory": _memory(s),
         }
     runs = report["runs"]
-    r_pool = runs["pool-2"]["fps"] / runs["pool-1"]["fps"]
-    r_cluster = runs["local-cluster-2"]["fps"] / runs["pool-2"]["fps"]
-    best = max(r["fps"] for r in runs.values())
+
+    def ratio(a: str, b: str, key: str) -> float:
+        return round(runs[a][key] / runs[b][key], 3) if runs[b][key] else 0.0
+
     report["ratios"] = {
-        "pool2_over_pool1": round(r_pool, 3),
-        "cluster2_over_pool2": round(r_cluster, 3),
+        "pool2_over_pool1": ratio("pool-2", "pool-1", "fps"),
+        "cluster2_over_pool2": ratio("local-cluster-2", "pool-2", "fps"),
+        "steady_pool2_over_pool1": ratio("pool-2", "pool-1", "label_fps"),
+        "steady_cluster2_over_pool2": ratio("local-cluster-2", "pool-2", "label_fps"),
+        "cpu_per_frame_pool2_over_pool1": ratio("pool-2", "pool-1", "cpu_ms_per_frame"),
     }
+    r = report["ratios"]
     report["targets"] = {
-        "pool2_over_pool1_ge_1.8": r_pool >= 1.8,
-        "cluster_within_10pct_of_pool": abs(r_cluster - 1.0) <= 0.10,
+        "pool2_over_pool1_ge_1.8": r["pool2_over_pool1"] >= 1.8,
+        "cluster_within_10pct_of_pool": abs(r["cluster2_over_pool2"] - 1.0) <= 0.10,
+        "steady_pool2_over_pool1_ge_1.8": r["steady_pool2_over_pool1"] >= 1.8,
+        "steady_cluster_within_10pct_of_pool": abs(r["steady_cluster2_over_pool2"] - 1.0) <= 0.10,
     }
+    best = max(x["label_fps"] for x in runs.values())
     growth = [m["growth_mb"] for r in runs.values() for m in r["memory"]]
     report["memory_flat"] = {
         "max_growth_mb": max(growth) if growth else None,
@@ -180,7 +194,3 @@ def bench_relabel(
         "hours": round(seconds / 3600, 2),
     }
     return report
-
-
-def format_report(report: dict[str, Any]) -> str:
-    return json.dumps(report, indent=2)

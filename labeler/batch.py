@@ -147,6 +147,7 @@ class BatchResult:
     index: int
     outcomes: list[FrameOutcome]
     seconds: float
+    cpu_s: float  # CPU time of the worker process during the batch
     worker: WorkerStats
 
 
@@ -289,6 +290,7 @@ def label_batch(batch: Batch) -> BatchResult:
     from labeler import run as runmod
 
     t0 = time.perf_counter()
+    c0 = time.process_time()
     limit_threads()
     _reset_peak()
     job = batch.job
@@ -318,7 +320,12 @@ def label_batch(batch: Batch) -> BatchResult:
             )
         )
     return BatchResult(
-        job.session, batch.index, outcomes, time.perf_counter() - t0, _worker_stats()
+        job.session,
+        batch.index,
+        outcomes,
+        time.perf_counter() - t0,
+        time.process_time() - c0,
+        _worker_stats(),
     )
 
 
@@ -595,8 +602,11 @@ class Summary:
     bad: list[dict[str, Any]]
     retried_batches: int
     wall_s: float
-    fps: float
-    prepare_s: float
+    fps: float  # (labeled + recovered) / wall_s, start-up and model loading included
+    prepare_s: float  # until every session was prepared (models loaded, runs scanned)
+    label_s: float  # from the first batch sent to the last batch back
+    label_fps: float  # frames / label_s: the steady rate, without the start-up
+    cpu_ms_per_frame: float  # worker CPU time per labeled frame (load-independent cost)
     worker_memory: dict[str, dict[str, Any]]
     per_session: dict[str, dict[str, int]]
 
@@ -801,6 +811,8 @@ def _drive(
     accepted = 0
     retried = 0
     prepare_done: float | None = None
+    last_batch: float | None = None
+    cpu_s = 0.0
     memory: dict[str, dict[str, Any]] = {}
     with _thread_env():
         if scheduler or local_cluster:
@@ -888,6 +900,8 @@ def _drive(
                             counts.first_batch_sent = time.perf_counter()
                     progress.prepared(value, counts)
                     continue
+                last_batch = time.perf_counter()
+                cpu_s += value.cpu_s
                 for o in value.outcomes:
                     if o.status == "bad":
                         counts.bad += 1
@@ -916,6 +930,9 @@ def _drive(
             executor.close()
     wall = time.perf_counter() - t0
     done = counts.labeled + counts.recovered
+    label_s = (
+        (last_batch - counts.first_batch_sent) if last_batch and counts.first_batch_sent else 0.0
+    )
     return Summary(
         run=run,
         config_hash=chash,
@@ -934,6 +951,9 @@ def _drive(
         wall_s=round(wall, 3),
         fps=round(done / wall, 3) if wall > 0 else 0.0,
         prepare_s=round((prepare_done or time.perf_counter()) - t0, 3),
+        label_s=round(label_s, 3),
+        label_fps=round(done / label_s, 3) if label_s > 0 else 0.0,
+        cpu_ms_per_frame=round(1000 * cpu_s / done, 1) if done else 0.0,
         worker_memory=memory,
         per_session=per_session,
     )
