@@ -268,9 +268,12 @@ def prepare_session(job: SessionJob) -> Prepared:
     limit_threads()
     _reset_peak()
     cfg = _job_config(job)
-    session = _open_session(job.session)
-    model = _session_model(session, cfg, job.config_hash)
-    run_dir = runmod.start_run(session, job.run, cfg, model)
+    try:
+        session = _open_session(job.session)
+        model = _session_model(session, cfg, job.config_hash)
+    except (SessionError, LabelError) as e:
+        raise BadInput(str(e)) from None
+    run_dir = runmod.start_run(session, job.run, cfg, model)  # a config change: LabelError
     todo: list[tuple[str, int]] = []
     current = 0
     for capture in session.object_captures():
@@ -301,13 +304,18 @@ def label_batch(batch: Batch) -> BatchResult:
     outcomes: list[FrameOutcome] = []
     for pass_name, view in batch.frames:
         capture = session.get(pass_name, view)
-        try:
-            result = runmod.label_capture(session, capture, model, cfg, run_dir)
-        except (SessionError, LabelError) as e:
+        result = runmod.label_capture(session, capture, model, cfg, run_dir)
+        if result.bad_input is not None:  # an unreadable capture file: no label written
             if not batch.skip_bad:
-                raise
+                raise BadInput(result.bad_input)
             outcomes.append(
-                FrameOutcome(pass_name, view, "bad", file=_named_file(str(e)), error=str(e))
+                FrameOutcome(
+                    pass_name,
+                    view,
+                    "bad",
+                    file=_named_file(result.bad_input),
+                    error=result.bad_input,
+                )
             )
             continue
         outcomes.append(
@@ -344,6 +352,11 @@ class WorkerLost(Exception):
 
 class WorkerMismatch(LabelError):
     """A worker runs another labeler (version or config defaults) than the client."""
+
+
+class BadInput(LabelError):
+    """An unreadable input (a capture file, a session's journal or background frames):
+    with skip_bad it is reported and the rest is labeled; without, it stops the run."""
 
 
 @contextlib.contextmanager
@@ -869,9 +882,7 @@ def _drive(
                     continue
                 except CancelledError:
                     continue
-                except WorkerMismatch:
-                    raise
-                except (SessionError, LabelError) as e:
+                except BadInput as e:
                     if task.is_prepare and skip_bad:
                         n_prepare -= 1
                         ps = per_session[task.session]
@@ -881,8 +892,9 @@ def _drive(
                                     "error": str(e), "frames": ps["frames"]})  # fmt: skip
                         progress.tick(counts)
                         continue
-                    hint = "" if skip_bad else "; pass --skip-bad to report it and label the rest"
-                    raise type(e)(f"{e}{hint}") from None
+                    raise BadInput(
+                        f"{e}; pass --skip-bad to report it and label the rest"
+                    ) from None
                 note_worker(value.worker, isinstance(value, BatchResult))
                 ps = per_session[task.session]
                 if isinstance(value, Prepared):

@@ -1,0 +1,312 @@
+"""Batch relabeling (labeler.batch, `robolabel relabel`): local process pool and a real
+distributed.LocalCluster on tiny simulated sessions; killed workers, a killed and restarted
+run, corrupt frames, idempotence, and identity with `robolabel label`."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from collector.runner import collect_sim_session
+from datasets.session import Session, view_dir
+from labeler.background import load_background_model
+from labeler.batch import (
+    LOCK_FILE,
+    SUMMARY_JSON,
+    NoProgress,
+    _RunLock,
+    relabel,
+)
+from labeler.config import LabelerConfig, config_hash
+from labeler.errors import LabelError
+from robolabel import app
+
+ROOT = Path(__file__).resolve().parents[2]
+cli = CliRunner()
+
+
+@pytest.fixture(scope="module")
+def archive_src(tmp_path_factory) -> Path:
+    """Two small sessions (five viewpoints, two object rounds: 10 object frames each) with
+    their background models already in their caches."""
+    from robot_io.sim.objects import CATALOG
+
+    names = list(CATALOG)
+    root = tmp_path_factory.mktemp("relabel-archive")
+    for i, objs in enumerate([[names[2], names[6]], [names[8], names[0]]]):
+        p = collect_sim_session(root / f"s{i}", objects=objs, rounds=1, grid="five", seed=10 + i)
+        load_background_model(Session.open(p), LabelerConfig())
+    return root
+
+
+@pytest.fixture
+def archive(archive_src, tmp_path) -> Path:
+    dst = tmp_path / "archive"
+    shutil.copytree(archive_src, dst)
+    return dst
+
+
+def sessions_of(archive: Path) -> list[Session]:
+    return [Session.open(p) for p in sorted(archive.iterdir()) if Session.is_session(p)]
+
+
+def frame_keys(archive: Path) -> set[tuple[str, str, int]]:
+    return {(s.path.name, *c.key) for s in sessions_of(archive) for c in s.object_captures()}
+
+
+def label_json(s: Session, run: str, key: tuple[str, int]) -> Path:
+    return s.labels_root() / run / key[0] / view_dir(key[1]) / "label.json"
+
+
+def tmp_files(archive: Path) -> list[Path]:
+    return [p for p in archive.rglob(".*.tmp-*")]
+
+
+def assert_run_complete(archive: Path, run: str) -> None:
+    """Every object frame has a whole label.json of this run (parseable, with the config
+    hash), a mask when accepted; no temp file anywhere."""
+    chash = config_hash(LabelerConfig())
+    for s in sessions_of(archive):
+        for c in s.object_captures():
+            p = label_json(s, run, c.key)
+            assert p.is_file(), p
+            d = json.loads(p.read_text())
+            assert (d["pass"], d["view"]) == c.key
+            assert d["provenance"]["config_hash"] == chash
+            if d["accepted"]:
+                assert (p.parent / "mask.png").is_file()
+    assert tmp_files(archive) == []
+
+
+def tree_digest(root: Path, skip: tuple[str, ...]) -> dict[str, str]:
+    """sha256 of every file under root except below the relative folders in `skip`."""
+    out = {}
+    for p in sorted(root.rglob("*")):
+        rel = p.relative_to(root).as_posix()
+        if p.is_file() and not any(rel.startswith(s) for s in skip):
+            out[rel] = hashlib.sha256(p.read_bytes()).hexdigest()
+    return out
+
+
+class Recorder(NoProgress):
+    """Keeps every batch result; optionally SIGKILLs the worker that returned the first."""
+
+    def __init__(self, kill_after: int | None = None):
+        self.results = []
+        self.kill_after = kill_after
+        self.killed: int | None = None
+
+    def batch_done(self, result, counts) -> None:
+        self.results.append(result)
+        if (
+            self.kill_after is not None
+            and self.killed is None
+            and len(self.results) >= self.kill_after
+        ):
+            self.killed = result.worker.pid
+            os.kill(self.killed, signal.SIGKILL)
+
+    def reported(self) -> list[tuple[str, str, int]]:
+        return [
+            (Path(r.session).name, o.pass_name, o.view) for r in self.results for o in r.outcomes
+        ]
+
+
+# ---- the local process pool --------------------------------------------------------------
+
+
+def test_pool_labels_everything_then_skips_everything(archive):
+    keys = frame_keys(archive)
+    before = tree_digest(archive, skip=("s0/labels/", "s1/labels/"))
+    s = relabel([archive], run="r1", workers=2, batch_size=3)
+    assert s.executor == "processes" and s.workers == 2
+    assert s.frames == len(keys) == 20
+    assert (s.labeled, s.skipped, s.recovered, len(s.bad)) == (20, 0, 0, 0)
+    assert s.accepted + s.rejected == 20
+    assert s.accepted >= 14, s.rejected_reasons  # simulated frames: most are labelable
+    assert_run_complete(archive, "r1")
+    # workers ran with one compute thread
+    assert s.worker_memory and all(
+        m["cv2_threads"] == 1 and m["omp_threads"] == "1" for m in s.worker_memory.values()
+    )
+    # captures, caches and everything else outside labels/r1 untouched
+    assert tree_digest(archive, skip=("s0/labels/", "s1/labels/")) == before
+    assert {p.parent.name for p in archive.rglob("labels/*")} == {"labels"}
+    for sess in sessions_of(archive):
+        assert sess.label_runs() == ["r1"]
+        summary = json.loads((sess.labels_root() / "r1" / SUMMARY_JSON).read_text())
+        assert summary["labeled"] == 20 and summary["this_session"]["labeled"] == 10
+        assert not (sess.labels_root() / "r1" / LOCK_FILE).exists()
+    stamps = {p: p.stat().st_mtime_ns for p in archive.rglob("label.json")}
+    # idempotent: the same command again skips every frame and writes no label
+    again = relabel([archive], run="r1", workers=2)
+    assert (again.labeled, again.skipped, again.recovered) == (0, 20, 0)
+    assert {p: p.stat().st_mtime_ns for p in archive.rglob("label.json")} == stamps
+
+
+def test_pool_worker_sigkill_retries_its_batches(archive):
+    rec = Recorder(kill_after=1)
+    s = relabel([archive], run="k", workers=2, batch_size=2, progress=rec)
+    assert rec.killed is not None
+    assert s.retried_batches >= 1  # the pool broke and its unfinished batches were resent
+    # every frame reported exactly once, as labeled or recovered, never twice
+    reported = rec.reported()
+    assert sorted(reported) == sorted(frame_keys(archive))
+    assert s.labeled + s.recovered == 20 and s.skipped == 0
+    assert_run_complete(archive, "k")
+    assert len({r.worker.pid for r in rec.results} - {rec.killed}) >= 1  # a new pool finished
+
+
+def test_corrupt_frame_is_reported_and_the_rest_labeled(archive):
+    s0 = sessions_of(archive)[0]
+    victim = s0.object_captures()[3]
+    color = s0.path / victim.files["color"]
+    color.write_bytes(color.read_bytes()[:200])  # truncated PNG
+    # without --skip-bad: the run stops with one line naming the file
+    r = cli.invoke(app, ["relabel", str(archive), "--run", "c", "--workers", "1"])
+    assert r.exit_code == 1, r.output
+    assert str(color) in r.output.replace("\n", "") and "--skip-bad" in r.output
+    assert "Traceback" not in r.output
+    s = relabel([archive], run="c", workers=2, skip_bad=True, batch_size=4)
+    assert len(s.bad) == 1 and s.bad[0]["file"] == str(color)
+    assert s.bad[0]["frame"] == f"{victim.pass_name}/{view_dir(victim.view)}"
+    assert s.labeled + s.skipped == 19
+    assert not label_json(s0, "c", victim.key).exists()
+    for sess in sessions_of(archive):
+        for c in sess.object_captures():
+            if (sess.path, c.key) != (s0.path, victim.key):
+                assert label_json(sess, "c", c.key).is_file()
+    assert tmp_files(archive) == []
+
+
+def test_corrupt_background_frame_is_reported(archive):
+    s1 = sessions_of(archive)[1]
+    bg = s1.background(4)
+    depth = s1.path / bg.files["depth"]
+    depth.write_bytes(b"not a png")
+    s = relabel([archive], run="cb", workers=2, skip_bad=True)
+    victims = [c for c in s1.object_captures() if c.view == 4]
+    assert len(victims) == 2
+    assert sorted(b["frame"] for b in s.bad) == sorted(
+        f"{c.pass_name}/{view_dir(c.view)}" for c in victims
+    )
+    assert all(b["file"] == str(depth) for b in s.bad)
+    assert s.labeled == 18 and s.per_session[str(s1.path)]["bad"] == 2
+    for c in victims:
+        assert not label_json(s1, "cb", c.key).exists()
+
+
+def test_refusals(archive):
+    with pytest.raises(LabelError, match="not both"):
+        relabel([archive], scheduler="tcp://127.0.0.1:1", local_cluster=True)
+    with pytest.raises(LabelError, match="run name"):
+        relabel([archive], run="../x")
+    # a run is tied to one config: another config into it is refused, nothing relabeled
+    relabel([archive], run="cfg", workers=1)
+    other = LabelerConfig()
+    other.quality.min_quality = 0.7
+    stamps = {p: p.stat().st_mtime_ns for p in archive.rglob("label.json")}
+    with pytest.raises(LabelError, match="new --run"):
+        relabel([archive], run="cfg", config=other, workers=1)
+    assert {p: p.stat().st_mtime_ns for p in archive.rglob("label.json")} == stamps
+    s0 = sessions_of(archive)[0]
+    lock = _RunLock(s0.labels_root() / "busy")
+    try:
+        with pytest.raises(LabelError, match="another relabel"):
+            relabel([archive], run="busy", workers=1)
+    finally:
+        lock.release()
+
+
+def test_cli_relabel(archive):
+    r = cli.invoke(app, ["relabel", str(archive), "--run", "cli", "--workers", "1"])
+    assert r.exit_code == 0, r.output
+    assert "labeled" in r.output and "20" in r.output
+    assert_run_complete(archive, "cli")
+    r = cli.invoke(app, ["relabel", str(archive), "--scheduler", "tcp://x:1", "--local-cluster"])
+    assert r.exit_code != 0
+    r = cli.invoke(app, ["relabel", str(archive / "nope")])
+    assert r.exit_code == 1 and "nope" in r.output
+
+
+# ---- a whole run killed and restarted (a real subprocess) --------------------------------
+
+
+def test_killed_run_restarted_labels_only_what_is_missing(archive):
+    cmd = [sys.executable, "-m", "robolabel", "relabel", str(archive), "--run", "kr",
+           "--workers", "1", "--batch-size", "1"]  # fmt: skip
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    p = subprocess.Popen(cmd, cwd=ROOT, env=env, start_new_session=True,
+                         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)  # fmt: skip
+    deadline = time.time() + 120
+    try:
+        while time.time() < deadline and len(list(archive.rglob("kr/**/label.json"))) < 3:
+            assert p.poll() is None, p.stderr.read().decode()[-2000:]
+            time.sleep(0.05)
+    finally:
+        os.killpg(p.pid, signal.SIGKILL)
+        p.wait()
+    done = {q: (q.stat().st_ino, q.stat().st_mtime_ns) for q in archive.rglob("kr/**/label.json")}
+    assert 3 <= len(done) < 20, len(done)
+    for q in done:  # whatever was written is whole
+        json.loads(q.read_text())
+    r = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert_run_complete(archive, "kr")
+    summary = json.loads((archive / "s0" / "labels" / "kr" / SUMMARY_JSON).read_text())
+    assert summary["skipped"] == len(done)
+    assert summary["labeled"] == 20 - len(done)
+    # the labels from before the kill were not rewritten
+    assert {q: (q.stat().st_ino, q.stat().st_mtime_ns) for q in done} == done
+
+
+# ---- a real distributed.LocalCluster -----------------------------------------------------
+
+
+def _strip(label: dict) -> dict:
+    return {k: v for k, v in label.items() if k != "timing_ms"}
+
+
+def test_local_cluster_matches_robolabel_label(archive):
+    """`robolabel relabel --local-cluster` writes the labels `robolabel label` writes."""
+    for s in sessions_of(archive):
+        r = cli.invoke(app, ["label", str(s.path), "--run", "single"])
+        assert r.exit_code == 0, r.output
+    s = relabel([archive], run="dist", workers=2, local_cluster=True, batch_size=3)
+    assert s.executor == "dask-local-cluster" and s.labeled == 20
+    for sess in sessions_of(archive):
+        for c in sess.object_captures():
+            a = label_json(sess, "single", c.key).parent
+            b = label_json(sess, "dist", c.key).parent
+            assert _strip(json.loads((a / "label.json").read_text())) == _strip(
+                json.loads((b / "label.json").read_text())
+            ), c.key
+            for name in ("mask.png", "confidence.png"):
+                assert (a / name).is_file() == (b / name).is_file(), (c.key, name)
+                if (a / name).is_file():
+                    assert (a / name).read_bytes() == (b / name).read_bytes(), (c.key, name)
+
+
+def test_local_cluster_worker_sigkill(archive):
+    rec = Recorder(kill_after=1)
+    s = relabel([archive], run="dk", workers=2, local_cluster=True, batch_size=2, progress=rec)
+    assert rec.killed is not None
+    with pytest.raises(ProcessLookupError):
+        os.kill(rec.killed, 0)
+    assert sorted(rec.reported()) == sorted(frame_keys(archive))
+    assert s.labeled + s.recovered == 20 and s.skipped == 0
+    pids = {r.worker.pid for r in rec.results}
+    assert len(pids - {rec.killed}) >= 1
+    assert_run_complete(archive, "dk")
+    again = relabel([archive], run="dk", workers=2, local_cluster=True)
+    assert (again.labeled, again.skipped) == (0, 20)
