@@ -219,7 +219,14 @@ def _job_config(job: SessionJob) -> LabelerConfig:
             f"worker {socket.gethostname()} pid {os.getpid()} runs labeler {LABELER_VERSION}, "
             f"the client {job.labeler_version}; install the same robolabel on every worker"
         )
-    cfg = LabelerConfig.from_dict(job.config)
+    try:
+        cfg = LabelerConfig.from_dict(job.config)
+    except (LabelError, TypeError) as e:
+        raise WorkerMismatch(
+            f"worker {socket.gethostname()} pid {os.getpid()} cannot rebuild the client's "
+            f"config ({e}); the labeler code differs (install the same robolabel everywhere; "
+            "restart long-lived workers)"
+        ) from None
     if config_hash(cfg) != job.config_hash:
         raise WorkerMismatch(
             f"worker {socket.gethostname()}: the config rebuilt from the task hashes to "
