@@ -144,8 +144,10 @@ def demo(
         bool, typer.Option("--force", help="Replace the output of an earlier demo in --out.")
     ] = False,
 ) -> None:
-    """Run the whole pipeline on the simulator: collect a shelf-bin session, then the later
-    stages, and print where everything is. Needs no hardware."""
+    """Run the whole pipeline on the simulator, no hardware needed.
+
+    Collects a shelf-bin session (background pass + rounds), labels it, exports HDF5 shards,
+    writes the review report, and prints where everything is."""
     from rich.console import Console
 
     from collector.progress import RichProgress

@@ -25,8 +25,10 @@ def import_cmd(
         typer.Option("--object", help="images: an object placed in the frames (repeat)."),
     ] = None,
 ) -> None:
-    """Import another archive as a session: an APC 2016 scene (or a folder of scenes), or a
-    folder of color/depth PNG pairs with a camera.json."""
+    """Import another archive as a session (apc2016 scenes, or images: PNG pairs).
+
+    apc2016: an APC 2016 scene folder (or a folder of scenes); images: a folder of
+    color/depth PNG pairs with a camera.json."""
     from datasets.errors import SessionError
     from datasets.importers import import_archive
     from datasets.session import Session

@@ -31,9 +31,10 @@ def relabel_cmd(
     ] = False,
     batch_size: Annotated[int, typer.Option("--batch-size", help="Frames per task.")] = 8,
 ) -> None:
-    """Relabel archives into a labels run, on every core or a Dask cluster; frames already
-    labeled with the same config and inputs are skipped, so a killed run resumes with the
-    same command."""
+    """Relabel sessions into a labels run, on every core or on a Dask cluster.
+
+    Frames already labeled with the same config and inputs are skipped, so a killed run
+    resumes with the same command."""
     from rich.console import Console
 
     from labeler.batch import RichRelabelProgress, print_summary, relabel
@@ -60,9 +61,11 @@ def label_cmd(
     ] = None,
     config: Annotated[Path | None, typer.Option(help="TOML file with a [label] table.")] = None,
 ) -> None:
-    """Label every object frame of a session into a new labels run beside the captures
-    (SESSION/labels/RUN/...: mask.png, confidence.png, label.json). Never overwrites a run;
-    rejected frames are listed with their reason. Look at them with `robolabel review`."""
+    """Label every object frame of a session into a new labels run.
+
+    Writes SESSION/labels/RUN/<pass>/view-NN/{mask.png, confidence.png, label.json} beside
+    the captures and never overwrites a run; rejected frames are listed with their reason.
+    Look at the result with `robolabel review SESSION --out report/`."""
     from rich.console import Console
     from rich.progress import (
         BarColumn,
