@@ -39,6 +39,9 @@ CONDITIONS: dict[str, dict[str, dict[str, Any]]] = {
 }
 PIPELINES = ("2d", "3d", "fused")
 BAD_IOU, GOOD_IOU = 0.8, 0.9
+# frames in which the object shows fewer pixels than this (hidden behind the front lip from
+# the low viewpoints) have no meaningful IoU; they are counted apart (see `hidden()`)
+MIN_VISIBLE_PX = 100
 
 
 def benchmark_objects() -> list[str]:
@@ -84,13 +87,32 @@ class AccuracyResult:
     frames: list[FrameScore] = field(default_factory=list)
     seconds: dict[str, float] = field(default_factory=dict)
 
+    @property
+    def visible(self) -> list[FrameScore]:
+        return [f for f in self.frames if f.gt_pixels >= MIN_VISIBLE_PX]
+
+    def hidden(self) -> dict[str, Any]:
+        """Frames where the object is (nearly) hidden: how many, and how many the labeler
+        rejected (a label of a hidden object should not be trained on)."""
+        h = [f for f in self.frames if f.gt_pixels < MIN_VISIBLE_PX]
+        return {
+            "frames": len(h),
+            "rejected": sum(not f.accepted for f in h),
+            "min_visible_px": MIN_VISIBLE_PX,
+            "fused_iou_all_frames": float(np.mean([f.iou["fused"] for f in self.frames]))
+            if self.frames
+            else None,
+        }
+
     def rows(self) -> list[dict[str, Any]]:
-        """Summary rows: all, per category, per condition (mean IoU and F per pipeline)."""
-        groups: list[tuple[str, str, list[FrameScore]]] = [("all", "all frames", self.frames)]
+        """Summary rows over the visible frames: all, per category (over every condition),
+        per condition (over every object): mean IoU and F per pipeline."""
+        vis = self.visible
+        groups: list[tuple[str, str, list[FrameScore]]] = [("all", "all frames", vis)]
         for c in CATEGORIES:
-            groups.append(("category", c, [f for f in self.frames if c in f.categories]))
+            groups.append(("category", c, [f for f in vis if c in f.categories]))
         for c in CONDITIONS:
-            groups.append(("condition", c, [f for f in self.frames if f.condition == c]))
+            groups.append(("condition", c, [f for f in vis if f.condition == c]))
         out = []
         for kind, name, sel in groups:
             if not sel:
@@ -104,15 +126,15 @@ class AccuracyResult:
         return out
 
     def quality_score(self) -> dict[str, Any]:
-        bad = [f for f in self.frames if f.iou["fused"] < BAD_IOU]
-        good = [f for f in self.frames if f.iou["fused"] >= GOOD_IOU]
+        bad = [f for f in self.visible if f.iou["fused"] < BAD_IOU]
+        good = [f for f in self.visible if f.iou["fused"] >= GOOD_IOU]
         return {
             "bad_frames": len(bad),
             "bad_rejected": float(np.mean([not f.accepted for f in bad])) if bad else None,
             "good_frames": len(good),
             "good_rejected": float(np.mean([not f.accepted for f in good])) if good else None,
             "accepted_mean_iou": float(
-                np.mean([f.iou["fused"] for f in self.frames if f.accepted] or [0.0])
+                np.mean([f.iou["fused"] for f in self.visible if f.accepted] or [0.0])
             ),
         }
 
@@ -121,6 +143,7 @@ class AccuracyResult:
             "seeds": self.seeds,
             "rows": self.rows(),
             "quality_score": self.quality_score(),
+            "hidden": self.hidden(),
             "seconds": self.seconds,
             "frames": [f.to_dict() for f in self.frames],
         }

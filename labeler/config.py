@@ -75,7 +75,11 @@ class Pipeline3DConfig:
     interior_margin_m: float = 0.01
     # ICP: run only when the frame disagrees with the model at the arm's pose
     icp: str = "auto"  # auto, always, never
-    icp_trigger_m: float = 0.0025  # median background residual that triggers ICP
+    icp_trigger_m: float = (
+        0.0021  # mean background residual (points within 15 mm) that triggers ICP
+    )
+    # ... or the image registration to the background frame shifting more than this (px)
+    icp_trigger_shift_px: float = 3.0
     icp_voxel_m: float = 0.01
     icp_max_corr_m: list[float] = field(default_factory=lambda: [0.04, 0.02, 0.008])
     icp_iterations: int = 30
@@ -96,12 +100,15 @@ class FuseConfig:
 
     # 3D evidence counts this much more than 2D evidence when both exist
     weight3d: float = 2.0
-    # after ICP moved the background by more than this, 2D differencing is not trusted
-    # where depth is valid (the background frame no longer matches)
-    moved_m: float = 0.006
+    # after ICP moved the background by more than this, the background frame is re-projected
+    # along the motion before 2D differencing (image registration cannot model parallax)
+    moved_m: float = 0.001
     # thin objects: where 3D sees a small positive offset from the model and 2D sees a
     # change, the pixel is foreground
-    thin_max_m: float = 0.012
+    # a brightness-only change where depth is valid counts with this weight (1 = like the
+    # colour cues; transparent objects in front of a dark background show only this)
+    value_weight_valid: float = 0.7
+    steady_gain: float = 0.05  # ... if every channel's gain is within this of 1
     # a component is kept when 3D supports this share of it, or it is mostly without depth,
     # or its points sit lift above the model (max(lift_min_m, lift_factor x the mean
     # distance of background points)), or (background not moved) its mean chroma score is
@@ -122,7 +129,8 @@ class QualityConfig:
     min_pixels: int = 60  # a mask smaller than this is 'no object found'
     max_fraction: float = 0.5  # a mask larger than this fraction of the image is implausible
     agreement_floor: float = 0.5  # 2D/3D agreement IoU that maps to a score of 0
-    min_valid_depth: float = 0.02  # fraction of pixels with depth
+    stability_floor: float = 0.5  # threshold-stability IoU that maps to a score of 0 ...
+    stability_full: float = 0.8  # ... and to 1
 
 
 @dataclass

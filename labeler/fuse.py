@@ -66,6 +66,59 @@ def keep_components(
     return keep[lab], int(keep.sum())
 
 
+def compose(
+    r2: Result2D,
+    r3: Result3D,
+    roi: np.ndarray | None,
+    cfg: FuseConfig,
+    moved_uncompensated: bool = False,
+    t2: float = 1.0,
+    t3: float = 0.0,
+) -> np.ndarray:
+    """The per-pixel fused decision before the component rules, with the 2D cues compared
+    against t2 (1 = their thresholds) and the 3D evidence against t3 (0 = its threshold)."""
+    valid = r3.valid
+    pos3 = r3.evidence > t3
+    # where depth is missing: 2D (any cue), else the 3D vote of the surrounding points
+    hole_fill = densify(pos3, valid, 5)
+    if moved_uncompensated:
+        near3 = cv2.dilate(r3.mask.astype(np.uint8), _disk(3)) > 0
+        two_d_valid = np.zeros_like(valid)
+        two_d_missing = (r2.score > t2) & near3
+    else:
+        # brightness alone at valid depth only when the light did not change (a changed
+        # light moves the shading of every surface)
+        gain = np.asarray(r2.stats.get("gain", [1.0, 1.0, 1.0]), np.float64)
+        steady = bool(np.all(np.abs(gain - 1.0) < cfg.steady_gain))
+        wv = np.float32(cfg.value_weight_valid if steady else 0.0)
+        strong = np.maximum(np.maximum(r2.chroma_score, r2.depth_score), r2.value_score * wv)
+        two_d_valid = strong > t2
+        two_d_missing = r2.score > t2
+    raw = np.where(valid, pos3 | two_d_valid, two_d_missing | hole_fill)
+    if roi is not None:
+        raw &= roi
+    return clean_mask(raw, 1, 2, 0)
+
+
+def stability(
+    mask: np.ndarray,
+    r2: Result2D,
+    r3: Result3D,
+    roi: np.ndarray | None,
+    cfg: FuseConfig,
+    moved_uncompensated: bool,
+) -> float:
+    """IoU, near the mask, of the decisions made with looser and stricter thresholds: close
+    to 1 when every cue is far from its threshold, low when the mask hangs on weak evidence."""
+    if not mask.any():
+        return 0.0
+    near = cv2.dilate(mask.astype(np.uint8), _disk(6)) > 0
+    lo = compose(r2, r3, roi, cfg, moved_uncompensated, t2=0.7, t3=-0.3) & near
+    hi = compose(r2, r3, roi, cfg, moved_uncompensated, t2=1.5, t3=0.5) & near
+    u = int((lo | hi).sum())
+    return int((lo & hi).sum()) / u if u else 0.0
+
+
 def fuse(
     r2: Result2D | None,
     r3: Result3D,
@@ -78,25 +131,14 @@ def fuse(
     valid = r3.valid
     pos3 = r3.evidence > 0
     min_area = max(int(cfg.min_component_frac * H * W), 1)
+    stats: dict[str, Any] = {}
     if r2 is None:
         raw = r3.mask.copy()
         conf = np.clip(np.abs(r3.evidence) * 255, 0, 255).astype(np.uint8)
         conf[~valid] = 0
         mask, n = keep_components(raw, roi, min_area)
     else:
-        # where depth is missing: 2D (any cue), else the 3D vote of the surrounding points
-        hole_fill = densify(pos3, valid, 5)
-        if moved_uncompensated:
-            near3 = cv2.dilate(r3.mask.astype(np.uint8), _disk(3)) > 0
-            two_d_valid = np.zeros_like(valid)
-            two_d_missing = (r2.score > 1.0) & near3
-        else:
-            two_d_valid = np.maximum(r2.chroma_score, r2.depth_score) > 1.0
-            two_d_missing = r2.score > 1.0
-        raw = np.where(valid, pos3 | two_d_valid, two_d_missing | hole_fill)
-        if roi is not None:
-            raw &= roi
-        raw = clean_mask(raw, 1, 2, 0)
+        raw = compose(r2, r3, roi, cfg, moved_uncompensated)
         # confidence: margin of the deciding cue
         c3 = np.clip(np.abs(r3.evidence), 0, 1)
         c2 = np.clip(np.abs(r2.score - 1.0), 0, 1)
@@ -106,10 +148,11 @@ def fuse(
         conf = (conf_f * 255).astype(np.uint8)
         mask, n = keep_components(raw, roi, min_area)
         mask, n = _supported(mask, r2, r3, cfg, compensated)
+        stats["stability"] = round(stability(mask, r2, r3, roi, cfg, moved_uncompensated), 4)
     if cfg.fill_holes:
         mask = fill_holes(mask)
     conf = np.where(mask, np.maximum(conf, 1), conf).astype(np.uint8)
-    return Fused(mask, conf, {"components": n, "pixels": int(mask.sum())})
+    return Fused(mask, conf, {"components": n, "pixels": int(mask.sum()), **stats})
 
 
 def _supported(

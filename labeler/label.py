@@ -20,7 +20,7 @@ import numpy as np
 from labeler.background import BackgroundModel
 from labeler.config import LabelerConfig
 from labeler.fuse import fuse
-from labeler.pipeline2d import Result2D, measure_depth_noise, pipeline2d
+from labeler.pipeline2d import Result2D, gray, measure_depth_noise, pipeline2d, register_ecc
 from labeler.pipeline3d import Result3D, align3d, camera_points, decide3d
 from labeler.quality import score_frame
 from robot_io.poses import invert
@@ -220,7 +220,31 @@ def label_frame(
         return _rejected(
             a3.failure, stats, timing, mask=m, confidence=np.zeros_like(m), mask3d=r3.mask
         )
+    registration = None
+    if (
+        background_frame is not None
+        and not a3.stats.get("icp_ran")
+        and cfg.pipeline3d.icp == "auto"
+    ):
+        # the 3D residual can miss a workcell that slid along its big surfaces; the image
+        # registration cannot: a large shift means the background moved, so align in 3D
+        tr = time.perf_counter()
+        registration = register_ecc(gray(frame.color), gray(background_frame.color), cfg.pipeline2d)
+        timing["register"] = (time.perf_counter() - tr) * 1000
+        warp, _, ok, _ = registration
+        if not ok or float(np.hypot(warp[0, 2], warp[1, 2])) > cfg.pipeline3d.icp_trigger_shift_px:
+            a3 = align3d(frame, background_model, cfg.pipeline3d, force_icp=True)
+            registration = None
+            if a3.failure is not None:
+                r3 = decide3d(a3, background_model, cfg.pipeline3d, _noise(cfg, None))
+                stats["pipeline3d"] = r3.stats
+                m = r3.mask.astype(np.uint8)
+                return _rejected(
+                    a3.failure, stats, timing, mask=m, confidence=np.zeros_like(m), mask3d=r3.mask
+                )
     moved = float(np.linalg.norm(a3.T_correction[:3, 3]))
+    if moved > cfg.fuse.moved_m:
+        registration = None
     bg_color = bg_depth = None
     unseen = None
     compensated = False
@@ -262,6 +286,7 @@ def label_frame(
         r2 = pipeline2d(
             frame.color, frame.depth, bg_color, bg_depth, cfg.pipeline2d, noise[1],
             tolerance_px=cfg.pipeline2d.tolerance_px + (1 if compensated else 0),
+            registration=registration,
         )  # fmt: skip
         if unseen is not None:
             r2.silence(unseen)
@@ -277,8 +302,9 @@ def label_frame(
         timing["fuse"] = (time.perf_counter() - t3) * 1000
     t4 = time.perf_counter()
     quality, reason, qstats = score_frame(
-        fused.mask, fused.confidence, r2, r3, cfg.quality, fused.stats["components"]
-    )
+        fused.mask, fused.confidence, r2, r3, cfg.quality, fused.stats["components"],
+        fused.stats.get("stability"),
+    )  # fmt: skip
     timing["quality"] = (time.perf_counter() - t4) * 1000
     if r2 is not None:
         v = r3.valid

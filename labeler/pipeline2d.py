@@ -47,6 +47,7 @@ class Result2D:
     score: np.ndarray
     chroma_score: np.ndarray
     depth_score: np.ndarray
+    value_score: np.ndarray
     warp: np.ndarray
     registered: bool
     stats: dict[str, Any] = field(default_factory=dict)
@@ -55,12 +56,12 @@ class Result2D:
     def silence(self, where: np.ndarray) -> None:
         """No 2D evidence at these (H, W) pixels (the background frame did not see them)."""
         self.mask &= ~where
-        for a in (self.score, self.chroma_score, self.depth_score):
+        for a in (self.score, self.chroma_score, self.depth_score, self.value_score):
             a[where] = 0.0
         self.stats["silenced_px"] = int(where.sum())
 
 
-def _gray(rgb: np.ndarray) -> np.ndarray:
+def gray(rgb: np.ndarray) -> np.ndarray:
     return cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
 
 
@@ -148,14 +149,15 @@ def pipeline2d(
     cfg: Pipeline2DConfig,
     noise_b: float | None = None,
     tolerance_px: int = 1,
+    registration: tuple[np.ndarray, float, bool, str] | None = None,
 ) -> Result2D:
     """The 2D change mask of a frame against its background frame (same size, same view)."""
     timing: dict[str, float] = {}
     t0 = time.perf_counter()
     H, W = depth.shape
-    fg = _gray(color)
-    bgg = _gray(bg_color)
-    warp, cc, ok, note = register_ecc(fg, bgg, cfg)
+    fg = gray(color)
+    bgg = gray(bg_color)
+    warp, cc, ok, note = registration if registration is not None else register_ecc(fg, bgg, cfg)
     t1 = time.perf_counter()
     timing["register"] = (t1 - t0) * 1000
     flags = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
@@ -278,8 +280,9 @@ def pipeline2d(
     if note:
         stats["note"] = note
     return Result2D(
-        mask, score, chroma_score.astype(np.float32), depth_score, warp, ok, stats, timing
-    )
+        mask, score, chroma_score.astype(np.float32), depth_score, value_score.astype(np.float32),
+        warp, ok, stats, timing,
+    )  # fmt: skip
 
 
 __all__ = ["Result2D", "pipeline2d", "register_ecc", "measure_depth_noise"]

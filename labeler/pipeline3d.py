@@ -98,11 +98,13 @@ def inside_box(pts: np.ndarray, box: np.ndarray) -> np.ndarray:
 
 
 def background_residual(dist: np.ndarray, near: float) -> tuple[float, float]:
-    """(median distance of the points within `near` of the model, fraction of such points)."""
+    """(mean distance of the points within `near` of the model, fraction of such points).
+    The mean, not the median: field distances are quantised to voxel steps, and a workcell
+    that slid along its big surfaces only raises the tail."""
     m = dist < near
     if not m.any():
         return float("inf"), 0.0
-    return float(np.median(dist[m])), float(m.mean())
+    return float(dist[m].mean()), float(m.mean())
 
 
 def normal_matrix_eigs(src: np.ndarray, normals: np.ndarray) -> np.ndarray:
@@ -257,8 +259,11 @@ class Aligned3D:
     timing_ms: dict[str, float]
 
 
-def align3d(frame: RGBDFrame, model: BackgroundModel, cfg: Pipeline3DConfig) -> Aligned3D:
-    """Frame points to the model frame (ICP when the background moved), their distances."""
+def align3d(
+    frame: RGBDFrame, model: BackgroundModel, cfg: Pipeline3DConfig, force_icp: bool = False
+) -> Aligned3D:
+    """Frame points to the model frame (ICP when the background moved, or forced), their
+    distances."""
     t0 = time.perf_counter()
     timing: dict[str, float] = {}
     K = frame.intrinsics
@@ -283,7 +288,8 @@ def align3d(frame: RGBDFrame, model: BackgroundModel, cfg: Pipeline3DConfig) -> 
     }
     failure = None
     T_corr = np.eye(4)
-    run = cfg.icp == "always" or (cfg.icp == "auto" and res0 > cfg.icp_trigger_m)
+    run = cfg.icp == "always" or (cfg.icp == "auto" and (force_icp or res0 > cfg.icp_trigger_m))
+    stats["icp_forced"] = bool(force_icp and run and res0 <= cfg.icp_trigger_m)
     if run and len(idx):
         pts = transform_points(cam, T_model_camera)
         T_corr, icp_stats, failure = run_icp(pts, model, cfg)

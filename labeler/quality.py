@@ -8,6 +8,9 @@ The score is the product of factors that each fall when one way of failing shows
 - registration: ECC correlation; ICP fitness and RMSE when it ran;
 - fragmentation: the mask should be one or few components, not confetti;
 - boundary confidence: the mean per-pixel confidence along the mask's edge;
+- stability: the IoU of the masks made with looser and stricter thresholds (a mask that
+  hangs on evidence near its thresholds is likely wrong: transparent objects against a dark
+  background, slivers of thin objects seen edge-on);
 - plausibility: not empty, not most of the image, not touching the ROI border all around.
 """
 
@@ -37,6 +40,7 @@ def score_frame(
     r3: Result3D,
     cfg: QualityConfig,
     components: int,
+    stability: float | None = None,
 ) -> tuple[float, str | None, dict[str, Any]]:
     """(quality, reason or None, factors)."""
     H, W = mask.shape
@@ -81,6 +85,8 @@ def score_frame(
     e = edge > 0
     bconf = float(confidence[e].mean() / 255.0) if e.any() else 1.0
     factors["boundary"] = _ramp(bconf, 0.15, 0.45)
+    if stability is not None:
+        factors["stability"] = _ramp(stability, cfg.stability_floor, cfg.stability_full)
     q = float(np.prod(list(factors.values()))) if factors else 1.0
     worst = min(factors, key=factors.get) if factors else None
     reason = None
@@ -92,6 +98,7 @@ def score_frame(
             "icp": "the ICP alignment to the background model is poor",
             "compact": "the mask is fragmented into many pieces",
             "boundary": "the mask boundary is uncertain",
+            "stability": "the mask changes a lot with the thresholds (weak evidence)",
         }
         reason = f"low quality {q:.2f} < {cfg.min_quality}: {explain.get(worst, worst)}"
     factors_r = {k: round(v, 3) for k, v in factors.items()}
