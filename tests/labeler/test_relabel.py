@@ -282,8 +282,13 @@ def test_local_cluster_matches_robolabel_label(archive):
     for s in sessions_of(archive):
         r = cli.invoke(app, ["label", str(s.path), "--run", "single"])
         assert r.exit_code == 0, r.output
+    env = dict(os.environ)
     s = relabel([archive], run="dist", workers=2, local_cluster=True, batch_size=3)
     assert s.executor == "dask-local-cluster" and s.labeled == 20
+    assert len(s.worker_memory) == 2 and all(
+        m["cv2_threads"] == 1 and m["omp_threads"] == "1" for m in s.worker_memory.values()
+    )
+    assert dict(os.environ) == env  # the nanny's pre-spawn variables did not leak into ours
     for sess in sessions_of(archive):
         for c in sess.object_captures():
             a = label_json(sess, "single", c.key).parent
@@ -310,3 +315,16 @@ def test_local_cluster_worker_sigkill(archive):
     assert_run_complete(archive, "dk")
     again = relabel([archive], run="dk", workers=2, local_cluster=True)
     assert (again.labeled, again.skipped) == (0, 20)
+
+
+def test_worker_undoes_dask_malloc_trim_setting():
+    """With MALLOC_TRIM_THRESHOLD_ set (as Dask's nanny does) a worker re-enables large
+    buffer reuse; without it, glibc's own tuning is left alone."""
+    code = "from labeler.batch import _restore_malloc_reuse as r; print(r())"
+    for value, expect in (("65536", "True"), (None, "False")):
+        env = {k: v for k, v in os.environ.items() if not k.startswith("MALLOC_")}
+        if value:
+            env["MALLOC_TRIM_THRESHOLD_"] = value
+        out = subprocess.run([sys.executable, "-c", code], env=env, cwd=ROOT, capture_output=True,
+                             text=True, check=True).stdout.strip()  # fmt: skip
+        assert out == expect
