@@ -53,6 +53,9 @@ def bench_relabel_cmd(
     archive: Annotated[
         str | None, typer.Option(help="Folder for the cached archive (default ~/.cache/robolabel).")
     ] = None,
+    repeat: Annotated[
+        int, typer.Option(help="Interleaved rounds; each configuration's fastest is kept.")
+    ] = 1,
     as_json: Annotated[bool, typer.Option("--json", help="Print JSON.")] = False,
 ) -> None:
     """Relabel frames/s with 1 and 2 local worker processes and a 2-worker Dask
@@ -64,26 +67,32 @@ def bench_relabel_cmd(
 
     if frames < 1:
         raise typer.BadParameter(f"expected >= 1 frames, got {frames}", param_hint="--frames")
-    result = bench_relabel(frames=frames, archive=Path(archive) if archive else None)
+    if repeat < 1:
+        raise typer.BadParameter(f"expected >= 1 rounds, got {repeat}", param_hint="--repeat")
+    result = bench_relabel(frames=frames, archive=Path(archive) if archive else None,
+                           repeat=repeat)  # fmt: skip
     if as_json:
         typer.echo(json.dumps(result, indent=2))
         return
     from rich.console import Console
     from rich.table import Table
 
-    table = Table("run", "workers", "frames/s", "steady frames/s", "CPU ms/frame", "wall s",
-                  "load after", "peak RSS MB / worker (first -> last task)",
-                  title=f"relabel {result['frames']} frames, {result['sessions']} sessions, "
-                  f"{result['resolution']}, {result['cpus']} CPUs")  # fmt: skip
+    console = Console()
+    title = (f"relabel {result['frames']} frames ({result['sessions']} sessions, "
+             f"{result['resolution']}), {result['cpus']} CPUs")  # fmt: skip
+    table = Table("run", "workers", "fps", "steady fps", "CPU ms/frame", "wall s", "load",
+                  title=title)  # fmt: skip
+    mem = Table("run", "worker", "tasks", "peak MB first task", "last task", "max",
+                title="peak RSS per worker (VmHWM per task)")  # fmt: skip
     for name, r in result["runs"].items():
-        mem = ", ".join(
-            f"{m['first_task_peak_mb']:.0f}->{m['last_task_peak_mb']:.0f}" for m in r["memory"]
-        )
         table.add_row(name, str(r["workers"]), f"{r['fps']:.2f}", f"{r['label_fps']:.2f}",
                       f"{r['cpu_ms_per_frame']:.0f}", f"{r['wall_s']:.1f}",
-                      f"{r['loadavg_1min_after']:.1f}", mem)  # fmt: skip
-    console = Console()
+                      f"{r['loadavg_1min_after']:.1f}")  # fmt: skip
+        for m in r["memory"]:
+            mem.add_row(name, m["worker"], str(m["tasks"]), f"{m['first_task_peak_mb']:.0f}",
+                        f"{m['last_task_peak_mb']:.0f}", f"{m['max_peak_mb']:.0f}")  # fmt: skip
     console.print(table)
+    console.print(mem)
     ratios, proj = result["ratios"], result["projection"]
     console.print(f"2 workers / 1 worker: {ratios['pool2_over_pool1']:.2f}x, steady "
                   f"{ratios['steady_pool2_over_pool1']:.2f}x (target >= 1.8)")  # fmt: skip

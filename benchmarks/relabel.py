@@ -21,7 +21,9 @@ Measured, each as a fresh labels run of the whole archive through `labeler.batch
   largest over the run (VmHWM, reset at the start of each task): flat = last ~ first;
 - the projected wall time to relabel 136,575 frames here at the best steady rate.
 
-The runs are removed afterwards; the archive (and its model caches) stay for the next run.
+With --repeat N the three run N times interleaved and each keeps its fastest round (all
+rounds are in the JSON). The runs are removed afterwards; the archive (and its model caches)
+stay for the next bench.
 """
 
 from __future__ import annotations
@@ -109,12 +111,39 @@ def _memory(summary: Any) -> list[dict[str, Any]]:
     ]
 
 
-def bench_relabel(
-    frames: int = 600, archive: Path | None = None, keep_runs: bool = False
-) -> dict[str, Any]:
-    """Run the three configurations on the same archive; see the module docstring."""
-    from labeler.batch import relabel, sweep_partial
+def _measure(sessions: list[Path], name: str, kwargs: dict[str, Any], keep: bool) -> dict:
+    from labeler.batch import relabel
 
+    run = f"bench-{name}-{time.strftime('%Y%m%d-%H%M%S')}"
+    try:
+        s = relabel(sessions, run=run, **kwargs)
+    finally:
+        if not keep:
+            for p in sessions:
+                shutil.rmtree(p / "labels" / run, ignore_errors=True)
+    return {
+        "executor": s.executor,
+        "workers": s.workers,
+        "frames": s.frames,
+        "labeled": s.labeled,
+        "rejected": s.rejected,
+        "bad": len(s.bad),
+        "wall_s": s.wall_s,
+        "prepare_s": s.prepare_s,
+        "fps": round(s.fps, 2),
+        "label_fps": round(s.label_fps, 2),
+        "cpu_ms_per_frame": s.cpu_ms_per_frame,
+        "loadavg_1min_after": round(os.getloadavg()[0], 2),
+        "memory": _memory(s),
+    }
+
+
+def bench_relabel(
+    frames: int = 600, archive: Path | None = None, repeat: int = 1, keep_runs: bool = False
+) -> dict[str, Any]:
+    """Run the three configurations on the same archive, `repeat` rounds interleaved
+    (pool-1, pool-2, cluster, pool-1, ...), keeping each configuration's fastest round (the
+    machine may be shared); see the module docstring."""
     t0 = time.perf_counter()
     folder = bench_archive(archive or default_archive_root(), frames)
     archive_s = time.perf_counter() - t0
@@ -131,36 +160,23 @@ def bench_relabel(
         "frames": 0,
         "resolution": "640x480",
         "cpus": os.cpu_count(),
+        "repeat": repeat,
         "loadavg_at_start": [round(v, 2) for v in os.getloadavg()],
         "archive_build_s": round(archive_s, 1),
         "model_warmup_s": round(model_s, 1),
         "runs": {},
+        "all_rounds": {name: [] for name, _ in configs},
     }
-    stamp = time.strftime("%Y%m%d-%H%M%S")
-    for name, kwargs in configs:
-        run = f"bench-{name}-{stamp}"
-        try:
-            s = relabel(sessions, run=run, **kwargs)
-        finally:
-            if not keep_runs:
-                for p in sessions:
-                    shutil.rmtree(p / "labels" / run, ignore_errors=True)
-                    sweep_partial(p / "labels" / run)
-        report["frames"] = s.frames
-        report["runs"][name] = {
-            "executor": s.executor,
-            "workers": s.workers,
-            "labeled": s.labeled,
-            "rejected": s.rejected,
-            "bad": len(s.bad),
-            "wall_s": s.wall_s,
-            "prepare_s": s.prepare_s,
-            "fps": round(s.fps, 2),
-            "label_fps": round(s.label_fps, 2),
-            "cpu_ms_per_frame": s.cpu_ms_per_frame,
-            "loadavg_1min_after": round(os.getloadavg()[0], 2),
-            "memory": _memory(s),
-        }
+    for _ in range(max(1, repeat)):
+        for name, kwargs in configs:
+            m = _measure(sessions, name, kwargs, keep_runs)
+            report["frames"] = m["frames"]
+            report["all_rounds"][name].append(
+                {k: m[k] for k in ("fps", "label_fps", "cpu_ms_per_frame", "loadavg_1min_after")}
+            )
+            best = report["runs"].get(name)
+            if best is None or m["label_fps"] > best["label_fps"]:
+                report["runs"][name] = m
     runs = report["runs"]
 
     def ratio(a: str, b: str, key: str) -> float:

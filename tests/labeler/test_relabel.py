@@ -328,3 +328,19 @@ def test_worker_undoes_dask_malloc_trim_setting():
         out = subprocess.run([sys.executable, "-c", code], env=env, cwd=ROOT, capture_output=True,
                              text=True, check=True).stdout.strip()  # fmt: skip
         assert out == expect
+
+
+@pytest.mark.slow
+def test_bench_relabel_cli(tmp_path):
+    r = cli.invoke(
+        app, ["bench", "relabel", "--frames", "30", "--archive", str(tmp_path), "--json"]
+    )
+    assert r.exit_code == 0, r.output
+    rep = json.loads(r.output)
+    assert rep["frames"] == 75 and set(rep["runs"]) == {"pool-1", "pool-2", "local-cluster-2"}
+    for run in rep["runs"].values():
+        assert run["labeled"] == 75 and run["fps"] > 0 and run["memory"]
+    assert len(rep["runs"]["pool-2"]["memory"]) == 2
+    assert rep["projection"]["seconds"] > 0
+    # the bench's runs are gone, the archive stays for the next bench
+    assert not list(tmp_path.rglob("labels/bench-*/*"))
