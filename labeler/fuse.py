@@ -97,7 +97,11 @@ def compose(
     raw = np.where(valid, pos3 | two_d_valid, two_d_missing | hole_fill)
     if roi is not None:
         raw &= roi
-    return clean_mask(raw, 1, 2, 0)
+    if cfg.median_px > 0:
+        # a median drops isolated pixels and 1 px spurs but keeps 2 px slivers (an
+        # opening would erase a thin object seen edge-on)
+        raw = cv2.medianBlur(raw.astype(np.uint8), 2 * cfg.median_px + 1) > 0
+    return clean_mask(raw, cfg.open_px, 2, 0)
 
 
 def stability(
@@ -126,11 +130,13 @@ def fuse(
     cfg: FuseConfig,
     moved_uncompensated: bool = False,
     compensated: bool = False,
+    image_px: int | None = None,
+    with_stability: bool = True,
 ) -> Fused:
     H, W = r3.mask.shape
     valid = r3.valid
     pos3 = r3.evidence > 0
-    min_area = max(int(cfg.min_component_frac * H * W), 1)
+    min_area = max(int(cfg.min_component_frac * (H * W if image_px is None else image_px)), 1)
     stats: dict[str, Any] = {}
     if r2 is None:
         raw = r3.mask.copy()
@@ -148,7 +154,8 @@ def fuse(
         conf = (conf_f * 255).astype(np.uint8)
         mask, n = keep_components(raw, roi, min_area)
         mask, n = _supported(mask, r2, r3, cfg, compensated)
-        stats["stability"] = round(stability(mask, r2, r3, roi, cfg, moved_uncompensated), 4)
+        if with_stability:
+            stats["stability"] = round(stability(mask, r2, r3, roi, cfg, moved_uncompensated), 4)
     if cfg.fill_holes:
         mask = fill_holes(mask)
     conf = np.where(mask, np.maximum(conf, 1), conf).astype(np.uint8)

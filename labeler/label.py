@@ -10,6 +10,7 @@ an all-zero depth image or an ICP that did not converge give accepted=False and 
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass, field
 from typing import Any
@@ -21,10 +22,17 @@ from labeler.background import BackgroundModel
 from labeler.config import LabelerConfig
 from labeler.fuse import fuse
 from labeler.pipeline2d import Result2D, gray, measure_depth_noise, pipeline2d, register_ecc
-from labeler.pipeline3d import Result3D, align3d, camera_points, decide3d
+from labeler.pipeline3d import (
+    Result3D,
+    align3d,
+    align_view,
+    camera_points,
+    clean_mask,
+    decide3d,
+)
 from labeler.quality import score_frame
 from robot_io.poses import invert
-from robot_io.types import RGBDFrame
+from robot_io.types import Intrinsics, RGBDFrame
 
 
 @dataclass
@@ -197,13 +205,92 @@ def compensate_background(
     return color, depth, unseen
 
 
+def _half(K: Intrinsics) -> Intrinsics:
+    """Intrinsics of the image subsampled by 2 (pixel (u, v) = full-resolution (2u, 2v))."""
+    return Intrinsics(K.width // 2, K.height // 2, K.fx / 2, K.fy / 2, K.cx / 2, K.cy / 2)
+
+
+def _crop(K: Intrinsics, x0: int, y0: int, x1: int, y1: int) -> Intrinsics:
+    return Intrinsics(x1 - x0, y1 - y0, K.fx, K.fy, K.cx - x0, K.cy - y0)
+
+
+@dataclass
+class _Pass:
+    r2: Result2D | None
+    r3: Result3D
+    fused: Any
+    roi: np.ndarray | None
+
+
+def _run_pass(
+    color: np.ndarray,
+    depth: np.ndarray,
+    K: Intrinsics,
+    bg: tuple[np.ndarray, np.ndarray] | None,
+    M: np.ndarray | None,
+    ctx: dict[str, Any],
+    cfg: LabelerConfig,
+    glob: Any = None,
+    unseen: np.ndarray | None = None,
+    roi: np.ndarray | None = None,
+    image_px: int | None = None,
+    with_stability: bool = True,
+) -> _Pass:
+    """pipeline3d (under the known alignment), pipeline2d and fuse on one view."""
+    model = ctx["model"]
+    a = align_view(depth, K, ctx["T_model_camera"], model, ctx["T_corr"], ctx["stats3d"])
+    r3 = decide3d(a, model, cfg.pipeline3d, ctx["noise"], image_px)
+    if roi is None:
+        roi = project_roi(model, ctx["T_world_camera"], K, ctx["T_corr"])
+    if bg is None:
+        return _Pass(None, r3, fuse(None, r3, roi, cfg.fuse, image_px=image_px), roi)
+    min2d = int(cfg.pipeline2d.min_component_frac * (image_px or depth.size))
+    r2 = pipeline2d(
+        color, depth, bg[0], bg[1], cfg.pipeline2d, ctx["noise"][1], M,
+        tolerance_px=cfg.pipeline2d.tolerance_px + (1 if ctx["compensated"] else 0),
+        glob=glob, registration=ctx["registration"], min_area=min2d,
+    )  # fmt: skip
+    if unseen is not None:
+        r2.silence(unseen)
+    if roi is not None:
+        r2.mask &= roi
+    fused = fuse(
+        r2, r3, roi, cfg.fuse, moved_uncompensated=not r2.registered,
+        compensated=ctx["compensated"], image_px=image_px, with_stability=with_stability,
+    )  # fmt: skip
+    return _Pass(r2, r3, fused, roi)
+
+
+def _coarse_config(cfg: LabelerConfig) -> LabelerConfig:
+    """The config of the coarse pass: no openings (a 3 px sliver is 1.5 px wide there)."""
+    return dataclasses.replace(
+        cfg,
+        pipeline2d=dataclasses.replace(cfg.pipeline2d, open_px=0),
+        pipeline3d=dataclasses.replace(cfg.pipeline3d, open_px=0),
+        fuse=dataclasses.replace(cfg.fuse, open_px=0, median_px=0),
+    )
+
+
+def _up(mask_half: np.ndarray, H: int, W: int) -> np.ndarray:
+    """(H/2, W/2) bool -> (H, W) nearest."""
+    up = np.repeat(np.repeat(mask_half, 2, axis=0), 2, axis=1)
+    out = np.zeros((H, W), bool)
+    out[: up.shape[0], : up.shape[1]] = up[:H, :W]
+    return out
+
+
 def label_frame(
     frame: RGBDFrame,
     background_frame: RGBDFrame | None,
     background_model: BackgroundModel,
     config: LabelerConfig | None = None,
 ) -> Label:
-    """Label one object frame; see the module docstring."""
+    """Label one object frame; see the module docstring.
+
+    Coarse to fine: every stage runs once on the frame subsampled by 2 (which also measures
+    the frame-wide statistics: gain, thresholds, noise), then again at full resolution on
+    the crop around what the coarse pass found, so that full-resolution work is spent where
+    the object is."""
     cfg = config or LabelerConfig()
     t0 = time.perf_counter()
     timing: dict[str, float] = {}
@@ -211,99 +298,171 @@ def label_frame(
     bad = check_inputs(frame, background_frame)
     if bad is not None:
         return _rejected(bad, stats, timing)
-    a3 = align3d(frame, background_model, cfg.pipeline3d)
+    assert frame.T_world_camera is not None
+    K = frame.intrinsics
+    H, W = K.height, K.width
+    Kh = _half(K)
+    color_h = np.ascontiguousarray(frame.color[::2, ::2])
+    depth_h = np.ascontiguousarray(frame.depth[::2, ::2])
+    frame_h = RGBDFrame(color_h, depth_h, Kh, frame.T_world_camera)
+    model = background_model
+    a3 = align3d(frame_h, model, cfg.pipeline3d)
     timing["align3d"] = (time.perf_counter() - t0) * 1000
-    if a3.failure is not None:
-        r3 = decide3d(a3, background_model, cfg.pipeline3d, _noise(cfg, None))
+
+    def icp_failed(a: Any) -> Label:
+        r3 = decide3d(a, model, cfg.pipeline3d, _noise(cfg, None))
         stats["pipeline3d"] = r3.stats
-        m = r3.mask.astype(np.uint8)
+        m = _up(r3.mask, H, W).astype(np.uint8)
         return _rejected(
-            a3.failure, stats, timing, mask=m, confidence=np.zeros_like(m), mask3d=r3.mask
+            a.failure, stats, timing, mask=m, confidence=np.zeros_like(m), mask3d=m > 0
         )
+
+    if a3.failure is not None:
+        return icp_failed(a3)
     registration = None
-    if (
-        background_frame is not None
-        and not a3.stats.get("icp_ran")
-        and cfg.pipeline3d.icp == "auto"
-    ):
-        # the 3D residual can miss a workcell that slid along its big surfaces; the image
-        # registration cannot: a large shift means the background moved, so align in 3D
+    if background_frame is not None:
         tr = time.perf_counter()
         registration = register_ecc(gray(frame.color), gray(background_frame.color), cfg.pipeline2d)
         timing["register"] = (time.perf_counter() - tr) * 1000
         warp, _, ok, _ = registration
-        if not ok or float(np.hypot(warp[0, 2], warp[1, 2])) > cfg.pipeline3d.icp_trigger_shift_px:
-            a3 = align3d(frame, background_model, cfg.pipeline3d, force_icp=True)
-            registration = None
+        shift = float(np.hypot(warp[0, 2], warp[1, 2]))
+        if (
+            not a3.stats.get("icp_ran")
+            and cfg.pipeline3d.icp == "auto"
+            and (not ok or shift > cfg.pipeline3d.icp_trigger_shift_px)
+        ):
+            # the 3D residual can miss a workcell that slid along its big surfaces; the
+            # image registration cannot: a large shift means the background moved
+            a3 = align3d(frame_h, model, cfg.pipeline3d, force_icp=True)
             if a3.failure is not None:
-                r3 = decide3d(a3, background_model, cfg.pipeline3d, _noise(cfg, None))
-                stats["pipeline3d"] = r3.stats
-                m = r3.mask.astype(np.uint8)
-                return _rejected(
-                    a3.failure, stats, timing, mask=m, confidence=np.zeros_like(m), mask3d=r3.mask
-                )
-    moved = float(np.linalg.norm(a3.T_correction[:3, 3]))
-    if moved > cfg.fuse.moved_m:
-        registration = None
-    bg_color = bg_depth = None
+                return icp_failed(a3)
+    T_corr = a3.T_correction
+    moved = float(np.linalg.norm(T_corr[:3, 3]))
+    stats["background_moved_m"] = round(moved, 4)
+    bg_full: tuple[np.ndarray, np.ndarray] | None = None
     unseen = None
     compensated = False
     if background_frame is not None:
-        bg_color, bg_depth = background_frame.color, background_frame.depth
+        bg_full = (background_frame.color, background_frame.depth)
         if moved > cfg.fuse.moved_m:
             tc = time.perf_counter()
-            bg_color, bg_depth, unseen = compensate_background(
-                background_frame, frame, background_model, a3.T_correction
-            )
+            c, d, unseen = compensate_background(background_frame, frame, model, T_corr)
+            bg_full = (c, d)
             compensated = True
+            registration = register_ecc(gray(frame.color), gray(c), cfg.pipeline2d)
             timing["compensate"] = (time.perf_counter() - tc) * 1000
     # depth noise, measured against the (motion-compensated) background frame
     noise_b = None
-    if bg_depth is not None:
-        b, n = measure_depth_noise(frame.depth, bg_depth)
+    if bg_full is not None:
+        b, n = measure_depth_noise(frame.depth, bg_full[1])
         noise_b = b if n >= 200 and b > 0 else None
     noise = _noise(cfg, noise_b)
     stats["depth_noise_b"] = round(noise[1], 6)
-    td = time.perf_counter()
-    r3: Result3D = decide3d(a3, background_model, cfg.pipeline3d, noise)
-    timing["decide3d"] = (time.perf_counter() - td) * 1000
-    timing.update({f"3d_{k}": round(v, 2) for k, v in r3.timing_ms.items()})
-    stats["pipeline3d"] = r3.stats
-    mask3d = r3.mask
-    roi = project_roi(background_model, frame.T_world_camera, frame.intrinsics, r3.T_correction)
-    stats["background_moved_m"] = round(moved, 4)
-    if background_frame is None or bg_color is None or bg_depth is None:
-        m = mask3d.astype(np.uint8)
-        if cfg.require_background_frame:
-            return _rejected(
-                "the background frame of this viewpoint is missing; only the 3D pipeline ran",
-                stats, timing, mask=m, confidence=np.zeros_like(m), mask3d=mask3d,
-            )  # fmt: skip
-        fused = fuse(None, r3, roi, cfg.fuse)
-        r2: Result2D | None = None
-    else:
-        t2 = time.perf_counter()
-        r2 = pipeline2d(
-            frame.color, frame.depth, bg_color, bg_depth, cfg.pipeline2d, noise[1],
-            tolerance_px=cfg.pipeline2d.tolerance_px + (1 if compensated else 0),
-            registration=registration,
+    reg_stats = None
+    warp = np.eye(2, 3, dtype=np.float32)
+    if registration is not None:
+        warp, cc, ok, note = registration
+        reg_stats = {
+            "registered": ok,
+            "ecc_cc": cc,
+            "shift_px": [round(float(warp[0, 2]), 2), round(float(warp[1, 2]), 2)],
+            "note": note,
+            "compensated_motion": compensated,
+        }
+    ctx = {
+        "model": model,
+        "T_model_camera": model.T_workcell_world @ frame.T_world_camera,
+        "T_world_camera": frame.T_world_camera,
+        "T_corr": T_corr,
+        "stats3d": a3.stats,
+        "noise": noise,
+        "compensated": compensated,
+        "registration": reg_stats,
+    }
+    if background_frame is None and cfg.require_background_frame:
+        r3 = decide3d(
+            align_view(frame.depth, K, ctx["T_model_camera"], model, T_corr, a3.stats),
+            model, cfg.pipeline3d, noise,
         )  # fmt: skip
-        if unseen is not None:
-            r2.silence(unseen)
-        if roi is not None:
-            r2.mask &= roi
-        timing["pipeline2d"] = (time.perf_counter() - t2) * 1000
-        timing.update({f"2d_{k}": round(v, 2) for k, v in r2.timing_ms.items()})
-        stats["pipeline2d"] = {**r2.stats, "compensated_motion": compensated}
-        t3 = time.perf_counter()
-        fused = fuse(
-            r2, r3, roi, cfg.fuse, moved_uncompensated=not r2.registered, compensated=compensated
+        stats["pipeline3d"] = r3.stats
+        m = r3.mask.astype(np.uint8)
+        return _rejected(
+            "the background frame of this viewpoint is missing; only the 3D pipeline ran",
+            stats, timing, mask=m, confidence=np.zeros_like(m), mask3d=r3.mask,
+        )  # fmt: skip
+
+    # ---- coarse pass: the frame subsampled by 2 --------------------------------------------
+    tp = time.perf_counter()
+    A, t = warp[:, :2], warp[:, 2]
+    bg_h = None
+    M_h = None
+    if bg_full is not None:
+        bg_h = (
+            np.ascontiguousarray(bg_full[0][::2, ::2]),
+            np.ascontiguousarray(bg_full[1][::2, ::2]),
         )
-        timing["fuse"] = (time.perf_counter() - t3) * 1000
+        M_h = np.hstack([A, (t / 2)[:, None]]).astype(np.float32)
+        if np.abs(M_h - np.eye(2, 3, dtype=np.float32)).max() < 1e-3:
+            M_h = None
+    unseen_h = None if unseen is None else np.ascontiguousarray(unseen[::2, ::2])
+    coarse = _run_pass(
+        color_h, depth_h, Kh, bg_h, M_h, ctx, _coarse_config(cfg), unseen=unseen_h,
+        image_px=(H * W) // 4, with_stability=False,
+    )  # fmt: skip
+    timing["coarse"] = (time.perf_counter() - tp) * 1000
+    # each pipeline alone, outside the crop: its coarse mask cleaned as at full resolution
+    min_h = int(cfg.pipeline2d.min_component_frac * H * W / 4)
+    mask2d = None
+    if coarse.r2 is not None:
+        m2 = coarse.r2.score > 1.0
+        if coarse.roi is not None:
+            m2 &= coarse.roi
+        m2 = clean_mask(m2, cfg.pipeline2d.open_px, cfg.pipeline2d.close_px, min_h)
+        mask2d = _up(m2, H, W)
+    m3 = clean_mask(coarse.r3.mask, cfg.pipeline3d.open_px, cfg.pipeline3d.close_px, min_h)
+    mask3d = _up(m3, H, W)
+    mask = np.zeros((H, W), bool)
+    conf = np.zeros((H, W), np.uint8)
+
+    # ---- fine pass: full resolution on the crop around the coarse result ------------------
+    cand = coarse.fused.mask
+    if cand.any():
+        tf = time.perf_counter()
+        m = cfg.fuse.crop_margin_px
+        ys, xs = np.nonzero(cand)
+        y0, y1 = max(2 * int(ys.min()) - m, 0), min(2 * int(ys.max()) + 2 + m, H)
+        x0, x1 = max(2 * int(xs.min()) - m, 0), min(2 * int(xs.max()) + 2 + m, W)
+        Kc = _crop(K, x0, y0, x1, y1)
+        color_c = np.ascontiguousarray(frame.color[y0:y1, x0:x1])
+        depth_c = np.ascontiguousarray(frame.depth[y0:y1, x0:x1])
+        M_c = np.hstack([A, (A @ np.array([x0, y0], np.float32) + t)[:, None]]).astype(np.float32)
+        roi_full = project_roi(model, frame.T_world_camera, K, T_corr)
+        roi_c = None if roi_full is None else roi_full[y0:y1, x0:x1]
+        fine = _run_pass(
+            color_c, depth_c, Kc, bg_full, M_c if bg_full is not None else None, ctx, cfg,
+            glob=None if coarse.r2 is None else coarse.r2.glob,
+            unseen=None if unseen is None else unseen[y0:y1, x0:x1],
+            roi=roi_c, image_px=H * W,
+        )  # fmt: skip
+        mask[y0:y1, x0:x1] = fine.fused.mask
+        conf[y0:y1, x0:x1] = fine.fused.confidence
+        mask3d[y0:y1, x0:x1] = fine.r3.mask
+        if mask2d is not None and fine.r2 is not None:
+            mask2d[y0:y1, x0:x1] = fine.r2.mask
+        timing["fine"] = (time.perf_counter() - tf) * 1000
+        stats["crop"] = [x0, y0, x1, y1]
+        result = fine
+    else:
+        result = coarse
+    r2, r3, fused = result.r2, result.r3, result.fused
+    stats["pipeline3d"] = r3.stats
+    if r2 is not None:
+        stats["pipeline2d"] = r2.stats
     t4 = time.perf_counter()
     quality, reason, qstats = score_frame(
-        fused.mask, fused.confidence, r2, r3, cfg.quality, fused.stats["components"],
-        fused.stats.get("stability"),
+        fused.mask if result is not coarse else mask, fused.confidence if result is not coarse else conf,
+        r2 if result is not coarse else None, r3 if result is not coarse else _empty3(H, W),
+        cfg.quality, fused.stats["components"], fused.stats.get("stability"), image_px=H * W,
     )  # fmt: skip
     timing["quality"] = (time.perf_counter() - t4) * 1000
     if r2 is not None:
@@ -316,13 +475,18 @@ def label_frame(
     timing["total"] = (time.perf_counter() - t0) * 1000
     timing = {k: round(v, 2) for k, v in timing.items()}
     return Label(
-        fused.mask.astype(np.uint8),
-        fused.confidence,
+        mask.astype(np.uint8),
+        conf,
         reason is None,
         round(quality, 4),
         reason,
         stats,
         timing,
-        mask2d=None if r2 is None else r2.mask,
+        mask2d=mask2d,
         mask3d=mask3d,
     )
+
+
+def _empty3(H: int, W: int) -> Result3D:
+    z = np.zeros((H, W), np.float32)
+    return Result3D(np.zeros((H, W), bool), z, np.zeros((H, W), bool), z, np.eye(4))

@@ -52,6 +52,7 @@ class Result2D:
     registered: bool
     stats: dict[str, Any] = field(default_factory=dict)
     timing_ms: dict[str, float] = field(default_factory=dict)
+    glob: Any = None
 
     def silence(self, where: np.ndarray) -> None:
         """No 2D evidence at these (H, W) pixels (the background frame did not see them)."""
@@ -141,148 +142,197 @@ def measure_depth_noise(
     return _mad_sigma(diff) / np.sqrt(2.0), int(m.sum())
 
 
+@dataclass
+class Global2D:
+    """Frame-wide photometric statistics, measured once (on the coarse pass) and reused on
+    crops: per-channel gain, median log-brightness offset, colour thresholds, depth noise."""
+
+    gain: np.ndarray
+    lmed: float
+    thr_c: float
+    thr_v: float
+    noise_b: float
+    sig_c: float = 0.0
+    sig_v: float = 0.0
+
+
+def warp_background(
+    bg_color: np.ndarray, bg_depth: np.ndarray, M: np.ndarray | None, size: tuple[int, int]
+) -> tuple[np.ndarray, np.ndarray]:
+    """Background resampled onto the view: view pixel x shows background pixel M x (M: (2, 3)
+    view -> background-image pixels; None = same pixels, same size)."""
+    if M is None:
+        return bg_color, bg_depth
+    W, H = size
+    flags = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
+    bgc = cv2.warpAffine(bg_color, M, (W, H), flags=flags, borderMode=cv2.BORDER_REPLICATE)
+    bgd = cv2.warpAffine(
+        bg_depth, M, (W, H), flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP,
+        borderMode=cv2.BORDER_CONSTANT, borderValue=0,
+    )  # fmt: skip
+    return bgc, bgd
+
+
+def _channels(img: np.ndarray, gain: np.ndarray | None = None) -> tuple[list, np.ndarray]:
+    """float32 channels (gain-scaled) and their sum + 3."""
+    f = img.astype(np.float32)
+    ch = list(cv2.split(f))
+    if gain is not None:
+        ch = [c * np.float32(g) for c, g in zip(ch, gain, strict=True)]
+    s = ch[0] + ch[1]
+    s += ch[2]
+    s += np.float32(3.0)
+    return ch, s
+
+
+def measure_gain(color: np.ndarray, bgc: np.ndarray, step: int = 4) -> tuple[np.ndarray, float]:
+    """Per-channel gain (median ratio frame / background) and the median log-brightness
+    offset after it, on a pixel subsample (the object is a minority: medians ignore it)."""
+    sub = (slice(None, None, step), slice(None, None, step))
+    fs = color[sub].reshape(-1, 3).astype(np.float32)
+    bs = bgc[sub].reshape(-1, 3).astype(np.float32)
+    ok = (bs.min(axis=1) > 12) & (fs.min(axis=1) > 4) & (bs.max(axis=1) < 250)
+    gain = np.ones(3, np.float32)
+    if ok.sum() > 100:
+        gain = np.median(fs[ok] / bs[ok], axis=0).astype(np.float32)
+    lv = np.log(fs.sum(axis=1) + 3.0) - np.log((bs * gain).sum(axis=1) + 3.0)
+    return gain, float(np.median(lv))
+
+
 def pipeline2d(
     color: np.ndarray,
     depth: np.ndarray,
     bg_color: np.ndarray,
     bg_depth: np.ndarray,
     cfg: Pipeline2DConfig,
-    noise_b: float | None = None,
+    noise_b: float,
+    M: np.ndarray | None = None,
     tolerance_px: int = 1,
-    registration: tuple[np.ndarray, float, bool, str] | None = None,
+    glob: Global2D | None = None,
+    registration: dict[str, Any] | None = None,
+    min_area: int | None = None,
 ) -> Result2D:
-    """The 2D change mask of a frame against its background frame (same size, same view)."""
+    """The 2D change of a view (a whole frame, a subsampled frame or a crop) against the
+    background (resampled with M, see warp_background). `glob`: frame-wide statistics
+    (measured on this view when None)."""
     timing: dict[str, float] = {}
-    t0 = time.perf_counter()
-    H, W = depth.shape
-    fg = gray(color)
-    bgg = gray(bg_color)
-    warp, cc, ok, note = registration if registration is not None else register_ecc(fg, bgg, cfg)
     t1 = time.perf_counter()
-    timing["register"] = (t1 - t0) * 1000
-    flags = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
-    if ok and np.abs(warp - np.eye(2, 3, dtype=np.float32)).max() > 1e-3:
-        bgc = cv2.warpAffine(bg_color, warp, (W, H), flags=flags, borderMode=cv2.BORDER_REPLICATE)
-        bgd = cv2.warpAffine(
-            bg_depth, warp, (W, H), flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP,
-            borderMode=cv2.BORDER_CONSTANT, borderValue=0,
-        )  # fmt: skip
-    else:
-        bgc, bgd = bg_color, bg_depth
+    H, W = depth.shape
+    bgc, bgd = warp_background(bg_color, bg_depth, M, (W, H))
     t2 = time.perf_counter()
     timing["warp"] = (t2 - t1) * 1000
+    measured = glob is None
+    if glob is None:
+        gain, lmed = measure_gain(color, bgc)
+        glob = Global2D(gain, lmed, 1.0, 1.0, float(noise_b))
 
-    # ---- colour: gain compensation, chromaticity and log brightness --------------------
-    f = color.astype(np.float32)
-    b = bgc.astype(np.float32)
-    sub = (slice(None, None, 4), slice(None, None, 4))
-    fs, bs = f[sub].reshape(-1, 3), b[sub].reshape(-1, 3)
-    ok_px = (bs.min(axis=1) > 12) & (fs.min(axis=1) > 4) & (bs.max(axis=1) < 250)
-    gain = np.ones(3, np.float32)
-    if ok_px.sum() > 100:
-        gain = np.median(fs[ok_px] / bs[ok_px], axis=0).astype(np.float32)
-    b *= gain
-    fsum = f.sum(axis=2) + np.float32(3.0)
-    bsum = b.sum(axis=2) + np.float32(3.0)
-    # features r, g chromaticity and log brightness; the background's are widened to their
-    # min..max over a (2 r + 1)^2 neighbourhood, so a residual misregistration of r pixels
-    # does not show as a change (an object pixel still differs from every background one)
-    Ff = np.dstack([f[..., 0] / fsum, f[..., 1] / fsum, np.log(fsum)])
-    Fb = np.dstack([b[..., 0] / bsum, b[..., 1] / bsum, np.log(bsum)])
-    lmed = float(np.median(Ff[sub][..., 2] - Fb[sub][..., 2]))
-    Ff[..., 2] -= np.float32(lmed)
+    # ---- colour: chromaticity and log brightness against the background's local range ----
+    fch, fsum = _channels(color)
+    bch, bsum = _channels(bgc, glob.gain)
+    fi = np.float32(1.0) / fsum
+    bi = np.float32(1.0) / bsum
+    Ff = [fch[0] * fi, fch[1] * fi, cv2.log(fsum) - np.float32(glob.lmed)]
+    Fb = [bch[0] * bi, bch[1] * bi, cv2.log(bsum)]
     r = max(int(tolerance_px), 0)
-    if r > 0:
-        kernel = np.ones((2 * r + 1, 2 * r + 1), np.uint8)
-        lo = cv2.erode(Fb, kernel)
-        hi = cv2.dilate(Fb, kernel)
-        d = np.maximum(Ff - hi, 0) + np.maximum(lo - Ff, 0)
-    else:
-        d = np.abs(Ff - Fb)
-    chroma = np.sqrt(d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1])
+    d = []
+    for a, c in zip(Ff, Fb, strict=True):
+        if r > 0:
+            kernel = np.ones((2 * r + 1, 2 * r + 1), np.uint8)
+            hi = cv2.dilate(c, kernel)
+            lo = cv2.erode(c, kernel)
+            x = cv2.max(cv2.subtract(a, hi), cv2.subtract(lo, a))
+            d.append(cv2.max(x, 0.0))
+        else:
+            d.append(cv2.absdiff(a, c))
+    chroma = cv2.magnitude(d[0], d[1])
     # chromaticity of dark pixels is noise: weight by the darker of the two brightnesses
-    dark = np.minimum(fsum, bsum) * np.float32(1.0 / 120.0)
-    np.minimum(dark, np.float32(1.0), out=dark)
-    chroma *= dark
-    logv = d[..., 2]
-    cs = chroma[sub]
-    ls = logv[sub]
-    sig_c = _mad_sigma(cs - np.median(cs))
-    sig_v = _mad_sigma(ls - np.median(ls))
-    thr_c = max(cfg.color_k * sig_c, cfg.chroma_min)
-    thr_v = max(cfg.color_k * sig_v, cfg.value_min)
-    chroma_score = chroma * np.float32(1.0 / thr_c)
-    value_score = logv * np.float32(1.0 / thr_v)
+    chroma *= cv2.min(cv2.min(fsum, bsum) * np.float32(1.0 / 120.0), 1.0)
+    if measured:
+        # thresholds: color_k robust spreads of this view's cues (a changed light raises them)
+        sub = (slice(None, None, 2), slice(None, None, 2))
+        cs, ls = chroma[sub], d[2][sub]
+        glob.sig_c = _mad_sigma(cs - np.median(cs))
+        glob.sig_v = _mad_sigma(ls - np.median(ls))
+        glob.thr_c = max(cfg.color_k * glob.sig_c, cfg.chroma_min)
+        glob.thr_v = max(cfg.color_k * glob.sig_v, cfg.value_min)
+    chroma_score = chroma * np.float32(1.0 / glob.thr_c)
+    value_score = d[2] * np.float32(1.0 / glob.thr_v)
     # optical blur spills an object's light into the background pixel next to it: a large
     # change relative to the noise, but a small fraction of the object's own contrast. The
-    # fraction alpha = |frame - background| / (its max over the neighbourhood) separates the
-    # two; colour changes with alpha < alpha_min are spill, not object.
+    # fraction |frame - background| / (its max over the neighbourhood) separates the two on
+    # the rim of a change region; there, colour changes below alpha_min of it are spill.
     if cfg.alpha_min > 0:
-        dm = f - b
-        m = np.sqrt((dm * dm).sum(axis=2))
+        m = cv2.magnitude(cv2.magnitude(fch[0] - bch[0], fch[1] - bch[1]), fch[2] - bch[2])
         ref = cv2.dilate(m, np.ones((3, 3), np.uint8))
         changed = ((chroma_score > 1.0) | (value_score > 1.0)).astype(np.uint8)
         cross = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))
-        rim = (changed - cv2.erode(changed, cross)) > 0  # changed pixels touching unchanged
+        rim = changed > cv2.erode(changed, cross)  # changed pixels touching unchanged
         spill = rim & (m < np.float32(cfg.alpha_min) * ref)
-        chroma_score[spill] = np.minimum(chroma_score[spill], 0.99)
-        value_score[spill] = np.minimum(value_score[spill], 0.99)
+        if spill.any():
+            np.minimum(chroma_score, 0.99, out=chroma_score, where=spill)
+            np.minimum(value_score, 0.99, out=value_score, where=spill)
     t3 = time.perf_counter()
     timing["color"] = (t3 - t2) * 1000
 
-    # ---- depth: smoothed difference against range-dependent noise; vanished depth -------
-    both = (depth > 0) & (bgd > 0)
-    if noise_b is None:
-        noise_b, _ = measure_depth_noise(depth, bgd)
-    b_eff = max(float(noise_b), cfg.depth_noise_b)
-    diff = np.where(both, bgd - depth, np.float32(0.0)).astype(np.float32)
+    # ---- depth: median difference against range-dependent noise; vanished depth ---------
+    fvalid = depth > 0
+    bvalid = bgd > 0
+    both = fvalid & bvalid
+    b_eff = max(float(glob.noise_b), cfg.depth_noise_b)
+    diff = cv2.subtract(bgd, depth)
+    diff[~both] = 0.0
     k = 5
-    num = cv2.boxFilter(diff, -1, (k, k), normalize=False)
     den = cv2.boxFilter(both.astype(np.float32), -1, (k, k), normalize=False)
     # a 5x5 median, not a mean: it smooths the noise as well but does not smear an object's
     # depth step into the background pixels next to it (holes count as 0 difference)
-    mean_diff = cv2.medianBlur(diff, k)
-    del num
-    z = np.where(depth > 0, depth, bgd)
-    # the smoothed difference has its noise reduced by sqrt(count); differences of two
-    # frames have sqrt(2) times the single-frame noise
-    sigma = (np.float32(cfg.depth_noise_a) + np.float32(b_eff) * z * z) * np.float32(np.sqrt(2.0))
-    sigma = sigma * np.float32(1.25) / np.sqrt(np.maximum(den, np.float32(1.0)))
+    med = cv2.medianBlur(diff, k)
+    z = np.where(fvalid, depth, bgd)
+    # noise of the median of differences of two frames: sqrt(2) * 1.25 / sqrt(count) sigma
+    sigma = (np.float32(cfg.depth_noise_a) + np.float32(b_eff) * z * z) * np.float32(
+        np.sqrt(2.0) * 1.25
+    )
+    sigma /= cv2.sqrt(cv2.max(den, 1.0))
     # a steep surface (seen at a grazing angle) changes depth by its slope times any residual
     # misregistration: tolerate depth_slope_px pixels of it
-    gx = cv2.Sobel(bgd, cv2.CV_32F, 1, 0, ksize=3) * np.float32(0.125)
-    gy = cv2.Sobel(bgd, cv2.CV_32F, 0, 1, ksize=3) * np.float32(0.125)
-    slope = cv2.blur(np.abs(gx) + np.abs(gy), (k, k))
-    dthr = np.maximum(np.float32(cfg.depth_k) * sigma, np.float32(cfg.depth_min_m) * 0.5)
+    gx = cv2.Sobel(bgd, cv2.CV_32F, 1, 0, ksize=3)
+    gy = cv2.Sobel(bgd, cv2.CV_32F, 0, 1, ksize=3)
+    slope = cv2.blur(cv2.absdiff(gx, 0) + cv2.absdiff(gy, 0), (k, k)) * np.float32(0.125)
+    dthr = cv2.max(sigma * np.float32(cfg.depth_k), cfg.depth_min_m * 0.5)
     dthr += slope * np.float32(cfg.depth_slope_px)
-    depth_score = np.where(den >= 3, np.abs(mean_diff) / dthr, np.float32(0.0)).astype(np.float32)
-    vanished = ((depth == 0) & (bgd > 0)).astype(np.float32)
-    vfrac = cv2.blur(vanished, (5, 5))
-    vanish_score = np.where(depth == 0, vfrac * np.float32(cfg.vanished_weight / 0.5), 0.0)
+    depth_score = cv2.absdiff(med, 0) / dthr
+    depth_score[den < 3] = 0.0
+    vanished = (~fvalid & bvalid).astype(np.float32)
+    vanish_score = cv2.blur(vanished, (5, 5)) * np.float32(cfg.vanished_weight / 0.5)
+    vanish_score[fvalid] = 0.0
     t4 = time.perf_counter()
     timing["depth"] = (t4 - t3) * 1000
 
-    score = np.maximum(np.maximum(chroma_score, value_score), np.maximum(depth_score, vanish_score))
-    score = score.astype(np.float32)
+    score = cv2.max(cv2.max(chroma_score, value_score), cv2.max(depth_score, vanish_score))
     raw = score > 1.0
-    mask = clean_mask(raw, cfg.open_px, cfg.close_px, int(cfg.min_component_frac * H * W))
+    if min_area is None:
+        min_area = int(cfg.min_component_frac * H * W)
+    mask = clean_mask(raw, cfg.open_px, cfg.close_px, min_area)
     timing["mask"] = (time.perf_counter() - t4) * 1000
+    reg = registration or {}
     stats = {
-        "registered": ok,
-        "ecc_cc": round(cc, 4),
-        "shift_px": [round(float(warp[0, 2]), 2), round(float(warp[1, 2]), 2)],
-        "gain": [round(float(g), 3) for g in gain],
-        "chroma_sigma": round(sig_c, 5),
-        "value_sigma": round(sig_v, 5),
-        "depth_noise_b": round(float(noise_b), 6),
+        "registered": bool(reg.get("registered", True)),
+        "ecc_cc": round(float(reg.get("ecc_cc", 1.0)), 4),
+        "shift_px": reg.get("shift_px", [0.0, 0.0]),
+        "gain": [round(float(g), 3) for g in glob.gain],
+        "chroma_threshold": round(glob.thr_c, 5),
+        "value_threshold": round(glob.thr_v, 5),
+        "depth_noise_b": round(float(glob.noise_b), 6),
         "pixels": int(mask.sum()),
     }
-    if note:
-        stats["note"] = note
-    return Result2D(
-        mask, score, chroma_score.astype(np.float32), depth_score, value_score.astype(np.float32),
-        warp, ok, stats, timing,
+    if reg.get("note"):
+        stats["note"] = reg["note"]
+    warp = np.eye(2, 3, dtype=np.float32) if M is None else M
+    result = Result2D(
+        mask, score, chroma_score, depth_score, value_score, warp,
+        bool(reg.get("registered", True)), stats, timing,
     )  # fmt: skip
+    result.glob = glob
+    return result
 
 
-__all__ = ["Result2D", "pipeline2d", "register_ecc", "measure_depth_noise"]
+__all__ = ["Result2D", "Global2D", "pipeline2d", "register_ecc", "measure_depth_noise"]

@@ -303,14 +303,37 @@ def align3d(
     return Aligned3D((K.height, K.width), idx, z, q, dist, T_corr, stats, failure, timing)
 
 
+def align_view(
+    depth: np.ndarray,
+    K: Intrinsics,
+    T_model_camera: np.ndarray,
+    model: BackgroundModel,
+    T_correction: np.ndarray,
+    stats: dict[str, Any] | None = None,
+) -> Aligned3D:
+    """Aligned3D of a view (a subsampled frame or a crop, with its own intrinsics) under a
+    known ICP correction: points and distances only."""
+    t0 = time.perf_counter()
+    S = model.field.T_voxel_model
+    cam, idx, z = camera_points(depth, K)
+    q = cv2.transform(cam, (S @ T_correction @ T_model_camera)[:3].astype(np.float32))
+    dist = model.field.lookup_voxels(q)
+    timing = {"points_distance": (time.perf_counter() - t0) * 1000}
+    H, W = depth.shape
+    return Aligned3D((H, W), idx, z, q, dist, T_correction, dict(stats or {}), None, timing)
+
+
 def decide3d(
     a: Aligned3D,
     model: BackgroundModel,
     cfg: Pipeline3DConfig,
     noise: tuple[float, float] = (0.0008, 0.002),
+    image_px: int | None = None,
 ) -> Result3D:
     """Foreground points: inside the keep box and farther from the model than
-    max(fg_distance_m, noise_k * sigma(z)); then the mask (densified, cleaned)."""
+    max(fg_distance_m, noise_k * sigma(z)); then the mask (densified, cleaned). image_px:
+    the full frame's pixel count in this view's pixels (component sizes are fractions of
+    it; default: this view's size)."""
     t3 = time.perf_counter()
     H, W = a.shape
     S = model.field.T_voxel_model
@@ -334,7 +357,8 @@ def decide3d(
     holes = 1.0 - float(valid.mean())
     k = cfg.densify_px if holes > 0.05 else min(cfg.densify_px, 3)
     mask = densify(sparse, valid, k, cfg.densify_vote)
-    mask = clean_mask(mask, cfg.open_px, cfg.close_px, int(cfg.min_component_frac * H * W))
+    area = H * W if image_px is None else image_px
+    mask = clean_mask(mask, cfg.open_px, cfg.close_px, int(cfg.min_component_frac * area))
     timing = dict(a.timing_ms)
     timing["mask"] = (time.perf_counter() - t3) * 1000
     stats = {**a.stats, "pixels": int(mask.sum())}

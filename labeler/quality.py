@@ -41,8 +41,10 @@ def score_frame(
     cfg: QualityConfig,
     components: int,
     stability: float | None = None,
+    image_px: int | None = None,
 ) -> tuple[float, str | None, dict[str, Any]]:
-    """(quality, reason or None, factors)."""
+    """(quality, reason or None, factors). `mask` may be a crop of the frame; image_px is
+    the whole frame's pixel count."""
     H, W = mask.shape
     n = int(mask.sum())
     factors: dict[str, float] = {}
@@ -52,7 +54,7 @@ def score_frame(
             f"no object found: the mask has {n} pixels (need >= {cfg.min_pixels})",
             {"pixels": n},
         )
-    frac = n / (H * W)
+    frac = n / (H * W if image_px is None else image_px)
     if frac > cfg.max_fraction:
         return (
             0.0,
