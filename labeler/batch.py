@@ -455,7 +455,7 @@ class ProcessPool:
                 self._replace()
             raise WorkerLost(str(e) or "a worker process of the pool died") from None
 
-    def cancel(self) -> None:
+    def cancel(self, futures: list[Any]) -> None:
         """Drop the queued batches and wait for the running ones (a second or so): no
         worker may go on writing into the run after relabel returns."""
         self._pool.shutdown(wait=True, cancel_futures=True)
@@ -521,9 +521,11 @@ class DaskExecutor:
                 "held are listed in the worker logs"
             ) from None
 
-    def cancel(self) -> None:
+    def cancel(self, futures: list[Any]) -> None:
+        """Cancel the tasks not yet done. A batch already running on a worker of an external
+        cluster still finishes (Dask cannot interrupt it); its labels are whole (atomic)."""
         with contextlib.suppress(Exception):
-            self.client.cancel(list(self.client.futures.values()) if self.client.futures else [])
+            self.client.cancel(futures)
 
     def close(self) -> None:
         with contextlib.suppress(Exception):
@@ -738,6 +740,7 @@ class _RunLock:
     def __init__(self, run_dir: Path):
         import fcntl
 
+        self.created = not run_dir.exists()
         run_dir.mkdir(parents=True, exist_ok=True)
         self.path = run_dir / LOCK_FILE
         self.fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
@@ -752,9 +755,14 @@ class _RunLock:
         os.write(self.fd, f"{socket.gethostname()} {os.getpid()}\n".encode())
 
     def release(self) -> None:
+        """Unlock; a run folder this relabel created and left empty (it failed before the
+        first label) is removed again."""
         with contextlib.suppress(OSError):
             self.path.unlink()
         os.close(self.fd)
+        if self.created:
+            with contextlib.suppress(OSError):
+                self.path.parent.rmdir()  # only when empty
 
 
 @dataclass
@@ -816,34 +824,41 @@ def relabel(
         counts.total += n
         per_session[str(s.path)] = {"frames": n, "labeled": 0, "skipped": 0, "recovered": 0,
                                     "rejected": 0, "bad": 0}  # fmt: skip
+    t0 = time.perf_counter()
     locks: list[_RunLock] = []
-    try:
-        for s in sessions:
-            locks.append(_RunLock(s.labels_root() / run))
-        for s in sessions:
-            sweep_partial(s.labels_root() / run)
-        summary = _drive(
-            sessions, run, cfg, chash, workers, scheduler, local_cluster, skip_bad, progress,
-            batch_size, counts, bad, per_session,
-        )  # fmt: skip
-        for s in sessions:
-            sweep_partial(s.labels_root() / run)
-            out = {**summary.to_json(), "this_session": per_session[str(s.path)]}
-            atomic_write_json(s.labels_root() / run / SUMMARY_JSON, out)
-        return summary
-    finally:
-        for lock in locks:
-            lock.release()
+    with _thread_env():
+        executor: ProcessPool | DaskExecutor
+        if scheduler or local_cluster:
+            executor = DaskExecutor(scheduler, workers)
+        else:
+            executor = ProcessPool(workers or local_cpus())
+        try:
+            for s in sessions:
+                locks.append(_RunLock(s.labels_root() / run))
+            for s in sessions:
+                sweep_partial(s.labels_root() / run)
+            summary = _drive(
+                executor, t0, sessions, run, cfg, chash, skip_bad, progress, batch_size,
+                counts, bad, per_session,
+            )  # fmt: skip
+            for s in sessions:
+                sweep_partial(s.labels_root() / run)
+                out = {**summary.to_json(), "this_session": per_session[str(s.path)]}
+                atomic_write_json(s.labels_root() / run / SUMMARY_JSON, out)
+            return summary
+        finally:
+            executor.close()
+            for lock in locks:
+                lock.release()
 
 
 def _drive(
+    executor: ProcessPool | DaskExecutor,
+    t0: float,
     sessions: list[Session],
     run: str,
     cfg: LabelerConfig,
     chash: str,
-    workers: int | None,
-    scheduler: str | None,
-    local_cluster: bool,
     skip_bad: bool,
     progress: NoProgress,
     batch_size: int,
@@ -851,7 +866,6 @@ def _drive(
     bad: list[dict[str, Any]],
     per_session: dict[str, dict[str, int]],
 ) -> Summary:
-    t0 = time.perf_counter()
     cfg_dict = cfg.to_dict()
     reasons: Counter[str] = Counter()
     accepted = 0
@@ -860,119 +874,111 @@ def _drive(
     last_batch: float | None = None
     cpu_s = 0.0
     memory: dict[str, dict[str, Any]] = {}
-    with _thread_env():
-        if scheduler or local_cluster:
-            executor: ProcessPool | DaskExecutor = DaskExecutor(scheduler, workers)
-        else:
-            executor = ProcessPool(workers or local_cpus())
-        done_q: queue.SimpleQueue[Any] = queue.SimpleQueue()
-        pending: dict[Any, _Task] = {}
+    done_q: queue.SimpleQueue[Any] = queue.SimpleQueue()
+    pending: dict[Any, _Task] = {}
 
-        def submit(task: _Task) -> None:
-            pending[executor.submit(task.fn, task.arg, done_q.put)] = task
+    def submit(task: _Task) -> None:
+        pending[executor.submit(task.fn, task.arg, done_q.put)] = task
 
-        def note_worker(w: WorkerStats, is_batch: bool) -> None:
-            # first/last: peak RSS during the worker's first and last labeling batch (the
-            # prepare tasks count for the maximum only): flat memory = last ~ first
-            key = f"{w.host}:{w.pid}"
-            m = memory.setdefault(key, {"tasks": 0, "first_peak_mb": None, "last_peak_mb": None,
-                                        "max_peak_mb": 0.0, "last_rss_mb": 0.0, "threads": 0,
-                                        "cv2_threads": w.cv2_threads, "omp_threads": w.omp_threads})  # fmt: skip
-            m["tasks"] += 1
-            m["max_peak_mb"] = max(m["max_peak_mb"], w.peak_mb)
-            m["last_rss_mb"] = w.rss_mb
-            m["threads"] = max(m["threads"], w.threads)
-            if is_batch:
-                if m["first_peak_mb"] is None:
-                    m["first_peak_mb"] = w.peak_mb
-                m["last_peak_mb"] = w.peak_mb
+    def note_worker(w: WorkerStats, is_batch: bool) -> None:
+        # first/last: peak RSS during the worker's first and last labeling batch (the
+        # prepare tasks count for the maximum only): flat memory = last ~ first
+        key = f"{w.host}:{w.pid}"
+        m = memory.setdefault(key, {"tasks": 0, "first_peak_mb": None, "last_peak_mb": None,
+                                    "max_peak_mb": 0.0, "last_rss_mb": 0.0, "threads": 0,
+                                    "cv2_threads": w.cv2_threads, "omp_threads": w.omp_threads})  # fmt: skip
+        m["tasks"] += 1
+        m["max_peak_mb"] = max(m["max_peak_mb"], w.peak_mb)
+        m["last_rss_mb"] = w.rss_mb
+        m["threads"] = max(m["threads"], w.threads)
+        if is_batch:
+            if m["first_peak_mb"] is None:
+                m["first_peak_mb"] = w.peak_mb
+            m["last_peak_mb"] = w.peak_mb
 
-        try:
-            progress.start(counts, executor.kind, executor.workers)
-            for s in sessions:
-                job = SessionJob(str(s.path), run, cfg_dict, chash)
-                submit(_Task(prepare_session, job, str(s.path)))
-            n_prepare = len(sessions)
-            while pending:
-                try:
-                    fut = done_q.get(timeout=0.25)
-                except queue.Empty:
+    try:
+        progress.start(counts, executor.kind, executor.workers)
+        for s in sessions:
+            job = SessionJob(str(s.path), run, cfg_dict, chash)
+            submit(_Task(prepare_session, job, str(s.path)))
+        n_prepare = len(sessions)
+        while pending:
+            try:
+                fut = done_q.get(timeout=0.25)
+            except queue.Empty:
+                progress.tick(counts)
+                continue
+            task = pending.pop(fut)
+            try:
+                value = executor.result(fut)
+            except WorkerLost:
+                if task.attempts >= MAX_ATTEMPTS:
+                    raise LabelError(
+                        f"{task.session}: the worker died {task.attempts} times while "
+                        f"{'preparing the session' if task.is_prepare else 'labeling a batch'}; "
+                        "see the frames of that session"
+                    ) from None
+                task.attempts += 1
+                retried += 1
+                submit(task)
+                continue
+            except CancelledError:
+                continue
+            except BadInput as e:
+                if task.is_prepare and skip_bad:
+                    n_prepare -= 1
+                    ps = per_session[task.session]
+                    ps["bad"] = ps["frames"]
+                    counts.bad += ps["frames"]
+                    bad.append({"session": task.session, "file": _named_file(str(e)),
+                                "error": str(e), "frames": ps["frames"]})  # fmt: skip
                     progress.tick(counts)
                     continue
-                task = pending.pop(fut)
-                try:
-                    value = executor.result(fut)
-                except WorkerLost:
-                    if task.attempts >= MAX_ATTEMPTS:
-                        raise LabelError(
-                            f"{task.session}: the worker died {task.attempts} times while "
-                            f"{'preparing the session' if task.is_prepare else 'labeling a batch'}; "
-                            "see the frames of that session"
-                        ) from None
-                    task.attempts += 1
-                    retried += 1
-                    submit(task)
+                raise BadInput(f"{e}; pass --skip-bad to report it and label the rest") from None
+            note_worker(value.worker, isinstance(value, BatchResult))
+            ps = per_session[task.session]
+            if isinstance(value, Prepared):
+                n_prepare -= 1
+                if n_prepare == 0:
+                    prepare_done = time.perf_counter()
+                counts.skipped += value.current
+                ps["skipped"] += value.current
+                job = task.arg
+                for i in range(0, len(value.todo), batch_size):
+                    frames = tuple(tuple(k) for k in value.todo[i : i + batch_size])
+                    b = Batch(job, frames, skip_bad, i // batch_size)  # type: ignore[arg-type]
+                    submit(_Task(label_batch, b, task.session, len(frames)))
+                    if counts.first_batch_sent is None:
+                        counts.first_batch_sent = time.perf_counter()
+                progress.prepared(value, counts)
+                continue
+            last_batch = time.perf_counter()
+            cpu_s += value.cpu_s
+            for o in value.outcomes:
+                if o.status == "bad":
+                    counts.bad += 1
+                    ps["bad"] += 1
+                    bad.append({"session": task.session, "file": o.file, "error": o.error,
+                                "frame": f"{o.pass_name}/{view_dir(o.view)}"})  # fmt: skip
                     continue
-                except CancelledError:
-                    continue
-                except BadInput as e:
-                    if task.is_prepare and skip_bad:
-                        n_prepare -= 1
-                        ps = per_session[task.session]
-                        ps["bad"] = ps["frames"]
-                        counts.bad += ps["frames"]
-                        bad.append({"session": task.session, "file": _named_file(str(e)),
-                                    "error": str(e), "frames": ps["frames"]})  # fmt: skip
-                        progress.tick(counts)
-                        continue
-                    raise BadInput(
-                        f"{e}; pass --skip-bad to report it and label the rest"
-                    ) from None
-                note_worker(value.worker, isinstance(value, BatchResult))
-                ps = per_session[task.session]
-                if isinstance(value, Prepared):
-                    n_prepare -= 1
-                    if n_prepare == 0:
-                        prepare_done = time.perf_counter()
-                    counts.skipped += value.current
-                    ps["skipped"] += value.current
-                    job = task.arg
-                    for i in range(0, len(value.todo), batch_size):
-                        frames = tuple(tuple(k) for k in value.todo[i : i + batch_size])
-                        b = Batch(job, frames, skip_bad, i // batch_size)  # type: ignore[arg-type]
-                        submit(_Task(label_batch, b, task.session, len(frames)))
-                        if counts.first_batch_sent is None:
-                            counts.first_batch_sent = time.perf_counter()
-                    progress.prepared(value, counts)
-                    continue
-                last_batch = time.perf_counter()
-                cpu_s += value.cpu_s
-                for o in value.outcomes:
-                    if o.status == "bad":
-                        counts.bad += 1
-                        ps["bad"] += 1
-                        bad.append({"session": task.session, "file": o.file, "error": o.error,
-                                    "frame": f"{o.pass_name}/{view_dir(o.view)}"})  # fmt: skip
-                        continue
-                    if o.status == "done":
-                        counts.recovered += 1
-                        ps["recovered"] += 1
-                    else:
-                        counts.labeled += 1
-                        ps["labeled"] += 1
-                    if o.accepted:
-                        accepted += 1
-                    else:
-                        counts.rejected += 1
-                        ps["rejected"] += 1
-                        reasons[_reason_key(o.reason)] += 1
-                progress.batch_done(value, counts)
-        except BaseException:
-            executor.cancel()
-            raise
-        finally:
-            progress.stop(counts)
-            executor.close()
+                if o.status == "done":
+                    counts.recovered += 1
+                    ps["recovered"] += 1
+                else:
+                    counts.labeled += 1
+                    ps["labeled"] += 1
+                if o.accepted:
+                    accepted += 1
+                else:
+                    counts.rejected += 1
+                    ps["rejected"] += 1
+                    reasons[_reason_key(o.reason)] += 1
+            progress.batch_done(value, counts)
+    except BaseException:
+        executor.cancel(list(pending))
+        raise
+    finally:
+        progress.stop(counts)
     wall = time.perf_counter() - t0
     done = counts.labeled + counts.recovered
     label_s = (

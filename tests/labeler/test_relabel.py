@@ -344,3 +344,30 @@ def test_bench_relabel_cli(tmp_path):
     assert rep["projection"]["seconds"] > 0
     # the bench's runs are gone, the archive stays for the next bench
     assert not list(tmp_path.rglob("labels/bench-*/*"))
+
+
+def test_scheduler_address_of_a_running_cluster(archive):
+    """--scheduler: the same tasks on a cluster this run did not start (and leaves running)."""
+    from distributed import Client, LocalCluster
+
+    with LocalCluster(
+        n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None
+    ) as lc:
+        with Client(lc) as c:
+            pids = set(c.run(os.getpid).values())
+        r = cli.invoke(
+            app, ["relabel", str(archive), "--run", "ext", "--scheduler", lc.scheduler_address]
+        )
+        assert r.exit_code == 0, r.output
+        assert_run_complete(archive, "ext")
+        summary = json.loads((archive / "s1" / "labels" / "ext" / SUMMARY_JSON).read_text())
+        assert summary["executor"] == "dask" and summary["workers"] == 2
+        assert {int(k.rsplit(":", 1)[1]) for k in summary["worker_memory"]} <= pids
+        assert len(lc.scheduler_info["workers"]) == 2  # still up
+
+
+@pytest.mark.slow
+def test_unreachable_scheduler_is_one_line_and_writes_nothing(archive):
+    r = cli.invoke(app, ["relabel", str(archive), "--run", "x", "--scheduler", "tcp://127.0.0.1:9"])
+    assert r.exit_code == 1 and "dask scheduler" in r.output and "Traceback" not in r.output
+    assert not list(archive.rglob("labels"))  # after the connect timeout (15 s)
