@@ -17,8 +17,10 @@ def bench_export_cmd(
     shard_size: Annotated[int, typer.Option("--shard-size", help="Frames per shard.")] = 50,
     as_json: Annotated[bool, typer.Option("--json", help="Print JSON.")] = False,
 ) -> None:
-    """Export frames/s per format on one core at 640x480 (whole export and writer alone),
-    and peak RSS for two archive sizes (memory must not grow with the frame count)."""
+    """Export throughput per format on one core at 640x480, and peak memory.
+
+    Frames/s of the whole export and of the writer alone, and peak RSS for two archive
+    sizes (memory must not grow with the frame count)."""
     from benchmarks.export import bench_export
 
     try:
@@ -58,8 +60,9 @@ def bench_relabel_cmd(
     ] = 1,
     as_json: Annotated[bool, typer.Option("--json", help="Print JSON.")] = False,
 ) -> None:
-    """Relabel frames/s with 1 and 2 local worker processes and a 2-worker Dask
-    LocalCluster (one run, same archive), the ratios, peak RSS per worker, and the
+    """Relabel throughput: 1 and 2 local workers and a 2-worker Dask LocalCluster.
+
+    One run on the same archive: frames/s, the ratios, peak RSS per worker, and the
     projected time for the paper's 136,575 frames."""
     from pathlib import Path
 
