@@ -480,15 +480,20 @@ class DaskExecutor:
         self.cluster = None
         self.restarts = 0
         if address is None:
+            import dask
+
             self.kind = "dask-local-cluster"
-            self.cluster = LocalCluster(
-                n_workers=workers or local_cpus(),
-                threads_per_worker=1,
-                processes=True,
-                dashboard_address=None,
-                silence_logs=logging.ERROR,
-                env=dict(THREAD_ENV),
-            )
+            # the worker's statistical profiler samples the task's stack every 10 ms (it
+            # needs the GIL): 4-6% of the CPU per frame here, for a dashboard nobody reads
+            with dask.config.set({"distributed.worker.profile.enabled": False}):
+                self.cluster = LocalCluster(
+                    n_workers=workers or local_cpus(),
+                    threads_per_worker=1,
+                    processes=True,
+                    dashboard_address=None,
+                    silence_logs=logging.ERROR,
+                    env=dict(THREAD_ENV),
+                )
             self.client = Client(self.cluster)
         else:
             try:
