@@ -179,7 +179,7 @@ def score_session(path: Path, condition: str, seed: int, config: LabelerConfig) 
             continue
         gt = gt_raw > 0
         t = time.perf_counter()
-        label = label_frame(frame, bg, model, config)
+        label = label_frame(frame, bg, model, config, single_masks=True)
         ms = (time.perf_counter() - t) * 1000
         objects = session.round_info(c.pass_name)["objects"]
         name = objects[0]["name"] if objects else ""

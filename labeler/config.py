@@ -34,6 +34,8 @@ class Pipeline2DConfig:
     ecc_levels: list[int] = field(default_factory=lambda: [160, 320])
     ecc_motion: str = "affine"  # translation, euclidean, affine
     ecc_iterations: int = 40
+    ecc_fine_iterations: int = 3  # iterations on the finer levels ...
+    ecc_polish_px: float = 0.5  # ... run only when the coarse warp moves pixels this much
     ecc_eps: float = 1e-5
     ecc_gauss: int = 3
     ecc_max_shift_px: float = 30.0  # a larger full-resolution shift is a failed registration
@@ -119,6 +121,7 @@ class FuseConfig:
     strong_chroma: float = 1.5
     min_component_frac: float = 0.0002
     fill_holes: bool = True
+    coarse_step: int = 3  # the coarse pass sees every coarse_step-th pixel of each row/column
     crop_margin_px: int = 16  # full-resolution margin around the coarse mask's bounding box
     open_px: int = 0  # opening of the per-pixel decision (an opening erases 2 px slivers)
     median_px: int = 1  # median filter radius of the per-pixel decision (0 on the coarse pass)

@@ -175,13 +175,17 @@ def _supported(
         return mask, 0
     valid = r3.valid
     area = st[:, cv2.CC_STAT_AREA].astype(np.float64)
-    flat = lab.ravel()
-    n_valid = np.bincount(flat, weights=valid.ravel(), minlength=n)
-    n_pos3 = np.bincount(flat, weights=(r3.evidence > 0).ravel(), minlength=n)
-    sum_d = np.bincount(flat, weights=np.where(valid, r3.distance, 0).ravel(), minlength=n)
-    sum_c = np.bincount(flat, weights=r2.chroma_score.ravel(), minlength=n)
-    bg = valid & ~mask
-    bg_d = float(r3.distance[bg].mean()) if bg.any() else 0.0
+    # sums over the mask's pixels only (the mask is small, the image is not)
+    idx = np.flatnonzero(lab)
+    lab_i = lab.ravel()[idx]
+    val_i = valid.ravel()[idx]
+    n_valid = np.bincount(lab_i, weights=val_i, minlength=n)
+    n_pos3 = np.bincount(lab_i, weights=r3.evidence.ravel()[idx] > 0, minlength=n)
+    sum_d = np.bincount(lab_i, weights=np.where(val_i, r3.distance.ravel()[idx], 0), minlength=n)
+    sum_c = np.bincount(lab_i, weights=r2.chroma_score.ravel()[idx], minlength=n)
+    sub = (slice(None, None, 3), slice(None, None, 3))
+    bg = (valid & ~mask)[sub]
+    bg_d = float(r3.distance[sub][bg].mean()) if bg.any() else 0.0
     lift = max(cfg.lift_min_m, cfg.lift_factor * bg_d)
     mean_d = sum_d / np.maximum(n_valid, 1)
     keep = (

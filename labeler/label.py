@@ -205,9 +205,9 @@ def compensate_background(
     return color, depth, unseen
 
 
-def _half(K: Intrinsics) -> Intrinsics:
-    """Intrinsics of the image subsampled by 2 (pixel (u, v) = full-resolution (2u, 2v))."""
-    return Intrinsics(K.width // 2, K.height // 2, K.fx / 2, K.fy / 2, K.cx / 2, K.cy / 2)
+def _sub(K: Intrinsics, s: int) -> Intrinsics:
+    """Intrinsics of the image subsampled by s (pixel (u, v) = full-resolution (s u, s v))."""
+    return Intrinsics(-(-K.width // s), -(-K.height // s), K.fx / s, K.fy / s, K.cx / s, K.cy / s)
 
 
 def _crop(K: Intrinsics, x0: int, y0: int, x1: int, y1: int) -> Intrinsics:
@@ -235,11 +235,16 @@ def _run_pass(
     roi: np.ndarray | None = None,
     image_px: int | None = None,
     with_stability: bool = True,
+    coarse: bool = False,
+    aligned: Any = None,
 ) -> _Pass:
-    """pipeline3d (under the known alignment), pipeline2d and fuse on one view."""
+    """pipeline3d (under the known alignment), pipeline2d and fuse on one view. A coarse
+    pass skips what only the final masks need (cleaned single-pipeline masks)."""
     model = ctx["model"]
-    a = align_view(depth, K, ctx["T_model_camera"], model, ctx["T_corr"], ctx["stats3d"])
-    r3 = decide3d(a, model, cfg.pipeline3d, ctx["noise"], image_px)
+    a = aligned
+    if a is None:
+        a = align_view(depth, K, ctx["T_model_camera"], model, ctx["T_corr"], ctx["stats3d"])
+    r3 = decide3d(a, model, cfg.pipeline3d, ctx["noise"], image_px, make_mask=not coarse)
     if roi is None:
         roi = project_roi(model, ctx["T_world_camera"], K, ctx["T_corr"])
     if bg is None:
@@ -248,7 +253,7 @@ def _run_pass(
     r2 = pipeline2d(
         color, depth, bg[0], bg[1], cfg.pipeline2d, ctx["noise"][1], M,
         tolerance_px=cfg.pipeline2d.tolerance_px + (1 if ctx["compensated"] else 0),
-        glob=glob, registration=ctx["registration"], min_area=min2d,
+        glob=glob, registration=ctx["registration"], min_area=min2d, make_mask=not coarse,
     )  # fmt: skip
     if unseen is not None:
         r2.silence(unseen)
@@ -265,15 +270,15 @@ def _coarse_config(cfg: LabelerConfig) -> LabelerConfig:
     """The config of the coarse pass: no openings (a 3 px sliver is 1.5 px wide there)."""
     return dataclasses.replace(
         cfg,
-        pipeline2d=dataclasses.replace(cfg.pipeline2d, open_px=0),
+        pipeline2d=dataclasses.replace(cfg.pipeline2d, open_px=0, alpha_min=0.0),
         pipeline3d=dataclasses.replace(cfg.pipeline3d, open_px=0),
         fuse=dataclasses.replace(cfg.fuse, open_px=0, median_px=0),
     )
 
 
-def _up(mask_half: np.ndarray, H: int, W: int) -> np.ndarray:
-    """(H/2, W/2) bool -> (H, W) nearest."""
-    up = np.repeat(np.repeat(mask_half, 2, axis=0), 2, axis=1)
+def _up(mask_sub: np.ndarray, H: int, W: int, s: int) -> np.ndarray:
+    """(H/s, W/s) bool -> (H, W) nearest."""
+    up = np.repeat(np.repeat(mask_sub, s, axis=0), s, axis=1)
     out = np.zeros((H, W), bool)
     out[: up.shape[0], : up.shape[1]] = up[:H, :W]
     return out
@@ -284,8 +289,10 @@ def label_frame(
     background_frame: RGBDFrame | None,
     background_model: BackgroundModel,
     config: LabelerConfig | None = None,
+    single_masks: bool = False,
 ) -> Label:
-    """Label one object frame; see the module docstring.
+    """Label one object frame; see the module docstring. single_masks: also fill
+    Label.mask2d / mask3d (each pipeline alone, for benchmarks).
 
     Coarse to fine: every stage runs once on the frame subsampled by 2 (which also measures
     the frame-wide statistics: gain, thresholds, noise), then again at full resolution on
@@ -301,9 +308,10 @@ def label_frame(
     assert frame.T_world_camera is not None
     K = frame.intrinsics
     H, W = K.height, K.width
-    Kh = _half(K)
-    color_h = np.ascontiguousarray(frame.color[::2, ::2])
-    depth_h = np.ascontiguousarray(frame.depth[::2, ::2])
+    st = st0 = max(int(cfg.fuse.coarse_step), 1)
+    Kh = _sub(K, st)
+    color_h = np.ascontiguousarray(frame.color[::st, ::st])
+    depth_h = np.ascontiguousarray(frame.depth[::st, ::st])
     frame_h = RGBDFrame(color_h, depth_h, Kh, frame.T_world_camera)
     model = background_model
     a3 = align3d(frame_h, model, cfg.pipeline3d)
@@ -312,7 +320,7 @@ def label_frame(
     def icp_failed(a: Any) -> Label:
         r3 = decide3d(a, model, cfg.pipeline3d, _noise(cfg, None))
         stats["pipeline3d"] = r3.stats
-        m = _up(r3.mask, H, W).astype(np.uint8)
+        m = _up(r3.mask, H, W, st).astype(np.uint8)
         return _rejected(
             a.failure, stats, timing, mask=m, confidence=np.zeros_like(m), mask3d=m > 0
         )
@@ -391,36 +399,50 @@ def label_frame(
             stats, timing, mask=m, confidence=np.zeros_like(m), mask3d=r3.mask,
         )  # fmt: skip
 
-    # ---- coarse pass: the frame subsampled by 2 --------------------------------------------
+    # ---- coarse pass: the frame subsampled by st -------------------------------------------
     tp = time.perf_counter()
     A, t = warp[:, :2], warp[:, 2]
-    bg_h = None
-    M_h = None
-    if bg_full is not None:
-        bg_h = (
-            np.ascontiguousarray(bg_full[0][::2, ::2]),
-            np.ascontiguousarray(bg_full[1][::2, ::2]),
-        )
-        M_h = np.hstack([A, (t / 2)[:, None]]).astype(np.float32)
-        if np.abs(M_h - np.eye(2, 3, dtype=np.float32)).max() < 1e-3:
-            M_h = None
-    unseen_h = None if unseen is None else np.ascontiguousarray(unseen[::2, ::2])
-    coarse = _run_pass(
-        color_h, depth_h, Kh, bg_h, M_h, ctx, _coarse_config(cfg), unseen=unseen_h,
-        image_px=(H * W) // 4, with_stability=False,
-    )  # fmt: skip
+
+    def coarse_pass(step: int, aligned: Any) -> _Pass:
+        Ks = _sub(K, step)
+        cs = color_h if step == st0 else np.ascontiguousarray(frame.color[::step, ::step])
+        ds = depth_h if step == st0 else np.ascontiguousarray(frame.depth[::step, ::step])
+        bgs = Ms = None
+        if bg_full is not None:
+            bgs = (
+                np.ascontiguousarray(bg_full[0][::step, ::step]),
+                np.ascontiguousarray(bg_full[1][::step, ::step]),
+            )
+            Ms = np.hstack([A, (t / step)[:, None]]).astype(np.float32)
+            if np.abs(Ms - np.eye(2, 3, dtype=np.float32)).max() < 1e-3:
+                Ms = None
+        us = None if unseen is None else np.ascontiguousarray(unseen[::step, ::step])
+        return _run_pass(
+            cs, ds, Ks, bgs, Ms, ctx, _coarse_config(cfg), unseen=us,
+            image_px=(H * W) // (step * step), with_stability=False, coarse=True,
+            aligned=aligned,
+        )  # fmt: skip
+
+    coarse = coarse_pass(st, a3)
+    if not coarse.fused.mask.any() and st > 2:
+        # nothing at this step: a 2 px sliver of a thin object seen edge-on can fall between
+        # the sampled rows; look again at step 2 before calling the frame empty
+        st = 2
+        coarse = coarse_pass(st, None)
+        stats["coarse_retry"] = True
     timing["coarse"] = (time.perf_counter() - tp) * 1000
     # each pipeline alone, outside the crop: its coarse mask cleaned as at full resolution
-    min_h = int(cfg.pipeline2d.min_component_frac * H * W / 4)
-    mask2d = None
-    if coarse.r2 is not None:
-        m2 = coarse.r2.score > 1.0
-        if coarse.roi is not None:
-            m2 &= coarse.roi
-        m2 = clean_mask(m2, cfg.pipeline2d.open_px, cfg.pipeline2d.close_px, min_h)
-        mask2d = _up(m2, H, W)
-    m3 = clean_mask(coarse.r3.mask, cfg.pipeline3d.open_px, cfg.pipeline3d.close_px, min_h)
-    mask3d = _up(m3, H, W)
+    mask2d = mask3d = None
+    if single_masks:
+        min_h = int(cfg.pipeline2d.min_component_frac * H * W / (st * st))
+        if coarse.r2 is not None:
+            m2 = coarse.r2.score > 1.0
+            if coarse.roi is not None:
+                m2 &= coarse.roi
+            m2 = clean_mask(m2, cfg.pipeline2d.open_px, cfg.pipeline2d.close_px, min_h)
+            mask2d = _up(m2, H, W, st)
+        m3 = clean_mask(coarse.r3.mask, cfg.pipeline3d.open_px, cfg.pipeline3d.close_px, min_h)
+        mask3d = _up(m3, H, W, st)
     mask = np.zeros((H, W), bool)
     conf = np.zeros((H, W), np.uint8)
 
@@ -430,8 +452,8 @@ def label_frame(
         tf = time.perf_counter()
         m = cfg.fuse.crop_margin_px
         ys, xs = np.nonzero(cand)
-        y0, y1 = max(2 * int(ys.min()) - m, 0), min(2 * int(ys.max()) + 2 + m, H)
-        x0, x1 = max(2 * int(xs.min()) - m, 0), min(2 * int(xs.max()) + 2 + m, W)
+        y0, y1 = max(st * int(ys.min()) - m, 0), min(st * int(ys.max()) + st + m, H)
+        x0, x1 = max(st * int(xs.min()) - m, 0), min(st * int(xs.max()) + st + m, W)
         Kc = _crop(K, x0, y0, x1, y1)
         color_c = np.ascontiguousarray(frame.color[y0:y1, x0:x1])
         depth_c = np.ascontiguousarray(frame.depth[y0:y1, x0:x1])
@@ -446,7 +468,8 @@ def label_frame(
         )  # fmt: skip
         mask[y0:y1, x0:x1] = fine.fused.mask
         conf[y0:y1, x0:x1] = fine.fused.confidence
-        mask3d[y0:y1, x0:x1] = fine.r3.mask
+        if mask3d is not None:
+            mask3d[y0:y1, x0:x1] = fine.r3.mask
         if mask2d is not None and fine.r2 is not None:
             mask2d[y0:y1, x0:x1] = fine.r2.mask
         timing["fine"] = (time.perf_counter() - tf) * 1000

@@ -79,8 +79,25 @@ def register_ecc(
     criteria = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, cfg.ecc_iterations, cfg.ecc_eps)
     prev_w = None
     cc = 0.0
-    for width in cfg.ecc_levels:
+    levels = list(cfg.ecc_levels)
+    for li, width in enumerate(levels):
         width = min(int(width), W)
+        if li > 0:
+            # finer levels only polish what the coarser ones found (an iteration at 320 px
+            # costs as much as a whole solve at 160 px), and only when there is a motion
+            # worth polishing: under ecc_polish_px at full resolution the warp stays
+            full = W / prev_w if prev_w else 1.0
+            motion_px = max(
+                float(np.hypot(warp[0, 2], warp[1, 2])) * full,
+                float(np.abs(warp[:, :2] - np.eye(2, dtype=np.float32)).max()) * W,
+            )
+            if motion_px < cfg.ecc_polish_px:
+                break
+            criteria = (
+                cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT,
+                cfg.ecc_fine_iterations,
+                cfg.ecc_eps,
+            )
         height = max(int(round(H * width / W)), 8)
         if prev_w is not None:
             warp[:, 2] *= width / prev_w
@@ -91,19 +108,13 @@ def register_ecc(
         except cv2.error:
             return np.eye(2, 3, dtype=np.float32), 0.0, False, f"ECC did not converge at {width} px"
         prev_w = width
-    # ECC maximises a correlation over the whole image, which a large placed object can pull
-    # off; keep the warp only if it lowers the median residual (robust to the object)
-    # against no warp at all, on normalised intensities of the finest level
-    if prev_w is not None:
-        fn = (f - f.mean()) / max(float(f.std()), 1e-3)
-        bn = (b - b.mean()) / max(float(b.std()), 1e-3)
-        h, w = fn.shape
-        inner = (slice(h // 16, h - h // 16), slice(w // 16, w - w // 16))
-        warped = cv2.warpAffine(bn, warp, (w, h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP)
-        r_warp = float(np.median(np.abs(fn - warped)[inner]))
-        r_id = float(np.median(np.abs(fn - bn)[inner]))
-        if r_id <= r_warp:
+        if li == 0 and not _improves(f, b, warp):
+            # ECC maximises a correlation over the whole image, which a large placed object
+            # can pull off, and finds noise-level motions when there is none: keep a warp
+            # only if it lowers the median residual (robust to the object) of no warp
             warp = np.eye(2, 3, dtype=np.float32)
+            break
+    if prev_w is not None:
         warp[:, 2] *= W / prev_w
     shift = float(np.hypot(warp[0, 2], warp[1, 2]))
     lin = warp[:, :2] - np.eye(2, dtype=np.float32)
@@ -118,6 +129,16 @@ def register_ecc(
     if cc < cfg.ecc_min_cc:
         return np.eye(2, 3, dtype=np.float32), float(cc), False, f"ECC correlation {cc:.2f} too low"
     return warp.astype(np.float32), float(cc), True, ""
+
+
+def _improves(f: np.ndarray, b: np.ndarray, warp: np.ndarray) -> bool:
+    """Whether warping b by `warp` lowers the median |f - b| of normalised intensities."""
+    fn = (f - f.mean()) / max(float(f.std()), 1e-3)
+    bn = (b - b.mean()) / max(float(b.std()), 1e-3)
+    h, w = fn.shape
+    inner = (slice(h // 16, h - h // 16), slice(w // 16, w - w // 16))
+    warped = cv2.warpAffine(bn, warp, (w, h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP)
+    return float(np.median(np.abs(fn - warped)[inner])) < float(np.median(np.abs(fn - bn)[inner]))
 
 
 def _mad_sigma(x: np.ndarray) -> float:
@@ -188,15 +209,19 @@ def _channels(img: np.ndarray, gain: np.ndarray | None = None) -> tuple[list, np
 def measure_gain(color: np.ndarray, bgc: np.ndarray, step: int = 4) -> tuple[np.ndarray, float]:
     """Per-channel gain (median ratio frame / background) and the median log-brightness
     offset after it, on a pixel subsample (the object is a minority: medians ignore it)."""
-    sub = (slice(None, None, step), slice(None, None, step))
-    fs = color[sub].reshape(-1, 3).astype(np.float32)
-    bs = bgc[sub].reshape(-1, 3).astype(np.float32)
-    ok = (bs.min(axis=1) > 12) & (fs.min(axis=1) > 4) & (bs.max(axis=1) < 250)
+    sub = (slice(1, None, step), slice(1, None, step))
+    fc = cv2.split(np.ascontiguousarray(color[sub]).astype(np.float32))
+    bc = cv2.split(np.ascontiguousarray(bgc[sub]).astype(np.float32))
+    bmin = cv2.min(cv2.min(bc[0], bc[1]), bc[2])
+    bmax = cv2.max(cv2.max(bc[0], bc[1]), bc[2])
+    fmin = cv2.min(cv2.min(fc[0], fc[1]), fc[2])
+    ok = (bmin > 12) & (fmin > 4) & (bmax < 250)
     gain = np.ones(3, np.float32)
-    if ok.sum() > 100:
-        gain = np.median(fs[ok] / bs[ok], axis=0).astype(np.float32)
-    lv = np.log(fs.sum(axis=1) + 3.0) - np.log((bs * gain).sum(axis=1) + 3.0)
-    return gain, float(np.median(lv))
+    if int(ok.sum()) > 100:
+        gain = np.array([np.median(f[ok] / b[ok]) for f, b in zip(fc, bc, strict=True)], np.float32)
+    fs = fc[0] + fc[1] + fc[2] + 3.0
+    bs = bc[0] * gain[0] + bc[1] * gain[1] + bc[2] * gain[2] + 3.0
+    return gain, float(np.median(cv2.log(fs) - cv2.log(bs)))
 
 
 def pipeline2d(
@@ -211,6 +236,7 @@ def pipeline2d(
     glob: Global2D | None = None,
     registration: dict[str, Any] | None = None,
     min_area: int | None = None,
+    make_mask: bool = True,
 ) -> Result2D:
     """The 2D change of a view (a whole frame, a subsampled frame or a crop) against the
     background (resampled with M, see warp_background). `glob`: frame-wide statistics
@@ -223,7 +249,7 @@ def pipeline2d(
     timing["warp"] = (t2 - t1) * 1000
     measured = glob is None
     if glob is None:
-        gain, lmed = measure_gain(color, bgc)
+        gain, lmed = measure_gain(color, bgc, step=3 if color.shape[1] <= 320 else 6)
         glob = Global2D(gain, lmed, 1.0, 1.0, float(noise_b))
 
     # ---- colour: chromaticity and log brightness against the background's local range ----
@@ -249,7 +275,7 @@ def pipeline2d(
     chroma *= cv2.min(cv2.min(fsum, bsum) * np.float32(1.0 / 120.0), 1.0)
     if measured:
         # thresholds: color_k robust spreads of this view's cues (a changed light raises them)
-        sub = (slice(None, None, 2), slice(None, None, 2))
+        sub = (slice(1, None, 4), slice(1, None, 4))
         cs, ls = chroma[sub], d[2][sub]
         glob.sig_c = _mad_sigma(cs - np.median(cs))
         glob.sig_v = _mad_sigma(ls - np.median(ls))
@@ -311,7 +337,7 @@ def pipeline2d(
     raw = score > 1.0
     if min_area is None:
         min_area = int(cfg.min_component_frac * H * W)
-    mask = clean_mask(raw, cfg.open_px, cfg.close_px, min_area)
+    mask = clean_mask(raw, cfg.open_px, cfg.close_px, min_area) if make_mask else raw
     timing["mask"] = (time.perf_counter() - t4) * 1000
     reg = registration or {}
     stats = {

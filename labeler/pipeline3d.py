@@ -329,6 +329,7 @@ def decide3d(
     cfg: Pipeline3DConfig,
     noise: tuple[float, float] = (0.0008, 0.002),
     image_px: int | None = None,
+    make_mask: bool = True,
 ) -> Result3D:
     """Foreground points: inside the keep box and farther from the model than
     max(fg_distance_m, noise_k * sigma(z)); then the mask (densified, cleaned). image_px:
@@ -357,8 +358,9 @@ def decide3d(
     holes = 1.0 - float(valid.mean())
     k = cfg.densify_px if holes > 0.05 else min(cfg.densify_px, 3)
     mask = densify(sparse, valid, k, cfg.densify_vote)
-    area = H * W if image_px is None else image_px
-    mask = clean_mask(mask, cfg.open_px, cfg.close_px, int(cfg.min_component_frac * area))
+    if make_mask:
+        area = H * W if image_px is None else image_px
+        mask = clean_mask(mask, cfg.open_px, cfg.close_px, int(cfg.min_component_frac * area))
     timing = dict(a.timing_ms)
     timing["mask"] = (time.perf_counter() - t3) * 1000
     stats = {**a.stats, "pixels": int(mask.sum())}
