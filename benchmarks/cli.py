@@ -85,14 +85,15 @@ def bench_relabel_cmd(
              f"{result['resolution']}), {result['cpus']} CPUs")  # fmt: skip
     table = Table("run", "workers", "fps", "steady fps", "CPU ms/frame", "wall s", "load",
                   title=title)  # fmt: skip
-    mem = Table("run", "worker", "tasks", "peak MB first task", "last task", "max",
+    mem = Table("run", "worker", "batches", "peak MB at batch 1, 2, 4, ...", "last", "max",
                 title="peak RSS per worker (VmHWM per task)")  # fmt: skip
     for name, r in result["runs"].items():
         table.add_row(name, str(r["workers"]), f"{r['fps']:.2f}", f"{r['label_fps']:.2f}",
                       f"{r['cpu_ms_per_frame']:.0f}", f"{r['wall_s']:.1f}",
                       f"{r['loadavg_1min_after']:.1f}")  # fmt: skip
         for m in r["memory"]:
-            mem.add_row(name, m["worker"], str(m["tasks"]), f"{m['first_task_peak_mb']:.0f}",
+            series = " ".join(f"{v:.0f}" for v in m["peak_mb_at_batch"].values())
+            mem.add_row(name, m["worker"], str(m["batches"]), series,
                         f"{m['last_task_peak_mb']:.0f}", f"{m['max_peak_mb']:.0f}")  # fmt: skip
     console.print(table)
     console.print(mem)
@@ -102,3 +103,133 @@ def bench_relabel_cmd(
     console.print(f"LocalCluster / pool: {ratios['cluster2_over_pool2']:.2f}, steady "
                   f"{ratios['steady_cluster2_over_pool2']:.2f} (target within 10%)")  # fmt: skip
     console.print(f"136,575 frames here at {proj['at_fps']:.2f} frames/s: {proj['hours']:.1f} h")
+
+
+@bench.command("accuracy")
+def bench_accuracy_cmd(
+    seed: Annotated[int, typer.Option(help="First placement seed (seeds N, N+1, ...).")] = 0,
+    seeds: Annotated[int, typer.Option(help="How many seeds of sessions.")] = 2,
+    as_json: Annotated[bool, typer.Option("--json", help="Print JSON (with every frame).")] = False,
+) -> None:
+    """Label fresh simulated sessions; IoU and F of 2D, 3D, fused per category and condition."""
+    from rich.console import Console
+
+    from benchmarks.accuracy import bench_accuracy, check_targets
+
+    console = Console(stderr=as_json)
+    with console.status("bench accuracy ...") as status:
+        result = bench_accuracy(seed=seed, seeds=seeds, progress=status.update)
+    if as_json:
+        typer.echo(json.dumps({**result.to_dict(), "misses": check_targets(result)}, indent=2))
+        return
+    print_accuracy(result, console)
+
+
+def print_accuracy(result, console) -> None:
+    from rich.table import Table
+
+    from benchmarks.accuracy import BAD_IOU, GOOD_IOU, MIN_VISIBLE_PX, check_targets
+
+    table = Table(
+        "row", "frames", "IoU 2D", "IoU 3D", "IoU fused", "F 2D", "F 3D", "F fused", "rejected",
+        title=f"bench accuracy: seeds {result.seeds}, shelf bin, 5 views x 18 objects x 5 "
+        f"conditions per seed (objects showing >= {MIN_VISIBLE_PX} px)",
+    )  # fmt: skip
+    last = None
+    for r in result.rows():
+        if last is not None and r["group"] != last:
+            table.add_section()
+        last = r["group"]
+        best = max(r["iou_2d"], r["iou_3d"])
+        fused = f"{r['iou_fused']:.3f}" + ("" if r["iou_fused"] >= best else " [red]<[/]")
+        table.add_row(
+            r["name"], str(r["frames"]), f"{r['iou_2d']:.3f}", f"{r['iou_3d']:.3f}", fused,
+            f"{r['f_2d']:.3f}", f"{r['f_3d']:.3f}", f"{r['f_fused']:.3f}", f"{r['rejected']:.0%}",
+        )  # fmt: skip
+    console.print(table)
+    q = result.quality_score()
+    h = result.hidden()
+    console.print(
+        f"quality score: rejects {q['bad_rejected']:.0%} of the {q['bad_frames']} frames with "
+        f"fused IoU < {BAD_IOU} (target >= 80%), {q['good_rejected']:.0%} of the "
+        f"{q['good_frames']} with IoU >= {GOOD_IOU} (target <= 10%); accepted frames' mean "
+        f"IoU {q['accepted_mean_iou']:.3f}"
+    )
+    console.print(
+        f"object (nearly) hidden (< {h['min_visible_px']} px) in {h['frames']} more frames, "
+        f"{h['rejected']} of them rejected; fused IoU over every frame incl. those: "
+        f"{h['fused_iou_all_frames']:.3f}; collect {result.seconds['collect']} s, label and "
+        f"score {result.seconds['label_and_score']} s"
+    )
+    misses = check_targets(result)
+    if misses:
+        for m in misses:
+            console.print(f"[red]missed:[/] {m}")
+    else:
+        console.print("[green]all accuracy targets met[/]")
+
+
+@bench.command("speed")
+def bench_speed_cmd(
+    frames: Annotated[int, typer.Option(help="Object frames to label.")] = 60,
+    reference_frames: Annotated[
+        int, typer.Option("--reference-frames", help="Frames for the reference method.")
+    ] = 12,
+    as_json: Annotated[bool, typer.Option("--json", help="Print JSON.")] = False,
+) -> None:
+    """Labeler frames/s per core at 640x480 per stage and whole, beside the reference method."""
+    from rich.console import Console
+    from rich.table import Table
+
+    from benchmarks.speed import bench_speed
+
+    console = Console(stderr=as_json)
+    with console.status("bench speed: collecting a session, then labeling on one core ..."):
+        r = bench_speed(frames=frames, reference_frames=reference_frames)
+    if as_json:
+        typer.echo(json.dumps(r, indent=2))
+        return
+    table = Table(
+        "stage", "ms / frame", "frames/s",
+        title=f"bench speed: one core (cpu {r['cpu']}), {r['width']}x{r['height']} PNG session, "
+        f"{r['frames']} frames (median)",
+    )  # fmt: skip
+    names = {
+        "read": "read frame PNGs (decode + sha256)",
+        "align3d": "3D: points, distance field, ICP check",
+        "register": "2D: ECC registration (160 -> 320)",
+        "coarse": "coarse pass (every 3rd pixel)",
+        "fine": "full-resolution crop pass",
+        "quality": "quality score",
+        "label_frame": "label_frame (all stages)",
+    }
+    for k, label in names.items():
+        ms = r["stages_ms"].get(k)
+        if ms:
+            table.add_row(label, f"{ms:.1f}", f"{1000 / ms:.0f}")
+    table.add_section()
+    table.add_row(
+        "[bold]whole label (read + label_frame)[/]",
+        f"{r['whole_ms']:.1f}",
+        f"[bold]{r['whole_fps']:.1f}[/]",
+    )
+    table.add_row(
+        f"reference: full-res ECC, KD-tree distances ({r['reference_frames']} frames)",
+        f"{r['reference_ms']:.1f}", f"{r['reference_fps']:.1f}",
+    )  # fmt: skip
+    table.add_row("[bold]speed-up over the reference[/]", "", f"[bold]{r['ratio']:.1f}x[/]")
+    table.add_section()
+    table.add_row(
+        "write label files (PNG + JSON, fsync)",
+        f"{r['write_ms']:.1f}",
+        f"{1000 / r['write_ms']:.0f}",
+    )
+    table.add_row("background frame read (once per view)", f"{r['background_read_ms']:.1f}", "")
+    console.print(table)
+    console.print(
+        f"background model: {r['model_points']} points, built in {r['model_build_s']} s once per "
+        f"session (KD-tree of the reference: {r['kdtree_build_s']} s); ICP ran on "
+        f"{r['icp_frames']} frames; load average {', '.join(f'{v:.1f}' for v in r['load_average'])}"
+    )
+    for target, met in r["targets"].items():
+        console.print(f"{'[green]met[/]' if met else '[red]missed[/]'}: {target}")

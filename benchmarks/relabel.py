@@ -96,19 +96,29 @@ def warm_models(sessions: list[Path]) -> float:
 
 
 def _memory(summary: Any) -> list[dict[str, Any]]:
-    return [
-        {
-            "worker": key,
-            "tasks": m["tasks"],
-            "first_task_peak_mb": m["first_peak_mb"],
-            "last_task_peak_mb": m["last_peak_mb"],
-            "max_peak_mb": m["max_peak_mb"],
-            "growth_mb": round(m["last_peak_mb"] - m["first_peak_mb"], 1),
-            "threads": m["threads"],
-            "cv2_threads": m["cv2_threads"],
-        }
-        for key, m in sorted(summary.worker_memory.items())
-    ]
+    """Per worker: peak RSS during its first and last batch, the peaks at batches 1, 2, 4,
+    ..., and the growth over the second half of its batches (last - the peak at the power
+    of two nearest below half its batch count): ~0 = flat."""
+    out = []
+    for key, m in sorted(summary.worker_memory.items()):
+        series = {int(k): v for k, v in m.get("peak_mb_at_batch", {}).items()}
+        half = max((k for k in series if k <= max(1, m.get("batches", 1) // 2)), default=1)
+        out.append(
+            {
+                "worker": key,
+                "tasks": m["tasks"],
+                "batches": m.get("batches", 0),
+                "first_task_peak_mb": m["first_peak_mb"],
+                "last_task_peak_mb": m["last_peak_mb"],
+                "max_peak_mb": m["max_peak_mb"],
+                "peak_mb_at_batch": m.get("peak_mb_at_batch", {}),
+                "growth_mb": round(m["last_peak_mb"] - m["first_peak_mb"], 1),
+                "growth_second_half_mb": round(m["last_peak_mb"] - series.get(half, 0.0), 1),
+                "threads": m["threads"],
+                "cv2_threads": m["cv2_threads"],
+            }
+        )
+    return out
 
 
 def _measure(sessions: list[Path], name: str, kwargs: dict[str, Any], keep: bool) -> dict:
@@ -198,9 +208,13 @@ def bench_relabel(
     }
     best = max(x["label_fps"] for x in runs.values())
     growth = [m["growth_mb"] for r in runs.values() for m in r["memory"]]
+    late = [m["growth_second_half_mb"] for r in runs.values() for m in r["memory"]]
     report["memory_flat"] = {
         "max_growth_mb": max(growth) if growth else None,
-        "note": "growth = peak RSS of a worker's last task - peak RSS of its first task",
+        "max_growth_second_half_mb": max(late) if late else None,
+        "note": "growth: peak RSS of a worker's last batch - of its first batch (the first "
+        "holds one background model, later ones up to MODEL_CACHE=2, ~10 MB each); second "
+        "half: last batch - the batch at about half of its batches",
     }
     seconds = PAPER_FRAMES / best if best > 0 else float("inf")
     report["projection"] = {

@@ -900,6 +900,11 @@ def _drive(
             if m["first_peak_mb"] is None:
                 m["first_peak_mb"] = w.peak_mb
             m["last_peak_mb"] = w.peak_mb
+            # the peak of the worker's batches number 1, 2, 4, 8, ...: a compact series
+            # that shows whether memory grows with the frames a worker has labeled
+            n = m["batches"] = m.get("batches", 0) + 1
+            if n & (n - 1) == 0:
+                m.setdefault("peak_mb_at_batch", {})[str(n)] = w.peak_mb
 
     try:
         progress.start(counts, executor.kind, executor.workers)
