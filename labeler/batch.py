@@ -704,6 +704,10 @@ def print_summary(summary: Summary, console: Any = None) -> None:
         )
     if len(summary.bad) > 20:
         console.print(f"  ... and {len(summary.bad) - 20} more in {SUMMARY_JSON}")
+    where = next(iter(summary.per_session), None)
+    if where is not None:
+        more = f" (and in each of the {summary.sessions} sessions)" if summary.sessions > 1 else ""
+        console.print(f"summary: {Path(where) / 'labels' / summary.run / SUMMARY_JSON}{more}")
 
 
 # ---- the driver ----------------------------------------------------------------------------
