@@ -198,7 +198,7 @@ def bench_speed_cmd(
         "read": "read frame PNGs (decode + sha256)",
         "align3d": "3D: points, distance field, ICP check",
         "register": "2D: ECC registration (160 -> 320)",
-        "coarse": "coarse pass (every 3rd pixel)",
+        "coarse": "coarse pass (every 4th pixel of every 4th row)",
         "fine": "full-resolution crop pass",
         "quality": "quality score",
         "label_frame": "label_frame (all stages)",

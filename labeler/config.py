@@ -121,7 +121,7 @@ class FuseConfig:
     strong_chroma: float = 1.5
     min_component_frac: float = 0.0002
     fill_holes: bool = True
-    coarse_step: int = 3  # the coarse pass sees every coarse_step-th pixel of each row/column
+    coarse_step: int = 4  # the coarse pass sees every coarse_step-th pixel of each row/column
     crop_margin_px: int = 16  # full-resolution margin around the coarse mask's bounding box
     open_px: int = 0  # opening of the per-pixel decision (an opening erases 2 px slivers)
     median_px: int = 1  # median filter radius of the per-pixel decision (0 on the coarse pass)

@@ -71,7 +71,7 @@ def check_inputs(frame: RGBDFrame, background: RGBDFrame | None) -> str | None:
     """The reason a frame cannot be labeled with its background frame, or None."""
     if frame.T_world_camera is None:
         return "the frame has no T_world_camera (camera pose); cannot place its points"
-    if not np.any(frame.depth > 0):
+    if not frame.depth.any():
         return "the depth image is all zeros (no depth return at all); the 3D pipeline has nothing"
     if background is None:
         return None
@@ -210,6 +210,24 @@ def _sub(K: Intrinsics, s: int) -> Intrinsics:
     return Intrinsics(-(-K.width // s), -(-K.height // s), K.fx / s, K.fy / s, K.cx / s, K.cy / s)
 
 
+class _LazyFrame:
+    """depth and intrinsics of a frame subsampled by s, made on first use."""
+
+    def __init__(self, frame: RGBDFrame, s: int) -> None:
+        self._frame, self._s = frame, s
+        self._depth: np.ndarray | None = None
+
+    @property
+    def depth(self) -> np.ndarray:
+        if self._depth is None:
+            self._depth = np.ascontiguousarray(self._frame.depth[:: self._s, :: self._s])
+        return self._depth
+
+    @property
+    def intrinsics(self) -> Intrinsics:
+        return _sub(self._frame.intrinsics, self._s)
+
+
 def _crop(K: Intrinsics, x0: int, y0: int, x1: int, y1: int) -> Intrinsics:
     return Intrinsics(x1 - x0, y1 - y0, K.fx, K.fy, K.cx - x0, K.cy - y0)
 
@@ -314,7 +332,10 @@ def label_frame(
     depth_h = np.ascontiguousarray(frame.depth[::st, ::st])
     frame_h = RGBDFrame(color_h, depth_h, Kh, frame.T_world_camera)
     model = background_model
-    a3 = align3d(frame_h, model, cfg.pipeline3d)
+    icp_frame = None
+    if st > 2:  # ICP points from every 2nd pixel, built only if ICP runs
+        icp_frame = _LazyFrame(frame, 2)
+    a3 = align3d(frame_h, model, cfg.pipeline3d, icp_frame=icp_frame)
     timing["align3d"] = (time.perf_counter() - t0) * 1000
 
     def icp_failed(a: Any) -> Label:
@@ -341,7 +362,7 @@ def label_frame(
         ):
             # the 3D residual can miss a workcell that slid along its big surfaces; the
             # image registration cannot: a large shift means the background moved
-            a3 = align3d(frame_h, model, cfg.pipeline3d, force_icp=True)
+            a3 = align3d(frame_h, model, cfg.pipeline3d, force_icp=True, icp_frame=icp_frame)
             if a3.failure is not None:
                 return icp_failed(a3)
     T_corr = a3.T_correction

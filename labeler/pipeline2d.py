@@ -149,7 +149,7 @@ def _mad_sigma(x: np.ndarray) -> float:
 
 
 def measure_depth_noise(
-    depth: np.ndarray, bg_depth: np.ndarray, step: int = 4
+    depth: np.ndarray, bg_depth: np.ndarray, step: int = 7
 ) -> tuple[float, int]:
     """b of sigma(z) = b z^2 from frame - background depth on a pixel subsample (robust:
     the object and edges are outliers). Returns (b, samples)."""

@@ -260,10 +260,15 @@ class Aligned3D:
 
 
 def align3d(
-    frame: RGBDFrame, model: BackgroundModel, cfg: Pipeline3DConfig, force_icp: bool = False
+    frame: RGBDFrame,
+    model: BackgroundModel,
+    cfg: Pipeline3DConfig,
+    force_icp: bool = False,
+    icp_frame: RGBDFrame | None = None,
 ) -> Aligned3D:
     """Frame points to the model frame (ICP when the background moved, or forced), their
-    distances."""
+    distances. icp_frame: a denser view of the same frame to take the ICP points from (the
+    alignment itself is voxel-filtered, but a sparse subsample thins thin structures)."""
     t0 = time.perf_counter()
     timing: dict[str, float] = {}
     K = frame.intrinsics
@@ -291,7 +296,11 @@ def align3d(
     run = cfg.icp == "always" or (cfg.icp == "auto" and (force_icp or res0 > cfg.icp_trigger_m))
     stats["icp_forced"] = bool(force_icp and run and res0 <= cfg.icp_trigger_m)
     if run and len(idx):
-        pts = transform_points(cam, T_model_camera)
+        if icp_frame is not None:
+            cam_i, _, _ = camera_points(icp_frame.depth, icp_frame.intrinsics)
+            pts = transform_points(cam_i, T_model_camera)
+        else:
+            pts = transform_points(cam, T_model_camera)
         T_corr, icp_stats, failure = run_icp(pts, model, cfg)
         stats.update(icp_stats)
         if failure is None:
