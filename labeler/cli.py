@@ -107,6 +107,8 @@ def label_cmd(
         f"{summary.accepted} accepted, {len(summary.rejected)} rejected, "
         f"{len(summary.bad_inputs)} bad inputs, {summary.seconds:.1f} s"
     )
+    if summary.overlays is not None:
+        console.print(f"mask overlays (one sheet per round): {summary.overlays}")
 
 
 def config_sections() -> dict[str, object]:

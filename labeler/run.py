@@ -21,6 +21,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
 
 from datasets.atomic import atomic_write_json, write_png
@@ -123,18 +124,18 @@ class CaptureResult:
 
 
 def _objects(session: Session, capture: Capture, mask: np.ndarray | None) -> list[dict[str, Any]]:
+    """The objects of the mask. The labeler finds what was placed, not which placed object
+    is which: with one object per round (the protocol) value 1 is that object; a round of
+    several objects (imported scenes) gets one value 1 for all of them, named by all."""
     try:
         placed = session.round_info(capture.pass_name)["objects"]
     except SessionError:
         placed = []
-    return [
-        {
-            "value": k,
-            "name": obj.get("name", f"object-{k}"),
-            "pixels": 0 if mask is None else int(np.count_nonzero(mask == k)),
-        }
-        for k, obj in enumerate(placed, start=1)
-    ]
+    names = [obj.get("name", f"object-{k}") for k, obj in enumerate(placed, start=1)]
+    pixels = 0 if mask is None else int(np.count_nonzero(mask == 1))
+    if len(names) <= 1:
+        return [{"value": 1, "name": names[0] if names else "object", "pixels": pixels}]
+    return [{"value": 1, "name": "+".join(names), "names": names, "pixels": pixels}]
 
 
 def write_label(
@@ -168,11 +169,16 @@ def label_capture(
     model: BackgroundModel,
     config: LabelerConfig,
     run_dir: Path,
+    backgrounds: dict[int, Any] | None = None,
+    on_label: Callable[[Capture, Any, Label], None] | None = None,
 ) -> CaptureResult:
     """Label one object capture into the run unless its label is already current.
 
     Unreadable capture files are reported (bad_input) and get no label, so a fixed file is
-    labeled by the next run; every other problem is a rejected label with its reason."""
+    labeled by the next run; every other problem is a rejected label with its reason.
+    backgrounds: a dict the caller keeps across captures, view -> decoded background frame
+    (each background frame is then decoded once per session, not once per round).
+    on_label(capture, frame, label): called after a label is written (overlays)."""
     t0 = time.perf_counter()
     result = CaptureResult(capture.pass_name, capture.view)
     if label_is_current(session, capture, model, config, run_dir):
@@ -190,12 +196,16 @@ def label_capture(
         result.bad_input = str(e)
         return result
     background = None
-    if session.has(BACKGROUND, capture.view):
+    if backgrounds is not None and capture.view in backgrounds:
+        background = backgrounds[capture.view]
+    elif session.has(BACKGROUND, capture.view):
         try:
             background = session.read_frame(session.background(capture.view))
         except SessionError as e:
             result.bad_input = str(e)
             return result
+        if backgrounds is not None:
+            backgrounds[capture.view] = background
     if background is None and config.require_background_frame:
         label = Label(
             None, None, False, 0.0, f"no background frame of view-{capture.view:02d} in the session"
@@ -208,6 +218,8 @@ def label_capture(
         "inputs": input_hashes(session, capture, model),
     }
     write_label(session, capture, label, run_dir, provenance)
+    if on_label is not None:
+        on_label(capture, frame, label)
     result.accepted, result.quality, result.reason = label.accepted, label.quality, label.reason
     result.seconds = time.perf_counter() - t0
     return result
@@ -220,6 +232,7 @@ class RunSummary:
     run_dir: Path
     results: list[CaptureResult] = field(default_factory=list)
     seconds: float = 0.0
+    overlays: Path | None = None  # labels/<run>/overlays/ (one contact sheet per pass)
 
     @property
     def labeled(self) -> int:
@@ -246,8 +259,10 @@ def label_session(
     run: str | None = None,
     config: LabelerConfig | None = None,
     on_frame: Callable[[CaptureResult, int, int], None] | None = None,
+    overlays: bool = True,
 ) -> RunSummary:
-    """Label every object capture of a session into a NEW run (never overwriting one)."""
+    """Label every object capture of a session into a NEW run (never overwriting one);
+    with `overlays`, one contact sheet per pass in labels/<run>/overlays/."""
     t0 = time.perf_counter()
     session = Session.open(Path(session_path))
     config = config or LabelerConfig()
@@ -261,10 +276,60 @@ def label_session(
     model = load_background_model(session, config)
     run_dir = start_run(session, run, config, model, new=True)
     summary = RunSummary(session.path, run, run_dir)
+    backgrounds: dict[int, Any] = {}
+    sheets = OverlaySheets(run_dir / OVERLAYS) if overlays else None
     for i, capture in enumerate(captures, start=1):
-        result = label_capture(session, capture, model, config, run_dir)
+        result = label_capture(
+            session, capture, model, config, run_dir, backgrounds,
+            on_label=None if sheets is None else sheets.add,
+        )  # fmt: skip
         summary.results.append(result)
         if on_frame is not None:
             on_frame(result, i, len(captures))
+    if sheets is not None:
+        summary.overlays = sheets.write()
     summary.seconds = time.perf_counter() - t0
     return summary
+
+
+OVERLAYS = "overlays"
+
+
+class OverlaySheets:
+    """One contact sheet per pass: every view's frame with its mask tinted over it (red
+    border and caption when rejected), written to labels/<run>/overlays/<pass>.png."""
+
+    TILE_WIDTH = 256
+
+    def __init__(self, folder: Path) -> None:
+        self.folder = folder
+        self.tiles: dict[str, list[tuple[int, np.ndarray, str]]] = {}
+
+    def add(self, capture: Capture, frame: Any, label: Label) -> None:
+        from datasets.overlay import REJECTED_RGB, frame_border, overlay, thumbnail
+
+        small = thumbnail(frame.color, self.TILE_WIDTH)
+        if label.mask is not None:
+            h, w = small.shape[:2]
+            m = cv2.resize(label.mask, (w, h), interpolation=cv2.INTER_NEAREST)
+            c = None
+            if label.confidence is not None:
+                c = cv2.resize(label.confidence, (w, h), interpolation=cv2.INTER_NEAREST)
+            small = overlay(small, m, c)
+        caption = f"view-{capture.view:02d} q={label.quality:.2f}"
+        if not label.accepted:
+            small = frame_border(small, REJECTED_RGB)
+            caption += " REJECTED"
+        self.tiles.setdefault(capture.pass_name, []).append((capture.view, small, caption))
+
+    def write(self) -> Path | None:
+        from datasets.overlay import contact_sheet
+
+        if not self.tiles:
+            return None
+        for pass_name, tiles in self.tiles.items():
+            tiles.sort(key=lambda t: t[0])
+            cols = 5 if len(tiles) > 4 else len(tiles)
+            sheet = contact_sheet([t[1] for t in tiles], cols, [t[2] for t in tiles])
+            write_png(self.folder / f"{pass_name}.png", sheet)
+        return self.folder
