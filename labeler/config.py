@@ -215,5 +215,11 @@ def load_config(path: Path | None) -> LabelerConfig:
         raise LabelError(f"{path}: config file not found") from None
     except tomllib.TOMLDecodeError as e:
         raise LabelError(f"{path}: not valid TOML ({e})") from None
-    section = data.get("label", data)
-    return LabelerConfig.from_dict(section)
+    section = data.get("label")
+    if section is None:
+        raise LabelError(f"{path}: expected a [label] table (see `robolabel config show`)")
+    cfg = LabelerConfig.from_dict(section)
+    if cfg.model_file and not Path(cfg.model_file).is_absolute():
+        # a pre-scanned model named relative to the config file that names it
+        cfg.model_file = str((path.parent / cfg.model_file).resolve())
+    return cfg

@@ -140,8 +140,14 @@ def fuse(
     stats: dict[str, Any] = {}
     if r2 is None:
         raw = r3.mask.copy()
-        conf = np.clip(np.abs(r3.evidence) * 255, 0, 255).astype(np.uint8)
-        conf[~valid] = 0
+        conf_f = np.clip(np.abs(r3.evidence), 0, 1)
+        # in depth holes: how clear the vote of the valid pixels around was
+        k = 7
+        num = cv2.boxFilter(pos3.astype(np.float32), -1, (k, k), normalize=False)
+        den = cv2.boxFilter(valid.astype(np.float32), -1, (k, k), normalize=False)
+        vote = np.abs(2 * num / np.maximum(den, 1) - 1)
+        conf_f = np.where(valid, conf_f, np.where(den > 0, vote, 0))
+        conf = (conf_f * 255).astype(np.uint8)
         mask, n = keep_components(raw, roi, min_area)
     else:
         raw = compose(r2, r3, roi, cfg, moved_uncompensated)

@@ -308,9 +308,11 @@ def label_frame(
     background_model: BackgroundModel,
     config: LabelerConfig | None = None,
     single_masks: bool = False,
+    objects: int = 1,
 ) -> Label:
     """Label one object frame; see the module docstring. single_masks: also fill
-    Label.mask2d / mask3d (each pipeline alone, for benchmarks).
+    Label.mask2d / mask3d (each pipeline alone, for benchmarks). objects: how many objects
+    the round placed (the mask may have that many components).
 
     Coarse to fine: every stage runs once on the frame subsampled by 2 (which also measures
     the frame-wide statistics: gain, thresholds, noise), then again at full resolution on
@@ -507,6 +509,7 @@ def label_frame(
         fused.mask if result is not coarse else mask, fused.confidence if result is not coarse else conf,
         r2 if result is not coarse else None, r3 if result is not coarse else _empty3(H, W),
         cfg.quality, fused.stats["components"], fused.stats.get("stability"), image_px=H * W,
+        objects=objects,
     )  # fmt: skip
     timing["quality"] = (time.perf_counter() - t4) * 1000
     if r2 is not None:

@@ -42,6 +42,7 @@ def score_frame(
     components: int,
     stability: float | None = None,
     image_px: int | None = None,
+    objects: int = 1,
 ) -> tuple[float, str | None, dict[str, Any]]:
     """(quality, reason or None, factors). `mask` may be a crop of the frame; image_px is
     the whole frame's pixel count."""
@@ -77,10 +78,11 @@ def score_frame(
     if r3.stats.get("icp_ran") and r3.failure is None:
         fit = float(r3.stats.get("icp_fitness", 0.0))
         factors["icp"] = _ramp(fit, 0.4, 0.7)
-    # fragmentation: share of the mask in its largest component
+    # fragmentation: share of the mask in its largest components (one per placed object)
     m8 = mask.astype(np.uint8)
     ncomp, lab, st, _ = cv2.connectedComponentsWithStats(m8, connectivity=8)
-    largest = int(st[1:, cv2.CC_STAT_AREA].max()) if ncomp > 1 else 0
+    areas = np.sort(st[1:, cv2.CC_STAT_AREA])[::-1] if ncomp > 1 else np.zeros(0)
+    largest = int(areas[: max(objects, 1)].sum())
     factors["compact"] = _ramp(largest / n, 0.5, 0.85)
     # boundary confidence
     edge = m8 - cv2.erode(m8, np.ones((3, 3), np.uint8))

@@ -123,6 +123,13 @@ class CaptureResult:
     seconds: float = 0.0
 
 
+def _placed(session: Session, capture: Capture) -> int:
+    try:
+        return max(len(session.round_info(capture.pass_name)["objects"]), 1)
+    except SessionError:
+        return 1
+
+
 def _objects(session: Session, capture: Capture, mask: np.ndarray | None) -> list[dict[str, Any]]:
     """The objects of the mask. The labeler finds what was placed, not which placed object
     is which: with one object per round (the protocol) value 1 is that object; a round of
@@ -211,7 +218,7 @@ def label_capture(
             None, None, False, 0.0, f"no background frame of view-{capture.view:02d} in the session"
         )
     else:
-        label = label_frame(frame, background, model, config)
+        label = label_frame(frame, background, model, config, objects=_placed(session, capture))
     provenance = {
         "labeler_version": LABELER_VERSION,
         "config_hash": config_hash(config),
