@@ -243,6 +243,9 @@ def test_cli_relabel(archive):
 
 
 def test_killed_run_restarted_labels_only_what_is_missing(archive):
+    for i in (2, 3):  # four sessions, 40 frames: room to kill the run part way
+        shutil.copytree(archive / f"s{i - 2}", archive / f"s{i}")
+    total = len(frame_keys(archive))
     cmd = [sys.executable, "-m", "robolabel", "relabel", str(archive), "--run", "kr",
            "--workers", "1", "--batch-size", "1"]  # fmt: skip
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
@@ -250,22 +253,27 @@ def test_killed_run_restarted_labels_only_what_is_missing(archive):
                          stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)  # fmt: skip
     deadline = time.time() + 120
     try:
-        while time.time() < deadline and len(list(archive.rglob("kr/**/label.json"))) < 3:
+        while time.time() < deadline and len(list(archive.rglob("kr/**/label.json"))) < 2:
             assert p.poll() is None, p.stderr.read().decode()[-2000:]
-            time.sleep(0.05)
+            time.sleep(0.01)
     finally:
-        os.killpg(p.pid, signal.SIGKILL)
+        os.killpg(p.pid, signal.SIGKILL)  # the coordinator and its worker processes
         p.wait()
+    while True:  # until every process of the group is gone
+        try:
+            os.killpg(p.pid, 0)
+            time.sleep(0.05)
+        except ProcessLookupError:
+            break
     done = {q: (q.stat().st_ino, q.stat().st_mtime_ns) for q in archive.rglob("kr/**/label.json")}
-    assert 3 <= len(done) < 20, len(done)
+    assert 2 <= len(done) < total, (len(done), total)
     for q in done:  # whatever was written is whole
         json.loads(q.read_text())
     r = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]
     assert_run_complete(archive, "kr")
     summary = json.loads((archive / "s0" / "labels" / "kr" / SUMMARY_JSON).read_text())
-    assert summary["skipped"] == len(done)
-    assert summary["labeled"] == 20 - len(done)
+    assert (summary["skipped"], summary["labeled"]) == (len(done), total - len(done)), summary
     # the labels from before the kill were not rewritten
     assert {q: (q.stat().st_ino, q.stat().st_mtime_ns) for q in done} == done
 
