@@ -87,6 +87,12 @@ class AccuracyResult:
     frames: list[FrameScore] = field(default_factory=list)
     seconds: dict[str, float] = field(default_factory=dict)
 
+    def describe(self) -> str:
+        views = len({f.view for f in self.frames})
+        objects = len({f.object for f in self.frames})
+        conditions = len({f.condition for f in self.frames})
+        return f"{views} views x {objects} objects x {conditions} conditions per seed"
+
     @property
     def visible(self) -> list[FrameScore]:
         return [f for f in self.frames if f.gt_pixels >= MIN_VISIBLE_PX]

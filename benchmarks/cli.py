@@ -109,16 +109,34 @@ def bench_relabel_cmd(
 def bench_accuracy_cmd(
     seed: Annotated[int, typer.Option(help="First placement seed (seeds N, N+1, ...).")] = 0,
     seeds: Annotated[int, typer.Option(help="How many seeds of sessions.")] = 2,
+    conditions: Annotated[
+        str | None, typer.Option(help="Comma list of conditions (default: all five).")
+    ] = None,
+    objects: Annotated[
+        str | None, typer.Option(help="Comma list of objects (default: every benchmark object).")
+    ] = None,
+    grid: Annotated[str, typer.Option(help="Viewpoint subset of the shelf-bin grid.")] = "five",
     as_json: Annotated[bool, typer.Option("--json", help="Print JSON (with every frame).")] = False,
 ) -> None:
     """Label fresh simulated sessions; IoU and F of 2D, 3D, fused per category and condition."""
     from rich.console import Console
 
-    from benchmarks.accuracy import bench_accuracy, check_targets
+    from benchmarks.accuracy import CONDITIONS, bench_accuracy, check_targets
 
+    conds = [c.strip() for c in conditions.split(",")] if conditions else None
+    for c in conds or []:
+        if c not in CONDITIONS:
+            raise typer.BadParameter(
+                f"unknown condition {c!r}; known: {', '.join(CONDITIONS)}",
+                param_hint="--conditions",
+            )
+    objs = [o.strip() for o in objects.split(",")] if objects else None
     console = Console(stderr=as_json)
     with console.status("bench accuracy ...") as status:
-        result = bench_accuracy(seed=seed, seeds=seeds, progress=status.update)
+        result = bench_accuracy(
+            seed=seed, seeds=seeds, conditions=conds, objects=objs, grid=grid,
+            progress=status.update,
+        )  # fmt: skip
     if as_json:
         typer.echo(json.dumps({**result.to_dict(), "misses": check_targets(result)}, indent=2))
         return
@@ -132,8 +150,8 @@ def print_accuracy(result, console) -> None:
 
     table = Table(
         "row", "frames", "IoU 2D", "IoU 3D", "IoU fused", "F 2D", "F 3D", "F fused", "rejected",
-        title=f"bench accuracy: seeds {result.seeds}, shelf bin, 5 views x 18 objects x 5 "
-        f"conditions per seed (objects showing >= {MIN_VISIBLE_PX} px)",
+        title=f"bench accuracy: seeds {result.seeds}, shelf bin, {result.describe()} "
+        f"(objects showing >= {MIN_VISIBLE_PX} px)",
     )  # fmt: skip
     last = None
     for r in result.rows():
@@ -149,9 +167,13 @@ def print_accuracy(result, console) -> None:
     console.print(table)
     q = result.quality_score()
     h = result.hidden()
+
+    def pct(v) -> str:
+        return "n/a" if v is None else f"{v:.0%}"
+
     console.print(
-        f"quality score: rejects {q['bad_rejected']:.0%} of the {q['bad_frames']} frames with "
-        f"fused IoU < {BAD_IOU} (target >= 80%), {q['good_rejected']:.0%} of the "
+        f"quality score: rejects {pct(q['bad_rejected'])} of the {q['bad_frames']} frames with "
+        f"fused IoU < {BAD_IOU} (target >= 80%), {pct(q['good_rejected'])} of the "
         f"{q['good_frames']} with IoU >= {GOOD_IOU} (target <= 10%); accepted frames' mean "
         f"IoU {q['accepted_mean_iou']:.3f}"
     )

@@ -192,11 +192,12 @@ def bench_speed(
     from collector.runner import collect_sim_session
 
     objects = speed_objects()
-    rounds = max(1, -(-frames // (15 * len(objects))))
+    grid, views = ("full", 15) if frames > 20 else ("five", 5)  # small runs (tests): 5 views
+    rounds = max(1, -(-frames // (views * len(objects))))
     with tempfile.TemporaryDirectory(prefix="robolabel-speed-", dir=workdir) as tmp:
         session = Path(tmp) / "session"
         t = time.perf_counter()
-        collect_sim_session(session, objects=objects, rounds=rounds, grid="full", seed=seed)
+        collect_sim_session(session, objects=objects, rounds=rounds, grid=grid, seed=seed)
         collect_s = time.perf_counter() - t
         r = _run_child(session=str(session), frames=frames, reference_frames=reference_frames)
     r["collect_s"] = round(collect_s, 1)

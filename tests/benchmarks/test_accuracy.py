@@ -1,0 +1,56 @@
+"""A reduced accuracy benchmark that fails below bounds close to issue 3's targets.
+
+One seed, every condition, one or two objects per category, five views: about 200 frames
+(a minute or two on one core). The full benchmark (`robolabel bench accuracy`) has two
+seeds and every object; the bounds here sit a little below its targets because a smaller
+sample is noisier.
+"""
+
+from __future__ import annotations
+
+import pytest
+
+from benchmarks.accuracy import CONDITIONS, bench_accuracy, iou_f
+
+REDUCED_OBJECTS = [
+    "envelope",  # thin
+    "index_cards",  # thin
+    "water_bottle",  # no depth (transparent)
+    "black_foam_block",  # no depth, dark
+    "soda_can",  # dark / specular
+    "cloth",  # deformable
+    "dice",  # small
+    "cracker_box",  # textured
+    "white_box",  # plain
+]
+
+
+def test_iou_f():
+    import numpy as np
+
+    a = np.zeros((4, 4), bool)
+    b = a.copy()
+    assert iou_f(a, b) == (1.0, 1.0)  # both empty
+    a[:2] = True
+    b[1:3] = True
+    assert iou_f(a, b) == (4 / 12, 8 / 16)
+    assert iou_f(None, b) == (0.0, 0.0)
+
+
+@pytest.mark.slow
+def test_reduced_accuracy_benchmark():
+    result = bench_accuracy(seed=0, seeds=1, objects=REDUCED_OBJECTS, grid="five")
+    rows = {r["name"]: r for r in result.rows()}
+    assert set(CONDITIONS) <= set(rows)
+    assert rows["all frames"]["frames"] >= 200
+    assert rows["all frames"]["iou_fused"] >= 0.94, rows["all frames"]
+    for name, r in rows.items():
+        assert r["iou_fused"] >= 0.86, (name, r)
+        # fusion is never worse than a single pipeline (a little slack for a small sample)
+        assert r["iou_fused"] >= max(r["iou_2d"], r["iou_3d"]) - 0.01, (name, r)
+    for name in ("thin", "no_depth", "background moved"):
+        r = rows[name]
+        assert r["iou_fused"] >= min(r["iou_2d"], r["iou_3d"]) + 0.05, (name, r)
+    q = result.quality_score()
+    assert q["bad_rejected"] is None or q["bad_rejected"] >= 0.7, q
+    assert q["good_rejected"] <= 0.12, q

@@ -1,0 +1,48 @@
+"""`robolabel bench accuracy` and `robolabel bench speed` through the CLI, on tiny runs."""
+
+from __future__ import annotations
+
+import json
+
+from typer.testing import CliRunner
+
+from robolabel import app
+
+
+def test_bench_accuracy_tiny_json():
+    result = CliRunner().invoke(
+        app,
+        ["bench", "accuracy", "--seeds", "1", "--conditions", "nominal", "--objects",
+         "envelope,dice", "--json"],
+    )  # fmt: skip
+    assert result.exit_code == 0, result.output
+    data = json.loads(result.stdout)
+    rows = {r["name"]: r for r in data["rows"]}
+    assert rows["all frames"]["frames"] == 10 and set(rows) >= {"thin", "small", "nominal"}
+    assert rows["all frames"]["iou_fused"] >= 0.9
+    assert rows["thin"]["iou_fused"] > rows["thin"]["iou_3d"] + 0.3  # 3D cannot see 3 mm
+    assert len(data["frames"]) == 10 and "quality_score" in data and "misses" in data
+
+
+def test_bench_accuracy_table_and_bad_condition():
+    runner = CliRunner()
+    result = runner.invoke(
+        app, ["bench", "accuracy", "--seeds", "1", "--conditions", "nominal", "--objects", "dice"]
+    )
+    assert result.exit_code == 0, result.output
+    out = " ".join(result.output.split())
+    assert "fused" in out and "IoU" in out and "quality score" in out
+    result = runner.invoke(app, ["bench", "accuracy", "--conditions", "rain"])
+    assert result.exit_code != 0 and "unknown condition" in " ".join(result.output.split())
+
+
+def test_bench_speed_tiny():
+    result = CliRunner().invoke(
+        app, ["bench", "speed", "--frames", "6", "--reference-frames", "1", "--json"]
+    )
+    assert result.exit_code == 0, result.output
+    r = json.loads(result.stdout)
+    assert r["frames"] == 6 and r["width"] == 640 and r["height"] == 480
+    assert r["whole_ms"] > r["stages_ms"]["read"] > 0
+    assert r["reference_ms"] > r["whole_ms"]  # the straightforward method is slower
+    assert set(r["targets"]) == {"whole >= 40 fps per core", "whole >= 8x reference"}

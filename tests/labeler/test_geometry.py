@@ -1,0 +1,63 @@
+"""Distance field against a KD-tree, ICP degeneracy detection, point transforms."""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from labeler.distance_field import DistanceField
+from labeler.pipeline3d import frame_points, inside_box, normal_matrix_eigs
+from robot_io.poses import make_pose
+from robot_io.types import Intrinsics
+
+
+def _plane(rng, n, axis, value, extent=0.2):
+    p = rng.uniform(-extent, extent, (n, 3))
+    p[:, axis] = value
+    return p
+
+
+def test_distance_field_matches_kdtree():
+    rng = np.random.default_rng(0)
+    pts = np.concatenate([_plane(rng, 4000, 2, 0.0), _plane(rng, 4000, 0, 0.1)])
+    field = DistanceField.build(pts, [-0.25] * 3, [0.25] * 3, voxel=0.002, clamp=0.03)
+    q = rng.uniform(-0.3, 0.3, (20000, 3))
+    got = field.lookup(q)
+    ref = np.minimum(cKDTree(pts).query(q)[0], 0.03)
+    inside = np.all(np.abs(q) < 0.25, axis=1)
+    err = np.abs(got - ref)[inside]
+    assert np.median(err) < 0.0008 and err.max() < 0.0035  # voxel-centre nearest lookup
+    assert np.allclose(got[~inside], 0.03)  # outside the grid: clamp
+    # voxel coordinates path gives the same answer
+    qv = (field.T_voxel_model[:3, :3] @ q.T).T + field.T_voxel_model[:3, 3]
+    assert np.allclose(field.lookup_voxels(qv.astype(np.float32).reshape(-1, 1, 3)), got)
+    # round trip through the cache format
+    again = DistanceField.from_arrays(field.to_arrays())
+    assert np.array_equal(again.lookup(q), got)
+
+
+def test_two_parallel_walls_are_degenerate_a_corner_is_not():
+    rng = np.random.default_rng(1)
+    walls = np.concatenate([_plane(rng, 2000, 1, -0.15), _plane(rng, 2000, 1, 0.15)])
+    n_walls = np.zeros_like(walls)
+    n_walls[:, 1] = 1.0
+    assert normal_matrix_eigs(walls, n_walls)[0] < 0.01
+    corner = np.concatenate(
+        [_plane(rng, 2000, 0, -0.1), _plane(rng, 2000, 1, 0.15), _plane(rng, 2000, 2, 0.0)]
+    )
+    n_corner = np.zeros_like(corner)
+    n_corner[:2000, 0] = n_corner[2000:4000, 1] = n_corner[4000:, 2] = 1.0
+    assert normal_matrix_eigs(corner, n_corner)[0] > 0.05
+
+
+def test_frame_points_and_box():
+    K = Intrinsics(8, 6, 10.0, 10.0, 3.5, 2.5)
+    depth = np.zeros((6, 8), np.float32)
+    depth[2, 5] = 2.0
+    T = make_pose(t=[1.0, 0.0, 0.0])
+    pts, idx, z = frame_points(depth, K, T)
+    assert idx.tolist() == [2 * 8 + 5] and z.tolist() == [2.0]
+    assert np.allclose(pts[0], [1.0 + (5 - 3.5) / 10 * 2, (2 - 2.5) / 10 * 2, 2.0], atol=1e-6)
+    box = np.array([[1.0, -1.0, 1.0], [2.0, 1.0, 3.0]])
+    assert inside_box(pts, box).tolist() == [True]
+    assert inside_box(pts, box + [[0, 0, 2.5], [0, 0, 0]]).tolist() == [False]

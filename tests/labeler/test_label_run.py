@@ -1,0 +1,117 @@
+"""Labels runs: the format contract, provenance, idempotence, never overwriting a run."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from datasets.atomic import read_png
+from datasets.session import Session
+from labeler.background import load_background_model
+from labeler.config import LabelerConfig, config_hash, load_config
+from labeler.errors import LabelError
+from labeler.run import label_capture, label_session, start_run
+
+
+def test_run_format_and_provenance(sim_session):
+    summary = label_session(sim_session, run="r1")
+    run = sim_session / "labels" / "r1"
+    info = json.loads((run / "run.json").read_text())
+    cfg = LabelerConfig()
+    assert info["run"] == "r1" and info["config_hash"] == config_hash(cfg)
+    assert info["config"] == cfg.to_dict() and info["background_model"]["kind"] == "fused"
+    canon = json.dumps(cfg.to_dict(), sort_keys=True, separators=(",", ":"), default=str)
+    assert info["config_hash"] == hashlib.sha256(canon.encode()).hexdigest()
+    s = Session.open(sim_session)
+    c = s.get("round-000", 7)
+    d = run / "round-000" / "view-07"
+    lj = json.loads((d / "label.json").read_text())
+    assert lj["pass"] == "round-000" and lj["view"] == 7 and lj["accepted"] is True
+    assert 0.5 <= lj["quality"] <= 1.0 and lj["reason"] is None
+    assert lj["objects"] == [
+        {"value": 1, "name": "crayola_box", "pixels": lj["objects"][0]["pixels"]}
+    ]
+    inputs = lj["provenance"]["inputs"]
+    bg = s.background(7)
+    assert inputs["color"] == c.sha256["color"] and inputs["depth"] == c.sha256["depth"]
+    assert inputs["background_color"] == bg.sha256["color"]
+    assert inputs["background_depth"] == bg.sha256["depth"]
+    assert (
+        inputs["background_model"]
+        == json.loads((run / "run.json").read_text())["background_model"]["sha256"]
+    )
+    assert lj["provenance"]["config_hash"] == info["config_hash"]
+    assert {"pipeline2d", "pipeline3d", "agreement_iou"} <= set(lj["stats"])
+    assert "icp_ran" in lj["stats"]["pipeline3d"] and "ecc_cc" in lj["stats"]["pipeline2d"]
+    assert lj["timing_ms"]["total"] > 0
+    mask = read_png(d / "mask.png", "mask")
+    conf = read_png(d / "confidence.png", "mask")
+    assert mask.shape == conf.shape == (480, 640) and set(np.unique(mask)) <= {0, 1}
+    assert lj["objects"][0]["pixels"] == int((mask == 1).sum()) > 1000
+    gt = s.read_gt_mask(c) > 0
+    assert ((mask > 0) & gt).sum() / ((mask > 0) | gt).sum() > 0.9
+    assert conf[mask > 0].mean() > 100
+    assert summary.overlays is not None and (summary.overlays / "round-000.png").is_file()
+
+
+def test_a_run_is_never_overwritten(sim_session):
+    label_session(sim_session, run="r1")
+    before = {p: p.read_bytes() for p in (sim_session / "labels" / "r1").rglob("*") if p.is_file()}
+    with pytest.raises(LabelError, match="never overwritten"):
+        label_session(sim_session, run="r1")
+    after = {p: p.read_bytes() for p in (sim_session / "labels" / "r1").rglob("*") if p.is_file()}
+    assert before == after
+    from robolabel import app
+
+    result = CliRunner().invoke(app, ["label", str(sim_session), "--run", "r1"])
+    assert result.exit_code == 1 and "never overwritten" in " ".join(result.output.split())
+    # a second run goes beside the first; captures are untouched
+    label_session(sim_session, run="r2")
+    assert sorted(p.name for p in (sim_session / "labels").iterdir()) == ["r1", "r2"]
+
+
+def test_label_capture_is_idempotent(sim_session):
+    s = Session.open(sim_session)
+    cfg = LabelerConfig()
+    model = load_background_model(s, cfg)
+    run_dir = start_run(s, "r", cfg, model)
+    c = s.get("round-001", 0)
+    first = label_capture(s, c, model, cfg, run_dir)
+    assert not first.skipped
+    stamp = (run_dir / "round-001" / "view-00" / "label.json").stat().st_mtime_ns
+    again = label_capture(s, c, model, cfg, run_dir)
+    assert again.skipped and again.accepted == first.accepted
+    assert (run_dir / "round-001" / "view-00" / "label.json").stat().st_mtime_ns == stamp
+    # another config is refused for this run
+    other = LabelerConfig()
+    other.pipeline3d.fg_distance_m = 0.008
+    with pytest.raises(LabelError, match="config"):
+        start_run(s, "r", other, model)
+
+
+def test_background_model_is_cached_in_the_session(sim_session):
+    s = Session.open(sim_session)
+    cfg = LabelerConfig()
+    m1 = load_background_model(s, cfg)
+    cached = list((sim_session / "cache").glob("background-*.npz"))
+    assert len(cached) == 1
+    m2 = load_background_model(s, cfg)
+    assert m2.sha256 == m1.sha256 and np.array_equal(m2.field.steps, m1.field.steps)
+
+
+def test_config_file(tmp_path):
+    p = tmp_path / "c.toml"
+    p.write_text('[label]\nmodel_file = "bin.ply"\n[label.pipeline3d]\nfg_distance_m = 0.008\n')
+    cfg = load_config(p)
+    assert cfg.pipeline3d.fg_distance_m == 0.008 and cfg.model_file == str(tmp_path / "bin.ply")
+    assert config_hash(cfg) != config_hash(LabelerConfig())
+    p.write_text("[label.pipeline3d]\nno_such_key = 1\n")
+    with pytest.raises(LabelError, match="no_such_key"):
+        load_config(p)
+    p.write_text("[collect]\nseed = 1\n")
+    with pytest.raises(LabelError, match=r"\[label\]"):
+        load_config(p)
