@@ -119,6 +119,7 @@ def config_sections() -> dict[str, object]:
         "label": {
             "model_file": cfg.model_file,
             "interior": cfg.interior,
+            "open_faces_margin_m": cfg.open_faces_margin_m,
             "require_background_frame": cfg.require_background_frame,
         }
     }
