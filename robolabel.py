@@ -209,6 +209,7 @@ def demo(
     rows = {
         "session (captures, journal, gt masks)": session.path,
         "labels run (mask.png, confidence.png, label.json)": labels.run_dir,
+        "mask overlays (one sheet per round)": labels.overlays,
         f"training shards ({shards.frames} frames, index.json)": shards.out,
         "review report: open in a browser": report,
     }
