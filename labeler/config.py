@@ -100,8 +100,6 @@ class Pipeline3DConfig:
 class FuseConfig:
     """Where depth is valid the 3D decision leads; where it is missing, 2D decides."""
 
-    # 3D evidence counts this much more than 2D evidence when both exist
-    weight3d: float = 2.0
     # after ICP moved the background by more than this, the background frame is re-projected
     # along the motion before 2D differencing (image registration cannot model parallax)
     moved_m: float = 0.001
@@ -119,6 +117,10 @@ class FuseConfig:
     lift_min_m: float = 0.0018
     lift_factor: float = 2.2
     strong_chroma: float = 1.5
+    # after a large background move (uncovered surfaces, parallax at edges) the strong colour
+    # change must be this much stronger
+    strong_chroma_moved: float = 1.5
+    large_move_m: float = 0.01
     min_component_frac: float = 0.0002
     fill_holes: bool = True
     coarse_step: int = 4  # the coarse pass sees every coarse_step-th pixel of each row/column

@@ -132,6 +132,7 @@ def fuse(
     compensated: bool = False,
     image_px: int | None = None,
     with_stability: bool = True,
+    moved: float = 0.0,
 ) -> Fused:
     H, W = r3.mask.shape
     valid = r3.valid
@@ -159,7 +160,7 @@ def fuse(
         )
         conf = (conf_f * 255).astype(np.uint8)
         mask, n = keep_components(raw, roi, min_area)
-        mask, n = _supported(mask, r2, r3, cfg, compensated)
+        mask, n = _supported(mask, r2, r3, cfg, moved)
         if with_stability:
             stats["stability"] = round(stability(mask, r2, r3, roi, cfg, moved_uncompensated), 4)
     if cfg.fill_holes:
@@ -169,7 +170,7 @@ def fuse(
 
 
 def _supported(
-    mask: np.ndarray, r2: Result2D, r3: Result3D, cfg: FuseConfig, compensated: bool
+    mask: np.ndarray, r2: Result2D, r3: Result3D, cfg: FuseConfig, moved: float
 ) -> tuple[np.ndarray, int]:
     """Keep the components that belong to a placed object: those the 3D pipeline supports,
     those mostly without depth (2D's domain), those lifted off the background surface
@@ -199,6 +200,7 @@ def _supported(
         | (n_valid < 0.5 * area)
         | ((mean_d >= lift) & (n_valid > 0))
     )
-    keep |= sum_c / area >= (cfg.strong_chroma * (1.5 if compensated else 1.0))
+    strong = cfg.strong_chroma * (cfg.strong_chroma_moved if moved > cfg.large_move_m else 1.0)
+    keep |= sum_c / area >= strong
     keep[0] = False
     return keep[lab], int(keep.sum())

@@ -280,6 +280,7 @@ def _run_pass(
     fused = fuse(
         r2, r3, roi, cfg.fuse, moved_uncompensated=not r2.registered,
         compensated=ctx["compensated"], image_px=image_px, with_stability=with_stability,
+        moved=ctx["moved"],
     )  # fmt: skip
     return _Pass(r2, r3, fused, roi)
 
@@ -408,6 +409,7 @@ def label_frame(
         "stats3d": a3.stats,
         "noise": noise,
         "compensated": compensated,
+        "moved": moved,
         "registration": reg_stats,
     }
     if background_frame is None and cfg.require_background_frame:
