@@ -13,7 +13,9 @@ functions on its workers:
   hashes = current);
 - `label_batch`: label those frames with `labeler.run.label_capture`, the function
   `robolabel label` uses, so both commands write identical labels. A worker keeps the last
-  models it loaded, so the batches of a session reuse that session's model.
+  models it loaded, so the batches of a session reuse that session's model; a batch holds
+  frames of the same viewpoints (all rounds of view 0, then view 1, ...), so it decodes
+  each background frame once.
 
 Idempotent and resumable: a current label is never redone, so a killed run restarted with
 the same command labels only what is missing. A lost worker: Dask reschedules its tasks on
@@ -335,9 +337,10 @@ def label_batch(batch: Batch) -> BatchResult:
     model = _session_model(session, cfg, job.config_hash)
     run_dir = session.labels_root() / job.run
     outcomes: list[FrameOutcome] = []
+    backgrounds: dict[int, Any] = {}  # view -> decoded background frame, for this batch
     for pass_name, view in batch.frames:
         capture = session.get(pass_name, view)
-        result = runmod.label_capture(session, capture, model, cfg, run_dir)
+        result = runmod.label_capture(session, capture, model, cfg, run_dir, backgrounds)
         if result.bad_input is not None:  # an unreadable capture file: no label written
             if not batch.skip_bad:
                 raise BadInput(result.bad_input)
@@ -958,8 +961,10 @@ def _drive(
                 counts.skipped += value.current
                 ps["skipped"] += value.current
                 job = task.arg
-                for i in range(0, len(value.todo), batch_size):
-                    frames = tuple(tuple(k) for k in value.todo[i : i + batch_size])
+                # frames of one viewpoint together: a batch decodes each background once
+                todo = sorted(value.todo, key=lambda k: (k[1], k[0]))
+                for i in range(0, len(todo), batch_size):
+                    frames = tuple(tuple(k) for k in todo[i : i + batch_size])
                     b = Batch(job, frames, skip_bad, i // batch_size)  # type: ignore[arg-type]
                     submit(_Task(label_batch, b, task.session, len(frames)))
                     if counts.first_batch_sent is None:
