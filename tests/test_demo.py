@@ -22,8 +22,13 @@ def test_demo_runs_every_stage_and_says_where_to_look(tmp_path):
     assert (out / "session" / "journal.jsonl").is_file()
     labels = sorted((out / "session" / "labels" / "demo").glob("round-*/view-*/label.json"))
     assert len(labels) == 30
-    accepted = sum(json.loads(p.read_text())["accepted"] for p in labels)
-    assert accepted >= 27  # easy objects: nearly every frame is a good label
+    accepted = {
+        r: sum(json.loads(p.read_text())["accepted"] for p in labels if p.parts[-3] == r)
+        for r in ("round-000", "round-001")
+    }
+    assert accepted["round-000"] == 15  # a textured box: every view is a good label
+    # a 3 mm envelope: the lowest row of views sees it nearly edge-on and may be rejected
+    assert accepted["round-001"] >= 10
     assert (out / "shards" / "index.json").is_file()
     assert (out / "review" / "index.html").is_file()
     assert "review report" in result.output and "index.html" in result.output
