@@ -487,8 +487,17 @@ class DaskExecutor:
 
             self.kind = "dask-local-cluster"
             # the worker's statistical profiler samples the task's stack every 10 ms (it
-            # needs the GIL): 4-6% of the CPU per frame here, for a dashboard nobody reads
-            with dask.config.set({"distributed.worker.profile.enabled": False}):
+            # needs the GIL): 4-6% of the CPU per frame here, for a dashboard nobody reads;
+            # the event-loop tick, system and memory monitors wake every worker 50+ times a
+            # second: slower ticks give the labeling thread that CPU back (measured once on
+            # 600 frames: 44.2 -> 42.6 ms CPU per frame)
+            quiet = {
+                "distributed.worker.profile.enabled": False,
+                "distributed.admin.tick.interval": "1000ms",
+                "distributed.admin.system-monitor.interval": "5000ms",
+                "distributed.worker.memory.monitor-interval": "1000ms",
+            }
+            with dask.config.set(quiet):
                 self.cluster = LocalCluster(
                     n_workers=workers or local_cpus(),
                     threads_per_worker=1,
