@@ -12,7 +12,11 @@ their own modules and are imported on first use; a plug-in registers itself with
 
 from __future__ import annotations
 
+import contextlib
 import importlib
+import os
+import shutil
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -79,3 +83,24 @@ def import_archive(fmt: str, src: Path, out: Path, **options: Any) -> Path:
         hint = f"; it looks like {guess!r}" if guess else ""
         raise SessionError(f"{src} is not in the {fmt} format{hint}")
     return importer.run(src, Path(out), **options)
+
+
+@contextlib.contextmanager
+def staged_session_folder(out: Path) -> Iterator[Path]:
+    """A hidden sibling folder to build an imported session in; it is moved to `out` only
+    when the import completes, so a failed import leaves nothing at `out`. Refuses an
+    `out` that already holds files."""
+    out = Path(out)
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        raise SessionError(f"{out} already exists and is not empty; choose a new --out")
+    tmp = out.with_name(f".{out.name}.importing-{os.getpid()}")
+    shutil.rmtree(tmp, ignore_errors=True)
+    try:
+        yield tmp
+        if out.is_dir():
+            out.rmdir()
+        out.parent.mkdir(parents=True, exist_ok=True)
+        os.replace(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise

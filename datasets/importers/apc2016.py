@@ -32,9 +32,7 @@ from __future__ import annotations
 
 import io
 import json
-import os
 import re
-import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any
@@ -43,7 +41,7 @@ import numpy as np
 
 from datasets.atomic import read_png
 from datasets.errors import SessionError
-from datasets.importers import register_importer
+from datasets.importers import register_importer, staged_session_folder
 from datasets.session import BACKGROUND, DEFAULT_DEPTH_SCALE, Session, round_pass
 from robot_io.poses import rotation_angle, translation_distance
 from robot_io.types import Intrinsics, RGBDFrame, WorkcellSpec
@@ -344,11 +342,7 @@ def import_scene(
     bg_poses = _check_background(scene, bg, info, frames) if bg is not None else {}
     first = read_png(scene / f"frame-{frames[0]:06d}.color.png", "color")
     K = Intrinsics.from_K(info.K_color, first.shape[1], first.shape[0])
-    if out.exists() and (not out.is_dir() or any(out.iterdir())):
-        raise SessionError(f"{out} already exists and is not empty; choose a new --out")
-    tmp = out.with_name(f".{out.name}.importing-{os.getpid()}")
-    shutil.rmtree(tmp, ignore_errors=True)
-    try:
+    with staged_session_folder(out) as tmp:
         session = Session.create(tmp, _session_meta(scene, info, K, frames, bg))
         if bg is not None:
             for view, f in enumerate(frames):
@@ -361,13 +355,6 @@ def import_scene(
             session.write_capture(
                 pass_name, view, read_apc_frame(scene, f, K, info.T_world_camera[f]), None
             )
-        if out.is_dir():
-            out.rmdir()
-        out.parent.mkdir(parents=True, exist_ok=True)
-        os.replace(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return out
 
 

@@ -19,8 +19,6 @@ Frames sorted by NAME become views 0, 1, ...; all of them form one object round
 from __future__ import annotations
 
 import json
-import os
-import shutil
 from pathlib import Path
 from typing import Any
 
@@ -28,7 +26,7 @@ import numpy as np
 
 from datasets.atomic import png16_to_depth, read_png
 from datasets.errors import SessionError
-from datasets.importers import register_importer
+from datasets.importers import register_importer, staged_session_folder
 from datasets.session import BACKGROUND, DEFAULT_DEPTH_SCALE, Session, round_pass
 from robot_io.types import WORKCELL_KINDS, Intrinsics, RGBDFrame, WorkcellSpec
 
@@ -215,11 +213,7 @@ def import_images(
             "depth_scale": scale,
         },
     }
-    if out.exists() and (not out.is_dir() or any(out.iterdir())):
-        raise SessionError(f"{out} already exists and is not empty; choose a new --out")
-    tmp = out.with_name(f".{out.name}.importing-{os.getpid()}")
-    shutil.rmtree(tmp, ignore_errors=True)
-    try:
+    with staged_session_folder(out) as tmp:
         session = Session.create(tmp, meta)
         if bg_dir is not None:
             for view, n in enumerate(names):
@@ -230,13 +224,6 @@ def import_images(
         session.write_round(pass_name, [{"name": o} for o in objects], note=f"imported from {src}")
         for view, n in enumerate(names):
             session.write_capture(pass_name, view, _read(*pairs[n], K, scale, poses[n]), None)
-        if out.is_dir():
-            out.rmdir()
-        out.parent.mkdir(parents=True, exist_ok=True)
-        os.replace(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return out
 
 
