@@ -45,21 +45,27 @@ def run_dir_of(session: Session, run: str) -> Path:
     return session.labels_root() / run
 
 
+def refuse_existing_run(session: Session, run: str) -> Path:
+    """The run's folder, or LabelError when the run exists (labels runs are never overwritten)."""
+    run_dir = run_dir_of(session, run)
+    if (run_dir / RUN_FILE).is_file():
+        raise LabelError(
+            f"{run_dir} already exists; labels runs are never overwritten: choose another "
+            "--run, or use `robolabel relabel` to fill in a run"
+        )
+    return run_dir
+
+
 def start_run(
     session: Session, run: str, config: LabelerConfig, model: BackgroundModel, new: bool = False
 ) -> Path:
     """Create the run (run.json) or reopen it. A run is tied to one config: reopening it with
     another config is refused, so relabeling never mixes configs in one run. `new` refuses an
     existing run (`robolabel label` never overwrites one)."""
-    run_dir = run_dir_of(session, run)
+    run_dir = refuse_existing_run(session, run) if new else run_dir_of(session, run)
     digest = config_hash(config)
     record = run_dir / RUN_FILE
     if record.is_file():
-        if new:
-            raise LabelError(
-                f"{run_dir} already exists; labels runs are never overwritten: choose another "
-                "--run, or use `robolabel relabel` to fill in a run"
-            )
         existing = json.loads(record.read_text())
         if existing.get("config_hash") != digest:
             raise LabelError(
@@ -277,9 +283,7 @@ def label_session(
     if not captures:
         raise LabelError(f"{session.path}: the session has no object captures to label")
     run = run or default_run_name()
-    run_dir_of(session, run)  # validate the name before the (slow) model build
-    if (session.labels_root() / run / RUN_FILE).exists():
-        start_run(session, run, config, None, new=True)  # type: ignore[arg-type]  (raises)
+    refuse_existing_run(session, run)  # before the (slow) model build
     model = load_background_model(session, config)
     run_dir = start_run(session, run, config, model, new=True)
     summary = RunSummary(session.path, run, run_dir)
