@@ -57,7 +57,7 @@ def bench_relabel_cmd(
     ] = None,
     repeat: Annotated[
         int, typer.Option(help="Interleaved rounds; each configuration's fastest is kept.")
-    ] = 1,
+    ] = 3,
     as_json: Annotated[bool, typer.Option("--json", help="Print JSON.")] = False,
 ) -> None:
     """Relabel throughput: 1 and 2 local workers and a 2-worker Dask LocalCluster.

@@ -21,8 +21,9 @@ Measured, each as a fresh labels run of the whole archive through `labeler.batch
   largest over the run (VmHWM, reset at the start of each task): flat = last ~ first;
 - the projected wall time to relabel 136,575 frames here at the best steady rate.
 
-With --repeat N the three run N times interleaved and each keeps its fastest round (all
-rounds are in the JSON). The runs are removed afterwards; the archive (and its model caches)
+The three run `repeat` times (default 3) interleaved, round k starting at configuration k
+so that none always runs last, and each keeps its fastest round (all rounds are in the
+JSON): this machine may be shared, and one round of each moves the ratios by +-10%. The runs are removed afterwards; the archive (and its model caches)
 stay for the next bench.
 """
 
@@ -149,10 +150,10 @@ def _measure(sessions: list[Path], name: str, kwargs: dict[str, Any], keep: bool
 
 
 def bench_relabel(
-    frames: int = 600, archive: Path | None = None, repeat: int = 1, keep_runs: bool = False
+    frames: int = 600, archive: Path | None = None, repeat: int = 3, keep_runs: bool = False
 ) -> dict[str, Any]:
     """Run the three configurations on the same archive, `repeat` rounds interleaved
-    (pool-1, pool-2, cluster, pool-1, ...), keeping each configuration's fastest round (the
+    (pool-1, pool-2, cluster; pool-2, cluster, pool-1; ...), keeping each configuration's fastest round (the
     machine may be shared); see the module docstring."""
     t0 = time.perf_counter()
     folder = bench_archive(archive or default_archive_root(), frames)
@@ -176,9 +177,14 @@ def bench_relabel(
         "model_warmup_s": round(model_s, 1),
         "runs": {},
         "all_rounds": {name: [] for name, _ in configs},
+        "round_order": [],
     }
-    for _ in range(max(1, repeat)):
-        for name, kwargs in configs:
+    for k in range(max(1, repeat)):
+        # round k starts at configuration k: none of them always runs last, when the load
+        # the earlier runs left on the machine is highest
+        order = configs[k % len(configs) :] + configs[: k % len(configs)]
+        report["round_order"].append([name for name, _ in order])
+        for name, kwargs in order:
             m = _measure(sessions, name, kwargs, keep_runs)
             report["frames"] = m["frames"]
             report["all_rounds"][name].append(

@@ -341,11 +341,17 @@ def test_worker_undoes_dask_malloc_trim_setting():
 @pytest.mark.slow
 def test_bench_relabel_cli(tmp_path):
     r = cli.invoke(
-        app, ["bench", "relabel", "--frames", "30", "--archive", str(tmp_path), "--json"]
-    )
+        app,
+        ["bench", "relabel", "--frames", "30", "--archive", str(tmp_path), "--repeat", "2",
+         "--json"],
+    )  # fmt: skip
     assert r.exit_code == 0, r.output
     rep = json.loads(r.output)
     assert rep["frames"] == 75 and set(rep["runs"]) == {"pool-1", "pool-2", "local-cluster-2"}
+    # two rounds of each, the second starting where the first did not
+    assert rep["round_order"] == [["pool-1", "pool-2", "local-cluster-2"],
+                                  ["pool-2", "local-cluster-2", "pool-1"]]  # fmt: skip
+    assert all(len(rounds) == 2 for rounds in rep["all_rounds"].values())
     for run in rep["runs"].values():
         assert run["labeled"] == 75 and run["fps"] > 0 and run["memory"]
     assert len(rep["runs"]["pool-2"]["memory"]) == 2
