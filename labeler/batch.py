@@ -482,7 +482,6 @@ class DaskExecutor:
 
         self.cluster = None
         self.restarts = 0
-        self._submitted = 0
         if address is None:
             import dask
 
@@ -524,12 +523,7 @@ class DaskExecutor:
             self.workers = sum(int(w.get("nthreads", 1)) for w in info["workers"].values())
 
     def submit(self, fn: Callable[[Any], Any], arg: Any, done: Callable[[Any], None]) -> Any:
-        # first submitted, first run, as in the process pool: the scheduler orders tasks
-        # sent within 60 ms of each other (its fifo-timeout) arbitrarily, which interleaves
-        # the sessions' batches on the workers (each switch can reload a background model)
-        # and holds back the prepare tasks that release the next session's batches
-        self._submitted += 1
-        fut = self.client.submit(fn, arg, pure=False, priority=-self._submitted)
+        fut = self.client.submit(fn, arg, pure=False)
         fut.add_done_callback(done)
         return fut
 
