@@ -56,8 +56,12 @@ def bench_relabel_cmd(
         str | None, typer.Option(help="Folder for the cached archive (default ~/.cache/robolabel).")
     ] = None,
     repeat: Annotated[
-        int, typer.Option(help="Interleaved rounds; each configuration's fastest is kept.")
-    ] = 3,
+        int,
+        typer.Option(
+            help="Rounds, alternately forward and reversed; the ratios are the geometric "
+            "mean of each round's ratios, the rates each configuration's fastest round."
+        ),
+    ] = 4,
     as_json: Annotated[bool, typer.Option("--json", help="Print JSON.")] = False,
 ) -> None:
     """Relabel throughput: 1 and 2 local workers and a 2-worker Dask LocalCluster.
@@ -97,11 +101,17 @@ def bench_relabel_cmd(
                         f"{m['last_task_peak_mb']:.0f}", f"{m['max_peak_mb']:.0f}")  # fmt: skip
     console.print(table)
     console.print(mem)
-    ratios, proj = result["ratios"], result["projection"]
-    console.print(f"2 workers / 1 worker: {ratios['pool2_over_pool1']:.2f}x, steady "
-                  f"{ratios['steady_pool2_over_pool1']:.2f}x (target >= 1.8)")  # fmt: skip
-    console.print(f"LocalCluster / pool: {ratios['cluster2_over_pool2']:.2f}, steady "
-                  f"{ratios['steady_cluster2_over_pool2']:.2f} (target within 10%)")  # fmt: skip
+    ratios, spread, proj = result["ratios"], result["ratio_spread"], result["projection"]
+
+    def shown(key: str, unit: str = "") -> str:
+        lo, hi = spread[key]
+        return f"{ratios[key]:.2f}{unit} (rounds {lo:.2f}-{hi:.2f})"
+
+    console.print(f"ratios, geometric mean of {len(result['round_ratios'])} round(s):")
+    console.print(f"  2 workers / 1 worker: {shown('pool2_over_pool1', 'x')}, steady "
+                  f"{shown('steady_pool2_over_pool1', 'x')}; target >= 1.8")  # fmt: skip
+    console.print(f"  LocalCluster / pool: {shown('cluster2_over_pool2')}, steady "
+                  f"{shown('steady_cluster2_over_pool2')}; target within 10%")  # fmt: skip
     console.print(f"136,575 frames here at {proj['at_fps']:.2f} frames/s: {proj['hours']:.1f} h")
 
 

@@ -14,17 +14,23 @@ Measured, each as a fresh labels run of the whole archive through `labeler.batch
 - frames/s over the wall time of the whole relabel (start-up, model loading and the run
   scan included) and the steady rate (from the first batch sent to the last batch back);
   the ratios 2 workers / 1 worker (target >= 1.8) and LocalCluster / 2-worker pool (target
-  within 10%) of both; worker CPU ms per frame (independent of other load on the machine:
-  equal for 1 and 2 workers = no oversubscription) and the 1-minute load average after
-  each run (the machine may be shared: a load above the worker count slows the wall rates);
+  within 10%) of both; worker CPU ms per frame (equal for 1 and 2 workers = no
+  oversubscription; it moves less than the wall rates with other load on the machine, but
+  it moves) and the 1-minute load average after each run (a load above the worker count
+  slows the wall rates);
 - memory: peak RSS of each worker during its first task and during its last task, and the
   largest over the run (VmHWM, reset at the start of each task): flat = last ~ first;
 - the projected wall time to relabel 136,575 frames here at the best steady rate.
 
-The three run `repeat` times (default 3) interleaved, round k starting at configuration k
-so that none always runs last, and each keeps its fastest round (all rounds are in the
-JSON): this machine may be shared, and one round of each moves the ratios by +-10%. The runs are removed afterwards; the archive (and its model caches)
-stay for the next bench.
+Rounds: the three run `repeat` times (default 4), in the order pool-1, pool-2, cluster and
+then reversed, and so on (ABC CBA: pool-2 always runs next to each of the others, and over
+each pair of rounds a drift of the machine's speed cancels). This machine may be shared:
+the same configuration's worker CPU per frame moves by +-10% from one minute to the next,
+which is the size of the target. So each ratio is taken within a round, between runs made
+one after the other, and the headline is its geometric mean over the rounds (the spread
+is reported too), rather than a ratio of two runs made minutes apart. The absolute rates,
+memory and projection are each configuration's fastest round. Every round is in the JSON.
+The runs are removed afterwards; the archive (and its model caches) stay for the next bench.
 """
 
 from __future__ import annotations
@@ -33,6 +39,7 @@ import os
 import shutil
 import time
 from pathlib import Path
+from statistics import geometric_mean
 from typing import Any
 
 PAPER_FRAMES = 136_575
@@ -149,12 +156,38 @@ def _measure(sessions: list[Path], name: str, kwargs: dict[str, Any], keep: bool
     }
 
 
+def _ratios(runs: dict[str, dict[str, Any]]) -> dict[str, float]:
+    """The ratios of one round's runs: wall frames/s, steady frames/s, CPU per frame."""
+
+    def ratio(a: str, b: str, key: str) -> float:
+        return round(runs[a][key] / runs[b][key], 3) if runs[b][key] else 0.0
+
+    return {
+        "pool2_over_pool1": ratio("pool-2", "pool-1", "fps"),
+        "cluster2_over_pool2": ratio("local-cluster-2", "pool-2", "fps"),
+        "steady_pool2_over_pool1": ratio("pool-2", "pool-1", "label_fps"),
+        "steady_cluster2_over_pool2": ratio("local-cluster-2", "pool-2", "label_fps"),
+        "cpu_per_frame_pool2_over_pool1": ratio("pool-2", "pool-1", "cpu_ms_per_frame"),
+        "cpu_per_frame_cluster2_over_pool2": ratio("local-cluster-2", "pool-2", "cpu_ms_per_frame"),
+    }
+
+
+def _mean_ratios(rounds: list[dict[str, float]]) -> dict[str, float]:
+    """Geometric mean of each ratio over the rounds (a ratio's natural mean: x and 1/x
+    average to 1)."""
+    return {
+        key: round(geometric_mean([x[key] for x in rounds]), 3)
+        if all(x[key] > 0 for x in rounds)
+        else 0.0
+        for key in rounds[0]
+    }
+
+
 def bench_relabel(
-    frames: int = 600, archive: Path | None = None, repeat: int = 3, keep_runs: bool = False
+    frames: int = 600, archive: Path | None = None, repeat: int = 4, keep_runs: bool = False
 ) -> dict[str, Any]:
-    """Run the three configurations on the same archive, `repeat` rounds interleaved
-    (pool-1, pool-2, cluster; pool-2, cluster, pool-1; ...), keeping each configuration's fastest round (the
-    machine may be shared); see the module docstring."""
+    """Run the three configurations on the same archive, `repeat` rounds (ABC CBA ...); see
+    the module docstring."""
     t0 = time.perf_counter()
     folder = bench_archive(archive or default_archive_root(), frames)
     archive_s = time.perf_counter() - t0
@@ -178,43 +211,43 @@ def bench_relabel(
         "runs": {},
         "all_rounds": {name: [] for name, _ in configs},
         "round_order": [],
+        "round_ratios": [],
     }
     for k in range(max(1, repeat)):
-        # round k starts at configuration k: none of them always runs last, when the load
-        # the earlier runs left on the machine is highest
-        order = configs[k % len(configs) :] + configs[: k % len(configs)]
+        order = configs if k % 2 == 0 else configs[::-1]
         report["round_order"].append([name for name, _ in order])
+        this: dict[str, dict[str, Any]] = {}
         for name, kwargs in order:
-            m = _measure(sessions, name, kwargs, keep_runs)
+            m = this[name] = _measure(sessions, name, kwargs, keep_runs)
             report["frames"] = m["frames"]
             report["all_rounds"][name].append(
-                {k: m[k] for k in ("fps", "label_fps", "cpu_ms_per_frame", "loadavg_1min_after")}
+                {
+                    key: m[key]
+                    for key in ("fps", "label_fps", "cpu_ms_per_frame", "loadavg_1min_after")
+                }
             )
             best = report["runs"].get(name)
             if best is None or m["label_fps"] > best["label_fps"]:
                 report["runs"][name] = m
-    runs = report["runs"]
-
-    def ratio(a: str, b: str, key: str) -> float:
-        return round(runs[a][key] / runs[b][key], 3) if runs[b][key] else 0.0
-
-    report["ratios"] = {
-        "pool2_over_pool1": ratio("pool-2", "pool-1", "fps"),
-        "cluster2_over_pool2": ratio("local-cluster-2", "pool-2", "fps"),
-        "steady_pool2_over_pool1": ratio("pool-2", "pool-1", "label_fps"),
-        "steady_cluster2_over_pool2": ratio("local-cluster-2", "pool-2", "label_fps"),
-        "cpu_per_frame_pool2_over_pool1": ratio("pool-2", "pool-1", "cpu_ms_per_frame"),
+        report["round_ratios"].append(_ratios(this))
+    report["ratios"] = r = _mean_ratios(report["round_ratios"])
+    report["ratio_spread"] = {
+        key: [
+            min(x[key] for x in report["round_ratios"]),
+            max(x[key] for x in report["round_ratios"]),
+        ]
+        for key in r
     }
-    r = report["ratios"]
     report["targets"] = {
         "pool2_over_pool1_ge_1.8": r["pool2_over_pool1"] >= 1.8,
         "cluster_within_10pct_of_pool": abs(r["cluster2_over_pool2"] - 1.0) <= 0.10,
         "steady_pool2_over_pool1_ge_1.8": r["steady_pool2_over_pool1"] >= 1.8,
         "steady_cluster_within_10pct_of_pool": abs(r["steady_cluster2_over_pool2"] - 1.0) <= 0.10,
     }
+    runs = report["runs"]
     best = max(x["label_fps"] for x in runs.values())
-    growth = [m["growth_mb"] for r in runs.values() for m in r["memory"]]
-    late = [m["growth_second_half_mb"] for r in runs.values() for m in r["memory"]]
+    growth = [m["growth_mb"] for run in runs.values() for m in run["memory"]]
+    late = [m["growth_second_half_mb"] for run in runs.values() for m in run["memory"]]
     report["memory_flat"] = {
         "max_growth_mb": max(growth) if growth else None,
         "max_growth_second_half_mb": max(late) if late else None,

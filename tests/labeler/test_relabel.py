@@ -348,10 +348,14 @@ def test_bench_relabel_cli(tmp_path):
     assert r.exit_code == 0, r.output
     rep = json.loads(r.output)
     assert rep["frames"] == 75 and set(rep["runs"]) == {"pool-1", "pool-2", "local-cluster-2"}
-    # two rounds of each, the second starting where the first did not
+    # two rounds, the second reversed; each ratio is the geometric mean of the rounds'
     assert rep["round_order"] == [["pool-1", "pool-2", "local-cluster-2"],
-                                  ["pool-2", "local-cluster-2", "pool-1"]]  # fmt: skip
+                                  ["local-cluster-2", "pool-2", "pool-1"]]  # fmt: skip
     assert all(len(rounds) == 2 for rounds in rep["all_rounds"].values())
+    for key, value in rep["ratios"].items():
+        a, b = (r[key] for r in rep["round_ratios"])
+        assert value == pytest.approx((a * b) ** 0.5, abs=1e-3)
+        assert rep["ratio_spread"][key] == [min(a, b), max(a, b)]
     for run in rep["runs"].values():
         assert run["labeled"] == 75 and run["fps"] > 0 and run["memory"]
     assert len(rep["runs"]["pool-2"]["memory"]) == 2
