@@ -86,7 +86,8 @@ def bench_relabel_cmd(
 
     console = Console()
     title = (f"relabel {result['frames']} frames ({result['sessions']} sessions, "
-             f"{result['resolution']}), {result['cpus']} CPUs")  # fmt: skip
+             f"{result['resolution']}, {result['cpus']} CPUs): fastest of "
+             f"{len(result['round_ratios'])} rounds")  # fmt: skip
     table = Table("run", "workers", "fps", "steady fps", "CPU ms/frame", "wall s", "load",
                   title=title)  # fmt: skip
     mem = Table("run", "worker", "batches", "peak MB at batch 1, 2, 4, ...", "last", "max",
