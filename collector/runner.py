@@ -163,6 +163,7 @@ def _session_meta(cfg: CollectConfig, workcell: WorkcellSpec, camera: Camera, gr
             "width": K.width,
             "height": K.height,
             "K": K.K.tolist(),
+            "dist": list(K.dist),
         },
         "T_tool_camera": np.asarray(T_tool_camera).tolist(),
         "grid": grid.to_dict(),

@@ -172,7 +172,7 @@ class Session:
     @property
     def intrinsics(self) -> Intrinsics:
         cam = self.meta["camera"]
-        return Intrinsics.from_K(cam["K"], int(cam["width"]), int(cam["height"]))
+        return Intrinsics.from_K(cam["K"], int(cam["width"]), int(cam["height"]), cam.get("dist"))
 
     @property
     def depth_scale(self) -> float:

@@ -263,9 +263,8 @@ def build_from_session(session: Session, config: LabelerConfig, stride: int = 1)
         d = frame.depth[::stride, ::stride]
         v, u = np.nonzero(d > 0)
         z = d[v, u].astype(np.float64)
-        K = frame.intrinsics
-        uu, vv = u * stride, v * stride
-        pc = np.column_stack([(uu - K.cx) / K.fx * z, (vv - K.cy) / K.fy * z, z])
+        xy = frame.intrinsics.normalized()[v * stride, u * stride]  # distortion removed
+        pc = np.column_stack([xy[:, 0] * z, xy[:, 1] * z, z])
         T = T_wc_world @ c.T_world_camera
         clouds.append(pc @ T[:3, :3].T + T[:3, 3])
     pts = fuse_points(clouds, config.pipeline3d.model_voxel_m)

@@ -82,7 +82,7 @@ def check_inputs(frame: RGBDFrame, background: RGBDFrame | None) -> str | None:
             f"{b.width}x{b.height}"
         )
     K1, K2 = a.K, b.K
-    if not np.allclose(K1, K2, rtol=1e-4, atol=1e-3):
+    if not np.allclose(K1, K2, rtol=1e-4, atol=1e-3) or not np.allclose(a.D, b.D, atol=1e-6):
         return (
             "intrinsics mismatch between the frame and its background frame: "
             f"fx,fy,cx,cy {a.fx:.2f},{a.fy:.2f},{a.cx:.2f},{a.cy:.2f} vs "
@@ -104,8 +104,7 @@ def project_roi(
     c = (T @ corners.T).T[:, :3]
     if np.any(c[:, 2] <= 0.01):
         return None
-    uv = np.column_stack([K.fx * c[:, 0] / c[:, 2] + K.cx, K.fy * c[:, 1] / c[:, 2] + K.cy])
-    uv = np.clip(uv, -1e4, 1e4).astype(np.int32)
+    uv = np.clip(K.project(c), -1e4, 1e4).astype(np.int32)
     hull = cv2.convexHull(uv)
     roi = np.zeros((K.height, K.width), np.uint8)
     cv2.fillConvexPoly(roi, hull, 1)
@@ -131,9 +130,9 @@ def compensate_background(
         @ background.T_world_camera
     )
     p = cv2.transform(cam, T[:3].astype(np.float32)).reshape(-1, 3)
-    z = np.maximum(p[:, 2], 1e-6)
-    u = K.fx * p[:, 0] / z + K.cx
-    v = K.fy * p[:, 1] / z + K.cy
+    p[:, 2] = np.maximum(p[:, 2], 1e-6)
+    uv = K.project(p)
+    u, v = uv[:, 0], uv[:, 1]
     vv, uu = np.divmod(idx, W)
     flow = np.zeros((H * W, 2), np.float32)
     flow[idx, 0] = u - uu
@@ -207,7 +206,7 @@ def compensate_background(
 
 def _sub(K: Intrinsics, s: int) -> Intrinsics:
     """Intrinsics of the image subsampled by s (pixel (u, v) = full-resolution (s u, s v))."""
-    return Intrinsics(-(-K.width // s), -(-K.height // s), K.fx / s, K.fy / s, K.cx / s, K.cy / s)
+    return K.scaled(s)
 
 
 class _LazyFrame:
@@ -229,7 +228,7 @@ class _LazyFrame:
 
 
 def _crop(K: Intrinsics, x0: int, y0: int, x1: int, y1: int) -> Intrinsics:
-    return Intrinsics(x1 - x0, y1 - y0, K.fx, K.fy, K.cx - x0, K.cy - y0)
+    return K.cropped(x0, y0, x1, y1)
 
 
 @dataclass

@@ -49,10 +49,8 @@ class Result3D:
 @lru_cache(maxsize=8)
 def _rays(K: Intrinsics) -> tuple[np.ndarray, np.ndarray]:
     """(H*W,) float32 x/z and y/z of every pixel center, row-major."""
-    u, v = np.meshgrid(np.arange(K.width), np.arange(K.height))
-    rx = ((u - K.cx) / K.fx).astype(np.float32).ravel()
-    ry = ((v - K.cy) / K.fy).astype(np.float32).ravel()
-    return rx, ry
+    xy = K.normalized().astype(np.float32)  # lens distortion removed (Intrinsics.normalized)
+    return np.ascontiguousarray(xy[..., 0].ravel()), np.ascontiguousarray(xy[..., 1].ravel())
 
 
 def camera_points(depth: np.ndarray, K: Intrinsics) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -10,15 +10,24 @@ import dataclasses
 from dataclasses import dataclass, field
 from typing import Any
 
+import cv2
 import numpy as np
 
 from robot_io.errors import RobotIOError
 from robot_io.poses import make_pose
 
+NO_DISTORTION = (0.0, 0.0, 0.0, 0.0, 0.0)
+
 
 @dataclass(frozen=True)
 class Intrinsics:
-    """Pinhole intrinsics of the color camera (pixels), OpenCV convention."""
+    """Intrinsics of the color camera (pixels), OpenCV convention: pinhole K and the
+    Brown-Conrady distortion (k1, k2, p1, p2, k3) of cv2.projectPoints / undistortPoints.
+
+    `dist` is all zeros for an ideal (or already rectified) camera; then `rays()` and
+    `project()` are the plain pinhole formulas. Scaled or cropped images keep `dist`: the
+    coefficients act on normalized coordinates, which scaling and cropping do not change.
+    """
 
     width: int
     height: int
@@ -26,16 +35,53 @@ class Intrinsics:
     fy: float
     cx: float
     cy: float
+    dist: tuple[float, float, float, float, float] = NO_DISTORTION
+
+    def __post_init__(self) -> None:
+        d = tuple(float(v) for v in self.dist)
+        if len(d) != 5 or not all(np.isfinite(d)):
+            raise RobotIOError(
+                f"expected 5 finite distortion coefficients k1 k2 p1 p2 k3, got {self.dist!r}"
+            )
+        object.__setattr__(self, "dist", d)
 
     @property
     def K(self) -> np.ndarray:
         """(3, 3) camera matrix."""
         return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
 
+    @property
+    def D(self) -> np.ndarray:
+        """(5,) float64 distortion coefficients k1 k2 p1 p2 k3."""
+        return np.array(self.dist, np.float64)
+
+    @property
+    def distorted(self) -> bool:
+        return any(v != 0.0 for v in self.dist)
+
+    @property
+    def pinhole(self) -> Intrinsics:
+        """The same camera without distortion (what an undistorted image follows)."""
+        return dataclasses.replace(self, dist=NO_DISTORTION)
+
+    def scaled(self, s: int) -> Intrinsics:
+        """Intrinsics of the image subsampled by s (pixel (u, v) = full-resolution (s u, s v))."""
+        return dataclasses.replace(
+            self, width=-(-self.width // s), height=-(-self.height // s),
+            fx=self.fx / s, fy=self.fy / s, cx=self.cx / s, cy=self.cy / s,
+        )  # fmt: skip
+
+    def cropped(self, x0: int, y0: int, x1: int, y1: int) -> Intrinsics:
+        """Intrinsics of the crop [y0:y1, x0:x1]."""
+        return dataclasses.replace(
+            self, width=x1 - x0, height=y1 - y0, cx=self.cx - x0, cy=self.cy - y0
+        )
+
     @classmethod
-    def from_K(cls, K: np.ndarray | list, width: int, height: int) -> Intrinsics:
+    def from_K(cls, K: np.ndarray | list, width: int, height: int, dist: Any = None) -> Intrinsics:
         K = np.asarray(K, dtype=np.float64)
-        return cls(width, height, float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]))
+        d = NO_DISTORTION if dist is None else _dist5(dist)
+        return cls(width, height, float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]), d)
 
     @classmethod
     def f200_like(cls) -> Intrinsics:
@@ -43,21 +89,62 @@ class Intrinsics:
         return cls(640, 480, 615.0, 615.0, 319.5, 239.5)
 
     def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
+        d = dataclasses.asdict(self)
+        d["dist"] = list(self.dist)
+        return d
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> Intrinsics:
         return cls(
-            int(d["width"]), int(d["height"]), *(float(d[k]) for k in ("fx", "fy", "cx", "cy"))
+            int(d["width"]),
+            int(d["height"]),
+            *(float(d[k]) for k in ("fx", "fy", "cx", "cy")),
+            _dist5(d.get("dist")) if d.get("dist") is not None else NO_DISTORTION,
         )
+
+    def normalized(self) -> np.ndarray:
+        """(H, W, 2) float64 normalized coordinates (x/z, y/z) of every pixel center's ray,
+        distortion removed (cv2.undistortPoints) when the camera has any."""
+        u, v = np.meshgrid(
+            np.arange(self.width, dtype=np.float64), np.arange(self.height, dtype=np.float64)
+        )
+        if not self.distorted:
+            return np.stack([(u - self.cx) / self.fx, (v - self.cy) / self.fy], axis=-1)
+        uv = np.stack([u, v], axis=-1).reshape(-1, 1, 2)
+        xy = cv2.undistortPoints(
+            uv, self.K, self.D, None, None, None,
+            (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 1e-10),
+        )  # fmt: skip
+        return xy.reshape(self.height, self.width, 2)
 
     def rays(self) -> np.ndarray:
         """(H, W, 3) camera-frame directions with z = 1 for every pixel center."""
-        u, v = np.meshgrid(np.arange(self.width), np.arange(self.height))
-        return np.stack(
-            [(u - self.cx) / self.fx, (v - self.cy) / self.fy, np.ones_like(u, dtype=np.float64)],
-            axis=-1,
+        xy = self.normalized()
+        return np.concatenate([xy, np.ones(xy.shape[:2] + (1,))], axis=-1)
+
+    def project(self, points: np.ndarray) -> np.ndarray:
+        """(N, 2) float64 pixel coordinates of (N, 3) camera-frame points (z > 0), with the
+        distortion applied."""
+        p = np.asarray(points, np.float64).reshape(-1, 3)
+        if not self.distorted:
+            z = p[:, 2]
+            return np.column_stack(
+                [self.fx * p[:, 0] / z + self.cx, self.fy * p[:, 1] / z + self.cy]
+            )
+        uv, _ = cv2.projectPoints(p.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), self.K, self.D)
+        return uv.reshape(-1, 2)
+
+
+def _dist5(dist: Any) -> tuple[float, float, float, float, float]:
+    """k1 k2 p1 p2 k3 from 4, 5 or more coefficients (OpenCV's order; extra terms must be 0)."""
+    d = [float(v) for v in np.asarray(dist, np.float64).ravel()]
+    if len(d) == 4:
+        d.append(0.0)
+    if len(d) < 5 or any(v != 0.0 for v in d[5:]):
+        raise RobotIOError(
+            f"expected distortion k1 k2 p1 p2 [k3] (OpenCV order), got {len(d)} values {d}"
         )
+    return tuple(d[:5])  # type: ignore[return-value]
 
 
 @dataclass

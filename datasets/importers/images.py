@@ -2,6 +2,7 @@
 
     SRC/camera.json (or camera.yaml, intrinsics.json, intrinsics.yaml)
         {"width": 640, "height": 480, "fx": .., "fy": .., "cx": .., "cy": ..}   or "K": 3x3
+        "dist": [k1, k2, p1, p2, k3]   optional lens distortion (OpenCV order; default none)
         "depth_scale": 0.001        meters per unit of the depth PNGs (default 0.001 = mm)
         optional: "model", "serial", "objects": ["name", ...] (placed in the frames),
                   "workcell": {"kind": "shelf_bin" | "tote", "id": .., "T_world_workcell": 4x4}
@@ -28,6 +29,7 @@ from datasets.atomic import png16_to_depth, read_png
 from datasets.errors import SessionError
 from datasets.importers import register_importer, staged_session_folder
 from datasets.session import BACKGROUND, DEFAULT_DEPTH_SCALE, Session, round_pass
+from robot_io.errors import RobotIOError
 from robot_io.types import WORKCELL_KINDS, Intrinsics, RGBDFrame, WorkcellSpec
 
 CAMERA_FILES = (
@@ -78,14 +80,15 @@ def read_camera(path: Path) -> tuple[Intrinsics, dict[str, Any]]:
             K = np.asarray(d["K"], dtype=np.float64)
             if K.shape != (3, 3):
                 raise SessionError(f"{path}: 'K' must be 3x3, got shape {K.shape}")
-            intr = Intrinsics.from_K(K, w, h)
+            intr = Intrinsics.from_K(K, w, h, d.get("dist"))
         else:
-            intr = Intrinsics(w, h, *(float(d[k]) for k in ("fx", "fy", "cx", "cy")))
+            fx, fy, cx, cy = (float(d[k]) for k in ("fx", "fy", "cx", "cy"))
+            intr = Intrinsics.from_K([[fx, 0, cx], [0, fy, cy], [0, 0, 1]], w, h, d.get("dist"))
     except KeyError as e:
         raise SessionError(
             f"{path}: expected width, height and either K or fx, fy, cx, cy; {e.args[0]!r} is missing"
         ) from None
-    except (TypeError, ValueError) as e:
+    except (TypeError, ValueError, RobotIOError) as e:
         raise SessionError(f"{path}: intrinsics must be numbers ({e})") from None
     return intr, d
 
@@ -194,6 +197,7 @@ def import_images(
             "width": K.width,
             "height": K.height,
             "K": K.K.tolist(),
+            "dist": list(K.dist),
             "depth_scale": DEFAULT_DEPTH_SCALE,
         },
         "T_tool_camera": np.eye(4).tolist(),

@@ -32,7 +32,8 @@ class SimCameraConfig:
     """Options of the simulated camera; every condition the labeler benchmark toggles.
 
     workcell: "shelf_bin" or "tote" (its default WorkcellSpec). Intrinsics default to a
-    RealSense F200-like 640x480 color camera. noise=False turns the whole sensor model off
+    RealSense F200-like 640x480 color camera; dist: its lens distortion k1 k2 p1 p2 k3
+    (OpenCV), all zero by default. noise=False turns the whole sensor model off
     (exact depth everywhere, no holes, no range limit, noise-free color); lighting changes
     stay, they are the world's. depth_noise_scale multiplies the depth noise (2.0 = "depth
     noise doubled"). lighting_change: 0 = none, ~0.3 = a clear exposure/light change in the
@@ -50,6 +51,7 @@ class SimCameraConfig:
     fy: float = 615.0
     cx: float = 319.5
     cy: float = 239.5
+    dist: tuple[float, float, float, float, float] = (0.0, 0.0, 0.0, 0.0, 0.0)
     seed: int = 0
     noise: bool = True
     depth_noise_scale: float = 1.0
@@ -73,7 +75,9 @@ class SimCameraConfig:
 
     @property
     def intrinsics(self) -> Intrinsics:
-        return Intrinsics(self.width, self.height, self.fx, self.fy, self.cx, self.cy)
+        return Intrinsics(
+            self.width, self.height, self.fx, self.fy, self.cx, self.cy, tuple(self.dist)
+        )
 
 
 class SimCamera(Camera):

@@ -136,22 +136,31 @@ def _atlas() -> tuple[np.ndarray, dict[str, int]]:
 
 
 @cache
-def _camera_rays(
-    width: int, height: int, fx: float, fy: float, cx: float, cy: float
-) -> tuple[o3d.core.Tensor, np.ndarray]:
+def _camera_rays(K: Intrinsics) -> tuple[o3d.core.Tensor, np.ndarray]:
     """Rays from the camera center (camera frame) as an Open3D tensor (H*W, 6), and their
     (H*W, 3) directions with z = 1, so t_hit is the z-depth."""
-    d = _camera_dirs(width, height, fx, fy, cx, cy).reshape(-1, 3)
+    d = _camera_dirs(K).reshape(-1, 3)
     rays = np.concatenate([np.zeros_like(d), d], axis=1)
     return o3d.core.Tensor(rays), d
 
 
 @cache
-def _camera_dirs(width: int, height: int, fx: float, fy: float, cx: float, cy: float) -> np.ndarray:
-    """(H*W, 1, 3) float32 camera-frame ray directions with z = 1 (so t_hit = z-depth)."""
-    u, v = np.meshgrid(np.arange(width, dtype=np.float64), np.arange(height, dtype=np.float64))
-    d = np.stack([(u - cx) / fx, (v - cy) / fy, np.ones_like(u)], axis=-1)
-    return np.ascontiguousarray(d.reshape(-1, 1, 3).astype(np.float32))
+def _camera_dirs(K: Intrinsics) -> np.ndarray:
+    """(H*W, 1, 3) float32 camera-frame ray directions with z = 1 (so t_hit = z-depth) of
+    every pixel center; a camera with lens distortion bends them (Intrinsics.rays)."""
+    return np.ascontiguousarray(K.rays().reshape(-1, 1, 3).astype(np.float32))
+
+
+@cache
+def _distortion_margin(K: Intrinsics) -> int:
+    """Pixels (rounded up) by which lens distortion moves any pixel of the image away from
+    where a pinhole camera would put its ray; 0 without distortion."""
+    if not K.distorted:
+        return 0
+    xy = K.normalized()
+    pin = np.stack([xy[..., 0] * K.fx + K.cx, xy[..., 1] * K.fy + K.cy], axis=-1)
+    u, v = np.meshgrid(np.arange(K.width), np.arange(K.height))
+    return int(np.ceil(np.abs(pin - np.stack([u, v], axis=-1)).max()))
 
 
 def _obb_overlap(c1, h1, yaw1, c2, h2, yaw2, gap: float) -> bool:
@@ -540,7 +549,7 @@ class SimWorld:
         """Reference path: every triangle in one RaycastingScene, every pixel cast."""
         H, W = K.height, K.width
         scene = self._scene(invert(T), self._vertices, self._all_triangles)
-        rays, _ = _camera_rays(W, H, K.fx, K.fy, K.cx, K.cy)
+        rays, _ = _camera_rays(K)
         t0 = time.perf_counter()
         ans = self._cast(scene, rays)
         self.last_raycast_s = time.perf_counter() - t0
@@ -574,8 +583,9 @@ class SimWorld:
             return (0, H, 0, W) if np.any(z > 0) else None
         u = K.fx * corners_cam[:, 0] / z + K.cx
         v = K.fy * corners_cam[:, 1] / z + K.cy
-        r0, r1 = max(0, int(np.floor(v.min())) - 1), min(H, int(np.ceil(v.max())) + 2)
-        c0, c1 = max(0, int(np.floor(u.min())) - 1), min(W, int(np.ceil(u.max())) + 2)
+        m = 1 + _distortion_margin(K)  # the pinhole rectangle, grown by what distortion moves
+        r0, r1 = max(0, int(np.floor(v.min())) - m), min(H, int(np.ceil(v.max())) + 1 + m)
+        c0, c1 = max(0, int(np.floor(u.min())) - m), min(W, int(np.ceil(u.max())) + 1 + m)
         if r0 >= r1 or c0 >= c1:
             return None
         return r0, r1, c0, c1
@@ -588,9 +598,7 @@ class SimWorld:
         T_wc_cam = invert(Twc) @ T
         T_cam_wc = invert(T_wc_cam)
         o = T_wc_cam[:3, 3]
-        dirs = cv2.transform(
-            _camera_dirs(W, H, K.fx, K.fy, K.cx, K.cy), T_wc_cam[:3, :3].astype(np.float32)
-        )
+        dirs = cv2.transform(_camera_dirs(K), T_wc_cam[:3, :3].astype(np.float32))
         D = cv2.split(dirs.reshape(H, W, 3))  # ray directions in workcell coordinates
         depth = np.full((H, W), np.inf, np.float32)  # returned: a fresh array every frame
         tri = self._buffer("tri", (H, W), np.intp, self._n_tri)
@@ -633,7 +641,7 @@ class SimWorld:
             v_cam = self._obj_vertices @ T_cam_scene[:3, :3].T + T_cam_scene[:3, 3]
             rects = [self._face_rect(v_cam[a:b], K) for a, b in self._obj_vranges]
             scene = None
-            _, dirs_cam = _camera_rays(W, H, K.fx, K.fy, K.cx, K.cy)
+            _, dirs_cam = _camera_rays(K)
             flat_depth, flat_tri, flat_uv = depth.ravel(), tri.ravel(), uv.ravel()
             for rect in rects:  # one cast per object's image rectangle
                 if rect is None:
@@ -713,7 +721,7 @@ class SimWorld:
         else:
             depth, tri, b1, b2, uv = self._hits_embree(T, K)
         cv2.threshold(depth, 1e6, 0.0, cv2.THRESH_TOZERO_INV, dst=depth)  # misses (inf) -> 0
-        _, dirs_cam = _camera_rays(W, H, K.fx, K.fy, K.cx, K.cy)
+        _, dirs_cam = _camera_rays(K)
         instance = self._inst.take(tri).reshape(H, W)
         material = self._mat.take(tri).reshape(H, W)
         albedo = cv2.remap(
