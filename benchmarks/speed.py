@@ -58,9 +58,10 @@ def reference_label(frame: Any, background: Any, model: Any, tree: Any, config: 
     """The straightforward labeler: full-resolution ECC, full-resolution pipelines on the
     whole frame, KD-tree distances per frame. Returns the fused mask."""
     from labeler.fuse import fuse
-    from labeler.label import _noise, project_roi
+    from labeler.label import _noise
     from labeler.pipeline2d import gray, measure_depth_noise, pipeline2d, register_ecc
     from labeler.pipeline3d import Aligned3D, camera_points, decide3d
+    from labeler.roi import project_roi
 
     cfg2 = dataclasses.replace(config.pipeline2d, ecc_levels=[frame.intrinsics.width])
     warp, cc, ok, note = register_ecc(gray(frame.color), gray(background.color), cfg2)

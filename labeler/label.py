@@ -3,6 +3,20 @@
     label = label_frame(frame, background_frame, model, config)
     label.mask (H, W) uint8   label.confidence (H, W) uint8   label.accepted, .quality, .reason
 
+The steps, each a function below:
+1. check_inputs: a frame that cannot be labeled at all (no pose, no depth, a background
+   frame of another resolution or camera) is rejected with its reason;
+2. align: the frame's points (subsampled) against the background model at the arm's pose,
+   ICP when the residual says the background moved (a refused alignment keeps the pose);
+3. register: the image registration to the background frame (ECC); a large shift forces
+   the ICP that the 3D residual missed;
+4. background_for_2d: after a background motion, the background frame re-projected along
+   it (so 2D compares like with like), and the depth noise measured against it;
+5. coarse pass: 3D, 2D and fusion on the frame subsampled by `fuse.coarse_step`, which also
+   measures the frame-wide statistics (gain, thresholds);
+6. fine pass: the same at full resolution on the crop around what the coarse pass found;
+7. quality: the score and the reason of a rejection.
+
 Bad input never raises: a missing background frame, a resolution or intrinsics mismatch,
 an all-zero depth image or an ICP that did not converge give accepted=False and a reason
 (and a mask when one could still be computed).
@@ -10,29 +24,30 @@ an all-zero depth image or an ICP that did not converge give accepted=False and 
 
 from __future__ import annotations
 
-import dataclasses
 import time
 from dataclasses import dataclass, field
 from typing import Any
 
-import cv2
 import numpy as np
 
 from labeler.background import BackgroundModel
+from labeler.compensate import compensate_background
 from labeler.config import LabelerConfig
-from labeler.fuse import fuse
-from labeler.pipeline2d import Result2D, gray, measure_depth_noise, pipeline2d, register_ecc
-from labeler.pipeline3d import (
-    Result3D,
-    align3d,
-    align_view,
-    camera_points,
-    clean_mask,
-    decide3d,
+from labeler.passes import (
+    PassResult,
+    Scene,
+    SubsampledFrame,
+    View,
+    coarse_config,
+    run_pass,
+    subsample,
+    upsample,
 )
+from labeler.pipeline2d import gray, measure_depth_noise, register_ecc
+from labeler.pipeline3d import Aligned3D, Result3D, align3d, align_view, clean_mask, decide3d
 from labeler.quality import score_frame
-from robot_io.poses import invert
-from robot_io.types import Intrinsics, RGBDFrame
+from labeler.roi import project_roi
+from robot_io.types import RGBDFrame
 
 
 @dataclass
@@ -58,6 +73,21 @@ def _rejected(reason: str, stats: dict[str, Any], timing: dict[str, float], **kw
     )
 
 
+class _Clock:
+    """Milliseconds per step, for Label.timing_ms."""
+
+    def __init__(self) -> None:
+        self.t0 = time.perf_counter()
+        self.ms: dict[str, float] = {}
+
+    def since(self, name: str, t: float) -> None:
+        self.ms[name] = (time.perf_counter() - t) * 1000
+
+    def done(self) -> dict[str, float]:
+        self.ms["total"] = (time.perf_counter() - self.t0) * 1000
+        return {k: round(v, 2) for k, v in self.ms.items()}
+
+
 def _noise(cfg: LabelerConfig, measured_b: float | None) -> tuple[float, float]:
     """(a, b) of the depth noise sigma(z) = a + b z^2: b measured when possible (never below
     half the configured value), else the configured value."""
@@ -65,6 +95,9 @@ def _noise(cfg: LabelerConfig, measured_b: float | None) -> tuple[float, float]:
     if measured_b is not None:
         b = max(measured_b, 0.5 * b)
     return cfg.pipeline2d.depth_noise_a, b
+
+
+# ---- step 1: inputs -------------------------------------------------------------------------
 
 
 def check_inputs(frame: RGBDFrame, background: RGBDFrame | None) -> str | None:
@@ -91,215 +124,198 @@ def check_inputs(frame: RGBDFrame, background: RGBDFrame | None) -> str | None:
     return None
 
 
-def project_roi(
-    model: BackgroundModel, T_world_camera: np.ndarray, K: Any, T_corr: np.ndarray
-) -> np.ndarray | None:
-    """(H, W) bool: the image of the keep box (convex hull of its projected corners), or
-    None when a corner is behind the camera (then no ROI restriction)."""
-    lo, hi = model.keep_box
-    corners = np.array(
-        [[x, y, z, 1.0] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])]
-    )
-    T = invert(T_world_camera) @ model.T_world_workcell @ invert(T_corr)
-    c = (T @ corners.T).T[:, :3]
-    if np.any(c[:, 2] <= 0.01):
-        return None
-    uv = np.clip(K.project(c), -1e4, 1e4).astype(np.int32)
-    hull = cv2.convexHull(uv)
-    roi = np.zeros((K.height, K.width), np.uint8)
-    cv2.fillConvexPoly(roi, hull, 1)
-    return roi > 0
-
-
-def compensate_background(
-    background: RGBDFrame, frame: RGBDFrame, model: BackgroundModel, T_corr: np.ndarray
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The background frame as it would look after the workcell moved by the ICP correction
-    (T_corr maps the frame's points onto the model, so the workcell moved by inv(T_corr)):
-    each background pixel's point is moved and projected into the frame's camera; the
-    background image is resampled along that flow (backward map x - flow(x)). Returns the
-    color, the depth and (H, W) bool `unseen`: frame pixels no background point maps to."""
-    K = background.intrinsics
-    H, W = K.height, K.width
-    cam, idx, _ = camera_points(background.depth, K)
-    T = (
-        invert(frame.T_world_camera)
-        @ model.T_world_workcell
-        @ invert(T_corr)
-        @ model.T_workcell_world
-        @ background.T_world_camera
-    )
-    p = cv2.transform(cam, T[:3].astype(np.float32)).reshape(-1, 3)
-    p[:, 2] = np.maximum(p[:, 2], 1e-6)
-    uv = K.project(p)
-    u, v = uv[:, 0], uv[:, 1]
-    vv, uu = np.divmod(idx, W)
-    flow = np.zeros((H * W, 2), np.float32)
-    flow[idx, 0] = u - uu
-    flow[idx, 1] = v - vv
-    wgt = np.zeros(H * W, np.float32)
-    wgt[idx] = 1.0
-    newz = np.zeros(H * W, np.float32)
-    newz[idx] = p[:, 2]
-    # fill the flow into depth holes: normalised box filter at quarter resolution
-    fl = flow.reshape(H, W, 2)
-    wg = wgt.reshape(H, W)
-    small = (W // 4, H // 4)
-    fs = cv2.resize(fl * wg[..., None], small, interpolation=cv2.INTER_AREA)
-    ws = cv2.resize(wg, small, interpolation=cv2.INTER_AREA)
-    fs = cv2.blur(fs, (9, 9))
-    ws = cv2.blur(ws, (9, 9))
-    filled = cv2.resize(
-        fs / np.maximum(ws, 1e-3)[..., None], (W, H), interpolation=cv2.INTER_LINEAR
-    )
-    fl = np.where(wg[..., None] > 0, fl, filled)
-    gu, gv = np.meshgrid(np.arange(W, dtype=np.float32), np.arange(H, dtype=np.float32))
-    # backward map: the source x' of frame pixel x solves x' + flow(x') = x; two fixed-point
-    # steps (the flow varies fast on surfaces seen at a grazing angle)
-    fl = np.ascontiguousarray(fl, np.float32)
-    map_x = gu - fl[..., 0]
-    map_y = gv - fl[..., 1]
-    for _ in range(2):
-        f2 = cv2.remap(fl, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-        map_x = gu - f2[..., 0]
-        map_y = gv - f2[..., 1]
-    color = cv2.remap(
-        background.color, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE
-    )
-    depth = cv2.remap(
-        newz.reshape(H, W),
-        map_x,
-        map_y,
-        cv2.INTER_NEAREST,
-        borderMode=cv2.BORDER_CONSTANT,
-        borderValue=0,
-    )
-    # frame pixels no background point lands on (surfaces the background frame never saw,
-    # uncovered by the motion): the background image says nothing about them
-    covered = np.zeros(H * W, np.uint8)
-    u0 = np.floor(u).astype(np.int32)
-    v0 = np.floor(v).astype(np.int32)
-    for du in (0, 1):  # splat each point on the 2 x 2 pixels around it
-        for dv in (0, 1):
-            ui, vi = u0 + du, v0 + dv
-            inside = (ui >= 0) & (ui < W) & (vi >= 0) & (vi < H)
-            covered[vi[inside] * W + ui[inside]] = 1
-    covered = cv2.morphologyEx(covered.reshape(H, W), cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8))
-    # where the background itself had no depth, there was no point to move: not "unseen"
-    covered |= (background.depth == 0).astype(np.uint8)
-    unseen = 1 - covered
-    # next to depth discontinuities the flow of the near and the far side differ and the
-    # backward map mixes them: no reliable background there either
-    dz = depth.copy()
-    dz[dz == 0] = np.nan
-    jump = np.zeros((H, W), np.uint8)
-    tol = 0.015 + 0.02 * np.nan_to_num(dz, nan=0.0)
-    jx = np.abs(np.diff(dz, axis=1)) > tol[:, 1:]
-    jy = np.abs(np.diff(dz, axis=0)) > tol[1:]
-    jump[:, 1:] |= jx
-    jump[:, :-1] |= jx
-    jump[1:] |= jy
-    jump[:-1] |= jy
-    unseen = cv2.dilate(unseen | jump, np.ones((3, 3), np.uint8)) > 0
-    return color, depth, unseen
-
-
-def _sub(K: Intrinsics, s: int) -> Intrinsics:
-    """Intrinsics of the image subsampled by s (pixel (u, v) = full-resolution (s u, s v))."""
-    return K.scaled(s)
-
-
-class _LazyFrame:
-    """depth and intrinsics of a frame subsampled by s, made on first use."""
-
-    def __init__(self, frame: RGBDFrame, s: int) -> None:
-        self._frame, self._s = frame, s
-        self._depth: np.ndarray | None = None
-
-    @property
-    def depth(self) -> np.ndarray:
-        if self._depth is None:
-            self._depth = np.ascontiguousarray(self._frame.depth[:: self._s, :: self._s])
-        return self._depth
-
-    @property
-    def intrinsics(self) -> Intrinsics:
-        return _sub(self._frame.intrinsics, self._s)
-
-
-def _crop(K: Intrinsics, x0: int, y0: int, x1: int, y1: int) -> Intrinsics:
-    return K.cropped(x0, y0, x1, y1)
+# ---- steps 2-4: where the frame sits, and what 2D compares against --------------------------
 
 
 @dataclass
-class _Pass:
-    r2: Result2D | None
-    r3: Result3D
-    fused: Any
-    roi: np.ndarray | None
+class Frames:
+    """The frame at full resolution and subsampled for the coarse pass (step `step`)."""
+
+    full: RGBDFrame
+    step: int
+    coarse: RGBDFrame
+    icp: SubsampledFrame | None  # denser points for ICP (every 2nd pixel), made on demand
+
+    @classmethod
+    def of(cls, frame: RGBDFrame, step: int) -> Frames:
+        coarse = RGBDFrame(
+            subsample(frame.color, step),
+            subsample(frame.depth, step),
+            frame.intrinsics.scaled(step),
+            frame.T_world_camera,
+        )
+        return cls(frame, step, coarse, SubsampledFrame(frame, 2) if step > 2 else None)
+
+    def align(
+        self, model: BackgroundModel, cfg: LabelerConfig, force_icp: bool = False
+    ) -> Aligned3D:
+        return align3d(self.coarse, model, cfg.pipeline3d, force_icp=force_icp, icp_frame=self.icp)
 
 
-def _run_pass(
-    color: np.ndarray,
-    depth: np.ndarray,
-    K: Intrinsics,
-    bg: tuple[np.ndarray, np.ndarray] | None,
-    M: np.ndarray | None,
-    ctx: dict[str, Any],
-    cfg: LabelerConfig,
-    glob: Any = None,
-    unseen: np.ndarray | None = None,
-    roi: np.ndarray | None = None,
-    image_px: int | None = None,
-    with_stability: bool = True,
-    coarse: bool = False,
-    aligned: Any = None,
-) -> _Pass:
-    """pipeline3d (under the known alignment), pipeline2d and fuse on one view. A coarse
-    pass skips what only the final masks need (cleaned single-pipeline masks)."""
-    model = ctx["model"]
-    a = aligned
-    if a is None:
-        a = align_view(depth, K, ctx["T_model_camera"], model, ctx["T_corr"], ctx["stats3d"])
-    r3 = decide3d(a, model, cfg.pipeline3d, ctx["noise"], image_px, make_mask=not coarse)
-    if roi is None:
-        roi = project_roi(model, ctx["T_world_camera"], K, ctx["T_corr"])
-    if bg is None:
-        return _Pass(None, r3, fuse(None, r3, roi, cfg.fuse, image_px=image_px), roi)
-    min2d = int(cfg.pipeline2d.min_component_frac * (image_px or depth.size))
-    r2 = pipeline2d(
-        color, depth, bg[0], bg[1], cfg.pipeline2d, ctx["noise"][1], M,
-        tolerance_px=cfg.pipeline2d.tolerance_px + (1 if ctx["compensated"] else 0),
-        glob=glob, registration=ctx["registration"], min_area=min2d, make_mask=not coarse,
-    )  # fmt: skip
-    if unseen is not None:
-        r2.silence(unseen)
-    if roi is not None:
-        r2.mask &= roi
-    fused = fuse(
-        r2, r3, roi, cfg.fuse, moved_uncompensated=not r2.registered,
-        compensated=ctx["compensated"], image_px=image_px, with_stability=with_stability,
-        moved=ctx["moved"],
-    )  # fmt: skip
-    return _Pass(r2, r3, fused, roi)
+Registration = tuple[np.ndarray, float, bool, str]  # warp (2, 3), correlation, ok, note
 
 
-def _coarse_config(cfg: LabelerConfig) -> LabelerConfig:
-    """The config of the coarse pass: no openings (a 3 px sliver is 1.5 px wide there)."""
-    return dataclasses.replace(
-        cfg,
-        pipeline2d=dataclasses.replace(cfg.pipeline2d, open_px=0, alpha_min=0.0),
-        pipeline3d=dataclasses.replace(cfg.pipeline3d, open_px=0),
-        fuse=dataclasses.replace(cfg.fuse, open_px=0, median_px=0),
+def register(frame: RGBDFrame, background: RGBDFrame, cfg: LabelerConfig) -> Registration:
+    """Step 3: ECC registration, background(W x) ~ frame(x)."""
+    return register_ecc(gray(frame.color), gray(background.color), cfg.pipeline2d)
+
+
+def shift_forces_icp(a3: Aligned3D, registration: Registration, cfg: LabelerConfig) -> bool:
+    """The 3D residual can miss a workcell that slid along its big surfaces; the image
+    registration cannot: a large (or failed) shift means the background moved."""
+    warp, _, ok, _ = registration
+    shift = float(np.hypot(warp[0, 2], warp[1, 2]))
+    return (
+        not a3.stats.get("icp_ran")
+        and cfg.pipeline3d.icp == "auto"
+        and (not ok or shift > cfg.pipeline3d.icp_trigger_shift_px)
     )
 
 
-def _up(mask_sub: np.ndarray, H: int, W: int, s: int) -> np.ndarray:
-    """(H/s, W/s) bool -> (H, W) nearest."""
-    up = np.repeat(np.repeat(mask_sub, s, axis=0), s, axis=1)
-    out = np.zeros((H, W), bool)
-    out[: up.shape[0], : up.shape[1]] = up[:H, :W]
-    return out
+@dataclass
+class Background2D:
+    """Step 4: what the 2D pipeline compares against. color (H, W, 3) / depth (H, W): the
+    background frame, re-projected along the background's motion when `compensated`;
+    unseen: (H, W) bool frame pixels no background point maps to (None if not compensated)."""
+
+    color: np.ndarray
+    depth: np.ndarray
+    unseen: np.ndarray | None
+    compensated: bool
+    registration: Registration
+
+
+def background_for_2d(
+    frames: Frames,
+    background: RGBDFrame,
+    model: BackgroundModel,
+    T_corr: np.ndarray,
+    registration: Registration,
+    cfg: LabelerConfig,
+    clock: _Clock,
+) -> Background2D:
+    moved = float(np.linalg.norm(T_corr[:3, 3]))
+    if moved <= cfg.fuse.moved_m:
+        return Background2D(background.color, background.depth, None, False, registration)
+    tc = time.perf_counter()
+    c, d, unseen = compensate_background(background, frames.full, model, T_corr)
+    registration = register_ecc(gray(frames.full.color), gray(c), cfg.pipeline2d)
+    clock.since("compensate", tc)
+    return Background2D(c, d, unseen, True, registration)
+
+
+def registration_stats(bg: Background2D | None) -> dict[str, Any] | None:
+    if bg is None:
+        return None
+    warp, cc, ok, note = bg.registration
+    return {
+        "registered": ok,
+        "ecc_cc": cc,
+        "shift_px": [round(float(warp[0, 2]), 2), round(float(warp[1, 2]), 2)],
+        "note": note,
+        "compensated_motion": bg.compensated,
+    }
+
+
+def measured_noise(frame: RGBDFrame, bg: Background2D | None, cfg: LabelerConfig):
+    """(a, b) of the depth noise, b measured against the (motion-compensated) background."""
+    noise_b = None
+    if bg is not None:
+        b, n = measure_depth_noise(frame.depth, bg.depth)
+        noise_b = b if n >= 200 and b > 0 else None
+    return _noise(cfg, noise_b)
+
+
+# ---- steps 5-6: the coarse and the fine pass ------------------------------------------------
+
+
+def coarse_pass(
+    frames: Frames,
+    step: int,
+    scene: Scene,
+    bg: Background2D | None,
+    cfg: LabelerConfig,
+    aligned: Aligned3D | None,
+) -> PassResult:
+    """Step 5: every stage on the frame subsampled by `step`."""
+    f = frames.full
+    H, W = f.intrinsics.height, f.intrinsics.width
+    same = step == frames.step
+    view = View(
+        frames.coarse.color if same else subsample(f.color, step),
+        frames.coarse.depth if same else subsample(f.depth, step),
+        f.intrinsics.scaled(step),
+        image_px=(H * W) // (step * step),
+    )
+    if bg is not None:
+        warp = bg.registration[0]
+        view.background = (subsample(bg.color, step), subsample(bg.depth, step))
+        M = np.hstack([warp[:, :2], (warp[:, 2] / step)[:, None]]).astype(np.float32)
+        view.M = None if np.abs(M - np.eye(2, 3, dtype=np.float32)).max() < 1e-3 else M
+        view.unseen = None if bg.unseen is None else subsample(bg.unseen, step)
+    return run_pass(
+        view, scene, coarse_config(cfg), with_stability=False, coarse=True, aligned=aligned
+    )
+
+
+def crop_box(cand: np.ndarray, step: int, margin: int, H: int, W: int) -> tuple[int, ...]:
+    """(x0, y0, x1, y1): the full-resolution box around the coarse candidate mask."""
+    ys, xs = np.nonzero(cand)
+    y0, y1 = max(step * int(ys.min()) - margin, 0), min(step * int(ys.max()) + step + margin, H)
+    x0, x1 = max(step * int(xs.min()) - margin, 0), min(step * int(xs.max()) + step + margin, W)
+    return x0, y0, x1, y1
+
+
+def fine_pass(
+    frames: Frames,
+    box: tuple[int, ...],
+    scene: Scene,
+    bg: Background2D | None,
+    coarse: PassResult,
+    cfg: LabelerConfig,
+) -> PassResult:
+    """Step 6: every stage at full resolution on the crop `box` (x0, y0, x1, y1)."""
+    f = frames.full
+    K = f.intrinsics
+    x0, y0, x1, y1 = box
+    crop = np.s_[y0:y1, x0:x1]
+    view = View(
+        np.ascontiguousarray(f.color[crop]),
+        np.ascontiguousarray(f.depth[crop]),
+        K.cropped(x0, y0, x1, y1),
+        image_px=K.width * K.height,
+        glob=None if coarse.r2 is None else coarse.r2.glob,
+    )
+    roi_full = project_roi(scene.model, f.T_world_camera, K, scene.T_corr)
+    view.roi = None if roi_full is None else roi_full[crop]
+    if bg is not None:
+        warp = bg.registration[0]
+        A, t = warp[:, :2], warp[:, 2]
+        view.background = (bg.color, bg.depth)
+        view.M = np.hstack([A, (A @ np.array([x0, y0], np.float32) + t)[:, None]]).astype(
+            np.float32
+        )
+        view.unseen = None if bg.unseen is None else bg.unseen[crop]
+    return run_pass(view, scene, cfg)
+
+
+def single_pipeline_masks(
+    coarse: PassResult, step: int, H: int, W: int, cfg: LabelerConfig
+) -> tuple[np.ndarray | None, np.ndarray]:
+    """Each pipeline alone (for benchmarks): its coarse mask cleaned as at full resolution."""
+    min_h = int(cfg.pipeline2d.min_component_frac * H * W / (step * step))
+    mask2d = None
+    if coarse.r2 is not None:
+        m2 = coarse.r2.score > 1.0
+        if coarse.roi is not None:
+            m2 &= coarse.roi
+        m2 = clean_mask(m2, cfg.pipeline2d.open_px, cfg.pipeline2d.close_px, min_h)
+        mask2d = upsample(m2, H, W, step)
+    m3 = clean_mask(coarse.r3.mask, cfg.pipeline3d.open_px, cfg.pipeline3d.close_px, min_h)
+    return mask2d, upsample(m3, H, W, step)
+
+
+# ---- the whole label ------------------------------------------------------------------------
 
 
 def label_frame(
@@ -314,225 +330,135 @@ def label_frame(
     Label.mask2d / mask3d (each pipeline alone, for benchmarks). objects: how many objects
     the round placed (the mask may have that many components).
 
-    Coarse to fine: every stage runs once on the frame subsampled by 2 (which also measures
-    the frame-wide statistics: gain, thresholds, noise), then again at full resolution on
-    the crop around what the coarse pass found, so that full-resolution work is spent where
-    the object is."""
+    Coarse to fine: every stage runs once on the frame subsampled by `fuse.coarse_step`
+    (which also measures the frame-wide statistics: gain, thresholds, noise), then again at
+    full resolution on the crop around what the coarse pass found, so that full-resolution
+    work is spent where the object is."""
     cfg = config or LabelerConfig()
-    t0 = time.perf_counter()
-    timing: dict[str, float] = {}
+    clock = _Clock()
     stats: dict[str, Any] = {}
     bad = check_inputs(frame, background_frame)
     if bad is not None:
-        return _rejected(bad, stats, timing)
+        return _rejected(bad, stats, clock.ms)
     assert frame.T_world_camera is not None
     K = frame.intrinsics
     H, W = K.height, K.width
-    st = st0 = max(int(cfg.fuse.coarse_step), 1)
-    Kh = _sub(K, st)
-    color_h = np.ascontiguousarray(frame.color[::st, ::st])
-    depth_h = np.ascontiguousarray(frame.depth[::st, ::st])
-    frame_h = RGBDFrame(color_h, depth_h, Kh, frame.T_world_camera)
     model = background_model
-    icp_frame = None
-    if st > 2:  # ICP points from every 2nd pixel, built only if ICP runs
-        icp_frame = _LazyFrame(frame, 2)
-    a3 = align3d(frame_h, model, cfg.pipeline3d, icp_frame=icp_frame)
-    timing["align3d"] = (time.perf_counter() - t0) * 1000
+    frames = Frames.of(frame, max(int(cfg.fuse.coarse_step), 1))
 
-    def icp_failed(a: Any) -> Label:
+    def icp_failed(a: Aligned3D) -> Label:
         r3 = decide3d(a, model, cfg.pipeline3d, _noise(cfg, None))
         stats["pipeline3d"] = r3.stats
-        m = _up(r3.mask, H, W, st).astype(np.uint8)
+        m = upsample(r3.mask, H, W, frames.step).astype(np.uint8)
         return _rejected(
-            a.failure, stats, timing, mask=m, confidence=np.zeros_like(m), mask3d=m > 0
+            a.failure, stats, clock.ms, mask=m, confidence=np.zeros_like(m), mask3d=m > 0
         )
 
+    # step 2: align
+    a3 = frames.align(model, cfg)
+    clock.since("align3d", clock.t0)
     if a3.failure is not None:
         return icp_failed(a3)
+    # step 3: register
     registration = None
     if background_frame is not None:
-        tr = time.perf_counter()
-        registration = register_ecc(gray(frame.color), gray(background_frame.color), cfg.pipeline2d)
-        timing["register"] = (time.perf_counter() - tr) * 1000
-        warp, _, ok, _ = registration
-        shift = float(np.hypot(warp[0, 2], warp[1, 2]))
-        if (
-            not a3.stats.get("icp_ran")
-            and cfg.pipeline3d.icp == "auto"
-            and (not ok or shift > cfg.pipeline3d.icp_trigger_shift_px)
-        ):
-            # the 3D residual can miss a workcell that slid along its big surfaces; the
-            # image registration cannot: a large shift means the background moved
-            a3 = align3d(frame_h, model, cfg.pipeline3d, force_icp=True, icp_frame=icp_frame)
+        t = time.perf_counter()
+        registration = register(frame, background_frame, cfg)
+        clock.since("register", t)
+        if shift_forces_icp(a3, registration, cfg):
+            a3 = frames.align(model, cfg, force_icp=True)
             if a3.failure is not None:
                 return icp_failed(a3)
     T_corr = a3.T_correction
     moved = float(np.linalg.norm(T_corr[:3, 3]))
     stats["background_moved_m"] = round(moved, 4)
-    bg_full: tuple[np.ndarray, np.ndarray] | None = None
-    unseen = None
-    compensated = False
+    # step 4: the background 2D compares against, and the depth noise
+    bg = None
     if background_frame is not None:
-        bg_full = (background_frame.color, background_frame.depth)
-        if moved > cfg.fuse.moved_m:
-            tc = time.perf_counter()
-            c, d, unseen = compensate_background(background_frame, frame, model, T_corr)
-            bg_full = (c, d)
-            compensated = True
-            registration = register_ecc(gray(frame.color), gray(c), cfg.pipeline2d)
-            timing["compensate"] = (time.perf_counter() - tc) * 1000
-    # depth noise, measured against the (motion-compensated) background frame
-    noise_b = None
-    if bg_full is not None:
-        b, n = measure_depth_noise(frame.depth, bg_full[1])
-        noise_b = b if n >= 200 and b > 0 else None
-    noise = _noise(cfg, noise_b)
+        assert registration is not None
+        bg = background_for_2d(frames, background_frame, model, T_corr, registration, cfg, clock)
+    noise = measured_noise(frame, bg, cfg)
     stats["depth_noise_b"] = round(noise[1], 6)
-    reg_stats = None
-    warp = np.eye(2, 3, dtype=np.float32)
-    if registration is not None:
-        warp, cc, ok, note = registration
-        reg_stats = {
-            "registered": ok,
-            "ecc_cc": cc,
-            "shift_px": [round(float(warp[0, 2]), 2), round(float(warp[1, 2]), 2)],
-            "note": note,
-            "compensated_motion": compensated,
-        }
-    ctx = {
-        "model": model,
-        "T_model_camera": model.T_workcell_world @ frame.T_world_camera,
-        "T_world_camera": frame.T_world_camera,
-        "T_corr": T_corr,
-        "stats3d": a3.stats,
-        "noise": noise,
-        "compensated": compensated,
-        "moved": moved,
-        "registration": reg_stats,
-    }
+    scene = Scene(
+        model, frame.T_world_camera, T_corr, a3.stats, noise,
+        compensated=bg is not None and bg.compensated, moved=moved,
+        registration=registration_stats(bg),
+    )  # fmt: skip
     if background_frame is None and cfg.require_background_frame:
         r3 = decide3d(
-            align_view(frame.depth, K, ctx["T_model_camera"], model, T_corr, a3.stats),
+            align_view(frame.depth, K, scene.T_model_camera, model, T_corr, a3.stats),
             model, cfg.pipeline3d, noise,
         )  # fmt: skip
         stats["pipeline3d"] = r3.stats
         m = r3.mask.astype(np.uint8)
         return _rejected(
             "the background frame of this viewpoint is missing; only the 3D pipeline ran",
-            stats, timing, mask=m, confidence=np.zeros_like(m), mask3d=r3.mask,
+            stats, clock.ms, mask=m, confidence=np.zeros_like(m), mask3d=r3.mask,
         )  # fmt: skip
 
-    # ---- coarse pass: the frame subsampled by st -------------------------------------------
-    tp = time.perf_counter()
-    A, t = warp[:, :2], warp[:, 2]
-
-    def coarse_pass(step: int, aligned: Any) -> _Pass:
-        Ks = _sub(K, step)
-        cs = color_h if step == st0 else np.ascontiguousarray(frame.color[::step, ::step])
-        ds = depth_h if step == st0 else np.ascontiguousarray(frame.depth[::step, ::step])
-        bgs = Ms = None
-        if bg_full is not None:
-            bgs = (
-                np.ascontiguousarray(bg_full[0][::step, ::step]),
-                np.ascontiguousarray(bg_full[1][::step, ::step]),
-            )
-            Ms = np.hstack([A, (t / step)[:, None]]).astype(np.float32)
-            if np.abs(Ms - np.eye(2, 3, dtype=np.float32)).max() < 1e-3:
-                Ms = None
-        us = None if unseen is None else np.ascontiguousarray(unseen[::step, ::step])
-        return _run_pass(
-            cs, ds, Ks, bgs, Ms, ctx, _coarse_config(cfg), unseen=us,
-            image_px=(H * W) // (step * step), with_stability=False, coarse=True,
-            aligned=aligned,
-        )  # fmt: skip
-
-    coarse = coarse_pass(st, a3)
-    if not coarse.fused.mask.any() and st > 2:
+    # step 5: coarse pass
+    t = time.perf_counter()
+    step = frames.step
+    coarse = coarse_pass(frames, step, scene, bg, cfg, a3)
+    if not coarse.fused.mask.any() and step > 2:
         # nothing at this step: a 2 px sliver of a thin object seen edge-on can fall between
         # the sampled rows; look again at step 2 before calling the frame empty
-        st = 2
-        coarse = coarse_pass(st, None)
+        step = 2
+        coarse = coarse_pass(frames, step, scene, bg, cfg, None)
         stats["coarse_retry"] = True
-    timing["coarse"] = (time.perf_counter() - tp) * 1000
-    # each pipeline alone, outside the crop: its coarse mask cleaned as at full resolution
+    clock.since("coarse", t)
     mask2d = mask3d = None
     if single_masks:
-        min_h = int(cfg.pipeline2d.min_component_frac * H * W / (st * st))
-        if coarse.r2 is not None:
-            m2 = coarse.r2.score > 1.0
-            if coarse.roi is not None:
-                m2 &= coarse.roi
-            m2 = clean_mask(m2, cfg.pipeline2d.open_px, cfg.pipeline2d.close_px, min_h)
-            mask2d = _up(m2, H, W, st)
-        m3 = clean_mask(coarse.r3.mask, cfg.pipeline3d.open_px, cfg.pipeline3d.close_px, min_h)
-        mask3d = _up(m3, H, W, st)
+        mask2d, mask3d = single_pipeline_masks(coarse, step, H, W, cfg)
+
+    # step 6: fine pass
     mask = np.zeros((H, W), bool)
     conf = np.zeros((H, W), np.uint8)
-
-    # ---- fine pass: full resolution on the crop around the coarse result ------------------
-    cand = coarse.fused.mask
-    if cand.any():
-        tf = time.perf_counter()
-        m = cfg.fuse.crop_margin_px
-        ys, xs = np.nonzero(cand)
-        y0, y1 = max(st * int(ys.min()) - m, 0), min(st * int(ys.max()) + st + m, H)
-        x0, x1 = max(st * int(xs.min()) - m, 0), min(st * int(xs.max()) + st + m, W)
-        Kc = _crop(K, x0, y0, x1, y1)
-        color_c = np.ascontiguousarray(frame.color[y0:y1, x0:x1])
-        depth_c = np.ascontiguousarray(frame.depth[y0:y1, x0:x1])
-        M_c = np.hstack([A, (A @ np.array([x0, y0], np.float32) + t)[:, None]]).astype(np.float32)
-        roi_full = project_roi(model, frame.T_world_camera, K, T_corr)
-        roi_c = None if roi_full is None else roi_full[y0:y1, x0:x1]
-        fine = _run_pass(
-            color_c, depth_c, Kc, bg_full, M_c if bg_full is not None else None, ctx, cfg,
-            glob=None if coarse.r2 is None else coarse.r2.glob,
-            unseen=None if unseen is None else unseen[y0:y1, x0:x1],
-            roi=roi_c, image_px=H * W,
-        )  # fmt: skip
-        mask[y0:y1, x0:x1] = fine.fused.mask
-        conf[y0:y1, x0:x1] = fine.fused.confidence
+    fine = None
+    if coarse.fused.mask.any():
+        t = time.perf_counter()
+        box = crop_box(coarse.fused.mask, step, cfg.fuse.crop_margin_px, H, W)
+        fine = fine_pass(frames, box, scene, bg, coarse, cfg)
+        x0, y0, x1, y1 = box
+        crop = np.s_[y0:y1, x0:x1]
+        mask[crop] = fine.fused.mask
+        conf[crop] = fine.fused.confidence
         if mask3d is not None:
-            mask3d[y0:y1, x0:x1] = fine.r3.mask
+            mask3d[crop] = fine.r3.mask
         if mask2d is not None and fine.r2 is not None:
-            mask2d[y0:y1, x0:x1] = fine.r2.mask
-        timing["fine"] = (time.perf_counter() - tf) * 1000
+            mask2d[crop] = fine.r2.mask
+        clock.since("fine", t)
         stats["crop"] = [x0, y0, x1, y1]
-        result = fine
+    result = fine or coarse
+    stats["pipeline3d"] = result.r3.stats
+    if result.r2 is not None:
+        stats["pipeline2d"] = result.r2.stats
+
+    # step 7: quality
+    t = time.perf_counter()
+    if fine is not None:
+        quality, reason, qstats = score_frame(
+            fine.fused.mask, fine.fused.confidence, fine.r2, fine.r3, cfg.quality,
+            fine.fused.stats["components"], fine.fused.stats.get("stability"),
+            image_px=H * W, objects=objects,
+        )  # fmt: skip
     else:
-        result = coarse
-    r2, r3, fused = result.r2, result.r3, result.fused
-    stats["pipeline3d"] = r3.stats
-    if r2 is not None:
-        stats["pipeline2d"] = r2.stats
-    t4 = time.perf_counter()
-    quality, reason, qstats = score_frame(
-        fused.mask if result is not coarse else mask, fused.confidence if result is not coarse else conf,
-        r2 if result is not coarse else None, r3 if result is not coarse else _empty3(H, W),
-        cfg.quality, fused.stats["components"], fused.stats.get("stability"), image_px=H * W,
-        objects=objects,
-    )  # fmt: skip
-    timing["quality"] = (time.perf_counter() - t4) * 1000
-    if r2 is not None:
-        v = r3.valid
-        a, b2 = r2.mask & v, r3.mask & v
-        u = int((a | b2).sum())
-        stats["agreement_iou"] = round(int((a & b2).sum()) / u, 4) if u else 1.0
+        quality, reason, qstats = score_frame(
+            mask, conf, None, _empty3(H, W), cfg.quality, coarse.fused.stats["components"],
+            coarse.fused.stats.get("stability"), image_px=H * W, objects=objects,
+        )  # fmt: skip
+    clock.since("quality", t)
+    if result.r2 is not None:
+        v = result.r3.valid
+        a, b = result.r2.mask & v, result.r3.mask & v
+        u = int((a | b).sum())
+        stats["agreement_iou"] = round(int((a & b).sum()) / u, 4) if u else 1.0
     stats["quality"] = qstats
-    stats["fuse"] = fused.stats
-    timing["total"] = (time.perf_counter() - t0) * 1000
-    timing = {k: round(v, 2) for k, v in timing.items()}
+    stats["fuse"] = result.fused.stats
     return Label(
-        mask.astype(np.uint8),
-        conf,
-        reason is None,
-        round(quality, 4),
-        reason,
-        stats,
-        timing,
-        mask2d=mask2d,
-        mask3d=mask3d,
-    )
+        mask.astype(np.uint8), conf, reason is None, round(quality, 4), reason, stats,
+        clock.done(), mask2d=mask2d, mask3d=mask3d,
+    )  # fmt: skip
 
 
 def _empty3(H: int, W: int) -> Result3D:

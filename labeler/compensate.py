@@ -1,0 +1,106 @@
+"""Motion compensation of the background frame: after ICP found that the workcell moved,
+re-project the background frame along that motion so the 2D pipeline compares like with
+like (an image warp cannot model the parallax of a 3D motion)."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from labeler.background import BackgroundModel
+from labeler.pipeline3d import camera_points
+from robot_io.poses import invert
+from robot_io.types import RGBDFrame
+
+
+def compensate_background(
+    background: RGBDFrame, frame: RGBDFrame, model: BackgroundModel, T_corr: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The background frame as it would look after the workcell moved by the ICP correction
+    (T_corr maps the frame's points onto the model, so the workcell moved by inv(T_corr)):
+    each background pixel's point is moved and projected into the frame's camera; the
+    background image is resampled along that flow (backward map x - flow(x)). Returns the
+    color, the depth and (H, W) bool `unseen`: frame pixels no background point maps to."""
+    K = background.intrinsics
+    H, W = K.height, K.width
+    cam, idx, _ = camera_points(background.depth, K)
+    T = (
+        invert(frame.T_world_camera)
+        @ model.T_world_workcell
+        @ invert(T_corr)
+        @ model.T_workcell_world
+        @ background.T_world_camera
+    )
+    p = cv2.transform(cam, T[:3].astype(np.float32)).reshape(-1, 3)
+    p[:, 2] = np.maximum(p[:, 2], 1e-6)
+    uv = K.project(p)
+    u, v = uv[:, 0], uv[:, 1]
+    vv, uu = np.divmod(idx, W)
+    flow = np.zeros((H * W, 2), np.float32)
+    flow[idx, 0] = u - uu
+    flow[idx, 1] = v - vv
+    wgt = np.zeros(H * W, np.float32)
+    wgt[idx] = 1.0
+    newz = np.zeros(H * W, np.float32)
+    newz[idx] = p[:, 2]
+    # fill the flow into depth holes: normalised box filter at quarter resolution
+    fl = flow.reshape(H, W, 2)
+    wg = wgt.reshape(H, W)
+    small = (W // 4, H // 4)
+    fs = cv2.resize(fl * wg[..., None], small, interpolation=cv2.INTER_AREA)
+    ws = cv2.resize(wg, small, interpolation=cv2.INTER_AREA)
+    fs = cv2.blur(fs, (9, 9))
+    ws = cv2.blur(ws, (9, 9))
+    filled = cv2.resize(
+        fs / np.maximum(ws, 1e-3)[..., None], (W, H), interpolation=cv2.INTER_LINEAR
+    )
+    fl = np.where(wg[..., None] > 0, fl, filled)
+    gu, gv = np.meshgrid(np.arange(W, dtype=np.float32), np.arange(H, dtype=np.float32))
+    # backward map: the source x' of frame pixel x solves x' + flow(x') = x; two fixed-point
+    # steps (the flow varies fast on surfaces seen at a grazing angle)
+    fl = np.ascontiguousarray(fl, np.float32)
+    map_x = gu - fl[..., 0]
+    map_y = gv - fl[..., 1]
+    for _ in range(2):
+        f2 = cv2.remap(fl, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        map_x = gu - f2[..., 0]
+        map_y = gv - f2[..., 1]
+    color = cv2.remap(
+        background.color, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE
+    )
+    depth = cv2.remap(
+        newz.reshape(H, W),
+        map_x,
+        map_y,
+        cv2.INTER_NEAREST,
+        borderMode=cv2.BORDER_CONSTANT,
+        borderValue=0,
+    )
+    # frame pixels no background point lands on (surfaces the background frame never saw,
+    # uncovered by the motion): the background image says nothing about them
+    covered = np.zeros(H * W, np.uint8)
+    u0 = np.floor(u).astype(np.int32)
+    v0 = np.floor(v).astype(np.int32)
+    for du in (0, 1):  # splat each point on the 2 x 2 pixels around it
+        for dv in (0, 1):
+            ui, vi = u0 + du, v0 + dv
+            inside = (ui >= 0) & (ui < W) & (vi >= 0) & (vi < H)
+            covered[vi[inside] * W + ui[inside]] = 1
+    covered = cv2.morphologyEx(covered.reshape(H, W), cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8))
+    # where the background itself had no depth, there was no point to move: not "unseen"
+    covered |= (background.depth == 0).astype(np.uint8)
+    unseen = 1 - covered
+    # next to depth discontinuities the flow of the near and the far side differ and the
+    # backward map mixes them: no reliable background there either
+    dz = depth.copy()
+    dz[dz == 0] = np.nan
+    jump = np.zeros((H, W), np.uint8)
+    tol = 0.015 + 0.02 * np.nan_to_num(dz, nan=0.0)
+    jx = np.abs(np.diff(dz, axis=1)) > tol[:, 1:]
+    jy = np.abs(np.diff(dz, axis=0)) > tol[1:]
+    jump[:, 1:] |= jx
+    jump[:, :-1] |= jx
+    jump[1:] |= jy
+    jump[:-1] |= jy
+    unseen = cv2.dilate(unseen | jump, np.ones((3, 3), np.uint8)) > 0
+    return color, depth, unseen
