@@ -97,11 +97,13 @@ def child_speed(session: str, frames: int, reference_frames: int) -> dict[str, A
     from labeler.config import LabelerConfig, config_hash
     from labeler.label import label_frame
     from labeler.run import input_hashes, write_label
+    from labeler.session_backgrounds import SessionBackgrounds
 
     s = Session.open(Path(session))
     cfg = LabelerConfig()
     t = time.perf_counter()
     model = load_background_model(s, cfg, use_cache=False)
+    bgs = SessionBackgrounds(s, cfg, model=model)
     model_s = time.perf_counter() - t
     t = time.perf_counter()
     tree = cKDTree(model.points)
@@ -130,7 +132,7 @@ def child_speed(session: str, frames: int, reference_frames: int) -> dict[str, A
         stages.setdefault("label_frame", []).append((t2 - t1) * 1000)
         whole.append((t2 - t0) * 1000)
         icp += bool(label.stats.get("pipeline3d", {}).get("icp_ran"))
-        prov = {"config_hash": config_hash(cfg), "inputs": input_hashes(s, c, model)}
+        prov = {"config_hash": config_hash(cfg), "inputs": input_hashes(s, c, bgs)}
         t3 = time.perf_counter()
         write_label(s, c, label, out, prov)
         write.append((time.perf_counter() - t3) * 1000)

@@ -187,6 +187,26 @@ class Session:
         return bool(self.meta.get("simulated", False))
 
     @property
+    def workcell_pose(self) -> np.ndarray | None:
+        """(4, 4) T_world_workcell, or None when the session does not know where its workcell
+        is (imported frames without a workcell pose)."""
+        T = self.meta.get("workcell", {}).get("T_world_workcell")
+        if T is None:
+            return None
+        T = np.asarray(T, dtype=np.float64)
+        if T.shape != (4, 4):
+            raise SessionError(f"{self.path}/session.json: workcell T_world_workcell is not 4x4")
+        return T
+
+    @property
+    def camera_poses_known(self) -> bool:
+        """False when the captures' T_world_camera are placeholders (identity), as for
+        imported frames without poses: then every view is its own world."""
+        if "camera_poses" in self.meta:
+            return bool(self.meta["camera_poses"])
+        return bool(self.meta.get("source", {}).get("poses_known", True))
+
+    @property
     def T_tool_camera(self) -> np.ndarray:
         return np.array(self.meta["T_tool_camera"], dtype=np.float64)
 

@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
 
 from datasets.atomic import atomic_write_bytes, sha256_file
@@ -51,6 +52,22 @@ class BackgroundModel:
     sha256: str
     _icp_target: Any = field(default=None, repr=False, compare=False)
     _icp_voxel: float = field(default=0.0, repr=False, compare=False)
+
+    @property
+    def interior_from_background(self) -> bool:
+        """The interior box was derived from the background frames (no workcell pose): the
+        workcell's image is then the background's own surface (labeler.roi.surface_roi),
+        not the box's projection."""
+        return self.source.get("interior_from") == "background"
+
+    def icp_trigger(self, cfg: Any) -> float:
+        """The background residual above which a frame's background evidently moved:
+        icp_trigger_factor x the largest residual of the background frames against their own
+        model (measured when the model was fused), else the configured icp_trigger_m."""
+        measured = self.source.get("background_residual_m")
+        if measured is None:
+            return float(cfg.icp_trigger_m)
+        return float(cfg.icp_trigger_factor) * float(max(measured))
 
     @property
     def T_workcell_world(self) -> np.ndarray:
@@ -115,12 +132,14 @@ class BackgroundModel:
             raise LabelError(f"{name}: not a readable background model cache ({e})") from None
 
 
-# ---- boxes ----------------------------------------------------------------------------------
+# ---- the interior ----------------------------------------------------------------------------
 
 
-def interior_box(session_meta: dict[str, Any], config: LabelerConfig) -> np.ndarray:
+def interior_box(session_meta: dict[str, Any], config: LabelerConfig) -> np.ndarray | None:
     """(2, 3) interior box in workcell coordinates: config.interior, else session.json's
-    workcell size (robolabel workcell frame: origin at the center of the interior floor)."""
+    workcell size (robolabel workcell frame: origin at the center of the interior floor)
+    when the session knows the workcell's pose; None when neither says (the interior is then
+    derived from the data: `surface_interior`, `model_interior`)."""
     if config.interior is not None:
         box = np.asarray(config.interior, np.float64)
         if box.shape != (2, 3) or np.any(box[1] <= box[0]):
@@ -130,13 +149,30 @@ def interior_box(session_meta: dict[str, Any], config: LabelerConfig) -> np.ndar
             )
         return box
     wc = session_meta.get("workcell", {})
+    if wc.get("T_world_workcell") is None or wc.get("size") is None:
+        return None
     try:
         w, d, h = (float(s) for s in wc["size"])
-    except (KeyError, TypeError, ValueError):
+    except (TypeError, ValueError):
         raise LabelError(
-            "session.json workcell has no size [w, d, h]; give `interior` in the labeler config"
+            f"session.json workcell size must be [w, d, h] in m, got {wc['size']!r}"
         ) from None
     return np.array([[-w / 2, -d / 2, 0.0], [w / 2, d / 2, h]])
+
+
+def surface_interior(surface_points: list[np.ndarray], config: LabelerConfig) -> np.ndarray:
+    """(2, 3): the box around the background surface the cameras look at ((N, 3) points per
+    view, model frame; see labeler.roi.surface_roi), robust to stray points (0.5 and 99.5
+    percentiles), grown by pipeline3d.surface_box_margin_m."""
+    pts = np.concatenate([p for p in surface_points if len(p)] or [np.zeros((0, 3))])
+    if len(pts) < 100:
+        raise LabelError(
+            "the background frames show no surface to bound the workcell by (fewer than 100 "
+            "points with depth under the image center); give the workcell pose or a model"
+        )
+    lo, hi = np.percentile(pts, [0.5, 99.5], axis=0)
+    m = config.pipeline3d.surface_box_margin_m
+    return np.array([lo - m, hi + m])
 
 
 def keep_box(interior: np.ndarray, config: LabelerConfig) -> np.ndarray:
@@ -166,12 +202,15 @@ def _finish(
     kb = keep_box(interior, config)
     lo = interior[0] - c3.field_margin_m
     hi = interior[1] + c3.field_margin_m
-    field_ = DistanceField.build(points, lo, hi, c3.field_voxel_m, c3.field_clamp_m)
+    voxel = field_voxel(lo, hi, c3.field_voxel_m)
+    if voxel != c3.field_voxel_m:
+        source["field_voxel_m"] = voxel
+    field_ = DistanceField.build(points, lo, hi, voxel, c3.field_clamp_m)
     h = hashlib.sha256()
     h.update(np.ascontiguousarray(points, np.float32).tobytes())
     h.update(np.ascontiguousarray(T_world_workcell, np.float64).tobytes())
     h.update(kb.tobytes())
-    h.update(canonical_json([c3.field_voxel_m, c3.field_clamp_m, c3.field_margin_m]).encode())
+    h.update(canonical_json([voxel, c3.field_clamp_m, c3.field_margin_m]).encode())
     return BackgroundModel(
         points,
         np.asarray(T_world_workcell, np.float64),
@@ -183,11 +222,26 @@ def _finish(
     )
 
 
+MAX_FIELD_VOXELS = 14_000_000  # ~14 MB of uint8 steps; DistanceField refuses 16M
+
+
+def field_voxel(lo: np.ndarray, hi: np.ndarray, voxel: float) -> float:
+    """The configured field voxel, raised (in 0.1 mm steps) until the box [lo, hi] fits in
+    MAX_FIELD_VOXELS (a camera-frame box around a whole tote seen from 0.8 m is ~0.1 m^3)."""
+    n = float(np.prod(np.ceil((hi - lo) / voxel) + 2))
+    if n <= MAX_FIELD_VOXELS:
+        return voxel
+    v = voxel * (n / MAX_FIELD_VOXELS) ** (1 / 3)
+    while np.prod(np.ceil((hi - lo) / v) + 2) > MAX_FIELD_VOXELS:
+        v *= 1.01
+    return float(np.ceil(v * 1e4) / 1e4)
+
+
 # ---- from a pre-scanned model -----------------------------------------------------------
 
 
 def load_model_file(
-    path: Path, T_world_workcell: np.ndarray, interior: np.ndarray, config: LabelerConfig
+    path: Path, T_world_workcell: np.ndarray, interior: np.ndarray | None, config: LabelerConfig
 ) -> BackgroundModel:
     """A pre-scanned point cloud (.ply/.pcd/.xyz, in workcell coordinates)."""
     import open3d as o3d
@@ -200,6 +254,12 @@ def load_model_file(
     if len(pts) == 0:
         raise LabelError(f"{path}: expected a point cloud with points, read none")
     source = {"kind": "file", "path": str(path), "file_sha256": sha256_file(path)}
+    if interior is None:
+        raise LabelError(
+            f"{path}: the interior of the model's workcell is unknown; give `interior` in the "
+            "labeler config"
+        )
+    source["interior_from"] = "config" if config.interior is not None else "workcell"
     return _finish(pts, T_world_workcell, interior, config, source)
 
 
@@ -224,11 +284,35 @@ def fuse_points(
     return sums[keep] / counts[keep, None]
 
 
-def session_cache_key(session: Session, config: LabelerConfig) -> str:
+def frame_cloud(
+    depth: np.ndarray, K: Any, T_model_camera: np.ndarray, stride: int = 1,
+    where: np.ndarray | None = None,
+) -> np.ndarray:  # fmt: skip
+    """(N, 3) float64 model-frame points of every `stride`-th valid-depth pixel (and only
+    where `where`, an (H, W) bool, is set); lens distortion removed."""
+    d = depth[::stride, ::stride]
+    ok = d > 0
+    if where is not None:
+        ok &= where[::stride, ::stride]
+    v, u = np.nonzero(ok)
+    z = d[v, u].astype(np.float64)
+    xy = K.normalized()[v * stride, u * stride]
+    pc = np.column_stack([xy[:, 0] * z, xy[:, 1] * z, z])
+    return pc @ T_model_camera[:3, :3].T + T_model_camera[:3, 3]
+
+
+def _model_inputs(session: Session, views: list[int] | None) -> list[Any]:
+    captures = session.captures(BACKGROUND)
+    if views is not None:
+        captures = [c for c in captures if c.view in views]
+    return captures
+
+
+def session_cache_key(session: Session, config: LabelerConfig, view: int | None = None) -> str:
     c3 = config.pipeline3d
     inputs = [
         (c.view, c.sha256.get("color", ""), c.sha256.get("depth", ""), c.T_world_camera.tolist())
-        for c in session.captures(BACKGROUND)
+        for c in _model_inputs(session, None if view is None else [view])
     ]
     blob = canonical_json(
         {
@@ -239,65 +323,115 @@ def session_cache_key(session: Session, config: LabelerConfig) -> str:
             "field": [c3.field_voxel_m, c3.field_clamp_m, c3.field_margin_m],
             "interior": config.interior,
             "margins": [c3.interior_margin_m, config.open_faces_margin_m],
+            "surface_box_margin_m": c3.surface_box_margin_m,
         }
     )
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
-def build_from_session(session: Session, config: LabelerConfig, stride: int = 1) -> BackgroundModel:
-    """Fuse all background frames of a session (points of every `stride`-th pixel)."""
-    captures = session.captures(BACKGROUND)
+def build_from_session(
+    session: Session, config: LabelerConfig, stride: int = 1, view: int | None = None
+) -> BackgroundModel:
+    """Fuse the background frames of a session (points of every `stride`-th pixel): all of
+    them in the workcell frame (or the world frame when the workcell's pose is unknown), or,
+    with `view`, that view's frame alone (a session without camera poses: each view is its
+    own world, its camera frame)."""
+    captures = _model_inputs(session, None if view is None else [view])
     if not captures:
+        where = "" if view is None else f" of view-{view:02d}"
         raise LabelError(
-            f"{session.path}: no background frames to fuse a background model from; give a "
-            "pre-scanned model (config model_file, or --model)"
+            f"{session.path}: no background frames{where} to fuse a background model from; "
+            "give a pre-scanned model (--model FILE, or config model_file)"
         )
-    T_world_workcell = workcell_pose(session)
+    T_world_workcell = session.workcell_pose
+    interior = interior_box(session.meta, config) if T_world_workcell is not None else None
+    if T_world_workcell is None:
+        T_world_workcell = np.eye(4)
     T_wc_world = invert(T_world_workcell)
-    clouds = []
+    clouds, surfaces, depths = [], [], []
     for c in captures:
         try:
             frame = session.read_frame(c)
         except SessionError as e:
             raise LabelError(f"background model: {e}") from None
-        d = frame.depth[::stride, ::stride]
-        v, u = np.nonzero(d > 0)
-        z = d[v, u].astype(np.float64)
-        xy = frame.intrinsics.normalized()[v * stride, u * stride]  # distortion removed
-        pc = np.column_stack([xy[:, 0] * z, xy[:, 1] * z, z])
+        depths.append((frame.depth, frame.intrinsics, c.T_world_camera))
         T = T_wc_world @ c.T_world_camera
-        clouds.append(pc @ T[:3, :3].T + T[:3, 3])
+        clouds.append(frame_cloud(frame.depth, frame.intrinsics, T, stride))
+        if interior is None:
+            from labeler.roi import surface_roi
+
+            roi = surface_roi(frame.depth)
+            if roi is not None:
+                surfaces.append(frame_cloud(frame.depth, frame.intrinsics, T, 2, roi))
     pts = fuse_points(clouds, config.pipeline3d.model_voxel_m)
-    source = {
+    source: dict[str, Any] = {
         "kind": "fused",
         "frames": len(captures),
         "model_voxel_m": config.pipeline3d.model_voxel_m,
+        "frame": "workcell" if session.workcell_pose is not None else "world",
     }
-    return _finish(pts, T_world_workcell, interior_box(session.meta, config), config, source)
+    if view is not None:
+        source.update(view=view, frame="camera")
+    if interior is None:
+        interior = surface_interior(surfaces, config)
+        source["interior_from"] = "background"
+    else:
+        source["interior_from"] = "config" if config.interior is not None else "workcell"
+    model = _finish(pts, T_world_workcell, interior, config, source)
+    model.source["background_residual_m"] = background_residuals(depths, model, config)
+    return model
+
+
+def background_residuals(
+    depths: list[tuple[np.ndarray, Any, np.ndarray]], model: BackgroundModel, config: LabelerConfig
+) -> list[float]:
+    """Each background frame's residual against the model fused from them ((depth, K,
+    T_world_camera) per frame; the statistic that decides ICP, on the same subsampled
+    points): what "not moved" looks like with this sensor's noise, this model's voxels and
+    this arm's repeatability."""
+    from labeler.pipeline3d import background_residual, camera_points
+
+    step = max(int(config.fuse.coarse_step), 1)
+    S = model.field.T_voxel_model
+    near = min(2.5 * config.pipeline3d.fg_distance_m, 0.9 * model.field.clamp)
+    out = []
+    for depth, K_full, T_world_camera in depths:
+        K = K_full.scaled(step)
+        cam, _, _ = camera_points(np.ascontiguousarray(depth[::step, ::step]), K)
+        T = S @ model.T_workcell_world @ T_world_camera
+        q = cv2.transform(cam, T[:3].astype(np.float32))
+        res, _ = background_residual(model.field.lookup_voxels(q), near)
+        out.append(round(float(res), 6) if np.isfinite(res) else 0.0)
+    return out
 
 
 def workcell_pose(session: Session) -> np.ndarray:
-    T = np.asarray(session.meta.get("workcell", {}).get("T_world_workcell", np.eye(4)), np.float64)
-    if T.shape != (4, 4):
-        raise LabelError(f"{session.path}/session.json: workcell T_world_workcell is not 4x4")
-    return T
+    """(4, 4) T_world_workcell; the identity (the model lives in the world frame) when the
+    session does not know it."""
+    try:
+        T = session.workcell_pose
+    except SessionError as e:
+        raise LabelError(str(e)) from None
+    return np.eye(4) if T is None else T
 
 
 def load_background_model(
-    session: Session, config: LabelerConfig, use_cache: bool = True
+    session: Session, config: LabelerConfig, use_cache: bool = True, view: int | None = None
 ) -> BackgroundModel:
     """The session's background model: config.model_file when set, else fused from the
-    background pass (cached in <session>/cache/background-<key>.npz)."""
-    T_world_workcell = workcell_pose(session)
+    background pass (cached in <session>/cache/background-<key>.npz). `view`: the model of
+    that view alone, in its camera frame (sessions without camera poses)."""
     if config.model_file:
+        T_world_workcell = workcell_pose(session)
         return load_model_file(
             Path(config.model_file), T_world_workcell, interior_box(session.meta, config), config
         )
-    key = session_cache_key(session, config)
-    path = session.path / CACHE_DIR / f"background-{key}.npz"
+    key = session_cache_key(session, config, view)
+    name = f"background-{key}.npz" if view is None else f"background-{key}-view-{view:02d}.npz"
+    path = session.path / CACHE_DIR / name
     if use_cache and path.is_file():
         return BackgroundModel.from_bytes(path.read_bytes(), str(path))
-    model = build_from_session(session, config)
+    model = build_from_session(session, config, view=view)
     model.source["cache"] = str(path.relative_to(session.path))
     if use_cache:
         atomic_write_bytes(path, model.to_bytes())

@@ -279,14 +279,16 @@ def _open_session(path: str) -> Session:
 
 
 def _session_model(session: Session, cfg: LabelerConfig, cfg_hash: str) -> Any:
-    """The session's background model: from this worker's memory, else from the session
-    cache (labeler.background builds and caches it when missing)."""
-    from labeler.background import load_background_model
+    """The session's background frames and models (SessionBackgrounds): from this worker's
+    memory, else loaded from the session cache (built and cached there when missing)."""
+    from labeler.session_backgrounds import SessionBackgrounds
 
     key = (str(session.path), cfg_hash)
     model = _MODELS.get(key)
     if model is None:
-        model = load_background_model(session, cfg)
+        model = SessionBackgrounds(session, cfg, keep_frames=4)
+        if not model.per_view:
+            model.describe()  # build or load the session-wide model now (BadInput if it fails)
         _MODELS[key] = model
         while len(_MODELS) > MODEL_CACHE:
             _MODELS.popitem(last=False)
@@ -317,8 +319,9 @@ def prepare_session(job: SessionJob) -> Prepared:
         else:
             todo.append(capture.key)
     return Prepared(
-        job.session, todo, current, model.sha256, time.perf_counter() - t0, _worker_stats()
-    )
+        job.session, todo, current, model.describe().get("sha256", "per-view"),
+        time.perf_counter() - t0, _worker_stats(),
+    )  # fmt: skip
 
 
 def label_batch(batch: Batch) -> BatchResult:
@@ -337,10 +340,9 @@ def label_batch(batch: Batch) -> BatchResult:
     model = _session_model(session, cfg, job.config_hash)
     run_dir = session.labels_root() / job.run
     outcomes: list[FrameOutcome] = []
-    backgrounds: dict[int, Any] = {}  # view -> decoded background frame, for this batch
     for pass_name, view in batch.frames:
         capture = session.get(pass_name, view)
-        result = runmod.label_capture(session, capture, model, cfg, run_dir, backgrounds)
+        result = runmod.label_capture(session, capture, model, cfg, run_dir)
         if result.bad_input is not None:  # an unreadable capture file: no label written
             if not batch.skip_bad:
                 raise BadInput(result.bad_input)

@@ -75,13 +75,23 @@ class Pipeline3DConfig:
     noise_k: float = 3.0  # ... and farther than noise_k * sigma(z) of the depth noise
     # the workcell interior box (workcell frame) grown by this is where objects may be
     interior_margin_m: float = 0.01
+    # without a workcell pose the interior is the box around the background surface the
+    # cameras look at, grown by this: how far objects may stand in front of that surface
+    # (above a tote's rim, out of a bin's opening)
+    surface_box_margin_m: float = 0.05
     # ICP: run only when the frame disagrees with the model at the arm's pose
     icp: str = "auto"  # auto, always, never
-    icp_trigger_m: float = (
-        0.0021  # mean background residual (points within 15 mm) that triggers ICP
-    )
+    # ICP runs when the frame's points sit farther from the model (mean distance of the points
+    # within 15 mm) than icp_trigger_factor x what the background frames themselves did (the
+    # background pass measures the noise and voxel quantisation of that statistic) ...
+    icp_trigger_factor: float = 1.5
+    # ... or than this, for a model that no background frame measured (a pre-scanned file)
+    icp_trigger_m: float = 0.0021
     # ... or the image registration to the background frame shifting more than this (px)
     icp_trigger_shift_px: float = 3.0
+    # when the image registration cannot tell, a failed ICP fails the frame only when the
+    # residual was this many times the trigger (evidently moved); else the arm's pose is kept
+    icp_reject_factor: float = 3.0
     icp_voxel_m: float = 0.01
     icp_max_corr_m: list[float] = field(default_factory=lambda: [0.04, 0.02, 0.008])
     icp_iterations: int = 30
@@ -114,6 +124,9 @@ class FuseConfig:
     # distance of background points)), or (background not moved) its mean chroma score is
     # at least strong_chroma
     support3d_frac: float = 0.05
+    # without a background model (2D alone): the share of a component that a colour change
+    # or a depth step must support (the rest may be brightness: the object's own shading)
+    support2d_frac: float = 0.3
     lift_min_m: float = 0.0018
     lift_factor: float = 2.2
     strong_chroma: float = 1.5

@@ -160,13 +160,36 @@ def fuse(
         )
         conf = (conf_f * 255).astype(np.uint8)
         mask, n = keep_components(raw, roi, min_area)
-        mask, n = _supported(mask, r2, r3, cfg, moved)
+        if r3.absent:
+            mask, n = _supported_2d(mask, r2, r3.valid, cfg)
+        else:
+            mask, n = _supported(mask, r2, r3, cfg, moved)
         if with_stability:
             stats["stability"] = round(stability(mask, r2, r3, roi, cfg, moved_uncompensated), 4)
     if cfg.fill_holes:
         mask = fill_holes(mask)
     conf = np.where(mask, np.maximum(conf, 1), conf).astype(np.uint8)
     return Fused(mask, conf, {"components": n, "pixels": int(mask.sum()), **stats})
+
+
+def _supported_2d(
+    mask: np.ndarray, r2: Result2D, valid: np.ndarray, cfg: FuseConfig
+) -> tuple[np.ndarray, int]:
+    """Without a 3D pipeline: keep the components that a cue shading cannot fake supports
+    (a colour change or a depth step against the background frame, on at least
+    support2d_frac of the component), or that are mostly without depth (no return)."""
+    n, lab, st, _ = cv2.connectedComponentsWithStats(mask.astype(np.uint8), connectivity=8)
+    if n <= 1:
+        return mask, 0
+    area = st[:, cv2.CC_STAT_AREA].astype(np.float64)
+    strong = np.maximum(r2.chroma_score, r2.depth_score) > 1.0
+    idx = np.flatnonzero(lab)
+    lab_i = lab.ravel()[idx]
+    n_strong = np.bincount(lab_i, weights=strong.ravel()[idx], minlength=n)
+    n_valid = np.bincount(lab_i, weights=valid.ravel()[idx], minlength=n)
+    keep = (n_strong >= cfg.support2d_frac * area) | (n_valid < 0.5 * area)
+    keep[0] = False
+    return keep[lab], int(keep.sum())
 
 
 def _supported(

@@ -6,10 +6,10 @@
 The steps, each a function below:
 1. check_inputs: a frame that cannot be labeled at all (no pose, no depth, a background
    frame of another resolution or camera) is rejected with its reason;
-2. align: the frame's points (subsampled) against the background model at the arm's pose,
-   ICP when the residual says the background moved (a refused alignment keeps the pose);
-3. register: the image registration to the background frame (ECC); a large shift forces
-   the ICP that the 3D residual missed;
+2. register: the image registration to the background frame (ECC);
+3. align: the frame's points (subsampled) against the background model at the arm's pose,
+   ICP when the residual or the registration says the background moved; an alignment ICP
+   cannot make keeps the arm's pose unless the background evidently moved;
 4. background_for_2d: after a background motion, the background frame re-projected along
    it (so 2D compares like with like), and the depth noise measured against it;
 5. coarse pass: 3D, 2D and fusion on the frame subsampled by `fuse.coarse_step`, which also
@@ -46,7 +46,7 @@ from labeler.passes import (
 from labeler.pipeline2d import gray, measure_depth_noise, register_ecc
 from labeler.pipeline3d import Aligned3D, Result3D, align3d, align_view, clean_mask, decide3d
 from labeler.quality import score_frame
-from labeler.roi import project_roi
+from labeler.roi import project_roi, surface_roi
 from robot_io.types import RGBDFrame
 
 
@@ -160,16 +160,76 @@ def register(frame: RGBDFrame, background: RGBDFrame, cfg: LabelerConfig) -> Reg
     return register_ecc(gray(frame.color), gray(background.color), cfg.pipeline2d)
 
 
-def shift_forces_icp(a3: Aligned3D, registration: Registration, cfg: LabelerConfig) -> bool:
-    """The 3D residual can miss a workcell that slid along its big surfaces; the image
-    registration cannot: a large (or failed) shift means the background moved."""
+def registration_says_moved(registration: Registration, cfg: LabelerConfig) -> bool:
+    """A large (or failed) image registration shift: the background moved."""
     warp, _, ok, _ = registration
     shift = float(np.hypot(warp[0, 2], warp[1, 2]))
-    return (
-        not a3.stats.get("icp_ran")
+    return not ok or shift > cfg.pipeline3d.icp_trigger_shift_px
+
+
+def background_evidently_moved(
+    a3: Aligned3D,
+    model: BackgroundModel,
+    registration: Registration | None,
+    background: RGBDFrame | None,
+    step: int,
+    cfg: LabelerConfig,
+) -> bool:
+    """Whether the background is evidently not where the model (at the arm's pose) says:
+    the image registration succeeded and shows a shift; or the pixels whose depth did not
+    change against the background frame (background in both) lie off the model (fewer than
+    half within fg_distance_m: the camera pose or the model is wrong); or, without a
+    background frame, the residual is icp_reject_factor times what a still background gives.
+    A registration that failed says nothing (a full tote does not correlate with the empty
+    one), and objects never make background pixels lie off the model."""
+    c3 = cfg.pipeline3d
+    if registration is not None and registration[2] and registration_says_moved(registration, cfg):
+        return True
+    if background is not None:
+        bg_z = subsample(background.depth, step).ravel()[a3.idx]
+        a, b = _noise(cfg, None)
+        thr = np.maximum(c3.fg_distance_m, c3.noise_k * (a + b * a3.z * a3.z))
+        same = (bg_z > 0) & (np.abs(a3.z - bg_z) < thr)
+        if int(same.sum()) < 100:
+            return False
+        fit = float(np.mean(a3.dist[same] < c3.fg_distance_m))
+        a3.stats["unchanged_fit"] = round(fit, 3)
+        return fit < 0.5
+    trigger = model.icp_trigger(c3)
+    return a3.stats.get("residual_m", 0.0) > c3.icp_reject_factor * trigger
+
+
+def align(
+    frames: Frames,
+    model: BackgroundModel,
+    registration: Registration | None,
+    background: RGBDFrame | None,
+    cfg: LabelerConfig,
+) -> Aligned3D:
+    """Step 3: the frame against the model at the arm's pose; ICP when the residual says the
+    background moved, or when the image registration does (the 3D residual can miss a
+    workcell that slid along its big surfaces; the image registration cannot).
+
+    ICP only when it helps: an alignment ICP cannot make (too little overlap, a view of
+    mostly one plane that cannot pin the motion down) keeps the arm's pose, unless the
+    background evidently moved (the image registration shows it, or the residual is far
+    above what a still background gives); only then does the frame fail."""
+    a3 = frames.align(model, cfg)
+    if (
+        registration is not None
+        and not a3.stats.get("icp_ran")
         and cfg.pipeline3d.icp == "auto"
-        and (not ok or shift > cfg.pipeline3d.icp_trigger_shift_px)
-    )
+        and registration_says_moved(registration, cfg)
+    ):
+        a3 = frames.align(model, cfg, force_icp=True)
+    if a3.failure is None:
+        return a3
+    if background_evidently_moved(a3, model, registration, background, frames.step, cfg):
+        return a3
+    a3.stats["icp_refused"] = a3.failure
+    a3.stats["pose_kept"] = True
+    a3.failure = None
+    return a3
 
 
 @dataclass
@@ -188,14 +248,14 @@ class Background2D:
 def background_for_2d(
     frames: Frames,
     background: RGBDFrame,
-    model: BackgroundModel,
+    model: BackgroundModel | None,
     T_corr: np.ndarray,
     registration: Registration,
     cfg: LabelerConfig,
     clock: _Clock,
 ) -> Background2D:
     moved = float(np.linalg.norm(T_corr[:3, 3]))
-    if moved <= cfg.fuse.moved_m:
+    if model is None or moved <= cfg.fuse.moved_m:
         return Background2D(background.color, background.depth, None, False, registration)
     tc = time.perf_counter()
     c, d, unseen = compensate_background(background, frames.full, model, T_corr)
@@ -236,8 +296,10 @@ def coarse_pass(
     bg: Background2D | None,
     cfg: LabelerConfig,
     aligned: Aligned3D | None,
+    roi_full: np.ndarray | None = None,
 ) -> PassResult:
-    """Step 5: every stage on the frame subsampled by `step`."""
+    """Step 5: every stage on the frame subsampled by `step`. roi_full: (H, W) bool, the
+    workcell's image (None: the projection of the model's interior box)."""
     f = frames.full
     H, W = f.intrinsics.height, f.intrinsics.width
     same = step == frames.step
@@ -246,6 +308,7 @@ def coarse_pass(
         frames.coarse.depth if same else subsample(f.depth, step),
         f.intrinsics.scaled(step),
         image_px=(H * W) // (step * step),
+        roi=None if roi_full is None else subsample(roi_full, step),
     )
     if bg is not None:
         warp = bg.registration[0]
@@ -273,6 +336,7 @@ def fine_pass(
     bg: Background2D | None,
     coarse: PassResult,
     cfg: LabelerConfig,
+    roi_full: np.ndarray | None = None,
 ) -> PassResult:
     """Step 6: every stage at full resolution on the crop `box` (x0, y0, x1, y1)."""
     f = frames.full
@@ -286,7 +350,8 @@ def fine_pass(
         image_px=K.width * K.height,
         glob=None if coarse.r2 is None else coarse.r2.glob,
     )
-    roi_full = project_roi(scene.model, f.T_world_camera, K, scene.T_corr)
+    if roi_full is None and scene.model is not None:
+        roi_full = project_roi(scene.model, f.T_world_camera, K, scene.T_corr)
     view.roi = None if roi_full is None else roi_full[crop]
     if bg is not None:
         warp = bg.registration[0]
@@ -321,12 +386,14 @@ def single_pipeline_masks(
 def label_frame(
     frame: RGBDFrame,
     background_frame: RGBDFrame | None,
-    background_model: BackgroundModel,
+    background_model: BackgroundModel | None,
     config: LabelerConfig | None = None,
     single_masks: bool = False,
     objects: int = 1,
 ) -> Label:
-    """Label one object frame; see the module docstring. single_masks: also fill
+    """Label one object frame; see the module docstring. background_model None: the 2D
+    pipeline alone (a view without a 3D background); background_frame None: the 3D pipeline
+    alone (when config.require_background_frame allows it). single_masks: also fill
     Label.mask2d / mask3d (each pipeline alone, for benchmarks). objects: how many objects
     the round placed (the mask may have that many components).
 
@@ -344,9 +411,27 @@ def label_frame(
     K = frame.intrinsics
     H, W = K.height, K.width
     model = background_model
+    stats["pipelines"] = _pipelines(model, background_frame, cfg)
+    if model is None and background_frame is None:
+        return _rejected(
+            "no background frame and no background model for this view: nothing to compare "
+            "the frame with (give a background pass or a pre-scanned model, --model)",
+            stats, clock.ms,
+        )  # fmt: skip
+    if (
+        model is not None
+        and not model.interior_from_background
+        and project_roi(model, frame.T_world_camera, K.scaled(8), np.eye(4)) is None
+    ):
+        return _rejected(
+            "the workcell lies behind the camera at this pose: check the session's "
+            "T_world_workcell and the camera pose (T_world_camera)",
+            stats, clock.ms,
+        )  # fmt: skip
     frames = Frames.of(frame, max(int(cfg.fuse.coarse_step), 1))
 
     def icp_failed(a: Aligned3D) -> Label:
+        assert model is not None and a.failure is not None
         r3 = decide3d(a, model, cfg.pipeline3d, _noise(cfg, None))
         stats["pipeline3d"] = r3.stats
         m = upsample(r3.mask, H, W, frames.step).astype(np.uint8)
@@ -354,22 +439,21 @@ def label_frame(
             a.failure, stats, clock.ms, mask=m, confidence=np.zeros_like(m), mask3d=m > 0
         )
 
-    # step 2: align
-    a3 = frames.align(model, cfg)
-    clock.since("align3d", clock.t0)
-    if a3.failure is not None:
-        return icp_failed(a3)
-    # step 3: register
+    # step 2: register
     registration = None
     if background_frame is not None:
         t = time.perf_counter()
         registration = register(frame, background_frame, cfg)
         clock.since("register", t)
-        if shift_forces_icp(a3, registration, cfg):
-            a3 = frames.align(model, cfg, force_icp=True)
-            if a3.failure is not None:
-                return icp_failed(a3)
-    T_corr = a3.T_correction
+    # step 3: align
+    a3 = None
+    if model is not None:
+        t = time.perf_counter()
+        a3 = align(frames, model, registration, background_frame, cfg)
+        clock.since("align3d", t)
+        if a3.failure is not None:
+            return icp_failed(a3)
+    T_corr = np.eye(4) if a3 is None else a3.T_correction
     moved = float(np.linalg.norm(T_corr[:3, 3]))
     stats["background_moved_m"] = round(moved, 4)
     # step 4: the background 2D compares against, and the depth noise
@@ -380,13 +464,18 @@ def label_frame(
     noise = measured_noise(frame, bg, cfg)
     stats["depth_noise_b"] = round(noise[1], 6)
     scene = Scene(
-        model, frame.T_world_camera, T_corr, a3.stats, noise,
+        model, frame.T_world_camera, T_corr, {} if a3 is None else a3.stats, noise,
         compensated=bg is not None and bg.compensated, moved=moved,
         registration=registration_stats(bg),
     )  # fmt: skip
+    roi_full = None
+    if model is None or model.interior_from_background:
+        roi_full = workcell_image(frame, background_frame)
+        stats["roi"] = {"from": "background surface", "pixels": int(roi_full.sum())}
     if background_frame is None and cfg.require_background_frame:
+        assert model is not None
         r3 = decide3d(
-            align_view(frame.depth, K, scene.T_model_camera, model, T_corr, a3.stats),
+            align_view(frame.depth, K, scene.T_model_camera, model, T_corr, scene.stats3d),
             model, cfg.pipeline3d, noise,
         )  # fmt: skip
         stats["pipeline3d"] = r3.stats
@@ -399,12 +488,12 @@ def label_frame(
     # step 5: coarse pass
     t = time.perf_counter()
     step = frames.step
-    coarse = coarse_pass(frames, step, scene, bg, cfg, a3)
+    coarse = coarse_pass(frames, step, scene, bg, cfg, a3, roi_full)
     if not coarse.fused.mask.any() and step > 2:
         # nothing at this step: a 2 px sliver of a thin object seen edge-on can fall between
         # the sampled rows; look again at step 2 before calling the frame empty
         step = 2
-        coarse = coarse_pass(frames, step, scene, bg, cfg, None)
+        coarse = coarse_pass(frames, step, scene, bg, cfg, None, roi_full)
         stats["coarse_retry"] = True
     clock.since("coarse", t)
     mask2d = mask3d = None
@@ -418,7 +507,7 @@ def label_frame(
     if coarse.fused.mask.any():
         t = time.perf_counter()
         box = crop_box(coarse.fused.mask, step, cfg.fuse.crop_margin_px, H, W)
-        fine = fine_pass(frames, box, scene, bg, coarse, cfg)
+        fine = fine_pass(frames, box, scene, bg, coarse, cfg, roi_full)
         x0, y0, x1, y1 = box
         crop = np.s_[y0:y1, x0:x1]
         mask[crop] = fine.fused.mask
@@ -430,7 +519,8 @@ def label_frame(
         clock.since("fine", t)
         stats["crop"] = [x0, y0, x1, y1]
     result = fine or coarse
-    stats["pipeline3d"] = result.r3.stats
+    if model is not None:
+        stats["pipeline3d"] = result.r3.stats
     if result.r2 is not None:
         stats["pipeline2d"] = result.r2.stats
 
@@ -448,17 +538,48 @@ def label_frame(
             coarse.fused.stats.get("stability"), image_px=H * W, objects=objects,
         )  # fmt: skip
     clock.since("quality", t)
-    if result.r2 is not None:
+    if result.r2 is not None and model is not None:
         v = result.r3.valid
         a, b = result.r2.mask & v, result.r3.mask & v
         u = int((a | b).sum())
         stats["agreement_iou"] = round(int((a & b).sum()) / u, 4) if u else 1.0
     stats["quality"] = qstats
     stats["fuse"] = result.fused.stats
+    if model is None:
+        mask3d = None
     return Label(
         mask.astype(np.uint8), conf, reason is None, round(quality, 4), reason, stats,
         clock.done(), mask2d=mask2d, mask3d=mask3d,
     )  # fmt: skip
+
+
+def _pipelines(
+    model: BackgroundModel | None, background: RGBDFrame | None, cfg: LabelerConfig
+) -> dict[str, Any]:
+    """label.json's record of which pipelines run on this frame, and why not."""
+    out: dict[str, Any] = {}
+    if model is None:
+        out["3d"] = {"ran": False, "why": "no background model for this view"}
+    else:
+        out["3d"] = {"ran": True, "model": model.source.get("kind", "?"),
+                     "frame": model.source.get("frame", "workcell")}  # fmt: skip
+    if background is None:
+        why = "no background frame of this viewpoint"
+        if cfg.require_background_frame and model is not None:
+            why += " (require_background_frame: the frame is rejected)"
+        out["2d"] = {"ran": False, "why": why}
+    else:
+        out["2d"] = {"ran": True}
+    return out
+
+
+def workcell_image(frame: RGBDFrame, background: RGBDFrame | None) -> np.ndarray:
+    """(H, W) bool: the workcell's image when no interior box bounds it: the background
+    frame's own surface (labeler.roi.surface_roi); the whole image when even that is
+    unknown (no background frame, or no surface under the image center)."""
+    H, W = frame.intrinsics.height, frame.intrinsics.width
+    roi = None if background is None else surface_roi(background.depth)
+    return np.ones((H, W), bool) if roi is None else roi
 
 
 def _empty3(H: int, W: int) -> Result3D:

@@ -30,14 +30,15 @@ from robot_io.types import Intrinsics, RGBDFrame
 class Scene:
     """What all views of one frame share.
 
-    model: the background model. T_world_camera: (4, 4) the frame's pose. T_corr: (4, 4)
+    model: the background model (None: no 3D pipeline, 2D alone). T_world_camera: (4, 4)
+    the frame's pose. T_corr: (4, 4)
     ICP correction in the model frame (identity when ICP did not run or was refused).
     stats3d: the alignment's statistics. noise: (a, b) of sigma(z) = a + b z^2 (m).
     compensated: the background frame was re-projected along a background motion.
     moved: |translation| of T_corr (m). registration: the image registration's statistics
     (None without a background frame)."""
 
-    model: BackgroundModel
+    model: BackgroundModel | None
     T_world_camera: np.ndarray
     T_corr: np.ndarray
     stats3d: dict[str, Any]
@@ -48,6 +49,7 @@ class Scene:
 
     @property
     def T_model_camera(self) -> np.ndarray:
+        assert self.model is not None
         return self.model.T_workcell_world @ self.T_world_camera
 
 
@@ -56,7 +58,8 @@ class View:
     """One view of the frame: (h, w, 3) color and (h, w) depth with their intrinsics K;
     background: the background frame's (H, W, 3) color and (H, W) depth and M, the (2, 3)
     warp from view pixels to background pixels (None = same pixels); unseen: (h, w) bool
-    pixels the background says nothing about; roi: (h, w) bool or None (computed when None);
+    pixels the background says nothing about; roi: (h, w) bool, the workcell's image (None:
+    the projection of the model's interior box, computed here);
     image_px: the whole frame's pixel count in this view's pixels; glob: frame-wide 2D
     statistics (measured on this view when None)."""
 
@@ -90,12 +93,17 @@ def run_pass(
     """pipeline3d (under the scene's alignment), pipeline2d and fuse on one view. A coarse
     pass skips what only the final masks need (cleaned single-pipeline masks)."""
     model = scene.model
-    a = aligned
-    if a is None:
-        a = align_view(view.depth, view.K, scene.T_model_camera, model, scene.T_corr, scene.stats3d)
-    r3 = decide3d(a, model, cfg.pipeline3d, scene.noise, view.image_px, make_mask=not coarse)
+    if model is None:
+        r3 = Result3D.without_model(view.depth)
+    else:
+        a = aligned
+        if a is None:
+            a = align_view(
+                view.depth, view.K, scene.T_model_camera, model, scene.T_corr, scene.stats3d
+            )
+        r3 = decide3d(a, model, cfg.pipeline3d, scene.noise, view.image_px, make_mask=not coarse)
     roi = view.roi
-    if roi is None:
+    if roi is None and model is not None and not model.interior_from_background:
         roi = project_roi(model, scene.T_world_camera, view.K, scene.T_corr)
     if view.background is None:
         return PassResult(None, r3, fuse(None, r3, roi, cfg.fuse, image_px=view.image_px), roi)

@@ -70,7 +70,11 @@ def register_ecc(
     frame_gray: np.ndarray, bg_gray: np.ndarray, cfg: Pipeline2DConfig
 ) -> tuple[np.ndarray, float, bool, str]:
     """(2, 3) warp W with bg(W x) ~ frame(x) at full resolution, the final correlation, ok,
-    and a note. Coarse to fine over cfg.ecc_levels (image widths)."""
+    and a note. Coarse to fine over cfg.ecc_levels (image widths).
+
+    Robust to what was placed: when the correlation over the whole image is low (a full
+    tote does not correlate with the empty one), the pixels that changed are masked out and
+    ECC runs again on the rest (the note says so)."""
     H, W = frame_gray.shape
     warp = np.eye(2, 3, dtype=np.float32)
     motion = MOTIONS.get(cfg.ecc_motion)
@@ -80,6 +84,8 @@ def register_ecc(
     prev_w = None
     cc = 0.0
     levels = list(cfg.ecc_levels)
+    mask = None  # (h, w) uint8 at the current level: the unchanged pixels ECC may use
+    note = ""
     for li, width in enumerate(levels):
         width = min(int(width), W)
         if li > 0:
@@ -103,11 +109,29 @@ def register_ecc(
             warp[:, 2] *= width / prev_w
         f = cv2.resize(frame_gray, (width, height), interpolation=cv2.INTER_AREA).astype(np.float32)
         b = cv2.resize(bg_gray, (width, height), interpolation=cv2.INTER_AREA).astype(np.float32)
+        if mask is not None and mask.shape != f.shape:
+            mask = cv2.resize(mask, (width, height), interpolation=cv2.INTER_NEAREST)
         try:
-            cc, warp = cv2.findTransformECC(f, b, warp, motion, criteria, None, cfg.ecc_gauss)
+            cc, warp = cv2.findTransformECC(f, b, warp, motion, criteria, mask, cfg.ecc_gauss)
         except cv2.error:
-            return np.eye(2, 3, dtype=np.float32), 0.0, False, f"ECC did not converge at {width} px"
+            if li > 0 or mask is not None:
+                return (
+                    np.eye(2, 3, dtype=np.float32),
+                    0.0,
+                    False,
+                    f"ECC did not converge at {width} px",
+                )
+            cc = 0.0
         prev_w = width
+        if li == 0 and cc < cfg.ecc_min_cc:
+            masked = _masked_ecc(f, b, motion, criteria, cfg)
+            if masked is None:
+                break
+            cc, warp, mask = masked
+            note = f"registered on the {int(mask.mean() * 100)} % of the image that did not change"
+            if not np.any(warp != np.eye(2, 3, dtype=np.float32)):
+                break
+            continue
         if li == 0 and not _improves(f, b, warp):
             # ECC maximises a correlation over the whole image, which a large placed object
             # can pull off, and finds noise-level motions when there is none: keep a warp
@@ -128,7 +152,43 @@ def register_ecc(
         )
     if cc < cfg.ecc_min_cc:
         return np.eye(2, 3, dtype=np.float32), float(cc), False, f"ECC correlation {cc:.2f} too low"
-    return warp.astype(np.float32), float(cc), True, ""
+    return warp.astype(np.float32), float(cc), True, note
+
+
+def _masked_ecc(
+    f: np.ndarray, b: np.ndarray, motion: int, criteria: tuple, cfg: Pipeline2DConfig
+) -> tuple[float, np.ndarray, np.ndarray] | None:
+    """Registration of a frame whose content changed a lot, at one pyramid level: ECC on
+    the pixels that did not change at no warp (normalised intensity difference under 3
+    robust spreads; the changed regions grown by 3 % of the width), and the warp kept only if
+    it explains more pixels than no warp does (a large change pulls ECC off). Returns (the
+    correlation over the unchanged pixels, the warp, their (h, w) uint8 mask), or None when
+    too little is left unchanged (< 20 % of the image)."""
+    fn = (f - f.mean()) / max(float(f.std()), 1e-3)
+    bn = (b - b.mean()) / max(float(b.std()), 1e-3)
+    h, w = f.shape
+    grow = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (max(w // 32, 1) * 2 + 1,) * 2)
+    d0 = np.abs(fn - bn)
+    tau = 3.0 * robust_sigma(d0.ravel())
+    mask = (1 - cv2.dilate((d0 > tau).astype(np.uint8), grow)).astype(np.uint8)
+    if mask.mean() < 0.2:
+        return None
+    eye = np.eye(2, 3, dtype=np.float32)
+    warp = eye
+    try:
+        _, found = cv2.findTransformECC(f, b, eye.copy(), motion, criteria, mask, cfg.ecc_gauss)
+        inner = (slice(h // 16, h - h // 16), slice(w // 16, w - w // 16))
+        moved = cv2.warpAffine(bn, found, (w, h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP)
+        explained = int((np.abs(fn - moved)[inner] < tau).sum())
+        if explained > 1.02 * int((d0[inner] < tau).sum()):
+            warp = found
+    except cv2.error:
+        pass
+    moved = cv2.warpAffine(bn, warp, (w, h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP)
+    m = mask > 0
+    a, c = fn[m] - fn[m].mean(), moved[m] - moved[m].mean()
+    cc = float((a * c).sum() / max(np.sqrt((a * a).sum() * (c * c).sum()), 1e-9))
+    return cc, warp, mask
 
 
 def _improves(f: np.ndarray, b: np.ndarray, warp: np.ndarray) -> bool:
@@ -141,11 +201,36 @@ def _improves(f: np.ndarray, b: np.ndarray, warp: np.ndarray) -> bool:
     return float(np.median(np.abs(fn - warped)[inner])) < float(np.median(np.abs(fn - bn)[inner]))
 
 
-def _mad_sigma(x: np.ndarray) -> float:
-    """Robust sigma (1.4826 * median absolute value) of a sample of a zero-centred quantity."""
+def robust_sigma(x: np.ndarray, k: float = 3.0, iterations: int = 5) -> float:
+    """Spread of the unchanged part of a non-negative difference sample; see robust_spread."""
+    return robust_spread(np.abs(np.asarray(x, np.float32)), k, iterations, centered=False)[1]
+
+
+def robust_spread(
+    x: np.ndarray, k: float = 3.0, iterations: int = 5, centered: bool = True
+) -> tuple[float, float]:
+    """(center, sigma) of the unchanged part of a sample that changed regions contaminate
+    heavily (a full tote: most pixels changed). Starts from the median and the MAD of all
+    values and re-estimates both from the values within k sigma (sigma clipping): the noise
+    stays, the changes far above it go. centered=False: the center is 0 (a magnitude)."""
+    x = np.asarray(x, np.float32).ravel()
     if x.size == 0:
-        return 0.0
-    return float(1.4826 * np.median(np.abs(x)))
+        return 0.0, 0.0
+    c = float(np.median(x)) if centered else 0.0
+    s = 1.4826 * float(np.median(np.abs(x - c)))
+    for _ in range(iterations):
+        if s <= 0:
+            break
+        inl = x[np.abs(x - c) < k * s]
+        if inl.size < 50:
+            break
+        c_new = float(np.median(inl)) if centered else 0.0
+        s_new = 1.4826 * float(np.median(np.abs(inl - c_new)))
+        done = abs(s_new - s) < 1e-3 * s
+        c, s = c_new, s_new
+        if done:
+            break
+    return c, s
 
 
 def measure_depth_noise(
@@ -159,8 +244,7 @@ def measure_depth_noise(
     if m.sum() < 200:
         return 0.0, int(m.sum())
     diff = (d[m] - e[m]) / (e[m] * e[m])
-    diff = diff - np.median(diff)
-    return _mad_sigma(diff) / np.sqrt(2.0), int(m.sum())
+    return robust_spread(diff)[1] / np.sqrt(2.0), int(m.sum())
 
 
 @dataclass
@@ -277,8 +361,8 @@ def pipeline2d(
         # thresholds: color_k robust spreads of this view's cues (a changed light raises them)
         sub = (slice(1, None, 4), slice(1, None, 4))
         cs, ls = chroma[sub], d[2][sub]
-        glob.sig_c = _mad_sigma(cs - np.median(cs))
-        glob.sig_v = _mad_sigma(ls - np.median(ls))
+        glob.sig_c = robust_spread(cs)[1]
+        glob.sig_v = robust_spread(ls)[1]
         glob.thr_c = max(cfg.color_k * glob.sig_c, cfg.chroma_min)
         glob.thr_v = max(cfg.color_k * glob.sig_v, cfg.value_min)
     chroma_score = chroma * np.float32(1.0 / glob.thr_c)

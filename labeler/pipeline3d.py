@@ -44,6 +44,16 @@ class Result3D:
     stats: dict[str, Any] = field(default_factory=dict)
     failure: str | None = None
     timing_ms: dict[str, float] = field(default_factory=dict)
+    absent: bool = False  # no 3D pipeline ran (no background model): evidence is all 0
+
+    @classmethod
+    def without_model(cls, depth: np.ndarray) -> Result3D:
+        """The 3D result of a view labeled without a background model: no evidence, only
+        which pixels have depth (so the fusion still knows where 2D alone must decide)."""
+        z = np.zeros(depth.shape, np.float32)
+        return cls(
+            np.zeros(depth.shape, bool), z, depth > 0, z, np.eye(4), {"ran": False}, absent=True
+        )
 
 
 @lru_cache(maxsize=8)
@@ -291,8 +301,10 @@ def align3d(
     }
     failure = None
     T_corr = np.eye(4)
-    run = cfg.icp == "always" or (cfg.icp == "auto" and (force_icp or res0 > cfg.icp_trigger_m))
-    stats["icp_forced"] = bool(force_icp and run and res0 <= cfg.icp_trigger_m)
+    trigger = model.icp_trigger(cfg)
+    stats["icp_trigger_m"] = round(trigger, 5)
+    run = cfg.icp == "always" or (cfg.icp == "auto" and (force_icp or res0 > trigger))
+    stats["icp_forced"] = bool(force_icp and run and res0 <= trigger)
     if run and len(idx):
         if icp_frame is not None:
             cam_i, _, _ = camera_points(icp_frame.depth, icp_frame.intrinsics)

@@ -75,7 +75,7 @@ def score_frame(
         agree = int((sure3 & change2).sum()) / ns if ns > 20 else 1.0
         factors["agreement"] = _ramp(agree, cfg.agreement_floor, 0.85)
         factors["registration"] = _ramp(float(r2.stats.get("ecc_cc", 0.0)), 0.5, 0.8)
-    if r3.stats.get("icp_ran") and r3.failure is None:
+    if r3.stats.get("icp_ran") and r3.failure is None and not r3.stats.get("pose_kept"):
         fit = float(r3.stats.get("icp_fitness", 0.0))
         factors["icp"] = _ramp(fit, 0.4, 0.7)
     # fragmentation: share of the mask in its largest components (one per placed object)

@@ -1,12 +1,13 @@
 """Labels runs: label the object captures of a session into <session>/labels/<run>/.
 
-    run_dir = start_run(session, run, config, model)        # run.json, refuses a config change
-    result = label_capture(session, capture, model, config, run_dir)   # idempotent per frame
+    bgs = SessionBackgrounds(session, config)                # background frames and models
+    run_dir = start_run(session, run, config, bgs)          # run.json, refuses a config change
+    result = label_capture(session, capture, bgs, config, run_dir)     # idempotent per frame
     summary = label_session(session_path, run=None, config=None)       # `robolabel label`
 
 A label is current when its label.json names the same config hash and the same input
-hashes (frame and background sha256 from the journal, background model sha256); such a
-frame is skipped. mask.png and confidence.png are written first and label.json last, each
+hashes (frame and background sha256 from the journal, the background model's digest); such
+a frame is skipped. mask.png and confidence.png are written first and label.json last, each
 atomically, so a killed run leaves whole labels or none. Captures and other runs are never
 touched. The batch relabeler (labeler.batch) calls the same functions.
 """
@@ -27,10 +28,10 @@ import numpy as np
 from datasets.atomic import atomic_write_json, write_png
 from datasets.errors import SessionError
 from datasets.session import BACKGROUND, Capture, Session
-from labeler.background import BackgroundModel, load_background_model
 from labeler.config import LABELER_VERSION, LabelerConfig, config_hash
 from labeler.errors import LabelError
 from labeler.label import Label, label_frame
+from labeler.session_backgrounds import SessionBackgrounds
 
 RUN_FILE = "run.json"
 
@@ -57,7 +58,11 @@ def refuse_existing_run(session: Session, run: str) -> Path:
 
 
 def start_run(
-    session: Session, run: str, config: LabelerConfig, model: BackgroundModel, new: bool = False
+    session: Session,
+    run: str,
+    config: LabelerConfig,
+    backgrounds: SessionBackgrounds,
+    new: bool = False,
 ) -> Path:
     """Create the run (run.json) or reopen it. A run is tied to one config: reopening it with
     another config is refused, so relabeling never mixes configs in one run. `new` refuses an
@@ -81,20 +86,22 @@ def start_run(
             "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
             "config": config.to_dict(),
             "config_hash": digest,
-            "background_model": model.describe(),
+            "background_model": backgrounds.describe(),
         },
     )
     return run_dir
 
 
-def input_hashes(session: Session, capture: Capture, model: BackgroundModel) -> dict[str, str]:
+def input_hashes(
+    session: Session, capture: Capture, backgrounds: SessionBackgrounds
+) -> dict[str, str]:
     """sha256 of every input of a label, from the journal (no re-hashing of images)."""
     inputs = {"color": capture.sha256.get("color", ""), "depth": capture.sha256.get("depth", "")}
     if session.has(BACKGROUND, capture.view):
         bg = session.background(capture.view)
         inputs["background_color"] = bg.sha256.get("color", "")
         inputs["background_depth"] = bg.sha256.get("depth", "")
-    inputs["background_model"] = model.sha256
+    inputs["background_model"] = backgrounds.digest(capture.view)
     return inputs
 
 
@@ -103,7 +110,11 @@ def label_path(session: Session, capture: Capture, run_dir: Path) -> Path:
 
 
 def label_is_current(
-    session: Session, capture: Capture, model: BackgroundModel, config: LabelerConfig, run_dir: Path
+    session: Session,
+    capture: Capture,
+    backgrounds: SessionBackgrounds,
+    config: LabelerConfig,
+    run_dir: Path,
 ) -> bool:
     path = label_path(session, capture, run_dir)
     if not path.is_file():
@@ -113,7 +124,7 @@ def label_is_current(
     except (json.JSONDecodeError, KeyError, TypeError):
         return False  # unreadable label: redo it
     return prov.get("config_hash") == config_hash(config) and prov.get("inputs") == input_hashes(
-        session, capture, model
+        session, capture, backgrounds
     )
 
 
@@ -179,22 +190,21 @@ def write_label(
 def label_capture(
     session: Session,
     capture: Capture,
-    model: BackgroundModel,
+    backgrounds: SessionBackgrounds,
     config: LabelerConfig,
     run_dir: Path,
-    backgrounds: dict[int, Any] | None = None,
     on_label: Callable[[Capture, Any, Label], None] | None = None,
 ) -> CaptureResult:
     """Label one object capture into the run unless its label is already current.
 
     Unreadable capture files are reported (bad_input) and get no label, so a fixed file is
     labeled by the next run; every other problem is a rejected label with its reason.
-    backgrounds: a dict the caller keeps across captures, view -> decoded background frame
-    (each background frame is then decoded once per session, not once per round).
+    backgrounds: the session's background frames and models (each background frame is
+    decoded once per session, not once per round, and each model built once).
     on_label(capture, frame, label): called after a label is written (overlays)."""
     t0 = time.perf_counter()
     result = CaptureResult(capture.pass_name, capture.view)
-    if label_is_current(session, capture, model, config, run_dir):
+    if label_is_current(session, capture, backgrounds, config, run_dir):
         result.skipped = True
         prev = json.loads(label_path(session, capture, run_dir).read_text())
         result.accepted, result.quality, result.reason = (
@@ -208,18 +218,13 @@ def label_capture(
     except SessionError as e:
         result.bad_input = str(e)
         return result
-    background = None
-    if backgrounds is not None and capture.view in backgrounds:
-        background = backgrounds[capture.view]
-    elif session.has(BACKGROUND, capture.view):
-        try:
-            background = session.read_frame(session.background(capture.view))
-        except SessionError as e:
-            result.bad_input = str(e)
-            return result
-        if backgrounds is not None:
-            backgrounds[capture.view] = background
-    if background is None and config.require_background_frame:
+    try:
+        background = backgrounds.frame(capture.view)
+    except SessionError as e:
+        result.bad_input = str(e)
+        return result
+    model = backgrounds.model(capture.view)
+    if background is None and config.require_background_frame and model is not None:
         label = Label(
             None, None, False, 0.0, f"no background frame of view-{capture.view:02d} in the session"
         )
@@ -228,7 +233,7 @@ def label_capture(
     provenance = {
         "labeler_version": LABELER_VERSION,
         "config_hash": config_hash(config),
-        "inputs": input_hashes(session, capture, model),
+        "inputs": input_hashes(session, capture, backgrounds),
     }
     write_label(session, capture, label, run_dir, provenance)
     if on_label is not None:
@@ -284,14 +289,13 @@ def label_session(
         raise LabelError(f"{session.path}: the session has no object captures to label")
     run = run or default_run_name()
     refuse_existing_run(session, run)  # before the (slow) model build
-    model = load_background_model(session, config)
-    run_dir = start_run(session, run, config, model, new=True)
+    backgrounds = SessionBackgrounds(session, config)
+    run_dir = start_run(session, run, config, backgrounds, new=True)
     summary = RunSummary(session.path, run, run_dir)
-    backgrounds: dict[int, Any] = {}
     sheets = OverlaySheets(run_dir / OVERLAYS) if overlays else None
     for i, capture in enumerate(captures, start=1):
         result = label_capture(
-            session, capture, model, config, run_dir, backgrounds,
+            session, capture, backgrounds, config, run_dir,
             on_label=None if sheets is None else sheets.add,
         )  # fmt: skip
         summary.results.append(result)

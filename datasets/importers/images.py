@@ -5,7 +5,8 @@
         "dist": [k1, k2, p1, p2, k3]   optional lens distortion (OpenCV order; default none)
         "depth_scale": 0.001        meters per unit of the depth PNGs (default 0.001 = mm)
         optional: "model", "serial", "objects": ["name", ...] (placed in the frames),
-                  "workcell": {"kind": "shelf_bin" | "tote", "id": .., "T_world_workcell": 4x4}
+                  "workcell": {"kind": "shelf_bin" | "tote", "id": .., "size": [w, d, h],
+                               "T_world_workcell": 4x4}   (none stored when not given)
     SRC/color/NAME.png + SRC/depth/NAME.png     or   SRC/NAME.color.png + SRC/NAME.depth.png
         color: 8-bit RGB(A) PNG; depth: 16-bit PNG registered to the color camera, 0 = no return
     SRC/poses.json (or .yaml), optional: {"NAME": 4x4 T_world_camera (camera-to-world, m)}
@@ -13,8 +14,10 @@
         paired with the object frames by NAME (its own poses.json, else the frame's pose)
 
 Frames sorted by NAME become views 0, 1, ...; all of them form one object round
-`round-000`. Without poses every T_world_camera is the identity (session.json says so in
-"source"), which is enough to label with the 2D pipeline and to export, not for 3D fusion.
+`round-000`. Without poses every T_world_camera is the identity and session.json says
+"camera_poses": false: the labeler then treats every view on its own (a camera-frame
+background model from that view's background frame, the workcell bounded by the
+background's surface) and exports carry no usable object poses.
 """
 
 from __future__ import annotations
@@ -128,6 +131,36 @@ def _poses(
     return poses
 
 
+def _workcell(wc: dict[str, Any], cam_path: Path) -> dict[str, Any]:
+    """session.json's workcell: what the camera file says and nothing more. Without a
+    T_world_workcell (and size) the session has no workcell pose: the labeler then bounds
+    the workcell by the background frames' own surface, never by a default pose."""
+    kind = wc.get("kind")
+    if kind is not None and kind not in WORKCELL_KINDS:
+        raise SessionError(
+            f"{cam_path}: workcell kind must be one of {WORKCELL_KINDS}, got {kind!r}"
+        )
+    out: dict[str, Any] = {"kind": kind, "id": str(wc.get("id", kind or "workcell"))}
+    T = wc.get("T_world_workcell")
+    if T is not None:
+        T = np.asarray(T, np.float64)
+        if T.shape != (4, 4) or not np.allclose(T[3], [0, 0, 0, 1]):
+            raise SessionError(f"{cam_path}: workcell T_world_workcell must be a 4x4 pose")
+        if "size" not in wc and kind is None:
+            raise SessionError(
+                f"{cam_path}: a workcell T_world_workcell needs its interior size [w, d, h] "
+                "(m) or a kind (shelf_bin, tote)"
+            )
+        size = wc.get("size", WorkcellSpec.default(kind).size if kind else None)
+        out["size"] = [float(v) for v in size]
+        out["T_world_workcell"] = T.tolist()
+    else:
+        out["T_world_workcell"] = None
+        if "size" in wc:
+            out["size"] = [float(v) for v in wc["size"]]
+    return out
+
+
 def _read(color: Path, depth: Path, K: Intrinsics, scale: float, pose: np.ndarray) -> RGBDFrame:
     if not depth.is_file():
         raise SessionError(f"{depth}: depth file is missing (its color image {color.name} exists)")
@@ -175,22 +208,9 @@ def import_images(
             )
         bg_poses = _poses(bg_dir, names, poses)
     objects = list(objects if objects is not None else cam.get("objects", []))
-    wc = dict(cam.get("workcell", {}))
-    kind = wc.get("kind", "shelf_bin")
-    if kind not in WORKCELL_KINDS:
-        raise SessionError(
-            f"{cam_path}: workcell kind must be one of {WORKCELL_KINDS}, got {kind!r}"
-        )
-    spec = WorkcellSpec.default(kind)
+    workcell = _workcell(cam.get("workcell", {}), cam_path)
     meta = {
-        "workcell": {
-            "kind": kind,
-            "id": str(wc.get("id", spec.id)),
-            "size": list(wc.get("size", spec.size)),
-            "T_world_workcell": np.asarray(
-                wc.get("T_world_workcell", spec.T_world_workcell), float
-            ).tolist(),
-        },
+        "workcell": workcell,
         "camera": {
             "model": str(cam.get("model", "")),
             "serial": str(cam.get("serial", "")),
@@ -208,12 +228,14 @@ def import_images(
             ],
         },
         "objects": objects,
+        "camera_poses": _first(src, POSE_FILES) is not None,
         "simulated": False,
         "source": {
             "format": "images",
             "path": str(src.resolve()),
             "frames": {str(i): n for i, n in enumerate(names)},
             "poses_known": _first(src, POSE_FILES) is not None,
+            "workcell_pose_known": workcell["T_world_workcell"] is not None,
             "depth_scale": scale,
         },
     }

@@ -15,6 +15,7 @@ from labeler.background import load_background_model
 from labeler.config import LabelerConfig, config_hash, load_config
 from labeler.errors import LabelError
 from labeler.run import label_capture, label_session, start_run
+from labeler.session_backgrounds import SessionBackgrounds
 
 
 def test_run_format_and_provenance(sim_session):
@@ -77,20 +78,20 @@ def test_a_run_is_never_overwritten(sim_session):
 def test_label_capture_is_idempotent(sim_session):
     s = Session.open(sim_session)
     cfg = LabelerConfig()
-    model = load_background_model(s, cfg)
-    run_dir = start_run(s, "r", cfg, model)
+    bgs = SessionBackgrounds(s, cfg)
+    run_dir = start_run(s, "r", cfg, bgs)
     c = s.get("round-001", 0)
-    first = label_capture(s, c, model, cfg, run_dir)
+    first = label_capture(s, c, bgs, cfg, run_dir)
     assert not first.skipped
     stamp = (run_dir / "round-001" / "view-00" / "label.json").stat().st_mtime_ns
-    again = label_capture(s, c, model, cfg, run_dir)
+    again = label_capture(s, c, bgs, cfg, run_dir)
     assert again.skipped and again.accepted == first.accepted
     assert (run_dir / "round-001" / "view-00" / "label.json").stat().st_mtime_ns == stamp
     # another config is refused for this run
     other = LabelerConfig()
     other.pipeline3d.fg_distance_m = 0.008
     with pytest.raises(LabelError, match="config"):
-        start_run(s, "r", other, model)
+        start_run(s, "r", other, SessionBackgrounds(s, other))
 
 
 def test_background_model_is_cached_in_the_session(sim_session):
