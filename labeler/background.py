@@ -301,6 +301,33 @@ def frame_cloud(
     return pc @ T_model_camera[:3, :3].T + T_model_camera[:3, 3]
 
 
+HOLE_FILL_PX = 6  # at 640 px wide: depth holes this close to valid depth are surface
+
+
+def fill_small_holes(depth: np.ndarray, max_px: int = HOLE_FILL_PX) -> np.ndarray:
+    """(H, W) depth with its small holes (every pixel within max_px, scaled to the image
+    width, of a valid one) filled from the surrounding depth (cv2.inpaint, Telea): the
+    sensor's holes along edges and on dark or shiny spots of the empty workcell are surface,
+    not free space. Large regions without return stay empty."""
+    hole = depth <= 0
+    if not hole.any():
+        return depth
+    r = max(int(round(max_px * depth.shape[1] / 640)), 1)
+    dist = cv2.distanceTransform(hole.astype(np.uint8), cv2.DIST_L2, 3)
+    small = hole & (dist <= r)
+    filled = cv2.inpaint(depth.astype(np.float32), hole.astype(np.uint8), r, cv2.INPAINT_TELEA)
+    return np.where(small, filled, depth).astype(np.float32)
+
+
+def smooth_surface(depth: np.ndarray) -> np.ndarray:
+    """(H, W) depth of one background frame with its noise smoothed along the surfaces and
+    not across depth edges (a 5 x 5 bilateral filter whose range term is 5 mm: the sensor's
+    noise is a few mm, a depth edge is centimetres), so a single-view model is as smooth as
+    a fused one. Holes (0) stay holes: they differ from any surface by far more than 5 mm."""
+    smoothed = cv2.bilateralFilter(depth.astype(np.float32), 5, 0.005, 2.0)
+    return np.where(depth > 0, smoothed, 0.0).astype(np.float32)
+
+
 def _model_inputs(session: Session, views: list[int] | None) -> list[Any]:
     captures = session.captures(BACKGROUND)
     if views is not None:
@@ -356,14 +383,22 @@ def build_from_session(
             raise LabelError(f"background model: {e}") from None
         depths.append((frame.depth, frame.intrinsics, c.T_world_camera))
         T = T_wc_world @ c.T_world_camera
-        clouds.append(frame_cloud(frame.depth, frame.intrinsics, T, stride))
+        # one view alone: its depth holes are holes in the model (no other view fills them),
+        # which would make the same surface seen in the object frame look like an object, and
+        # its noise is the model's (no other view averages it): fill and smooth the surface
+        depth = frame.depth if view is None else smooth_surface(fill_small_holes(frame.depth))
+        clouds.append(frame_cloud(depth, frame.intrinsics, T, stride))
         if interior is None:
             from labeler.roi import surface_roi
 
             roi = surface_roi(frame.depth)
             if roi is not None:
                 surfaces.append(frame_cloud(frame.depth, frame.intrinsics, T, 2, roi))
-    pts = fuse_points(clouds, config.pipeline3d.model_voxel_m)
+    # a voxel of a fused model needs MIN_VOXEL_POINTS frame points (drops flying pixels seen
+    # by one view only); one view's model keeps every voxel it saw
+    pts = fuse_points(
+        clouds, config.pipeline3d.model_voxel_m, MIN_VOXEL_POINTS if view is None else 1
+    )
     source: dict[str, Any] = {
         "kind": "fused",
         "frames": len(captures),

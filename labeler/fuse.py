@@ -78,7 +78,7 @@ def compose(
     """The per-pixel fused decision before the component rules, with the 2D cues compared
     against t2 (1 = their thresholds) and the 3D evidence against t3 (0 = its threshold)."""
     valid = r3.valid
-    pos3 = r3.evidence > t3
+    pos3 = (r3.evidence > t3) & valid  # no depth is no evidence, whatever the threshold
     # where depth is missing: 2D (any cue), else the 3D vote of the surrounding points
     hole_fill = densify(pos3, valid, 5)
     if moved_uncompensated:
