@@ -13,7 +13,8 @@
 - If the background moved and 2D could not be compensated for it, 2D only fills holes next
   to 3D foreground.
 - Keep the components that belong to the placed object: inside the projected workcell
-  interior, above a minimum size; fill holes inside them.
+  interior, above a minimum size; fill holes inside them. A valid-depth point outside the
+  interior is never foreground, whatever 2D saw there.
 """
 
 from __future__ import annotations
@@ -93,6 +94,12 @@ def compose(
         wv = np.float32(cfg.value_weight_valid if steady else 0.0)
         strong = np.maximum(np.maximum(r2.chroma_score, r2.depth_score), r2.value_score * wv)
         two_d_valid = strong > t2
+        if r3.outside is not None:
+            # a surface seen outside the workcell interior is not an object of it, whatever
+            # changed there (a neighbouring tote, a person, the rack); a reading farther than
+            # the empty workcell's surface is no surface (seen through or off an object)
+            outside = r3.outside if r2.behind is None else r3.outside & ~r2.behind
+            two_d_valid &= ~outside
         two_d_missing = r2.score > t2
     raw = np.where(valid, pos3 | two_d_valid, two_d_missing | hole_fill)
     if roi is not None:

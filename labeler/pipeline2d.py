@@ -53,10 +53,15 @@ class Result2D:
     stats: dict[str, Any] = field(default_factory=dict)
     timing_ms: dict[str, float] = field(default_factory=dict)
     glob: Any = None
+    # (H, W) bool: the frame's depth lies farther than the background's (by more than its
+    # threshold): a reading through or off something (transparent, specular), not a surface
+    behind: np.ndarray | None = None
 
     def silence(self, where: np.ndarray) -> None:
         """No 2D evidence at these (H, W) pixels (the background frame did not see them)."""
         self.mask &= ~where
+        if self.behind is not None:
+            self.behind &= ~where
         for a in (self.score, self.chroma_score, self.depth_score, self.value_score):
             a[where] = 0.0
         self.stats["silenced_px"] = int(where.sum())
@@ -411,6 +416,7 @@ def pipeline2d(
     dthr += slope * np.float32(cfg.depth_slope_px)
     depth_score = cv2.absdiff(med, 0) / dthr
     depth_score[den < 3] = 0.0
+    behind = (med < 0) & (depth_score > 1.0)
     vanished = (~fvalid & bvalid).astype(np.float32)
     vanish_score = cv2.blur(vanished, (5, 5)) * np.float32(cfg.vanished_weight / 0.5)
     vanish_score[fvalid] = 0.0
@@ -442,6 +448,7 @@ def pipeline2d(
         bool(reg.get("registered", True)), stats, timing,
     )  # fmt: skip
     result.glob = glob
+    result.behind = behind
     return result
 
 

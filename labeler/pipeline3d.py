@@ -45,6 +45,7 @@ class Result3D:
     failure: str | None = None
     timing_ms: dict[str, float] = field(default_factory=dict)
     absent: bool = False  # no 3D pipeline ran (no background model): evidence is all 0
+    outside: np.ndarray | None = None  # (H, W) bool: valid-depth points outside the keep box
 
     @classmethod
     def without_model(cls, depth: np.ndarray) -> Result3D:
@@ -373,6 +374,9 @@ def decide3d(
     valid = np.zeros(H * W, bool)
     valid[a.idx] = True
     valid = valid.reshape(H, W)
+    outside = np.zeros(H * W, bool)
+    outside[a.idx] = ~inside
+    outside = outside.reshape(H, W)
     sparse = evidence > 0
     holes = 1.0 - float(valid.mean())
     k = cfg.densify_px if holes > 0.05 else min(cfg.densify_px, 3)
@@ -383,7 +387,9 @@ def decide3d(
     timing = dict(a.timing_ms)
     timing["mask"] = (time.perf_counter() - t3) * 1000
     stats = {**a.stats, "pixels": int(mask.sum())}
-    return Result3D(mask, evidence, valid, dist_img, a.T_correction, stats, a.failure, timing)
+    return Result3D(
+        mask, evidence, valid, dist_img, a.T_correction, stats, a.failure, timing, outside=outside
+    )
 
 
 def pipeline3d(
