@@ -50,6 +50,10 @@ class BackgroundModel:
     field: DistanceField
     source: dict[str, Any]
     sha256: str
+    # a pre-scanned model's (N, 3) uint8 RGB colours and (N,) bool "colour is real" (False
+    # for the faces filled in where the scan had none); None for fused models
+    colors: np.ndarray | None = field(default=None, repr=False, compare=False)
+    known: np.ndarray | None = field(default=None, repr=False, compare=False)
     _icp_target: Any = field(default=None, repr=False, compare=False)
     _icp_voxel: float = field(default=0.0, repr=False, compare=False)
 
@@ -59,6 +63,15 @@ class BackgroundModel:
         workcell's image is then the background's own surface (labeler.roi.surface_roi),
         not the box's projection."""
         return self.source.get("interior_from") == "background"
+
+    def residual_floor(self, cfg: Any) -> float:
+        """The residual of a still background against this model: the largest of the
+        background frames' (measured when the model was fused), else what a fused model of
+        this voxel size shows (icp_trigger_m / icp_trigger_factor)."""
+        measured = self.source.get("background_residual_m")
+        if measured:
+            return float(max(measured))
+        return float(cfg.icp_trigger_m) / float(cfg.icp_trigger_factor)
 
     def icp_trigger(self, cfg: Any) -> float:
         """The background residual above which a frame's background evidently moved:
@@ -241,10 +254,22 @@ def field_voxel(lo: np.ndarray, hi: np.ndarray, voxel: float) -> float:
 
 
 def load_model_file(
-    path: Path, T_world_workcell: np.ndarray, interior: np.ndarray | None, config: LabelerConfig
+    path: Path,
+    T_world_workcell: np.ndarray,
+    interior: np.ndarray | None,
+    config: LabelerConfig,
+    cameras: list[np.ndarray] | None = None,
+    frame_points: np.ndarray | None = None,
+    frame_colors: np.ndarray | None = None,
 ) -> BackgroundModel:
-    """A pre-scanned point cloud (.ply/.pcd/.xyz, in workcell coordinates)."""
+    """A pre-scanned point cloud (.ply/.pcd/.xyz, in workcell coordinates), with its colours.
+    Without an interior (config.interior) the model gives it: its extent, and the faces it
+    lacks (labeler.prescanned) are filled in unless the cameras (T_workcell_camera poses)
+    look in through them, where the frames ((N, 3) points, workcell coordinates, and their
+    (N, 3) uint8 colours) see them and in the colour they show them."""
     import open3d as o3d
+
+    from labeler.prescanned import complete_faces, face_colors, model_faces, place_missing_faces
 
     path = Path(path)
     if not path.is_file():
@@ -253,14 +278,34 @@ def load_model_file(
     pts = np.asarray(pc.points, np.float64)
     if len(pts) == 0:
         raise LabelError(f"{path}: expected a point cloud with points, read none")
-    source = {"kind": "file", "path": str(path), "file_sha256": sha256_file(path)}
+    colors = None
+    if pc.has_colors():
+        colors = np.clip(np.asarray(pc.colors) * 255.0 + 0.5, 0, 255).astype(np.uint8)
+    known = np.ones(len(pts), bool)
+    source: dict[str, Any] = {"kind": "file", "path": str(path), "file_sha256": sha256_file(path)}
     if interior is None:
-        raise LabelError(
-            f"{path}: the interior of the model's workcell is unknown; give `interior` in the "
-            "labeler config"
+        poses = np.asarray(cameras or [], np.float64).reshape(-1, 4, 4)
+        faces = model_faces(pts, poses[:, :3, 3])
+        if frame_points is not None:
+            faces = place_missing_faces(faces, frame_points, poses[:, :3, 2])
+        interior = faces.interior
+        seen = None
+        if frame_points is not None and frame_colors is not None:
+            seen = face_colors(faces, frame_points, frame_colors)
+        extra, extra_rgb, extra_known = complete_faces(
+            pts, faces, config.pipeline3d.model_voxel_m, seen
         )
-    source["interior_from"] = "config" if config.interior is not None else "workcell"
-    return _finish(pts, T_world_workcell, interior, config, source)
+        pts = np.concatenate([pts, extra])
+        known = np.concatenate([known, extra_known])
+        if colors is not None:
+            colors = np.concatenate([colors, extra_rgb])
+        source["interior_from"] = "model"
+        source["faces"] = faces.to_dict()
+    else:
+        source["interior_from"] = "config" if config.interior is not None else "workcell"
+    model = _finish(pts, T_world_workcell, interior, config, source)
+    model.colors, model.known = colors, known
+    return model
 
 
 # ---- fused from the background pass ------------------------------------------------------
@@ -440,6 +485,21 @@ def background_residuals(
     return out
 
 
+def _capture_cloud(
+    session: Session, capture: Any, T_model_camera: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """(N, 3) model-frame points of every 4th valid pixel of a capture and their (N, 3)
+    uint8 colours (none if unreadable)."""
+    try:
+        frame = session.read_frame(capture)
+    except SessionError:
+        return np.zeros((0, 3)), np.zeros((0, 3), np.uint8)
+    d = frame.depth[::4, ::4]
+    return frame_cloud(frame.depth, frame.intrinsics, T_model_camera, 4), frame.color[::4, ::4][
+        d > 0
+    ]
+
+
 def workcell_pose(session: Session) -> np.ndarray:
     """(4, 4) T_world_workcell; the identity (the model lives in the world frame) when the
     session does not know it."""
@@ -458,8 +518,17 @@ def load_background_model(
     that view alone, in its camera frame (sessions without camera poses)."""
     if config.model_file:
         T_world_workcell = workcell_pose(session)
+        T_wc_world = invert(T_world_workcell)
+        captures = session.captures()
+        cameras = [T_wc_world @ c.T_world_camera for c in captures]
+        interior = interior_box(session.meta, config)
+        points = colors = None
+        if interior is None:  # the model's missing faces are placed where the frames see them
+            clouds = [_capture_cloud(session, c, T_wc_world @ c.T_world_camera) for c in captures]
+            points = np.concatenate([p for p, _ in clouds])
+            colors = np.concatenate([c for _, c in clouds])
         return load_model_file(
-            Path(config.model_file), T_world_workcell, interior_box(session.meta, config), config
+            Path(config.model_file), T_world_workcell, interior, config, cameras, points, colors
         )
     key = session_cache_key(session, config, view)
     name = f"background-{key}.npz" if view is None else f"background-{key}-view-{view:02d}.npz"

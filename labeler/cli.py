@@ -7,6 +7,24 @@ import typer
 
 app = typer.Typer()
 
+MODEL_HELP = (
+    "A pre-scanned background model: a colored point cloud (.ply/.pcd) of the empty "
+    "workcell in workcell coordinates, for sessions without a background pass (placed with "
+    "the session's workcell pose; the background of each view is rendered from it)."
+)
+
+
+def _config(config: Path | None, model: Path | None):
+    """The labeler config of a command: the TOML file's [label] table, then --model."""
+    from labeler.config import load_config
+
+    cfg = load_config(config)
+    if model is not None:
+        if not model.is_file():
+            raise typer.BadParameter(f"{model}: no such model file", param_hint="--model")
+        cfg.model_file = str(model.resolve())
+    return cfg
+
 
 @app.command("relabel")
 def relabel_cmd(
@@ -16,7 +34,10 @@ def relabel_cmd(
     run: Annotated[
         str | None, typer.Option(help="Labels run to write (default: from version + config).")
     ] = None,
-    config: Annotated[Path | None, typer.Option(help="TOML file with a [label] table.")] = None,
+    config: Annotated[
+        Path | None,
+        typer.Option(help="TOML file with a \\[label] table (see `robolabel config show`)."),
+    ] = None,
     workers: Annotated[
         int | None, typer.Option(help="Local worker processes (default: one per core).")
     ] = None,
@@ -30,6 +51,7 @@ def relabel_cmd(
         bool, typer.Option("--skip-bad", help="Report unreadable frames and label the rest.")
     ] = False,
     batch_size: Annotated[int, typer.Option("--batch-size", help="Frames per task.")] = 8,
+    model: Annotated[Path | None, typer.Option("--model", help=MODEL_HELP)] = None,
 ) -> None:
     """Relabel sessions into a labels run, on every core or on a Dask cluster.
 
@@ -44,7 +66,7 @@ def relabel_cmd(
     console = Console()
     try:
         summary = relabel(
-            archives, run, config, workers, scheduler, local_cluster, skip_bad,
+            archives, run, _config(config, model), workers, scheduler, local_cluster, skip_bad,
             RichRelabelProgress(console), batch_size,
         )  # fmt: skip
     except KeyboardInterrupt:
@@ -59,7 +81,11 @@ def label_cmd(
     run: Annotated[
         str | None, typer.Option(help="Name of the new labels run (default: run-DATE-TIME).")
     ] = None,
-    config: Annotated[Path | None, typer.Option(help="TOML file with a [label] table.")] = None,
+    config: Annotated[
+        Path | None,
+        typer.Option(help="TOML file with a \\[label] table (see `robolabel config show`)."),
+    ] = None,
+    model: Annotated[Path | None, typer.Option("--model", help=MODEL_HELP)] = None,
 ) -> None:
     """Label every object frame of a session into a new labels run.
 
@@ -75,11 +101,10 @@ def label_cmd(
         TimeRemainingColumn,
     )
 
-    from labeler.config import load_config
     from labeler.run import label_session
 
     console = Console()
-    cfg = load_config(config)
+    cfg = _config(config, model)
     with Progress(
         TextColumn("[bold]label[/] {task.fields[frame]}"),
         BarColumn(),

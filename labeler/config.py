@@ -99,7 +99,8 @@ class Pipeline3DConfig:
     icp_max_rmse_m: float = 0.006
     icp_max_motion_m: float = 0.05
     icp_degenerate_eig: float = 0.04  # smallest eigenvalue of the scaled normal matrix
-    densify_px: int = 5  # holes in the depth: the 3D mask is a vote in this window
+    densify_px: int = 5  # holes in the depth: the 3D mask is a vote in this window ...
+    densify_min_valid: float = 10.0  # ... grown until it holds this many valid pixels
     densify_vote: float = 0.5  # fraction of the window's valid pixels that must be foreground
     open_px: int = 1
     close_px: int = 2

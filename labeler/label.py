@@ -44,7 +44,16 @@ from labeler.passes import (
     upsample,
 )
 from labeler.pipeline2d import gray, measure_depth_noise, register_ecc
-from labeler.pipeline3d import Aligned3D, Result3D, align3d, align_view, clean_mask, decide3d
+from labeler.pipeline3d import (
+    Aligned3D,
+    Result3D,
+    align3d,
+    align_view,
+    bridged,
+    clean_mask,
+    decide3d,
+)
+from labeler.prescanned import RenderedBackground
 from labeler.quality import score_frame
 from labeler.roi import project_roi, surface_roi
 from robot_io.types import RGBDFrame
@@ -199,6 +208,18 @@ def background_evidently_moved(
     return a3.stats.get("residual_m", 0.0) > c3.icp_reject_factor * trigger
 
 
+def model_misfit(a3: Aligned3D, model: BackgroundModel, cfg: LabelerConfig) -> float:
+    """How much farther (m) this frame's points near the model sit from it than a still
+    background's did (the mean distance of the points within 15 mm, after the alignment
+    used, minus the model's residual floor): a pre-scanned model's own error, or what is
+    left of a pose error. The 3D threshold grows by it."""
+    used = "residual_after_m" if np.any(a3.T_correction != np.eye(4)) else "residual_m"
+    res = float(a3.stats.get(used, a3.stats.get("residual_m", 0.0)))
+    if not np.isfinite(res):
+        return 0.0
+    return max(0.0, res - model.residual_floor(cfg.pipeline3d))
+
+
 def align(
     frames: Frames,
     model: BackgroundModel,
@@ -256,7 +277,9 @@ def background_for_2d(
 ) -> Background2D:
     moved = float(np.linalg.norm(T_corr[:3, 3]))
     if model is None or moved <= cfg.fuse.moved_m:
-        return Background2D(background.color, background.depth, None, False, registration)
+        # a background rendered from a model does not know the colour of every pixel
+        unseen = getattr(background, "unseen", None)
+        return Background2D(background.color, background.depth, unseen, False, registration)
     tc = time.perf_counter()
     c, d, unseen = compensate_background(background, frames.full, model, T_corr)
     registration = register_ecc(gray(frames.full.color), gray(c), cfg.pipeline2d)
@@ -407,6 +430,9 @@ def label_frame(
     bad = check_inputs(frame, background_frame)
     if bad is not None:
         return _rejected(bad, stats, clock.ms)
+    # a depth with a regular grid of hole lines (re-projected into the colour camera) has
+    # them bridged where the depths on both sides agree
+    frame, background_frame = bridged(frame), bridged(background_frame)
     assert frame.T_world_camera is not None
     K = frame.intrinsics
     H, W = K.height, K.width
@@ -439,9 +465,17 @@ def label_frame(
             a.failure, stats, clock.ms, mask=m, confidence=np.zeros_like(m), mask3d=m > 0
         )
 
+    rendered = isinstance(background_frame, RenderedBackground)
     # step 2: register
     registration = None
-    if background_frame is not None:
+    if rendered:  # rendered at the frame's own pose: nothing to register
+        registration = (
+            np.eye(2, 3, dtype=np.float32),
+            1.0,
+            True,
+            "background rendered at the pose",
+        )
+    elif background_frame is not None:
         t = time.perf_counter()
         registration = register(frame, background_frame, cfg)
         clock.since("register", t)
@@ -456,17 +490,20 @@ def label_frame(
     T_corr = np.eye(4) if a3 is None else a3.T_correction
     moved = float(np.linalg.norm(T_corr[:3, 3]))
     stats["background_moved_m"] = round(moved, 4)
+    misfit = 0.0 if a3 is None else model_misfit(a3, model, cfg)
+    stats["model_misfit_m"] = round(misfit, 5)
     # step 4: the background 2D compares against, and the depth noise
     bg = None
     if background_frame is not None:
         assert registration is not None
         bg = background_for_2d(frames, background_frame, model, T_corr, registration, cfg, clock)
-    noise = measured_noise(frame, bg, cfg)
+    # a rendered background is no second sensor frame: the depth noise is not measured on it
+    noise = measured_noise(frame, None if rendered else bg, cfg)
     stats["depth_noise_b"] = round(noise[1], 6)
     scene = Scene(
         model, frame.T_world_camera, T_corr, {} if a3 is None else a3.stats, noise,
         compensated=bg is not None and bg.compensated, moved=moved,
-        registration=registration_stats(bg),
+        registration=registration_stats(bg), rendered=rendered, misfit=misfit,
     )  # fmt: skip
     roi_full = None
     if model is None or model.interior_from_background:
@@ -476,7 +513,7 @@ def label_frame(
         assert model is not None
         r3 = decide3d(
             align_view(frame.depth, K, scene.T_model_camera, model, T_corr, scene.stats3d),
-            model, cfg.pipeline3d, noise,
+            model, cfg.pipeline3d, noise, misfit_m=misfit,
         )  # fmt: skip
         stats["pipeline3d"] = r3.stats
         m = r3.mask.astype(np.uint8)
@@ -570,6 +607,8 @@ def _pipelines(
         out["2d"] = {"ran": False, "why": why}
     else:
         out["2d"] = {"ran": True}
+        if getattr(background, "unseen", None) is not None:
+            out["2d"]["background"] = "rendered from the model (no background frame)"
     return out
 
 

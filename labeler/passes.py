@@ -46,6 +46,8 @@ class Scene:
     compensated: bool = False
     moved: float = 0.0
     registration: dict[str, Any] | None = None
+    rendered: bool = False  # the background frame is rendered from a model, not measured
+    misfit: float = 0.0  # m: how much farther the frame's background sits from the model
 
     @property
     def T_model_camera(self) -> np.ndarray:
@@ -101,7 +103,10 @@ def run_pass(
             a = align_view(
                 view.depth, view.K, scene.T_model_camera, model, scene.T_corr, scene.stats3d
             )
-        r3 = decide3d(a, model, cfg.pipeline3d, scene.noise, view.image_px, make_mask=not coarse)
+        r3 = decide3d(
+            a, model, cfg.pipeline3d, scene.noise, view.image_px, make_mask=not coarse,
+            misfit_m=scene.misfit,
+        )  # fmt: skip
     roi = view.roi
     if roi is None and model is not None and not model.interior_from_background:
         roi = project_roi(model, scene.T_world_camera, view.K, scene.T_corr)
@@ -113,6 +118,8 @@ def run_pass(
         view.color, view.depth, bg_color, bg_depth, cfg.pipeline2d, scene.noise[1], view.M,
         tolerance_px=cfg.pipeline2d.tolerance_px + (1 if scene.compensated else 0),
         glob=view.glob, registration=scene.registration, min_area=min2d, make_mask=not coarse,
+        use_vanished=not scene.rendered,
+        known=None if view.unseen is None or not scene.rendered else ~view.unseen,
     )  # fmt: skip
     if view.unseen is not None:
         r2.silence(view.unseen)

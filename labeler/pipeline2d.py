@@ -295,9 +295,12 @@ def _channels(img: np.ndarray, gain: np.ndarray | None = None) -> tuple[list, np
     return ch, s
 
 
-def measure_gain(color: np.ndarray, bgc: np.ndarray, step: int = 4) -> tuple[np.ndarray, float]:
+def measure_gain(
+    color: np.ndarray, bgc: np.ndarray, step: int = 4, known: np.ndarray | None = None
+) -> tuple[np.ndarray, float]:
     """Per-channel gain (median ratio frame / background) and the median log-brightness
-    offset after it, on a pixel subsample (the object is a minority: medians ignore it)."""
+    offset after it, on a pixel subsample (the object is a minority: medians ignore it);
+    known: (H, W) bool pixels whose background colour is known (None: all)."""
     sub = (slice(1, None, step), slice(1, None, step))
     fc = cv2.split(np.ascontiguousarray(color[sub]).astype(np.float32))
     bc = cv2.split(np.ascontiguousarray(bgc[sub]).astype(np.float32))
@@ -305,12 +308,15 @@ def measure_gain(color: np.ndarray, bgc: np.ndarray, step: int = 4) -> tuple[np.
     bmax = cv2.max(cv2.max(bc[0], bc[1]), bc[2])
     fmin = cv2.min(cv2.min(fc[0], fc[1]), fc[2])
     ok = (bmin > 12) & (fmin > 4) & (bmax < 250)
+    if known is not None:
+        ok &= known[sub]
     gain = np.ones(3, np.float32)
     if int(ok.sum()) > 100:
         gain = np.array([np.median(f[ok] / b[ok]) for f, b in zip(fc, bc, strict=True)], np.float32)
     fs = fc[0] + fc[1] + fc[2] + 3.0
     bs = bc[0] * gain[0] + bc[1] * gain[1] + bc[2] * gain[2] + 3.0
-    return gain, float(np.median(cv2.log(fs) - cv2.log(bs)))
+    lratio = cv2.log(fs) - cv2.log(bs)
+    return gain, float(np.median(lratio if known is None else lratio[known[sub]]))
 
 
 def pipeline2d(
@@ -326,10 +332,16 @@ def pipeline2d(
     registration: dict[str, Any] | None = None,
     min_area: int | None = None,
     make_mask: bool = True,
+    use_vanished: bool = True,
+    known: np.ndarray | None = None,
 ) -> Result2D:
     """The 2D change of a view (a whole frame, a subsampled frame or a crop) against the
     background (resampled with M, see warp_background). `glob`: frame-wide statistics
-    (measured on this view when None)."""
+    (measured on this view when None). use_vanished: use the cue of depth that vanished where
+    the background had it (only when the background is the same sensor's frame: a rendered
+    background has depth everywhere, the sensor does not). known: (H, W) bool pixels whose
+    background colour is known (a rendered background's seen pixels; None: all): the
+    frame-wide statistics are measured there only."""
     timing: dict[str, float] = {}
     t1 = time.perf_counter()
     H, W = depth.shape
@@ -338,7 +350,7 @@ def pipeline2d(
     timing["warp"] = (t2 - t1) * 1000
     measured = glob is None
     if glob is None:
-        gain, lmed = measure_gain(color, bgc, step=3 if color.shape[1] <= 320 else 6)
+        gain, lmed = measure_gain(color, bgc, step=3 if color.shape[1] <= 320 else 6, known=known)
         glob = Global2D(gain, lmed, 1.0, 1.0, float(noise_b))
 
     # ---- colour: chromaticity and log brightness against the background's local range ----
@@ -366,6 +378,8 @@ def pipeline2d(
         # thresholds: color_k robust spreads of this view's cues (a changed light raises them)
         sub = (slice(1, None, 4), slice(1, None, 4))
         cs, ls = chroma[sub], d[2][sub]
+        if known is not None:
+            cs, ls = cs[known[sub]], ls[known[sub]]
         glob.sig_c = robust_spread(cs)[1]
         glob.sig_v = robust_spread(ls)[1]
         glob.thr_c = max(cfg.color_k * glob.sig_c, cfg.chroma_min)
@@ -420,6 +434,8 @@ def pipeline2d(
     vanished = (~fvalid & bvalid).astype(np.float32)
     vanish_score = cv2.blur(vanished, (5, 5)) * np.float32(cfg.vanished_weight / 0.5)
     vanish_score[fvalid] = 0.0
+    if not use_vanished:
+        vanish_score[:] = 0.0
     t4 = time.perf_counter()
     timing["depth"] = (t4 - t3) * 1000
 

@@ -214,6 +214,19 @@ def run_icp(
     return T, stats, None
 
 
+def densify_window(valid_fraction: float, cfg: Pipeline3DConfig) -> int:
+    """The window (odd, px) of the 3D vote over depth holes: 3 px for dense depth (< 5 %
+    holes), else densify_px, grown until it holds densify_min_valid valid pixels on
+    average (a sensor whose depth has a regular grid of holes, 70 % of the pixels, needs a
+    wider window than one with holes along edges only)."""
+    if valid_fraction > 0.95:
+        return min(cfg.densify_px, 3)
+    k = cfg.densify_px
+    while k < 15 and k * k * max(valid_fraction, 1e-3) < cfg.densify_min_valid:
+        k += 2
+    return k
+
+
 def densify(sparse: np.ndarray, valid: np.ndarray, k: int, vote: float = 0.5) -> np.ndarray:
     """(H, W) bool: at least `vote` of the valid pixels in a k x k window are foreground
     (fills the holes of sparse depth; a median-like smoothing of dense depth)."""
@@ -315,10 +328,20 @@ def align3d(
         T_corr, icp_stats, failure = run_icp(pts, model, cfg)
         stats.update(icp_stats)
         if failure is None:
-            q = cv2.transform(cam, (S @ T_corr @ T_model_camera)[:3].astype(np.float32))
-            dist = model.field.lookup_voxels(q)
-            res1, frac1 = background_residual(dist, near)
+            q1 = cv2.transform(cam, (S @ T_corr @ T_model_camera)[:3].astype(np.float32))
+            dist1 = model.field.lookup_voxels(q1)
+            res1, frac1 = background_residual(dist1, near)
             stats.update(residual_after_m=round(res1, 5), near_fraction_after=round(frac1, 4))
+            if res1 <= trigger:
+                q, dist = q1, dist1
+            else:
+                # an alignment that leaves the frame farther from the model than a still
+                # background is not the background's motion (ICP slid or fit the objects)
+                failure = (
+                    f"ICP did not converge: the aligned frame is still {res1 * 1000:.1f} mm off "
+                    f"the model (a still background: <= {trigger * 1000:.1f} mm)"
+                )
+                T_corr = np.eye(4)
         timing["icp"] = (time.perf_counter() - t2) * 1000
     return Aligned3D((K.height, K.width), idx, z, q, dist, T_corr, stats, failure, timing)
 
@@ -350,11 +373,14 @@ def decide3d(
     noise: tuple[float, float] = (0.0008, 0.002),
     image_px: int | None = None,
     make_mask: bool = True,
+    misfit_m: float = 0.0,
 ) -> Result3D:
     """Foreground points: inside the keep box and farther from the model than
-    max(fg_distance_m, noise_k * sigma(z)); then the mask (densified, cleaned). image_px:
-    the full frame's pixel count in this view's pixels (component sizes are fractions of
-    it; default: this view's size)."""
+    max(fg_distance_m, noise_k * sigma(z)) + misfit_m (how much farther this frame's
+    background points sit from the model than the background pass's did: a pre-scanned
+    model's own error, a pose error); then the mask (densified, cleaned). image_px: the full
+    frame's pixel count in this view's pixels (component sizes are fractions of it; default:
+    this view's size)."""
     t3 = time.perf_counter()
     H, W = a.shape
     S = model.field.T_voxel_model
@@ -362,6 +388,8 @@ def decide3d(
         np.float32(cfg.fg_distance_m),
         np.float32(cfg.noise_k) * depth_sigma(a.z, noise[0], noise[1]).astype(np.float32),
     )
+    if misfit_m > 0:
+        thr += np.float32(misfit_m)
     kb = model.keep_box
     inside = inside_box(a.q, np.array([S[:3, :3] @ kb[0] + S[:3, 3], S[:3, :3] @ kb[1] + S[:3, 3]]))
     ev = np.where(inside, (a.dist - thr) / thr, np.float32(-1.0))
@@ -378,9 +406,7 @@ def decide3d(
     outside[a.idx] = ~inside
     outside = outside.reshape(H, W)
     sparse = evidence > 0
-    holes = 1.0 - float(valid.mean())
-    k = cfg.densify_px if holes > 0.05 else min(cfg.densify_px, 3)
-    mask = densify(sparse, valid, k, cfg.densify_vote)
+    mask = densify(sparse, valid, densify_window(float(valid.mean()), cfg), cfg.densify_vote)
     if make_mask:
         area = H * W if image_px is None else image_px
         mask = clean_mask(mask, cfg.open_px, cfg.close_px, int(cfg.min_component_frac * area))
@@ -405,3 +431,62 @@ def pipeline3d(
 def T_correction_world(model: BackgroundModel, T_corr: np.ndarray) -> np.ndarray:
     """The ICP correction expressed in the world frame (for reports)."""
     return model.T_world_workcell @ T_corr @ model.T_workcell_world
+
+
+# gaps of up to BRIDGE_PX pixels between two valid depths that agree (within BRIDGE_REL of
+# the range, and BRIDGE_M) are surface: a sensor whose depth is re-projected into the colour
+# camera leaves such lines of holes in a regular grid; an occluding edge's holes lie between
+# depths that do not agree and stay holes
+BRIDGE_PX = 2
+BRIDGE_REL = 0.01
+BRIDGE_M = 0.005
+
+
+def bridge_gaps(depth: np.ndarray, max_gap: int = BRIDGE_PX) -> np.ndarray:
+    """(H, W) depth with the short gaps of each row and column between agreeing valid depths
+    filled by linear interpolation; everything else unchanged."""
+    out = depth.copy()
+    for axis in (1, 0):
+        d = out if axis == 1 else out.T
+        filled = d.copy()
+        W = d.shape[1]
+        for g in range(1, max_gap + 1):
+            if g + 2 > W:
+                break
+            a = d[:, : W - g - 1]  # valid depth left of the gap
+            b = d[:, g + 1 :]  # valid depth right of it
+            gap = np.ones_like(a, bool)
+            for k in range(1, g + 1):
+                gap &= d[:, k : W - g - 1 + k] == 0
+            ok = gap & (a > 0) & (b > 0)
+            ok &= np.abs(a - b) <= np.maximum(BRIDGE_M, BRIDGE_REL * np.minimum(a, b))
+            if not ok.any():
+                continue
+            rows, cols = np.nonzero(ok)
+            for k in range(1, g + 1):
+                t = k / (g + 1)
+                filled[rows, cols + k] = (1 - t) * a[rows, cols] + t * b[rows, cols]
+        out = filled if axis == 1 else filled.T.copy()
+    return out.astype(np.float32)
+
+
+def gap_fraction(depth: np.ndarray) -> float:
+    """The share of pixels that are 1 px row gaps between two valid depths: ~0 for a sensor
+    whose holes are edges and dark or shiny spots, ~0.1-0.2 for one whose depth was
+    re-projected into the colour camera (a regular grid of hole lines)."""
+    v = depth > 0
+    gap = ~v[:, 1:-1] & v[:, :-2] & v[:, 2:]
+    return float(gap.mean())
+
+
+GAPPY = 0.02  # above this gap_fraction the depth's grid of hole lines is bridged
+
+
+def bridged(frame: RGBDFrame | None) -> RGBDFrame | None:
+    """The frame with the gaps of its depth bridged (bridge_gaps) when its depth has a grid
+    of hole lines (gap_fraction > GAPPY); else the frame itself."""
+    if frame is None or gap_fraction(frame.depth) <= GAPPY:
+        return frame
+    import dataclasses
+
+    return dataclasses.replace(frame, depth=bridge_gaps(frame.depth))

@@ -11,7 +11,7 @@ The score is the product of factors that each fall when one way of failing shows
 - stability: the IoU of the masks made with looser and stricter thresholds (a mask that
   hangs on evidence near its thresholds is likely wrong: transparent objects against a dark
   background, slivers of thin objects seen edge-on);
-- plausibility: not empty, not most of the image, not touching the ROI border all around.
+- plausibility: not empty (min_pixels), not most of the image (max_fraction).
 """
 
 from __future__ import annotations

@@ -219,7 +219,7 @@ def label_capture(
         result.bad_input = str(e)
         return result
     try:
-        background = backgrounds.frame(capture.view)
+        background = backgrounds.frame(capture.view, capture.T_world_camera)
     except SessionError as e:
         result.bad_input = str(e)
         return result

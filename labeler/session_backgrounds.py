@@ -11,7 +11,7 @@ model, as far as the session's data allows.
 - No camera poses (imported PNG pairs): every view is its own world; its model is fused
   from its own background frame, in its camera frame.
 - A pre-scanned model (config.model_file): that model at the session's workcell pose, for
-  every view.
+  every view; a view without a background frame gets one rendered from the model.
 A view with neither a background frame nor a model gets None for both; label_frame then
 rejects its frames with that reason. Nothing here falls back to a default workcell pose.
 """
@@ -21,9 +21,12 @@ from __future__ import annotations
 from collections import OrderedDict
 from typing import Any
 
+import numpy as np
+
 from datasets.session import BACKGROUND, Session
 from labeler.background import BackgroundModel, load_background_model, session_cache_key
 from labeler.config import LabelerConfig
+from labeler.prescanned import render_background
 from robot_io.types import RGBDFrame
 
 
@@ -55,20 +58,34 @@ class SessionBackgrounds:
     def has_frame(self, view: int) -> bool:
         return self.session.has(BACKGROUND, view)
 
-    def frame(self, view: int) -> RGBDFrame | None:
-        """The decoded background frame of a view, or None when the session has none.
-        An unreadable file raises SessionError (the caller reports it as bad input)."""
+    def frame(self, view: int, T_world_camera: np.ndarray | None = None) -> RGBDFrame | None:
+        """The decoded background frame of a view; without one, the view of the pre-scanned
+        model rendered at T_world_camera (labeler.prescanned.render_background; None without
+        a pose or a model). An unreadable file raises SessionError (the caller reports it as
+        bad input)."""
         if view in self._frames:
             self._frames.move_to_end(view)
             return self._frames[view]
         frame = None
         if self.has_frame(view):
             frame = self.session.read_frame(self.session.background(view))
+        elif T_world_camera is not None and self.config.model_file:
+            frame = self._render(view, T_world_camera)
         self._frames[view] = frame
         if self.keep_frames is not None:
             while len(self._frames) > self.keep_frames:
                 self._frames.popitem(last=False)
         return frame
+
+    def _render(self, view: int, T_world_camera: np.ndarray) -> RGBDFrame | None:
+        model = self.model(view)
+        if model is None:
+            return None
+        K = self.session.intrinsics
+        T_workcell_camera = model.T_workcell_world @ T_world_camera
+        return render_background(
+            model.points, model.colors, T_workcell_camera, K, model.known, T_world_camera
+        )
 
     # ---- models --------------------------------------------------------------------------
 

@@ -12,7 +12,8 @@ A scene folder holds
 
 It becomes a session whose workcell is the bin (kind shelf_bin or tote, id "bin_B" or
 "tote", T_world_workcell = the bin-to-world transform, so the workcell frame is the APC bin
-frame of the pre-scanned bin models, not robolabel's floor-center frame; size is nominal),
+frame of the pre-scanned bin models, not robolabel's floor-center frame; no size: the
+labeler takes the interior from the bin model or from the background pass),
 one viewpoint per frame (view i = frame i), and one object round `round-000` holding every
 frame with the scene's object list. APC scenes come without arm poses: captures have
 T_world_tool = None and the session's T_tool_camera is the identity.
@@ -294,9 +295,8 @@ def _session_meta(
         "workcell": {
             "kind": spec.kind,
             "id": info.workcell_id,
-            "size": list(spec.size),
             "T_world_workcell": info.T_world_bin.tolist(),
-            "frame": "apc2016 bin coordinates (the frame of models/bins/*.ply); size is nominal",
+            "frame": "apc2016 bin coordinates (the frame of models/bins/*.ply)",
         },
         "camera": camera,
         "T_tool_camera": np.eye(4).tolist(),
