@@ -4,6 +4,15 @@
 pose); `true_tool_pose()` is where the flange really is: the reported pose composed with a
 fresh random repeatability error drawn at every move. The sim camera renders from the true
 pose, the collector records the reported one, so the labeler sees realistic pose error.
+
+With `settle_m` > 0 the arm has not quite come to rest when the camera exposes: the flange
+oscillates about its true pose (`true_tool_pose(dt)`, dt seconds from the capture instant)
+at `settle_hz`, along a direction, with a phase, drawn at every move. A UR5e stopping with
+a camera on its flange rings at its first structural modes (a few to ~15 Hz) for a few
+tenths of a second; the benchmark's 1 mm amplitude (and 1 mm / rotation_lever_m = 3.3 mrad
+of rotation) at 8 Hz puts the capture pose 0-1 mm (0.64 mm on average) away from the
+reported one and moves the camera ~1 mm and ~3 mrad during a 20 ms exposure: 2-3 px of
+blur at 0.5 m (robot_io.sim.motion renders it).
 """
 
 from __future__ import annotations
@@ -15,10 +24,11 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from robot_io.devices import Arm, WorkspaceBox
 from robot_io.errors import OutsideWorkspaceError, RobotIOError, UnreachableTargetError
-from robot_io.poses import small_perturbation, translation_distance
+from robot_io.poses import make_pose, small_perturbation, translation_distance
 from robot_io.sim.kinematics import UR5E_JOINT_LIMIT, UR5eKinematics
 
 # The usual UR "ready" pose: flange at about (-0.13, 0.49, 0.49) m above the default tote,
@@ -44,7 +54,9 @@ class SimArmConfig:
     +-0.03 mm. The orientation repeatability is repeatability_m / rotation_lever_m radians
     (3 sigma per axis): a point rotation_lever_m in front of the flange moves about as much
     from the rotation error as from the translation error. Raising repeatability_m (e.g. to
-    simulate a worn arm or a bad hand-eye) scales both.
+    simulate a worn arm or a bad hand-eye) scales both. settle_m: amplitude of the residual
+    oscillation at the capture (flange position, m; rotation settle_m / rotation_lever_m
+    rad), 0 = at rest; settle_hz: its frequency (see the module docstring).
     """
 
     workspace: WorkspaceBox = field(default_factory=WorkspaceBox)
@@ -58,6 +70,8 @@ class SimArmConfig:
     realtime: bool = False
     home_joints: tuple[float, ...] = DEFAULT_HOME_JOINTS
     joint_limit: float = UR5E_JOINT_LIMIT  # +- on every joint
+    settle_m: float = 0.0
+    settle_hz: float = 8.0
 
     def __post_init__(self) -> None:
         if isinstance(self.workspace, dict):  # from a TOML/JSON config
@@ -69,12 +83,16 @@ class SimArmConfig:
         self.home_joints = tuple(float(v) for v in self.home_joints)
         if len(self.home_joints) != 6:
             raise RobotIOError(f"expected 6 home_joints, got {len(self.home_joints)}")
-        positive = ("max_linear_speed", "max_linear_accel", "max_joint_speed", "max_joint_accel")
+        positive = (
+            "max_linear_speed", "max_linear_accel", "max_joint_speed", "max_joint_accel",
+            "settle_hz",
+        )  # fmt: skip
         for name in (*positive, "rotation_lever_m"):
             if getattr(self, name) <= 0:
                 raise RobotIOError(f"expected {name} > 0, got {getattr(self, name)}")
-        if self.repeatability_m < 0:
-            raise RobotIOError(f"expected repeatability_m >= 0, got {self.repeatability_m}")
+        for name in ("repeatability_m", "settle_m"):
+            if getattr(self, name) < 0:
+                raise RobotIOError(f"expected {name} >= 0, got {getattr(self, name)}")
 
     @property
     def sigma_t(self) -> float:
@@ -110,6 +128,8 @@ class SimArm(Arm):
         if not self.kinematics.within_limits(self._q):
             raise RobotIOError(f"home_joints {list(config.home_joints)} are outside +-{lim} rad")
         self._error = self._draw_error()
+        self._settle_rng = np.random.default_rng([config.seed, 0x5E7])
+        self._settle = self._draw_settle()
         self._connected = False
         self.last_motion_time = 0.0
         self.motion_time_total = 0.0
@@ -140,12 +160,33 @@ class SimArm(Arm):
         """(4, 4) T_world_tool as reported: forward kinematics of the joints."""
         return self.kinematics.fk(self._q)
 
-    def true_tool_pose(self) -> np.ndarray:
-        """(4, 4) T_world_tool where the flange really is (reported pose @ this move's error)."""
-        return self.tool_pose() @ self._error
+    def true_tool_pose(self, dt: float = 0.0) -> np.ndarray:
+        """(4, 4) T_world_tool where the flange really is (reported pose @ this move's error),
+        dt seconds after the capture instant (only matters while it settles)."""
+        T = self.tool_pose() @ self._error
+        if self._settle is None:
+            return T
+        u_t, u_r, phase = self._settle
+        c = self.config
+        a = np.sin(2.0 * np.pi * c.settle_hz * dt + phase)
+        R = Rotation.from_rotvec(u_r * (a * c.settle_m / c.rotation_lever_m)).as_matrix()
+        return T @ make_pose(R, u_t * (a * c.settle_m))
+
+    @property
+    def settling(self) -> bool:
+        """True when the flange still oscillates at the capture (settle_m > 0)."""
+        return self._settle is not None
 
     def _draw_error(self) -> np.ndarray:
         return small_perturbation(self._rng, self.config.sigma_t, self.config.sigma_r)
+
+    def _draw_settle(self) -> tuple[np.ndarray, np.ndarray, float] | None:
+        """This move's oscillation: unit translation and rotation directions, and phase."""
+        if self.config.settle_m <= 0:
+            return None
+        u = self._settle_rng.normal(size=(2, 3))
+        u /= np.linalg.norm(u, axis=1, keepdims=True)
+        return u[0], u[1], float(self._settle_rng.uniform(0.0, 2.0 * np.pi))
 
     # ---- planning ----------------------------------------------------------------------
 
@@ -216,6 +257,7 @@ class SimArm(Arm):
             time.sleep(seconds)
         self._q = np.array(q, dtype=np.float64)
         self._error = self._draw_error()
+        self._settle = self._draw_settle()
         self.last_motion_time = seconds
         self.motion_time_total += seconds
         self.moves += 1

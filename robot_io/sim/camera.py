@@ -9,6 +9,15 @@
 With a `SimArm` the camera renders from `arm.true_tool_pose() @ T_tool_camera` (the pose
 with the arm's repeatability error) while the collector records the reported pose, so the
 labeler sees a realistic pose error. `frame.T_world_camera` is left None, like a real camera.
+
+A real sensor's harder effects are options, all off by default: IR projector shadows
+(projector_offset_m, robot_io.sim.projector), spatially correlated depth noise and planar
+bias (depth_correlated_sigma_m, depth_bias_m; robot_io.sim.sensor), auto-exposure and white
+balance drift (exposure_drift, robot_io.sim.exposure), a person's or the arm's shadow
+(local_shadow, robot_io.sim.shadows), things outside the workcell that change between
+passes (outside_changes, robot_io.sim.outside), lens distortion (dist), and, with an arm
+that still settles (SimArm settle_m), motion during the exposure_s exposure
+(robot_io.sim.motion).
 """
 
 from __future__ import annotations
@@ -18,12 +27,16 @@ import time
 from dataclasses import dataclass
 from typing import Any
 
+import cv2
 import numpy as np
 
 from robot_io.devices import Arm, Camera
 from robot_io.errors import RobotIOError
+from robot_io.sim import exposure
+from robot_io.sim.motion import settle_blur
+from robot_io.sim.projector import projector_shadow
 from robot_io.sim.sensor import SensorModel, SensorParams
-from robot_io.sim.world import SimWorld
+from robot_io.sim.world import SimWorld, _camera_dirs
 from robot_io.types import Intrinsics, RGBDFrame, WorkcellSpec
 
 
@@ -38,10 +51,19 @@ class SimCameraConfig:
     stay, they are the world's. depth_noise_scale multiplies the depth noise (2.0 = "depth
     noise doubled"). lighting_change: 0 = none, ~0.3 = a clear exposure/light change in the
     object rounds. background_shift_m / background_shift_deg: rigid displacement of the
-    workcell and its objects in the object rounds (0 = none). threads: ray-casting threads
-    (1 = one core, 0 = all). analytic_workcell: intersect the workcell's faces exactly in
-    numpy (fast) instead of ray casting them too (reference; see robot_io.sim.world). The
-    remaining fields tune the sensor model (see SensorParams).
+    workcell and its objects in the object rounds (0 = none; a [lo, hi] pair = drawn per
+    round). local_shadow: 0 = none, 1 = a person's or the arm's soft shadow across part of
+    the workcell in object rounds (robot_io.sim.shadows). outside_changes: things outside
+    the workcell that appear, move and disappear between passes (robot_io.sim.outside).
+    projector_offset_m: the IR projector's offset along the camera's x axis (0 = no
+    projector shadows; robot_io.sim.projector). exposure_drift: 0 = fixed exposure and
+    white balance, 1 = auto-exposure/white-balance drift of the magnitudes of
+    robot_io.sim.exposure. exposure_s: exposure time, which matters only while a SimArm
+    still settles (robot_io.sim.motion). threads: ray-casting threads (1 = one core, 0 =
+    all). analytic_workcell: intersect the workcell's faces exactly in numpy (fast) instead
+    of ray casting them too (reference; see robot_io.sim.world). The remaining fields tune
+    the sensor model (see SensorParams; depth_correlated_sigma_m and depth_bias_m: stereo
+    noise and bias, 0 = off).
     """
 
     workcell: str = "shelf_bin"
@@ -56,8 +78,13 @@ class SimCameraConfig:
     noise: bool = True
     depth_noise_scale: float = 1.0
     lighting_change: float = 0.0
-    background_shift_m: float = 0.0
-    background_shift_deg: float = 1.0
+    background_shift_m: float | tuple[float, float] = 0.0
+    background_shift_deg: float | tuple[float, float] = 1.0
+    local_shadow: float = 0.0
+    outside_changes: bool = False
+    projector_offset_m: float = 0.0
+    exposure_drift: float = 0.0
+    exposure_s: float = 0.02
     min_range: float = 0.2
     max_range: float = 1.2
     depth_sigma_m: float = 0.001
@@ -66,6 +93,9 @@ class SimCameraConfig:
     transparent_return_prob: float = 0.6
     color_sigma: float = 2.0
     blur_sigma: float = 0.6
+    depth_correlated_sigma_m: float = 0.0
+    depth_correlation_px: float = 40.0
+    depth_bias_m: float = 0.0
     threads: int = 1
     analytic_workcell: bool = True
 
@@ -100,10 +130,19 @@ class SimCamera(Camera):
             lighting_change=c.lighting_change,
             background_shift_m=c.background_shift_m,
             background_shift_deg=c.background_shift_deg,
+            local_shadow=c.local_shadow,
+            outside_changes=c.outside_changes,
             threads=c.threads,
             analytic_workcell=c.analytic_workcell,
         )
+        if c.exposure_drift < 0 or c.exposure_s <= 0:
+            raise RobotIOError(
+                f"expected exposure_drift >= 0 and exposure_s > 0, got {c.exposure_drift}, "
+                f"{c.exposure_s}"
+            )
         self.sensor = SensorModel(c.sensor_params(), c.width, c.height, seed=c.seed)
+        self._rng = np.random.default_rng([c.seed, 0xCA3])  # exposure jitter, motion holes
+        self._pass_exposure: tuple[tuple, tuple[float, np.ndarray]] | None = None
         self._connected = False
         self._arm: Arm | None = None
         self._T_tool_camera: np.ndarray | None = None
@@ -153,18 +192,52 @@ class SimCamera(Camera):
         T_world_tool = true_pose() if callable(true_pose) else self._arm.tool_pose()
         return T_world_tool @ self._T_tool_camera
 
+    def exposure_lut(self) -> np.ndarray | None:
+        """(256, 1, 3) uint8 color table of this frame's exposure and white balance (drawn
+        per pass from (seed, pass), jittered per frame), None without exposure_drift."""
+        s = self.config.exposure_drift
+        if s <= 0:
+            return None
+        key = (self.world.pass_kind, self.world.pass_index)
+        if self._pass_exposure is None or self._pass_exposure[0] != key:
+            index = -1 if key[1] is None else int(key[1])
+            rng = np.random.default_rng([self.config.seed, 0xAE, index + 1])
+            self._pass_exposure = (key, exposure.draw_pass_setting(rng, s))
+        gain, wb = exposure.jitter(self._rng, s, *self._pass_exposure[1])
+        return exposure.lut(gain, tuple(wb))
+
+    def _exposure_poses(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """(T_world_camera at the exposure's start, at its end) while the arm settles."""
+        arm = self._arm
+        if self._T_world_camera is not None or arm is None or not getattr(arm, "settling", False):
+            return None
+        e = self.config.exposure_s
+        return tuple(arm.true_tool_pose(dt) @ self._T_tool_camera for dt in (-e / 2, e / 2))
+
     def read(self) -> RGBDFrame:
         """One frame with the sensor model; ground_truth = {"mask": visible instance mask
-        (uint8, k = k-th placed object), "depth": exact depth}."""
+        (uint8, k = k-th placed object), "depth": exact depth}, at the mid-exposure pose."""
         self._require_connected()
+        c, K = self.config, self.intrinsics
         T = self.current_pose()
-        r = self.world.render_full(T, self.intrinsics)
-        if self.config.noise:
-            depth = self.sensor.depth(r)
-            color = self.sensor.color(r)
+        r = gt = self.world.render_full(T, K)
+        shadow = None
+        if c.projector_offset_m != 0:
+            shadow = projector_shadow(self.world, T, K, r, c.projector_offset_m)
+        motion = self._exposure_poses()
+        if motion is not None:
+            p = self.sensor.params
+            r = settle_blur(r, K, T, *motion, self._rng, p.edge_jump_m, p.edge_jump_rel)
+        lut = self.exposure_lut()
+        if c.noise:
+            xy = _camera_dirs(K).reshape(K.height, K.width, 3)[..., :2]
+            depth = self.sensor.depth(r, xy)
+            color = self.sensor.color(r, lut)
         else:
             depth = r.depth.copy()
-            color = r.color
+            color = r.color if lut is None else cv2.LUT(r.color, lut)
+        if shadow is not None:
+            depth[shadow] = 0.0
         self.frames_read += 1
         return RGBDFrame(
             color=color,
@@ -173,5 +246,5 @@ class SimCamera(Camera):
             T_world_camera=None,
             timestamp=time.time(),
             device=self.info(),
-            ground_truth={"mask": r.instance, "depth": r.depth},
+            ground_truth={"mask": gt.instance, "depth": gt.depth},
         )

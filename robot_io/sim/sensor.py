@@ -5,8 +5,24 @@ no return on black materials, what lies behind (or nothing) through transparent 
 holes and outliers in strong specular highlights, Gaussian noise whose sigma grows with the
 square of the range (`depth_sigma_m` at 0.5 m, times `depth_noise_scale`), random dropout,
 and a valid range [min_range, max_range] (0 outside). Color: a slight optical blur and
-Gaussian noise. Lighting and exposure changes between passes belong to the world's light
-(`SimWorld.begin_pass`), so they remain when the sensor model is off.
+Gaussian noise. Lighting changes between passes belong to the world's light
+(`SimWorld.begin_pass`), so they remain when the sensor model is off; the camera's own
+exposure and white balance are `robot_io.sim.exposure`'s.
+
+Stereo depth is worse than iid noise (both off by default):
+- spatially correlated noise (`depth_correlated_sigma_m` at 0.5 m, growing with range
+  squared like every disparity error): block matching over a correlation window and the
+  sensor's own smoothing make neighbouring pixels err together; a smooth field with a
+  correlation length of `depth_correlation_px`, drawn fresh every frame. The real SR300
+  pair in ../shared/data/arc2017-suction shows it: its empty-tote floor at 0.77 m departs
+  from a plane by 1.5 mm rms with a pixel-to-pixel correlation of 0.997 (0.79 at 16 px,
+  0.73 at 32 px), and between its two frames the median depth of unchanged 60x80 px
+  blocks differs by 1.5 mm rms at 0.5-0.8 m. The value chosen for the benchmark, 0.8 mm
+  at 0.5 m (1.6 mm at 0.7 m, 2 mm at 0.8 m), is a little harder than that sensor.
+- a planar bias (`depth_bias_m`, sigma at 0.5 m): a small disparity offset and tilt across
+  the image, as a slightly wrong stereo calibration or its thermal drift gives
+  (depth error = z^2 / (f b) x disparity error); offset and tilt (per unit of normalized
+  image coordinate, ~ the value at the image's side edges) drawn per frame.
 
 Random numbers come from tables drawn once from the seed and read at a random offset per
 frame: a frame costs a few milliseconds, not the ~15 ms that drawing 1.2 M fresh normals
@@ -38,6 +54,10 @@ class SensorParams:
     (5-30 % farther, a reflection) depth instead of a hole. transparent_return_prob: share of
     transparent pixels that report what lies behind (the others: no return). dropout:
     random isolated holes. color_sigma: Gaussian color noise; blur_sigma: optical blur.
+    depth_correlated_sigma_m: sigma at 0.5 m of the smooth per-frame depth noise field
+    (grows with range squared), depth_correlation_px its correlation length (pixels at
+    640x480); depth_bias_m: sigma at 0.5 m of the per-frame planar bias (offset, and tilt
+    per unit of normalized image coordinate). 0 = off.
     """
 
     depth_sigma_m: float = 0.001
@@ -53,6 +73,9 @@ class SensorParams:
     dropout: float = 0.003
     color_sigma: float = 2.0
     blur_sigma: float = 0.6
+    depth_correlated_sigma_m: float = 0.0
+    depth_correlation_px: float = 40.0
+    depth_bias_m: float = 0.0
 
     def depth_sigma(self, z: np.ndarray | float) -> np.ndarray | float:
         """Depth noise sigma in meters at range z (meters)."""
@@ -82,13 +105,47 @@ class SensorModel:
         field = cv2.resize(g, (width, height), interpolation=cv2.INTER_CUBIC).ravel()
         self._blotch = np.empty(n, np.float32)
         self._blotch[np.argsort(field, kind="stable")] = (np.arange(n) + 0.5) / n
+        self._xy: np.ndarray | None = None  # (2, H, W) normalized coordinates (planar bias)
+
+    def smooth_error(self, xy: np.ndarray | None = None) -> np.ndarray | None:
+        """(H, W) float32 correlated noise + planar bias of one frame, in meters at 0.5 m
+        (scale by (z / 0.5)^2), or None when both are off. xy: (H, W, 2) normalized image
+        coordinates (default: a pinhole with the principal point at the center)."""
+        p = self.params
+        if p.depth_correlated_sigma_m <= 0 and p.depth_bias_m <= 0:
+            return None
+        H, W = self.height, self.width
+        out = np.zeros((H, W), np.float32)
+        if p.depth_correlated_sigma_m > 0:
+            # white noise on a grid of ~L/4 px cells, Gaussian-smoothed to a correlation
+            # length of ~L, normalized, then interpolated to full resolution
+            cell = max(p.depth_correlation_px / 4.0, 1.0)
+            gh, gw = int(np.ceil(H / cell)) + 2, int(np.ceil(W / cell)) + 2
+            g = self.rng.standard_normal((gh, gw), dtype=np.float32)
+            g = cv2.GaussianBlur(g, (0, 0), 1.6, borderType=cv2.BORDER_REFLECT)
+            g *= np.float32(p.depth_correlated_sigma_m / max(float(g.std()), 1e-9))
+            out += cv2.resize(g, (W, H), interpolation=cv2.INTER_LINEAR)
+        if p.depth_bias_m > 0:
+            if xy is None:
+                if self._xy is None:
+                    f = 615.0 * W / 640.0
+                    u, v = np.meshgrid(
+                        np.arange(W, dtype=np.float32), np.arange(H, dtype=np.float32)
+                    )
+                    self._xy = np.stack([(u - (W - 1) / 2) / f, (v - (H - 1) / 2) / f], axis=-1)
+                xy = self._xy
+            b0, bx, by = self.rng.normal(0.0, p.depth_bias_m, 3)
+            out += np.float32(b0)
+            out += np.float32(bx / 0.5) * xy[..., 0] + np.float32(by / 0.5) * xy[..., 1]
+        return out
 
     def _slice(self, table: np.ndarray, count: int) -> np.ndarray:
         o = int(self.rng.integers(0, len(table) - count + 1))
         return table[o : o + count]
 
-    def depth(self, r: Render) -> np.ndarray:
-        """(H, W) float32 measured depth in meters, 0 = no return."""
+    def depth(self, r: Render, xy: np.ndarray | None = None) -> np.ndarray:
+        """(H, W) float32 measured depth in meters, 0 = no return. xy: (H, W, 2) normalized
+        image coordinates of the camera (for the planar bias's tilt)."""
         p = self.params
         H, W = r.depth.shape
         exact = r.depth
@@ -100,7 +157,11 @@ class SensorModel:
         bad |= u > 1.0 - p.dropout
         bad |= _NO_RETURN.take(r.material)
         z = exact * exact  # exact + sigma(exact) * N(0, 1), sigma ~ exact^2
-        z *= self._slice(self._scaled_normal, H * W).reshape(H, W)
+        noise = self._slice(self._scaled_normal, H * W).reshape(H, W)
+        smooth = self.smooth_error(xy)
+        if smooth is not None:  # meters at 0.5 m -> per z^2 (the iid table is sigma at 1 m)
+            noise = noise + smooth * np.float32(4.0)
+        z *= noise
         z += exact
         np.copyto(z, 0.0, where=bad)
         flat = z.ravel()
@@ -122,11 +183,14 @@ class SensorModel:
         cv2.threshold(z, p.max_range, 0.0, cv2.THRESH_TOZERO_INV, dst=z)  # z > max -> 0
         return z
 
-    def color(self, r: Render) -> np.ndarray:
-        """(H, W, 3) uint8 RGB: slight blur, Gaussian noise, saturated."""
+    def color(self, r: Render, lut: np.ndarray | None = None) -> np.ndarray:
+        """(H, W, 3) uint8 RGB: slight blur, the exposure/white-balance table `lut` if given
+        ((256, 1, 3), robot_io.sim.exposure), Gaussian noise, saturated."""
         p = self.params
         c = r.color
         if p.blur_sigma > 0:
             c = cv2.sepFilter2D(c, -1, self._blur_kernel, self._blur_kernel)
+        if lut is not None:
+            c = cv2.LUT(c, lut)
         noise = self._slice(self._color_noise, c.size).reshape(c.shape)
         return cv2.add(c, noise, dtype=cv2.CV_8U)

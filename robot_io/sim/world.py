@@ -19,9 +19,12 @@ directions have z = 1 in the camera frame, so a hit's ray parameter is its z-dep
 Passes: `begin_pass("background")` restores the nominal workcell pose and light;
 `begin_pass("round", index)` applies the configured conditions, drawn for every round from
 (seed, round index): `lighting_change` (global gain, color temperature and light
-direction change) and `background_shift_m` / `background_shift_deg` (a rigid displacement
-of the whole workcell and its objects about the workcell's floor center). The displacement
-is rendered by moving the camera by its inverse.
+direction change), `background_shift_m` / `background_shift_deg` (a rigid displacement
+of the whole workcell and its objects about the workcell's floor center; a number, or a
+[lo, hi] range drawn per round), `local_shadow` (a person's or the arm's soft shadow,
+robot_io.sim.shadows). The displacement is rendered by moving the camera by its inverse.
+`outside_changes` draws things outside the workcell (robot_io.sim.outside) for every pass,
+the background pass included, so they appear, move and disappear between passes.
 """
 
 from __future__ import annotations
@@ -51,6 +54,8 @@ from robot_io.sim.objects import (
     get_object,
     tile_image,
 )
+from robot_io.sim.outside import outside_meshes
+from robot_io.sim.shadows import LightOccluder, draw_occluder
 from robot_io.sim.workcells import WorkcellModel, build_workcell
 from robot_io.types import Intrinsics, WorkcellSpec
 
@@ -58,6 +63,7 @@ SKY_RGB = (92.0, 92.0, 98.0)  # what a ray that leaves the scene sees
 ATLAS_COLS = 16
 PLACE_GAP = 0.005  # minimum clearance between objects and from the walls (m)
 SHINY = 0.3  # materials with at least this specular weight get per-pixel highlights
+SHADOW_STEP = 4  # a local shadow's blocked share is computed at every 4th pixel (soft)
 
 
 @dataclass
@@ -163,6 +169,26 @@ def _distortion_margin(K: Intrinsics) -> int:
     return int(np.ceil(np.abs(pin - np.stack([u, v], axis=-1)).max()))
 
 
+def _magnitude(value: Any, rng: np.random.Generator) -> float:
+    """A condition given as a number, or as a [lo, hi] range drawn uniformly."""
+    if np.ndim(value) == 0:
+        return float(value)
+    lo, hi = (float(v) for v in value)
+    return float(rng.uniform(lo, hi))
+
+
+def _check_magnitude(name: str, value: Any) -> None:
+    if np.ndim(value) == 0:
+        ok = float(value) >= 0
+    else:
+        v = np.asarray(value, float).ravel()
+        ok = len(v) == 2 and 0 <= v[0] <= v[1]
+    if not ok:
+        raise RobotIOError(
+            f"expected {name} >= 0 or a range [lo, hi] with 0 <= lo <= hi, got {value!r}"
+        )
+
+
 def _obb_overlap(c1, h1, yaw1, c2, h2, yaw2, gap: float) -> bool:
     """Separating-axis test of two 2D rectangles (center, half sizes, yaw) grown by gap/2."""
     axes = []
@@ -183,15 +209,20 @@ class SimWorld:
 
     conditions (all default off): lighting_change (0..1, strength of the light change of
     object rounds), background_shift_m (translation of the workcell in rounds, m),
-    background_shift_deg (its rotation, degrees, applied only when background_shift_m > 0),
-    threads (ray-casting threads, 0 = all cores), analytic_workcell (see the module
-    docstring; False = the slower all-triangles reference path).
+    background_shift_deg (its rotation, degrees, applied only when background_shift_m > 0;
+    either may be a [lo, hi] range drawn per round), local_shadow (0 = none, 1 = a
+    person's or arm's shadow of the strength shadows.py describes, in object rounds),
+    outside_changes (things outside the workcell, drawn per pass), threads (ray-casting
+    threads, 0 = all cores), analytic_workcell (see the module docstring; False = the
+    slower all-triangles reference path).
     """
 
     CONDITIONS: dict[str, Any] = {
         "lighting_change": 0.0,
         "background_shift_m": 0.0,
         "background_shift_deg": 1.0,
+        "local_shadow": 0.0,
+        "outside_changes": False,
         "threads": 1,
         "analytic_workcell": True,
     }
@@ -203,6 +234,8 @@ class SimWorld:
                 f"unknown SimWorld condition(s) {unknown}; known: {', '.join(self.CONDITIONS)}"
             )
         self.conditions = {**self.CONDITIONS, **conditions}
+        for name in ("background_shift_m", "background_shift_deg"):
+            _check_magnitude(name, self.conditions[name])
         self.workcell = workcell
         self.model: WorkcellModel = build_workcell(workcell)
         self.seed = seed
@@ -210,7 +243,11 @@ class SimWorld:
         self._rounds_begun = 0
         self._objects: list[_Placed] = []
         self.pass_kind = "background"
+        self.pass_index: int | None = None  # the round's index; None in the background pass
         self.displacement = np.eye(4)  # T_world_world': applied to workcell and objects
+        self.occluder: LightOccluder | None = None  # world frame; only with local_shadow
+        self._outside: list[Mesh] = []  # workcell frame; only with outside_changes
+        self._outside_key: list[int] | None = None  # the rng key that drew _outside
         self.nominal_light = Light(workcell.T_world_workcell[:3, :3] @ self.model.light_dir)
         self.light = dataclasses.replace(self.nominal_light)
         self._dirty = True
@@ -235,18 +272,26 @@ class SimWorld:
         self.pass_kind = kind
         self.displacement = np.eye(4)
         self.light = dataclasses.replace(self.nominal_light)
+        self.occluder = None
+        c = self.conditions
         if kind == "background":
+            self.pass_index = None
+            self._set_outside([self.seed, 0x0D7, 0] if c["outside_changes"] else None)
             return
         if index is None:
             index = self._rounds_begun
         self._rounds_begun = index + 1
+        self.pass_index = index
+        self._set_outside([self.seed, 0x0D7, index + 1] if c["outside_changes"] else None)
         rng = np.random.default_rng([self.seed, 0xC0D, index])
-        c = self.conditions
-        if c["background_shift_m"] > 0:
+        ranges = np.random.default_rng([self.seed, 0xC0D, index, 1])  # only for [lo, hi]
+        if np.max(c["background_shift_m"]) > 0:
+            shift_m = _magnitude(c["background_shift_m"], ranges)
+            shift_deg = _magnitude(c["background_shift_deg"], ranges)
             u = rng.normal(size=3) * np.array([1.0, 1.0, 0.3])
-            t = c["background_shift_m"] * u / np.linalg.norm(u)
+            t = shift_m * u / np.linalg.norm(u)
             axis = rng.normal(size=3) * np.array([0.3, 0.3, 1.0])
-            angle = np.deg2rad(c["background_shift_deg"]) * rng.choice([-1.0, 1.0])
+            angle = np.deg2rad(shift_deg) * rng.choice([-1.0, 1.0])
             delta = make_pose(
                 Rotation.from_rotvec(angle * axis / np.linalg.norm(axis)).as_matrix(), t
             )
@@ -265,19 +310,46 @@ class SimWorld:
                 (1.0 + warm, 1.0, 1.0 - warm),
                 self.nominal_light.ambient * (1.0 + 0.2 * L * rng.uniform(-1.0, 1.0)),
             )
+        if c["local_shadow"] > 0:
+            occ = draw_occluder(
+                np.random.default_rng([self.seed, 0x5AD, index]),
+                self.model.interior,
+                self.T_world_workcell,
+                self.light.direction,
+            )
+            occ.opacity = min(1.0, occ.opacity * float(c["local_shadow"]))
+            self.occluder = occ
+
+    def _set_outside(self, key: list[int] | None) -> None:
+        """Draw the things outside the workcell from the rng `key` (None: nothing)."""
+        if key == self._outside_key:
+            return
+        self._outside_key = key
+        self._outside = (
+            [] if key is None else outside_meshes(self.model, np.random.default_rng(key))
+        )
+        self._dirty = True
 
     def pass_state(self) -> dict[str, Any]:
-        """JSON-able light and displacement of the current pass (restore() re-applies it)."""
+        """JSON-able conditions of the current pass: light, displacement, round index, light
+        occluder and the draw of the outside things (restore() re-applies it)."""
         return {
             "kind": self.pass_kind,
+            "index": self.pass_index,
             "T_displacement": self.displacement.tolist(),
             "light": self.light.to_dict(),
+            "occluder": None if self.occluder is None else self.occluder.to_dict(),
+            "outside_key": self._outside_key,
         }
 
     def _apply_pass_state(self, state: dict[str, Any]) -> None:
         self.pass_kind = state.get("kind", "round")
+        self.pass_index = state.get("index")
         self.displacement = np.asarray(state["T_displacement"], dtype=np.float64)
         self.light = Light.from_dict(state["light"])
+        occ = state.get("occluder")
+        self.occluder = None if occ is None else LightOccluder.from_dict(occ)
+        self._set_outside(state.get("outside_key"))
 
     # ------------------------------------------------------------------ objects
 
@@ -418,9 +490,10 @@ class SimWorld:
 
     def meshes(self) -> list[tuple[int, Mesh]]:
         """(instance, mesh) pairs in world coordinates as they are now (displacement
-        included); instance 0 is the workcell, k the k-th placed object."""
+        included); instance 0 is the workcell with the things outside it, k the k-th placed
+        object."""
         Twc = self.T_world_workcell
-        out = [(0, self.model.mesh.transformed(Twc))]
+        out = [(0, Mesh.concat([self.model.mesh, *self._outside]).transformed(Twc))]
         out += [
             (k, p.mesh.transformed(Twc @ p.T_workcell_object))
             for k, p in enumerate(self._objects, 1)
@@ -431,7 +504,7 @@ class SimWorld:
         """Per-triangle tables and the geometry the renderer casts against.
 
         Triangle table: the workcell's triangles (two per face, in face order), then each
-        object's; index n (one past the last) is the "sky" entry that misses map to. The
+        object's, then the things outside the workcell (instance 0); index n (one past the last) is the "sky" entry that misses map to. The
         workcell's faces are axis-aligned rectangles intersected analytically; the objects'
         triangles go to Open3D's RaycastingScene (rebuilt per frame in camera coordinates).
         With the condition analytic_workcell=False everything goes to the RaycastingScene
@@ -444,6 +517,7 @@ class SimWorld:
             (k, p.mesh.transformed(Twc @ p.T_workcell_object))
             for k, p in enumerate(self._objects, 1)
         ]
+        geoms += [(0, m.transformed(Twc)) for m in self._outside]  # instance 0, cast like objects
         mesh = Mesh.concat([m for _, m in geoms])
         inst = np.concatenate([np.full(m.n_triangles, k, np.uint8) for k, m in geoms])
         n = mesh.n_triangles
@@ -520,6 +594,8 @@ class SimWorld:
             self._shade_u32 = np.clip(np.rint(rgba * 128), 0, 255).astype(np.uint8).view(np.uint32)
             self._shade_u32 = self._shade_u32.ravel()
             self._shade_f = shade.astype(np.float32)
+            # share of each triangle's light that is the directional part (local shadows)
+            self._direct_f = ((shade - a) / np.maximum(shade, 1e-6)).astype(np.float32)
             self._shade_key = key
         return self._shade_u32
 
@@ -666,8 +742,25 @@ class SimWorld:
         self.last_raycast_s = time.perf_counter() - t0
         return depth, tri.ravel(), b1, b2, uv.ravel()
 
-    def _cast_opaque(self, T: np.ndarray, origins: np.ndarray, dirs: np.ndarray):
-        """Secondary rays (camera frame) against everything opaque: (t, tri, b1, b2, uv)."""
+    def segments_blocked(
+        self, T_world_camera: np.ndarray, starts: np.ndarray, ends: np.ndarray
+    ) -> np.ndarray:
+        """(N,) bool: whether an opaque surface, seen from either side, lies between (N, 3)
+        camera-frame points `starts` and `ends` (visibility rays, e.g. from the IR
+        projector; transparent objects let them through)."""
+        if self._dirty:
+            self._build()
+        T = invert(self.displacement) @ np.asarray(T_world_camera, dtype=np.float64)
+        starts = np.asarray(starts, np.float64)
+        t, *_ = self._cast_opaque(T, starts, np.asarray(ends, np.float64) - starts, True)
+        return t < 1.0
+
+    def _cast_opaque(
+        self, T: np.ndarray, origins: np.ndarray, dirs: np.ndarray, two_sided: bool = False
+    ):
+        """Secondary rays (camera frame) against everything opaque: (t, tri, b1, b2, uv);
+        t in units of each direction's length. The workcell's faces stop rays from their
+        front only, unless two_sided."""
         n = len(origins)
         t = np.full(n, np.inf)
         tri = np.full(n, self._n_tri, np.intp)
@@ -683,7 +776,7 @@ class SimWorld:
                     ti = (face.pos - o[:, face.axis]) / d[:, face.axis]
                     pu = o[:, ua] + ti * d[:, ua]
                     pv = o[:, va] + ti * d[:, va]
-                    facing = (o[:, face.axis] - face.pos) * face.side > 0
+                    facing = two_sided or (o[:, face.axis] - face.pos) * face.side > 0
                     m = facing & (ti > 0) & (ti < t) & (pu >= face.lo[0]) & (pu <= face.hi[0])
                     m &= (pv >= face.lo[1]) & (pv <= face.hi[1])
                 scale, offset = self._face_tex[i]
@@ -761,7 +854,36 @@ class SimWorld:
                 hl = (self._spec[m] * cos ** self._shin[m]).astype(np.float32)
                 add = (hl * 255.0)[:, None] * gain
                 flat[hl_idx] = np.clip(flat[hl_idx] + add, 0, 255).astype(np.uint8)
+        if self.occluder is not None:
+            self._cast_shadow(color, depth, tri, dirs_cam, T, Ls)
         return Render(color, depth, instance, material, hl_idx, hl, behind_idx, behind)
+
+    def _cast_shadow(self, color, depth, tri, dirs_cam, T, Ls) -> None:
+        """Darken the (H, W, 3) image `color` in place where the light occluder blocks the
+        directional light: each pixel keeps its ambient part and loses the blocked share
+        of its directional part. The blocked share is smooth (a soft shadow), so it is
+        evaluated at every SHADOW_STEP-th pixel and interpolated; the shading it scales is
+        each pixel's own."""
+        H, W = depth.shape
+        k = SHADOW_STEP
+        z = depth[k // 2 :: k, k // 2 :: k]
+        P = dirs_cam.reshape(H, W, 3)[k // 2 :: k, k // 2 :: k] * z[..., None]
+        P = cv2.transform(P, T[:3].astype(np.float32)).reshape(-1, 3)
+        occ = self.occluder.transformed(invert(self.displacement))  # world -> scene frame
+        s = occ.blocked(P, Ls).reshape(z.shape)
+        s[z <= 0] = 0.0
+        if not s.any():
+            return
+        # coarse sample (i, j) sits at full-resolution pixel (k i + k // 2, k j + k // 2)
+        M = np.float32([[1.0 / k, 0.0, -(k // 2) / k], [0.0, 1.0 / k, -(k // 2) / k]])
+        s_full = cv2.warpAffine(
+            s, M, (W, H), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+            borderMode=cv2.BORDER_REPLICATE,
+        )  # fmt: skip
+        rows, cols = np.flatnonzero(s_full.any(axis=1)), np.flatnonzero(s_full.any(axis=0))
+        box = np.s_[rows[0] : rows[-1] + 1, cols[0] : cols[-1] + 1]  # where anything is blocked
+        keep = 1.0 - s_full[box] * self._direct_f.take(tri.reshape(H, W)[box])
+        np.copyto(color[box], (color[box] * keep[..., None] + 0.5).astype(np.uint8))
 
     def _smooth_normals(self, tri: np.ndarray, b1: np.ndarray, b2: np.ndarray) -> np.ndarray:
         """(n, 3) unit normals interpolated from the vertex normals at barycentrics (b1, b2)."""

@@ -1,0 +1,78 @@
+"""IR projector shadows: no depth where the projector cannot see the surface.
+
+An active depth camera measures only what its IR projector lights (structured light:
+F200/SR300) or what both of its imagers see (active stereo: D400, depth in the left
+imager's frame, the second imager ~50 mm to its right). The projector (second imager) sits
+beside the color camera the depth is registered to, so the surface just beside a depth edge,
+on the side away from it, is in its shadow: a one-sided band of holes whose width is
+f * b * (1/z_near - 1/z_far) pixels (b = 40 mm, f = 615 px: 12 px for an object 0.45 m in
+front of a floor at 0.55 m, 25 px for a box edge 0.4 m in front of a back wall at 0.7 m).
+`offset_m` > 0 puts the projector on the camera's +x side (the D400's layout: holes on the
+left of near things); < 0 on its -x side.
+
+The visibility is exact: a ray from each candidate pixel's surface point to the projector
+is cast against the opaque scene (`SimWorld.segments_blocked`; clear objects let IR
+through). Candidates come from the depth image: with the projector along x, the segment
+from a pixel's point to the projector projects onto the pixel's own row (in normalized
+coordinates), and if something blocks it, the depth image somewhere along that row, on the
+projector's side, lies in front of the segment. So a pixel is a candidate where some pixel
+further along its row, toward the projector, has a projector coordinate x - b/z at or
+beyond its own (a running minimum / maximum per row), grown by one pixel. Occluders
+outside the camera's view (beyond the image's edge) are not seen this way; next to a
+camera nothing is there.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from robot_io.sim.world import Render, SimWorld, _camera_dirs
+from robot_io.types import Intrinsics
+
+_KERNEL3 = np.ones((3, 3), np.uint8)
+
+
+def projector_candidates(xn: np.ndarray, depth: np.ndarray, offset_m: float, fx: float):
+    """(H, W) bool: pixels whose segment to the projector may be blocked. xn: (H, W)
+    normalized x of every pixel; depth: (H, W) exact z-depth (0 = nothing)."""
+    valid = depth > 0
+    with np.errstate(divide="ignore"):
+        xp = np.where(valid, xn - np.float32(offset_m) / depth, xn).astype(np.float32)
+    margin = np.float32(0.5 / fx)
+    if offset_m > 0:  # blocked iff some u' > u has xp(u') <= xp(u)
+        run = np.minimum.accumulate(xp[:, ::-1], axis=1)[:, ::-1]
+        nxt = np.full_like(xp, np.inf)
+        nxt[:, :-1] = run[:, 1:]
+        cand = nxt <= xp + margin
+    else:  # blocked iff some u' < u has xp(u') >= xp(u)
+        run = np.maximum.accumulate(xp, axis=1)
+        prv = np.full_like(xp, -np.inf)
+        prv[:, 1:] = run[:, :-1]
+        cand = prv >= xp - margin
+    cand &= valid
+    return cv2.dilate(cand.view(np.uint8), _KERNEL3).view(bool) & valid
+
+
+def projector_shadow(
+    world: SimWorld, T_world_camera: np.ndarray, K: Intrinsics, r: Render, offset_m: float
+) -> np.ndarray:
+    """(H, W) bool: pixels of render `r` (taken from T_world_camera with intrinsics K) whose
+    surface the projector at (offset_m, 0, 0) in the camera frame does not see."""
+    H, W = r.depth.shape
+    shadow = np.zeros(H * W, bool)
+    if offset_m == 0:
+        return shadow.reshape(H, W)
+    rays = _camera_dirs(K).reshape(-1, 3)  # cached, z = 1
+    cand = projector_candidates(rays[:, 0].reshape(H, W), r.depth, offset_m, K.fx).ravel()
+    cand[r.behind_idx] = False  # clear first surfaces: the depth is what lies behind
+    idx = np.flatnonzero(cand)
+    if not len(idx):
+        return shadow.reshape(H, W)
+    P = rays[idx].astype(np.float64) * r.depth.ravel()[idx, None].astype(np.float64)
+    proj = np.array([offset_m, 0.0, 0.0])
+    d = proj - P
+    start = P + 1e-4 * d / np.linalg.norm(d, axis=1, keepdims=True)  # off its own surface
+    blocked = world.segments_blocked(T_world_camera, start, np.broadcast_to(proj, P.shape))
+    shadow[idx[blocked]] = True
+    return shadow.reshape(H, W)
