@@ -1,10 +1,10 @@
 """`robolabel bench accuracy`: label fresh simulated sessions and score against ground truth.
 
 For each seed and each condition (nominal, lighting change, background moved, arm
-repeatability error, depth noise doubled, and the real-sensor conditions of `SENSOR_CONDITIONS`:
-IR projector shadows, correlated stereo noise and planar bias, auto-exposure and white
-balance drift, a local shadow, changes outside the workcell, the workcell displaced, lens
-distortion, capture while the arm settles) a shelf-bin session is collected in the simulator
+repeatability error, depth noise doubled, and the real-sensor conditions of
+robot_io.sim.conditions: IR projector shadows, correlated stereo noise and planar bias,
+auto-exposure and white balance drift, a local shadow, changes outside the workcell, the
+workcell displaced, lens distortion, capture while the arm settles) a shelf-bin session is collected in the simulator
 with one round per benchmark object (every category: thin, no depth, dark/specular,
 deformable, small, textured, plain) over the five-view grid subset, then labeled. Every
 object frame is scored three ways against the simulator's exact mask (2D pipeline alone,
@@ -30,43 +30,17 @@ from datasets.session import Session
 from labeler.background import load_background_model
 from labeler.config import LabelerConfig
 from labeler.label import label_frame
+from robot_io.sim.conditions import SENSOR_CONDITIONS
 from robot_io.sim.objects import CATALOG
 
 CATEGORIES = ("thin", "no_depth", "dark_specular", "deformable", "small", "textured", "plain")
-# The color lens distortion (k1 k2 p1 p2 k3) that librealsense reports for a D455's color
-# stream (librealsense issue 9551); D415/D435/SR300 color streams report zeros, although
-# their images are not rectified either (issue 7550: OpenCV calibrates nonzero ones). At
-# 640x480, f = 615 px it moves pixels by up to 6 px at the corners, 4 px at the side edges.
-LENS_DIST = (
-    -0.0565362684428692,
-    0.068201869726181,
-    0.000365975196473,
-    0.000692575704306,
-    -0.0218431670218706,
-)
-# Harder than a clean simulator, each as strong as a real RealSense-class sensor shows it;
-# every option's docstring (robot_io.sim.*) says what it stands for and why that magnitude.
-SENSOR_CONDITIONS: dict[str, dict[str, dict[str, Any]]] = {
-    "projector shadows": {"camera": {"projector_offset_m": 0.04}},
-    "stereo noise and bias": {
-        "camera": {"depth_correlated_sigma_m": 0.0008, "depth_bias_m": 0.0006}
-    },
-    "exposure drift": {"camera": {"exposure_drift": 1.0}},
-    "local shadow": {"camera": {"local_shadow": 1.0}},
-    "outside changes": {"camera": {"outside_changes": True}},
-    "workcell displaced": {
-        "camera": {"background_shift_m": (0.01, 0.03), "background_shift_deg": (1.0, 3.0)}
-    },
-    "lens distortion": {"camera": {"dist": LENS_DIST}},
-    "arm settling": {"arm": {"settle_m": 0.001}},
-}
 CONDITIONS: dict[str, dict[str, dict[str, Any]]] = {
     "nominal": {},
     "lighting change": {"camera": {"lighting_change": 0.3}},
     "background moved": {"camera": {"background_shift_m": 0.02}},
     "arm repeatability": {"arm": {"repeatability_m": 0.002}},
     "depth noise x2": {"camera": {"depth_noise_scale": 2.0}},
-    **SENSOR_CONDITIONS,
+    **SENSOR_CONDITIONS,  # harder, as a real sensor: robot_io/sim/conditions.py
 }
 PIPELINES = ("2d", "3d", "fused")
 BAD_IOU, GOOD_IOU = 0.8, 0.9

@@ -121,7 +121,8 @@ def bench_accuracy_cmd(
     seed: Annotated[int, typer.Option(help="First placement seed (seeds N, N+1, ...).")] = 0,
     seeds: Annotated[int, typer.Option(help="How many seeds of sessions.")] = 2,
     conditions: Annotated[
-        str | None, typer.Option(help="Comma list of conditions (default: all five).")
+        str | None,
+        typer.Option(help="Comma list of conditions (default: all; an unknown name lists them)."),
     ] = None,
     objects: Annotated[
         str | None, typer.Option(help="Comma list of objects (default: every benchmark object).")

@@ -79,7 +79,8 @@ def bench_sim(
     frames: Annotated[int, typer.Option(help="Frames to render.")] = 30,
     as_json: Annotated[bool, typer.Option("--json", help="Print JSON.")] = False,
 ) -> None:
-    """Cost of one simulated 640x480 RGB-D frame (render + sensor model) on one core."""
+    """Cost of one simulated 640x480 RGB-D frame (render + sensor model) on one core, and
+    what each real-sensor condition adds to a whole read."""
     from robot_io.sim.bench import bench_sim_frames
 
     result = bench_sim_frames(frames=frames)
@@ -93,6 +94,19 @@ def bench_sim(
     )
     for stage, ms in result["ms_per_frame"].items():
         table.add_row(stage, f"{ms:.1f}")
+    console.print(table)
+    read = result["read"]
+    table = Table(
+        "condition", "read ms", "cpu ms", "extra ms", "extra cpu ms",
+        title=f"SimCamera.read() per condition, median of {read['frames']} frames",
+    )  # fmt: skip
+    nominal = read["nominal"]
+    table.add_row("nominal", f"{nominal['ms']:.1f}", f"{nominal['cpu_ms']:.1f}", "", "")
+    for name, t in read["conditions"].items():
+        table.add_row(
+            name, f"{t['ms']:.1f}", f"{t['cpu_ms']:.1f}", f"{t['extra_ms']:+.1f}",
+            f"{t['extra_cpu_ms']:+.1f}",
+        )  # fmt: skip
     console.print(table)
 
 

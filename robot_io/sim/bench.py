@@ -2,7 +2,9 @@
 
 Renders a shelf bin (or tote) with one object from the 15 (18) viewpoints of the paper's grid
 (the poses calibration/grids.py makes, rebuilt here with `look_at` because robot_io may not
-import calibration), ray casting with one thread and OpenCV limited to one thread.
+import calibration), ray casting with one thread and OpenCV limited to one thread. Then the
+whole `SimCamera.read()` per real-sensor condition (robot_io.sim.conditions) beside the
+nominal one: what each condition adds to a frame.
 """
 
 from __future__ import annotations
@@ -13,8 +15,10 @@ from typing import Any
 import cv2
 import numpy as np
 
-from robot_io.poses import look_at
+from robot_io.poses import invert, look_at, make_pose
+from robot_io.sim.arm import SimArm
 from robot_io.sim.camera import SimCamera
+from robot_io.sim.conditions import SENSOR_CONDITIONS
 
 # The paper's grids as calibration/grids.py builds them (robot_io may not import calibration):
 # (rows, cols, standoff m, half spread across, half spread along), aim shrink 0.5.
@@ -59,15 +63,49 @@ def _time_frames(cam: SimCamera, poses: list[np.ndarray]) -> dict[str, list[floa
     return out
 
 
+T_TOOL_CAMERA = make_pose(t=[0.0, 0.0, 0.06])  # the sim's mount (calibration.hand_eye)
+
+
+def _time_reads(
+    workcell: str, objects: tuple[str, ...], poses: list[np.ndarray], options: dict[str, dict]
+) -> dict[str, float]:
+    """Median wall and CPU ms of SimCamera.read() over `poses` in an object round with
+    {"camera": ..., "arm": ...} options (an arm option: the camera follows a SimArm)."""
+    cam = SimCamera(workcell=workcell, threads=1, seed=0, **options.get("camera", {}))
+    cam.connect()
+    cam.world.begin_pass("round", index=0)
+    cam.world.place(list(objects), rng=np.random.default_rng(0))
+    arm = None
+    if options.get("arm"):
+        arm = SimArm(**options["arm"])
+        arm.connect()
+        cam.follow(arm, T_TOOL_CAMERA)
+    wall, cpu = [], []
+    for i, T in enumerate([poses[0], *poses]):  # the first read builds the scene: untimed
+        if arm is None:
+            cam.set_pose(T)
+        else:
+            arm.move_to(T @ invert(T_TOOL_CAMERA))
+        t0, c0 = time.perf_counter(), time.process_time()
+        cam.read()
+        if i:
+            wall.append((time.perf_counter() - t0) * 1e3)
+            cpu.append((time.process_time() - c0) * 1e3)
+    return {"ms": float(np.median(wall)), "cpu_ms": float(np.median(cpu))}
+
+
 def bench_sim_frames(
     frames: int = 30,
     workcell: str = "shelf_bin",
     objects: tuple[str, ...] = ("crayola_box",),
     reference_frames: int = 10,
+    condition_frames: int | None = None,
 ) -> dict[str, Any]:
     """Median ms per frame for render (first-surface search + shading), sensor model and
     their total, on one core; plus the same for the reference path that ray casts every
-    triangle of the workcell too (`analytic_workcell=False`), over `reference_frames`."""
+    triangle of the workcell too (`analytic_workcell=False`), over `reference_frames`; and
+    the whole read() per real-sensor condition vs nominal over `condition_frames` (default
+    min(frames, 10))."""
     prev_threads = cv2.getNumThreads()
     cv2.setNumThreads(1)
     try:
@@ -80,6 +118,15 @@ def bench_sim_frames(
         poses = bench_viewpoints(cams[True], max(frames, 1))
         fast = _time_frames(cams[True], poses)
         ref = _time_frames(cams[False], poses[: max(reference_frames, 1)])
+        n = max(1, min(frames, 10) if condition_frames is None else condition_frames)
+        cond_poses = bench_viewpoints(cams[True], n)
+        nominal = _time_reads(workcell, objects, cond_poses, {})
+        conditions = {}
+        for name, options in SENSOR_CONDITIONS.items():
+            t = _time_reads(workcell, objects, cond_poses, options)
+            t["extra_ms"] = t["ms"] - nominal["ms"]
+            t["extra_cpu_ms"] = t["cpu_ms"] - nominal["cpu_ms"]
+            conditions[name] = t
     finally:
         cv2.setNumThreads(prev_threads)
 
@@ -105,4 +152,6 @@ def bench_sim_frames(
             "raycast_ms": float(np.median(ref["raycast"])),
         },
         "target_ms": 30.0,
+        # SimCamera.read() (render + sensor model + the condition), median over frames
+        "read": {"frames": n, "nominal": nominal, "conditions": conditions},
     }

@@ -9,16 +9,17 @@ the pixel saw during the exposure: at depth edges it reports the mean of near an
 The frame is rendered once, at the mid-exposure pose (the ground truth is the mask there).
 From its exact depth every pixel's point is moved into the camera at the start and at the
 end of the exposure and projected (pinhole: the few-pixel flow hardly changes under the
-lens distortion), giving two flow fields; the sub-exposure images in between are the mid
+lens distortion; at every FLOW_STEP-th pixel, interpolated), giving two flow fields; the sub-exposure images in between are the mid
 image warped back along piecewise-linear fractions of them (`SAMPLES` in all), and their
-mean is the blurred color. Depth: where the samples of a pixel differ by more than the
-sensor's edge-jump threshold, or some see nothing, the pixel gets the samples' mean with
-probability 1 - `hole_prob`, else no depth.
+mean is the blurred color. Depth: where what a pixel sees at the exposure's start, middle
+and end differs by more than the sensor's edge-jump threshold, or some of it is nothing,
+the pixel gets the mean of those with probability 1 - `hole_prob`, else no depth.
 """
 
 from __future__ import annotations
 
 import dataclasses
+from functools import cache
 
 import cv2
 import numpy as np
@@ -29,13 +30,35 @@ from robot_io.types import Intrinsics
 
 SAMPLES = 5  # sub-exposure images, the mid-exposure one included
 SKY_DEPTH = 10.0  # m: pixels that see nothing move like points far away
+FLOW_STEP = 4  # the flow is smooth: computed at every 4th pixel, interpolated
 
 
-def _flow(P: np.ndarray, T_mid_to_k: np.ndarray, K: Intrinsics, u0: np.ndarray, v0: np.ndarray):
-    """(2, H, W) float32 pixel motion of (H, W, 3) mid-camera points P into camera k."""
+@cache
+def _grids(K: Intrinsics) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Pixel coordinates u, v (H, W) float32, and the coarse grid's (h, w, 3) ray
+    directions (z = 1) with their pinhole pixels (2, h, w)."""
+    H, W = K.height, K.width
+    u, v = np.meshgrid(np.arange(W, dtype=np.float32), np.arange(H, dtype=np.float32))
+    k = FLOW_STEP
+    rays = np.ascontiguousarray(_camera_dirs(K).reshape(H, W, 3)[k // 2 :: k, k // 2 :: k])
+    pix = np.stack([K.fx * rays[..., 0] + K.cx, K.fy * rays[..., 1] + K.cy])
+    return u, v, rays, pix.astype(np.float32)
+
+
+def _flow(r: Render, K: Intrinsics, T_mid_to_k: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(H, W) float32 u and v pixel motion of each pixel's mid-exposure point into camera k."""
+    H, W = r.depth.shape
+    _, _, rays, pix = _grids(K)
+    k = FLOW_STEP
+    z = r.depth[k // 2 :: k, k // 2 :: k]
+    P = rays * np.where(z > 0, z, np.float32(SKY_DEPTH))[..., None]
     Q = cv2.transform(P, T_mid_to_k[:3].astype(np.float32))
-    z = Q[..., 2]
-    return (K.fx * Q[..., 0] / z + K.cx - u0, K.fy * Q[..., 1] / z + K.cy - v0)
+    fu = K.fx * Q[..., 0] / Q[..., 2] + K.cx - pix[0]
+    fv = K.fy * Q[..., 1] / Q[..., 2] + K.cy - pix[1]
+    # coarse sample (i, j) sits at pixel (k j + k // 2, k i + k // 2)
+    M = np.float32([[1.0 / k, 0.0, -(k // 2) / k], [0.0, 1.0 / k, -(k // 2) / k]])
+    flags, border = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, cv2.BORDER_REPLICATE
+    return tuple(cv2.warpAffine(f, M, (W, H), flags=flags, borderMode=border) for f in (fu, fv))
 
 
 def settle_blur(
@@ -53,32 +76,30 @@ def settle_blur(
     to T_end (T_world_camera poses) during the exposure: blurred color, mixed/holed depth;
     instance, material and the rest stay the mid-exposure ones."""
     H, W = r.depth.shape
-    rays = _camera_dirs(K).reshape(H, W, 3)
-    z = np.where(r.depth > 0, r.depth, np.float32(SKY_DEPTH))
-    P = rays * z[..., None]
-    u0 = K.fx * rays[..., 0] + K.cx
-    v0 = K.fy * rays[..., 1] + K.cy
-    flows = [_flow(P, invert(T) @ T_mid, K, u0, v0) for T in (T_start, T_end)]
-    u, v = np.meshgrid(np.arange(W, dtype=np.float32), np.arange(H, dtype=np.float32))
-    acc = r.color.astype(np.float32)
-    depths = [r.depth]
+    u, v, _, _ = _grids(K)
+    acc = r.color.astype(np.uint16)
+    zmin, zmax, zsum = r.depth.copy(), r.depth.copy(), r.depth.copy()
+    seen = (r.depth > 0).astype(np.uint8)
     half = (SAMPLES - 1) // 2
-    for flow in flows:
+    for T in (T_start, T_end):
+        fu, fv = _flow(r, K, invert(T) @ T_mid)
         for k in range(1, half + 1):
             s = np.float32(k / half)
-            mx, my = u - s * flow[0], v - s * flow[1]
-            acc += cv2.remap(r.color, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-            depths.append(
-                cv2.remap(r.depth, mx, my, cv2.INTER_NEAREST, borderMode=cv2.BORDER_REPLICATE)
-            )
-    color = np.clip(acc / np.float32(len(depths)) + 0.5, 0, 255).astype(np.uint8)
-    stack = np.stack(depths)
-    zmax, zmin = stack.max(axis=0), stack.min(axis=0)
-    seen = (stack > 0).sum(axis=0)
-    mean = stack.sum(axis=0) / np.maximum(seen, 1)
-    mixed = (zmax - zmin > jump_m + jump_rel * zmax) | ((seen > 0) & (seen < len(depths)))
+            mx, my = cv2.scaleAdd(fu, -s, u), cv2.scaleAdd(fv, -s, v)
+            c = cv2.remap(r.color, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+            cv2.add(acc, c, dst=acc, dtype=cv2.CV_16U)
+            if k < half:
+                continue  # depth: the exposure's ends bound what a pixel saw
+            z = cv2.remap(r.depth, mx, my, cv2.INTER_NEAREST, borderMode=cv2.BORDER_REPLICATE)
+            cv2.min(zmin, z, dst=zmin)
+            cv2.max(zmax, z, dst=zmax)
+            cv2.add(zsum, z, dst=zsum)
+            seen += z > 0
+    color = cv2.convertScaleAbs(acc, alpha=1.0 / SAMPLES)
+    mean = zsum / np.maximum(seen, 1).astype(np.float32)
+    mixed = cv2.scaleAdd(zmax, -jump_rel, zmax - zmin) > jump_m
+    mixed |= (seen > 0) & (seen < 3)
     depth = r.depth.copy()
-    holes = mixed & (rng.random((H, W), dtype=np.float32) < hole_prob)
-    np.copyto(depth, mean.astype(np.float32), where=mixed)
-    depth[holes] = 0.0
+    np.copyto(depth, mean, where=mixed)
+    depth[mixed & (rng.random((H, W), dtype=np.float32) < hole_prob)] = 0.0
     return dataclasses.replace(r, color=color, depth=depth)

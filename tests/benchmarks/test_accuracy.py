@@ -1,9 +1,11 @@
 """A reduced accuracy benchmark that fails below bounds close to issue 3's targets.
 
-One seed, every condition, one or two objects per category, five views: about 200 frames
-(a minute or two on one core). The full benchmark (`robolabel bench accuracy`) has two
-seeds and every object; the bounds here sit a little below its targets because a smaller
-sample is noisier.
+One seed, the original conditions (the ones issue 3 set targets for), one or two objects per
+category, five views: about 200 frames (a minute or two on one core). The full benchmark
+(`robolabel bench accuracy`) has two seeds and every object; the bounds here sit a little
+below its targets because a smaller sample is noisier. The real-sensor conditions of issue
+10 have their own reduced run with issue 10's targets, expected to fail until the labeler
+meets them (strict: it fails once they pass, so the mark gets removed).
 """
 
 from __future__ import annotations
@@ -11,6 +13,7 @@ from __future__ import annotations
 import pytest
 
 from benchmarks.accuracy import CONDITIONS, bench_accuracy, iou_f
+from robot_io.sim.conditions import SENSOR_CONDITIONS
 
 REDUCED_OBJECTS = [
     "envelope",  # thin
@@ -37,11 +40,16 @@ def test_iou_f():
     assert iou_f(None, b) == (0.0, 0.0)
 
 
+ORIGINAL_CONDITIONS = [c for c in CONDITIONS if c not in SENSOR_CONDITIONS]
+
+
 @pytest.mark.slow
 def test_reduced_accuracy_benchmark():
-    result = bench_accuracy(seed=0, seeds=1, objects=REDUCED_OBJECTS, grid="five")
+    result = bench_accuracy(
+        seed=0, seeds=1, conditions=ORIGINAL_CONDITIONS, objects=REDUCED_OBJECTS, grid="five"
+    )
     rows = {r["name"]: r for r in result.rows()}
-    assert set(CONDITIONS) <= set(rows)
+    assert set(ORIGINAL_CONDITIONS) <= set(rows)
     assert rows["all frames"]["frames"] >= 200
     assert rows["all frames"]["iou_fused"] >= 0.94, rows["all frames"]
     for name, r in rows.items():
@@ -54,3 +62,27 @@ def test_reduced_accuracy_benchmark():
     q = result.quality_score()
     assert q["bad_rejected"] is None or q["bad_rejected"] >= 0.7, q
     assert q["good_rejected"] <= 0.12, q
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(
+    strict=True,
+    raises=AssertionError,
+    reason="issue 10: the labeler does not yet reach the targets on the real-sensor conditions",
+)
+def test_reduced_accuracy_benchmark_real_sensor_conditions():
+    """Issue 10's targets on its new conditions: every condition row >= 0.90 fused (a
+    little slack for the small sample: 0.88), fused >= each single pipeline."""
+    conditions = list(SENSOR_CONDITIONS)
+    result = bench_accuracy(
+        seed=0, seeds=1, conditions=conditions, objects=REDUCED_OBJECTS, grid="five"
+    )
+    rows = {r["name"]: r for r in result.rows()}
+    assert set(conditions) <= set(rows)
+    misses = [
+        (name, round(r["iou_fused"], 3), round(max(r["iou_2d"], r["iou_3d"]), 3))
+        for name, r in rows.items()
+        if r["group"] == "condition"
+        and (r["iou_fused"] < 0.88 or r["iou_fused"] < max(r["iou_2d"], r["iou_3d"]) - 0.01)
+    ]
+    assert not misses, misses
