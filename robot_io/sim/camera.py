@@ -48,7 +48,8 @@ class SimCameraConfig:
     RealSense F200-like 640x480 color camera; dist: its lens distortion k1 k2 p1 p2 k3
     (OpenCV), all zero by default. noise=False turns the whole sensor model off
     (exact depth everywhere, no holes, no range limit, noise-free color); lighting changes
-    stay, they are the world's. depth_noise_scale multiplies the depth noise (2.0 = "depth
+    stay, they are the world's, and so do the real-sensor options that are not noise
+    (projector shadows, exposure drift, settling motion), so each can be seen alone. depth_noise_scale multiplies the depth noise (2.0 = "depth
     noise doubled"). lighting_change: 0 = none, ~0.3 = a clear exposure/light change in the
     object rounds. background_shift_m / background_shift_deg: rigid displacement of the
     workcell and its objects in the object rounds (0 = none; a [lo, hi] pair = drawn per

@@ -13,20 +13,20 @@ Stereo depth is worse than iid noise (both off by default):
 - spatially correlated noise (`depth_correlated_sigma_m` at 0.5 m, growing with range
   squared like every disparity error): block matching over a correlation window and the
   sensor's own smoothing make neighbouring pixels err together; a smooth field with a
-  correlation length of `depth_correlation_px`, drawn fresh every frame. The real SR300
-  pair in ../shared/data/arc2017-suction shows it: its empty-tote floor at 0.77 m departs
-  from a plane by 1.5 mm rms with a pixel-to-pixel correlation of 0.997 (0.79 at 16 px,
-  0.73 at 32 px), and between its two frames the median depth of unchanged 60x80 px
-  blocks differs by 1.5 mm rms at 0.5-0.8 m. The value chosen for the benchmark, 0.8 mm
-  at 0.5 m (1.6 mm at 0.7 m, 2 mm at 0.8 m), is a little harder than that sensor.
+  correlation length of `depth_correlation_px`, drawn fresh every frame (at 40 px its
+  autocorrelation is 0.93 at 8 px, 0.77 at 16 px, 0.36 at 32 px, 0 at 64 px). The real
+  SR300 pair in ../shared/data/arc2017-suction shows it: its empty-tote floor at 0.77 m
+  departs from a plane by 1.5 mm rms with a pixel-to-pixel correlation of 0.997 (0.79 at
+  16 px, 0.73 at 32 px), and between its two frames the median depth of unchanged 60x80 px
+  blocks differs by 1.5 mm rms at 0.5-0.8 m. The benchmark's 0.8 mm at 0.5 m (1.6 mm at
+  0.7 m, 2 mm at 0.8 m) with its 0.6 mm planar bias (below, the longer-range part) gives
+  1.2 mm rms for that block statistic over a shelf-bin view at 0.4-0.8 m.
 - a planar bias (`depth_bias_m`, sigma at 0.5 m): a small disparity offset and tilt across
-  the image, as a slightly wrong stereo calibration or its thermal drift gives
-  (depth error = z^2 / (f b) x disparity error); offset and tilt (per unit of normalized
-  image coordinate, ~ the value at the image's side edges) drawn per frame.
-
-Random numbers come from tables drawn once from the seed and read at a random offset per
-frame: a frame costs a few milliseconds, not the ~15 ms that drawing 1.2 M fresh normals
-and uniforms would.
+  the image, as a slightly wrong stereo calibration or its thermal drift gives (depth
+  error = z^2 / (f b) x disparity error): b0 + (bx x + by y) / 0.5 in normalized image
+  coordinates (x, y), b0, bx, by ~ N(0, depth_bias_m) drawn per frame, so the tilt adds
+  about +-bx at the image's side edges (x = +-0.52); all scaled by (z / 0.5)^2. At 0.6 mm
+  that is 1-3 mm at 0.5-0.8 m.
 """
 
 from __future__ import annotations
@@ -55,9 +55,9 @@ class SensorParams:
     transparent pixels that report what lies behind (the others: no return). dropout:
     random isolated holes. color_sigma: Gaussian color noise; blur_sigma: optical blur.
     depth_correlated_sigma_m: sigma at 0.5 m of the smooth per-frame depth noise field
-    (grows with range squared), depth_correlation_px its correlation length (pixels at
-    640x480); depth_bias_m: sigma at 0.5 m of the per-frame planar bias (offset, and tilt
-    per unit of normalized image coordinate). 0 = off.
+    (grows with range squared), depth_correlation_px its correlation length (pixels);
+    depth_bias_m: sigma at 0.5 m of the per-frame planar bias (see the module docstring).
+    0 = off.
     """
 
     depth_sigma_m: float = 0.001
