@@ -46,25 +46,25 @@ class SimCameraConfig:
 
     workcell: "shelf_bin" or "tote" (its default WorkcellSpec). Intrinsics default to a
     RealSense F200-like 640x480 color camera; dist: its lens distortion k1 k2 p1 p2 k3
-    (OpenCV), all zero by default. noise=False turns the whole sensor model off
-    (exact depth everywhere, no holes, no range limit, noise-free color); lighting changes
-    stay, they are the world's, and so do the real-sensor options that are not noise
-    (projector shadows, exposure drift, settling motion), so each can be seen alone. depth_noise_scale multiplies the depth noise (2.0 = "depth
-    noise doubled"). lighting_change: 0 = none, ~0.3 = a clear exposure/light change in the
-    object rounds. background_shift_m / background_shift_deg: rigid displacement of the
-    workcell and its objects in the object rounds (0 = none; a [lo, hi] pair = drawn per
-    round). local_shadow: 0 = none, 1 = a person's or the arm's soft shadow across part of
-    the workcell in object rounds (robot_io.sim.shadows). outside_changes: things outside
-    the workcell that appear, move and disappear between passes (robot_io.sim.outside).
-    projector_offset_m: the IR projector's offset along the camera's x axis (0 = no
-    projector shadows; robot_io.sim.projector). exposure_drift: 0 = fixed exposure and
-    white balance, 1 = auto-exposure/white-balance drift of the magnitudes of
-    robot_io.sim.exposure. exposure_s: exposure time, which matters only while a SimArm
-    still settles (robot_io.sim.motion). threads: ray-casting threads (1 = one core, 0 =
-    all). analytic_workcell: intersect the workcell's faces exactly in numpy (fast) instead
-    of ray casting them too (reference; see robot_io.sim.world). The remaining fields tune
-    the sensor model (see SensorParams; depth_correlated_sigma_m and depth_bias_m: stereo
-    noise and bias, 0 = off).
+    (OpenCV), all zero by default. noise=False turns the whole sensor model off (exact depth
+    everywhere, no holes, no range limit, noise-free color); lighting changes stay, they are
+    the world's, and so do the real-sensor options that are not noise (projector shadows,
+    exposure drift, settling motion), so each can be seen alone. depth_noise_scale
+    multiplies the depth noise (2.0 = "depth noise doubled"). lighting_change: 0 = none,
+    ~0.3 = a clear exposure/light change in the object rounds. background_shift_m /
+    background_shift_deg: rigid displacement of the workcell and its objects in the object
+    rounds (0 = none; a [lo, hi] pair = drawn per round). local_shadow: 0 = none, 1 = a
+    person's or the arm's soft shadow across part of the workcell in object rounds
+    (robot_io.sim.shadows). outside_changes: things outside the workcell that appear, move
+    and disappear between passes (robot_io.sim.outside). projector_offset_m: the IR
+    projector's offset along the camera's x axis (0 = no projector shadows;
+    robot_io.sim.projector). exposure_drift: 0 = fixed exposure and white balance, 1 =
+    auto-exposure/white-balance drift of the magnitudes of robot_io.sim.exposure. exposure_s:
+    exposure time, which matters only while a SimArm still settles (robot_io.sim.motion).
+    threads: ray-casting threads (1 = one core, 0 = all). analytic_workcell: intersect the
+    workcell's faces exactly in numpy (fast) instead of ray casting them too (reference; see
+    robot_io.sim.world). The remaining fields tune the sensor model (see SensorParams;
+    depth_correlated_sigma_m and depth_bias_m: stereo noise and bias, 0 = off).
     """
 
     workcell: str = "shelf_bin"

@@ -9,11 +9,12 @@ the pixel saw during the exposure: at depth edges it reports the mean of near an
 The frame is rendered once, at the mid-exposure pose (the ground truth is the mask there).
 From its exact depth every pixel's point is moved into the camera at the start and at the
 end of the exposure and projected (pinhole: the few-pixel flow hardly changes under the
-lens distortion; at every FLOW_STEP-th pixel, interpolated), giving two flow fields; the sub-exposure images in between are the mid
-image warped back along piecewise-linear fractions of them (`SAMPLES` in all), and their
-mean is the blurred color. Depth: where what a pixel sees at the exposure's start, middle
-and end differs by more than the sensor's edge-jump threshold, or some of it is nothing,
-the pixel gets the mean of those with probability 1 - `hole_prob`, else no depth.
+lens distortion; at every FLOW_STEP-th pixel, interpolated), giving two flow fields; the
+sub-exposure images in between are the mid image warped back along piecewise-linear
+fractions of them (`SAMPLES` in all), and their mean is the blurred color. Depth: where
+what a pixel sees at the exposure's start, middle and end differs by more than the
+sensor's edge-jump threshold, or some of it is nothing, the pixel gets the mean of those
+with probability 1 - `hole_prob`, else no depth.
 """
 
 from __future__ import annotations

@@ -504,11 +504,12 @@ class SimWorld:
         """Per-triangle tables and the geometry the renderer casts against.
 
         Triangle table: the workcell's triangles (two per face, in face order), then each
-        object's, then the things outside the workcell (instance 0); index n (one past the last) is the "sky" entry that misses map to. The
-        workcell's faces are axis-aligned rectangles intersected analytically; the objects'
-        triangles go to Open3D's RaycastingScene (rebuilt per frame in camera coordinates).
-        With the condition analytic_workcell=False everything goes to the RaycastingScene
-        (the reference path the tests compare against).
+        object's, then the things outside the workcell (instance 0); index n (one past the
+        last) is the "sky" entry that misses map to. The workcell's faces are axis-aligned
+        rectangles intersected analytically; the objects' triangles go to Open3D's
+        RaycastingScene (rebuilt per frame in camera coordinates). With the condition
+        analytic_workcell=False everything goes to the RaycastingScene (the reference path
+        the tests compare against).
         """
         atlas, index = _atlas()
         Twc = self.workcell.T_world_workcell
