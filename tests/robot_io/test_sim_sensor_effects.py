@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 from scipy.spatial import ConvexHull
 
+from robot_io.errors import RobotIOError
 from robot_io.poses import invert, look_at, make_pose, rotation_angle, translation_distance
 from robot_io.sim import exposure
 from robot_io.sim.arm import SimArm
@@ -325,7 +326,7 @@ def test_workcell_displacement_drawn_per_round_from_ranges():
     assert min(shifts) >= 0.0099 and max(shifts) <= 0.0301
     assert min(angles) >= 0.999 and max(angles) <= 3.001
     assert np.ptp(shifts) > 0.008 and np.ptp(angles) > 0.8
-    with pytest.raises(Exception, match="range"):
+    with pytest.raises(RobotIOError, match="range"):
         SimWorld(WorkcellSpec.tote(), background_shift_m=(0.03, 0.01))
 
 
@@ -379,6 +380,10 @@ def test_settling_arm_captures_off_the_reported_pose_by_its_oscillation():
     still = SimArm()
     assert not still.settling
     np.testing.assert_array_equal(still.true_tool_pose(0.01), still.true_tool_pose())
+    with pytest.raises(RobotIOError, match="settle_m"):
+        SimArm(settle_m=-0.001)
+    with pytest.raises(RobotIOError, match="exposure_s"):
+        SimCamera(exposure_s=0.0)
 
 
 def test_settling_blurs_color_along_the_image_motion_and_mixes_depth_at_edges():
