@@ -66,11 +66,10 @@ def _time_frames(cam: SimCamera, poses: list[np.ndarray]) -> dict[str, list[floa
 T_TOOL_CAMERA = make_pose(t=[0.0, 0.0, 0.06])  # the sim's mount (calibration.hand_eye)
 
 
-def _time_reads(
-    workcell: str, objects: tuple[str, ...], poses: list[np.ndarray], options: dict[str, dict]
-) -> dict[str, float]:
-    """Median wall and CPU ms of SimCamera.read() over `poses` in an object round with
-    {"camera": ..., "arm": ...} options (an arm option: the camera follows a SimArm)."""
+def _reader(workcell: str, objects: tuple[str, ...], options: dict[str, dict]):
+    """A function T -> (wall ms, CPU ms) of one SimCamera.read() from pose T in an object
+    round with {"camera": ..., "arm": ...} options (an arm option: the camera follows a
+    SimArm, moved to T first, outside the timing)."""
     cam = SimCamera(workcell=workcell, threads=1, seed=0, **options.get("camera", {}))
     cam.connect()
     cam.world.begin_pass("round", index=0)
@@ -80,18 +79,43 @@ def _time_reads(
         arm = SimArm(**options["arm"])
         arm.connect()
         cam.follow(arm, T_TOOL_CAMERA)
-    wall, cpu = [], []
-    for i, T in enumerate([poses[0], *poses]):  # the first read builds the scene: untimed
+
+    def read(T: np.ndarray) -> tuple[float, float]:
         if arm is None:
             cam.set_pose(T)
         else:
             arm.move_to(T @ invert(T_TOOL_CAMERA))
         t0, c0 = time.perf_counter(), time.process_time()
         cam.read()
-        if i:
-            wall.append((time.perf_counter() - t0) * 1e3)
-            cpu.append((time.process_time() - c0) * 1e3)
-    return {"ms": float(np.median(wall)), "cpu_ms": float(np.median(cpu))}
+        return (time.perf_counter() - t0) * 1e3, (time.process_time() - c0) * 1e3
+
+    return read
+
+
+def _time_conditions(workcell: str, objects: tuple[str, ...], poses: list[np.ndarray]):
+    """Nominal and per-condition read() times, each condition's frame read right after the
+    nominal one from the same pose, so its extra cost is a median of paired differences
+    (a shared machine's speed drifts between minutes)."""
+    nominal = _reader(workcell, objects, {})
+    nominal(poses[0])  # builds the scene
+    base: list[tuple[float, float]] = []
+    out = {}
+    for name, options in SENSOR_CONDITIONS.items():
+        read = _reader(workcell, objects, options)
+        read(poses[0])
+        pairs = [(nominal(T), read(T)) for T in poses]
+        base += [a for a, _ in pairs]
+        out[name] = {
+            "ms": float(np.median([b[0] for _, b in pairs])),
+            "cpu_ms": float(np.median([b[1] for _, b in pairs])),
+            "extra_ms": float(np.median([b[0] - a[0] for a, b in pairs])),
+            "extra_cpu_ms": float(np.median([b[1] - a[1] for a, b in pairs])),
+        }
+    med = {
+        "ms": float(np.median([a[0] for a in base])),
+        "cpu_ms": float(np.median([a[1] for a in base])),
+    }
+    return med, out
 
 
 def bench_sim_frames(
@@ -104,8 +128,8 @@ def bench_sim_frames(
     """Median ms per frame for render (first-surface search + shading), sensor model and
     their total, on one core; plus the same for the reference path that ray casts every
     triangle of the workcell too (`analytic_workcell=False`), over `reference_frames`; and
-    the whole read() per real-sensor condition vs nominal over `condition_frames` (default
-    min(frames, 10))."""
+    the whole read() per real-sensor condition and its extra cost over nominal (paired
+    frames) over `condition_frames` (default min(frames, 10))."""
     prev_threads = cv2.getNumThreads()
     cv2.setNumThreads(1)
     try:
@@ -119,14 +143,7 @@ def bench_sim_frames(
         fast = _time_frames(cams[True], poses)
         ref = _time_frames(cams[False], poses[: max(reference_frames, 1)])
         n = max(1, min(frames, 10) if condition_frames is None else condition_frames)
-        cond_poses = bench_viewpoints(cams[True], n)
-        nominal = _time_reads(workcell, objects, cond_poses, {})
-        conditions = {}
-        for name, options in SENSOR_CONDITIONS.items():
-            t = _time_reads(workcell, objects, cond_poses, options)
-            t["extra_ms"] = t["ms"] - nominal["ms"]
-            t["extra_cpu_ms"] = t["cpu_ms"] - nominal["cpu_ms"]
-            conditions[name] = t
+        nominal, conditions = _time_conditions(workcell, objects, bench_viewpoints(cams[True], n))
     finally:
         cv2.setNumThreads(prev_threads)
 
@@ -152,6 +169,7 @@ def bench_sim_frames(
             "raycast_ms": float(np.median(ref["raycast"])),
         },
         "target_ms": 30.0,
-        # SimCamera.read() (render + sensor model + the condition), median over frames
+        # SimCamera.read() (render + sensor model + the condition), medians over frames;
+        # extra = median of (condition - nominal) over frames read from the same pose
         "read": {"frames": n, "nominal": nominal, "conditions": conditions},
     }

@@ -12,6 +12,7 @@ from robot_io.errors import RobotIOError
 from robot_io.poses import make_pose, rotation_angle
 from robot_io.sim.bench import bench_sim_frames, bench_viewpoints
 from robot_io.sim.camera import SimCamera, SimCameraConfig
+from robot_io.sim.conditions import SENSOR_CONDITIONS
 from robot_io.sim.objects import CATALOG, DEPTH_SPECULAR, MATERIAL_IDS, MATERIALS
 from robot_io.sim.world import SimWorld
 from robot_io.types import RGBDFrame, WorkcellSpec
@@ -390,3 +391,8 @@ def test_bench_sim_reports_per_stage_cost():
     assert set(ms) == {"render", "sensor", "total"}
     assert 0 < ms["sensor"] < ms["total"] < 500
     assert ms["total"] == pytest.approx(ms["render"] + ms["sensor"], rel=0.3)
+    read = result["read"]
+    assert set(read["conditions"]) == set(SENSOR_CONDITIONS) and read["frames"] == 3
+    assert read["nominal"]["ms"] > 0 and read["nominal"]["cpu_ms"] > 0
+    for t in read["conditions"].values():
+        assert set(t) == {"ms", "cpu_ms", "extra_ms", "extra_cpu_ms"} and t["ms"] > 0
