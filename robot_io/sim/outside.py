@@ -14,6 +14,11 @@ and the viewpoint grids put every camera inside that prism, nearer than any item
 from the camera through an item meets the opening's plane beyond the item, outside the
 opening (the opening is convex and the camera is over it): every item's image lies outside
 the interior's projected outline, and no item hides any of the interior.
+
+What is in view depends on the camera: the shelf grid's views (0.38 m before the face) see
+the face around the opening; the tote grid's (0.35 m above the rim) see little beyond the
+rim, a camera higher above the tote (the ARC 2017 pair was taken from ~0.5 m above it)
+sees the neighbouring tote and the table.
 """
 
 from __future__ import annotations

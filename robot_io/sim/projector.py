@@ -5,8 +5,8 @@ F200/SR300) or what both of its imagers see (active stereo: D400, depth in the l
 imager's frame, the second imager ~50 mm to its right). The projector (second imager) sits
 beside the color camera the depth is registered to, so the surface just beside a depth edge,
 on the side away from it, is in its shadow: a one-sided band of holes whose width is
-f * b * (1/z_near - 1/z_far) pixels (b = 40 mm, f = 615 px: 12 px for an object 0.45 m in
-front of a floor at 0.55 m, 25 px for a box edge 0.4 m in front of a back wall at 0.7 m).
+f * b * (1/z_near - 1/z_far) pixels (b = 40 mm, f = 615 px: 10 px beside an object top at
+0.45 m over a floor at 0.55 m, 26 px beside a box edge at 0.4 m before a back wall at 0.7 m).
 `offset_m` > 0 puts the projector on the camera's +x side (the D400's layout: holes on the
 left of near things); < 0 on its -x side.
 
