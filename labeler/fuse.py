@@ -88,11 +88,15 @@ def compose(
         two_d_missing = (r2.score > t2) & near3
     else:
         # brightness alone at valid depth only when the light did not change (a changed
-        # light moves the shading of every surface)
+        # light moves the shading of every surface), and only where it got brighter (a
+        # transparent or shiny object adds light; a shadow falling there only takes some)
         gain = np.asarray(r2.stats.get("gain", [1.0, 1.0, 1.0]), np.float64)
         steady = bool(np.all(np.abs(gain - 1.0) < cfg.steady_gain))
         wv = np.float32(cfg.value_weight_valid if steady else 0.0)
-        strong = np.maximum(np.maximum(r2.chroma_score, r2.depth_score), r2.value_score * wv)
+        value = r2.value_score * wv
+        if r2.darker is not None:
+            value = np.where(r2.darker, np.float32(0.0), value)
+        strong = np.maximum(np.maximum(r2.chroma_score, r2.depth_score), value)
         two_d_valid = strong > t2
         if r3.outside is not None:
             # a surface seen outside the workcell interior is not an object of it, whatever

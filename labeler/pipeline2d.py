@@ -56,6 +56,8 @@ class Result2D:
     # (H, W) bool: the frame's depth lies farther than the background's (by more than its
     # threshold): a reading through or off something (transparent, specular), not a surface
     behind: np.ndarray | None = None
+    # (H, W) bool: the frame is darker than the background there (a shadow only darkens)
+    darker: np.ndarray | None = None
 
     def silence(self, where: np.ndarray) -> None:
         """No 2D evidence at these (H, W) pixels (the background frame did not see them)."""
@@ -372,6 +374,9 @@ def pipeline2d(
         else:
             d.append(cv2.absdiff(a, c))
     chroma = cv2.magnitude(d[0], d[1])
+    # darker than the background (log brightness below it): what a shadow does; an object
+    # seen through or shining adds light
+    darker = Ff[2] < Fb[2]
     # chromaticity of dark pixels is noise: weight by the darker of the two brightnesses
     chroma *= cv2.min(cv2.min(fsum, bsum) * np.float32(1.0 / 120.0), 1.0)
     if measured:
@@ -465,6 +470,7 @@ def pipeline2d(
     )  # fmt: skip
     result.glob = glob
     result.behind = behind
+    result.darker = darker
     return result
 
 
