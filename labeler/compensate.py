@@ -102,5 +102,27 @@ def compensate_background(
     jump[:, :-1] |= jx
     jump[1:] |= jy
     jump[:-1] |= jy
+    jump |= depth_steps(depth)
     unseen = cv2.dilate(unseen | jump, np.ones((3, 3), np.uint8)) > 0
     return color, depth, unseen
+
+
+# A step of the surface (a shelf's lip above its floor) bends the inverse depth, which is
+# linear in the image along any plane however steep: a second difference of 1/z above this
+# (1/m; a 7.5 mm step at 0.5 m, 19 mm at 0.8 m; the sensor's noise gives ~0.01) is a step
+# whose two sides move apart in the image when the background moves.
+STEP_INV_DEPTH = 0.03
+
+
+def depth_steps(depth: np.ndarray) -> np.ndarray:
+    """(H, W) uint8: 1 where the inverse depth bends by more than STEP_INV_DEPTH between
+    row or column neighbours (all three valid)."""
+    valid = depth > 0
+    w = np.where(valid, 1.0 / np.maximum(depth, 1e-6), 0.0).astype(np.float32)
+    out = np.zeros(depth.shape, np.uint8)
+    for axis in (0, 1):
+        a = np.roll(w, 1, axis)
+        b = np.roll(w, -1, axis)
+        ok = valid & np.roll(valid, 1, axis) & np.roll(valid, -1, axis)
+        out |= (ok & (np.abs(a + b - 2 * w) > STEP_INV_DEPTH)).astype(np.uint8)
+    return out

@@ -75,9 +75,13 @@ def compose(
     moved_uncompensated: bool = False,
     t2: float = 1.0,
     t3: float = 0.0,
+    compensated: bool = False,
 ) -> np.ndarray:
     """The per-pixel fused decision before the component rules, with the 2D cues compared
-    against t2 (1 = their thresholds) and the 3D evidence against t3 (0 = its threshold)."""
+    against t2 (1 = their thresholds) and the 3D evidence against t3 (0 = its threshold).
+    compensated: the background frame was re-projected along a background motion; its
+    depth is then no judge where the aligned model is sure of background (the re-projection
+    mixes the two sides of every step of the surface)."""
     valid = r3.valid
     pos3 = (r3.evidence > t3) & valid  # no depth is no evidence, whatever the threshold
     # where depth is missing: 2D (any cue), else the 3D vote of the surrounding points
@@ -96,7 +100,10 @@ def compose(
         value = r2.value_score * wv
         if r2.darker is not None:
             value = np.where(r2.darker, np.float32(0.0), value)
-        strong = np.maximum(np.maximum(r2.chroma_score, r2.depth_score), value)
+        depth2 = r2.depth_score
+        if compensated:
+            depth2 = np.where(r3.evidence <= -0.5, np.float32(0.0), depth2)
+        strong = np.maximum(np.maximum(r2.chroma_score, depth2), value)
         two_d_valid = strong > t2
         if r3.outside is not None:
             # a surface seen outside the workcell interior is not an object of it, whatever
@@ -122,14 +129,15 @@ def stability(
     roi: np.ndarray | None,
     cfg: FuseConfig,
     moved_uncompensated: bool,
+    compensated: bool = False,
 ) -> float:
     """IoU, near the mask, of the decisions made with looser and stricter thresholds: close
     to 1 when every cue is far from its threshold, low when the mask hangs on weak evidence."""
     if not mask.any():
         return 0.0
     near = cv2.dilate(mask.astype(np.uint8), _disk(6)) > 0
-    lo = compose(r2, r3, roi, cfg, moved_uncompensated, t2=0.7, t3=-0.3) & near
-    hi = compose(r2, r3, roi, cfg, moved_uncompensated, t2=1.5, t3=0.5) & near
+    lo = compose(r2, r3, roi, cfg, moved_uncompensated, 0.7, -0.3, compensated) & near
+    hi = compose(r2, r3, roi, cfg, moved_uncompensated, 1.5, 0.5, compensated) & near
     u = int((lo | hi).sum())
     return int((lo & hi).sum()) / u if u else 0.0
 
@@ -162,7 +170,7 @@ def fuse(
         conf = (conf_f * 255).astype(np.uint8)
         mask, n = keep_components(raw, roi, min_area)
     else:
-        raw = compose(r2, r3, roi, cfg, moved_uncompensated)
+        raw = compose(r2, r3, roi, cfg, moved_uncompensated, compensated=compensated)
         # confidence: margin of the deciding cue
         c3 = np.clip(np.abs(r3.evidence), 0, 1)
         c2 = np.clip(np.abs(r2.score - 1.0), 0, 1)
@@ -176,7 +184,9 @@ def fuse(
         else:
             mask, n = _supported(mask, r2, r3, cfg, moved)
         if with_stability:
-            stats["stability"] = round(stability(mask, r2, r3, roi, cfg, moved_uncompensated), 4)
+            stats["stability"] = round(
+                stability(mask, r2, r3, roi, cfg, moved_uncompensated, compensated), 4
+            )
     if cfg.fill_holes:
         mask = fill_holes(mask)
     conf = np.where(mask, np.maximum(conf, 1), conf).astype(np.uint8)

@@ -240,6 +240,18 @@ def robust_spread(
     return c, s
 
 
+def depth_edges(depth: np.ndarray, grow: int) -> np.ndarray:
+    """(H, W) bool: pixels within `grow` px of a depth discontinuity of `depth` (a jump of
+    more than 1 cm + 2 % of the range across a 3 x 3 neighbourhood, or to no return)."""
+    near = cv2.erode(np.where(depth > 0, depth, np.float32(1e3)), np.ones((3, 3), np.uint8))
+    far = cv2.dilate(depth, np.ones((3, 3), np.uint8))
+    edge = (far - near) > np.float32(0.01) + np.float32(0.02) * far
+    edge &= depth > 0
+    if grow > 0:
+        edge = cv2.dilate(edge.astype(np.uint8), np.ones((2 * grow + 1,) * 2, np.uint8)) > 0
+    return edge
+
+
 def measure_depth_noise(
     depth: np.ndarray, bg_depth: np.ndarray, step: int = 7
 ) -> tuple[float, int]:
@@ -439,6 +451,9 @@ def pipeline2d(
     vanished = (~fvalid & bvalid).astype(np.float32)
     vanish_score = cv2.blur(vanished, (5, 5)) * np.float32(cfg.vanished_weight / 0.5)
     vanish_score[fvalid] = 0.0
+    # a sensor drops returns along depth edges (and where its projector casts shadows beside
+    # them): a hole next to one of the background's edges is the edge's, not an object's
+    vanish_score[depth_edges(bgd, 2)] = 0.0
     if not use_vanished:
         vanish_score[:] = 0.0
     t4 = time.perf_counter()
