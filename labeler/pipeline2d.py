@@ -199,13 +199,19 @@ def _masked_ecc(
 
 
 def _improves(f: np.ndarray, b: np.ndarray, warp: np.ndarray) -> bool:
-    """Whether warping b by `warp` lowers the median |f - b| of normalised intensities."""
+    """Whether warping b by `warp` explains the frame better than no warp: it lowers the
+    median |f - b| of normalised intensities and leaves more pixels within 3 robust
+    spreads of it (a tone change or a large object can pull the median alone)."""
     fn = (f - f.mean()) / max(float(f.std()), 1e-3)
     bn = (b - b.mean()) / max(float(b.std()), 1e-3)
     h, w = fn.shape
     inner = (slice(h // 16, h - h // 16), slice(w // 16, w - w // 16))
     warped = cv2.warpAffine(bn, warp, (w, h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP)
-    return float(np.median(np.abs(fn - warped)[inner])) < float(np.median(np.abs(fn - bn)[inner]))
+    d0, d1 = np.abs(fn - bn)[inner], np.abs(fn - warped)[inner]
+    if float(np.median(d1)) >= float(np.median(d0)):
+        return False
+    tau = 3.0 * robust_sigma(d0.ravel())
+    return int((d1 < tau).sum()) > int((d0 < tau).sum())
 
 
 def robust_sigma(x: np.ndarray, k: float = 3.0, iterations: int = 5) -> float:
