@@ -22,6 +22,7 @@ import numpy as np
 
 from robot_io.devices import Arm, Camera
 from robot_io.errors import RobotIOError
+from robot_io.sim.board import SimBoard
 from robot_io.sim.sensor import SensorModel, SensorParams
 from robot_io.sim.world import SimWorld
 from robot_io.types import Intrinsics, RGBDFrame, WorkcellSpec
@@ -42,6 +43,13 @@ class SimCameraConfig:
     (1 = one core, 0 = all). analytic_workcell: intersect the workcell's faces exactly in
     numpy (fast) instead of ray casting them too (reference; see robot_io.sim.world). The
     remaining fields tune the sensor model (see SensorParams).
+
+    Calibration truth (all None by default): board: a board.json path (or its contents)
+    of a ChArUco board to lay in the workcell, board_pose: its (4, 4) T_workcell_board
+    (default: robot_io.sim.board.default_board_pose); mount: the camera's true (4, 4)
+    T_tool_camera on the flange (default: whatever follow() is given, i.e. the collector's
+    hand-eye); workcell_pose: the workcell's true (4, 4) T_world_workcell (default: the
+    WorkcellSpec's nominal pose). They let a calibration be checked against known truth.
     """
 
     workcell: str = "shelf_bin"
@@ -68,6 +76,10 @@ class SimCameraConfig:
     blur_sigma: float = 0.6
     threads: int = 1
     analytic_workcell: bool = True
+    board: Any = None
+    board_pose: Any = None
+    mount: Any = None
+    workcell_pose: Any = None
 
     def sensor_params(self) -> SensorParams:
         names = {f.name for f in dataclasses.fields(SensorParams)}
@@ -78,6 +90,13 @@ class SimCameraConfig:
         return Intrinsics(
             self.width, self.height, self.fx, self.fy, self.cx, self.cy, tuple(self.dist)
         )
+
+
+def _pose(value: Any) -> np.ndarray:
+    T = np.asarray(value, dtype=np.float64)
+    if T.shape != (4, 4):
+        raise RobotIOError(f"expected a (4, 4) pose, got shape {T.shape}")
+    return T
 
 
 class SimCamera(Camera):
@@ -94,8 +113,11 @@ class SimCamera(Camera):
             raise RobotIOError(
                 f"expected 0 < min_range < max_range, got {c.min_range}, {c.max_range}"
             )
+        workcell = WorkcellSpec.default(c.workcell)
+        if c.workcell_pose is not None:
+            workcell = dataclasses.replace(workcell, T_world_workcell=_pose(c.workcell_pose))
         self.world = SimWorld(
-            WorkcellSpec.default(c.workcell),
+            workcell,
             seed=c.seed,
             lighting_change=c.lighting_change,
             background_shift_m=c.background_shift_m,
@@ -104,6 +126,10 @@ class SimCamera(Camera):
             analytic_workcell=c.analytic_workcell,
         )
         self.sensor = SensorModel(c.sensor_params(), c.width, c.height, seed=c.seed)
+        self.board = (
+            None if c.board is None else SimBoard.from_options(c.board, c.board_pose, workcell)
+        )
+        self.mount = None if c.mount is None else _pose(c.mount)
         self._connected = False
         self._arm: Arm | None = None
         self._T_tool_camera: np.ndarray | None = None
@@ -131,9 +157,12 @@ class SimCamera(Camera):
         return {"model": "robolabel-sim", "serial": "sim-0000"}
 
     def follow(self, arm: Arm, T_tool_camera: np.ndarray) -> None:
-        """Render from the arm's true tool pose (SimArm) or its reported one, @ T_tool_camera."""
+        """Render from the arm's true tool pose (SimArm) or its reported one, @ T_tool_camera
+        (@ the configured true `mount` instead, when there is one)."""
         self._arm = arm
-        self._T_tool_camera = np.asarray(T_tool_camera, dtype=np.float64)
+        self._T_tool_camera = (
+            self.mount if self.mount is not None else np.asarray(T_tool_camera, dtype=np.float64)
+        )
         self._T_world_camera = None
 
     def set_pose(self, T_world_camera: np.ndarray) -> None:
@@ -159,6 +188,8 @@ class SimCamera(Camera):
         self._require_connected()
         T = self.current_pose()
         r = self.world.render_full(T, self.intrinsics)
+        if self.board is not None:
+            self.board.composite(r, self.world, T, self.intrinsics)
         if self.config.noise:
             depth = self.sensor.depth(r)
             color = self.sensor.color(r)
