@@ -158,14 +158,14 @@ def print_page(spec: BoardSpec, page: str = "a4", dpi: float = 300.0) -> tuple[A
     """A printable page (PIL image, landscape) with the board at true scale, a 50 mm scale
     bar and a caption; returns (image, exact dpi): the dpi is adjusted slightly so that a
     square is a whole number of pixels, so the page prints at exactly spec.square_m."""
-    from PIL import Image, ImageDraw
+    from PIL import Image, ImageDraw, ImageFont
 
     key = page.lower()
     if key not in PAGES_MM:
         raise CalibrationError(f"unknown page {page!r}; known: {', '.join(PAGES_MM)}")
     page_w, page_h = PAGES_MM[key]
     bw, bh = (v * MM for v in spec.size_m)
-    if bw > page_w - 20 or bh > page_h - 30:
+    if bw > page_w - 20 or bh > page_h - 40:
         raise CalibrationError(
             f"a {bw:.0f} x {bh:.0f} mm board does not fit a {page} page ({page_w:.0f} x "
             f"{page_h:.0f} mm with margins); use fewer or smaller squares or --page a3"
@@ -183,9 +183,15 @@ def print_page(spec: BoardSpec, page: str = "a4", dpi: float = 300.0) -> tuple[A
     y = y0 + board.shape[0] + int(round(5 * px_mm))
     bar = int(round(50 * px_mm))
     draw.rectangle([x0, y, x0 + bar, y + int(round(2 * px_mm))], fill=0)
-    caption = (
-        f"robolabel ChArUco board: {spec.describe()}. Print at 100 % (no 'fit to page'); "
-        "the bar is 50 mm. Measure one square and pass the measured size."
-    )
-    draw.text((x0, y + int(round(4 * px_mm))), caption, fill=0)
+    lines = [
+        f"robolabel ChArUco board: {spec.describe()}",
+        "Print at 100 % (no 'fit to page'). The bar is 50 mm. Measure across 5 squares and",
+        "divide by 5; if it is not the size above, run: robolabel calibrate board --json "
+        "board.json --measured-square-mm SIZE",
+    ]
+    font = ImageFont.load_default(size=max(int(round(3.0 * px_mm)), 8))
+    ty = y + int(round(4 * px_mm))
+    for line in lines:
+        draw.text((x0, ty), line, fill=0, font=font)
+        ty += int(round(4.5 * px_mm))
     return canvas, dpi
