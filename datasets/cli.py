@@ -6,6 +6,8 @@ from typing import Annotated
 
 import typer
 
+from calibration.cli import calibrate as calibrate_app
+
 app = typer.Typer()
 
 
@@ -176,3 +178,46 @@ def review(
 
     index = build_report(session, out, run)
     typer.echo(f"{summary_line(index)}\nopen {index}")
+
+
+@calibrate_app.command("workcell")
+def calibrate_workcell_cmd(
+    session: Annotated[Path, typer.Argument(help="A session with a background pass.")],
+    model: Annotated[
+        str,
+        typer.Option(
+            help="The workcell model: sim (the simulator's), box (the interior box of the "
+            "session's workcell size), box:W,D,H (m), or a pre-scanned .ply/.pcd in workcell "
+            "coordinates."
+        ),
+    ] = "sim",
+    out: Annotated[
+        Path | None, typer.Option(help="Also write a workcell pose file (collect --workcell-pose).")
+    ] = None,
+    dry_run: Annotated[
+        bool, typer.Option("--dry-run", help="Print the figures, write nothing.")
+    ] = False,
+) -> None:
+    """The workcell's pose from a session's background pass, written into the session.
+
+    Registers the workcell model to the background cloud fused from every background view
+    (global registration, then ICP from the session's pose), prints the fitness and the
+    residual, and writes the pose as a new session version (the old pose is kept in the
+    journal). Also prints the background spread (how far the same walls lie in different
+    views) and warns when it points at a calibration to redo. Label the session afterwards."""
+    from rich.console import Console
+
+    from datasets.workcell_pose import calibrate_session_workcell
+
+    console = Console()
+    result = calibrate_session_workcell(session, model, out, dry_run)
+    console.print(result.fit.describe())
+    console.print(result.spread.describe())
+    for w in result.spread.warnings():
+        console.print(f"[yellow]warning:[/] {w}")
+    T = result.fit.T_world_workcell
+    where = "nothing written (--dry-run)" if dry_run else f"session version {result.version}"
+    console.print(
+        f"[green]workcell pose[/] t = {[round(v, 4) for v in T[:3, 3].tolist()]} m: {where}"
+        + (f", and {out}" if out and not dry_run else "")
+    )

@@ -2,6 +2,7 @@
 
     session.json     schema, workcell, camera (K, depth_scale), T_tool_camera, grid, objects
     journal.jsonl    append-only, one line per finished capture; the journal is the truth
+                     (and a line per session event, e.g. {"event": "workcell_pose", "old": ..})
     background/view-00/{color,depth}.png
     rounds/round-000/round.json   rounds/round-000/view-00/{color,depth}.png
     labels/<run>/...              written by the labeler, one folder per run
@@ -118,10 +119,17 @@ class Capture:
 class Session:
     """Read and write one session archive. Use Session.create() or Session.open()."""
 
-    def __init__(self, path: Path, meta: dict[str, Any], captures: dict[tuple[str, int], Capture]):
+    def __init__(
+        self,
+        path: Path,
+        meta: dict[str, Any],
+        captures: dict[tuple[str, int], Capture],
+        events: list[dict[str, Any]] | None = None,
+    ):
         self.path = Path(path)
         self.meta = meta
         self._captures = captures
+        self.events = events or []  # journal lines that are not captures, in order
 
     # ---- opening -------------------------------------------------------------------------
 
@@ -161,7 +169,9 @@ class Session:
             raise SessionError(
                 f"{meta_path}: expected schema {SCHEMA!r}, got {meta.get('schema')!r}"
             )
-        return cls(path, meta, _replay_journal(path / "journal.jsonl", repair))
+        events: list[dict[str, Any]] = []
+        captures = _replay_journal(path / "journal.jsonl", repair, events)
+        return cls(path, meta, captures, events)
 
     @staticmethod
     def is_session(path: Path) -> bool:
@@ -271,6 +281,40 @@ class Session:
             raise SessionError(f"{p}: round record is missing")
         return json.loads(p.read_text())
 
+    @property
+    def version(self) -> int:
+        """Increases by one with every change of session.json after the collection (e.g. a
+        registered workcell pose); 1 for a session as collected."""
+        return int(self.meta.get("version", 1))
+
+    def set_workcell_pose(self, T_world_workcell: np.ndarray, record: dict[str, Any]) -> None:
+        """A new session version with another workcell pose: the old pose goes to the
+        journal first (an "event" line with `record`), then session.json is replaced."""
+        T = np.asarray(T_world_workcell, np.float64)
+        if T.shape != (4, 4):
+            raise SessionError(f"expected a (4, 4) T_world_workcell, got {T.shape}")
+        version = self.version + 1
+        event = {
+            "event": "workcell_pose",
+            "version": version,
+            "time": time.time(),
+            "old": self.meta["workcell"].get("T_world_workcell"),
+            "new": T.tolist(),
+            **record,
+        }
+        line = (json.dumps(event, separators=(",", ":")) + "\n").encode()
+        with open(self.path / "journal.jsonl", "ab") as f:
+            f.write(line)
+            f.flush()
+            os.fsync(f.fileno())
+        self.events.append(event)
+        meta = json.loads(json.dumps(self.meta))  # a copy: self.meta changes only once written
+        meta["workcell"] = {**meta["workcell"], "T_world_workcell": T.tolist()}
+        meta["version"] = version
+        meta.setdefault("calibration", {})["workcell_pose"] = {"version": version, **record}
+        atomic_write_json(self.path / "session.json", meta)
+        self.meta = meta
+
     # ---- reading frames ------------------------------------------------------------------
 
     def read_bytes(self, capture: Capture, key: str, verify: bool = True) -> bytes:
@@ -332,9 +376,11 @@ class Session:
         return self.labels_root() / run / capture.pass_name / view_dir(capture.view)
 
 
-def _replay_journal(path: Path, repair: bool) -> dict[tuple[str, int], Capture]:
+def _replay_journal(
+    path: Path, repair: bool, events: list[dict[str, Any]] | None = None
+) -> dict[tuple[str, int], Capture]:
     """Replay journal.jsonl. A torn last line (a crash mid-append) is cut off; any other
-    unreadable line is an error naming it."""
+    unreadable line is an error naming it. Event lines (with an "event" key) go to `events`."""
     if not path.is_file():
         raise SessionError(f"{path}: journal is missing")
     data = path.read_bytes()
@@ -345,7 +391,12 @@ def _replay_journal(path: Path, repair: bool) -> dict[tuple[str, int], Capture]:
         if not raw.strip():
             continue
         try:
-            capture = Capture.from_json(json.loads(raw))
+            record = json.loads(raw)
+            if isinstance(record, dict) and "event" in record:
+                if events is not None:
+                    events.append(record)
+                continue
+            capture = Capture.from_json(record)
         except (ValueError, KeyError, TypeError) as e:
             raise SessionError(f"{path} line {number}: not a valid capture record ({e})") from None
         if capture.key in captures:
