@@ -64,6 +64,20 @@ def collect_cmd(
         typer.Option("--auto-place", help="Let the simulator place each object (sim camera only)."),
     ] = False,
     seed: Annotated[int | None, typer.Option(help="Seed for the simulator and placements.")] = None,
+    hand_eye: Annotated[
+        Path | None,
+        typer.Option(help="Hand-eye file (robolabel calibrate hand-eye); needed on hardware."),
+    ] = None,
+    intrinsics: Annotated[
+        Path | None,
+        typer.Option(
+            help="Camera file (robolabel calibrate intrinsics) instead of the camera's own."
+        ),
+    ] = None,
+    workcell_pose: Annotated[
+        Path | None,
+        typer.Option(help="Workcell pose file (robolabel calibrate workcell --out)."),
+    ] = None,
     config: Annotated[
         Path | None, typer.Option(help="TOML file with [collect], [robot.*], [camera.*].")
     ] = None,
@@ -72,6 +86,9 @@ def collect_cmd(
 
     Without --auto-place you are prompted to empty the workcell and to place each object.
     Example (no hardware): robolabel collect --objects crayola_box,envelope --auto-place --out s1
+
+    On hardware, give the calibration files (see `robolabel calibrate --help`): --hand-eye
+    is required with --robot ur; session.json records every file used with its sha256.
     """
     from collector.runner import collect
     from collector.runner import resume as resume_session
@@ -105,6 +122,10 @@ def collect_cmd(
     cfg.auto_place = cfg.auto_place or auto_place
     if robot_host:
         cfg.robot_options["host"] = robot_host
+    for key, value in {"hand_eye": hand_eye, "intrinsics": intrinsics,
+                       "workcell_pose": workcell_pose}.items():  # fmt: skip
+        if value is not None:
+            setattr(cfg, key, str(value))
     for key, value in {"file": camera_file, "serial": serial, "uri": uri}.items():
         if value is not None:
             cfg.camera_options[key] = str(value)

@@ -17,7 +17,11 @@ from datasets.errors import SessionError
 
 @dataclass
 class CollectConfig:
-    """One collection session. Rounds are per object: objects x rounds object rounds."""
+    """One collection session. Rounds are per object: objects x rounds object rounds.
+
+    hand_eye / intrinsics / workcell_pose: calibration files (robolabel calibrate ...);
+    empty = the simulator's mount (robot sim only), the camera's own intrinsics, the
+    workcell kind's default pose."""
 
     robot: str = "sim"
     camera: str = "sim"
@@ -30,6 +34,9 @@ class CollectConfig:
     seed: int = 0
     robot_options: dict[str, Any] = field(default_factory=dict)
     camera_options: dict[str, Any] = field(default_factory=dict)
+    hand_eye: str = ""
+    intrinsics: str = ""
+    workcell_pose: str = ""
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)

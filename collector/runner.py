@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 
 from calibration.grids import ViewpointGrid, check_grid, make_grid
-from calibration.hand_eye import default_T_tool_camera
+from collector.calibration_inputs import calibration_inputs
 from collector.config import CollectConfig
 from collector.operator import Operator, make_operator
 from collector.progress import NoProgress
@@ -181,15 +181,18 @@ def collect(
 ) -> Session:
     """Start a new session in `out` and run it to the end."""
     validate_objects(cfg)
-    workcell = _workcell(cfg)
+    cal = calibration_inputs(cfg)  # hand-eye, camera file, workcell pose
+    workcell = cal.place(_workcell(cfg))
     grid = make_grid(workcell, cfg.grid)
-    T_tool_camera = default_T_tool_camera()
+    T_tool_camera = cal.T_tool_camera
     arm, camera = _build_devices(cfg, workcell)
     with arm, camera:
         camera.follow(arm, T_tool_camera)
         check_grid(grid, arm, T_tool_camera)  # refuse before creating anything
         operator = make_operator(cfg.auto_place, camera, cfg.seed, ask)
-        session = Session.create(out, _session_meta(cfg, workcell, camera, grid, T_tool_camera))
+        meta = _session_meta(cfg, workcell, camera, grid, T_tool_camera)
+        cal.apply(meta, camera)
+        session = Session.create(out, meta)
         return SessionRunner(
             session, arm, camera, operator, grid, Plan.from_config(cfg, grid), progress
         ).run()

@@ -26,6 +26,13 @@ def import_cmd(
         list[str] | None,
         typer.Option("--object", help="images: an object placed in the frames (repeat)."),
     ] = None,
+    camera: Annotated[
+        Path | None,
+        typer.Option(
+            help="images: the camera file (e.g. from `robolabel calibrate intrinsics`) instead "
+            "of SRC/camera.json."
+        ),
+    ] = None,
 ) -> None:
     """Import another archive as a session (apc2016 scenes, or images: PNG pairs).
 
@@ -44,7 +51,16 @@ def import_cmd(
                 f"--object applies to the images format; {fmt} reads its object list from the source"
             )
         options["objects"] = list(objects)
-    path = import_archive(fmt, src, out, **options)
+    if camera is not None:
+        if fmt != "images":
+            raise SessionError(f"--camera applies to the images format; {fmt} has its own")
+        options["camera"] = camera
+    if camera is not None:  # the folder need not hold a camera file of its own
+        from datasets.importers.images import import_images
+
+        path = import_images(src, out, **options)
+    else:
+        path = import_archive(fmt, src, out, **options)
     sessions = (
         [path]
         if Session.is_session(path)

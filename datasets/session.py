@@ -299,6 +299,7 @@ class Session:
             "version": version,
             "time": time.time(),
             "old": self.meta["workcell"].get("T_world_workcell"),
+            "old_record": self.meta.get("calibration", {}).get("workcell_pose"),
             "new": T.tolist(),
             **record,
         }

@@ -263,6 +263,7 @@ class Sample:
         K = s.intrinsics
         self.width, self.height = K.width, K.height
         self.K = K.K
+        self.dist = list(K.dist)  # k1 k2 p1 p2 k3: frames are exported as captured, not undistorted
         self.depth_scale = s.depth_scale  # meters per depth unit
         self.T_world_camera = lf.capture.T_world_camera
         self.quality = lf.quality
@@ -361,6 +362,7 @@ class Sample:
             "width": self.width,
             "height": self.height,
             "K": self.K.tolist(),
+            "dist": self.dist,
             "T_world_camera": self.T_world_camera.tolist(),
             "depth_scale": self.depth_scale,
             "quality": None if self.quality != self.quality else self.quality,

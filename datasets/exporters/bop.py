@@ -7,7 +7,8 @@ several scenes). Per scene:
     depth/{im_id:06d}.png               16-bit; depth in mm = value * depth_scale
     mask_visib/{im_id:06d}_{gt_id:06d}.png  0/255 visible mask of annotation gt_id
     scene_camera.json   {im_id: {cam_K (row-major 3x3), depth_scale (mm per unit: 0.1 for
-                        the session's 0.1 mm), cam_R_w2c (row-major 3x3), cam_t_w2c (mm)}}
+                        the session's 0.1 mm), cam_R_w2c (row-major 3x3), cam_t_w2c (mm),
+                        dist (robolabel's: k1 k2 p1 p2 k3, OpenCV)}}
     scene_gt.json       {im_id: [{obj_id}, ...]}: gt_id = position in the list = mask value - 1
                         (the frame's objects ordered by mask value)
     scene_gt_info.json  {im_id: [{bbox_obj, bbox_visib, px_count_all, px_count_valid,
@@ -15,7 +16,12 @@ several scenes). Per scene:
     scene_gt_coco.json  COCO file of the scene with compressed RLE masks (pycocotools),
                         image file names relative to the scene folder ("rgb/000000.png")
     scene_source.json   (robolabel's) {im_id: {key, session, pass, view, quality}}
-    OUT/camera.json     {cx, cy, fx, fy, width, height, depth_scale} of the first frame
+    OUT/camera.json     {cx, cy, fx, fy, width, height, depth_scale, dist} of the first frame
+
+Lens distortion: BOP's camera model is a pinhole; the images are exported as captured (not
+undistorted, which would resample the masks too) and `dist` records the coefficients, so a
+reader that needs a pinhole image calls cv2.undistort(img, cam_K, dist) (and the same with
+INTER_NEAREST on masks). A camera without distortion has dist all zero.
 
 What robolabel cannot know, and writes instead: object poses are unknown (the labeler
 segments, it does not fit models), so scene_gt entries carry only obj_id, unless the round
@@ -114,6 +120,7 @@ class BOPWriter:
             "depth": depth_png,
             "camera": {
                 "cam_K": s.K.ravel().tolist(),
+                "dist": s.dist,
                 "depth_scale": s.depth_scale * MM,
                 "cam_R_w2c": T_camera_world[:3, :3].ravel().tolist(),
                 "cam_t_w2c": (T_camera_world[:3, 3] * MM).tolist(),
@@ -131,6 +138,7 @@ class BOPWriter:
             },
             "size": (s.width, s.height),
             "K": s.K,
+            "dist": s.dist,
             "depth_scale_mm": s.depth_scale * MM,
         }
 
@@ -190,6 +198,7 @@ class BOPWriter:
                 "cx": float(K[0, 2]),
                 "cy": float(K[1, 2]),
                 "depth_scale": p["depth_scale_mm"],
+                "dist": list(p["dist"]),
                 "fx": float(K[0, 0]),
                 "fy": float(K[1, 1]),
                 "height": h,

@@ -4,7 +4,9 @@
     depth/KEY.png         16-bit, units of images[i]["depth_scale"] meters (an extra field)
     annotations.json      COCO: info, licenses, categories (export-wide object ids), images
                           (file_name relative to this folder + robolabel extras: depth_file,
-                          depth_scale, K, T_world_camera, session, pass, view, quality),
+                          depth_scale, K, dist, T_world_camera, session, pass, view,
+                          quality; dist = k1 k2 p1 p2 k3: images are as captured, not
+                          undistorted),
                           annotations with compressed RLE masks (pycocotools), area, bbox,
                           iscrowd 0; an object with no pixels in a frame gets no annotation
 
@@ -113,6 +115,7 @@ class COCOWriter:
                 "depth_file": f"depth/{p['key']}.png",
                 "depth_scale": meta["depth_scale"],
                 "K": meta["K"],
+                "dist": meta["dist"],
                 "T_world_camera": meta["T_world_camera"],
                 "session": meta["session"],
                 "pass": meta["pass"],

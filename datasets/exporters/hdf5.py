@@ -21,6 +21,8 @@ Both layouts carry the same per-frame metadata, chunked and gzip-compressed (any
 reads it):
 
     K               (N, 3, 3)    float64  color intrinsics (pixels)
+    dist            (N, 5)       float64  lens distortion k1 k2 p1 p2 k3 (OpenCV); the images
+                                          are as captured (distorted): cv2.undistort(img, K, dist)
     T_world_camera  (N, 4, 4)    float64  camera-to-world pose (meters)
     quality         (N,)         float64  the labeler's quality score
     object_ids      (N,)         vlen int32: object_ids[n][k-1] = export-wide id of mask value k
@@ -71,7 +73,7 @@ LAYOUTS = ("png", "array")
 DEFAULT_LAYOUT = "png"
 RGB_COMPRESSIONS = ("lzf", "gzip", "none")
 IMAGES = ("rgb", "depth", "mask", "confidence")
-_META = ("K", "T_world_camera", "quality", "object_ids", "key", "session", "pass", "view")
+_META = ("K", "dist", "T_world_camera", "quality", "object_ids", "key", "session", "pass", "view")
 _FORMAT_OPTIONS = ("layout", "rgb_compression")
 # png layout: PNG bytes are buffered and written to the shard in blocks of at most this many
 # frames or bytes (one HDF5 write per block and image kind instead of one per frame).
@@ -151,6 +153,7 @@ class HDF5Writer:
         p = self._prepare_png(s) if self.layout == "png" else self._prepare_array(s)
         p.update(
             K=s.K,
+            dist=np.asarray(s.dist, np.float64),
             T_world_camera=s.T_world_camera,
             quality=s.quality,
             object_ids=np.array([o["id"] for o in s.objects], np.int32),
@@ -279,6 +282,7 @@ class HDF5Writer:
             f.create_dataset(name, data=data, chunks=chunks, compression="gzip", shuffle=True, **kw)
 
         meta("K", np.array(m["K"], np.float64).reshape(n, 3, 3))
+        meta("dist", np.array(m["dist"], np.float64).reshape(n, 5))
         meta("T_world_camera", np.array(m["T_world_camera"], np.float64).reshape(n, 4, 4))
         meta("quality", np.array(m["quality"], np.float64))
         ids = f.create_dataset("object_ids", (n,), h5py.vlen_dtype(np.int32))

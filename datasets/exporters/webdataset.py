@@ -6,7 +6,7 @@ Each sample is a group of tar members sharing the key "<session>__<round>__view-
     KEY.depth.png       16-bit, units of json["depth_scale"] meters, 0 = no return
     KEY.mask.png        8-bit, 0 = background, k = json["objects"][k-1] (value k)
     KEY.confidence.png  8-bit 0..255 (when the labeler wrote one)
-    KEY.json            key, session, pass, view, split, width, height, K, T_world_camera,
+    KEY.json            key, session, pass, view, split, width, height, K, dist, T_world_camera,
                         depth_scale, quality, objects [{value, id, name, pixels}], run, ...
 
     import webdataset as wds

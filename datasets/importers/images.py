@@ -1,6 +1,7 @@
 """Importer of a plain folder of color/depth PNG pairs, for users with their own rigs.
 
-    SRC/camera.json (or camera.yaml, intrinsics.json, intrinsics.yaml)
+    SRC/camera.json (or camera.yaml, intrinsics.json, intrinsics.yaml), or any camera file
+    given as `camera` (e.g. one written by `robolabel calibrate intrinsics`)
         {"width": 640, "height": 480, "fx": .., "fy": .., "cx": .., "cy": ..}   or "K": 3x3
         "dist": [k1, k2, p1, p2, k3]   optional lens distortion (OpenCV order; default none)
         "depth_scale": 0.001        meters per unit of the depth PNGs (default 0.001 = mm)
@@ -25,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from datasets.atomic import png16_to_depth, read_png
+from datasets.atomic import png16_to_depth, read_png, sha256_file
 from datasets.errors import SessionError
 from datasets.importers import register_importer, staged_session_folder
 from datasets.session import BACKGROUND, DEFAULT_DEPTH_SCALE, Session, round_pass
@@ -142,13 +143,22 @@ def _read(color: Path, depth: Path, K: Intrinsics, scale: float, pose: np.ndarra
 
 
 def import_images(
-    src: Path, out: Path, background: Path | None = None, objects: list[str] | None = None
+    src: Path,
+    out: Path,
+    background: Path | None = None,
+    objects: list[str] | None = None,
+    camera: Path | None = None,
 ) -> Path:
-    """Import a folder of color/depth PNG pairs as the session `out`; return `out`."""
+    """Import a folder of color/depth PNG pairs as the session `out`; return `out`.
+    camera: the camera file to use instead of the one in SRC."""
     src, out = Path(src), Path(out)
-    cam_path = _first(src, CAMERA_FILES)
+    cam_path = Path(camera) if camera is not None else _first(src, CAMERA_FILES)
     if cam_path is None:
-        raise SessionError(f"{src}: expected one of {', '.join(CAMERA_FILES)} with the intrinsics")
+        raise SessionError(
+            f"{src}: expected one of {', '.join(CAMERA_FILES)} with the intrinsics, or --camera FILE"
+        )
+    if not cam_path.is_file():
+        raise SessionError(f"{cam_path}: camera file not found")
     K, cam = read_camera(cam_path)
     scale = float(cam.get("depth_scale", DEFAULT_IMAGE_DEPTH_SCALE))
     if not scale > 0:
@@ -215,6 +225,8 @@ def import_images(
             "frames": {str(i): n for i, n in enumerate(names)},
             "poses_known": _first(src, POSE_FILES) is not None,
             "depth_scale": scale,
+            "camera_file": str(cam_path.resolve()),
+            "camera_file_sha256": sha256_file(cam_path),
         },
     }
     with staged_session_folder(out) as tmp:

@@ -10,10 +10,11 @@ Live and playback share one code path: an `rs.pipeline` started from an `rs.conf
 frameset passed through `rs.align(rs.stream.color)`, so depth leaves this module in the
 color camera's pixels. (Depth that already has the color stream's intrinsics and identity
 extrinsics passes unchanged: rs.align would still move some pixels by one through float
-rounding at pixel borders.) Intrinsics are the color stream's (distortion coefficients are
-dropped: D400 color streams report Brown-Conrady with zero or negligible coefficients), the
-depth scale is the depth sensor's (`get_depth_scale()`), depth = z16 * depth_scale, 0 = no
-return. Timestamps are the color frame's, in seconds.
+rounding at pixel borders.) Intrinsics are the color stream's, with its distortion
+coefficients (see `stream_distortion`); the depth scale is the depth sensor's
+(`get_depth_scale()`), depth = z16 * depth_scale, 0 = no return. Timestamps are the color
+frame's, in seconds. `collect --intrinsics FILE` replaces these factory intrinsics by a
+calibration of this camera.
 
 What differs between the two:
 - live: depth z16 and color rgb8 at (width, height, fps) from the config; after
@@ -82,6 +83,32 @@ def _import_rs():
             f"RealSenseCamera needs pyrealsense2 ({e}); install it with `pip install robolabel[realsense]`"
         ) from e
     return rs
+
+
+def stream_distortion(rs: Any, k: Any, source: str) -> tuple[float, ...]:
+    """OpenCV's k1 k2 p1 p2 k3 of a stream's rs.intrinsics.
+
+    none: all zero. brown_conrady: OpenCV's model as is. inverse_brown_conrady: what D400
+    color streams report; the coefficients are in practice the forward (OpenCV) model: the
+    SDK labels L515 color the same way and changed it to brown_conrady in 2.45 without
+    changing the coefficients (librealsense #8753, #9097, #13833). modified_brown_conrady:
+    tangential terms applied after the radial ones, equal to OpenCV's to second order in the
+    (small) p1, p2. Fisheye models (kannala_brandt4, ftheta) are refused: robolabel models
+    Brown-Conrady only.
+    """
+    model = k.model
+    if model == rs.distortion.none:
+        return (0.0, 0.0, 0.0, 0.0, 0.0)
+    if model in (
+        rs.distortion.brown_conrady,
+        rs.distortion.inverse_brown_conrady,
+        rs.distortion.modified_brown_conrady,
+    ):
+        return tuple(float(v) for v in list(k.coeffs)[:5])
+    raise RobotIOError(
+        f"the color stream of {source} reports {str(model).rsplit('.', 1)[-1]} distortion; "
+        "robolabel models Brown-Conrady (k1 k2 p1 p2 k3) only"
+    )
 
 
 def _same_geometry(depth: Any, color: Any) -> bool:
@@ -242,8 +269,9 @@ class RealSenseCamera(Camera):
         self._color_format = fmt
         k = color.get_intrinsics()
         self._intrinsics = Intrinsics(
-            k.width, k.height, float(k.fx), float(k.fy), float(k.ppx), float(k.ppy)
-        )
+            k.width, k.height, float(k.fx), float(k.fy), float(k.ppx), float(k.ppy),
+            stream_distortion(rs, k, self._source()),
+        )  # fmt: skip
         self._depth_scale = float(device.first_depth_sensor().get_depth_scale())
         if not self._depth_scale > 0:
             raise RobotIOError(

@@ -46,7 +46,8 @@ def write_rs_recording(
 ) -> Path:
     """Record depth (N, Hd, Wd) uint16 z16 and color (N, Hc, Wc, 3) uint8 RGB frames.
 
-    depth_intrinsics / color_intrinsics: each stream's pinhole model (sizes must match the
+    depth_intrinsics / color_intrinsics: each stream's model, Brown-Conrady with the
+    Intrinsics' distortion coefficients (sizes must match the
     arrays). T_color_depth: (4, 4) pose of the depth camera in the color camera's frame
     (p_color = R p_depth + t, meters); identity by default. Returns the path (.db3).
     """
@@ -86,7 +87,7 @@ def write_rs_recording(
         i = rs.intrinsics()
         i.width, i.height, i.fx, i.fy, i.ppx, i.ppy = k.width, k.height, k.fx, k.fy, k.cx, k.cy
         i.model = rs.distortion.brown_conrady
-        i.coeffs = [0.0] * 5
+        i.coeffs = [float(v) for v in k.dist]  # OpenCV's k1 k2 p1 p2 k3
         return i
 
     def video_stream(

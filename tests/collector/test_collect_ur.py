@@ -24,10 +24,21 @@ runner = CliRunner()
 OBJECT = "crayola_box"
 
 
+def hand_eye_file(folder: Path) -> Path:
+    """A hand-eye file holding the simulated camera's mount (collect refuses a UR without one)."""
+    from calibration.hand_eye import default_T_tool_camera
+
+    path = folder / "hand_eye.json"
+    path.write_text(json.dumps({"schema": "robolabel.hand_eye/1",
+                                "T_tool_camera": default_T_tool_camera().tolist()}))  # fmt: skip
+    return path
+
+
 def collect_args(out: Path) -> list[str]:
     return [
         "collect", "--robot", "ur", "--robot-host", "127.0.0.1", "--camera", "sim",
         "--objects", OBJECT, "--rounds", "2", "--grid", "five", "--auto-place", "--out", str(out),
+        "--hand-eye", str(hand_eye_file(out.parent)),
     ]  # fmt: skip
 
 

@@ -76,7 +76,8 @@ def test_layout_and_file_names(bop):
 def test_keys_and_units(bop):
     out, session = bop["out"], bop["session"]
     camera = json.loads((out / "camera.json").read_text())
-    assert set(camera) == {"cx", "cy", "fx", "fy", "width", "height", "depth_scale"}
+    assert set(camera) == {"cx", "cy", "fx", "fy", "width", "height", "depth_scale", "dist"}
+    assert camera["dist"] == list(session.intrinsics.dist)
     assert camera["depth_scale"] == pytest.approx(0.1)  # mm per unit: the session's 0.1 mm
     for scene_id, round_name in ((0, "round-000"), (1, "round-001")):
         d = out / "train" / f"{scene_id:06d}"
@@ -85,7 +86,8 @@ def test_keys_and_units(bop):
         infos = load_json_int_keys(d / "scene_gt_info.json")
         assert sorted(cams) == sorted(gts) == sorted(infos) == [0, 1, 2]
         for im_id, cam in cams.items():
-            assert set(cam) == {"cam_K", "depth_scale", "cam_R_w2c", "cam_t_w2c"}
+            assert set(cam) == {"cam_K", "depth_scale", "cam_R_w2c", "cam_t_w2c", "dist"}
+            assert cam["dist"] == list(session.intrinsics.dist)
             capture = session.get(round_name, im_id)
             K = np.array(cam["cam_K"]).reshape(3, 3)
             np.testing.assert_allclose(K, session.intrinsics.K)
