@@ -80,6 +80,12 @@ def label_cmd(
 
     console = Console()
     cfg = load_config(config)
+    from labeler.calibration_check import calibration_check
+
+    figures, warnings = calibration_check(session)
+    console.print(figures)
+    for w in warnings:
+        console.print(f"[yellow]warning:[/] {w}")
     with Progress(
         TextColumn("[bold]label[/] {task.fields[frame]}"),
         BarColumn(),
