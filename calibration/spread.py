@@ -31,10 +31,13 @@ from robot_io.poses import invert, make_pose, rotation_angle
 
 SPREAD_WARN_MM = 1.0  # pairwise disagreement left after the mount offset that is warned about
 MOUNT_WARN_MM = 2.0  # implied mount offset warned about (a hand-eye to redo)
-VOXEL_M = 0.008
-MATCH_M = 0.012
+VOXEL_M = 0.008  # surface cell size the views are thinned to
+SURFACE_POINTS_PER_CELL = 2
+NEIGHBOURS = 8
+MATCH_M = 0.006
 MIN_OVERLAP = 200  # matched points two views must share for their pair to count
 PAIRS_PER_VIEW = 4  # each view is compared with the views whose orientation differs most
+SAME_SURFACE_COS = np.cos(np.deg2rad(15.0))
 QUERY_POINTS = 2000  # points of a view matched against another's surface (evenly subsampled)
 
 
@@ -103,14 +106,23 @@ class Spread:
         }
 
 
-def _prepare(points: np.ndarray, voxel: float) -> tuple[np.ndarray, np.ndarray]:
-    """(M, 3) voxel-filtered points and their (M, 3) unit normals (Open3D)."""
+def _prepare(points: np.ndarray, voxel: float, rng: np.random.Generator):
+    """(M, 3) points and (M, 3) unit normals (Open3D, 20 neighbours) of one view, evenly
+    thinned to about one point per voxel-sized cell of surface. Thinned, not voxel-averaged:
+    averaging inside a voxel grid biases a noisy surface toward the voxel centers by up to
+    the noise, differently in every view."""
     import open3d as o3d
 
-    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, np.float64)))
-    pc = pc.voxel_down_sample(voxel)
-    pc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=3 * voxel, max_nn=20))
-    return np.asarray(pc.points), np.asarray(pc.normals)
+    pts = np.asarray(points, np.float64)
+    ijk = np.floor(pts / voxel).astype(np.int64)
+    ijk -= ijk.min(axis=0)
+    dims = ijk.max(axis=0) + 1
+    cells = len(np.unique((ijk[:, 0] * dims[1] + ijk[:, 1]) * dims[2] + ijk[:, 2]))
+    if len(pts) > SURFACE_POINTS_PER_CELL * cells:
+        pts = pts[rng.choice(len(pts), SURFACE_POINTS_PER_CELL * cells, replace=False)]
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
+    pc.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(knn=20))
+    return pts, np.asarray(pc.normals)
 
 
 def _solve(H: np.ndarray, g: np.ndarray, rel: float = 0.02) -> np.ndarray:
@@ -131,14 +143,25 @@ class _Match:
     n: np.ndarray  # (n, 3) normals there
 
 
-def _match(p: np.ndarray, q: np.ndarray, nq: np.ndarray, tree: cKDTree, i: int, j: int,
-           match: float) -> _Match | None:  # fmt: skip
-    p = p[:: max(1, len(p) // QUERY_POINTS)]
-    d, idx = tree.query(p, distance_upper_bound=match)
-    ok = np.isfinite(d)
+def _match(p: np.ndarray, np_: np.ndarray, q: np.ndarray, nq: np.ndarray, tree: cKDTree,
+           i: int, j: int, match: float) -> _Match | None:  # fmt: skip
+    """Points p (normals np_) of view j matched to view i's surface: the centroid of the
+    NEIGHBOURS nearest points of view i within `match` (the local surface, its noise averaged
+    out) and the normal there; normals within SAME_SURFACE_COS of each other (not across a
+    corner or onto another surface); residual outliers (3 MAD) dropped."""
+    step = max(1, len(p) // QUERY_POINTS)
+    p, np_ = p[::step], np_[::step]
+    d, idx = tree.query(p, k=NEIGHBOURS, distance_upper_bound=match)
+    ok = np.isfinite(d).sum(axis=1) >= NEIGHBOURS // 2 + 1
+    near = idx[ok, 0]
+    ok[ok] &= np.abs(np.einsum("ij,ij->i", np_[ok], nq[near])) > SAME_SURFACE_COS
     if ok.sum() < MIN_OVERLAP:
         return None
-    pp, qq, nn = p[ok], q[idx[ok]], nq[idx[ok]]
+    valid = np.isfinite(d[ok])
+    nb = np.where(valid, idx[ok], idx[ok, :1])  # missing neighbours: the nearest one again
+    w = valid.astype(np.float64)
+    qq = np.einsum("nk,nkd->nd", w, q[nb]) / w.sum(axis=1, keepdims=True)
+    pp, nn = p[ok], nq[idx[ok, 0]]
     r = np.einsum("ij,ij->i", nn, pp - qq)
     med = np.median(r)
     keep = np.abs(r - med) < 3.0 * 1.4826 * np.median(np.abs(r - med)) + 1e-4
@@ -185,7 +208,8 @@ def background_spread(
     background view; views: their ids (default 0..n-1); T_world_tool: each view's (4, 4)
     tool pose as the arm reported it, for the mount offset (None: spread only)."""
     views = list(range(len(clouds))) if views is None else list(views)
-    prepared = [_prepare(c, voxel) for c in clouds if len(c)]
+    rng = np.random.default_rng(0)
+    prepared = [_prepare(c, voxel, rng) for c in clouds if len(c)]
     views = [v for v, c in zip(views, clouds, strict=True) if len(c)]
     tools = None
     if T_world_tool is not None:
@@ -202,7 +226,7 @@ def background_spread(
     trees = {i: cKDTree(prepared[i][0]) for i in {i for i, _ in pairs}}
     matches = []
     for i, j in pairs:
-        m = _match(prepared[j][0], *prepared[i], trees[i], i, j, match)
+        m = _match(*prepared[j], *prepared[i], trees[i], i, j, match)
         if m is not None:
             matches.append(m)
     if not matches:
@@ -228,7 +252,7 @@ def background_spread(
             trees = {i: cKDTree(moved[i][0]) for i in trees}
             matches = [
                 m for i, j in pairs
-                if (m := _match(moved[j][0], *moved[i], trees[i], i, j, match)) is not None
+                if (m := _match(*moved[j], *moved[i], trees[i], i, j, match)) is not None
             ]  # fmt: skip
         H, g = np.zeros((3, 3)), np.zeros(3)
         for m in matches:
@@ -244,7 +268,7 @@ def background_spread(
     moved = [_move(p, n, T, d) for (p, n), T in zip(prepared, tools, strict=True)]
     after = []
     for i, j in pairs:
-        m = _match(moved[j][0], *moved[i], cKDTree(moved[i][0]), i, j, match)
+        m = _match(*moved[j], *moved[i], cKDTree(moved[i][0]), i, j, match)
         if m is not None:
             after.append(float(np.linalg.norm(_pair_translation(m))) * 1000)
     spread.mount_offset_mm = d * 1000
