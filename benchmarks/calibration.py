@@ -7,7 +7,8 @@ default pose; the sensor model's noise and the arm's repeatability (0.03 mm) are
 as a person would:
 
 1. stations: the arm moves the camera through the calibration stations around the board
-   lying in the workcell (robot_io.sim.board), from where the camera sees it at home;
+   lying in the workcell (robot_io.sim.board), planned from a start pose 0.45 m in front of
+   where the board nominally lies (a person jogs the arm there);
 2. intrinsics: cv2.calibrateCamera from the station images;
 3. hand-eye: every cv2.calibrateHandEye method on the stations, with those intrinsics;
 4. workcell: a session collected with the hand-eye and camera files, its background
@@ -106,6 +107,20 @@ def sim_camera_options(t: dict[str, Any], workcell: str, seed: int, board: dict 
     return opts
 
 
+def start_pose(workcell: str, spec: BoardSpec) -> np.ndarray:
+    """(4, 4) T_world_tool that puts the camera (default mount) 0.45 m in front of the board
+    at its default place in the nominal workcell: where a person would jog the arm."""
+    from robot_io.poses import invert, look_at
+    from robot_io.sim.board import default_board_pose
+
+    wc = WorkcellSpec.default(workcell)
+    T_wb = wc.T_world_workcell @ default_board_pose(wc, spec.size_m)
+    w, h = spec.size_m
+    center = T_wb[:3, :3] @ [w / 2, h / 2, 0.0] + T_wb[:3, 3]
+    T_wc = look_at(center - 0.45 * T_wb[:3, 2], center, -T_wb[:3, 1])
+    return T_wc @ invert(default_T_tool_camera())
+
+
 def _json_file(path: Path, record: dict[str, Any]) -> Path:
     path.write_text(json.dumps(record))
     return path
@@ -138,7 +153,7 @@ def bench_calibration(
             cam.follow(arm, default_T_tool_camera())
             run = run_stations(
                 arm, cam, spec, tmp / "stations", default_T_tool_camera(), cam.intrinsics,
-                settle=lambda a: a.tool_pose(),
+                start_pose=start_pose(workcell, spec), settle=lambda a: a.tool_pose(),
             )  # fmt: skip
         seconds["stations"] = time.perf_counter() - t0
         out["stations"] = len(run.journaled())

@@ -266,3 +266,71 @@ def bench_speed_cmd(
     )
     for target, met in r["targets"].items():
         console.print(f"{'[green]met[/]' if met else '[red]missed[/]'}: {target}")
+
+
+@bench.command("calibration")
+def bench_calibration_cmd(
+    workcell: Annotated[
+        str, typer.Option(help="shelf_bin or tote (the board lies inside).")
+    ] = "tote",
+    seed: Annotated[int, typer.Option(help="Simulator seed.")] = 0,
+    grid: Annotated[
+        str, typer.Option(help="Viewpoint subset of the two labeled sessions.")
+    ] = "full",
+    label: Annotated[
+        bool, typer.Option("--label/--no-label", help="Collect and label the two sessions.")
+    ] = True,
+    as_json: Annotated[bool, typer.Option("--json", help="Print JSON.")] = False,
+) -> None:
+    """Calibrate a simulated rig and score it against its truth: intrinsics, hand-eye (every
+    method), workcell pose, and the fused IoU of a session collected with the calibrated
+    files beside the same session collected with the truth."""
+    from rich.console import Console
+    from rich.table import Table
+
+    from benchmarks.calibration import bench_calibration
+
+    console = Console(stderr=as_json)
+    with console.status("bench calibration ...") as status:
+        r = bench_calibration(seed=seed, workcell=workcell, grid=grid, label=label,
+                              progress=status.update)  # fmt: skip
+    if as_json:
+        typer.echo(json.dumps(r, indent=2))
+        return
+    table = Table("figure", "value", "target", "", title=(
+        f"bench calibration: simulated {workcell}, {r['stations']} stations, board "
+        f"{r['board']} (sensor noise and arm repeatability on)"))  # fmt: skip
+    shown = {
+        "intrinsics.fx_rel_err": ("fx relative error", "{:.3%}"),
+        "intrinsics.fy_rel_err": ("fy relative error", "{:.3%}"),
+        "intrinsics.cx_err_px": ("cx error (px)", "{:.2f}"),
+        "intrinsics.cy_err_px": ("cy error (px)", "{:.2f}"),
+        "hand_eye.t_err_mm": (f"hand-eye translation ({r['hand_eye']['method']}, mm)", "{:.2f}"),
+        "hand_eye.r_err_deg": ("hand-eye rotation (deg)", "{:.3f}"),
+        "workcell.t_err_mm": ("workcell translation (mm)", "{:.2f}"),
+        "workcell.r_err_deg": ("workcell rotation (deg)", "{:.3f}"),
+        "session.fused_iou_diff": ("fused IoU: |calibrated - truth|", "{:.4f}"),
+    }
+    for key, (name, fmt) in shown.items():
+        t = r["targets"].get(key)
+        if t is None:
+            continue
+        bound = f"{t['bound']:.1%}" if "rel_err" in key else f"{t['bound']}"
+        table.add_row(name, fmt.format(t["value"]), f"<= {bound}",
+                      "[green]met[/]" if t["met"] else "[red]missed[/]")  # fmt: skip
+    table.add_row("RMS reprojection (px)", f"{r['intrinsics']['rms_px']:.3f}", "", "")
+    console.print(table)
+    methods = Table("method", "t err mm", "r err deg", "held-out mm", title="hand-eye methods")
+    for m, v in r["hand_eye"]["methods"].items():
+        methods.add_row(m + (" (chosen)" if m == r["hand_eye"]["method"] else ""),
+                        f"{v['t_err_mm']:.3f}", f"{v['r_err_deg']:.4f}", f"{v['held_out_mm']:.3f}")  # fmt: skip
+    console.print(methods)
+    if "session" in r:
+        s = r["session"]
+        console.print(f"fused IoU over {s['frames']} frames: truth {s['fused_iou_truth']:.4f}, "
+                      f"calibrated {s['fused_iou_calibrated']:.4f}")  # fmt: skip
+    for name, sp in r["spread"].items():
+        console.print(f"background spread ({name} files): max {sp['max_mm']:.2f} mm, implied "
+                      f"mount offset {sp['mount_offset_mm']:.2f} mm"
+                      + (f"; [yellow]{sp['warnings'][0]}[/]" if sp["warnings"] else ""))  # fmt: skip
+    console.print(f"seconds: {r['seconds']}")

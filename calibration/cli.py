@@ -133,7 +133,8 @@ def _start_pose(value: str | None):
     return from_xyz_rotvec(v)
 
 
-def _capture(arm, camera, spec, folder: Path, robot: str, start_pose, record) -> Any:
+def _capture(arm, camera, spec, folder: Path, robot: str, start_pose, record,
+             settle_s: float = 0.25) -> Any:  # fmt: skip
     from calibration.hand_eye import default_T_tool_camera
     from calibration.procedures import run_stations
     from calibration.stations import wait_settled
@@ -141,7 +142,9 @@ def _capture(arm, camera, spec, folder: Path, robot: str, start_pose, record) ->
     def on_station(k: int, n: int, s) -> None:
         console.print(f"station {s.id:2d} ({k}/{n})")
 
-    settle = (lambda a: a.tool_pose()) if robot == "sim" else wait_settled
+    def settle(a):
+        return a.tool_pose() if robot == "sim" else wait_settled(a, window_s=settle_s)
+
     with arm, camera:
         camera.follow(arm, default_T_tool_camera())
         run = run_stations(
@@ -186,6 +189,14 @@ WorkcellOpt = Annotated[str, typer.Option(help="Simulator only: shelf_bin or tot
 StationsOpt = Annotated[
     Path | None, typer.Option(help="Folder for the captures (default: beside --out); resumable.")
 ]
+SettleOpt = Annotated[
+    float,
+    typer.Option(
+        "--settle-s",
+        help="Before each capture the reported pose must stay still this long (s); the "
+        "simulated arm settles at once.",
+    ),
+]
 StartOpt = Annotated[
     str | None,
     typer.Option(
@@ -210,6 +221,7 @@ def intrinsics_cmd(
     workcell: WorkcellOpt = "tote",
     seed: Annotated[int, typer.Option(help="Simulator seed.")] = 0,
     start_pose: StartOpt = None,
+    settle_s: SettleOpt = 0.25,
     serial: Annotated[str | None, typer.Option(help="RealSense serial.")] = None,
     uri: Annotated[str | None, typer.Option(help="OpenNI2 device URI.")] = None,
     skip_unusable: Annotated[
@@ -286,6 +298,7 @@ def hand_eye_cmd(
     workcell: WorkcellOpt = "tote",
     seed: Annotated[int, typer.Option(help="Simulator seed.")] = 0,
     start_pose: StartOpt = None,
+    settle_s: SettleOpt = 0.25,
     serial: Annotated[str | None, typer.Option(help="RealSense serial.")] = None,
     uri: Annotated[str | None, typer.Option(help="OpenNI2 device URI.")] = None,
     skip_unusable: Annotated[
@@ -324,7 +337,7 @@ def hand_eye_cmd(
         folder = stations or out.with_name(out.stem + "-stations")
         arm, cam, record = _devices(robot, robot_host, camera, workcell, board, seed, serial,
                                     uri, None)  # fmt: skip
-        run = _capture(arm, cam, spec, folder, robot, _start_pose(start_pose), record)
+        run = _capture(arm, cam, spec, folder, robot, _start_pose(start_pose), record, settle_s)
     K = read_camera_file(intrinsics)[0] if intrinsics is not None else run.intrinsics
     result = hand_eye_from_run(run, K, skip_unusable)
     write_hand_eye_file(out, result, {

@@ -62,14 +62,15 @@ def _subpixel_normalized(K: Intrinsics, s: int) -> np.ndarray:
 
 def default_board_pose(workcell: WorkcellSpec, size_m: tuple[float, float]) -> np.ndarray:
     """(4, 4) T_workcell_board: a tote's board lies on the floor's center, print up; a
-    shelf bin's stands against the back wall, centered, print toward the robot."""
+    shelf bin's hangs on the shelf's front face just below the bin's opening, print toward
+    the robot (inside the bin the walls would hide it from most calibration stations)."""
     w, h = size_m
     W, D, H = workcell.size
     if workcell.kind == "tote":
         R = np.array([[1.0, 0, 0], [0, -1.0, 0], [0, 0, -1.0]])  # x = x, y = -y, z = down
         return make_pose(R, [-w / 2, h / 2, PLATE_M])
-    R = np.array([[1.0, 0, 0], [0, 0, 1.0], [0, -1.0, 0]])  # x = x, y = down, z = +y (wall)
-    return make_pose(R, [-w / 2, D / 2 - PLATE_M, H / 2 + h / 2])
+    R = np.array([[1.0, 0, 0], [0, 0, 1.0], [0, -1.0, 0]])  # x = x, y = down, z = +y (the face)
+    return make_pose(R, [-w / 2, -D / 2 - PLATE_M, -0.02])
 
 
 @dataclass
