@@ -257,9 +257,8 @@ def intrinsics_cmd(
         if arm is None:
             named = _handheld(cam, frames, folder)
         else:
-            named = images_of_run(
-                _capture(arm, cam, spec, folder, robot, _start_pose(start_pose), record)
-            )
+            run = _capture(arm, cam, spec, folder, robot, _start_pose(start_pose), record, settle_s)
+            named = images_of_run(run)
         extra.update(source=str(folder), model=cam.info().get("model", ""),
                      serial=cam.info().get("serial", ""))  # fmt: skip
     else:
