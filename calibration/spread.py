@@ -36,6 +36,10 @@ SURFACE_POINTS_PER_CELL = 2
 NEIGHBOURS = 8
 MATCH_M = 0.006
 MIN_OVERLAP = 200  # matched points two views must share for their pair to count
+# A camera step d along a direction moves matched points of two views apart by about
+# lever * |d|, lever ~ 2 sin(a/2) for views whose orientations differ by a about an axis
+# across d; directions with a smaller RMS lever than this (< ~0.6 deg) are not estimated.
+MIN_LEVER = 0.01
 PAIRS_PER_VIEW = 4  # each view is compared with the views whose orientation differs most
 SAME_SURFACE_COS = np.cos(np.deg2rad(15.0))
 QUERY_POINTS = 2000  # points of a view matched against another's surface (evenly subsampled)
@@ -52,6 +56,7 @@ class Spread:
     worst: tuple[int, int] | None
     pairs: list[dict[str, Any]] = field(default_factory=list)
     mount_offset_mm: np.ndarray | None = None
+    mount_directions: int = 0  # how many directions of the offset the views pin down (0-3)
     after_max_mm: float | None = None
     after_median_mm: float | None = None
 
@@ -90,6 +95,11 @@ class Spread:
                 f"; they agree best with the camera {self.mount_offset_norm_mm:.2f} mm off "
                 f"its hand-eye mount (then {self.after_max_mm:.2f} mm apart)"
             )
+            if self.mount_directions < 3:
+                text += (
+                    f"; the views' orientations pin down {self.mount_directions} of the 3 "
+                    "directions of a mount error"
+                )
         return text
 
     def to_dict(self) -> dict[str, Any]:
@@ -100,6 +110,7 @@ class Spread:
             "mount_offset_mm": None
             if self.mount_offset_mm is None
             else np.asarray(self.mount_offset_mm).tolist(),
+            "mount_directions": self.mount_directions,
             "after_max_mm": self.after_max_mm,
             "after_median_mm": self.after_median_mm,
             "pairs": self.pairs,
@@ -125,12 +136,13 @@ def _prepare(points: np.ndarray, voxel: float, rng: np.random.Generator):
     return pts, np.asarray(pc.normals)
 
 
-def _solve(H: np.ndarray, g: np.ndarray, rel: float = 0.02) -> np.ndarray:
-    """Least-squares step -H^-1 g in the directions H pins down (eigenvalue >= rel * max)."""
+def _solve(H: np.ndarray, g: np.ndarray, rel: float = 0.02, floor: float = 0.0) -> np.ndarray:
+    """Least-squares step -H^-1 g in the directions H pins down (eigenvalue >= rel * max
+    and >= floor)."""
     w, V = np.linalg.eigh(H)
     if w.max() <= 0:
         return np.zeros(len(g))
-    good = w > rel * w.max()
+    good = (w > rel * w.max()) & (w > floor)
     return -(V[:, good] @ ((V[:, good].T @ g) / w[good]))
 
 
@@ -246,6 +258,7 @@ def background_spread(
     if tools is None:
         return spread
     d = np.zeros(3)
+    directions = 0
     for it in range(iterations):
         if it:  # re-match with the views moved by the current offset
             moved = [_move(p, n, T, d) for (p, n), T in zip(prepared, tools, strict=True)]
@@ -254,14 +267,16 @@ def background_spread(
                 m for i, j in pairs
                 if (m := _match(*moved[j], *moved[i], trees[i], i, j, match)) is not None
             ]  # fmt: skip
-        H, g = np.zeros((3, 3)), np.zeros(3)
+        H, g, count = np.zeros((3, 3)), np.zeros(3), 0
         for m in matches:
+            count += len(m.p)
             # residual n.(p - q) changes by n.(R_j - R_i) step for a camera step in the tool frame
             J = m.n @ (rot[m.j] - rot[m.i])
             r = np.einsum("ij,ij->i", m.n, m.p - m.q)
             H += J.T @ J
             g += J.T @ r
-        step = _solve(H, g, rel=1e-3)  # tilts of ~10 degrees pin weakly, yet pin
+        step = _solve(H, g, rel=0.0, floor=MIN_LEVER**2 * count)
+        directions = int(np.sum(np.linalg.eigvalsh(H) > MIN_LEVER**2 * count))
         d = d + step
         if np.linalg.norm(step) < 1e-5:
             break
@@ -272,6 +287,7 @@ def background_spread(
         if m is not None:
             after.append(float(np.linalg.norm(_pair_translation(m))) * 1000)
     spread.mount_offset_mm = d * 1000
+    spread.mount_directions = directions
     spread.after_max_mm = max(after) if after else 0.0
     spread.after_median_mm = float(np.median(after)) if after else 0.0
     return spread
