@@ -241,3 +241,31 @@ def test_live_camera_absent_is_a_clear_error():
     with pytest.raises(RobotIOError, match="000000000000"):
         cam.connect()
     assert not cam.is_connected
+
+
+def test_color_distortion_is_kept(tmp_path):
+    """The color stream's Brown-Conrady coefficients reach Intrinsics.dist (float32-exact)."""
+    from robot_io.backends.realsense import stream_distortion
+
+    n, h, w = 2, 60, 80
+    dist = (0.125, -0.25, 0.001953125, -0.0009765625, 0.0625)
+    K = Intrinsics(w, h, 70.5, 71.25, 39.75, 29.5, dist)
+    rng = np.random.default_rng(3)
+    depth = rng.integers(200, 6000, (n, h, w), dtype=np.uint16)
+    color = rng.integers(0, 256, (n, h, w, 3), dtype=np.uint8)
+    path = write_rs_recording(tmp_path / "distorted.db3", depth, color, K, K)
+    with make_camera("realsense", {"file": str(path)}) as cam:
+        assert cam.intrinsics.dist == dist
+        assert cam.read().intrinsics.dist == dist
+    fisheye = rs.intrinsics()
+    fisheye.model = rs.distortion.kannala_brandt4
+    with pytest.raises(RobotIOError, match="kannala_brandt4 distortion; robolabel models Brown"):
+        stream_distortion(rs, fisheye, "camera 123")
+    inverse = rs.intrinsics()
+    inverse.model, inverse.coeffs = rs.distortion.inverse_brown_conrady, list(dist)
+    assert stream_distortion(rs, inverse, "camera 123") == dist
+
+
+def test_real_d435_recording_reports_no_distortion():
+    with make_camera("realsense", {"file": str(D435_BAG)}) as cam:
+        assert cam.intrinsics.dist == (0.0, 0.0, 0.0, 0.0, 0.0)  # what this D435 reports
