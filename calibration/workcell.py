@@ -28,11 +28,12 @@ from robot_io.poses import invert, rotation_angle
 from robot_io.types import WorkcellSpec
 
 SCHEMA = "robolabel.workcell_pose/1"
-SPACING_M = 0.004
-VOXEL_M = 0.004
+SPACING_M = 0.004  # model sampling
 CROP_M = 0.08  # model points farther than this outside the cloud's box (prior pose) are left out
-# ICP stages, coarse to fine: (correspondence distance, cloud voxel, iterations)
-ICP_STAGES = ((0.03, 0.012, 30), (0.015, 0.008, 30), (0.008, VOXEL_M, 30), (0.004, VOXEL_M, 60))
+# ICP stages, coarse to fine: (correspondence distance, cloud points, iterations). The cloud
+# is randomly thinned, not voxel-averaged: voxel means pull a noisy plane toward the voxel
+# centers, the same way over a whole flat floor (a bias of tenths of a mm and degree).
+ICP_STAGES = ((0.03, 8000, 20), (0.015, 15000, 20), (0.008, 30000, 20), (0.004, 60000, 30))
 FEATURE_VOXEL_M = 0.015
 MIN_FITNESS = 0.3  # below this share of cloud points on the model, the registration failed
 SAME_FITNESS = 0.02  # candidates closer than this in fitness are equally good
@@ -136,18 +137,18 @@ class WorkcellFit:
 
 
 def _icp(sources: dict, target, init: np.ndarray) -> tuple[np.ndarray, float, float]:
-    """Point-to-plane ICP of the cloud (voxel -> downsampled cloud) onto the model, coarse
+    """Point-to-plane ICP of the cloud (point count -> thinned cloud) onto the model, coarse
     to fine (ICP_STAGES): (T, fitness, rmse m) of the last stage."""
     import open3d as o3d
 
     reg = o3d.pipelines.registration
     T = init
     result = None
-    for dist, voxel, iterations in ICP_STAGES:
+    for dist, points, iterations in ICP_STAGES:
         est = reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=dist))
         result = reg.registration_icp(
-            sources[voxel], target, dist, T, est,
-            reg.ICPConvergenceCriteria(1e-9, 1e-9, max_iteration=iterations),
+            sources[points], target, dist, T, est,
+            reg.ICPConvergenceCriteria(1e-7, 1e-7, max_iteration=iterations),
         )  # fmt: skip
         T = result.transformation
     return np.asarray(T), float(result.fitness), float(result.inlier_rmse)
@@ -194,12 +195,15 @@ def register_workcell(
             f"expected a background cloud of at least 1000 points, got {len(cloud_world)}"
         )
     o3d.utility.random.seed(seed)
-    source = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(cloud_world, float)))
-    source = source.voxel_down_sample(VOXEL_M)
+    rng = np.random.default_rng(seed)
+    cloud = np.asarray(cloud_world, float)
+    source = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(cloud))
     T_prior = np.asarray(T_prior, np.float64)
     # the model near what the cameras saw (under the prior pose): a table or a shelf's
     # face far outside the views only slows every step down
-    seen = np.asarray(source.points) @ invert(T_prior)[:3, :3].T + invert(T_prior)[:3, 3]
+    seen = (
+        cloud[:: max(1, len(cloud) // 50000)] @ invert(T_prior)[:3, :3].T + invert(T_prior)[:3, 3]
+    )
     lo, hi = seen.min(axis=0) - CROP_M, seen.max(axis=0) + CROP_M
     near = np.all((model_pts >= lo) & (model_pts <= hi), axis=1)
     if near.sum() < 1000:
@@ -213,7 +217,11 @@ def register_workcell(
         if G is not None:
             starts.append(("global registration + icp", G))
     candidates = []
-    sources = {v: source.voxel_down_sample(v) for _, v, _ in ICP_STAGES}
+    sources = {
+        n: o3d.geometry.PointCloud(o3d.utility.Vector3dVector(
+            cloud[rng.choice(len(cloud), min(n, len(cloud)), replace=False)]))
+        for _, n, _ in ICP_STAGES
+    }  # fmt: skip
     for how, init in starts:
         T_wc_world, fitness, rmse = _icp(sources, target, init)
         T = invert(T_wc_world)
