@@ -224,6 +224,10 @@ def intrinsics_cmd(
     settle_s: SettleOpt = 0.25,
     serial: Annotated[str | None, typer.Option(help="RealSense serial.")] = None,
     uri: Annotated[str | None, typer.Option(help="OpenNI2 device URI.")] = None,
+    camera_file: Annotated[
+        Path | None,
+        typer.Option(help="Play back a recording (.bag/.db3 for realsense, .oni for openni2)."),
+    ] = None,
     skip_unusable: Annotated[
         bool, typer.Option("--skip-unusable", help="Calibrate from the images that show the board.")
     ] = False,
@@ -253,7 +257,7 @@ def intrinsics_cmd(
             raise CalibrationError("the simulated camera cannot be moved by hand: add --robot sim")
         folder = stations or out.with_name(out.stem + "-stations")
         arm, cam, record = _devices(robot, robot_host, camera, workcell, board, seed, serial,
-                                    uri, None)  # fmt: skip
+                                    uri, camera_file)  # fmt: skip
         if arm is None:
             named = _handheld(cam, frames, folder)
         else:

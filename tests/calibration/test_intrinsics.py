@@ -94,3 +94,30 @@ def test_bad_camera_files(tmp_path):
     p.write_text(json.dumps({"schema": "robolabel.hand_eye/1"}))
     with pytest.raises(CalibrationError, match="expected a camera file"):
         read_camera_file(p)
+
+
+def test_hand_held_capture_from_a_realsense_recording(station_run, tmp_path):
+    """`calibrate intrinsics --camera realsense` without an arm: one frame per Enter, here
+    from a .db3 written with librealsense holding the board images of the station run."""
+    pytest.importorskip("pyrealsense2", reason="pyrealsense2 (the RealSense SDK) is not installed")
+    from robot_io.backends.rs_recording import write_rs_recording
+
+    images = [img for _, img in images_of_run(station_run)][:8]
+    K = station_run.intrinsics
+    depth = np.full((len(images), K.height, K.width), 500, np.uint16)
+    bag = write_rs_recording(tmp_path / "board.db3", depth, np.stack(images), K.pinhole, K.pinhole)
+    board = tmp_path / "board.json"
+    station_run.board.save(board)
+    out = tmp_path / "camera.json"
+    result = runner.invoke(
+        app,
+        ["calibrate", "intrinsics", "--board", str(board), "--camera", "realsense",
+         "--camera-file", str(bag), "--frames", "8", "--out", str(out)],
+        input="\n" * 8,
+    )  # fmt: skip
+    assert result.exit_code == 0, result.output
+    assert result.output.count("hold the board still") == 8
+    K_est, record = read_camera_file(out)
+    assert len(record["per_image"]) == 8 and record["source"].endswith("camera-stations")
+    assert sorted(p.name for p in (tmp_path / "camera-stations").iterdir())[0] == "frame-00.png"
+    assert abs(K_est.fx / station_run.intrinsics.fx - 1) < 0.01
