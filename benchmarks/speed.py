@@ -58,9 +58,10 @@ def reference_label(frame: Any, background: Any, model: Any, tree: Any, config: 
     """The straightforward labeler: full-resolution ECC, full-resolution pipelines on the
     whole frame, KD-tree distances per frame. Returns the fused mask."""
     from labeler.fuse import fuse
-    from labeler.label import _noise, project_roi
+    from labeler.label import _noise
     from labeler.pipeline2d import gray, measure_depth_noise, pipeline2d, register_ecc
     from labeler.pipeline3d import Aligned3D, camera_points, decide3d
+    from labeler.roi import project_roi
 
     cfg2 = dataclasses.replace(config.pipeline2d, ecc_levels=[frame.intrinsics.width])
     warp, cc, ok, note = register_ecc(gray(frame.color), gray(background.color), cfg2)
@@ -96,11 +97,13 @@ def child_speed(session: str, frames: int, reference_frames: int) -> dict[str, A
     from labeler.config import LabelerConfig, config_hash
     from labeler.label import label_frame
     from labeler.run import input_hashes, write_label
+    from labeler.session_backgrounds import SessionBackgrounds
 
     s = Session.open(Path(session))
     cfg = LabelerConfig()
     t = time.perf_counter()
     model = load_background_model(s, cfg, use_cache=False)
+    bgs = SessionBackgrounds(s, cfg, model=model)
     model_s = time.perf_counter() - t
     t = time.perf_counter()
     tree = cKDTree(model.points)
@@ -129,7 +132,7 @@ def child_speed(session: str, frames: int, reference_frames: int) -> dict[str, A
         stages.setdefault("label_frame", []).append((t2 - t1) * 1000)
         whole.append((t2 - t0) * 1000)
         icp += bool(label.stats.get("pipeline3d", {}).get("icp_ran"))
-        prov = {"config_hash": config_hash(cfg), "inputs": input_hashes(s, c, model)}
+        prov = {"config_hash": config_hash(cfg), "inputs": input_hashes(s, c, bgs)}
         t3 = time.perf_counter()
         write_label(s, c, label, out, prov)
         write.append((time.perf_counter() - t3) * 1000)

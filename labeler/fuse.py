@@ -13,7 +13,8 @@
 - If the background moved and 2D could not be compensated for it, 2D only fills holes next
   to 3D foreground.
 - Keep the components that belong to the placed object: inside the projected workcell
-  interior, above a minimum size; fill holes inside them.
+  interior, above a minimum size; fill holes inside them. A valid-depth point outside the
+  interior is never foreground, whatever 2D saw there.
 """
 
 from __future__ import annotations
@@ -78,7 +79,7 @@ def compose(
     """The per-pixel fused decision before the component rules, with the 2D cues compared
     against t2 (1 = their thresholds) and the 3D evidence against t3 (0 = its threshold)."""
     valid = r3.valid
-    pos3 = r3.evidence > t3
+    pos3 = (r3.evidence > t3) & valid  # no depth is no evidence, whatever the threshold
     # where depth is missing: 2D (any cue), else the 3D vote of the surrounding points
     hole_fill = densify(pos3, valid, 5)
     if moved_uncompensated:
@@ -93,6 +94,12 @@ def compose(
         wv = np.float32(cfg.value_weight_valid if steady else 0.0)
         strong = np.maximum(np.maximum(r2.chroma_score, r2.depth_score), r2.value_score * wv)
         two_d_valid = strong > t2
+        if r3.outside is not None:
+            # a surface seen outside the workcell interior is not an object of it, whatever
+            # changed there (a neighbouring tote, a person, the rack); a reading farther than
+            # the empty workcell's surface is no surface (seen through or off an object)
+            outside = r3.outside if r2.behind is None else r3.outside & ~r2.behind
+            two_d_valid &= ~outside
         two_d_missing = r2.score > t2
     raw = np.where(valid, pos3 | two_d_valid, two_d_missing | hole_fill)
     if roi is not None:
@@ -160,13 +167,36 @@ def fuse(
         )
         conf = (conf_f * 255).astype(np.uint8)
         mask, n = keep_components(raw, roi, min_area)
-        mask, n = _supported(mask, r2, r3, cfg, moved)
+        if r3.absent:
+            mask, n = _supported_2d(mask, r2, r3.valid, cfg)
+        else:
+            mask, n = _supported(mask, r2, r3, cfg, moved)
         if with_stability:
             stats["stability"] = round(stability(mask, r2, r3, roi, cfg, moved_uncompensated), 4)
     if cfg.fill_holes:
         mask = fill_holes(mask)
     conf = np.where(mask, np.maximum(conf, 1), conf).astype(np.uint8)
     return Fused(mask, conf, {"components": n, "pixels": int(mask.sum()), **stats})
+
+
+def _supported_2d(
+    mask: np.ndarray, r2: Result2D, valid: np.ndarray, cfg: FuseConfig
+) -> tuple[np.ndarray, int]:
+    """Without a 3D pipeline: keep the components that a cue shading cannot fake supports
+    (a colour change or a depth step against the background frame, on at least
+    support2d_frac of the component), or that are mostly without depth (no return)."""
+    n, lab, st, _ = cv2.connectedComponentsWithStats(mask.astype(np.uint8), connectivity=8)
+    if n <= 1:
+        return mask, 0
+    area = st[:, cv2.CC_STAT_AREA].astype(np.float64)
+    strong = np.maximum(r2.chroma_score, r2.depth_score) > 1.0
+    idx = np.flatnonzero(lab)
+    lab_i = lab.ravel()[idx]
+    n_strong = np.bincount(lab_i, weights=strong.ravel()[idx], minlength=n)
+    n_valid = np.bincount(lab_i, weights=valid.ravel()[idx], minlength=n)
+    keep = (n_strong >= cfg.support2d_frac * area) | (n_valid < 0.5 * area)
+    keep[0] = False
+    return keep[lab], int(keep.sum())
 
 
 def _supported(

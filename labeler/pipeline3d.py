@@ -44,6 +44,17 @@ class Result3D:
     stats: dict[str, Any] = field(default_factory=dict)
     failure: str | None = None
     timing_ms: dict[str, float] = field(default_factory=dict)
+    absent: bool = False  # no 3D pipeline ran (no background model): evidence is all 0
+    outside: np.ndarray | None = None  # (H, W) bool: valid-depth points outside the keep box
+
+    @classmethod
+    def without_model(cls, depth: np.ndarray) -> Result3D:
+        """The 3D result of a view labeled without a background model: no evidence, only
+        which pixels have depth (so the fusion still knows where 2D alone must decide)."""
+        z = np.zeros(depth.shape, np.float32)
+        return cls(
+            np.zeros(depth.shape, bool), z, depth > 0, z, np.eye(4), {"ran": False}, absent=True
+        )
 
 
 @lru_cache(maxsize=8)
@@ -291,8 +302,10 @@ def align3d(
     }
     failure = None
     T_corr = np.eye(4)
-    run = cfg.icp == "always" or (cfg.icp == "auto" and (force_icp or res0 > cfg.icp_trigger_m))
-    stats["icp_forced"] = bool(force_icp and run and res0 <= cfg.icp_trigger_m)
+    trigger = model.icp_trigger(cfg)
+    stats["icp_trigger_m"] = round(trigger, 5)
+    run = cfg.icp == "always" or (cfg.icp == "auto" and (force_icp or res0 > trigger))
+    stats["icp_forced"] = bool(force_icp and run and res0 <= trigger)
     if run and len(idx):
         if icp_frame is not None:
             cam_i, _, _ = camera_points(icp_frame.depth, icp_frame.intrinsics)
@@ -361,6 +374,9 @@ def decide3d(
     valid = np.zeros(H * W, bool)
     valid[a.idx] = True
     valid = valid.reshape(H, W)
+    outside = np.zeros(H * W, bool)
+    outside[a.idx] = ~inside
+    outside = outside.reshape(H, W)
     sparse = evidence > 0
     holes = 1.0 - float(valid.mean())
     k = cfg.densify_px if holes > 0.05 else min(cfg.densify_px, 3)
@@ -371,7 +387,9 @@ def decide3d(
     timing = dict(a.timing_ms)
     timing["mask"] = (time.perf_counter() - t3) * 1000
     stats = {**a.stats, "pixels": int(mask.sum())}
-    return Result3D(mask, evidence, valid, dist_img, a.T_correction, stats, a.failure, timing)
+    return Result3D(
+        mask, evidence, valid, dist_img, a.T_correction, stats, a.failure, timing, outside=outside
+    )
 
 
 def pipeline3d(
