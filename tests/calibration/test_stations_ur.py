@@ -20,6 +20,9 @@ pytest.importorskip("rtde_control", reason="ur_rtde is installed by `make setup`
 from robot_io.sim.ur_controller import URControllerProcess  # noqa: E402
 
 runner = CliRunner()
+# a loopback address of our own: the controller's ports (29999, 30003, 30004) are fixed, and
+# other test runs on this machine may hold them on 127.0.0.1
+HOST = "127.0.0.31"
 
 
 @pytest.mark.timeout(400)
@@ -28,9 +31,9 @@ def test_hand_eye_stations_through_ur_rtde(tmp_path, board):
     board.save(board_file)
     start = ",".join(f"{v:.6f}" for v in to_xyz_rotvec(start_pose("tote", board)))
     out = tmp_path / "he.json"
-    with URControllerProcess(time_scale=0.05).start() as controller:
+    with URControllerProcess(host=HOST, time_scale=0.05).start() as controller:
         result = runner.invoke(app, [
-            "calibrate", "hand-eye", "--robot", "ur", "--robot-host", "127.0.0.1",
+            "calibrate", "hand-eye", "--robot", "ur", "--robot-host", HOST,
             "--camera", "sim", "--workcell", "tote", "--board", str(board_file),
             "--start-pose", start, "--settle-s", "0.05", "--out", str(out),
         ])  # fmt: skip
