@@ -161,7 +161,10 @@ def hand_eye_from_run(run: StationRun, K: Intrinsics, skip_unusable: bool = Fals
         targets.append(T)
         ids.append(c.id)
         info[c.id] = {"corners": int(len(d.ids)), "reprojection_px": rms}
-    result = solve_hand_eye(tools, targets, ids, spec.corners_board())
+    try:
+        result = solve_hand_eye(tools, targets, ids, spec.corners_board())
+    except CalibrationError as e:
+        raise CalibrationError(f"{run.path}: {e}") from None
     for s in result.stations:
         s.update(info[s["id"]])
     return result
