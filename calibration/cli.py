@@ -347,12 +347,11 @@ def hand_eye_cmd(
         "board": run.board.to_dict(), "intrinsics": K.to_dict(), "stations_dir": str(run.path),
         "intrinsics_file": str(intrinsics) if intrinsics else None,
     })  # fmt: skip
+    import numpy as np
     from rich.table import Table
 
     table = Table("method", "held-out mm", "t vs chosen mm", title="hand-eye methods")
     X = result.T_tool_camera
-    import numpy as np
-
     for m, v in result.methods.items():
         d = np.linalg.norm(v["T_tool_camera"][:3, 3] - X[:3, 3]) * 1000
         table.add_row(m + (" (chosen)" if m == result.method else ""), f"{v['held_out_mm']:.3f}",

@@ -25,6 +25,7 @@ also covers the image for the intrinsics).
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import time
@@ -312,8 +313,6 @@ class StationRun:
 
     def image(self, capture: StationCapture) -> np.ndarray:
         """(H, W, 3) uint8 RGB of a journaled station, checked against its sha256."""
-        import hashlib
-
         p = self.path / capture.files["color"]
         try:
             data = p.read_bytes()
@@ -340,8 +339,6 @@ class StationRun:
         """Move to every missing station, wait for the arm to settle, take a frame and
         journal it. A failure leaves every finished station journaled (resume with the same
         command)."""
-        import hashlib
-
         todo = self.missing
         for k, s in enumerate(todo, start=1):
             if on_station is not None:
