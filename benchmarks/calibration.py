@@ -13,9 +13,12 @@ as a person would:
 3. hand-eye: every cv2.calibrateHandEye method on the stations, with those intrinsics;
 4. workcell: a session collected with the hand-eye and camera files, its background
    registered to the simulator's workcell model (`calibrate workcell`);
-5. labels: the same session (same seed: same placements) collected twice, once with the
-   calibrated files (hand-eye, camera, workcell pose) and once with the truth, both
-   labeled; the mean fused IoU against the simulator's exact masks is compared.
+5. labels: the same session (same seed: same placements) collected with the calibrated
+   files (hand-eye, camera, workcell pose), with the truth, and with the nominal values a
+   rig would have without calibrating (the default mount, an F200's intrinsics without
+   distortion, the kind's default workcell pose), each labeled; the mean fused IoU against
+   the simulator's exact masks is compared (the nominal row shows how much the labels
+   depend on calibration at all).
 
 Errors are absolute: |estimate / truth - 1| for focal lengths, pixels for the principal
 point, mm and degrees for poses.
@@ -224,20 +227,37 @@ def bench_calibration(
                     "dist": list(Kt.dist),
                 },
             )
-            truth_wc = _json_file(tmp / "truth_workcell.json", {
-                "schema": "robolabel.workcell_pose/1", "kind": workcell,
-                "T_world_workcell": t_true["T_world_workcell"].tolist()})  # fmt: skip
+            truth_wc = _json_file(
+                tmp / "truth_workcell.json",
+                {
+                    "schema": "robolabel.workcell_pose/1",
+                    "kind": workcell,
+                    "T_world_workcell": t_true["T_world_workcell"].tolist(),
+                },
+            )
+            F200 = Intrinsics.f200_like()
+            nominal = (
+                _json_file(tmp / "nominal_hand_eye.json", {
+                    "schema": "robolabel.hand_eye/1",
+                    "T_tool_camera": default_T_tool_camera().tolist()}),
+                _json_file(tmp / "nominal_camera.json", {
+                    "schema": "robolabel.camera/1", "width": F200.width, "height": F200.height,
+                    "K": F200.K.tolist(), "dist": list(F200.dist)}),
+                None,
+            )  # fmt: skip
             scores = {}
             t0 = time.perf_counter()
             for name, files in (
                 ("truth", (truth_he, truth_cam, truth_wc)),
                 ("calibrated", (hand_eye_file, camera_file, workcell_file)),
+                ("nominal", nominal),
             ):
                 say(f"labels: collecting and labeling the session with the {name} files")
                 cfg = CollectConfig(
                     workcell=workcell, grid=grid, objects=list(objects or OBJECTS),
                     auto_place=True, seed=seed + 1, camera_options=dict(cam_opts),
-                    hand_eye=str(files[0]), intrinsics=str(files[1]), workcell_pose=str(files[2]),
+                    hand_eye=str(files[0]), intrinsics=str(files[1]),
+                    workcell_pose=str(files[2]) if files[2] else "",
                 )  # fmt: skip
                 session = collect(cfg, tmp / f"session-{name}")
                 scores[name] = _fused_iou(session.path)
@@ -247,6 +267,7 @@ def bench_calibration(
                 "fused_iou_truth": scores["truth"]["mean"],
                 "fused_iou_calibrated": scores["calibrated"]["mean"],
                 "fused_iou_diff": abs(scores["truth"]["mean"] - scores["calibrated"]["mean"]),
+                "fused_iou_nominal": scores["nominal"]["mean"],
                 "frames": scores["truth"]["frames"],
                 "grid": grid,
                 "objects": list(objects or OBJECTS),

@@ -285,7 +285,8 @@ def bench_calibration_cmd(
 ) -> None:
     """Calibrate a simulated rig and score it against its truth: intrinsics, hand-eye (every
     method), workcell pose, and the fused IoU of a session collected with the calibrated
-    files beside the same session collected with the truth."""
+    files beside the same session collected with the truth (and with the nominal values of
+    an uncalibrated rig)."""
     from rich.console import Console
     from rich.table import Table
 
@@ -329,7 +330,8 @@ def bench_calibration_cmd(
     if "session" in r:
         s = r["session"]
         console.print(f"fused IoU over {s['frames']} frames: truth {s['fused_iou_truth']:.4f}, "
-                      f"calibrated {s['fused_iou_calibrated']:.4f}")  # fmt: skip
+                      f"calibrated {s['fused_iou_calibrated']:.4f}, uncalibrated (nominal "
+                      f"values) {s['fused_iou_nominal']:.4f}")  # fmt: skip
     for name, sp in r["spread"].items():
         console.print(f"background spread ({name} files): max {sp['max_mm']:.2f} mm, implied "
                       f"mount offset {sp['mount_offset_mm']:.2f} mm"
