@@ -231,7 +231,11 @@ def _supported(
     lab_i = lab.ravel()[idx]
     val_i = valid.ravel()[idx]
     n_valid = np.bincount(lab_i, weights=val_i, minlength=n)
-    n_pos3 = np.bincount(lab_i, weights=r3.evidence.ravel()[idx] > 0, minlength=n)
+    ev_i = r3.evidence.ravel()[idx]
+    n_pos3 = np.bincount(lab_i, weights=ev_i > 0, minlength=n)
+    # hysteresis: 3D support counts when part of it is clearly off the model (twice the
+    # threshold), not only just above it (where a model's own errors put background points)
+    n_core3 = np.bincount(lab_i, weights=ev_i > 1.0, minlength=n)
     sum_d = np.bincount(lab_i, weights=np.where(val_i, r3.distance.ravel()[idx], 0), minlength=n)
     sum_c = np.bincount(lab_i, weights=r2.chroma_score.ravel()[idx], minlength=n)
     sub = (slice(None, None, 3), slice(None, None, 3))
@@ -240,7 +244,7 @@ def _supported(
     lift = max(cfg.lift_min_m, cfg.lift_factor * bg_d)
     mean_d = sum_d / np.maximum(n_valid, 1)
     keep = (
-        (n_pos3 >= np.maximum(cfg.support3d_frac * area, 5))
+        ((n_pos3 >= np.maximum(cfg.support3d_frac * area, 5)) & (n_core3 >= 3))
         | (n_valid < 0.5 * area)
         | ((mean_d >= lift) & (n_valid > 0))
     )
