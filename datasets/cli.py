@@ -29,8 +29,16 @@ def import_cmd(
     camera: Annotated[
         Path | None,
         typer.Option(
-            help="images: the camera file (e.g. from `robolabel calibrate intrinsics`) instead "
-            "of SRC/camera.json."
+            help="images: the camera file (e.g. from `robolabel calibrate intrinsics`, or a "
+            "plain-text 3x3 K) instead of SRC/camera.json."
+        ),
+    ] = None,
+    depth_scale: Annotated[
+        float | None,
+        typer.Option(
+            "--depth-scale",
+            help="images: meters per unit of the depth PNGs (0.001 = mm, 0.0001 = 0.1 mm); "
+            "default: the camera file's, else 0.001.",
         ),
     ] = None,
 ) -> None:
@@ -55,6 +63,10 @@ def import_cmd(
         if fmt != "images":
             raise SessionError(f"--camera applies to the images format; {fmt} has its own")
         options["camera"] = camera
+    if depth_scale is not None:
+        if fmt != "images":
+            raise SessionError(f"--depth-scale applies to the images format; {fmt} has its own")
+        options["depth_scale"] = depth_scale
     if camera is not None:  # the folder need not hold a camera file of its own
         from datasets.importers.images import import_images
 

@@ -1,6 +1,7 @@
 """Importer of a plain folder of color/depth PNG pairs, for users with their own rigs.
 
-    SRC/camera.json (or camera.yaml, intrinsics.json, intrinsics.yaml), or any camera file
+    SRC/camera.json (or camera.yaml, intrinsics.json, intrinsics.yaml; or camera.txt /
+        intrinsics.txt holding just the 3x3 K, the size taken from the images), or any camera file
     given as `camera` (e.g. one written by `robolabel calibrate intrinsics`)
         {"width": 640, "height": 480, "fx": .., "fy": .., "cx": .., "cy": ..}   or "K": 3x3
         "dist": [k1, k2, p1, p2, k3]   optional lens distortion (OpenCV order; default none)
@@ -37,6 +38,8 @@ from robot_io.errors import RobotIOError
 from robot_io.types import WORKCELL_KINDS, Intrinsics, RGBDFrame, WorkcellSpec
 
 CAMERA_FILES = (
+    "camera.txt",
+    "intrinsics.txt",
     "camera.json",
     "camera.yaml",
     "camera.yml",
@@ -73,6 +76,25 @@ def _load_mapping(path: Path) -> dict[str, Any]:
 
 def _first(folder: Path, names: tuple[str, ...]) -> Path | None:
     return next((folder / n for n in names if (folder / n).is_file()), None)
+
+
+def read_k_text(path: Path, width: int, height: int) -> Intrinsics:
+    """Intrinsics from a plain-text 3x3 camera matrix (9 numbers, row-major, as the APC and
+    ARC toolboxes write them); the image size comes from the images."""
+    try:
+        values = np.array(path.read_text().split(), dtype=np.float64)
+    except (UnicodeDecodeError, ValueError):
+        raise SessionError(f"{path}: expected 9 numbers of a 3x3 camera matrix K") from None
+    if values.size != 9:
+        raise SessionError(
+            f"{path}: expected 9 numbers of a 3x3 camera matrix K, got {values.size}"
+        )
+    K = values.reshape(3, 3)
+    if not (K[0, 0] > 0 and K[1, 1] > 0 and np.allclose(K[2], [0, 0, 1])):
+        raise SessionError(
+            f"{path}: not a camera matrix (fx, fy > 0, last row 0 0 1): {K.tolist()}"
+        )
+    return Intrinsics.from_K(K, width, height)
 
 
 def read_camera(path: Path) -> tuple[Intrinsics, dict[str, Any]]:
@@ -181,9 +203,12 @@ def import_images(
     background: Path | None = None,
     objects: list[str] | None = None,
     camera: Path | None = None,
+    depth_scale: float | None = None,
 ) -> Path:
     """Import a folder of color/depth PNG pairs as the session `out`; return `out`.
-    camera: the camera file to use instead of the one in SRC."""
+    camera: the camera file to use instead of the one in SRC (a camera.json/yaml, or a
+    plain-text 3x3 K, `.txt`); depth_scale: meters per unit of the depth PNGs (instead of
+    the camera file's, default 0.001)."""
     src, out = Path(src), Path(out)
     cam_path = Path(camera) if camera is not None else _first(src, CAMERA_FILES)
     if cam_path is None:
@@ -192,15 +217,23 @@ def import_images(
         )
     if not cam_path.is_file():
         raise SessionError(f"{cam_path}: camera file not found")
-    K, cam = read_camera(cam_path)
-    scale = float(cam.get("depth_scale", DEFAULT_IMAGE_DEPTH_SCALE))
-    if not scale > 0:
-        raise SessionError(f"{cam_path}: depth_scale must be > 0 meters per unit, got {scale}")
     pairs = frame_files(src)
     if not pairs:
         raise SessionError(
             f"{src}: expected color/NAME.png + depth/NAME.png or NAME.color.png + NAME.depth.png"
         )
+    if cam_path.suffix == ".txt":
+        first = read_png(pairs[sorted(pairs)[0]][0], "color")
+        K, cam = read_k_text(cam_path, first.shape[1], first.shape[0]), {}
+    else:
+        K, cam = read_camera(cam_path)
+    scale = float(
+        depth_scale
+        if depth_scale is not None
+        else cam.get("depth_scale", DEFAULT_IMAGE_DEPTH_SCALE)
+    )
+    if not scale > 0:
+        raise SessionError(f"{cam_path}: depth_scale must be > 0 meters per unit, got {scale}")
     names = sorted(pairs)
     poses = _poses(src, names, None)
     bg_dir = (

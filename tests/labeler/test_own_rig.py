@@ -1,0 +1,114 @@
+"""Own-rig data: PNG pairs and intrinsics, nothing else (no camera poses, no workcell pose).
+
+The labeler must build its geometry from the data (a camera-frame background model per
+view, the workcell bounded by the background's own surface) and label with both pipelines:
+- the real ARC 2017 SR300 pair (tests/data/arc2017-suction), imported and labeled with the
+  commands a user runs: every hand-drawn item core covered, nothing of the empty tote's
+  walls or of the world outside the tote (a neighbouring tote appeared there);
+- a simulated pair exported the same way (intrinsics only) against the simulator's truth.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import cv2
+import numpy as np
+from typer.testing import CliRunner
+
+from datasets.atomic import depth_to_png16
+from datasets.importers.images import import_images
+from datasets.labels import open_run
+from datasets.session import Session
+from labeler.run import label_session
+from robolabel import app
+
+ARC = Path(__file__).resolve().parents[1] / "data" / "arc2017-suction"
+
+
+def _region(r: list, shape: tuple[int, int]) -> np.ndarray:
+    z = np.zeros(shape, np.uint8)
+    if isinstance(r[0], list):
+        cv2.fillPoly(z, [np.array(r, np.int32)], 1)
+    else:
+        z[r[1] : r[3], r[0] : r[2]] = 1
+    return z > 0
+
+
+def test_arc2017_pair_labels_the_items_and_not_the_tote(tmp_path):
+    rig = tmp_path / "rig"
+    (rig / "background").mkdir(parents=True)
+    for kind in ("color", "depth"):
+        shutil.copy(ARC / f"test-image.{kind}.png", rig / f"tote.{kind}.png")
+        shutil.copy(ARC / f"test-background.{kind}.png", rig / "background" / f"tote.{kind}.png")
+    runner = CliRunner()
+    out = tmp_path / "session"
+    result = runner.invoke(app, [
+        "import", "images", str(rig), "--out", str(out),
+        "--camera", str(ARC / "test-camera-intrinsics.txt"), "--depth-scale", "0.0001",
+    ])  # fmt: skip
+    assert result.exit_code == 0, result.output
+    session = Session.open(out)
+    assert session.workcell_pose is None and not session.camera_poses_known
+    result = runner.invoke(app, ["label", str(out), "--run", "r"])
+    assert result.exit_code == 0, result.output
+    assert "1 accepted" in result.output
+    lf = next(open_run(session, "r").frames())
+    assert lf.accepted, lf.label["reason"]
+    pipelines = lf.label["stats"]["pipelines"]
+    assert pipelines["2d"]["ran"] and pipelines["3d"]["ran"]
+    assert pipelines["3d"]["frame"] == "camera"
+    assert lf.label["stats"]["roi"]["from"] == "background surface"
+    mask = lf.mask() > 0
+    regions = json.loads((ARC / "regions.json").read_text())
+    covered = {k: float(mask[_region(r, mask.shape)].mean()) for k, r in regions["items"].items()}
+    assert min(covered.values()) >= 0.5, covered
+    assert np.mean(list(covered.values())) >= 0.85, covered
+    spilled = {k: float(mask[_region(r, mask.shape)].mean()) for k, r in regions["empty"].items()}
+    assert max(spilled.values()) <= 0.05, spilled
+    assert (out / "labels" / "r" / "overlays" / "round-000.png").is_file()
+
+
+def _export_own_rig(session: Session, folder: Path) -> dict[str, tuple[str, int]]:
+    """Write a simulated session's object frames and background frames as a user's own-rig
+    folder (NAME.color.png / NAME.depth.png, background/, camera.json with K only)."""
+    (folder / "background").mkdir(parents=True)
+    K = session.intrinsics
+    (folder / "camera.json").write_text(
+        json.dumps({"width": K.width, "height": K.height, "K": K.K.tolist(), "depth_scale": 0.0001})
+    )
+    names = {}
+    for c in session.object_captures():
+        name = f"{c.pass_name}-view-{c.view:02d}"
+        names[name] = c.key
+        for where, frame in (
+            (folder, session.read_frame(c)),
+            (folder / "background", session.read_frame(session.background(c.view))),
+        ):
+            cv2.imwrite(
+                str(where / f"{name}.color.png"), cv2.cvtColor(frame.color, cv2.COLOR_RGB2BGR)
+            )
+            cv2.imwrite(str(where / f"{name}.depth.png"), depth_to_png16(frame.depth, 0.0001))
+    return names
+
+
+def test_simulated_pair_without_poses_labels_like_the_truth(sim_session, tmp_path):
+    sim = Session.open(sim_session)
+    names = _export_own_rig(sim, tmp_path / "rig")
+    own = Session.open(import_images(tmp_path / "rig", tmp_path / "own"))
+    summary = label_session(own.path, run="r", overlays=False)
+    assert not summary.bad_inputs
+    frames = own.meta["source"]["frames"]
+    ious = []
+    for lf in open_run(own, "r").frames():
+        assert lf.label["stats"]["pipelines"]["3d"]["frame"] == "camera"
+        gt = sim.read_gt_mask(sim.get(*names[frames[str(lf.view)]])) > 0
+        if gt.sum() < 100:  # hidden behind the bin's lip from this view
+            continue
+        mask = lf.mask() > 0
+        ious.append((mask & gt).sum() / (mask | gt).sum())
+    assert len(ious) >= 8
+    assert np.mean(ious) >= 0.93, np.round(ious, 3)
+    assert summary.accepted >= 0.7 * len(summary.results)
