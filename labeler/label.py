@@ -28,6 +28,7 @@ import time
 from dataclasses import dataclass, field
 from typing import Any
 
+import cv2
 import numpy as np
 
 from labeler.background import BackgroundModel
@@ -56,7 +57,7 @@ from labeler.pipeline3d import (
 from labeler.prescanned import RenderedBackground
 from labeler.quality import score_frame
 from labeler.roi import project_roi, surface_roi
-from robot_io.types import RGBDFrame
+from robot_io.types import Intrinsics, RGBDFrame
 
 
 @dataclass
@@ -533,6 +534,9 @@ def label_frame(
         coarse = coarse_pass(frames, step, scene, bg, cfg, None, roi_full)
         stats["coarse_retry"] = True
     clock.since("coarse", t)
+    bad_background = background_mismatch(bg, rendered) or left_in_background(
+        coarse, bg, scene, K.scaled(step), step, cfg
+    )
     mask2d = mask3d = None
     if single_masks:
         mask2d, mask3d = single_pipeline_masks(coarse, step, H, W, cfg)
@@ -584,10 +588,64 @@ def label_frame(
     stats["fuse"] = result.fused.stats
     if model is None:
         mask3d = None
+    if bad_background is not None:
+        reason, quality = bad_background, 0.0
     return Label(
         mask.astype(np.uint8), conf, reason is None, round(quality, 4), reason, stats,
         clock.done(), mask2d=mask2d, mask3d=mask3d,
     )  # fmt: skip
+
+
+def background_mismatch(bg: Background2D | None, rendered: bool) -> str | None:
+    """The reason the background frame cannot be this view's, or None: the image
+    registration failed even on the pixels that did not change."""
+    if bg is None or rendered or bg.registration[2]:
+        return None
+    return (
+        f"the background frame does not match this view ({bg.registration[3]}): is it from "
+        "another viewpoint, or did the camera move between the two?"
+    )
+
+
+# an empty workcell's surface seen in front of the frame's over more than this share of the
+# image: something stood there in the background pass that is gone in the frame
+GONE_FRAC = 0.005
+
+
+def left_in_background(
+    coarse: PassResult,
+    bg: Background2D | None,
+    scene: Scene,
+    K: Intrinsics,
+    step: int,
+    cfg: LabelerConfig,
+) -> str | None:
+    """The reason when the background frame holds something the frame does not: a region
+    where the frame's depth lies farther than the background frame's (nothing placed makes
+    depth recede) and either the frame's points there are off the model (the model was fused
+    with the thing in it) or the background frame's are (it was not). A transparent object
+    also makes depth recede, but both frames agree with the model there."""
+    r2 = coarse.r2
+    if r2 is None or r2.behind is None or bg is None or scene.model is None:
+        return None
+    gone = r2.behind & (coarse.r3.evidence > 0)
+    a = align_view(
+        subsample(bg.depth, step), K, scene.T_model_camera, scene.model, scene.T_corr, {}
+    )
+    bg3 = decide3d(a, scene.model, cfg.pipeline3d, scene.noise, make_mask=False)
+    gone |= r2.behind & (bg3.evidence > 0)
+    if coarse.roi is not None:
+        gone &= coarse.roi
+    gone = cv2.morphologyEx(gone.astype(np.uint8), cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
+    n, _, st, _ = cv2.connectedComponentsWithStats(gone, connectivity=8)
+    largest = int(st[1:, cv2.CC_STAT_AREA].max()) if n > 1 else 0
+    if largest < GONE_FRAC * gone.size:
+        return None
+    return (
+        f"the background frame shows something that is gone in the frame ({largest / gone.size:.1%}"
+        " of the image lies in front of the frame's depth there): was an object left in the "
+        "workcell during the background pass?"
+    )
 
 
 def _pipelines(

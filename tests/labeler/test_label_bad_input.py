@@ -143,3 +143,30 @@ def test_cli_prints_reasons_and_goes_on(sim_session):
     out = " ".join(result.output.split())
     assert "rejected round-000 view-07" in out and "all zeros" in out
     assert "labeled 10 frames" in out and "overlays" in out
+
+
+def test_background_frame_of_another_viewpoint(frames):
+    s, cfg, model, frame, _ = frames
+    other = s.read_frame(s.background(0))  # the frame is of view 7
+    label = label_frame(frame, other, model, cfg)
+    assert not label.accepted
+    assert "does not match this view" in label.reason and "another viewpoint" in label.reason
+
+
+def test_background_frame_with_an_object_in_it(frames):
+    s, cfg, model, _, _ = frames
+    # round-000 (crayola_box placed) as the "background" of round-001 (the envelope): where
+    # the box stood, the frame now sees the floor behind it
+    frame = s.read_frame(s.get("round-001", 7))
+    label = label_frame(frame, s.read_frame(s.get("round-000", 7)), model, cfg)
+    assert not label.accepted
+    assert "gone in the frame" in label.reason and "left in the workcell" in label.reason
+
+
+def test_workcell_behind_the_camera(frames):
+    _, cfg, model, frame, bg = frames
+    behind = dataclasses.replace(
+        model, T_world_workcell=frame.T_world_camera @ make_pose(t=[0.0, 0.0, -1.0])
+    )
+    label = label_frame(frame, bg, behind, cfg)
+    assert not label.accepted and "behind the camera" in label.reason
