@@ -147,7 +147,9 @@ class FuseConfig:
 class QualityConfig:
     """Per-frame score in [0, 1]; frames below `min_quality` are rejected, not trained on."""
 
-    min_quality: float = 0.5
+    # a frame is trained on when every way of failing scores high: each factor is a ramp that
+    # reaches 1 on clean evidence, so a product under 0.8 means one of them visibly failed
+    min_quality: float = 0.8
     min_pixels: int = 60  # a mask smaller than this is 'no object found'
     max_fraction: float = 0.5  # a mask larger than this fraction of the image is implausible
     agreement_floor: float = 0.5  # 2D/3D agreement IoU that maps to a score of 0
