@@ -133,9 +133,11 @@ def write_synthetic_session(
     rejected: set[tuple[str, int]] | None = None,
     background: bool = True,
     confidence: bool = True,
+    gt: bool = False,
 ) -> Path:
     """A session with a background pass, `rounds` rounds of `views` views and a labels run
-    `run` with one mask per frame (objects[k-1] = mask value k); see write_labels_run."""
+    `run` with one mask per frame (objects[k-1] = mask value k); see write_labels_run.
+    gt: also journal each object frame's mask as its ground truth (gt/), as the simulator does."""
     rng = np.random.default_rng(seed)
     K = Intrinsics(width, height, 0.9 * width, 0.9 * width, width / 2 - 0.5, height / 2 - 0.5)
     poses = {v: make_pose(t=[0.1 * v, 0.02 * v, 0.5]) for v in range(views)}
@@ -178,7 +180,9 @@ def write_synthetic_session(
                     (x0, y0, min(width, x0 + width // 5 + k), min(height, y0 + height // 5 + k))
                 )
             c, d, masks[(pass_name, v)] = synthetic_image(rng, width, height, boxes)
-            s.write_capture(pass_name, v, RGBDFrame(c, d, K, poses[v]), poses[v])
+            truth = {"mask": masks[(pass_name, v)]} if gt else None
+            frame = RGBDFrame(c, d, K, poses[v], ground_truth=truth)
+            s.write_capture(pass_name, v, frame, poses[v])
     write_labels_run(s, masks, run, quality, rejected, confidence)
     return Path(out)
 

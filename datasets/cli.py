@@ -98,6 +98,14 @@ def export_cmd(
             "(fastest; sensor RGB compresses ~10%).",
         ),
     ] = None,
+    labels: Annotated[
+        str,
+        typer.Option(
+            "--labels",
+            help="auto: the labels run's masks; gt (simulator sessions): the same frames with "
+            "the simulator's exact masks from gt/ and full confidence.",
+        ),
+    ] = "auto",
 ) -> None:
     """Export the accepted frames of labeled sessions as training shards (streaming)."""
     from rich.console import Console
@@ -118,6 +126,7 @@ def export_cmd(
         split=parse_split(split),
         shard_size=shard_size,
         skip_bad=skip_bad,
+        labels=labels,
         format_options={
             k: v
             for k, v in (("layout", hdf5_layout), ("rgb_compression", rgb_compression))

@@ -10,6 +10,11 @@ Split by round: a round is one placement of the objects, so all frames of a roun
 same split (no placement is seen in both train and val). Rounds are ordered by the sha256 of
 "session/round" (deterministic, independent of the order sessions are given) and the first
 round(fraction * n) go to the first split, and so on (largest remainders get the leftovers).
+
+Labels: "auto" (the labels run's masks and confidence) or "gt" (simulator sessions: the same
+frames, selected by the labels run's acceptance and --min-quality, but with the simulator's
+exact masks from gt/, value k = k-th object of round.json, and full confidence), so that a
+network can be trained on both and the labels' cost measured (`robolabel bench train`).
 """
 
 from __future__ import annotations
@@ -38,6 +43,7 @@ from datasets.session import Session, iter_sessions, view_dir
 INDEX = "index.json"
 INDEX_SCHEMA = "robolabel.export/1"
 DEFAULT_SHARD_SIZE = 1000
+LABEL_SOURCES = ("auto", "gt")  # the labels run's masks, or the simulator's exact masks
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 _PNG_IEND = b"IEND\xaeB`\x82"
 
@@ -76,8 +82,13 @@ class ExportOptions:
     skip_bad: bool = False  # go on past unreadable frames / sessions, and list them
     verify: bool = True  # check capture files against their journal sha256
     format_options: dict[str, Any] = field(default_factory=dict)  # e.g. hdf5 rgb_compression
+    labels: str = "auto"  # "gt": the same frames with the simulator's exact masks
 
     def __post_init__(self) -> None:
+        if self.labels not in LABEL_SOURCES:
+            raise SessionError(
+                f"--labels must be one of {', '.join(LABEL_SOURCES)}, got {self.labels!r}"
+            )
         if self.shard_size < 1:
             raise SessionError(f"--shard-size must be >= 1, got {self.shard_size}")
         if self.min_quality is not None and not (0.0 <= self.min_quality <= 1.0):
@@ -91,6 +102,7 @@ class ExportOptions:
             "shard_size": self.shard_size,
             "skip_bad": self.skip_bad,
             "format_options": self.format_options,
+            "labels": self.labels,
         }
 
 
@@ -195,6 +207,13 @@ def make_plan(sessions: list[Path], options: ExportOptions) -> Plan:
         try:
             session = Session.open(path)
             run = open_run(session, options.run)
+            if options.labels == "gt" and not any(
+                "gt_mask" in c.files for c in session.object_captures()
+            ):
+                raise SessionError(
+                    f"{path}: no ground-truth masks (gt/) in journal.jsonl; --labels gt is for "
+                    "simulator sessions, export this one with --labels auto"
+                )
         except SessionError as e:
             if not options.skip_bad:
                 raise
@@ -252,12 +271,19 @@ class Sample:
     arrays for formats that store pixels. Every read names the file when it fails."""
 
     def __init__(
-        self, lf: LabeledFrame, unit: Unit, split: str, objects: ObjectTable, verify: bool
+        self,
+        lf: LabeledFrame,
+        unit: Unit,
+        split: str,
+        objects: ObjectTable,
+        verify: bool,
+        labels: str = "auto",
     ):
         self.lf = lf
         self.unit = unit
         self.split = split
         self.verify = verify
+        self.labels = labels
         s = lf.session
         self.session = s
         K = s.intrinsics
@@ -269,8 +295,15 @@ class Sample:
         self.pass_name = lf.pass_name
         self.view = lf.view
         self.key = f"{unit.session_name}__{lf.pass_name}__{view_dir(lf.view)}"
+        # the mask file exported: the labels run's mask.png, or the capture's gt/ mask
+        self.mask_path = lf.mask_path
+        if labels == "gt":
+            if "gt_mask" not in lf.capture.files:
+                where = f"{s.path}/{lf.pass_name}/{view_dir(lf.view)}"
+                raise SessionError(f"{where}: no ground-truth mask in journal.jsonl (--labels gt)")
+            self.mask_path = s.path / lf.capture.files["gt_mask"]
         self.objects = []
-        for o in sorted(lf.objects, key=lambda o: int(o["value"])):
+        for o in sorted(self._mask_objects(), key=lambda o: int(o["value"])):
             self.objects.append(
                 {
                     "value": int(o["value"]),
@@ -280,6 +313,22 @@ class Sample:
                 }
             )
         self._cache: dict[str, Any] = {}
+
+    def _mask_objects(self) -> list[dict[str, Any]]:
+        """The mask's values and names: label.json's objects, or with gt labels the round's
+        placed objects (gt value k = k-th object of round.json; pixels not counted)."""
+        if self.labels != "gt":
+            return self.lf.objects
+        placed = self.round_objects()
+        if not placed:
+            raise SessionError(
+                f"{self.session.path}/rounds/{self.lf.pass_name}/round.json: no readable object "
+                "list, which --labels gt needs to name the ground-truth mask values"
+            )
+        return [
+            {"value": k, "name": str(o.get("name", f"object-{k}")), "pixels": -1}
+            for k, o in enumerate(placed, start=1)
+        ]
 
     def _path(self, key: str) -> Path:
         return self.session.path / self.lf.capture.files[key]
@@ -310,10 +359,18 @@ class Sample:
         return data
 
     def mask_png(self) -> bytes:
-        return self.lf.mask_bytes()
+        if self.labels != "gt":
+            return self.lf.mask_bytes()
+        data = self._bytes("gt_mask")
+        check_png(data, self.mask_path, self.width, self.height, 8, 0)
+        self._verify("gt_mask", data)
+        return data
 
     def confidence_png(self) -> bytes | None:
-        return self.lf.confidence_bytes() if self.lf.confidence_path.is_file() else None
+        """The labels run's confidence.png; None when it has none, and with gt labels."""
+        if self.labels == "gt" or not self.lf.confidence_path.is_file():
+            return None
+        return self.lf.confidence_bytes()
 
     def color(self) -> np.ndarray:
         """(H, W, 3) uint8 RGB."""
@@ -340,12 +397,16 @@ class Sample:
     def mask(self) -> np.ndarray:
         """(H, W) uint8, 0 = background, k = objects[k-1] (value k)."""
         if "mask" not in self._cache:
-            self._cache["mask"] = self.lf.mask()
+            if self.labels == "gt":
+                mask = decode_png(self.mask_png(), self.mask_path, "mask")
+                self._cache["mask"] = self._sized(mask, "gt_mask")
+            else:
+                self._cache["mask"] = self.lf.mask()
         return self._cache["mask"]
 
     def confidence(self) -> np.ndarray:
-        """(H, W) uint8; all 255 when the labeler wrote no confidence map."""
-        c = self.lf.confidence()
+        """(H, W) uint8; all 255 when the labeler wrote no confidence map, and with gt labels."""
+        c = None if self.labels == "gt" else self.lf.confidence()
         return np.full((self.height, self.width), 255, np.uint8) if c is None else c
 
     def meta(self) -> dict[str, Any]:
@@ -366,6 +427,7 @@ class Sample:
             "quality": None if self.quality != self.quality else self.quality,
             "objects": self.objects,
             "run": self.lf.run,
+            "labels": self.labels,
             "labeler_version": prov.get("labeler_version"),
             "config_hash": prov.get("config_hash"),
         }
@@ -513,7 +575,7 @@ def run_export(
                             counts["below_min_quality"] += 1
                             continue
                         prepared = writer.prepare(
-                            Sample(lf, unit, split, plan.objects, options.verify)
+                            Sample(lf, unit, split, plan.objects, options.verify, options.labels)
                         )
                     except SessionError as e:
                         if not options.skip_bad:

@@ -174,8 +174,8 @@ class HDF5Writer:
     def _prepare_png(self, s: Sample) -> dict[str, Any]:
         w, h = s.width, s.height
         mask = s.mask_png()
-        check_png(mask, s.lf.mask_path, w, h, 8, 0)
-        check_png_crc(mask, s.lf.mask_path)
+        check_png(mask, s.mask_path, w, h, 8, 0)
+        check_png_crc(mask, s.mask_path)
         conf = s.confidence_png()
         if conf is None:  # no confidence map: all 255, as the array layout stores it
             conf = self._full_confidence.get((h, w))
