@@ -26,6 +26,7 @@ from calibration.errors import CalibrationError
 from datasets.errors import SessionError
 from labeler.errors import LabelError
 from robot_io.errors import RobotIOError
+from training.errors import TrainingError
 
 PACKAGE_CLIS = (
     "robot_io.cli",
@@ -33,9 +34,10 @@ PACKAGE_CLIS = (
     "collector.cli",
     "labeler.cli",
     "datasets.cli",
+    "training.cli",
     "benchmarks.cli",
 )
-OUR_ERRORS = (RobotIOError, CalibrationError, SessionError, LabelError)
+OUR_ERRORS = (RobotIOError, CalibrationError, SessionError, LabelError, TrainingError)
 err_console = Console(stderr=True, highlight=False)
 
 
