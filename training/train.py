@@ -259,6 +259,7 @@ def train(
     """A new training run on the HDF5 exports `shards` into the new folder `out`."""
     config = config or TrainConfig()
     refuse_existing(out)
+    _device(config)  # a missing CUDA device fails before the shards are read
     exports = open_exports([Path(s) for s in shards])
     classes = class_names(exports, config.binary)
     frames = load_frames(
@@ -290,6 +291,7 @@ def resume(
         if v is not None:
             d[k] = v
     config = TrainConfig.from_dict(d)
+    _device(config)
     if config.run_hash() != record.get("config_hash"):
         raise TrainingError(
             f"{out / 'model.json'}: its config does not match its config_hash (edited?); start a new run"
