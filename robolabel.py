@@ -20,6 +20,7 @@ import click
 import numpy as np
 import typer
 from rich.console import Console
+from rich.markup import escape
 from typer.core import TyperGroup
 
 from calibration.errors import CalibrationError
@@ -48,7 +49,9 @@ class _Group(TyperGroup):
         try:
             return super().invoke(ctx)
         except OUR_ERRORS as e:
-            err_console.print(f"[bold red]error:[/] {e}", markup=True, soft_wrap=True, emoji=False)
+            err_console.print(
+                f"[bold red]error:[/] {escape(str(e))}", markup=True, soft_wrap=True, emoji=False
+            )
             raise typer.Exit(code=1) from None
         except KeyboardInterrupt:
             err_console.print("[yellow]interrupted; `--resume` continues where this stopped[/]")

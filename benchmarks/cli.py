@@ -266,3 +266,113 @@ def bench_speed_cmd(
     )
     for target, met in r["targets"].items():
         console.print(f"{'[green]met[/]' if met else '[red]missed[/]'}: {target}")
+
+
+@bench.command("train")
+def bench_train_cmd(
+    train_sessions: Annotated[
+        int, typer.Option("--train-sessions", help="Labeled simulated sessions to train on.")
+    ] = 6,
+    test_sessions: Annotated[
+        int, typer.Option("--test-sessions", help="Held-out sessions (other seeds) to score on.")
+    ] = 2,
+    objects: Annotated[
+        str | None, typer.Option(help="Comma list of objects (default: every benchmark object).")
+    ] = None,
+    epochs: Annotated[
+        int | None, typer.Option(help="Epochs of every run (default: train's).")
+    ] = None,
+    size: Annotated[
+        str | None, typer.Option(help="Network input WIDTHxHEIGHT (default: train's 160x120).")
+    ] = None,
+    inputs: Annotated[str, typer.Option(help="rgb or rgbd.")] = "rgb",
+    binary: Annotated[
+        bool,
+        typer.Option("--binary/--per-object", help="Object/background, or one class per object."),
+    ] = False,
+    min_quality: Annotated[
+        float, typer.Option("--min-quality", help="export --min-quality of both exports.")
+    ] = 0.8,
+    as_json: Annotated[bool, typer.Option("--json", help="Print JSON.")] = False,
+) -> None:
+    """Train the same network on auto-labels and on ground truth; F-scores on held-out scenes.
+
+    Simulated sessions are labeled and exported twice (auto-labels, --labels gt); each
+    export trains the same network (same seed and steps) on 100 % and 10 % of its frames;
+    every model is scored against ground truth on held-out sessions, and the auto-label
+    model on the real APC 2016 sample frames."""
+    from rich.console import Console
+
+    from benchmarks.train import BenchTrainConfig, bench_train
+    from training.errors import TrainingError
+
+    train: dict = {"inputs": inputs, "binary": binary}
+    if epochs is not None:
+        train["epochs"] = epochs
+    if size is not None:
+        w, sep, h = size.lower().partition("x")
+        if not (sep and w.isdigit() and h.isdigit()):
+            raise TrainingError(f"--size: expected WIDTHxHEIGHT like 160x120, got {size!r}")
+        train.update(width=int(w), height=int(h))
+    config = BenchTrainConfig(train_sessions=train_sessions, test_sessions=test_sessions,
+                              min_quality=min_quality, train=train)  # fmt: skip
+    if objects:
+        config.objects = [o.strip() for o in objects.split(",") if o.strip()]
+    console = Console(stderr=as_json)
+    s = config.train_config()
+    console.print(
+        f"bench train: {train_sessions} + {test_sessions} sessions x {len(config.objects)} objects "
+        f"x 5 views; network input {s.width}x{s.height} {s.inputs}, {s.epochs} epochs, "
+        f"{'binary' if s.binary else 'one class per object'}"
+    )
+    with console.status("bench train ...") as status:
+        result = bench_train(config, progress=status.update)
+    if as_json:
+        typer.echo(json.dumps(result, indent=2))
+        return
+    print_bench_train(result, console)
+
+
+def print_bench_train(r: dict, console) -> None:
+    from rich.table import Table
+
+    def f(v) -> str:
+        return "n/a" if v is None else f"{v:.3f}"
+
+    setup = r["setup"]
+    table = Table("row", "frames", "F auto-labels", "F ground truth", "auto / gt", title=(
+        f"bench train: F-score on {r['test_frames']} held-out frames, trained on {r['frames']} "
+        f"frames at {setup['resolution']} ({setup['epochs']} epochs x {setup['steps_per_epoch']} "
+        f"steps, {setup['classes']} classes)"))  # fmt: skip
+    table.add_row("[bold]all[/]", str(r["test_frames"]), f(r["auto"]["f_score"]),
+                  f(r["gt"]["f_score"]), f"[bold]{r['ratio']:.3f}[/]")  # fmt: skip
+    table.add_section()
+    for name, row in r["rows"].items():
+        ratio = row["auto_f"] / row["gt_f"] if row["auto_f"] is not None and row["gt_f"] else None
+        table.add_row(name, str(row["frames"]), f(row["auto_f"]), f(row["gt_f"]), f(ratio))
+    table.add_section()
+    for frac, row in r["data_fraction"].items():
+        table.add_row(
+            f"{float(frac):.0%} of the frames ({row['frames']})",
+            "",
+            f(row["auto_f"]),
+            f(row["gt_f"]),
+            "",
+        )
+    console.print(table)
+    console.print(
+        f"foreground F (any object class): auto {r['auto']['f_foreground']:.3f}, gt {r['gt']['f_foreground']:.3f}"
+    )
+    apc = r["real_apc2016"]
+    if apc:
+        console.print(f"real APC 2016 scene-0000, trained on simulated auto-labels only: foreground F "
+                      f"{apc['f_score']:.3f} over {apc['frames']} frames against segm (the sim-to-real gap)")  # fmt: skip
+    s, c = r["seconds"], r["cpu_seconds"]
+    console.print(
+        f"time: {s['total']:.0f} s wall, {c['total']:.0f} s CPU ({r['cpus']} CPUs, load average "
+        f"{r['load_average'][0]:.1f}): sessions {s['sessions']:.0f} s, export {s['export']:.0f} s, "
+        f"reading shards {s['read_shards']:.0f} s, 4 runs + scoring {s['train_and_score']:.0f} s "
+        f"({c['train_and_score']:.0f} s CPU); one run trains in {r['train_s']:.0f} s ({r['train_cpu_s']:.0f} s CPU)"
+    )
+    for target, met in r["targets"].items():
+        console.print(f"{'[green]met[/]' if met else '[red]missed[/]'}: {target}")

@@ -8,9 +8,10 @@ from typing import Annotated
 
 import typer
 
-from training.config import TrainConfig
+from training.config import TrainConfig, load_config
 
 app = typer.Typer()
+_D = TrainConfig()  # the defaults the help texts name
 
 
 def config_sections() -> dict[str, object]:
@@ -57,18 +58,22 @@ def train_cmd(
     ] = None,
     size: Annotated[
         str | None,
-        typer.Option(help="Network input WIDTHxHEIGHT (frames are resized), default 160x120."),
+        typer.Option(
+            help=f"Network input WIDTHxHEIGHT (frames are resized), default {_D.width}x{_D.height}."
+        ),
     ] = None,
-    epochs: Annotated[int | None, typer.Option(help="Passes over the frames (default 12).")] = None,
+    epochs: Annotated[
+        int | None, typer.Option(help=f"Passes over the frames (default {_D.epochs}).")
+    ] = None,
     steps_per_epoch: Annotated[
         int | None,
         typer.Option("--steps-per-epoch", help="Batches per epoch (0: one pass over the frames)."),
     ] = None,
     batch_size: Annotated[
-        int | None, typer.Option("--batch-size", help="Frames per step (default 12).")
+        int | None, typer.Option("--batch-size", help=f"Frames per step (default {_D.batch_size}).")
     ] = None,
     lr: Annotated[
-        float | None, typer.Option(help="Peak learning rate of AdamW (default 0.003).")
+        float | None, typer.Option(help=f"Peak learning rate of AdamW (default {_D.lr:g}).")
     ] = None,
     fraction: Annotated[
         float | None, typer.Option(help="Train on this share of the frames (a seeded subset).")
@@ -84,6 +89,9 @@ def train_cmd(
     ] = None,
     threads: Annotated[
         int | None, typer.Option(help="CPU threads of torch (default one per core).")
+    ] = None,
+    config: Annotated[
+        Path | None, typer.Option(help="TOML file with a [train] table (options override it).")
     ] = None,
     workers: Annotated[int, typer.Option(help="Processes that read and shrink the frames.")] = 2,
 ) -> None:
@@ -122,8 +130,10 @@ def train_cmd(
     else:
         if not shards or out is None:
             raise TrainingError("give the shards and --out MODEL_DIR (or --resume MODEL_DIR)")
-        config = TrainConfig(**given, device=device or "cpu", threads=threads or 0)
-        result = train(shards, out, config, progress, workers)
+        for k, v in (("device", device), ("threads", threads)):
+            if v is not None:
+                given[k] = v
+        result = train(shards, out, load_config(config, **given), progress, workers)
     r = result.record
     typer.echo(
         f"{result.out}: {r['epochs_done']}/{r['config']['epochs']} epochs on {r['frames']['used']} "

@@ -10,7 +10,9 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import tomllib
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 from training.errors import TrainingError
@@ -101,3 +103,21 @@ class TrainConfig:
         """sha256 of the options that define the weights (not device or threads)."""
         d = {k: v for k, v in self.to_dict().items() if k not in DEVICE_FIELDS}
         return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()
+
+
+def load_config(path: Path | None, **overrides: Any) -> TrainConfig:
+    """The defaults, updated by the [train] table of a TOML file (when given), then by
+    `overrides` (the command line's options)."""
+    d: dict[str, Any] = {}
+    if path is not None:
+        path = Path(path)
+        try:
+            data = tomllib.loads(path.read_text())
+        except FileNotFoundError:
+            raise TrainingError(f"{path}: config file not found") from None
+        except tomllib.TOMLDecodeError as e:
+            raise TrainingError(f"{path}: not valid TOML ({e})") from None
+        if not isinstance(data.get("train"), dict):
+            raise TrainingError(f"{path}: expected a [train] table (see `robolabel config show`)")
+        d = dict(data["train"])
+    return TrainConfig.from_dict({**d, **overrides})

@@ -103,3 +103,24 @@ def test_cli_train_predict_and_resume(shards, tmp_path):
     )
     assert r.exit_code == 0, r.output
     assert "12 frames predicted" in r.output and (tmp_path / "p" / "predictions.json").is_file()
+
+
+def test_cli_train_config_file(shards, tmp_path):
+    toml = tmp_path / "train.toml"
+    toml.write_text("[train]\nepochs = 1\nbatch_size = 6\nchannels = [8, 16]\nbinary = true\n")
+    out = tmp_path / "m"
+    args = ["train", str(shards), "--out", str(out), "--config", str(toml), "--size", "32x24",
+            "--workers", "0", "--threads", "1"]  # fmt: skip
+    r = CliRunner().invoke(app, args)
+    assert r.exit_code == 0, r.output
+    config = json.loads((out / "model.json").read_text())["config"]
+    assert (config["epochs"], config["batch_size"], config["channels"], config["binary"]) == (
+        1,
+        6,
+        [8, 16],
+        True,
+    )
+    assert (config["width"], config["height"], config["threads"]) == (32, 24, 1)  # the flags win
+    toml.write_text("[trian]\nepochs = 1\n")
+    r = CliRunner().invoke(app, [*args[:3], str(tmp_path / "m2"), *args[4:]])
+    assert r.exit_code == 1 and "expected a [train] table" in r.output
