@@ -288,8 +288,12 @@ def bench_train_cmd(
     inputs: Annotated[str, typer.Option(help="rgb or rgbd.")] = "rgb",
     binary: Annotated[
         bool,
-        typer.Option("--binary/--per-object", help="Object/background, or one class per object."),
-    ] = False,
+        typer.Option(
+            "--binary/--per-object",
+            help="Object/background (default: it fits the 10-minute budget), or one class per "
+            "object (needs ~4x the epochs to learn 18 objects apart).",
+        ),
+    ] = True,
     min_quality: Annotated[
         float, typer.Option("--min-quality", help="export --min-quality of both exports.")
     ] = 0.8,

@@ -16,6 +16,10 @@ trained on perfect masks?
    "object" with --binary) against its exact mask, averaged over the frames where the
    object shows >= 100 px; rows per category of bench accuracy. The auto / gt ratio is the
    cost of the labels.
+   The networks are binary (object/background) by default; `--per-object` trains one class
+   per object. Telling 18 objects apart from scratch takes several times the steps that fit
+   in the bench's 10 minutes (measured on a shared machine: 16 epochs on 601 frames at
+   160x120 gave per-object F 0.69 auto / 0.74 gt, binary F 0.91 / 0.90).
 5. The real-data figure: the model trained on 100 % of the auto-labels predicts the real
    APC 2016 frames of tests/data/apc2016/scene-0000 (foreground: any object class), scored
    against their `segm` masks (segm > 0). It measures the gap between the simulator and a
@@ -66,7 +70,8 @@ class BenchTrainConfig:
     grid: str = "five"
     min_quality: float = 0.8
     workers: int = 2  # processes for collection, labeling, and the training runs
-    train: dict[str, Any] = field(default_factory=dict)  # TrainConfig fields over the defaults
+    # TrainConfig fields over train's defaults; binary: see the module docstring
+    train: dict[str, Any] = field(default_factory=lambda: {"binary": True})
 
     def train_config(self) -> Any:
         from training.config import TrainConfig
@@ -182,6 +187,14 @@ def _train_job(args: dict[str, Any]) -> dict[str, Any]:
 # ---- the whole bench --------------------------------------------------------------------
 
 
+def _cpu() -> float:
+    """CPU seconds of this process and of its finished (reaped) child processes."""
+    import resource
+
+    c = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return time.process_time() + c.ru_utime + c.ru_stime
+
+
 def _summary(rows: list[dict[str, Any]]) -> dict[str, Any]:
     vis = [r for r in rows if r["gt_pixels"] >= MIN_VISIBLE_PX]
     out = {"f_score": float(np.mean([r["f"] for r in vis])) if vis else 0.0,
@@ -208,10 +221,9 @@ def bench_train(
     config = config or BenchTrainConfig()
     tc = config.train_config()
     say = progress or (lambda message: None)
-    t_all, c_all = time.perf_counter(), time.process_time()
+    t_all, c_all = time.perf_counter(), _cpu()
     seconds: dict[str, float] = {}
     cpu: dict[str, float] = {}
-    child_cpu = 0.0
     spawn = multiprocessing.get_context("spawn")
     with tempfile.TemporaryDirectory(prefix="robolabel-bench-train-", dir=workdir) as tmp:
         root = Path(tmp)
@@ -227,38 +239,35 @@ def bench_train(
             ("test", i, root / "test" / f"s{i:02d}", config.objects, config.grid)
             for i in range(config.test_sessions)
         ]
-        t = time.perf_counter()
+        t, c = time.perf_counter(), _cpu()
         with ProcessPoolExecutor(config.workers, mp_context=spawn) as ex:
             sessions = list(ex.map(_session_job, jobs))
-        seconds["sessions"] = time.perf_counter() - t
-        cpu["sessions"] = sum(s["cpu_seconds"] for s in sessions)
-        child_cpu += cpu["sessions"]
+        seconds["sessions"], cpu["sessions"] = time.perf_counter() - t, _cpu() - c
         train_paths = [Path(s["path"]) for s in sessions if s["kind"] == "train"]
         test_paths = [Path(s["path"]) for s in sessions if s["kind"] == "test"]
         # 2. exports
         say("exporting the labeled frames twice: auto-labels and ground truth")
-        t, c = time.perf_counter(), time.process_time()
+        t, c = time.perf_counter(), _cpu()
         shards = {}
         for labels in ("auto", "gt"):
             opts = ExportOptions(run="bench", min_quality=config.min_quality, labels=labels)
             shards[labels] = export(train_paths, "hdf5", root / f"shards-{labels}", opts).out
-        seconds["export"], cpu["export"] = time.perf_counter() - t, time.process_time() - c
+        seconds["export"], cpu["export"] = time.perf_counter() - t, _cpu() - c
         # frames at the network's size, read once per export, handed to the runs as .npy
         say("reading the shards")
-        t, c = time.perf_counter(), time.process_time()
+        t, c = time.perf_counter(), _cpu()
         classes: dict[str, list[str]] = {}
         n_frames: dict[str, int] = {}
         for labels, path in shards.items():
             exports = open_exports([path])
             classes[labels] = class_names(exports, tc.binary)
-            frames = load_frames(exports, tc.split, (tc.width, tc.height), tc.binary)
+            frames = load_frames(
+                exports, tc.split, (tc.width, tc.height), tc.binary, config.workers
+            )
             n_frames[labels] = len(frames)
             np.savez(root / f"frames-{labels}.npz", rgb=frames.rgb, depth=frames.depth, valid=frames.valid,
                      target=frames.target, weight=frames.weight, keys=np.array(frames.keys))  # fmt: skip
-        seconds["read_shards"], cpu["read_shards"] = (
-            time.perf_counter() - t,
-            time.process_time() - c,
-        )
+        seconds["read_shards"], cpu["read_shards"] = time.perf_counter() - t, _cpu() - c
         if classes["auto"] != classes["gt"] or n_frames["auto"] != n_frames["gt"]:
             raise RuntimeError(f"the two exports differ: {n_frames} frames, classes {classes}")
         # 3 + 4. the runs: same steps for every run (those of one pass over all frames)
@@ -276,14 +285,11 @@ def bench_train(
                 })  # fmt: skip
         say(f"training {len(runs)} models ({run_config.epochs} epochs x {steps} steps at "
             f"{tc.width}x{tc.height}), {config.workers} at a time, and scoring them")  # fmt: skip
-        t = time.perf_counter()
+        t, c = time.perf_counter(), _cpu()
         with ProcessPoolExecutor(config.workers, mp_context=spawn) as ex:
             results = {r["name"]: r for r in ex.map(_train_job, runs)}
-        seconds["train_and_score"] = time.perf_counter() - t
-        cpu["train_and_score"] = sum(r["train_cpu_s"] + r["score_cpu_s"] for r in results.values())
-        child_cpu += cpu["train_and_score"]
-    seconds["total"] = time.perf_counter() - t_all
-    cpu["total"] = time.process_time() - c_all + child_cpu
+        seconds["train_and_score"], cpu["train_and_score"] = time.perf_counter() - t, _cpu() - c
+    seconds["total"], cpu["total"] = time.perf_counter() - t_all, _cpu() - c_all
     summaries = {name: _summary(r["rows"]) for name, r in results.items()}
     auto, gt = summaries["auto-1"], summaries["gt-1"]
     rows = {c: {"auto_f": auto["categories"][c], "gt_f": gt["categories"][c],

@@ -35,7 +35,7 @@ from training.model_dir import (
     refuse_existing,
     save_epoch,
 )
-from training.net import parameter_count, prepare_input
+from training.net import UNet, parameter_count, prepare_input
 from training.progress import NoProgress
 from training.shards import Export, Frames, class_names, fraction_indices, load_frames, open_exports
 
@@ -167,23 +167,22 @@ def fit(
         torch.set_num_threads(config.threads)
     idx = fraction_indices(len(frames), config.fraction, config.seed)
     data = frames if len(idx) == len(frames) else frames.subset(idx)
-    torch.manual_seed(config.seed)
-    record = resume_from["record"] if resume_from else None
-    net = build_net(record) if record else None
-    if net is None:
-        from training.net import UNet
-
+    torch.manual_seed(config.seed)  # the initial weights
+    if resume_from:
+        record = resume_from["record"]
+        net = build_net(record)
+    else:
         net = UNet(config.in_channels, len(classes), config.channels)
         record = _record(config, classes, exports, len(frames), len(data), parameter_count(net))
     net = net.to(dev)
     opt = torch.optim.AdamW(net.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     start_epoch = 0
     if resume_from:
-        ckpt = resume_from["checkpoint"]
-        net.load_state_dict(ckpt["model"])
-        opt.load_state_dict(ckpt["optimizer"])
-        start_epoch = int(ckpt["epoch"]) + 1
-        record["history"] = list(ckpt["history"])
+        last = resume_from["checkpoint"]
+        net.load_state_dict(last["model"])
+        opt.load_state_dict(last["optimizer"])
+        start_epoch = int(last["epoch"]) + 1
+        record["history"] = list(last["history"])
     per_class = class_weights(data.target, len(classes), config.class_balance).to(dev)
     record["class_weights"] = [round(float(v), 4) for v in per_class]
     steps = config.steps_per_epoch or -(-len(data) // config.batch_size)
