@@ -9,8 +9,9 @@ trained on perfect masks?
    --min-quality Q`): with the auto-labels, and with `--labels gt`, the same frames with the
    simulator's exact masks.
 3. The same network (same seed, same config, same number of steps) is trained on each, on
-   100 % and on 10 % of the frames (a seeded subset; the 10 % runs take as many steps as the
-   100 % runs, so they differ in data only): four runs, two at a time, one CPU thread each.
+   100 % and on 10 % of the frames (a seeded tenth of the rounds: the placements a
+   collection a tenth the size would hold; the 10 % runs take as many steps as the 100 %
+   runs, so they differ in data only): four runs, two at a time, one CPU thread each.
 4. Every model is scored on the held-out frames against the simulator's ground truth: per
    frame the F-score (Dice) of the pixels predicted as the frame's object (its class, or
    "object" with --binary) against its exact mask, averaged over the frames where the

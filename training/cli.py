@@ -76,7 +76,8 @@ def train_cmd(
         float | None, typer.Option(help=f"Peak learning rate of AdamW (default {_D.lr:g}).")
     ] = None,
     fraction: Annotated[
-        float | None, typer.Option(help="Train on this share of the frames (a seeded subset).")
+        float | None,
+        typer.Option(help="Train on this share of the frames: a seeded subset of the rounds."),
     ] = None,
     split: Annotated[
         str | None, typer.Option(help="Split of the shards to train on (default train).")

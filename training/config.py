@@ -54,7 +54,7 @@ class TrainConfig:
     # small objects, count more than their pixel share)
     class_balance: float = 0.5
     channels: list[int] = field(default_factory=lambda: [12, 24, 48, 96, 192])
-    fraction: float = 1.0  # train on this share of the split's frames (a seeded subset)
+    fraction: float = 1.0  # train on this share of the frames: a seeded subset of the rounds
     split: str = "train"
     seed: int = 0
     augment: AugmentConfig = field(default_factory=AugmentConfig)

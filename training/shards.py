@@ -20,6 +20,7 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -162,12 +163,29 @@ class Frames:
         )  # fmt: skip
 
 
-def fraction_indices(n: int, fraction: float, seed: int) -> np.ndarray:
-    """A seeded subset of ceil(fraction * n) frame indices, in frame order."""
-    k = max(1, math.ceil(fraction * n - 1e-9))
-    if k >= n:
+def round_of(key: str) -> str:
+    """The round (one placement) of a frame key "<session>__<round>__view-XX"."""
+    return key.rsplit("__", 1)[0]
+
+
+def fraction_indices(keys: list[str], fraction: float, seed: int) -> np.ndarray:
+    """Frame indices (in frame order) of a seeded subset of the rounds that holds at least
+    ceil(fraction * frames) frames: what a collection of that size would hold (a round's
+    views see one placement, so a smaller collection has fewer placements, not fewer views)."""
+    n = len(keys)
+    want = max(1, math.ceil(fraction * n - 1e-9))
+    if want >= n:
         return np.arange(n)
-    return np.sort(np.random.default_rng(seed).permutation(n)[:k])
+    by_round = Counter(round_of(k) for k in keys)
+    rounds = sorted(by_round)
+    chosen: set[str] = set()
+    count = 0
+    for i in np.random.default_rng(seed).permutation(len(rounds)):
+        if count >= want:
+            break
+        chosen.add(rounds[i])
+        count += by_round[rounds[i]]
+    return np.array([i for i, k in enumerate(keys) if round_of(k) in chosen])
 
 
 def shrink_labels(mask: np.ndarray, size: tuple[int, int]) -> np.ndarray:

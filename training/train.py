@@ -165,7 +165,7 @@ def fit(
     dev = _device(config)
     if config.threads:
         torch.set_num_threads(config.threads)
-    idx = fraction_indices(len(frames), config.fraction, config.seed)
+    idx = fraction_indices(frames.keys, config.fraction, config.seed)
     data = frames if len(idx) == len(frames) else frames.subset(idx)
     torch.manual_seed(config.seed)  # the initial weights
     if resume_from:

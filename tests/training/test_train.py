@@ -164,3 +164,15 @@ def test_deterministic_on_cpu(shards, tmp_path):
     c = train([shards], tmp_path / "c", TrainConfig(**{**TINY, "seed": 1}, epochs=1)).record
     assert a == b != c["history"][0]["loss"]
     assert Path(tmp_path / "a" / "checkpoint.pt").is_file()
+
+
+def test_fraction_takes_whole_rounds():
+    from training.shards import fraction_indices
+
+    keys = [f"s__round-{r:03d}__view-{v:02d}" for r in range(10) for v in range(5)]
+    idx = fraction_indices(keys, 0.1, seed=0)
+    assert len(idx) == 5 and len({keys[i].rsplit("__", 1)[0] for i in idx}) == 1
+    assert list(idx) == sorted(idx)
+    assert len(fraction_indices(keys, 0.25, seed=0)) == 15  # at least the share: 3 rounds
+    assert not np.array_equal(fraction_indices(keys, 0.1, 0), fraction_indices(keys, 0.1, 1))
+    assert list(fraction_indices(keys, 1.0, 0)) == list(range(50))
