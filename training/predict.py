@@ -250,6 +250,11 @@ def predict(
     batch: list[InputFrame] = []
     try:
         for f in frames:
+            if predictor.rgbd and f.depth is None:
+                raise TrainingError(
+                    f"{source}: {f.name} has no depth image, and the model takes RGB-D input "
+                    "(inputs rgbd); give color/depth pairs"
+                )
             batch.append(f)
             if len(batch) == BATCH:
                 flush(batch)

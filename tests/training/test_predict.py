@@ -124,3 +124,21 @@ def test_cli_train_config_file(shards, tmp_path):
     toml.write_text("[trian]\nepochs = 1\n")
     r = CliRunner().invoke(app, [*args[:3], str(tmp_path / "m2"), *args[4:]])
     assert r.exit_code == 1 and "expected a [train] table" in r.output
+
+
+def test_an_rgbd_model_needs_depth(shards, tmp_path):
+    train([shards], tmp_path / "m", TrainConfig(**CONFIG, epochs=1, inputs="rgbd"))
+    session = Session.open(shards.parent / "session")
+    images = tmp_path / "images"
+    images.mkdir()
+    c = session.object_captures()[0]
+    cv2.imwrite(str(images / "a.png"), cv2.cvtColor(session.read_frame(c).color, cv2.COLOR_RGB2BGR))
+    with pytest.raises(
+        TrainingError, match=r"images: a has no depth image, and the model takes RGB-D input"
+    ):
+        predict(tmp_path / "m", images, tmp_path / "pred")
+    assert not (tmp_path / "pred").exists()
+    summary = predict(
+        tmp_path / "m", shards.parent / "session", tmp_path / "pred"
+    )  # sessions have depth
+    assert len(summary.frames) == 12
