@@ -13,7 +13,8 @@
 - If the background moved and 2D could not be compensated for it, 2D only fills holes next
   to 3D foreground.
 - Keep the components that belong to the placed object: inside the projected workcell
-  interior, above a minimum size; fill holes inside them.
+  interior, above a minimum size; fill holes inside them. A valid-depth point outside the
+  interior is never foreground, whatever 2D saw there.
 """
 
 from __future__ import annotations
@@ -74,11 +75,15 @@ def compose(
     moved_uncompensated: bool = False,
     t2: float = 1.0,
     t3: float = 0.0,
+    compensated: bool = False,
 ) -> np.ndarray:
     """The per-pixel fused decision before the component rules, with the 2D cues compared
-    against t2 (1 = their thresholds) and the 3D evidence against t3 (0 = its threshold)."""
+    against t2 (1 = their thresholds) and the 3D evidence against t3 (0 = its threshold).
+    compensated: the background frame was re-projected along a background motion; its
+    depth is then no judge where the aligned model is sure of background (the re-projection
+    mixes the two sides of every step of the surface)."""
     valid = r3.valid
-    pos3 = r3.evidence > t3
+    pos3 = (r3.evidence > t3) & valid  # no depth is no evidence, whatever the threshold
     # where depth is missing: 2D (any cue), else the 3D vote of the surrounding points
     hole_fill = densify(pos3, valid, 5)
     if moved_uncompensated:
@@ -87,12 +92,25 @@ def compose(
         two_d_missing = (r2.score > t2) & near3
     else:
         # brightness alone at valid depth only when the light did not change (a changed
-        # light moves the shading of every surface)
+        # light moves the shading of every surface), and only where it got brighter (a
+        # transparent or shiny object adds light; a shadow falling there only takes some)
         gain = np.asarray(r2.stats.get("gain", [1.0, 1.0, 1.0]), np.float64)
         steady = bool(np.all(np.abs(gain - 1.0) < cfg.steady_gain))
         wv = np.float32(cfg.value_weight_valid if steady else 0.0)
-        strong = np.maximum(np.maximum(r2.chroma_score, r2.depth_score), r2.value_score * wv)
+        value = r2.value_score * wv
+        if r2.darker is not None:
+            value = np.where(r2.darker, np.float32(0.0), value)
+        depth2 = r2.depth_score
+        if compensated:
+            depth2 = np.where(r3.evidence <= -0.5, np.float32(0.0), depth2)
+        strong = np.maximum(np.maximum(r2.chroma_score, depth2), value)
         two_d_valid = strong > t2
+        if r3.outside is not None:
+            # a surface seen outside the workcell interior is not an object of it, whatever
+            # changed there (a neighbouring tote, a person, the rack); a reading farther than
+            # the empty workcell's surface is no surface (seen through or off an object)
+            outside = r3.outside if r2.behind is None else r3.outside & ~r2.behind
+            two_d_valid &= ~outside
         two_d_missing = r2.score > t2
     raw = np.where(valid, pos3 | two_d_valid, two_d_missing | hole_fill)
     if roi is not None:
@@ -111,14 +129,15 @@ def stability(
     roi: np.ndarray | None,
     cfg: FuseConfig,
     moved_uncompensated: bool,
+    compensated: bool = False,
 ) -> float:
     """IoU, near the mask, of the decisions made with looser and stricter thresholds: close
     to 1 when every cue is far from its threshold, low when the mask hangs on weak evidence."""
     if not mask.any():
         return 0.0
     near = cv2.dilate(mask.astype(np.uint8), _disk(6)) > 0
-    lo = compose(r2, r3, roi, cfg, moved_uncompensated, t2=0.7, t3=-0.3) & near
-    hi = compose(r2, r3, roi, cfg, moved_uncompensated, t2=1.5, t3=0.5) & near
+    lo = compose(r2, r3, roi, cfg, moved_uncompensated, 0.7, -0.3, compensated) & near
+    hi = compose(r2, r3, roi, cfg, moved_uncompensated, 1.5, 0.5, compensated) & near
     u = int((lo | hi).sum())
     return int((lo & hi).sum()) / u if u else 0.0
 
@@ -151,7 +170,7 @@ def fuse(
         conf = (conf_f * 255).astype(np.uint8)
         mask, n = keep_components(raw, roi, min_area)
     else:
-        raw = compose(r2, r3, roi, cfg, moved_uncompensated)
+        raw = compose(r2, r3, roi, cfg, moved_uncompensated, compensated=compensated)
         # confidence: margin of the deciding cue
         c3 = np.clip(np.abs(r3.evidence), 0, 1)
         c2 = np.clip(np.abs(r2.score - 1.0), 0, 1)
@@ -160,13 +179,38 @@ def fuse(
         )
         conf = (conf_f * 255).astype(np.uint8)
         mask, n = keep_components(raw, roi, min_area)
-        mask, n = _supported(mask, r2, r3, cfg, moved)
+        if r3.absent:
+            mask, n = _supported_2d(mask, r2, r3.valid, cfg)
+        else:
+            mask, n = _supported(mask, r2, r3, cfg, moved)
         if with_stability:
-            stats["stability"] = round(stability(mask, r2, r3, roi, cfg, moved_uncompensated), 4)
+            stats["stability"] = round(
+                stability(mask, r2, r3, roi, cfg, moved_uncompensated, compensated), 4
+            )
     if cfg.fill_holes:
         mask = fill_holes(mask)
     conf = np.where(mask, np.maximum(conf, 1), conf).astype(np.uint8)
     return Fused(mask, conf, {"components": n, "pixels": int(mask.sum()), **stats})
+
+
+def _supported_2d(
+    mask: np.ndarray, r2: Result2D, valid: np.ndarray, cfg: FuseConfig
+) -> tuple[np.ndarray, int]:
+    """Without a 3D pipeline: keep the components that a cue shading cannot fake supports
+    (a colour change or a depth step against the background frame, on at least
+    support2d_frac of the component), or that are mostly without depth (no return)."""
+    n, lab, st, _ = cv2.connectedComponentsWithStats(mask.astype(np.uint8), connectivity=8)
+    if n <= 1:
+        return mask, 0
+    area = st[:, cv2.CC_STAT_AREA].astype(np.float64)
+    strong = np.maximum(r2.chroma_score, r2.depth_score) > 1.0
+    idx = np.flatnonzero(lab)
+    lab_i = lab.ravel()[idx]
+    n_strong = np.bincount(lab_i, weights=strong.ravel()[idx], minlength=n)
+    n_valid = np.bincount(lab_i, weights=valid.ravel()[idx], minlength=n)
+    keep = (n_strong >= cfg.support2d_frac * area) | (n_valid < 0.5 * area)
+    keep[0] = False
+    return keep[lab], int(keep.sum())
 
 
 def _supported(

@@ -53,10 +53,17 @@ class Result2D:
     stats: dict[str, Any] = field(default_factory=dict)
     timing_ms: dict[str, float] = field(default_factory=dict)
     glob: Any = None
+    # (H, W) bool: the frame's depth lies farther than the background's (by more than its
+    # threshold): a reading through or off something (transparent, specular), not a surface
+    behind: np.ndarray | None = None
+    # (H, W) bool: the frame is darker than the background there (a shadow only darkens)
+    darker: np.ndarray | None = None
 
     def silence(self, where: np.ndarray) -> None:
         """No 2D evidence at these (H, W) pixels (the background frame did not see them)."""
         self.mask &= ~where
+        if self.behind is not None:
+            self.behind &= ~where
         for a in (self.score, self.chroma_score, self.depth_score, self.value_score):
             a[where] = 0.0
         self.stats["silenced_px"] = int(where.sum())
@@ -70,7 +77,11 @@ def register_ecc(
     frame_gray: np.ndarray, bg_gray: np.ndarray, cfg: Pipeline2DConfig
 ) -> tuple[np.ndarray, float, bool, str]:
     """(2, 3) warp W with bg(W x) ~ frame(x) at full resolution, the final correlation, ok,
-    and a note. Coarse to fine over cfg.ecc_levels (image widths)."""
+    and a note. Coarse to fine over cfg.ecc_levels (image widths).
+
+    Robust to what was placed: when the correlation over the whole image is low (a full
+    tote does not correlate with the empty one), the pixels that changed are masked out and
+    ECC runs again on the rest (the note says so)."""
     H, W = frame_gray.shape
     warp = np.eye(2, 3, dtype=np.float32)
     motion = MOTIONS.get(cfg.ecc_motion)
@@ -80,6 +91,8 @@ def register_ecc(
     prev_w = None
     cc = 0.0
     levels = list(cfg.ecc_levels)
+    mask = None  # (h, w) uint8 at the current level: the unchanged pixels ECC may use
+    note = ""
     for li, width in enumerate(levels):
         width = min(int(width), W)
         if li > 0:
@@ -103,11 +116,29 @@ def register_ecc(
             warp[:, 2] *= width / prev_w
         f = cv2.resize(frame_gray, (width, height), interpolation=cv2.INTER_AREA).astype(np.float32)
         b = cv2.resize(bg_gray, (width, height), interpolation=cv2.INTER_AREA).astype(np.float32)
+        if mask is not None and mask.shape != f.shape:
+            mask = cv2.resize(mask, (width, height), interpolation=cv2.INTER_NEAREST)
         try:
-            cc, warp = cv2.findTransformECC(f, b, warp, motion, criteria, None, cfg.ecc_gauss)
+            cc, warp = cv2.findTransformECC(f, b, warp, motion, criteria, mask, cfg.ecc_gauss)
         except cv2.error:
-            return np.eye(2, 3, dtype=np.float32), 0.0, False, f"ECC did not converge at {width} px"
+            if li > 0 or mask is not None:
+                return (
+                    np.eye(2, 3, dtype=np.float32),
+                    0.0,
+                    False,
+                    f"ECC did not converge at {width} px",
+                )
+            cc = 0.0
         prev_w = width
+        if li == 0 and cc < cfg.ecc_min_cc:
+            masked = _masked_ecc(f, b, motion, criteria, cfg)
+            if masked is None:
+                break
+            cc, warp, mask = masked
+            note = f"registered on the {int(mask.mean() * 100)} % of the image that did not change"
+            if not np.any(warp != np.eye(2, 3, dtype=np.float32)):
+                break
+            continue
         if li == 0 and not _improves(f, b, warp):
             # ECC maximises a correlation over the whole image, which a large placed object
             # can pull off, and finds noise-level motions when there is none: keep a warp
@@ -128,24 +159,103 @@ def register_ecc(
         )
     if cc < cfg.ecc_min_cc:
         return np.eye(2, 3, dtype=np.float32), float(cc), False, f"ECC correlation {cc:.2f} too low"
-    return warp.astype(np.float32), float(cc), True, ""
+    return warp.astype(np.float32), float(cc), True, note
+
+
+def _masked_ecc(
+    f: np.ndarray, b: np.ndarray, motion: int, criteria: tuple, cfg: Pipeline2DConfig
+) -> tuple[float, np.ndarray, np.ndarray] | None:
+    """Registration of a frame whose content changed a lot, at one pyramid level: ECC on
+    the pixels that did not change at no warp (normalised intensity difference under 3
+    robust spreads; the changed regions grown by 3 % of the width), and the warp kept only if
+    it explains more pixels than no warp does (a large change pulls ECC off). Returns (the
+    correlation over the unchanged pixels, the warp, their (h, w) uint8 mask), or None when
+    too little is left unchanged (< 20 % of the image)."""
+    fn = (f - f.mean()) / max(float(f.std()), 1e-3)
+    bn = (b - b.mean()) / max(float(b.std()), 1e-3)
+    h, w = f.shape
+    grow = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (max(w // 32, 1) * 2 + 1,) * 2)
+    d0 = np.abs(fn - bn)
+    tau = 3.0 * robust_sigma(d0.ravel())
+    mask = (1 - cv2.dilate((d0 > tau).astype(np.uint8), grow)).astype(np.uint8)
+    if mask.mean() < 0.2:
+        return None
+    eye = np.eye(2, 3, dtype=np.float32)
+    warp = eye
+    try:
+        _, found = cv2.findTransformECC(f, b, eye.copy(), motion, criteria, mask, cfg.ecc_gauss)
+        inner = (slice(h // 16, h - h // 16), slice(w // 16, w - w // 16))
+        moved = cv2.warpAffine(bn, found, (w, h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP)
+        explained = int((np.abs(fn - moved)[inner] < tau).sum())
+        if explained > 1.02 * int((d0[inner] < tau).sum()):
+            warp = found
+    except cv2.error:
+        pass
+    moved = cv2.warpAffine(bn, warp, (w, h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP)
+    m = mask > 0
+    a, c = fn[m] - fn[m].mean(), moved[m] - moved[m].mean()
+    cc = float((a * c).sum() / max(np.sqrt((a * a).sum() * (c * c).sum()), 1e-9))
+    return cc, warp, mask
 
 
 def _improves(f: np.ndarray, b: np.ndarray, warp: np.ndarray) -> bool:
-    """Whether warping b by `warp` lowers the median |f - b| of normalised intensities."""
+    """Whether warping b by `warp` explains the frame better than no warp: it lowers the
+    median |f - b| of normalised intensities and leaves more pixels within 3 robust
+    spreads of it (a tone change or a large object can pull the median alone)."""
     fn = (f - f.mean()) / max(float(f.std()), 1e-3)
     bn = (b - b.mean()) / max(float(b.std()), 1e-3)
     h, w = fn.shape
     inner = (slice(h // 16, h - h // 16), slice(w // 16, w - w // 16))
     warped = cv2.warpAffine(bn, warp, (w, h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP)
-    return float(np.median(np.abs(fn - warped)[inner])) < float(np.median(np.abs(fn - bn)[inner]))
+    d0, d1 = np.abs(fn - bn)[inner], np.abs(fn - warped)[inner]
+    if float(np.median(d1)) >= float(np.median(d0)):
+        return False
+    tau = 3.0 * robust_sigma(d0.ravel())
+    return int((d1 < tau).sum()) > int((d0 < tau).sum())
 
 
-def _mad_sigma(x: np.ndarray) -> float:
-    """Robust sigma (1.4826 * median absolute value) of a sample of a zero-centred quantity."""
+def robust_sigma(x: np.ndarray, k: float = 3.0, iterations: int = 5) -> float:
+    """Spread of the unchanged part of a non-negative difference sample; see robust_spread."""
+    return robust_spread(np.abs(np.asarray(x, np.float32)), k, iterations, centered=False)[1]
+
+
+def robust_spread(
+    x: np.ndarray, k: float = 3.0, iterations: int = 5, centered: bool = True
+) -> tuple[float, float]:
+    """(center, sigma) of the unchanged part of a sample that changed regions contaminate
+    heavily (a full tote: most pixels changed). Starts from the median and the MAD of all
+    values and re-estimates both from the values within k sigma (sigma clipping): the noise
+    stays, the changes far above it go. centered=False: the center is 0 (a magnitude)."""
+    x = np.asarray(x, np.float32).ravel()
     if x.size == 0:
-        return 0.0
-    return float(1.4826 * np.median(np.abs(x)))
+        return 0.0, 0.0
+    c = float(np.median(x)) if centered else 0.0
+    s = 1.4826 * float(np.median(np.abs(x - c)))
+    for _ in range(iterations):
+        if s <= 0:
+            break
+        inl = x[np.abs(x - c) < k * s]
+        if inl.size < 50:
+            break
+        c_new = float(np.median(inl)) if centered else 0.0
+        s_new = 1.4826 * float(np.median(np.abs(inl - c_new)))
+        done = abs(s_new - s) < 1e-3 * s
+        c, s = c_new, s_new
+        if done:
+            break
+    return c, s
+
+
+def depth_edges(depth: np.ndarray, grow: int) -> np.ndarray:
+    """(H, W) bool: pixels within `grow` px of a depth discontinuity of `depth` (a jump of
+    more than 1 cm + 2 % of the range across a 3 x 3 neighbourhood, or to no return)."""
+    near = cv2.erode(np.where(depth > 0, depth, np.float32(1e3)), np.ones((3, 3), np.uint8))
+    far = cv2.dilate(depth, np.ones((3, 3), np.uint8))
+    edge = (far - near) > np.float32(0.01) + np.float32(0.02) * far
+    edge &= depth > 0
+    if grow > 0:
+        edge = cv2.dilate(edge.astype(np.uint8), np.ones((2 * grow + 1,) * 2, np.uint8)) > 0
+    return edge
 
 
 def measure_depth_noise(
@@ -159,8 +269,7 @@ def measure_depth_noise(
     if m.sum() < 200:
         return 0.0, int(m.sum())
     diff = (d[m] - e[m]) / (e[m] * e[m])
-    diff = diff - np.median(diff)
-    return _mad_sigma(diff) / np.sqrt(2.0), int(m.sum())
+    return robust_spread(diff)[1] / np.sqrt(2.0), int(m.sum())
 
 
 @dataclass
@@ -206,9 +315,12 @@ def _channels(img: np.ndarray, gain: np.ndarray | None = None) -> tuple[list, np
     return ch, s
 
 
-def measure_gain(color: np.ndarray, bgc: np.ndarray, step: int = 4) -> tuple[np.ndarray, float]:
+def measure_gain(
+    color: np.ndarray, bgc: np.ndarray, step: int = 4, known: np.ndarray | None = None
+) -> tuple[np.ndarray, float]:
     """Per-channel gain (median ratio frame / background) and the median log-brightness
-    offset after it, on a pixel subsample (the object is a minority: medians ignore it)."""
+    offset after it, on a pixel subsample (the object is a minority: medians ignore it);
+    known: (H, W) bool pixels whose background colour is known (None: all)."""
     sub = (slice(1, None, step), slice(1, None, step))
     fc = cv2.split(np.ascontiguousarray(color[sub]).astype(np.float32))
     bc = cv2.split(np.ascontiguousarray(bgc[sub]).astype(np.float32))
@@ -216,12 +328,15 @@ def measure_gain(color: np.ndarray, bgc: np.ndarray, step: int = 4) -> tuple[np.
     bmax = cv2.max(cv2.max(bc[0], bc[1]), bc[2])
     fmin = cv2.min(cv2.min(fc[0], fc[1]), fc[2])
     ok = (bmin > 12) & (fmin > 4) & (bmax < 250)
+    if known is not None:
+        ok &= known[sub]
     gain = np.ones(3, np.float32)
     if int(ok.sum()) > 100:
         gain = np.array([np.median(f[ok] / b[ok]) for f, b in zip(fc, bc, strict=True)], np.float32)
     fs = fc[0] + fc[1] + fc[2] + 3.0
     bs = bc[0] * gain[0] + bc[1] * gain[1] + bc[2] * gain[2] + 3.0
-    return gain, float(np.median(cv2.log(fs) - cv2.log(bs)))
+    lratio = cv2.log(fs) - cv2.log(bs)
+    return gain, float(np.median(lratio if known is None else lratio[known[sub]]))
 
 
 def pipeline2d(
@@ -237,10 +352,16 @@ def pipeline2d(
     registration: dict[str, Any] | None = None,
     min_area: int | None = None,
     make_mask: bool = True,
+    use_vanished: bool = True,
+    known: np.ndarray | None = None,
 ) -> Result2D:
     """The 2D change of a view (a whole frame, a subsampled frame or a crop) against the
     background (resampled with M, see warp_background). `glob`: frame-wide statistics
-    (measured on this view when None)."""
+    (measured on this view when None). use_vanished: use the cue of depth that vanished where
+    the background had it (only when the background is the same sensor's frame: a rendered
+    background has depth everywhere, the sensor does not). known: (H, W) bool pixels whose
+    background colour is known (a rendered background's seen pixels; None: all): the
+    frame-wide statistics are measured there only."""
     timing: dict[str, float] = {}
     t1 = time.perf_counter()
     H, W = depth.shape
@@ -249,7 +370,7 @@ def pipeline2d(
     timing["warp"] = (t2 - t1) * 1000
     measured = glob is None
     if glob is None:
-        gain, lmed = measure_gain(color, bgc, step=3 if color.shape[1] <= 320 else 6)
+        gain, lmed = measure_gain(color, bgc, step=3 if color.shape[1] <= 320 else 6, known=known)
         glob = Global2D(gain, lmed, 1.0, 1.0, float(noise_b))
 
     # ---- colour: chromaticity and log brightness against the background's local range ----
@@ -271,14 +392,19 @@ def pipeline2d(
         else:
             d.append(cv2.absdiff(a, c))
     chroma = cv2.magnitude(d[0], d[1])
+    # darker than the background (log brightness below it): what a shadow does; an object
+    # seen through or shining adds light
+    darker = Ff[2] < Fb[2]
     # chromaticity of dark pixels is noise: weight by the darker of the two brightnesses
     chroma *= cv2.min(cv2.min(fsum, bsum) * np.float32(1.0 / 120.0), 1.0)
     if measured:
         # thresholds: color_k robust spreads of this view's cues (a changed light raises them)
         sub = (slice(1, None, 4), slice(1, None, 4))
         cs, ls = chroma[sub], d[2][sub]
-        glob.sig_c = _mad_sigma(cs - np.median(cs))
-        glob.sig_v = _mad_sigma(ls - np.median(ls))
+        if known is not None:
+            cs, ls = cs[known[sub]], ls[known[sub]]
+        glob.sig_c = robust_spread(cs)[1]
+        glob.sig_v = robust_spread(ls)[1]
         glob.thr_c = max(cfg.color_k * glob.sig_c, cfg.chroma_min)
         glob.thr_v = max(cfg.color_k * glob.sig_v, cfg.value_min)
     chroma_score = chroma * np.float32(1.0 / glob.thr_c)
@@ -327,9 +453,15 @@ def pipeline2d(
     dthr += slope * np.float32(cfg.depth_slope_px)
     depth_score = cv2.absdiff(med, 0) / dthr
     depth_score[den < 3] = 0.0
+    behind = (med < 0) & (depth_score > 1.0)
     vanished = (~fvalid & bvalid).astype(np.float32)
     vanish_score = cv2.blur(vanished, (5, 5)) * np.float32(cfg.vanished_weight / 0.5)
     vanish_score[fvalid] = 0.0
+    # a sensor drops returns along depth edges (and where its projector casts shadows beside
+    # them): a hole next to one of the background's edges is the edge's, not an object's
+    vanish_score[depth_edges(bgd, 2)] = 0.0
+    if not use_vanished:
+        vanish_score[:] = 0.0
     t4 = time.perf_counter()
     timing["depth"] = (t4 - t3) * 1000
 
@@ -358,6 +490,8 @@ def pipeline2d(
         bool(reg.get("registered", True)), stats, timing,
     )  # fmt: skip
     result.glob = glob
+    result.behind = behind
+    result.darker = darker
     return result
 
 

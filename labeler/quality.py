@@ -11,7 +11,7 @@ The score is the product of factors that each fall when one way of failing shows
 - stability: the IoU of the masks made with looser and stricter thresholds (a mask that
   hangs on evidence near its thresholds is likely wrong: transparent objects against a dark
   background, slivers of thin objects seen edge-on);
-- plausibility: not empty, not most of the image, not touching the ROI border all around.
+- plausibility: not empty (min_pixels), not most of the image (max_fraction).
 """
 
 from __future__ import annotations
@@ -75,7 +75,7 @@ def score_frame(
         agree = int((sure3 & change2).sum()) / ns if ns > 20 else 1.0
         factors["agreement"] = _ramp(agree, cfg.agreement_floor, 0.85)
         factors["registration"] = _ramp(float(r2.stats.get("ecc_cc", 0.0)), 0.5, 0.8)
-    if r3.stats.get("icp_ran") and r3.failure is None:
+    if r3.stats.get("icp_ran") and r3.failure is None and not r3.stats.get("pose_kept"):
         fit = float(r3.stats.get("icp_fitness", 0.0))
         factors["icp"] = _ramp(fit, 0.4, 0.7)
     # fragmentation: share of the mask in its largest components (one per placed object)
