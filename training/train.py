@@ -27,6 +27,7 @@ from training.augment import augment
 from training.config import TrainConfig
 from training.errors import TrainingError
 from training.model_dir import (
+    CHECKPOINT,
     SCHEMA,
     build_net,
     check_classes,
@@ -34,6 +35,7 @@ from training.model_dir import (
     read_record,
     refuse_existing,
     save_epoch,
+    write_record,
 )
 from training.net import UNet, parameter_count, prepare_input
 from training.progress import NoProgress
@@ -177,8 +179,8 @@ def fit(
     net = net.to(dev)
     opt = torch.optim.AdamW(net.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     start_epoch = 0
-    if resume_from:
-        last = resume_from["checkpoint"]
+    last = resume_from["checkpoint"] if resume_from else None
+    if last is not None:
         net.load_state_dict(last["model"])
         opt.load_state_dict(last["optimizer"])
         start_epoch = int(last["epoch"]) + 1
@@ -188,6 +190,7 @@ def fit(
     steps = config.steps_per_epoch or -(-len(data) // config.batch_size)
     total = steps * config.epochs
     Path(out).mkdir(parents=True, exist_ok=True)
+    write_record(out, record)  # before the first epoch: --resume knows the run from the start
     rgbd = config.inputs == "rgbd"
     t0, c0 = time.perf_counter(), time.process_time()
     progress.start(total, start_epoch * steps, config.epochs)
@@ -309,8 +312,9 @@ def resume(
                 f"{want['index_sha256'][:12]} in {out / 'model.json'} (another export); "
                 "resume on the shards the run started with"
             )
-    ckpt = load_checkpoint(out)
-    if int(ckpt["epoch"]) + 1 >= config.epochs:
+    # no checkpoint yet: the run stopped in its first epoch and starts again from its seed
+    ckpt = load_checkpoint(out) if (out / CHECKPOINT).is_file() or record["epochs_done"] else None
+    if ckpt is not None and int(ckpt["epoch"]) + 1 >= config.epochs:
         raise TrainingError(f"{out}: all {config.epochs} epochs are done; nothing to resume")
     frames = load_frames(
         exports,

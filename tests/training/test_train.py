@@ -60,13 +60,15 @@ class _StopAt(NoProgress):
             raise KeyboardInterrupt
 
 
-def test_checkpoint_and_resume_give_the_weights_of_an_uninterrupted_run(shards, tmp_path):
+@pytest.mark.parametrize("stop_at", [5, 2])  # in epoch 2, in epoch 1 (no checkpoint yet)
+def test_checkpoint_and_resume_give_the_weights_of_an_uninterrupted_run(shards, tmp_path, stop_at):
     config = TrainConfig(**TINY, epochs=3)  # 12 frames / 4 = 3 steps per epoch
     whole = train([shards], tmp_path / "whole", config)
     with pytest.raises(KeyboardInterrupt):
-        train([shards], tmp_path / "cut", config, progress=_StopAt(5))  # in epoch 2
+        train([shards], tmp_path / "cut", config, progress=_StopAt(stop_at))
     record = json.loads((tmp_path / "cut" / "model.json").read_text())
-    assert record["epochs_done"] == 1 and not record["complete"]
+    assert record["epochs_done"] == (stop_at - 1) // 3 and not record["complete"]
+    assert (tmp_path / "cut" / "checkpoint.pt").is_file() == (stop_at > 3)
     resumed = resume(tmp_path / "cut")
     a = torch.load(tmp_path / "whole" / "model.pt", weights_only=True)
     b = torch.load(tmp_path / "cut" / "model.pt", weights_only=True)
