@@ -280,9 +280,7 @@ def bench_train_cmd(
     objects: Annotated[
         str | None, typer.Option(help="Comma list of objects (default: every benchmark object).")
     ] = None,
-    epochs: Annotated[
-        int | None, typer.Option(help="Epochs of every run (default: train's).")
-    ] = None,
+    epochs: Annotated[int | None, typer.Option(help="Epochs of every run (default 10).")] = None,
     size: Annotated[
         str | None, typer.Option(help="Network input WIDTHxHEIGHT (default: train's 160x120).")
     ] = None,
@@ -311,7 +309,7 @@ def bench_train_cmd(
     from benchmarks.train import BenchTrainConfig, bench_train
     from training.errors import TrainingError
 
-    train: dict = {"inputs": inputs, "binary": binary}
+    train: dict = {**BenchTrainConfig().train, "inputs": inputs, "binary": binary}
     if epochs is not None:
         train["epochs"] = epochs
     if size is not None:

@@ -19,8 +19,8 @@ trained on perfect masks?
    cost of the labels.
    The networks are binary (object/background) by default; `--per-object` trains one class
    per object. Telling 18 objects apart from scratch takes several times the steps that fit
-   in the bench's 10 minutes (measured on a shared machine: 16 epochs on 601 frames at
-   160x120 gave per-object F 0.69 auto / 0.74 gt, binary F 0.91 / 0.90).
+   in the bench's 10 minutes (a trial here with 8 training and 3 held-out sessions, 16
+   epochs at 160x120: per-object F 0.69 auto / 0.74 gt, binary 0.91 / 0.90).
 5. The real-data figure: the model trained on 100 % of the auto-labels predicts the real
    APC 2016 frames of tests/data/apc2016/scene-0000 (foreground: any object class), scored
    against their `segm` masks (segm > 0). It measures the gap between the simulator and a
@@ -71,8 +71,9 @@ class BenchTrainConfig:
     grid: str = "five"
     min_quality: float = 0.8
     workers: int = 2  # processes for collection, labeling, and the training runs
-    # TrainConfig fields over train's defaults; binary: see the module docstring
-    train: dict[str, Any] = field(default_factory=lambda: {"binary": True})
+    # TrainConfig fields over train's defaults; binary: see the module docstring. 10 epochs
+    # of the 6 sessions' ~490 frames at 160x120: ~130 s of CPU per run, two runs at a time
+    train: dict[str, Any] = field(default_factory=lambda: {"binary": True, "epochs": 10})
 
     def train_config(self) -> Any:
         from training.config import TrainConfig
