@@ -20,12 +20,14 @@ import click
 import numpy as np
 import typer
 from rich.console import Console
+from rich.markup import escape
 from typer.core import TyperGroup
 
 from calibration.errors import CalibrationError
 from datasets.errors import SessionError
 from labeler.errors import LabelError
 from robot_io.errors import RobotIOError
+from training.errors import TrainingError
 
 PACKAGE_CLIS = (
     "robot_io.cli",
@@ -33,9 +35,10 @@ PACKAGE_CLIS = (
     "collector.cli",
     "labeler.cli",
     "datasets.cli",
+    "training.cli",
     "benchmarks.cli",
 )
-OUR_ERRORS = (RobotIOError, CalibrationError, SessionError, LabelError)
+OUR_ERRORS = (RobotIOError, CalibrationError, SessionError, LabelError, TrainingError)
 err_console = Console(stderr=True, highlight=False)
 
 
@@ -46,7 +49,9 @@ class _Group(TyperGroup):
         try:
             return super().invoke(ctx)
         except OUR_ERRORS as e:
-            err_console.print(f"[bold red]error:[/] {e}", markup=True, soft_wrap=True, emoji=False)
+            err_console.print(
+                f"[bold red]error:[/] {escape(str(e))}", markup=True, soft_wrap=True, emoji=False
+            )
             raise typer.Exit(code=1) from None
         except KeyboardInterrupt:
             err_console.print("[yellow]interrupted; `--resume` continues where this stopped[/]")
