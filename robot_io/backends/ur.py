@@ -27,7 +27,6 @@ Drivers never print; ur_rtde itself writes connection trouble to stdout/stderr.
 from __future__ import annotations
 
 import contextlib
-import math
 import re
 import socket
 import struct
@@ -47,6 +46,7 @@ from robot_io.errors import (
     RobotIOError,
     UnreachableTargetError,
 )
+from robot_io.motion_profile import trapezoid_time
 from robot_io.poses import from_xyz_rotvec, rotation_angle, to_xyz_rotvec
 
 DASHBOARD_PORT = 29999
@@ -77,15 +77,6 @@ _LIMITS = {
 # Interfaces whose call never returned: kept referenced so that their C++ destructors
 # (which join threads that may be stuck in the same call) never run under our feet.
 _STUCK: list[Any] = []
-
-
-def _trapezoid_time(length: float, v: float, a: float) -> float:
-    """Seconds to travel `length` from rest to rest with speed cap v and acceleration a."""
-    if length <= 0.0:
-        return 0.0
-    if length < v * v / a:
-        return 2.0 * math.sqrt(length / a)
-    return length / v + v / a
 
 
 @dataclass
@@ -510,7 +501,7 @@ class URArm(Arm):
         cfg = self.config
         T0 = self.tool_pose()
         length = max(float(np.linalg.norm(T[:3, 3] - T0[:3, 3])), 0.1 * rotation_angle(T0, T))
-        expected = _trapezoid_time(length, cfg.speed, cfg.acceleration)
+        expected = trapezoid_time(length, cfg.speed, cfg.acceleration)
         pose = to_xyz_rotvec(T).tolist()
         return self._run_motion(
             "moveL",
@@ -539,7 +530,7 @@ class URArm(Arm):
             )
         cfg = self.config
         length = float(np.max(np.abs(q_t - self.joints())))
-        expected = _trapezoid_time(length, cfg.joint_speed, cfg.joint_acceleration)
+        expected = trapezoid_time(length, cfg.joint_speed, cfg.joint_acceleration)
         q_list = q_t.tolist()
         return self._run_motion(
             "moveJ",

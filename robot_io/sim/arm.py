@@ -18,22 +18,13 @@ import numpy as np
 
 from robot_io.devices import Arm, WorkspaceBox
 from robot_io.errors import OutsideWorkspaceError, RobotIOError, UnreachableTargetError
+from robot_io.motion_profile import trapezoid_time
 from robot_io.poses import small_perturbation, translation_distance
 from robot_io.sim.kinematics import UR5E_JOINT_LIMIT, UR5eKinematics
 
 # The usual UR "ready" pose: flange at about (-0.13, 0.49, 0.49) m above the default tote,
 # tool z pointing down, tool x along world +x.
 DEFAULT_HOME_JOINTS = (-math.pi / 2, -math.pi / 2, math.pi / 2, -math.pi / 2, -math.pi / 2, 0.0)
-
-
-def trapezoid_time(distance: float, max_speed: float, max_accel: float) -> float:
-    """Seconds to travel `distance` from rest to rest under a trapezoidal velocity profile."""
-    distance = abs(float(distance))
-    if distance == 0.0:
-        return 0.0
-    if distance >= max_speed * max_speed / max_accel:  # reaches cruise speed
-        return distance / max_speed + max_speed / max_accel
-    return 2.0 * math.sqrt(distance / max_accel)  # triangular profile
 
 
 @dataclass

@@ -12,8 +12,9 @@ from scipy.spatial.transform import Rotation
 
 from robot_io.devices import WorkspaceBox, make_arm
 from robot_io.errors import OutsideWorkspaceError, RobotIOError, UnreachableTargetError
+from robot_io.motion_profile import trapezoid_time
 from robot_io.poses import invert, make_pose, rotation_angle, translation_distance
-from robot_io.sim.arm import SimArm, SimArmConfig, trapezoid_time
+from robot_io.sim.arm import SimArm, SimArmConfig
 from robot_io.sim.kinematics import UR5eKinematics
 
 KIN = UR5eKinematics()

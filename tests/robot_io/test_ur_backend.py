@@ -27,14 +27,10 @@ from robot_io.errors import (
     RobotIOError,
     UnreachableTargetError,
 )
+from robot_io.motion_profile import trapezoid_fraction, trapezoid_time
 from robot_io.poses import from_xyz_rotvec, make_pose, rotation_angle, translation_distance
 from robot_io.sim.kinematics import UR5eKinematics
-from robot_io.sim.ur_controller import (
-    URControllerProcess,
-    URControllerSim,
-    trapezoid_duration,
-    trapezoid_fraction,
-)
+from robot_io.sim.ur_controller import URControllerProcess, URControllerSim
 
 pytest.importorskip("rtde_control", reason="ur_rtde is not installed (pip install 'robolabel[ur]')")
 
@@ -117,7 +113,7 @@ def test_connect_movel_movej_read_back(sim, arm):
     assert translation_distance(sim.tool_pose(), target) < 1e-6  # the controller agrees
     # the commanded caps were honoured: trapezoid over the 0.1253 m line at 0.25 m/s, 0.5 m/s^2
     d = float(np.linalg.norm([0.06, -0.04, -0.10]))
-    expected = trapezoid_duration(max(d, 0.1 * 0.25), 0.25, 0.5) * TIME_SCALE
+    expected = trapezoid_time(max(d, 0.1 * 0.25), 0.25, 0.5) * TIME_SCALE
     assert expected * 0.9 < seconds < expected + 2.0
     moves = [c for c in sim.commands() if c["name"] == "moveL"]
     assert len(moves) == 1 and moves[0]["doubles"][6:8] == [0.25, 0.5]
@@ -129,7 +125,7 @@ def test_connect_movel_movej_read_back(sim, arm):
     seconds = arm.move_joints(q)
     np.testing.assert_allclose(arm.joints(), q, atol=1e-9)
     assert translation_distance(arm.tool_pose(), KIN.fk(q)) < 1e-9
-    expected = trapezoid_duration(0.4, 1.0, 1.0) * TIME_SCALE
+    expected = trapezoid_time(0.4, 1.0, 1.0) * TIME_SCALE
     assert expected * 0.9 < seconds < expected + 2.0
     assert _motion_names(sim) == ["moveL", "moveJ"]
 
@@ -445,13 +441,13 @@ def test_probe_controller_without_ur_rtde():
 
 
 def test_trapezoid_profile():
-    assert trapezoid_duration(0.0, 0.25, 0.5) == 0.0
+    assert trapezoid_time(0.0, 0.25, 0.5) == 0.0
     # cruise: 0.3 m at 0.25 m/s, 0.5 m/s^2 -> 0.3/0.25 + 0.25/0.5
-    assert trapezoid_duration(0.3, 0.25, 0.5) == pytest.approx(1.7)
+    assert trapezoid_time(0.3, 0.25, 0.5) == pytest.approx(1.7)
     # triangular: 0.1 m never reaches 0.25 m/s -> 2 sqrt(0.1/0.5)
-    assert trapezoid_duration(0.1, 0.25, 0.5) == pytest.approx(2 * math.sqrt(0.2))
+    assert trapezoid_time(0.1, 0.25, 0.5) == pytest.approx(2 * math.sqrt(0.2))
     for length in (0.1, 0.3):
-        total = trapezoid_duration(length, 0.25, 0.5)
+        total = trapezoid_time(length, 0.25, 0.5)
         s = [trapezoid_fraction(t, length, 0.25, 0.5) for t in np.linspace(0, total, 200)]
         assert s[0] == 0.0 and s[-1] == 1.0 and np.all(np.diff(s) >= 0)
         mid = trapezoid_fraction(total / 2, length, 0.25, 0.5)
