@@ -13,6 +13,8 @@ OpenCV thread), so its timing is one core's and its peak RSS is its own:
               work) and as "hdf5 array" (decoded pixels, LZF; "rgb=none": rgb unfiltered).
 - write_fps:  frames/s of the format's writer alone, on frames already in memory (encoding,
               compression, RLE, file writes; the session's PNG reads and decodes excluded).
+- cpu_fps, write_cpu_fps: the same per second of the child's CPU time (time.process_time),
+              which other load on the machine changes far less than the wall-clock rates.
 - memory:     peak RSS during the export (the peak is reset after the imports, so it is the
               export's) and export_mb = peak - RSS after imports, for the small and the large
               archive in one session, and the large one as many small sessions: the export's
@@ -302,16 +304,17 @@ def child_export(
     _get(fmt)  # import the writer (and h5py, pycocotools ...) before the baseline
     reset = _reset_peak_rss()
     baseline = _status_mb("VmRSS")
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     options = ExportOptions(shard_size=shard_size, format_options=format_options or {})
     result = export([Path(session)], fmt, Path(out), options)
-    dt = time.perf_counter() - t0
+    dt, cpu_s = time.perf_counter() - t0, time.process_time() - c0
     size = sum(p.stat().st_size for p in Path(out).rglob("*") if p.is_file())
     return {
         "cpu": cpu,
         "frames": result.frames,
         "seconds": dt,
         "fps": result.frames / dt,
+        "cpu_fps": result.frames / max(cpu_s, 1e-9),  # per CPU second: what load keeps
         "bytes_per_frame": size / max(result.frames, 1),
         "peak_rss_mb": _status_mb("VmHWM")
         if reset
@@ -345,12 +348,18 @@ def child_write(
     ][:distinct]
     writer = get_exporter(fmt)(Path(out), plan.objects, options)
     writer.open_shard("train", 0)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     for i in range(frames):
         writer.write(writer.prepare(samples[i % len(samples)]))
     writer.close_shard()
-    dt = time.perf_counter() - t0
-    return {"cpu": cpu, "frames": frames, "seconds": dt, "write_fps": frames / dt}
+    dt, cpu_s = time.perf_counter() - t0, time.process_time() - c0
+    return {
+        "cpu": cpu,
+        "frames": frames,
+        "seconds": dt,
+        "write_fps": frames / dt,
+        "write_cpu_fps": frames / max(cpu_s, 1e-9),
+    }
 
 
 def _run_child(func: str, **kwargs: Any) -> dict[str, Any]:
@@ -430,6 +439,8 @@ def bench_export(
                 "frames": e["frames"],
                 "fps": round(e["fps"], 1),
                 "write_fps": round(w["write_fps"], 1),
+                "cpu_fps": round(e["cpu_fps"], 1),
+                "write_cpu_fps": round(w["write_cpu_fps"], 1),
                 "bytes_per_frame": int(e["bytes_per_frame"]),
             }
             shutil.rmtree(tmp / "o")

@@ -115,14 +115,15 @@ def child_speed(session: str, frames: int, reference_frames: int) -> dict[str, A
             bg_ms.append((time.perf_counter() - t) * 1000)
     label_frame(s.read_frame(captures[0]), backgrounds[captures[0].view], model, cfg)  # warm
     stages: dict[str, list[float]] = {}
-    whole, write, icp = [], [], 0
+    whole, whole_cpu, write, icp = [], [], [], 0
     out = Path(tempfile.mkdtemp(prefix="speed-run-", dir=session))
     for c in captures:
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         frame = s.read_frame(c)
         t1 = time.perf_counter()
         label = label_frame(frame, backgrounds[c.view], model, cfg)
-        t2 = time.perf_counter()
+        t2, c2 = time.perf_counter(), time.process_time()
+        whole_cpu.append((c2 - c0) * 1000)
         stages.setdefault("read", []).append((t1 - t0) * 1000)
         for k in ("align3d", "register", "coarse", "fine", "quality"):
             stages.setdefault(k, []).append(float(label.timing_ms.get(k, 0.0)))
@@ -133,12 +134,13 @@ def child_speed(session: str, frames: int, reference_frames: int) -> dict[str, A
         t3 = time.perf_counter()
         write_label(s, c, label, out, prov)
         write.append((time.perf_counter() - t3) * 1000)
-    ref = []
+    ref, ref_cpu = [], []
     for c in captures[:reference_frames]:
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         frame = s.read_frame(c)
         reference_label(frame, backgrounds[c.view], model, tree, cfg)
         ref.append((time.perf_counter() - t0) * 1000)
+        ref_cpu.append((time.process_time() - c0) * 1000)
     import shutil
 
     shutil.rmtree(out, ignore_errors=True)
@@ -156,8 +158,10 @@ def child_speed(session: str, frames: int, reference_frames: int) -> dict[str, A
         "stages_ms": med,
         "whole_ms": float(np.median(whole)),
         "whole_mean_ms": float(np.mean(whole)),
+        "whole_cpu_ms": float(np.median(whole_cpu)),  # CPU time: what a busy machine keeps
         "write_ms": float(np.median(write)),
         "reference_ms": float(np.median(ref)),
+        "reference_cpu_ms": float(np.median(ref_cpu)),
         "icp_frames": icp,
         "load_average": list(os.getloadavg()),
     }

@@ -98,6 +98,11 @@ class Arm(Device):
     def check_reachable(self, T_world_tool: np.ndarray, what: str = "target") -> None:
         """Raise OutsideWorkspaceError / UnreachableTargetError without moving."""
 
+    def tool_speed(self) -> float | None:
+        """Linear tool speed in m/s as the arm reports it, or None when it reports none
+        (the collector then only waits its settle time before a capture)."""
+        return None
+
 
 class Camera(Device):
     """An RGB-D camera whose depth is registered to its color image."""
@@ -115,6 +120,21 @@ class Camera(Device):
     def info(self) -> dict[str, str]:
         """Model and serial for the session record."""
         return {"model": type(self).__name__, "serial": ""}
+
+    def read_settings(self) -> dict[str, Any]:
+        """The image settings in force (exposure, gain, white balance, laser power, depth
+        preset, ...) as JSON-able values, for session.json; {} when the camera has none."""
+        return {}
+
+    def apply_settings(self, settings: dict[str, Any]) -> None:
+        """Set the recorded `settings` again (a resumed session must see what the first run
+        saw); RobotIOError naming each setting the device cannot take. This default
+        accepts only an empty record."""
+        if settings:
+            raise RobotIOError(
+                f"{type(self).__name__} cannot set camera settings; the session recorded "
+                f"{sorted(settings)}"
+            )
 
     def follow(self, arm: Arm, T_tool_camera: np.ndarray) -> None:  # noqa: B027
         """Hook for cameras that need the arm's pose (the simulator renders from it)."""

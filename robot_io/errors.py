@@ -17,6 +17,10 @@ class ConnectionLostError(RobotIOError):
     """The device stopped answering; the collector may pause and resume."""
 
 
+class FrameTimeoutError(ConnectionLostError):
+    """A camera delivered no frame in time; a retry, else a reconnect, may bring it back."""
+
+
 class ProtectiveStopError(RobotIOError):
     """The arm stopped itself (protective or emergency stop); resume once cleared."""
 

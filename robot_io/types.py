@@ -154,6 +154,9 @@ class RGBDFrame:
     color: (H, W, 3) uint8 RGB. depth: (H, W) float32 meters, 0 = no return.
     T_world_camera: (4, 4) camera-to-world pose, or None when the camera alone took it
     (the collector fills it from the arm's reported pose and the hand-eye calibration).
+    timestamp: seconds, of the color image, on the camera's clock (the host's for the
+    simulator); depth_timestamp: of the depth image on the same clock, or None when the
+    camera delivers the two as one frameset without separate stamps.
     ground_truth: simulator only, e.g. {"mask": (H, W) uint8, 0 = background, k = k-th
     object of the round}; never read by the labeler.
     """
@@ -165,6 +168,7 @@ class RGBDFrame:
     timestamp: float = 0.0
     device: dict[str, str] = field(default_factory=dict)
     ground_truth: dict[str, np.ndarray] | None = None
+    depth_timestamp: float | None = None
 
     def __post_init__(self) -> None:
         h, w = self.intrinsics.height, self.intrinsics.width

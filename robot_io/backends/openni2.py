@@ -15,6 +15,11 @@ millimeters (or 100 um units) and leaves as float32 meters, 0 = no return.
   "hardware", "none" (the device cannot; depth is passed through as is, e.g. the Debian
   `Dummy` device) or "recorded" (an .oni plays back as it was recorded). Depth and color
   must have the same size.
+- Pairing: depth and color are separate streams that OpenNI2 does not always sync (the
+  Debian `Dummy` device runs them one frame apart). read() pairs them by timestamp: while
+  the two frames at hand are more than `pair_tolerance_s` apart, the older one is dropped
+  (counted in `unpaired_dropped`) and the next frame of its stream read. The frame carries
+  both timestamps (`timestamp` color, `depth_timestamp` depth, seconds on the device clock).
 - Mirroring is switched off on live streams; a stream that stays mirrored (a recording made
   mirrored, a device that cannot switch) is flipped back here.
 - Intrinsics: OpenNI2 streams carry only a field of view. fx = W / (2 tan(hfov / 2)),
@@ -51,7 +56,7 @@ from typing import Any
 import numpy as np
 
 from robot_io.devices import Camera
-from robot_io.errors import ConnectionLostError, RobotIOError
+from robot_io.errors import FrameTimeoutError, RobotIOError
 from robot_io.types import Intrinsics, RGBDFrame
 
 _STOP_SETTLE_S = 0.2
@@ -69,7 +74,8 @@ class OpenNI2Config:
     recording keeps its own). library_path: folder of libOpenNI2.so. register_depth: ask the
     device to register depth to color. fx, fy, cx, cy: intrinsics override in pixels (0 =
     from the field of view; cx, cy = 0 mean the image center). timeout_s: longest wait for
-    one frame.
+    one depth + color pair. pair_tolerance_s: largest timestamp gap between the depth and
+    the color frame of a pair (0 = half a frame period at the streams' rate).
     """
 
     uri: str = ""
@@ -84,6 +90,7 @@ class OpenNI2Config:
     cx: float = 0.0
     cy: float = 0.0
     timeout_s: float = 5.0
+    pair_tolerance_s: float = 0.0
 
 
 def load_openni2(library_path: str = OpenNI2Config.library_path) -> Any:
@@ -161,6 +168,12 @@ class OpenNI2Camera(Camera):
         self._unmirror = {"depth": False, "color": False}
         self._frames_in_file = {"depth": 0, "color": 0}
         self._last_index = {"depth": 0, "color": 0}
+        self._pending: dict[str, tuple[np.ndarray, int, int] | None] = {
+            "depth": None,
+            "color": None,
+        }
+        self.unpaired_dropped = {"depth": 0, "color": 0}
+        self._fps = 0
         self._ended = False
         self._opened_at = 0.0
         self._info: dict[str, str] = {}
@@ -256,8 +269,11 @@ class OpenNI2Camera(Camera):
             )
         self._depth_unit = _DEPTH_UNITS_M[int(dm.pixelFormat)]
         self._intrinsics = self._make_intrinsics(cm.resolutionX, cm.resolutionY)
+        self._fps = int(cm.fps or dm.fps or 0)
         self._ended = False
         self._last_index = {"depth": 0, "color": 0}
+        self._pending = {"depth": None, "color": None}
+        self.unpaired_dropped = {"depth": 0, "color": 0}
         self.frames_read = 0
         self._depth.start()
         self._color.start()
@@ -385,53 +401,68 @@ class OpenNI2Camera(Camera):
             f"no more frames: end of recording {self.config.file} after {self.frames_read} frame(s)"
         )
 
+    def _pair_tolerance_us(self) -> float:
+        """Largest depth-to-color timestamp gap of a pair: the config's, else half a frame
+        period at the streams' rate."""
+        if self.config.pair_tolerance_s > 0:
+            return self.config.pair_tolerance_s * 1e6
+        fps = self._fps or self.config.fps or 30
+        return 0.5e6 / fps
+
     def read(self) -> RGBDFrame:
-        """The next depth + color pair (see the module docstring)."""
+        """The next depth + color pair, paired by timestamp (see the module docstring)."""
         self._require_connected()
         if self._ended:
             raise self._end_error()
-        openni2, c = self._openni2, self.config
-        streams = {"depth": self._depth, "color": self._color}
-        got: dict[str, tuple[np.ndarray, int, int]] = {}
-        deadline = time.monotonic() + c.timeout_s
-        while len(got) < 2:
-            need = [k for k in streams if k not in got]
-            remaining = deadline - time.monotonic()
-            ready = (
-                openni2.wait_for_any_stream([streams[k] for k in need], max(remaining, 0.0))
-                if remaining > 0
-                else None
-            )
-            if ready is None:
-                if c.file:
-                    raise RobotIOError(
-                        f"{self} produced no {'/'.join(need)} frame within {c.timeout_s} s from {c.file} "
-                        "(OpenNI2's player hands out no frames for a stream recorded without a "
-                        "cropping property, e.g. the Dummy device's)"
-                    )
-                raise ConnectionLostError(
-                    f"{self} sent no {'/'.join(need)} frame within {c.timeout_s} s"
-                )
-            kind = next(k for k in need if streams[k] is ready)
-            got[kind] = self._grab(kind, ready)
-        if c.file:
-            for kind, (_, index, _) in got.items():
-                if index <= self._last_index[kind] or index > self._frames_in_file[kind]:
-                    self._ended = True  # the player wrapped around: every frame was read
-                    raise self._end_error()
-            self._last_index = {k: v[1] for k, v in got.items()}
-            if all(self._last_index[k] >= self._frames_in_file[k] for k in streams):
-                self._ended = True  # the next read() reports the end; this pair is the last
-        depth_raw, _, _ = got["depth"]
-        color, _, color_ts = got["color"]
+        deadline = time.monotonic() + self.config.timeout_s
+        tolerance = self._pair_tolerance_us()
+        while True:
+            for kind in ("depth", "color"):
+                if self._pending[kind] is None:
+                    self._pending[kind] = self._next(kind, deadline)
+            depth, color = self._pending["depth"], self._pending["color"]
+            skew = depth[2] - color[2]
+            if abs(skew) <= tolerance:
+                break
+            older = "depth" if skew < 0 else "color"  # no partner will come for it
+            self._pending[older] = None
+            self.unpaired_dropped[older] += 1
+        self._pending = {"depth": None, "color": None}
+        if self.config.file and all(
+            self._last_index[k] >= self._frames_in_file[k] for k in ("depth", "color")
+        ):
+            self._ended = True  # the next read() reports the end; this pair is the last
         self.frames_read += 1
         return RGBDFrame(
-            color=color,
-            depth=depth_raw.astype(np.float32) * np.float32(self._depth_unit),
+            color=color[0],
+            depth=depth[0].astype(np.float32) * np.float32(self._depth_unit),
             intrinsics=self.intrinsics,
-            timestamp=color_ts / 1e6,
+            timestamp=color[2] / 1e6,
+            depth_timestamp=depth[2] / 1e6,
             device={"model": self._info.get("model", ""), "serial": self._info.get("serial", "")},
         )
+
+    def _next(self, kind: str, deadline: float) -> tuple[np.ndarray, int, int]:
+        """The next frame of one stream before `deadline`: (pixels, frame index, us)."""
+        c, stream = self.config, {"depth": self._depth, "color": self._color}[kind]
+        remaining = deadline - time.monotonic()
+        ready = self._openni2.wait_for_any_stream([stream], remaining) if remaining > 0 else None
+        if ready is None:
+            if c.file:
+                raise RobotIOError(
+                    f"{self} produced no {kind} frame within {c.timeout_s} s from {c.file} "
+                    "(OpenNI2's player hands out no frames for a stream recorded without a "
+                    "cropping property, e.g. the Dummy device's)"
+                )
+            raise FrameTimeoutError(f"{self} sent no {kind} frame within {c.timeout_s} s")
+        got = self._grab(kind, ready)
+        if c.file:
+            index = got[1]
+            if index <= self._last_index[kind] or index > self._frames_in_file[kind]:
+                self._ended = True  # the player wrapped around: every frame was read
+                raise self._end_error()
+            self._last_index[kind] = index
+        return got
 
     def _grab(self, kind: str, stream: Any) -> tuple[np.ndarray, int, int]:
         """(pixels copied out of the frame, frame index, timestamp in us)."""

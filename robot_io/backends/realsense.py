@@ -43,7 +43,7 @@ from typing import Any
 import numpy as np
 
 from robot_io.devices import Camera
-from robot_io.errors import ConnectionLostError, RobotIOError
+from robot_io.errors import ConnectionLostError, FrameTimeoutError, RobotIOError
 from robot_io.types import Intrinsics, RGBDFrame
 
 _POLL_MS = 100  # playback: how long one wait lasts before checking whether the file ended
@@ -345,7 +345,7 @@ class RealSenseCamera(Camera):
         if self._playback is None:
             ok, fs = self._pipeline.try_wait_for_frames(int(c.timeout_s * 1000))
             if not ok:
-                raise ConnectionLostError(
+                raise FrameTimeoutError(
                     f"{self} sent no frameset within {c.timeout_s} s; check the USB 3 connection"
                 )
             return fs

@@ -59,6 +59,7 @@ RECEIVE_VARIABLES = [
     "timestamp",
     "actual_q",
     "actual_TCP_pose",
+    "actual_TCP_speed",
     "robot_mode",
     "safety_mode",
     "runtime_state",
@@ -429,6 +430,17 @@ class URArm(Arm):
         """(6,) actual joint angles in radians."""
         self._check_link("joints")
         return np.asarray(self._recv.getActualQ(), dtype=np.float64)
+
+    def tool_speed(self) -> float:
+        """Linear speed of the TCP in m/s, from the controller's actual_TCP_speed."""
+        self._check_link("tool_speed")
+        return float(np.linalg.norm(np.asarray(self._recv.getActualTCPSpeed())[:3]))
+
+    @property
+    def is_protective_stopped(self) -> bool:
+        """Whether the latest RTDE sample reports a protective or emergency stop."""
+        self._check_link("is_protective_stopped")
+        return bool(self._recv.isProtectiveStopped() or self._recv.isEmergencyStopped())
 
     # ---- checks --------------------------------------------------------------------------
 

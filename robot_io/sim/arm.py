@@ -131,6 +131,11 @@ class SimArm(Arm):
         """(4, 4) T_world_tool as reported: forward kinematics of the joints."""
         return self.kinematics.fk(self._q)
 
+    def tool_speed(self) -> float:
+        """0.0: a simulated move is over (instantly, or after its real-time sleep) when
+        move_to returns."""
+        return 0.0
+
     def true_tool_pose(self) -> np.ndarray:
         """(4, 4) T_world_tool where the flange really is (reported pose @ this move's error)."""
         return self.tool_pose() @ self._error
@@ -201,10 +206,12 @@ class SimArm(Arm):
         """Move to the configured home joints."""
         return self.move_joints(np.array(self.config.home_joints))
 
+    sleep = staticmethod(time.sleep)  # how realtime waits out a motion (a test may swap it)
+
     def _execute(self, q: np.ndarray) -> float:
         seconds = self.motion_time(q)
         if self.config.realtime and seconds > 0:
-            time.sleep(seconds)
+            self.sleep(seconds)
         self._q = np.array(q, dtype=np.float64)
         self._error = self._draw_error()
         self.last_motion_time = seconds

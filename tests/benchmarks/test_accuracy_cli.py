@@ -44,5 +44,6 @@ def test_bench_speed_tiny():
     r = json.loads(result.stdout)
     assert r["frames"] == 6 and r["width"] == 640 and r["height"] == 480
     assert r["whole_ms"] > r["stages_ms"]["read"] > 0
-    assert r["reference_ms"] > r["whole_ms"]  # the straightforward method is slower
+    # the straightforward method costs more CPU (compared in CPU time, not wall clock)
+    assert r["reference_cpu_ms"] > r["whole_cpu_ms"] > 0
     assert set(r["targets"]) == {"whole >= 40 fps per core", "whole >= 8x reference"}

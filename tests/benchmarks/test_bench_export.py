@@ -43,9 +43,11 @@ def test_bench_export_json_small():
             assert 0 <= v["export_mb"] < 100
     assert set(result["target"]) >= {"hdf5_fps", "met_by_export_fps", "met_by_writer_fps"}
     # The png layout copies the session's PNGs; the array layout decodes and LZF-compresses
-    # them (~10x slower on real frames: a factor 2 survives a busy machine) into larger shards.
+    # them (~10x the CPU time on real frames) into larger shards. Compared per CPU second:
+    # wall-clock rates of two runs minutes apart on a shared machine are not comparable.
     png, array = result["formats"]["hdf5"], result["formats"]["hdf5 array"]
-    assert png["fps"] > 2 * array["fps"] and png["write_fps"] > 2 * array["write_fps"]
+    assert png["cpu_fps"] > 2 * array["cpu_fps"]
+    assert png["write_cpu_fps"] > 2 * array["write_cpu_fps"]
     assert png["bytes_per_frame"] < 0.9 * array["bytes_per_frame"]
     assert set(result["memory"]) >= {"hdf5", "webdataset"}
 

@@ -484,8 +484,13 @@ def load_in_chromium(
                 "scale": 1,
             },
         )
-        time.sleep(0.2)
-        cdp.send("Runtime.evaluate", expression="1")  # drain late console events
+        # Drain late console events: let the page run a frame and its due timers, then read
+        # everything it reported before answering (CDP sends events in order).
+        cdp.send(
+            "Runtime.evaluate",
+            awaitPromise=True,
+            expression="new Promise(r => requestAnimationFrame(() => setTimeout(r, 0)))",
+        )
         png = base64.b64decode(shot["data"])
         (workdir / "screenshot.png").write_bytes(png)
         rgb = cv2.cvtColor(

@@ -148,14 +148,47 @@ def test_dummy_device_streams(openni2):
         info = cam.info()
         assert info["uri"] == "Dummy" and info["registration"] == "none"
         frames = [cam.read() for _ in range(5)]
-    ts = [f.timestamp for f in frames]
-    assert all(b > a for a, b in zip(ts, ts[1:], strict=False)), ts
-    assert 0.02 < (ts[-1] - ts[0]) / 4 < 0.05  # ~30 fps
+    ts = np.array([f.timestamp for f in frames])
+    assert np.all(np.diff(ts) > 0), ts
+    # the Dummy driver stamps frame k at k / 30 fps in ms steps: whole frame periods apart
+    periods = np.diff(ts) / 0.033
+    np.testing.assert_allclose(periods, np.round(periods), atol=1e-6)
+    # its depth and color streams run a frame apart; read() pairs equal timestamps
+    assert all(f.depth_timestamp == f.timestamp for f in frames)
     for f in frames:
         assert f.color.shape == (240, 320, 3) and f.depth.shape == (240, 320)
         assert f.depth.min() >= 0.0 and f.depth.max() <= 65.535
         assert f.depth.max() > 0  # Dummy draws a depth pattern
     assert not cam.is_connected
+
+
+def test_depth_and_color_are_paired_by_timestamp(openni2, tmp_path):
+    """A recording whose color stream lost frame 2 and whose depth stream lost frame 4:
+    every pair read has equal stamps, the frames without a partner are dropped."""
+    n, h, w = 6, 24, 32
+    rng = np.random.default_rng(3)
+    depth = rng.integers(300, 3000, (n, h, w), dtype=np.uint16)
+    color = rng.integers(0, 256, (n, h, w, 3), dtype=np.uint8)
+    ts = [(k + 1) * 33_333 for k in range(n)]
+    keep_d = [k for k in range(n) if k != 4]
+    keep_c = [k for k in range(n) if k != 2]
+    path = write_oni(
+        tmp_path / "gaps.oni",
+        [
+            OniStreamData("depth", depth[keep_d], timestamps_us=[ts[k] for k in keep_d]),
+            OniStreamData("color", color[keep_c], timestamps_us=[ts[k] for k in keep_c]),
+        ],
+    )
+    with make_camera("openni2", {"file": str(path)}) as cam:
+        frames = _read_until_end(cam)
+        dropped = dict(cam.unpaired_dropped)
+    paired = [0, 1, 3, 5]  # frames present in both streams
+    assert [round(f.timestamp * 1e6) for f in frames] == [ts[k] for k in paired]
+    assert all(f.depth_timestamp == f.timestamp for f in frames)
+    for f, k in zip(frames, paired, strict=True):
+        np.testing.assert_array_equal(f.color, color[k])
+        np.testing.assert_array_equal(f.depth, depth[k].astype(np.float32) * np.float32(0.001))
+    assert dropped == {"depth": 1, "color": 1}
 
 
 def test_dummy_without_field_of_view_asks_for_intrinsics(openni2):
@@ -226,7 +259,7 @@ def test_layout_matches_openni2s_own_recorder(openni2, tmp_path):
     rec.close()
     depth_s.stop()
     color_s.stop()
-    time.sleep(0.2)
+    time.sleep(0.2)  # not a wait for a state: the Dummy driver needs it between stop and close
     depth_s.close()
     color_s.close()
     dev.close()

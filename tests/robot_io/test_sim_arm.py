@@ -4,7 +4,6 @@ repeatability statistics, the factory."""
 from __future__ import annotations
 
 import math
-import time
 
 import numpy as np
 import pytest
@@ -187,15 +186,18 @@ def test_slow_joint_limits_dominate_motion_time():
 
 
 def test_realtime_sleeps_for_the_motion_time():
+    slept: list[float] = []
     arm = SimArm(SimArmConfig(realtime=True))
-    with arm:
+    arm.sleep = slept.append  # a fake clock: record the wait instead of waiting
+    fast = SimArm()
+    fast.sleep = slept.append
+    with arm, fast:
         T = arm.tool_pose()
         T[2, 3] -= 0.01
-        start = time.perf_counter()
         t = arm.move_to(T)
-        elapsed = time.perf_counter() - start
-    assert 0.05 < t < 0.5
-    assert elapsed >= t
+        assert slept == [t] and 0.05 < t < 0.5  # one wait, exactly the motion time
+        fast.move_to(T)
+    assert slept == [t]  # without realtime nothing waits
 
 
 def _pose_errors(arm: SimArm, n: int) -> tuple[np.ndarray, np.ndarray]:

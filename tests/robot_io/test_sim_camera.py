@@ -386,7 +386,10 @@ def test_device_contract():
 def test_bench_sim_reports_per_stage_cost():
     result = bench_sim_frames(frames=3)
     assert (result["width"], result["height"]) == (640, 480)
+    assert result["frames"] == 3 and result["reference_all_triangles"]["frames"] == 3
     ms = result["ms_per_frame"]
     assert set(ms) == {"render", "sensor", "total"}
-    assert 0 < ms["sensor"] < ms["total"] < 500
-    assert ms["total"] == pytest.approx(ms["render"] + ms["sensor"], rel=0.3)
+    # each frame's total is its render + sensor time, so the medians are ordered (how fast
+    # is for `robolabel bench sim` to print; a loaded machine must not fail this test)
+    assert 0 < ms["render"] <= ms["total"] and 0 < ms["sensor"] <= ms["total"]
+    assert 0 < result["raycast_ms"] <= ms["render"]  # the first-surface search is in render

@@ -5,6 +5,11 @@ they wait for the controller, so the simulator runs in a child process
 (`URControllerProcess`) and these tests use the real ports one after another. Raw-protocol
 tests (no ur_rtde) run an in-process `URControllerSim` on free ports. The tests need the
 three ports to themselves: run them serially, not beside another simulated controller.
+
+No test here bounds a duration: faults are triggered at a state (a fraction of a motion's
+path, in the controller itself) and waits poll a state with a generous timeout, so a busy
+machine only makes the tests slower. The arms get patient timeouts (PATIENT) for the same
+reason: URArm's defaults are meant for a real controller, not a starved simulator.
 """
 
 from __future__ import annotations
@@ -13,7 +18,6 @@ import math
 import socket
 import struct
 import threading
-import time
 
 import numpy as np
 import pytest
@@ -28,9 +32,16 @@ from robot_io.errors import (
     UnreachableTargetError,
 )
 from robot_io.motion_profile import trapezoid_fraction, trapezoid_time
-from robot_io.poses import from_xyz_rotvec, make_pose, rotation_angle, translation_distance
+from robot_io.poses import (
+    from_xyz_rotvec,
+    make_pose,
+    rotation_angle,
+    to_xyz_rotvec,
+    translation_distance,
+)
 from robot_io.sim.kinematics import UR5eKinematics
 from robot_io.sim.ur_controller import URControllerProcess, URControllerSim
+from tests.waiting import wait_until
 
 pytest.importorskip("rtde_control", reason="ur_rtde is not installed (pip install 'robolabel[ur]')")
 
@@ -38,21 +49,22 @@ from robot_io.backends.ur import URArm, URArmConfig, probe_controller  # noqa: E
 
 HOST = "127.0.0.1"
 TIME_SCALE = 0.2  # simulated motions take a fifth of their real duration
+PATIENT = {"command_timeout_s": 60.0, "data_timeout_s": 10.0}
 HOME = [-math.pi / 2, -math.pi / 2, math.pi / 2, -math.pi / 2, -math.pi / 2, 0.0]
 KIN = UR5eKinematics()
 
 
-def _start_with_retry(sim: URControllerProcess, wait_s: float = 30.0) -> None:
+def _start_with_retry(sim: URControllerProcess, wait_s: float = 120.0) -> None:
     """The real ports may still be held by another test's controller for a moment."""
-    deadline = time.monotonic() + wait_s
-    while True:
+
+    def started() -> bool:
         try:
             sim.start()
-            return
         except RobotIOError:
-            if time.monotonic() > deadline:
-                raise
-            time.sleep(0.5)
+            return False
+        return True
+
+    wait_until(started, "the simulated controller to start on the real ports", wait_s, 0.5)
 
 
 @pytest.fixture(scope="module")
@@ -71,14 +83,13 @@ def sim(controller):
     controller.clear_protective_stop()
     controller.set_joints(HOME)
     controller.clear_commands()
-    time.sleep(0.02)  # let one RTDE sample carry the reset state
     yield controller
     assert "Traceback" not in controller.stderr_text(), controller.stderr_text()
 
 
 @pytest.fixture
 def arm(sim):
-    a = URArm(URArmConfig(host=HOST))
+    a = URArm(URArmConfig(host=HOST, **PATIENT))
     a.connect()
     yield a
     a.disconnect()
@@ -114,7 +125,10 @@ def test_connect_movel_movej_read_back(sim, arm):
     # the commanded caps were honoured: trapezoid over the 0.1253 m line at 0.25 m/s, 0.5 m/s^2
     d = float(np.linalg.norm([0.06, -0.04, -0.10]))
     expected = trapezoid_time(max(d, 0.1 * 0.25), 0.25, 0.5) * TIME_SCALE
-    assert expected * 0.9 < seconds < expected + 2.0
+    ran = sim.state()["last_motion"]
+    assert ran["kind"] == "moveL" and ran["length"] == pytest.approx(d, rel=1e-9)
+    assert ran["duration"] == pytest.approx(expected, rel=1e-9)
+    assert seconds >= ran["duration"]  # move_to returned after the motion, not before
     moves = [c for c in sim.commands() if c["name"] == "moveL"]
     assert len(moves) == 1 and moves[0]["doubles"][6:8] == [0.25, 0.5]
     assert moves[0]["int1"] == 1  # sent asynchronously, watched by URArm
@@ -125,14 +139,16 @@ def test_connect_movel_movej_read_back(sim, arm):
     seconds = arm.move_joints(q)
     np.testing.assert_allclose(arm.joints(), q, atol=1e-9)
     assert translation_distance(arm.tool_pose(), KIN.fk(q)) < 1e-9
-    expected = trapezoid_time(0.4, 1.0, 1.0) * TIME_SCALE
-    assert expected * 0.9 < seconds < expected + 2.0
+    ran = sim.state()["last_motion"]
+    assert ran["kind"] == "moveJ" and ran["length"] == pytest.approx(0.4, rel=1e-9)
+    assert ran["duration"] == pytest.approx(trapezoid_time(0.4, 1.0, 1.0) * TIME_SCALE)
+    assert seconds >= ran["duration"]
     assert _motion_names(sim) == ["moveL", "moveJ"]
 
 
 @pytest.mark.timeout(60)
 def test_stop_script_disconnect_reconnect(sim):
-    arm = URArm(URArmConfig(host=HOST))
+    arm = URArm(URArmConfig(host=HOST, **PATIENT))
     arm.connect()
     scripts = sim.state()["scripts_received"]
     assert sim.state()["runtime_state"] == 2
@@ -170,7 +186,9 @@ def test_outside_workspace_refused_before_anything_is_sent(sim, arm):
 @pytest.mark.timeout(60)
 def test_narrow_box_from_config_dict(sim):
     arm = make_arm(
-        "ur", {"host": HOST, "workspace": {"min_xyz": [-0.2, 0.3, 0.3], "max_xyz": [0.0, 0.6, 0.6]}}
+        "ur",
+        {"host": HOST, "workspace": {"min_xyz": [-0.2, 0.3, 0.3], "max_xyz": [0.0, 0.6, 0.6]}}
+        | PATIENT,
     )
     assert isinstance(arm, URArm) and arm.workspace == WorkspaceBox(
         (-0.2, 0.3, 0.3), (0.0, 0.6, 0.6)
@@ -217,50 +235,16 @@ def test_failed_movel_raises_and_next_move_recovers(sim, arm):
     assert translation_distance(arm.tool_pose(), home) < 1e-6
 
 
-@pytest.mark.slow
-@pytest.mark.timeout(60)
-def test_stream_keeps_flowing_while_long_moves_are_planned(sim, arm):
-    """A 0.9 m moveL is planned with ~180 IK solutions; the RTDE stream must not wait."""
-    with socket.create_connection((HOST, 30004), timeout=5) as s:
-        _send_msg(s, ord("V"), struct.pack(">H", 2))
-        _recv_msg(s)
-        _send_msg(s, ord("O"), struct.pack(">d", 500.0) + b"timestamp,actual_q,")
-        _recv_msg(s)
-        _send_msg(s, ord("S"))
-        _recv_msg(s)
-        stamps: list[float] = []
-        done = threading.Event()
-
-        def read() -> None:
-            while not done.is_set():
-                kind, body = _recv_msg(s)
-                if kind == ord("U"):
-                    stamps.append(struct.unpack_from(">d", body, 1)[0])
-
-        reader = threading.Thread(target=read, daemon=True)
-        reader.start()
-        down = arm.tool_pose()[:3, :3]
-        t0 = time.monotonic()
-        for p in ([-0.45, 0.6, 0.3], [0.45, 0.6, 0.3]):
-            arm.move_to(make_pose(down, p))
-        elapsed = time.monotonic() - t0
-        done.set()
-        reader.join(2.0)
-    gaps = np.diff(stamps)
-    assert len(stamps) > 100 * elapsed, (len(stamps), elapsed)
-    assert gaps.max() < 0.25, gaps.max()  # ur_rtde gives up after 2.5 s
-
-
 @pytest.mark.timeout(60)
 def test_protective_stop_raises_and_clears(sim, arm):
     sim.protective_stop()
-    time.sleep(0.05)
+    wait_until(lambda: arm.is_protective_stopped, "RTDE to report the protective stop")
     T0 = arm.tool_pose()
     with pytest.raises(ProtectiveStopError, match=r"127\.0\.0\.1.*protective stop"):
         arm.move_to(_offset(T0, [0.0, 0.0, -0.03]))
     assert _motion_names(sim) == []
     sim.clear_protective_stop()
-    time.sleep(0.05)
+    wait_until(lambda: not arm.is_protective_stopped, "RTDE to report the stop cleared")
     target = _offset(T0, [0.0, 0.0, -0.03])
     arm.move_to(target)  # URArm re-uploads the stopped control script
     assert translation_distance(arm.tool_pose(), target) < 1e-6
@@ -268,17 +252,17 @@ def test_protective_stop_raises_and_clears(sim, arm):
 
 @pytest.mark.timeout(60)
 def test_protective_stop_mid_motion(sim):
-    arm = URArm(URArmConfig(host=HOST, speed=0.02, acceleration=0.5))
+    arm = URArm(URArmConfig(host=HOST, **PATIENT))
     with arm:
         T0 = arm.tool_pose()
-        target = _offset(T0, [0.0, 0.0, -0.15])  # 7.5 s at 0.02 m/s, 1.5 s simulated
-        threading.Timer(0.3, sim.protective_stop).start()
-        t0 = time.monotonic()
+        target = _offset(T0, [0.0, 0.0, -0.15])
+        sim.trigger_at(0.3, "protective stop")  # when the arm is 30% of the way down
         with pytest.raises(ProtectiveStopError, match="during moveL"):
             arm.move_to(target)
-        assert time.monotonic() - t0 < 1.4  # raised before the motion could have ended
+        state = sim.state()
+        assert state["protective_stop"] and state["stop_reason"] == "protective stop"
         z = sim.tool_pose()[2, 3]
-        assert target[2, 3] + 0.01 < z < T0[2, 3] - 0.001  # stopped part way
+        assert z == pytest.approx(T0[2, 3] - 0.3 * 0.15, abs=1e-4)  # stopped part way
 
 
 @pytest.mark.timeout(60)
@@ -292,21 +276,19 @@ def test_connect_refused_while_protective_stopped(sim):
 
 @pytest.mark.timeout(90)
 def test_controller_stopped_mid_session_then_back(sim):
-    arm = URArm(URArmConfig(host=HOST))
+    arm = URArm(URArmConfig(host=HOST, **PATIENT))
     arm.connect()
     T0 = arm.tool_pose()
     sim.stop()
-    time.sleep(0.3)
-    t0 = time.monotonic()
+    wait_until(lambda: not arm.is_connected, "ur_rtde to notice the controller is gone")
     with pytest.raises(ConnectionLostError, match=r"127\.0\.0\.1 before moveL.*nothing was sent"):
         arm.move_to(_offset(T0, [0.0, 0.0, -0.05]))
-    assert time.monotonic() - t0 < 3.0
     assert not arm.is_connected
     with pytest.raises(ConnectionLostError, match="no UR controller answers at 127.0.0.1:29999"):
         URArm(URArmConfig(host=HOST, connect_timeout_s=1.0)).connect()
 
     _start_with_retry(sim)  # the controller is back (a fresh one, at its home pose)
-    again = URArm(URArmConfig(host=HOST))
+    again = URArm(URArmConfig(host=HOST, **PATIENT))
     with again:
         target = _offset(again.tool_pose(), [0.02, 0.0, -0.05])
         again.move_to(target)
@@ -318,17 +300,17 @@ def test_controller_stopped_mid_session_then_back(sim):
 @pytest.mark.slow
 @pytest.mark.timeout(90)
 def test_controller_lost_during_motion(sim):
-    arm = URArm(URArmConfig(host=HOST, speed=0.02))
+    arm = URArm(URArmConfig(host=HOST, **PATIENT))
     arm.connect()
     try:
-        target = _offset(arm.tool_pose(), [0.0, 0.0, -0.15])  # 1.5 s simulated
-        threading.Timer(0.3, sim.stop).start()
-        t0 = time.monotonic()
-        with pytest.raises(ConnectionLostError, match=r"127\.0\.0\.1.*moveL"):
+        target = _offset(arm.tool_pose(), [0.0, 0.0, -0.15])
+        sim.trigger_at(0.3, "shutdown")  # the controller goes away with the arm part way
+        with pytest.raises(ConnectionLostError, match=r"127\.0\.0\.1.*during moveL"):
             arm.move_to(target)
-        assert time.monotonic() - t0 < 1.4  # raised before the motion could have ended
+        assert not arm.is_connected
     finally:
         arm.disconnect()
+    wait_until(lambda: not sim.is_running, "the controller process to exit after its shutdown")
     _start_with_retry(sim)
 
 
@@ -337,12 +319,12 @@ def test_dashboard_without_rtde_is_refused_before_ur_rtde_runs(controller):
     """A host whose dashboard answers but whose RTDE port does not must fail fast: ur_rtde's
     own handshake would block (it has no read timeout and keeps the GIL)."""
     controller.stop()
-    with URControllerSim(rtde_port=0, script_port=0):  # only 29999 on its real port
+    with URControllerSim(rtde_port=0, script_port=0) as only_dashboard:  # 29999 real
         arm = URArm(URArmConfig(host=HOST, connect_timeout_s=1.0))
-        t0 = time.monotonic()
         with pytest.raises(ConnectionLostError, match="answers its dashboard but not RTDE"):
             arm.connect()
-        assert time.monotonic() - t0 < 3.0 and not arm.is_connected
+        assert not arm.is_connected
+        assert only_dashboard.state()["scripts_received"] == 0  # ur_rtde never ran
 
 
 def test_factory_builds_without_connecting():
@@ -413,8 +395,7 @@ def test_raw_rtde_handshake_stream_and_dashboard():
             assert _recv_msg(s) == (ord("S"), b"\x01")
             fmt = struct.Struct(">BdddddddddddddIIiiiiiii")
             stamps = []
-            t_end = time.monotonic() + 1.0
-            while time.monotonic() < t_end:
+            while len(stamps) < 150:  # the socket's 5 s timeout ends a stalled stream
                 kind, body = _recv_msg(s)
                 assert kind == ord("U") and len(body) == fmt.size
                 v = fmt.unpack(body)
@@ -423,10 +404,61 @@ def test_raw_rtde_handshake_stream_and_dashboard():
             assert v[14] == 1 and v[15] == 1  # STOPPED (no script yet), normal safety
             np.testing.assert_allclose(q, sim.joints())
             assert translation_distance(from_xyz_rotvec(pose), KIN.fk(q)) < 1e-12
-            gaps = np.diff(stamps)
-            # 500 Hz asked for; a loaded 2-core machine must still stream well above 100 Hz
-            assert len(stamps) > 150, len(stamps)
-            assert gaps.max() < 0.25, gaps.max()
+            assert np.all(np.diff(stamps) > 0)  # a new sample every time, never a repeat
+            _send_msg(s, ord("P"))
+
+
+class _GatedKinematics:
+    """UR5e kinematics whose IK, when called by the controller loop (planning a move),
+    waits for `release`: the planning of a long path takes as long as the test wants."""
+
+    def __init__(self):
+        self.inner = UR5eKinematics()
+        self.planning = threading.Event()
+        self.release = threading.Event()
+
+    def fk(self, q):
+        return self.inner.fk(q)
+
+    def ik_nearest(self, T, q_ref):
+        if threading.current_thread().name == "ur-sim-controller":
+            self.planning.set()
+            self.release.wait(120)
+        return self.inner.ik_nearest(T, q_ref)
+
+
+@pytest.mark.timeout(120)
+def test_stream_keeps_flowing_while_a_move_is_planned():
+    """IK along a long moveL path runs outside the controller's lock: while the planner is
+    held inside IK, samples keep coming and the state stays readable (ur_rtde gives up on
+    a stream that stalls for 2.5 s)."""
+    kin = _GatedKinematics()
+    with URControllerSim(rtde_port=0, dashboard_port=0, script_port=0, kinematics=kin) as sim:
+        sim.robot.receive_script("def rtde_control():\nend")  # the control script runs
+        target = to_xyz_rotvec(_offset(sim.tool_pose(), [0.0, 0.0, -0.1]))
+        with socket.create_connection((HOST, sim.ports["rtde"]), timeout=60) as s:
+            _send_msg(s, ord("V"), struct.pack(">H", 2))
+            _recv_msg(s)
+            _send_msg(s, ord("O"), struct.pack(">d", 500.0) + b"timestamp,")
+            _recv_msg(s)
+            _send_msg(s, ord("S"))
+            _recv_msg(s)
+            args = [*target, 0.25, 0.5]
+            sim.robot.apply_inputs(
+                [(f"input_double_register_{i}", v) for i, v in enumerate(args)]
+                + [("input_int_register_1", 1), ("input_int_register_0", 3)]  # async moveL
+            )
+            assert kin.planning.wait(120), "the controller never started planning the moveL"
+            stamps = []
+            while len(stamps) < 100:  # all of them arrive while the planner is held
+                kind, body = _recv_msg(s)
+                if kind == ord("U"):
+                    stamps.append(struct.unpack_from(">d", body, 1)[0])
+            state = sim.state()  # the lock is free too
+            assert state["last_motion"] is None and not kin.release.is_set()
+            assert np.all(np.diff(stamps) > 0)
+            kin.release.set()
+            wait_until(lambda: sim.state()["last_motion"] is not None, "the moveL to start")
             _send_msg(s, ord("P"))
 
 

@@ -52,10 +52,14 @@ class Motion:
         """(6,) joints at time `now` and whether the motion is over."""
         if self.duration <= 0.0 or now >= self.t0 + self.duration:
             return self.q_samples[-1].copy(), True
-        x = self.fraction_at(now) * (len(self.q_samples) - 1)
+        return self.joints_at_fraction(self.fraction_at(now)), False
+
+    def joints_at_fraction(self, s: float) -> np.ndarray:
+        """(6,) joints at path fraction s (0..1), interpolated between the samples."""
+        x = min(max(s, 0.0), 1.0) * (len(self.q_samples) - 1)
         i = min(int(x), len(self.q_samples) - 2)
         w = x - i
-        return (1.0 - w) * self.q_samples[i] + w * self.q_samples[i + 1], False
+        return (1.0 - w) * self.q_samples[i] + w * self.q_samples[i + 1]
 
     def describe(self) -> dict[str, float | str]:
         """JSON-able kind, path length, caps and duration (for the simulator's state)."""

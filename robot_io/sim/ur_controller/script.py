@@ -340,9 +340,16 @@ class ControlScript:
             self._process(cmd)
 
     def _fire_trigger(self) -> None:
-        assert self._trigger is not None
-        _, action = self._trigger
+        """Stop the motion exactly at the trigger's path fraction (however late this cycle
+        runs on a busy machine), then protective-stop or shut the controller down."""
+        assert self._trigger is not None and self._motion is not None
+        fraction, action = self._trigger
         self._trigger = None
+        self._q = self._motion.joints_at_fraction(fraction)
+        self._motion = None
+        self._qd[:] = 0.0
+        self._tcp_speed[:] = 0.0
+        self._update_pose()
         if action == "protective stop":
             self.protective_stop()
             return
