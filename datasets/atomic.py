@@ -1,14 +1,20 @@
 """Crash-safe file writes and checked image reads.
 
 Every file is written to a temporary name in the same folder, fsync'd and renamed, so a
-crash leaves whole files or none.
+crash leaves whole files or none. A full disk (ENOSPC, or a quota: EDQUOT) removes the
+temporary file and raises DiskFullError naming the file: nothing partial is kept, and the
+writer can go on once there is space. `simulate_disk_full` makes the same happen on
+purpose (the simulator's fault injection and tests).
 """
 
 from __future__ import annotations
 
+import contextlib
+import errno
 import hashlib
 import json
 import os
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -18,16 +24,81 @@ import numpy as np
 from datasets.errors import SessionError
 
 
+class DiskFullError(SessionError):
+    """No space left for a file; nothing partial was kept."""
+
+
+_DISK_FULL_ERRNOS = (errno.ENOSPC, errno.EDQUOT)
+_disk_room: list[int] = []  # bytes the simulated disk still takes, while simulate_disk_full
+
+
+@contextlib.contextmanager
+def simulate_disk_full(after_bytes: int = 0) -> Iterator[None]:
+    """Within the block, the writes of this module fail with ENOSPC once `after_bytes`
+    more bytes were written (the bytes that fit are written first, as on a real disk)."""
+    _disk_room.append(int(after_bytes))
+    try:
+        yield
+    finally:
+        _disk_room.pop()
+
+
+def _write(f: Any, data: bytes) -> None:
+    """Write all of `data` to an unbuffered file (a raw write may take only part of it)."""
+    view = memoryview(data)
+    while view:
+        n = len(view)
+        if _disk_room:
+            if _disk_room[-1] == 0:
+                raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+            n = min(n, _disk_room[-1])
+        written = f.write(view[:n])
+        if _disk_room:
+            _disk_room[-1] -= written
+        view = view[written:]
+
+
+def _disk_full(path: Path, nbytes: int, e: OSError) -> DiskFullError:
+    return DiskFullError(
+        f"disk full writing {path} ({nbytes} bytes: {e.strerror or e}); nothing partial was "
+        "kept. Free some space, then continue (`robolabel collect --resume SESSION` for a "
+        "collection)"
+    )
+
+
 def atomic_write_bytes(path: Path, data: bytes) -> None:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "wb", buffering=0) as f:  # unbuffered: close() has nothing left to fail
+            _write(f, data)
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except OSError as e:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        if e.errno in _DISK_FULL_ERRNOS:
+            raise _disk_full(path, len(data), e) from None
+        raise
     _fsync_dir(path.parent)
+
+
+def append_durable(path: Path, data: bytes) -> None:
+    """Append `data` (e.g. one journal line) and fsync it; on a full disk the file is cut
+    back to its old length, so it never ends in a partial line, and DiskFullError raised."""
+    path = Path(path)
+    with open(path, "ab", buffering=0) as f:
+        start = f.seek(0, os.SEEK_END)
+        try:
+            _write(f, data)
+            os.fsync(f.fileno())
+        except OSError as e:
+            if e.errno not in _DISK_FULL_ERRNOS:
+                raise
+            with contextlib.suppress(OSError):
+                f.truncate(start)
+            raise _disk_full(path, len(data), e) from None
 
 
 def _fsync_dir(folder: Path) -> None:

@@ -1,20 +1,31 @@
 """The session archive: a folder a person can read with an image viewer.
 
-    session.json     schema, workcell, camera (K, depth_scale), T_tool_camera, grid, objects
-    journal.jsonl    append-only, one line per finished capture; the journal is the truth
-    background/view-00/{color,depth}.png
+    session.json     schema, workcell, camera (K, depth_scale, settings), T_tool_camera,
+                     grid, objects, the collect config
+    journal.jsonl    append-only, one line per finished capture (with its capture checks),
+                     plus event lines; the journal is the truth
+    background/view-00/{color,depth}.png          the background pass
+    background-002/view-00/{color,depth}.png      a background re-capture (drift check)
     rounds/round-000/round.json   rounds/round-000/view-00/{color,depth}.png
     labels/<run>/...              written by the labeler, one folder per run
-    gt/round-000/view-00/mask.png simulator sessions only
+    gt/round-000/view-00/mask.png simulator sessions only (gt/faults.jsonl: injected faults)
 
 A capture exists when its journal line exists. Files are written atomically before their
 journal line, so a crash leaves at worst an orphan file that the resumed session rewrites.
+
+Background passes: `background` is the first, taken before any object round;
+`background-NNN` re-captures some views after NNN object rounds (before round NNN), to
+check that the workcell did not move (collector/drift.py journals a "drift" event for it).
+
+Event lines carry "event" instead of "pass"/"files": "skip" (a view the operator skipped,
+with the reason; it counts as done), "drift" (a background re-capture compared with the
+first pass, and the rounds it marks), "fault" (a camera reconnect, a protective stop, a
+disk-full stop, ... and what was done about it).
 """
 
 from __future__ import annotations
 
 import json
-import os
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -24,6 +35,7 @@ from typing import Any
 import numpy as np
 
 from datasets.atomic import (
+    append_durable,
     atomic_write_json,
     decode_png,
     depth_to_png16,
@@ -45,6 +57,25 @@ def round_pass(index: int) -> str:
     return f"round-{index:03d}"
 
 
+def background_pass(rounds_done: int) -> str:
+    """Pass name of the background pass taken after `rounds_done` object rounds:
+    "background" for 0 (the first pass), else e.g. "background-002"."""
+    return BACKGROUND if rounds_done == 0 else f"{BACKGROUND}-{rounds_done:03d}"
+
+
+def is_background_pass(pass_name: str) -> bool:
+    return pass_name == BACKGROUND or (
+        pass_name.startswith(BACKGROUND + "-") and pass_name[len(BACKGROUND) + 1 :].isdigit()
+    )
+
+
+def background_position(pass_name: str) -> int:
+    """How many object rounds came before a background pass (0 for the first pass)."""
+    if not is_background_pass(pass_name):
+        raise SessionError(f"expected a background pass name, got {pass_name!r}")
+    return 0 if pass_name == BACKGROUND else int(pass_name[len(BACKGROUND) + 1 :])
+
+
 def round_index(pass_name: str) -> int:
     if not pass_name.startswith("round-"):
         raise SessionError(f"expected a pass named round-NNN, got {pass_name!r}")
@@ -56,9 +87,10 @@ def view_dir(view: int) -> str:
 
 
 def capture_dir(pass_name: str, view: int) -> str:
-    """Relative folder of a capture: background/view-00 or rounds/round-000/view-00."""
-    if pass_name == BACKGROUND:
-        return f"{BACKGROUND}/{view_dir(view)}"
+    """Relative folder of a capture: background/view-00, background-002/view-00 or
+    rounds/round-000/view-00."""
+    if is_background_pass(pass_name):
+        return f"{pass_name}/{view_dir(view)}"
     return f"rounds/{pass_name}/{view_dir(view)}"
 
 
@@ -81,7 +113,8 @@ class Capture:
 
     @property
     def is_background(self) -> bool:
-        return self.pass_name == BACKGROUND
+        """Whether this is a capture of a background pass (the first or a re-capture)."""
+        return is_background_pass(self.pass_name)
 
     def to_json(self) -> dict[str, Any]:
         d = {
@@ -118,10 +151,17 @@ class Capture:
 class Session:
     """Read and write one session archive. Use Session.create() or Session.open()."""
 
-    def __init__(self, path: Path, meta: dict[str, Any], captures: dict[tuple[str, int], Capture]):
+    def __init__(
+        self,
+        path: Path,
+        meta: dict[str, Any],
+        captures: dict[tuple[str, int], Capture],
+        events: list[dict[str, Any]] | None = None,
+    ):
         self.path = Path(path)
         self.meta = meta
         self._captures = captures
+        self._events = list(events or [])
 
     # ---- opening -------------------------------------------------------------------------
 
@@ -161,7 +201,7 @@ class Session:
             raise SessionError(
                 f"{meta_path}: expected schema {SCHEMA!r}, got {meta.get('schema')!r}"
             )
-        return cls(path, meta, _replay_journal(path / "journal.jsonl", repair))
+        return cls(path, meta, *_replay_journal(path / "journal.jsonl", repair))
 
     @staticmethod
     def is_session(path: Path) -> bool:
@@ -217,14 +257,77 @@ class Session:
     def round_passes(self) -> list[str]:
         return sorted({c.pass_name for c in self.object_captures()})
 
+    def background_passes(self) -> list[str]:
+        """Background passes with captures, in the order they were taken."""
+        names = {c.pass_name for c in self._captures.values() if c.is_background}
+        return sorted(names, key=background_position)
+
+    def drift_marked_rounds(self) -> dict[str, str]:
+        """Round pass -> the background re-capture whose drift check marked it (the workcell
+        had moved beyond the bound by then)."""
+        marked: dict[str, str] = {}
+        for e in self.events("drift"):
+            for r in e.get("marked_rounds", []):
+                marked.setdefault(r, e["pass"])
+        return marked
+
+    def background_for(self, round_name: str, view: int) -> Capture | None:
+        """The background capture to label `view` of `round_name` against: the nearest
+        background pass that saw the workcell where the round saw it, and has this view.
+
+        A round marked by a drift check (the workcell had moved by the time of a background
+        re-capture taken after it) uses the first background pass after it; any other round
+        the last one before it (the first pass unless a re-capture came between). None
+        when no background pass has the view."""
+        position = round_index(round_name)  # round r sits between passes r and r + 1
+        have = [p for p in self.background_passes() if self.has(p, view)]
+        if not have:
+            return None
+        before = [p for p in have if background_position(p) <= position]
+        after = [p for p in have if background_position(p) > position]
+        if round_name in self.drift_marked_rounds() and after:
+            return self.get(after[0], view)
+        return self.get((before or after)[-1 if before else 0], view)
+
+    # ---- events --------------------------------------------------------------------------
+
+    def events(self, kind: str | None = None) -> list[dict[str, Any]]:
+        """Journaled event lines (skip, drift, fault, ...), in journal order."""
+        return [e for e in self._events if kind in (None, e.get("event"))]
+
+    def append_event(self, kind: str, **fields: Any) -> dict[str, Any]:
+        """Journal one event line {"event": kind, "time": ..., **fields}."""
+        event = {"event": kind, "time": time.time(), **fields}
+        line = (json.dumps(event, separators=(",", ":")) + "\n").encode()
+        append_durable(self.path / "journal.jsonl", line)
+        self._events.append(event)
+        return event
+
+    def skipped(self, pass_name: str, view: int) -> bool:
+        """Whether the operator skipped this view of this pass (a journaled "skip")."""
+        return any(
+            e.get("pass") == pass_name and e.get("view") == view for e in self.events("skip")
+        )
+
     def write_capture(
-        self, pass_name: str, view: int, frame: RGBDFrame, T_world_tool: np.ndarray | None
+        self,
+        pass_name: str,
+        view: int,
+        frame: RGBDFrame,
+        T_world_tool: np.ndarray | None,
+        extra: dict[str, Any] | None = None,
+        before_journal: Any = None,
     ) -> Capture:
-        """Write color, depth (and simulator ground truth), then append the journal line."""
+        """Write color, depth (and simulator ground truth), then append the journal line.
+
+        extra: more JSON-able fields for the line (the collector's capture checks).
+        before_journal: called with no argument after the files, before the line (the
+        simulator's fault injection kills the process there)."""
         if self.has(pass_name, view):
             raise SessionError(f"{self.path}: {pass_name} {view_dir(view)} is already captured")
         if frame.T_world_camera is None:
             raise SessionError("a capture needs T_world_camera; compose it from the arm pose")
+        extra = dict(extra or {})
         rel = capture_dir(pass_name, view)
         files = {"color": f"{rel}/color.png", "depth": f"{rel}/depth.png"}
         sha = {
@@ -245,18 +348,17 @@ class Session:
             T_world_tool=None if T_world_tool is None else np.asarray(T_world_tool, np.float64),
             T_world_camera=np.asarray(frame.T_world_camera, np.float64),
             time=time.time(),
-            extra={"timestamp": frame.timestamp},
+            extra={"timestamp": frame.timestamp, **extra},
         )
+        if before_journal is not None:
+            before_journal()
         self._append_journal(capture)
         self._captures[capture.key] = capture
         return capture
 
     def _append_journal(self, capture: Capture) -> None:
         line = (json.dumps(capture.to_json(), separators=(",", ":")) + "\n").encode()
-        with open(self.path / "journal.jsonl", "ab") as f:
-            f.write(line)
-            f.flush()
-            os.fsync(f.fileno())
+        append_durable(self.path / "journal.jsonl", line)
 
     def write_round(self, pass_name: str, objects: list[dict[str, Any]], note: str = "") -> None:
         """rounds/round-NNN/round.json: which objects were placed (and, in sim, where)."""
@@ -332,20 +434,27 @@ class Session:
         return self.labels_root() / run / capture.pass_name / view_dir(capture.view)
 
 
-def _replay_journal(path: Path, repair: bool) -> dict[tuple[str, int], Capture]:
-    """Replay journal.jsonl. A torn last line (a crash mid-append) is cut off; any other
-    unreadable line is an error naming it."""
+def _replay_journal(
+    path: Path, repair: bool
+) -> tuple[dict[tuple[str, int], Capture], list[dict[str, Any]]]:
+    """Replay journal.jsonl into captures and event lines. A torn last line (a crash
+    mid-append) is cut off; any other unreadable line is an error naming it."""
     if not path.is_file():
         raise SessionError(f"{path}: journal is missing")
     data = path.read_bytes()
     captures: dict[tuple[str, int], Capture] = {}
+    events: list[dict[str, Any]] = []
     lines = data.split(b"\n")
     torn_tail = lines[-1]  # b"" when the file ends with a newline
     for number, raw in enumerate(lines[:-1], start=1):
         if not raw.strip():
             continue
         try:
-            capture = Capture.from_json(json.loads(raw))
+            record = json.loads(raw)
+            if isinstance(record, dict) and "event" in record:
+                events.append(record)
+                continue
+            capture = Capture.from_json(record)
         except (ValueError, KeyError, TypeError) as e:
             raise SessionError(f"{path} line {number}: not a valid capture record ({e})") from None
         if capture.key in captures:
@@ -358,7 +467,7 @@ def _replay_journal(path: Path, repair: bool) -> dict[tuple[str, int], Capture]:
         # append starts on a clean line; the capture is redone on resume.
         with open(path, "r+b") as f:
             f.truncate(len(data) - len(torn_tail))
-    return captures
+    return captures, events
 
 
 def iter_sessions(paths: list[Path]) -> Iterator[Path]:

@@ -26,7 +26,7 @@ import numpy as np
 
 from datasets.atomic import atomic_write_json, write_png
 from datasets.errors import SessionError
-from datasets.session import BACKGROUND, Capture, Session
+from datasets.session import Capture, Session
 from labeler.background import BackgroundModel, load_background_model
 from labeler.config import LABELER_VERSION, LabelerConfig, config_hash
 from labeler.errors import LabelError
@@ -90,8 +90,8 @@ def start_run(
 def input_hashes(session: Session, capture: Capture, model: BackgroundModel) -> dict[str, str]:
     """sha256 of every input of a label, from the journal (no re-hashing of images)."""
     inputs = {"color": capture.sha256.get("color", ""), "depth": capture.sha256.get("depth", "")}
-    if session.has(BACKGROUND, capture.view):
-        bg = session.background(capture.view)
+    bg = session.background_for(capture.pass_name, capture.view)
+    if bg is not None:
         inputs["background_color"] = bg.sha256.get("color", "")
         inputs["background_depth"] = bg.sha256.get("depth", "")
     inputs["background_model"] = model.sha256
@@ -182,15 +182,15 @@ def label_capture(
     model: BackgroundModel,
     config: LabelerConfig,
     run_dir: Path,
-    backgrounds: dict[int, Any] | None = None,
+    backgrounds: dict[tuple[str, int], Any] | None = None,
     on_label: Callable[[Capture, Any, Label], None] | None = None,
 ) -> CaptureResult:
     """Label one object capture into the run unless its label is already current.
 
     Unreadable capture files are reported (bad_input) and get no label, so a fixed file is
     labeled by the next run; every other problem is a rejected label with its reason.
-    backgrounds: a dict the caller keeps across captures, view -> decoded background frame
-    (each background frame is then decoded once per session, not once per round).
+    backgrounds: a dict the caller keeps across captures, (background pass, view) ->
+    decoded background frame (each is then decoded once per session, not once per round).
     on_label(capture, frame, label): called after a label is written (overlays)."""
     t0 = time.perf_counter()
     result = CaptureResult(capture.pass_name, capture.view)
@@ -209,16 +209,17 @@ def label_capture(
         result.bad_input = str(e)
         return result
     background = None
-    if backgrounds is not None and capture.view in backgrounds:
-        background = backgrounds[capture.view]
-    elif session.has(BACKGROUND, capture.view):
+    bg = session.background_for(capture.pass_name, capture.view)  # nearest background pass
+    if bg is not None and backgrounds is not None and bg.key in backgrounds:
+        background = backgrounds[bg.key]
+    elif bg is not None:
         try:
-            background = session.read_frame(session.background(capture.view))
+            background = session.read_frame(bg)
         except SessionError as e:
             result.bad_input = str(e)
             return result
         if backgrounds is not None:
-            backgrounds[capture.view] = background
+            backgrounds[bg.key] = background
     if background is None and config.require_background_frame:
         label = Label(
             None, None, False, 0.0, f"no background frame of view-{capture.view:02d} in the session"
@@ -287,7 +288,7 @@ def label_session(
     model = load_background_model(session, config)
     run_dir = start_run(session, run, config, model, new=True)
     summary = RunSummary(session.path, run, run_dir)
-    backgrounds: dict[int, Any] = {}
+    backgrounds: dict[tuple[str, int], Any] = {}
     sheets = OverlaySheets(run_dir / OVERLAYS) if overlays else None
     for i, capture in enumerate(captures, start=1):
         result = label_capture(
