@@ -15,8 +15,12 @@ app = typer.Typer()
 console = Console()
 
 
-def _ask(message: str) -> None:
-    typer.prompt(message, default="", show_default=False, prompt_suffix=" ")
+def _ask(message: str) -> str:
+    return typer.prompt(message, default="", show_default=False, prompt_suffix=" ")
+
+
+def _say(message: str) -> None:
+    console.print(message, markup=False, highlight=False)
 
 
 def _split(value: str | None) -> list[str]:
@@ -67,10 +71,28 @@ def collect_cmd(
     config: Annotated[
         Path | None, typer.Option(help="TOML file with [collect], [robot.*], [camera.*].")
     ] = None,
+    inject: Annotated[
+        str | None,
+        typer.Option(
+            help="Simulator faults: KIND=RATE per camera read (drop, stall, blur, black, "
+            "nodepth), KIND@N at capture N (those, and disconnect, estop, enospc, kill, "
+            "pause), shift@R=METERS (the workcell slides from round R). "
+            "E.g. drop=0.05,stall=0.02,blur=0.02,disconnect@40,enospc@60,estop@80"
+        ),
+    ] = None,
+    drift_every: Annotated[
+        int | None,
+        typer.Option(help="Re-capture background views after every N rounds (0: only at the end)."),
+    ] = None,
 ) -> None:
     """Collect a session: background pass over the grid, then one pass per object round.
 
     Without --auto-place you are prompted to empty the workcell and to place each object.
+    Every frame is checked (valid depth, exposure, blur, freshness, color/depth pairing,
+    arm at rest) before it is journaled and re-captured when a check fails; a few
+    background views are captured again at the end (and with --drift-every N after every N
+    rounds) to measure whether the workcell moved. A camera that drops out is reconnected;
+    Ctrl-C stops after the current capture.
     Example (no hardware): robolabel collect --objects crayola_box,envelope --auto-place --out s1
     """
     from collector.runner import collect
@@ -79,8 +101,9 @@ def collect_cmd(
     if resume is not None:
         robot_options = {"host": robot_host} if robot_host else {}
         session = resume_session(
-            resume, ask=_ask, progress=RichProgress(console), robot_options=robot_options
-        )
+            resume, ask=_ask, progress=RichProgress(console), robot_options=robot_options,
+            say=_say,
+        )  # fmt: skip
         console.print(
             f"[green]session complete:[/] {session.path} ({len(session.captures())} captures)"
         )
@@ -103,12 +126,16 @@ def collect_cmd(
     if objects is not None:
         cfg.objects = _split(objects)
     cfg.auto_place = cfg.auto_place or auto_place
+    if inject is not None:
+        cfg.inject = inject
+    if drift_every is not None:
+        cfg.drift.every_rounds = drift_every
     if robot_host:
         cfg.robot_options["host"] = robot_host
     for key, value in {"file": camera_file, "serial": serial, "uri": uri}.items():
         if value is not None:
             cfg.camera_options[key] = str(value)
-    session = collect(cfg, out, ask=_ask, progress=RichProgress(console))
+    session = collect(cfg, out, ask=_ask, progress=RichProgress(console), say=_say)
     console.print(
         f"[green]session complete:[/] {session.path} ({len(session.captures())} captures)"
     )

@@ -1,7 +1,9 @@
-"""The collection config: which devices, which workcell and grid, which objects and rounds.
+"""The collection config: which devices, which workcell and grid, which objects and rounds,
+and how the session copes with a real day: capture checks, drift checks, device faults.
 
-Loaded from a TOML file's `[collect]`, `[robot.<type>]` and `[camera.<type>]` sections
-(`robolabel config show` prints them all with their defaults), then overridden by flags.
+Loaded from a TOML file's `[collect]` (with `[collect.checks]`, `[collect.drift]`,
+`[collect.faults]`), `[robot.<type>]` and `[camera.<type>]` sections (`robolabel config
+show` prints them all with their defaults), then overridden by flags.
 """
 
 from __future__ import annotations
@@ -12,12 +14,20 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from collector.checks import CheckConfig
+from collector.drift import DriftConfig
+from collector.faults import FaultConfig
 from datasets.errors import SessionError
+
+_NESTED = {"checks": CheckConfig, "drift": DriftConfig, "faults": FaultConfig}
 
 
 @dataclass
 class CollectConfig:
-    """One collection session. Rounds are per object: objects x rounds object rounds."""
+    """One collection session. Rounds are per object: objects x rounds object rounds.
+
+    inject: simulator fault injection, e.g. "drop=0.05,disconnect@40,enospc@60" (see
+    `robolabel collect --help`; empty = none)."""
 
     robot: str = "sim"
     camera: str = "sim"
@@ -30,6 +40,10 @@ class CollectConfig:
     seed: int = 0
     robot_options: dict[str, Any] = field(default_factory=dict)
     camera_options: dict[str, Any] = field(default_factory=dict)
+    checks: CheckConfig = field(default_factory=CheckConfig)
+    drift: DriftConfig = field(default_factory=DriftConfig)
+    faults: FaultConfig = field(default_factory=FaultConfig)
+    inject: str = ""
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -40,6 +54,10 @@ class CollectConfig:
         unknown = sorted(set(d) - known)
         if unknown:
             raise SessionError(f"unknown [collect] key(s) {unknown}; known: {sorted(known)}")
+        d = dict(d)
+        for key, kind in _NESTED.items():
+            if isinstance(d.get(key), dict):
+                d[key] = kind.from_dict(d[key])
         return cls(**d)
 
     def round_objects(self) -> list[str]:

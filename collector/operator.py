@@ -1,7 +1,9 @@
-"""The operator: who empties the workcell and places objects between passes.
+"""The operator: who empties the workcell, places objects, and decides when something fails.
 
 `PromptOperator` asks a person (through an `ask` callable the CLI provides, so this module
-never touches the terminal itself); `SimAutoPlacer` lets the simulator place the object.
+never touches the terminal itself); `SimAutoPlacer` lets the simulator place the object and
+answers the questions a person would (it skips a view that keeps failing its checks, and
+clears a simulated protective stop).
 """
 
 from __future__ import annotations
@@ -12,11 +14,15 @@ from typing import Any, Protocol
 import numpy as np
 
 from datasets.errors import SessionError
+from datasets.session import BACKGROUND
+
+# What the operator can answer when a capture keeps failing or the arm stopped itself.
+SKIP, RETRY, STOP = "skip", "retry", "stop"
 
 
 class Operator(Protocol):
-    def prepare_background(self, resuming: bool) -> None:
-        """Make sure the workcell is empty."""
+    def prepare_background(self, resuming: bool, pass_name: str = BACKGROUND) -> None:
+        """Make sure the workcell is empty (for the background pass or a re-capture)."""
 
     def prepare_round(
         self, pass_name: str, objects: list[str], previous: list[dict[str, Any]] | None
@@ -24,15 +30,35 @@ class Operator(Protocol):
         """Place `objects` (or confirm the `previous` placement is untouched when resuming)
         and return one JSON-able record per object, k-th record = mask value k."""
 
+    def choose(self, problem: str, choices: tuple[str, ...]) -> str:
+        """One of `choices` (SKIP, RETRY, STOP) after telling the operator `problem`."""
+
+    def protective_stop(self, problem: str, arm: Any) -> str:
+        """The arm stopped itself: RETRY once it is cleared, or STOP."""
+
+    def say(self, message: str) -> None:
+        """Tell the operator something that needs no answer (a drift figure)."""
+
+
+def _menu(choices: tuple[str, ...]) -> str:
+    return ", ".join(f"[{c[0]}]{c[1:]}" for c in choices)
+
 
 class PromptOperator:
-    """Tells a person what to do and waits for them to confirm."""
+    """Tells a person what to do and waits for them to confirm or choose."""
 
-    def __init__(self, ask: Callable[[str], None]):
+    def __init__(self, ask: Callable[[str], str | None], say: Callable[[str], None] = print):
         self.ask = ask
+        self._say = say
 
-    def prepare_background(self, resuming: bool) -> None:
-        self.ask("Empty the workcell for the background pass, then press Enter")
+    def prepare_background(self, resuming: bool, pass_name: str = BACKGROUND) -> None:
+        if pass_name == BACKGROUND:
+            self.ask("Empty the workcell for the background pass, then press Enter")
+        else:
+            self.ask(
+                f"{pass_name}: take every object out (the workcell empty, as in the background "
+                "pass) to check that it did not move, then press Enter"
+            )
 
     def prepare_round(self, pass_name, objects, previous):
         if previous is not None:
@@ -44,15 +70,32 @@ class PromptOperator:
         self.ask(f"{pass_name}: place {', '.join(objects)} in the workcell, then press Enter")
         return [{"name": name} for name in objects]
 
+    def choose(self, problem: str, choices: tuple[str, ...]) -> str:
+        while True:
+            answer = (self.ask(f"{problem}. {_menu(choices)}?") or "").strip().lower()
+            for c in choices:
+                if answer in (c, c[0]):
+                    return c
+
+    def protective_stop(self, problem: str, arm: Any) -> str:
+        return self.choose(f"{problem}; clear it on the pendant first", (RETRY, STOP))
+
+    def say(self, message: str) -> None:
+        self._say(message)
+
 
 class SimAutoPlacer:
-    """Places objects in the simulator's world at random resting poses (seeded per round)."""
+    """Places objects in the simulator's world at random resting poses (seeded per round),
+    and plays the person at the rig: skips a view that keeps failing, clears a simulated
+    protective stop and retries."""
 
-    def __init__(self, world: Any, seed: int = 0):
+    def __init__(self, world: Any, seed: int = 0, say: Callable[[str], None] | None = None):
         self.world = world
         self.seed = seed
+        self._say = say
+        self.answers: list[tuple[str, str]] = []  # (problem, answer), for tests
 
-    def prepare_background(self, resuming: bool) -> None:
+    def prepare_background(self, resuming: bool, pass_name: str = BACKGROUND) -> None:
         self.world.clear()
         self.world.begin_pass("background")
 
@@ -65,14 +108,38 @@ class SimAutoPlacer:
         rng = np.random.default_rng([self.seed, index])
         return self.world.place(objects, rng=rng)
 
+    def choose(self, problem: str, choices: tuple[str, ...]) -> str:
+        answer = SKIP if SKIP in choices else choices[-1]
+        self.answers.append((problem, answer))
+        return answer
 
-def make_operator(auto_place: bool, camera: Any, seed: int, ask: Callable[[str], None]) -> Operator:
+    def protective_stop(self, problem: str, arm: Any) -> str:
+        clear = getattr(arm, "clear_protective_stop", None)
+        if not callable(clear):
+            self.answers.append((problem, STOP))
+            return STOP
+        clear()
+        self.answers.append((problem, RETRY))
+        return RETRY
+
+    def say(self, message: str) -> None:
+        if self._say is not None:
+            self._say(message)
+
+
+def make_operator(
+    auto_place: bool,
+    camera: Any,
+    seed: int,
+    ask: Callable[[str], str | None],
+    say: Callable[[str], None] | None = None,
+) -> Operator:
     if not auto_place:
-        return PromptOperator(ask)
+        return PromptOperator(ask, say or (lambda message: None))
     world = getattr(camera, "world", None)
     if world is None:
         raise SessionError(
             "--auto-place needs the simulated camera (it places objects in the simulator's "
             f"world); the {type(camera).__name__} cannot place objects, so drop --auto-place"
         )
-    return SimAutoPlacer(world, seed)
+    return SimAutoPlacer(world, seed, say)

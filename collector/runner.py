@@ -1,14 +1,17 @@
-"""The session runner: background pass over the grid, then one pass per object round.
+"""The session runner: background pass over the grid, then one pass per object round, with
+background re-captures between rounds and at the end (the drift checks).
 
 The plan is fixed when the session starts and stored in session.json, so a resumed
 session (`Session.open(..., repair=True)`) replays the journal and continues at the first
-missing (pass, view), never repeating or losing a capture. Every viewpoint is checked
-reachable and inside the workspace box before the first motion.
+missing (pass, view), never repeating or losing a capture; a view the operator skipped
+counts as done. Every viewpoint is checked reachable and inside the workspace box before
+the first motion. Each capture is taken by collector/capture.py (checks, re-captures,
+device faults); a resumed session first sets the camera settings recorded in session.json
+again, and refuses to go on when the camera cannot take them.
 """
 
 from __future__ import annotations
 
-import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -18,34 +21,46 @@ import numpy as np
 
 from calibration.grids import ViewpointGrid, check_grid, make_grid
 from calibration.hand_eye import default_T_tool_camera
+from collector.capture import CaptureLoop
 from collector.config import CollectConfig
+from collector.drift import DriftConfig, check_drift, describe
+from collector.faults import Recovery
+from collector.interrupt import CollectionInterrupted, InterruptGuard
 from collector.operator import Operator, make_operator
 from collector.progress import NoProgress
+from datasets.atomic import DiskFullError
 from datasets.errors import SessionError
-from datasets.session import BACKGROUND, Session, round_pass
+from datasets.session import BACKGROUND, Session, background_pass, is_background_pass, round_pass
 from robot_io.devices import Arm, Camera, make_arm, make_camera
 from robot_io.errors import RobotIOError
-from robot_io.poses import invert
 from robot_io.types import WorkcellSpec
 
 
 @dataclass
 class Plan:
-    """Passes in order, each with the objects placed during it."""
+    """Passes in order, each with the objects placed during it and the views it takes."""
 
-    passes: list[tuple[str, list[str]]]
+    passes: list[tuple[str, list[str], list[int]]]
     views: list[int]
 
     @classmethod
     def from_config(cls, cfg: CollectConfig, grid: ViewpointGrid) -> Plan:
-        passes = [(BACKGROUND, [])] + [
-            (round_pass(i), [name]) for i, name in enumerate(cfg.round_objects())
-        ]
-        return cls(passes, [vp.id for vp in grid.viewpoints])
+        views = [vp.id for vp in grid.viewpoints]
+        rounds = cfg.round_objects()
+        again = cfg.drift.recapture_after(len(rounds))
+        drift_views = cfg.drift.pick_views(views) if again else []
+        passes: list[tuple[str, list[str], list[int]]] = [(BACKGROUND, [], views)]
+        for i, name in enumerate(rounds):
+            if i in again:
+                passes.append((background_pass(i), [], drift_views))
+            passes.append((round_pass(i), [name], views))
+        if len(rounds) in again:
+            passes.append((background_pass(len(rounds)), [], drift_views))
+        return cls(passes, views)
 
     @property
     def total(self) -> int:
-        return len(self.passes) * len(self.views)
+        return sum(len(v) for _, _, v in self.passes)
 
 
 def validate_objects(cfg: CollectConfig) -> None:
@@ -71,7 +86,12 @@ def _build_devices(cfg: CollectConfig, workcell: WorkcellSpec) -> tuple[Arm, Cam
     arm_options = dict(cfg.robot_options)
     if cfg.robot == "sim":
         arm_options.setdefault("seed", cfg.seed)
-    return make_arm(cfg.robot, arm_options), make_camera(cfg.camera, camera_options)
+    arm, camera = make_arm(cfg.robot, arm_options), make_camera(cfg.camera, camera_options)
+    if cfg.inject:
+        from collector.inject import wrap_devices
+
+        arm, camera = wrap_devices(cfg.inject, arm, camera, cfg.seed)
+    return arm, camera
 
 
 def _workcell(cfg: CollectConfig) -> WorkcellSpec:
@@ -93,6 +113,7 @@ class SessionRunner:
         grid: ViewpointGrid,
         plan: Plan,
         progress: NoProgress | None = None,
+        config: CollectConfig | None = None,
     ):
         self.session = session
         self.arm = arm
@@ -101,30 +122,55 @@ class SessionRunner:
         self.grid = grid
         self.plan = plan
         self.progress = progress or NoProgress()
+        self.config = config or CollectConfig()
         self.T_tool_camera = session.T_tool_camera
         self.viewpoints = {vp.id: vp.T_world_camera for vp in grid.viewpoints}
+        self.guard = InterruptGuard()
+        self.injector = None
+        if self.config.inject:
+            from collector.inject import Injector
+
+            self.injector = Injector(session, arm, camera, self.config.seed)
+        recovery = Recovery(session, arm, camera, operator, self.T_tool_camera, self.config.faults)
+        self.loop = CaptureLoop(
+            session, arm, recovery, operator, self.config.checks, self.injector,
+            interrupted=lambda: self.guard.requested,
+        )  # fmt: skip
+
+    def _done(self, pass_name: str, view: int) -> bool:
+        return self.session.has(pass_name, view) or self.session.skipped(pass_name, view)
 
     def run(self) -> Session:
         check_grid(self.grid, self.arm, self.T_tool_camera)
-        done = sum(self.session.has(p, v) for p, _ in self.plan.passes for v in self.plan.views)
+        done = sum(self._done(p, v) for p, _, views in self.plan.passes for v in views)
         self.progress.start(self.plan.total, done)
         try:
-            for pass_name, objects in self.plan.passes:
-                missing = [v for v in self.plan.views if not self.session.has(pass_name, v)]
-                if not missing:
-                    continue
-                resuming = len(missing) < len(self.plan.views)
-                self._prepare(pass_name, objects, resuming)
-                self.progress.pass_started(pass_name, objects)
-                for view in missing:
-                    self._capture(pass_name, view)
+            for pass_name, objects, views in self.plan.passes:
+                missing = [v for v in views if not self._done(pass_name, v)]
+                if missing:
+                    self._prepare(pass_name, objects, len(missing) < len(views))
+                    if self.injector is not None:
+                        self.injector.pass_started(pass_name)
+                    self.progress.pass_started(pass_name, objects)
+                    for view in missing:
+                        self._capture(pass_name, view)
+                if pass_name != BACKGROUND and is_background_pass(pass_name):
+                    self._check_drift(pass_name)
         finally:
             self.progress.stop()
         return self.session
 
+    def _check_drift(self, pass_name: str) -> None:
+        """Journal the drift of a finished background re-capture (once; also on resume)."""
+        if any(e.get("pass") == pass_name for e in self.session.events("drift")):
+            return
+        if not self.session.captures(pass_name):
+            return  # every view skipped
+        self.operator.say(describe(check_drift(self.session, pass_name, self.config.drift)))
+
     def _prepare(self, pass_name: str, objects: list[str], resuming: bool) -> None:
-        if pass_name == BACKGROUND:
-            self.operator.prepare_background(resuming)
+        if is_background_pass(pass_name):
+            self.operator.prepare_background(resuming, pass_name)
             return
         previous = None
         if (self.session.path / "rounds" / pass_name / "round.json").is_file():
@@ -134,22 +180,25 @@ class SessionRunner:
             self.session.write_round(pass_name, records)
 
     def _capture(self, pass_name: str, view: int) -> None:
-        target = self.viewpoints[view] @ invert(self.T_tool_camera)
+        where = f"{pass_name} view-{view:02d}"
+        resume = f"continue with `robolabel collect --resume {self.session.path}`"
         try:
-            t0 = time.perf_counter()
-            robot_s = self.arm.move_to(target)
-            t1 = time.perf_counter()
-            frame = self.camera.read()
-            T_world_tool = self.arm.tool_pose()
+            with self.guard.capture():
+                capture = self.loop.take(pass_name, view, self.viewpoints[view], self.T_tool_camera)
+        except DiskFullError as e:
+            raise DiskFullError(f"{where}: {e}; captures so far are saved, {resume}") from None
         except RobotIOError as e:
-            raise RobotIOError(
-                f"{pass_name} view-{view:02d}: {e}. Captures so far are saved; continue with "
-                f"`robolabel collect --resume {self.session.path}`"
-            ) from e
-        frame.T_world_camera = T_world_tool @ self.T_tool_camera
-        self.session.write_capture(pass_name, view, frame, T_world_tool)
-        capture_s = time.perf_counter() - t1
-        self.progress.captured(pass_name, view, robot_s if robot_s else t1 - t0, capture_s)
+            if "--resume" in str(e):
+                raise
+            raise RobotIOError(f"{where}: {e}. Captures so far are saved; {resume}") from e
+        self.progress.captured(pass_name, view, self.loop.robot_s, self.loop.capture_s)
+        if capture is None:
+            self.operator.say(f"{where} skipped (journaled)")
+        if self.guard.requested:
+            raise CollectionInterrupted(
+                f"stopped by Ctrl-C after {where} ({len(self.session.captures())} captures "
+                f"journaled, each whole); {resume}"
+            )
 
 
 def _session_meta(cfg: CollectConfig, workcell: WorkcellSpec, camera: Camera, grid, T_tool_camera):
@@ -164,6 +213,7 @@ def _session_meta(cfg: CollectConfig, workcell: WorkcellSpec, camera: Camera, gr
             "height": K.height,
             "K": K.K.tolist(),
             "dist": list(K.dist),
+            "settings": camera.read_settings(),
         },
         "T_tool_camera": np.asarray(T_tool_camera).tolist(),
         "grid": grid.to_dict(),
@@ -176,30 +226,45 @@ def _session_meta(cfg: CollectConfig, workcell: WorkcellSpec, camera: Camera, gr
 def collect(
     cfg: CollectConfig,
     out: Path,
-    ask: Callable[[str], None] = lambda message: None,
+    ask: Callable[[str], str | None] = lambda message: None,
     progress: NoProgress | None = None,
+    say: Callable[[str], None] | None = None,
 ) -> Session:
     """Start a new session in `out` and run it to the end."""
     validate_objects(cfg)
     workcell = _workcell(cfg)
     grid = make_grid(workcell, cfg.grid)
     T_tool_camera = default_T_tool_camera()
+    plan = Plan.from_config(cfg, grid)  # refuses bad drift views before anything moves
     arm, camera = _build_devices(cfg, workcell)
     with arm, camera:
         camera.follow(arm, T_tool_camera)
         check_grid(grid, arm, T_tool_camera)  # refuse before creating anything
-        operator = make_operator(cfg.auto_place, camera, cfg.seed, ask)
+        operator = make_operator(cfg.auto_place, camera, cfg.seed, ask, say)
         session = Session.create(out, _session_meta(cfg, workcell, camera, grid, T_tool_camera))
-        return SessionRunner(
-            session, arm, camera, operator, grid, Plan.from_config(cfg, grid), progress
-        ).run()
+        return SessionRunner(session, arm, camera, operator, grid, plan, progress, cfg).run()
+
+
+def apply_recorded_settings(session: Session, camera: Camera) -> None:
+    """Set the camera settings of session.json again; SessionError with the reason when
+    the camera cannot (frames taken under other settings would not match the first run's)."""
+    recorded = session.meta.get("camera", {}).get("settings") or {}
+    try:
+        camera.apply_settings(recorded)
+    except RobotIOError as e:
+        raise SessionError(
+            f"{session.path}: cannot resume with the camera settings recorded in "
+            f"session.json ({e}); resume with the camera that started the session, or start "
+            "a new session"
+        ) from None
 
 
 def resume(
     path: Path,
-    ask: Callable[[str], None] = lambda message: None,
+    ask: Callable[[str], str | None] = lambda message: None,
     progress: NoProgress | None = None,
     robot_options: dict[str, Any] | None = None,
+    say: Callable[[str], None] | None = None,
 ) -> Session:
     """Continue an interrupted session at its first missing capture."""
     session = Session.open(path, repair=True)
@@ -208,16 +273,18 @@ def resume(
             f"{path}: session.json has no [collect] record; it was not collected by robolabel"
         )
     cfg = CollectConfig.from_dict(session.meta["collect"])
+    if "drift" not in session.meta["collect"]:  # collected before drift checks: same plan
+        cfg.drift = DriftConfig(at_end=False)
     cfg.robot_options.update(robot_options or {})  # e.g. the controller's new address
     workcell = WorkcellSpec.from_dict(session.meta["workcell"])
     grid = ViewpointGrid.from_dict(session.meta["grid"])
     arm, camera = _build_devices(cfg, workcell)
     with arm, camera:
+        apply_recorded_settings(session, camera)
         camera.follow(arm, session.T_tool_camera)
-        operator = make_operator(cfg.auto_place, camera, cfg.seed, ask)
-        return SessionRunner(
-            session, arm, camera, operator, grid, Plan.from_config(cfg, grid), progress
-        ).run()
+        operator = make_operator(cfg.auto_place, camera, cfg.seed, ask, say)
+        plan = Plan.from_config(cfg, grid)
+        return SessionRunner(session, arm, camera, operator, grid, plan, progress, cfg).run()
 
 
 def collect_sim_session(

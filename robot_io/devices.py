@@ -98,6 +98,12 @@ class Arm(Device):
     def check_reachable(self, T_world_tool: np.ndarray, what: str = "target") -> None:
         """Raise OutsideWorkspaceError / UnreachableTargetError without moving."""
 
+    @property
+    def settle_s(self) -> float:
+        """Seconds the arm needs to come to rest after move_to returns (a frame taken
+        sooner may be blurred); the collector waits this long before a capture."""
+        return 0.0
+
     def tool_speed(self) -> float | None:
         """Linear tool speed in m/s as the arm reports it, or None when it reports none
         (the collector then only waits its settle time before a capture)."""
@@ -120,6 +126,12 @@ class Camera(Device):
     def info(self) -> dict[str, str]:
         """Model and serial for the session record."""
         return {"model": type(self).__name__, "serial": ""}
+
+    @property
+    def live(self) -> bool:
+        """Whether frames are taken now, their timestamps running with real time (False
+        for a recording played back: its timestamps are the recording's)."""
+        return True
 
     def read_settings(self) -> dict[str, Any]:
         """The image settings in force (exposure, gain, white balance, laser power, depth

@@ -379,6 +379,10 @@ class OpenNI2Camera(Camera):
         self._require_connected()
         return self._depth_unit
 
+    @property
+    def live(self) -> bool:
+        return not self.config.file
+
     def info(self) -> dict[str, str]:
         out = {"model": self._info.get("model", "OpenNI2"), "serial": self._info.get("serial", "")}
         if self.config.file:

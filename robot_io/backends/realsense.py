@@ -325,6 +325,10 @@ class RealSenseCamera(Camera):
         self._require_connected()
         return self._depth_scale
 
+    @property
+    def live(self) -> bool:
+        return not self.config.file
+
     def info(self) -> dict[str, str]:
         out = (
             dict(self._info) if self._info else {"model": "RealSense", "serial": self.config.serial}

@@ -94,6 +94,8 @@ class URArmConfig:
     moveJ) must end to the target.
     check_ik: ask the controller's own inverse kinematics in check_reachable and move_to
     (PolyScope >= 5.10 or >= 3.15; on older controllers only the box is checked).
+    settle_s: how long the arm swings after a move is reported done, before a camera on
+    the tool sees a still image.
     """
 
     host: str = "127.0.0.1"
@@ -110,6 +112,7 @@ class URArmConfig:
     arrival_tolerance_m: float = 0.002
     arrival_tolerance_rad: float = 0.002
     check_ik: bool = True
+    settle_s: float = 0.25
 
     def __post_init__(self) -> None:
         if isinstance(self.workspace, dict):  # from a TOML/JSON config
@@ -430,6 +433,10 @@ class URArm(Arm):
         """(6,) actual joint angles in radians."""
         self._check_link("joints")
         return np.asarray(self._recv.getActualQ(), dtype=np.float64)
+
+    @property
+    def settle_s(self) -> float:
+        return self.config.settle_s
 
     def tool_speed(self) -> float:
         """Linear speed of the TCP in m/s, from the controller's actual_TCP_speed."""

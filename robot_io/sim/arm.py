@@ -35,7 +35,9 @@ class SimArmConfig:
     +-0.03 mm. The orientation repeatability is repeatability_m / rotation_lever_m radians
     (3 sigma per axis): a point rotation_lever_m in front of the flange moves about as much
     from the rotation error as from the translation error. Raising repeatability_m (e.g. to
-    simulate a worn arm or a bad hand-eye) scales both.
+    simulate a worn arm or a bad hand-eye) scales both. realtime: move_to sleeps for the
+    motion time. settle_s: what the arm reports as its settle time after a move (0: the
+    simulated arm stops dead).
     """
 
     workspace: WorkspaceBox = field(default_factory=WorkspaceBox)
@@ -47,6 +49,7 @@ class SimArmConfig:
     rotation_lever_m: float = 0.3
     seed: int = 0
     realtime: bool = False
+    settle_s: float = 0.0
     home_joints: tuple[float, ...] = DEFAULT_HOME_JOINTS
     joint_limit: float = UR5E_JOINT_LIMIT  # +- on every joint
 
@@ -130,6 +133,10 @@ class SimArm(Arm):
     def tool_pose(self) -> np.ndarray:
         """(4, 4) T_world_tool as reported: forward kinematics of the joints."""
         return self.kinematics.fk(self._q)
+
+    @property
+    def settle_s(self) -> float:
+        return self.config.settle_s
 
     def tool_speed(self) -> float:
         """0.0: a simulated move is over (instantly, or after its real-time sleep) when

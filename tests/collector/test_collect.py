@@ -7,7 +7,6 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -15,8 +14,9 @@ from typer.testing import CliRunner
 
 from collector.runner import collect_sim_session
 from datasets.atomic import sha256_file
-from datasets.session import BACKGROUND, Session
+from datasets.session import BACKGROUND, Session, capture_dir
 from robolabel import app
+from tests.waiting import wait_until
 
 runner = CliRunner()
 
@@ -28,8 +28,14 @@ def two_objects() -> list[str]:
 
 
 def journal_keys(path: Path) -> list[tuple[str, int]]:
-    lines = (path / "journal.jsonl").read_text().splitlines()
-    return [(json.loads(line)["pass"], json.loads(line)["view"]) for line in lines if line.strip()]
+    """(pass, view) of every capture line, in journal order (event lines left out)."""
+    rows = [json.loads(line) for line in (path / "journal.jsonl").read_text().splitlines() if line]
+    return [(r["pass"], r["view"]) for r in rows if "event" not in r]
+
+
+def fault_log(path: Path) -> list[dict]:
+    p = path / "gt" / "faults.jsonl"
+    return [json.loads(line) for line in p.read_text().splitlines()] if p.is_file() else []
 
 
 def assert_archive_intact(path: Path) -> None:
@@ -49,6 +55,14 @@ def test_sim_session_two_objects_fifteen_views(tmp_path):
     assert len(s.captures(BACKGROUND)) == 15
     assert s.round_passes() == ["round-000", "round-001"]
     assert len(s.object_captures()) == 30
+    # three views of the empty workcell again at the end: no drift in a still simulator
+    assert s.background_passes() == [BACKGROUND, "background-002"]
+    assert [c.view for c in s.captures("background-002")] == [0, 7, 14]
+    (drift,) = s.events("drift")
+    assert drift["pass"] == "background-002" and not drift["beyond"]
+    assert drift["drift_m"] < 0.002 and drift["marked_rounds"] == []
+    for cap in s.captures():  # every frame's checks are in its line; none failed here
+        assert cap.extra["recaptured"] == [] and cap.extra["checks"]["valid_depth"] > 0.9
     assert [s.round_info(p)["objects"][0]["name"] for p in s.round_passes()] == objects
     # the placed object is visible from most viewpoints, per the ground truth
     visible = [int(np.count_nonzero(s.read_gt_mask(c))) for c in s.object_captures()]
@@ -61,7 +75,7 @@ def test_sim_session_two_objects_fifteen_views(tmp_path):
     assert_archive_intact(out)
 
 
-def _collect_cmd(out: Path, objects: list[str]) -> list[str]:
+def _collect_cmd(out: Path, objects: list[str], *extra: str) -> list[str]:
     return [
         sys.executable,
         "-c",
@@ -78,29 +92,33 @@ def _collect_cmd(out: Path, objects: list[str]) -> list[str]:
         "--auto-place",
         "--seed",
         "7",
+        *extra,
     ]
 
 
 def test_killed_session_resumes_to_the_same_captures(tmp_path):
+    """Killed at a state: capture 9 holds (`--inject pause@9`) after its files were written,
+    before its journal line; the kill drops it whole and resume takes it again."""
     objects = two_objects()
     reference = tmp_path / "reference"
     subprocess.run(_collect_cmd(reference, objects), check=True, capture_output=True, timeout=300)
     expected = journal_keys(reference)
-    assert len(expected) == 5 * (1 + 2 * 2)
+    assert len(expected) == 5 * (1 + 2 * 2) + 3  # and the closing drift check's three views
 
     killed = tmp_path / "killed"
     proc = subprocess.Popen(
-        _collect_cmd(killed, objects), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
-    )
-    deadline = time.time() + 240
-    while time.time() < deadline:
-        if (killed / "journal.jsonl").exists() and len(journal_keys(killed)) >= 8:
-            break
-        time.sleep(0.01)
-    os.kill(proc.pid, signal.SIGKILL)
-    proc.wait()
+        _collect_cmd(killed, objects, "--inject", "pause@9"),
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+    )  # fmt: skip
+    try:
+        wait_until(lambda: [r for r in fault_log(killed) if r["kind"] == "pause"],
+                   "capture 9 to hold", timeout_s=240)  # fmt: skip
+    finally:
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait()
     partial = journal_keys(killed)
-    assert 8 <= len(partial) < len(expected), "the kill must land mid-session"
+    assert len(partial) == 8  # capture 9's files exist, its line does not
+    assert (killed / capture_dir(*expected[8]) / "color.png").is_file()
 
     result = runner.invoke(app, ["collect", "--resume", str(killed)])
     assert result.exit_code == 0, result.output

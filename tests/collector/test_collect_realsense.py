@@ -20,7 +20,7 @@ runner = CliRunner()
 
 
 def test_collect_from_a_realsense_recording(tmp_path):
-    n, K = 12, Intrinsics(320, 240, 300.0, 300.0, 159.5, 119.5)
+    n, K = 16, Intrinsics(320, 240, 300.0, 300.0, 159.5, 119.5)
     rng = np.random.default_rng(0)
     color = rng.integers(0, 256, (n, K.height, K.width, 3), dtype=np.uint8)
     depth = rng.integers(300, 1100, (n, K.height, K.width), dtype=np.uint16)  # 1 mm units
@@ -42,16 +42,19 @@ def test_collect_from_a_realsense_recording(tmp_path):
         "--out",
         str(out),
     ]
-    result = runner.invoke(app, args, input="\n\n")
+    result = runner.invoke(app, args, input="\n\n\n")
     assert result.exit_code == 0, result.output
     assert "Empty the workcell" in result.output and "place mug" in result.output
+    assert "background-001: take every object out" in result.output  # the drift check
 
     s = Session.open(out)
     assert s.intrinsics == K
     assert s.meta["simulated"] is False
     caps = s.captures()
-    assert len(caps) == 10
-    for i, cap in enumerate(caps):  # frames arrive in recording order, pixel-exact
+    assert len(caps) == 10 + 3
+    # frames arrive in recording order, pixel-exact; the session's first frame was checked
+    # against a second read (its blur reference), so frame 1 is not journaled
+    for i, cap in zip([0, *range(2, 14)], caps, strict=True):
         frame = s.read_frame(cap)
         np.testing.assert_array_equal(frame.color, color[i])
         np.testing.assert_allclose(frame.depth, depth[i] * 0.001, atol=s.depth_scale / 2 + 1e-7)

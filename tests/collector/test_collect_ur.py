@@ -33,7 +33,7 @@ def collect_args(out: Path) -> list[str]:
 
 def journal_keys(path: Path) -> list[tuple[str, int]]:
     rows = [json.loads(line) for line in (path / "journal.jsonl").read_text().splitlines() if line]
-    return [(r["pass"], r["view"]) for r in rows]
+    return [(r["pass"], r["view"]) for r in rows if "event" not in r]
 
 
 @pytest.mark.timeout(240)
@@ -43,12 +43,14 @@ def test_collect_through_ur_rtde_end_to_end(tmp_path):
         assert result.exit_code == 0, result.output
         commands = controller.commands()
     s = Session.open(tmp_path / "s")
-    assert len(s.captures()) == 5 * 3
+    assert len(s.captures()) == 5 * 3 + 3  # and the closing drift check's three views
     grid = ViewpointGrid.from_dict(s.meta["grid"])
     targets = {vp.id: vp.T_world_camera for vp in grid.viewpoints}
     for cap in s.captures():  # the arm reported where it was sent, the camera rendered from there
         np.testing.assert_allclose(cap.T_world_camera, targets[cap.view], atol=1e-6)
-    assert sum(c.get("name") == "moveL" for c in commands) >= 15
+        # each frame was taken after URArm's settle time, the arm reported at rest
+        assert cap.extra["settle_s"] == 0.25 and cap.extra["checks"]["tool_speed"] <= 0.005
+    assert sum(c.get("name") == "moveL" for c in commands) >= 18
 
 
 @pytest.mark.slow
@@ -73,11 +75,11 @@ def test_controller_stopped_mid_session_then_resume(tmp_path):
     assert proc.returncode == 1, stderr
     assert "127.0.0.1" in stderr and "--resume" in stderr and "Traceback" not in stderr
     partial = journal_keys(out)
-    assert 4 <= len(partial) < 15
+    assert 4 <= len(partial) < 18
 
     with URControllerProcess(time_scale=0.05).start():
         result = runner.invoke(app, ["collect", "--resume", str(out)])
     assert result.exit_code == 0, result.output
     keys = journal_keys(out)
     assert keys[: len(partial)] == partial
-    assert len(keys) == len(set(keys)) == 15
+    assert len(keys) == len(set(keys)) == 18
