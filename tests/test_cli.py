@@ -71,7 +71,7 @@ def test_config_show_is_loadable_toml_that_collect_accepts(tmp_path):
         ],
     )
     assert result.exit_code == 0, result.output
-    assert len(Session.open(tmp_path / "s").captures()) == 2
+    assert len(Session.open(tmp_path / "s").captures()) == 2 + 1  # + the closing drift check
 
 
 def test_sim_objects_lists_the_catalog():
