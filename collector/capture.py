@@ -153,9 +153,11 @@ class CaptureLoop:
         frame = self.recovery.read()
         self.clock.observe(frame.timestamp, time.time())
         T_world_tool = self.arm.tool_pose()
+        newest = frame.timestamp
         if reference is None:  # the session's very first frame: a second read is the reference
             second = self.recovery.read()
             reference = max(sharpness(second.color), 1e-9)
+            newest = max(newest, second.timestamp)
         live = self.recovery.camera.live
         result = check_frame(
             frame,
@@ -166,8 +168,8 @@ class CaptureLoop:
             reference_sharpness=reference,
             tool_speed=speed,
         )
-        if self.previous_timestamp is None or frame.timestamp > self.previous_timestamp:
-            self.previous_timestamp = frame.timestamp
+        if self.previous_timestamp is None or newest > self.previous_timestamp:
+            self.previous_timestamp = newest
         return frame, result, T_world_tool
 
     def _write(

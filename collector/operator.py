@@ -16,8 +16,10 @@ import numpy as np
 from datasets.errors import SessionError
 from datasets.session import BACKGROUND
 
-# What the operator can answer when a capture keeps failing or the arm stopped itself.
+# What the operator can answer when a capture keeps failing or the arm stopped itself,
+# and the key that answers it.
 SKIP, RETRY, STOP = "skip", "retry", "stop"
+KEYS = {SKIP: "s", RETRY: "r", STOP: "t"}
 
 
 class Operator(Protocol):
@@ -41,7 +43,14 @@ class Operator(Protocol):
 
 
 def _menu(choices: tuple[str, ...]) -> str:
-    return ", ".join(f"[{c[0]}]{c[1:]}" for c in choices)
+    """E.g. "[s]kip view, [r]etry, s[t]op"."""
+    labels = {SKIP: "skip view"}
+    out = []
+    for c in choices:
+        label, key = labels.get(c, c), KEYS[c]
+        i = label.index(key)
+        out.append(f"{label[:i]}[{key}]{label[i + 1 :]}")
+    return ", ".join(out)
 
 
 class PromptOperator:
@@ -74,7 +83,7 @@ class PromptOperator:
         while True:
             answer = (self.ask(f"{problem}. {_menu(choices)}?") or "").strip().lower()
             for c in choices:
-                if answer in (c, c[0]):
+                if answer in (c, KEYS[c]):
                     return c
 
     def protective_stop(self, problem: str, arm: Any) -> str:

@@ -142,3 +142,67 @@ def test_missing_file_is_named(tmp_path):
     (tmp_path / "s" / cap.files["depth"]).unlink()
     with pytest.raises(SessionError, match="depth.png: file is missing"):
         s.read_frame(cap)
+
+
+# ---- background re-captures, events, a full disk -------------------------------------------
+
+
+def test_background_passes_events_and_background_for(tmp_path):
+    rng = np.random.default_rng(1)
+    s = Session.create(tmp_path / "s", small_meta())
+    for p in (BACKGROUND, round_pass(0), "background-001", round_pass(1), round_pass(2)):
+        for view in (0, 1):
+            if p != "background-001" or view == 0:  # the re-capture took view 0 only
+                s.write_capture(p, view, random_frame(rng), None)
+    s.append_event("skip", **{"pass": round_pass(2)}, view=1, reason="valid depth 0%")
+    s = Session.open(s.path)  # replayed from the journal
+    assert s.background_passes() == [BACKGROUND, "background-001"]
+    assert s.round_passes() == ["round-000", "round-001", "round-002"]
+    assert len(s.object_captures()) == 6 and s.get("background-001", 0).is_background
+    assert (s.path / "background-001" / "view-00" / "color.png").is_file()
+    assert s.skipped(round_pass(2), 1) and not s.skipped(round_pass(2), 0)
+    # no drift: the last background pass before the round (view 1 was not re-captured)
+    assert s.background_for("round-000", 0).pass_name == BACKGROUND
+    assert s.background_for("round-001", 0).pass_name == "background-001"
+    assert s.background_for("round-001", 1).pass_name == BACKGROUND
+    # a drift check marked round-000: the first background pass after it is used
+    s.append_event("drift", **{"pass": "background-001"}, marked_rounds=["round-000"])
+    s = Session.open(s.path)
+    assert s.drift_marked_rounds() == {"round-000": "background-001"}
+    assert s.background_for("round-000", 0).pass_name == "background-001"
+    assert s.background_for("round-000", 1).pass_name == BACKGROUND  # none after it has view 1
+    assert [e["event"] for e in s.events()] == ["skip", "drift"]
+
+
+def test_a_full_disk_keeps_no_partial_file_and_no_partial_journal_line(tmp_path):
+    from datasets.atomic import DiskFullError, simulate_disk_full
+
+    rng = np.random.default_rng(2)
+    s = Session.create(tmp_path / "s", small_meta())
+    s.write_capture(BACKGROUND, 0, random_frame(rng), None)
+    journal = (s.path / "journal.jsonl").read_bytes()
+    with simulate_disk_full(after_bytes=1500), pytest.raises(DiskFullError, match="disk full"):
+        s.write_capture(BACKGROUND, 1, random_frame(rng), None)  # fails inside depth.png
+    assert not list(s.path.rglob(".*.tmp-*")) and not s.has(BACKGROUND, 1)
+    assert (s.path / "journal.jsonl").read_bytes() == journal
+    with simulate_disk_full(after_bytes=7), pytest.raises(DiskFullError):
+        s.append_event("fault", fault="x")  # 7 bytes of the line fit, then the disk is full
+    assert (s.path / "journal.jsonl").read_bytes() == journal  # cut back, no torn line
+    s.write_capture(BACKGROUND, 1, random_frame(rng), None)  # space again
+    assert len(Session.open(s.path).captures()) == 2
+
+
+def test_atomic_write_on_a_real_enospc(tmp_path):
+    """/dev/full answers every write with ENOSPC: the kernel's own disk-full error."""
+    import os
+
+    from datasets.atomic import DiskFullError, atomic_write_bytes
+
+    if not os.path.exists("/dev/full"):
+        pytest.skip("no /dev/full on this system")
+    target = tmp_path / "x.png"
+    tmp = target.with_name(f".{target.name}.tmp-{os.getpid()}")
+    os.symlink("/dev/full", tmp)  # the writer's temporary file is the full device
+    with pytest.raises(DiskFullError, match=r"disk full writing .*x\.png \(5 bytes"):
+        atomic_write_bytes(target, b"hello")
+    assert not target.exists() and not os.path.lexists(tmp)
