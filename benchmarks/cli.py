@@ -266,3 +266,49 @@ def bench_speed_cmd(
     )
     for target, met in r["targets"].items():
         console.print(f"{'[green]met[/]' if met else '[red]missed[/]'}: {target}")
+
+
+@bench.command("soak")
+def bench_soak_cmd(
+    captures: Annotated[int, typer.Option(help="Simulated captures to journal in all.")] = 1000,
+    seed: Annotated[int, typer.Option(help="Seed of the sessions and their faults.")] = 0,
+    workdir: Annotated[
+        str | None, typer.Option(help="Folder for the sessions (deleted afterwards).")
+    ] = None,
+    as_json: Annotated[bool, typer.Option("--json", help="Print JSON.")] = False,
+) -> None:
+    """Collection under random faults and kills: nothing lost, repeated or corrupt.
+
+    Simulated sessions (63 captures each) get frame faults (drop, stall, blur, black,
+    nodepth), a camera disconnect, a protective stop, and a kill or a full disk; each is
+    resumed until complete, then verified against its plan (sha256 of every file) and the
+    simulator's record of the faults. Exits 1 when anything was lost, repeated, corrupt or
+    journaled unchecked."""
+    from pathlib import Path
+
+    from benchmarks.soak import bench_soak
+
+    if captures < 1:
+        raise typer.BadParameter(f"expected >= 1 captures, got {captures}", param_hint="--captures")
+    from rich.console import Console
+
+    console = Console(stderr=True)
+    result = bench_soak(captures=captures, seed=seed, workdir=Path(workdir) if workdir else None,
+                        progress=None if as_json else console.print)  # fmt: skip
+    if as_json:
+        typer.echo(json.dumps(result, indent=2))
+    else:
+        from rich.table import Table
+
+        table = Table("figure", "value", title=(
+            f"soak: {len(result['sessions'])} simulated sessions, {result['wall_s']} s wall, "
+            f"{result['cpu_s']} s CPU (shared machine: load {result['load_average'][0]:.1f})"))  # fmt: skip
+        for key in ("captures", "faults_injected", "lost", "repeated", "corrupt", "resumes",
+                    "recaptured", "unreported", "skipped"):  # fmt: skip
+            table.add_row(key, str(result[key]))
+        table.add_row(
+            "injected, by kind", ", ".join(f"{k} {v}" for k, v in result["injected"].items())
+        )
+        Console().print(table)
+    if not result["ok"]:
+        raise typer.Exit(code=1)
