@@ -21,7 +21,10 @@ What differs between the two:
   auto white balance are switched off and the exposure / white balance held at the config's
   values, or at the values the camera converged to (read from the last warm-up frame's
   metadata when it carries them) when the config leaves them at 0, so the background pass
-  and the object rounds see the same exposure. `settings` reports what was locked.
+  and the object rounds see the same exposure. `settings` reports what was locked;
+  read_settings() / apply_settings() read every image setting (exposure, gain, white
+  balance, depth preset, emitter, laser power) for session.json and set them again on
+  `--resume`, so a resumed session sees the exposure of its first run.
 - playback: streams, resolution and rate are the recording's (width/height/fps are not
   applied; the color stream may be rgb8, bgr8, rgba8 or bgra8); playback runs with
   `set_real_time(False)`, set on the resolved device *before* the pipeline starts (set after
@@ -328,6 +331,38 @@ class RealSenseCamera(Camera):
     @property
     def live(self) -> bool:
         return not self.config.file
+
+    def _sensors(self) -> tuple[Any, Any]:
+        """(color sensor, depth sensor) of the streaming device."""
+        self._require_connected()
+        device = self._pipeline.get_active_profile().get_device()
+        color = next((s for s in device.query_sensors() if s.is_color_sensor()), None)
+        depth = next((s for s in device.query_sensors() if s.is_depth_sensor()), None)
+        return color, depth
+
+    def read_settings(self) -> dict[str, Any]:
+        """Exposure, gain, white balance (and their auto switches), depth preset, emitter
+        and laser power, as set now (see robot_io/backends/rs_settings.py); {} for a
+        recording, whose options are the recording's and cannot be set."""
+        if self.config.file:
+            return {}
+        from robot_io.backends.rs_settings import read_settings
+
+        return read_settings(*self._sensors())
+
+    def apply_settings(self, settings: dict[str, Any]) -> None:
+        """Set recorded settings again (after the warm-up lock of connect()); RobotIOError
+        naming every option that did not take."""
+        if not settings:
+            return
+        if self.config.file:
+            raise RobotIOError(
+                f"{self}: a recording's options cannot be set; the session recorded "
+                f"{sorted(settings)} from a live camera"
+            )
+        from robot_io.backends.rs_settings import apply_settings
+
+        apply_settings(*self._sensors(), settings)
 
     def info(self) -> dict[str, str]:
         out = (

@@ -241,3 +241,67 @@ def test_live_camera_absent_is_a_clear_error():
     with pytest.raises(RobotIOError, match="000000000000"):
         cam.connect()
     assert not cam.is_connected
+
+
+def _software_sensors(writable: bool = True, gain: bool = True):
+    """A software device with a color sensor (exposure, gain, white balance and their auto
+    switches) and a depth sensor (preset, emitter, laser power), ranges of a D435."""
+    dev = rs.software_device()
+    color, depth = dev.add_sensor("RGB Camera"), dev.add_sensor("Stereo Module")
+    opts = [
+        (color, rs.option.enable_auto_exposure, (0, 1, 1, 1)),
+        (color, rs.option.enable_auto_white_balance, (0, 1, 1, 1)),
+        (color, rs.option.exposure, (1, 10000, 156, 1)),
+        (color, rs.option.white_balance, (2800, 6500, 4600, 10)),
+        (depth, rs.option.visual_preset, (0, 5, 0, 1)),
+        (depth, rs.option.emitter_enabled, (0, 1, 1, 1)),
+        (depth, rs.option.laser_power, (0, 360, 150, 30)),
+    ]
+    if gain:
+        opts.append((color, rs.option.gain, (0, 128, 64, 1)))
+    for sensor, option, r in opts:
+        sensor.add_option(option, rs.option_range(*r), writable)
+    return dev, color, depth
+
+
+def test_settings_read_from_one_camera_are_set_on_another():
+    from robot_io.backends.rs_settings import apply_settings, read_settings
+
+    _, c1, d1 = _software_sensors()
+    c1.set_option(rs.option.enable_auto_exposure, 0)
+    c1.set_option(rs.option.exposure, 333)
+    c1.set_option(rs.option.gain, 16)
+    d1.set_option(rs.option.laser_power, 240)
+    recorded = read_settings(c1, d1)
+    assert recorded["color"] == {
+        "enable_auto_exposure": 0.0, "enable_auto_white_balance": 1.0, "exposure": 333.0,
+        "gain": 16.0, "white_balance": 4600.0,
+    }  # fmt: skip
+    assert recorded["depth"] == {"visual_preset": 0.0, "emitter_enabled": 1.0, "laser_power": 240.0}
+    _, c2, d2 = _software_sensors()
+    apply_settings(c2, d2, recorded)
+    assert read_settings(c2, d2) == recorded
+
+
+def test_settings_a_camera_cannot_take_are_named():
+    from robot_io.backends.rs_settings import apply_settings
+
+    recorded = {"color": {"exposure": 333.0, "gain": 16.0}, "depth": {"laser_power": 400.0}}
+    _, c, d = _software_sensors(gain=False)
+    with pytest.raises(RobotIOError) as e:
+        apply_settings(c, d, recorded)
+    msg = str(e.value)
+    assert "color gain=16: this device has no such option" in msg
+    assert "depth laser_power=400: outside the device's range 0..360" in msg
+    assert c.get_option(rs.option.exposure) == 333.0  # what could be set was set
+    _, c, d = _software_sensors(writable=False)
+    with pytest.raises(RobotIOError, match="color exposure=333: the option is read-only"):
+        apply_settings(c, d, recorded)
+
+
+def test_a_recording_records_no_settings_and_refuses_live_ones():
+    with make_camera("realsense", {"file": str(D435_BAG)}) as cam:
+        assert not cam.live and cam.read_settings() == {}
+        cam.apply_settings({})  # nothing recorded: nothing to set
+        with pytest.raises(RobotIOError, match="a recording's options cannot be set"):
+            cam.apply_settings({"color": {"exposure": 156.0}})
