@@ -383,6 +383,49 @@ class OpenNI2Camera(Camera):
     def live(self) -> bool:
         return not self.config.file
 
+    _SETTINGS = ("auto_exposure", "auto_white_balance", "exposure", "gain")  # in set order
+
+    def _camera_settings(self) -> Any:
+        """The color stream's OpenNI2 CameraSettings, or None (a recording, the Dummy)."""
+        self._require_connected()
+        return None if self.config.file else getattr(self._color, "camera", None)
+
+    def read_settings(self) -> dict[str, Any]:
+        """The color stream's auto exposure / white balance switches, exposure and gain,
+        where the device reports them ({} when it has no camera settings)."""
+        cs, out = self._camera_settings(), {}
+        for name in self._SETTINGS if cs is not None else ():
+            with contextlib.suppress(Exception):
+                out[name] = float(getattr(cs, f"get_{name}")())
+        return {"color": out} if out else {}
+
+    def apply_settings(self, settings: dict[str, Any]) -> None:
+        """Set recorded settings again; RobotIOError naming each one that did not take."""
+        if not settings:
+            return
+        wanted = dict(settings.get("color") or {})
+        cs = self._camera_settings()
+        if cs is None or set(settings) != {"color"}:
+            raise RobotIOError(
+                f"{self} has no camera settings to set; the session recorded {settings}"
+            )
+        problems = []
+        for name in self._SETTINGS:
+            if name not in wanted:
+                continue
+            try:
+                value = wanted[name]
+                getattr(cs, f"set_{name}")(bool(value) if name.startswith("auto") else int(value))
+                if float(getattr(cs, f"get_{name}")()) != float(value):
+                    problems.append(f"color {name}={value:g}: the device holds another value")
+            except Exception as e:
+                problems.append(f"color {name}={wanted[name]:g}: {e}")
+        problems += [
+            f"color {n}: not a setting robolabel records" for n in set(wanted) - set(self._SETTINGS)
+        ]
+        if problems:
+            raise RobotIOError("cannot set the recorded camera settings: " + "; ".join(problems))
+
     def info(self) -> dict[str, str]:
         out = {"model": self._info.get("model", "OpenNI2"), "serial": self._info.get("serial", "")}
         if self.config.file:

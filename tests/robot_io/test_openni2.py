@@ -191,6 +191,14 @@ def test_depth_and_color_are_paired_by_timestamp(openni2, tmp_path):
     assert dropped == {"depth": 1, "color": 1}
 
 
+def test_a_device_without_camera_settings_records_none_and_refuses_some(openni2, recording):
+    with make_camera("openni2", {"file": str(recording[0])}) as cam:
+        assert not cam.live and cam.read_settings() == {}
+        cam.apply_settings({})
+        with pytest.raises(RobotIOError, match="has no camera settings to set"):
+            cam.apply_settings({"color": {"exposure": 10.0}})
+
+
 def test_dummy_without_field_of_view_asks_for_intrinsics(openni2):
     cam = make_camera("openni2", {"uri": "Dummy", "width": 320, "height": 240})
     with pytest.raises(RobotIOError, match="no field of view.*fx and fy"):
