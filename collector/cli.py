@@ -69,7 +69,11 @@ def collect_cmd(
     ] = False,
     seed: Annotated[int | None, typer.Option(help="Seed for the simulator and placements.")] = None,
     config: Annotated[
-        Path | None, typer.Option(help="TOML file with [collect], [robot.*], [camera.*].")
+        Path | None,
+        typer.Option(
+            help="TOML file with \\[collect] (and \\[collect.checks], \\[collect.drift], "
+            "\\[collect.faults]), \\[robot.*], \\[camera.*] (`robolabel config show`)."
+        ),
     ] = None,
     inject: Annotated[
         str | None,
