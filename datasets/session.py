@@ -297,12 +297,14 @@ class Session:
 
         A round marked by a drift check (the workcell had moved by the time of a background
         re-capture taken after it) uses the first background pass after it; any other round
-        the last one before it (the first pass unless a re-capture came between). None
-        when no background pass has the view."""
-        position = round_index(round_name)  # round r sits between passes r and r + 1
+        the last one before it (the first pass unless a re-capture came between). A pass
+        not named round-NNN gets the first pass. None when no background pass has the view."""
         have = [p for p in self.background_passes() if self.has(p, view)]
         if not have:
             return None
+        if not (round_name.startswith("round-") and round_name[6:].isdigit()):
+            return self.get(have[0], view)
+        position = round_index(round_name)  # round r sits between passes r and r + 1
         before = [p for p in have if background_position(p) <= position]
         after = [p for p in have if background_position(p) > position]
         if round_name in self.drift_marked_rounds() and after:

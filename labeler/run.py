@@ -220,7 +220,7 @@ def label_capture(
         return result
     try:
         bg = session.background_for(capture.pass_name, capture.view)  # nearest background pass
-        if bg is not None and bg.pass_name != BACKGROUND:  # a re-capture after a drift
+        if bg is not None and bg.pass_name != BACKGROUND:  # a background re-capture
             background = session.read_frame(bg)
         else:
             background = backgrounds.frame(capture.view)
