@@ -13,7 +13,7 @@ extrinsics passes unchanged: rs.align would still move some pixels by one throug
 rounding at pixel borders.) Intrinsics are the color stream's (distortion coefficients are
 dropped: D400 color streams report Brown-Conrady with zero or negligible coefficients), the
 depth scale is the depth sensor's (`get_depth_scale()`), depth = z16 * depth_scale, 0 = no
-return. Timestamps are the color frame's, in seconds.
+return. `timestamp` is the color frame's, `depth_timestamp` the depth frame's, in seconds.
 
 What differs between the two:
 - live: depth z16 and color rgb8 at (width, height, fps) from the config; after
@@ -432,5 +432,6 @@ class RealSenseCamera(Camera):
             depth=depth,
             intrinsics=self.intrinsics,
             timestamp=color_frame.get_timestamp() / 1000.0,
+            depth_timestamp=depth_frame.get_timestamp() / 1000.0,
             device={"model": self._info.get("model", ""), "serial": self._info.get("serial", "")},
         )

@@ -67,6 +67,7 @@ def test_generated_recording_plays_back_exactly(registered_recording):
         np.testing.assert_array_equal(f.depth, depth[k].astype(np.float32) * scale)
         assert np.all(f.depth[10:20, 30:45] == 0)
         assert f.timestamp == pytest.approx(frame_timestamps_ms(5, FPS)[k] / 1000.0, abs=1e-9)
+        assert f.depth_timestamp == f.timestamp  # the syncer paired equal stamps
         assert f.device == {"model": "Synthetic RealSense", "serial": "5551234"}
         assert f.intrinsics == K
 
@@ -143,6 +144,14 @@ def test_real_d435_recording_plays_back_with_its_intrinsics():
     assert len(frames) == 1
     f = frames[0]
     assert f.timestamp == pytest.approx(360.713523, abs=1e-6)  # the color frame's, in seconds
+    # this recording's one depth frame was taken 268 ms after its color frame: the pair
+    # is not one moment, and the collector's pairing check says so
+    assert f.depth_timestamp == pytest.approx(360.981765, abs=1e-6)
+    from collector.checks import CheckConfig, check_frame
+
+    r = check_frame(f, CheckConfig(), captured_at=None, not_before=0.0, previous_timestamp=None,
+                    reference_sharpness=None, tool_speed=None)  # fmt: skip
+    assert r.failures == ["color and depth 268.2 ms apart > 20 ms (not one moment)"]
     valid = f.depth > 0
     assert 0.9 < valid.mean() < 1.0  # aligned depth covers the color image, with a few holes
     assert 1.3 < float(np.median(f.depth[valid])) < 1.8  # a scene ~1.5 m away
