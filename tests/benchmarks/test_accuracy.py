@@ -1,7 +1,8 @@
 """A reduced accuracy benchmark that fails below bounds close to issue 3's targets.
 
 One seed, every condition, one or two objects per category, five views: about 200 frames
-(a minute or two on one core). The full benchmark (`robolabel bench accuracy`) has two
+(a few minutes on one core), 16 of them bad labels (fused IoU < 0.8) that the quality
+score must reject. The full benchmark (`robolabel bench accuracy`) has two
 seeds and every object; the bounds here sit a little below its targets because a smaller
 sample is noisier.
 """
@@ -52,5 +53,10 @@ def test_reduced_accuracy_benchmark():
         r = rows[name]
         assert r["iou_fused"] >= min(r["iou_2d"], r["iou_3d"]) + 0.05, (name, r)
     q = result.quality_score()
-    assert q["bad_rejected"] is None or q["bad_rejected"] >= 0.7, q
-    assert q["good_rejected"] <= 0.12, q
+    # The rejection check must see bad frames (fused IoU < 0.8) to mean anything: the
+    # lighting change, a moved background and the thin and small objects seen from the
+    # lowest views give 16 of them today. Fewer than 8 fails here: add harder frames
+    # rather than let the check pass on none.
+    assert q["bad_frames"] >= 8, q
+    assert q["bad_rejected"] >= 0.7, q
+    assert q["good_frames"] >= 150 and q["good_rejected"] <= 0.12, q
