@@ -6,7 +6,6 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -16,6 +15,7 @@ from typer.testing import CliRunner
 from calibration.grids import ViewpointGrid
 from datasets.session import Session
 from robolabel import app
+from tests.waiting import wait_until
 
 pytest.importorskip("rtde_control", reason="ur_rtde is installed by `make setup` (extra 'ur')")
 from robot_io.sim.ur_controller import URControllerProcess  # noqa: E402
@@ -61,12 +61,9 @@ def test_controller_stopped_mid_session_then_resume(tmp_path):
     cmd = [sys.executable, "-c", "import robolabel; robolabel.main()", *collect_args(out)]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        deadline = time.time() + 120
-        while time.time() < deadline and not (
-            (out / "journal.jsonl").exists() and len(journal_keys(out)) >= 4
-        ):
-            time.sleep(0.05)
-        controller.stop()
+        wait_until(lambda: (out / "journal.jsonl").exists() and len(journal_keys(out)) >= 4,
+                   "4 captures journaled", timeout_s=240, poll_s=0.05)  # fmt: skip
+        controller.stop()  # the controller goes away at a state: after capture 4
         _, stderr = proc.communicate(timeout=60)
     finally:
         controller.stop()
