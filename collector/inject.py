@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 
 from datasets.atomic import append_durable, simulate_disk_full
-from datasets.session import Session, is_background_pass, round_index
+from datasets.session import Session, background_position, is_background_pass, round_index
 from robot_io.devices import Arm, Camera
 from robot_io.errors import RobotIOError
 from robot_io.sim.faults import FaultSpec, FaultyArm, FaultyCamera, workcell_slide
@@ -103,8 +103,8 @@ class Injector:
 
     def _slide(self, pass_name: str) -> float:
         """Meters the workcell has slid when this pass is captured."""
-        if is_background_pass(pass_name):
-            done = 0 if pass_name == "background" else int(pass_name.rsplit("-", 1)[1])
+        if is_background_pass(pass_name):  # taken after `done` rounds: slid if round done-1 was
+            done = background_position(pass_name)
             return self.spec.shift_at(done - 1) if done else 0.0
         return self.spec.shift_at(round_index(pass_name))
 

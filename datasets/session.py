@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import json
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -338,7 +338,7 @@ class Session:
         frame: RGBDFrame,
         T_world_tool: np.ndarray | None,
         extra: dict[str, Any] | None = None,
-        before_journal: Any = None,
+        before_journal: Callable[[], None] | None = None,
     ) -> Capture:
         """Write color, depth (and simulator ground truth), then append the journal line.
 
