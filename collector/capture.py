@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import contextlib
 import time
+from collections import deque
 from collections.abc import Iterator
 from typing import Any
 
@@ -53,12 +54,14 @@ class CaptureLoop:
         self.clock = FrameClock()
         recovery.on_reconnect = self._after_reconnect
         self.previous_timestamp: float | None = None
+        self.seen_timestamps: deque[float] = deque(maxlen=256)
         self._background_sharpness: dict[int, float] = {}
         self.robot_s = 0.0  # the last capture's motion time and the time from then to its line
         self.capture_s = 0.0
 
     def _after_reconnect(self) -> None:
-        """A reconnected camera may have restarted its clock: forget what it said before."""
+        """A reconnected camera may have restarted its clock: no more "newer than the
+        previous frame", but a frame seen before is still caught (seen_timestamps)."""
         self.clock.reset()
         self.previous_timestamp = None
 
@@ -167,7 +170,9 @@ class CaptureLoop:
             previous_timestamp=self.previous_timestamp,
             reference_sharpness=reference,
             tool_speed=speed,
+            seen_timestamps=self.seen_timestamps,
         )
+        self.seen_timestamps.extend({frame.timestamp, newest})
         if self.previous_timestamp is None or newest > self.previous_timestamp:
             self.previous_timestamp = newest
         return frame, result, T_world_tool

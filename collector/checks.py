@@ -23,6 +23,7 @@ Each frame is checked before its journal line is written; every figure goes into
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Collection
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -137,11 +138,17 @@ def check_frame(
     previous_timestamp: float | None,
     reference_sharpness: float | None,
     tool_speed: float | None,
+    seen_timestamps: Collection[float] = (),
 ) -> CheckResult:
-    """Check one frame. captured_at: its capture time on the host clock (FrameClock;
-    None for a recording, whose timestamps are not the host's time); not_before: end of the motion + settle time (host clock); previous_timestamp: the
-    camera's last frame before this one (None at the start); reference_sharpness: of the
-    same scene (None: no reference yet); tool_speed: m/s when it was read (None: unknown)."""
+    """Check one frame.
+
+    captured_at: its capture time on the host clock (FrameClock; None for a recording,
+    whose timestamps are not the host's time); not_before: end of the motion + settle time
+    (host clock); previous_timestamp: the camera's last frame before this one (None at the
+    start, and after a reconnect, when the camera's clock may have restarted);
+    seen_timestamps: of frames delivered before (a frame delivered again is stale even
+    across a reconnect); reference_sharpness: of the same scene (None: no reference yet);
+    tool_speed: m/s when it was read (None: unknown)."""
     r = CheckResult()
     f, c = r.figures, config
     f["timestamp"] = float(frame.timestamp)
@@ -171,6 +178,11 @@ def check_frame(
         r.failures.append(
             f"stale frame: timestamp {frame.timestamp:.6f} is not newer than the previous "
             f"frame's {previous_timestamp:.6f} (the camera stopped streaming?)"
+        )
+    elif frame.timestamp in seen_timestamps:
+        r.failures.append(
+            f"stale frame: timestamp {frame.timestamp:.6f} was delivered before (the camera "
+            "stopped streaming?)"
         )
     f["age_after_settle_s"] = None if captured_at is None else round(captured_at - not_before, 4)
     if captured_at is not None and captured_at < not_before:

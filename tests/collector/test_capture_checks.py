@@ -59,6 +59,13 @@ def test_a_good_frame_passes_with_every_figure(good_frame):
         (lambda f: replace(f, depth=np.zeros_like(f.depth)), {}, "valid depth 0%"),
         (lambda f: replace(f, color=motion_blur(f.color)), {}, "blurred: sharpness 0."),
         (lambda f: f, {"previous_timestamp": "same"}, "stale frame"),
+        # after a reconnect there is no previous frame to be newer than, but a frame
+        # delivered before is still known (the soak benchmark found this one)
+        (
+            lambda f: f,
+            {"previous_timestamp": None, "seen_timestamps": "seen"},
+            "was delivered before",
+        ),  # fmt: skip
         (lambda f: f, {"not_before": "later"}, "before the end of the motion + settle"),
         (lambda f: replace(f, depth_timestamp=f.timestamp + 0.05), {}, "50.0 ms apart"),
         (lambda f: f, {"tool_speed": 0.02}, "arm still moving at 20.0 mm/s"),
@@ -67,7 +74,9 @@ def test_a_good_frame_passes_with_every_figure(good_frame):
 def test_each_bad_frame_fails_with_its_reason(good_frame, bad, kw, reason):
     f = bad(good_frame)
     kw = {
-        k: {"same": f.timestamp, "later": f.timestamp + 0.2}.get(v, v) if isinstance(v, str) else v
+        k: {"same": f.timestamp, "later": f.timestamp + 0.2, "seen": {f.timestamp}}.get(v, v)
+        if isinstance(v, str)
+        else v
         for k, v in kw.items()
     }
     r = _check(f, reference_sharpness=sharpness(good_frame.color), **kw)
