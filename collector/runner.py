@@ -186,7 +186,9 @@ class SessionRunner:
             with self.guard.capture():
                 capture = self.loop.take(pass_name, view, self.viewpoints[view], self.T_tool_camera)
         except DiskFullError as e:
-            raise DiskFullError(f"{where}: {e}; captures so far are saved, {resume}") from None
+            raise DiskFullError(
+                f"{where}: {e}. Captures so far are saved; free some space, then {resume}"
+            ) from None
         except RobotIOError as e:
             if "--resume" in str(e):
                 raise

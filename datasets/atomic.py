@@ -60,9 +60,7 @@ def _write(f: Any, data: bytes) -> None:
 
 def _disk_full(path: Path, nbytes: int, e: OSError) -> DiskFullError:
     return DiskFullError(
-        f"disk full writing {path} ({nbytes} bytes: {e.strerror or e}); nothing partial was "
-        "kept. Free some space, then continue (`robolabel collect --resume SESSION` for a "
-        "collection)"
+        f"disk full writing {path} ({nbytes} bytes: {e.strerror or e}); nothing partial was kept"
     )
 
 
