@@ -116,7 +116,7 @@ def collect_cmd(
         raise typer.BadParameter(
             "give --out for a new session, or --resume SESSION", param_hint="--out"
         )
-    cfg = load_config_file(config) if config else CollectConfig()
+    cfg = load_config_file(config, robot, camera) if config else CollectConfig()
     for key, value in {
         "robot": robot,
         "camera": camera,

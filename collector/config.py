@@ -65,8 +65,11 @@ class CollectConfig:
         return [name for name in self.objects for _ in range(self.rounds)]
 
 
-def load_config_file(path: Path) -> CollectConfig:
-    """Read [collect] and the [robot.<type>] / [camera.<type>] sections of a TOML file."""
+def load_config_file(
+    path: Path, robot: str | None = None, camera: str | None = None
+) -> CollectConfig:
+    """Read [collect] and the [robot.<type>] / [camera.<type>] sections of a TOML file;
+    `robot` / `camera` (the command line's) choose the sections over [collect]'s."""
     path = Path(path)
     try:
         data = tomllib.loads(path.read_text())
@@ -75,6 +78,7 @@ def load_config_file(path: Path) -> CollectConfig:
     except tomllib.TOMLDecodeError as e:
         raise SessionError(f"{path}: not valid TOML ({e})") from None
     cfg = CollectConfig.from_dict(dict(data.get("collect", {})))
+    cfg.robot, cfg.camera = robot or cfg.robot, camera or cfg.camera
     cfg.robot_options = {**data.get("robot", {}).get(cfg.robot, {}), **cfg.robot_options}
     cfg.camera_options = {**data.get("camera", {}).get(cfg.camera, {}), **cfg.camera_options}
     return cfg

@@ -615,12 +615,19 @@ class URArm(Arm):
                 )
             time.sleep(0.002)
         # The receive interface may be a sample or two behind the control interface that saw
-        # "done": wait for samples stamped two periods after the one current at that moment.
-        ts_done = self._recv.getTimestamp() + 2.0 / self.config.frequency
-        settle = time.monotonic() + max(0.2, 10.0 / self.config.frequency)
-        while time.monotonic() < settle and self._recv.getTimestamp() < ts_done:
-            time.sleep(0.001)
-        while (err := arrived()) is not None and time.monotonic() < settle:
+        # "done": the reported pose may catch up until samples stamped 10 periods later (in
+        # the controller's time, so a busy host only waits longer for them) have arrived.
+        ts_done = self._recv.getTimestamp()
+        last_ts, last_change = ts_done, time.monotonic()
+        while (err := arrived()) is not None:
+            ts = self._recv.getTimestamp()
+            if ts >= ts_done + 10.0 / self.config.frequency:
+                break  # the controller's own time says it stays where it is
+            now = time.monotonic()
+            if ts != last_ts:
+                last_ts, last_change = ts, now
+            elif now - last_change > self.config.data_timeout_s:
+                break  # no samples: _check_link below names the lost connection
             time.sleep(0.002)
         if err is not None:
             self._check_link(what)

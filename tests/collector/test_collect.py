@@ -182,3 +182,13 @@ def test_resume_names_a_corrupt_journal_line(tmp_path):
     result = runner.invoke(app, ["collect", "--resume", str(out)])
     assert result.exit_code == 1
     assert "journal.jsonl line 2" in result.output
+
+
+def test_config_sections_follow_the_command_lines_devices(tmp_path):
+    from collector.config import load_config_file
+
+    config = tmp_path / "c.toml"
+    config.write_text("[robot.ur]\ndata_timeout_s = 10.0\n[robot.sim]\nrealtime = true\n")
+    assert load_config_file(config).robot_options == {"realtime": True}  # [collect]'s sim
+    cfg = load_config_file(config, robot="ur")  # `--robot ur` picks [robot.ur]
+    assert cfg.robot == "ur" and cfg.robot_options == {"data_timeout_s": 10.0}

@@ -25,9 +25,14 @@ OBJECT = "crayola_box"
 
 
 def collect_args(out: Path) -> list[str]:
+    """The collect command, with URArm's timeouts made patient (its defaults are for a real
+    controller; a simulator on a loaded 2-core machine may answer seconds late)."""
+    config = out.parent / f"{out.name}-patient.toml"
+    config.write_text("[robot.ur]\ncommand_timeout_s = 60.0\ndata_timeout_s = 10.0\n")
     return [
         "collect", "--robot", "ur", "--robot-host", "127.0.0.1", "--camera", "sim",
         "--objects", OBJECT, "--rounds", "2", "--grid", "five", "--auto-place", "--out", str(out),
+        "--config", str(config),
     ]  # fmt: skip
 
 
