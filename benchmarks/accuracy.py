@@ -1,14 +1,17 @@
 """`robolabel bench accuracy`: label fresh simulated sessions and score against ground truth.
 
 For each seed and each condition (nominal, lighting change, background moved, arm
-repeatability error, depth noise doubled) a shelf-bin session is collected in the simulator
-with one round per benchmark object (every category: thin, no depth, dark/specular,
-deformable, small, textured, plain) over the five-view grid subset, then labeled. Every
-object frame is scored three ways against the simulator's exact mask (2D pipeline alone,
-3D pipeline alone, fused): IoU and F-score. Rows: all frames, per category (over every
-condition), per condition (over every object). The quality score is scored too: of the
-frames whose fused IoU < 0.8, the share it rejects; of those with IoU >= 0.9, the share it
-rejects by mistake.
+repeatability error, depth noise doubled, and the real-sensor conditions of
+robot_io.sim.conditions: IR projector shadows, correlated stereo noise and planar bias,
+auto-exposure and white balance drift, a local shadow, changes outside the workcell, the
+workcell displaced, lens distortion, capture while the arm settles) a shelf-bin session is
+collected in the simulator with one round per benchmark object (every category: thin, no
+depth, dark/specular, deformable, small, textured, plain) over the five-view grid subset,
+then labeled. Every object frame is scored three ways against the simulator's exact mask (2D
+pipeline alone, 3D pipeline alone, fused): IoU and F-score. Rows: all frames, per category
+(over every condition), per condition (over every object). The quality score is scored too:
+of the frames whose fused IoU < 0.8, the share it rejects; of those with IoU >= 0.9, the
+share it rejects by mistake.
 """
 
 from __future__ import annotations
@@ -27,6 +30,7 @@ from datasets.session import Session
 from labeler.background import load_background_model
 from labeler.config import LabelerConfig
 from labeler.label import label_frame
+from robot_io.sim.conditions import SENSOR_CONDITIONS
 from robot_io.sim.objects import CATALOG
 
 CATEGORIES = ("thin", "no_depth", "dark_specular", "deformable", "small", "textured", "plain")
@@ -36,6 +40,7 @@ CONDITIONS: dict[str, dict[str, dict[str, Any]]] = {
     "background moved": {"camera": {"background_shift_m": 0.02}},
     "arm repeatability": {"arm": {"repeatability_m": 0.002}},
     "depth noise x2": {"camera": {"depth_noise_scale": 2.0}},
+    **SENSOR_CONDITIONS,  # harder, as a real sensor: robot_io/sim/conditions.py
 }
 PIPELINES = ("2d", "3d", "fused")
 BAD_IOU, GOOD_IOU = 0.8, 0.9

@@ -223,7 +223,7 @@ def label_capture(
         if bg is not None and bg.pass_name != BACKGROUND:  # a background re-capture
             background = session.read_frame(bg)
         else:
-            background = backgrounds.frame(capture.view)
+            background = backgrounds.frame(capture.view, capture.T_world_camera)
     except SessionError as e:
         result.bad_input = str(e)
         return result
