@@ -3,7 +3,8 @@
     move to the view (Recovery.move: a protective stop asks the operator)
     wait the settle time, then for the arm's reported speed to drop below the bound
     read a frame (Recovery.read: timeouts and dropouts ridden out) and check it (checks.py)
-    a failed check: read again, up to `recaptures` times, each reason kept; still failing:
+    a failed check: move to the view again (length 0: the arm may still have been
+    swinging), settle, read again, up to `recaptures` times, each reason kept; still failing:
     the operator chooses skip view (journaled "skip"), retry (move again, read again) or stop
     a good frame: its files, then its journal line with the figures of every check and the
     reasons of every re-capture
@@ -108,8 +109,10 @@ class CaptureLoop:
             t0 = time.perf_counter()
             self.robot_s = self.recovery.move(target) or (time.perf_counter() - t0)
             t1 = time.perf_counter()
-            not_before = time.time() + self.settle_s
-            for _ in range(self.checks.recaptures + 1):
+            for attempt in range(self.checks.recaptures + 1):
+                if attempt:  # the arm may have been swinging: move to the view again (a
+                    self.recovery.move(target)  # move of length 0) and settle again
+                not_before = time.time() + self.settle_s
                 frame, result, T_world_tool = self._read_and_check(not_before, reference)
                 if result.ok:
                     capture = self._write(pass_name, view, number, frame, T_world_tool,

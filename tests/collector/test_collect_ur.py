@@ -24,11 +24,13 @@ runner = CliRunner()
 OBJECT = "crayola_box"
 
 
-def collect_args(out: Path) -> list[str]:
+def collect_args(out: Path, command_timeout_s: float = 60.0) -> list[str]:
     """The collect command, with URArm's timeouts made patient (its defaults are for a real
     controller; a simulator on a loaded 2-core machine may answer seconds late)."""
     config = out.parent / f"{out.name}-patient.toml"
-    config.write_text("[robot.ur]\ncommand_timeout_s = 60.0\ndata_timeout_s = 10.0\n")
+    config.write_text(
+        f"[robot.ur]\ncommand_timeout_s = {command_timeout_s}\ndata_timeout_s = 10.0\n"
+    )
     return [
         "collect", "--robot", "ur", "--robot-host", "127.0.0.1", "--camera", "sim",
         "--objects", OBJECT, "--rounds", "2", "--grid", "five", "--auto-place", "--out", str(out),
@@ -41,7 +43,7 @@ def journal_keys(path: Path) -> list[tuple[str, int]]:
     return [(r["pass"], r["view"]) for r in rows if "event" not in r]
 
 
-@pytest.mark.timeout(240)
+@pytest.mark.timeout(400)
 def test_collect_through_ur_rtde_end_to_end(tmp_path):
     with URControllerProcess(time_scale=0.05).start() as controller:
         result = runner.invoke(app, collect_args(tmp_path / "s"))
@@ -59,17 +61,19 @@ def test_collect_through_ur_rtde_end_to_end(tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.timeout(300)
+@pytest.mark.timeout(600)
 def test_controller_stopped_mid_session_then_resume(tmp_path):
     out = tmp_path / "s"
     controller = URControllerProcess(time_scale=0.3).start()
-    cmd = [sys.executable, "-c", "import robolabel; robolabel.main()", *collect_args(out)]
+    # a controller that went away is noticed within command_timeout_s: patient, not 60 s
+    cmd = [sys.executable, "-c", "import robolabel; robolabel.main()",
+           *collect_args(out, command_timeout_s=20.0)]  # fmt: skip
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         wait_until(lambda: (out / "journal.jsonl").exists() and len(journal_keys(out)) >= 4,
                    "4 captures journaled", timeout_s=240, poll_s=0.05)  # fmt: skip
         controller.stop()  # the controller goes away at a state: after capture 4
-        _, stderr = proc.communicate(timeout=60)
+        _, stderr = proc.communicate(timeout=240)
     finally:
         controller.stop()
         if proc.poll() is None:
