@@ -56,6 +56,8 @@ class Result2D:
     # (H, W) bool: the frame's depth lies farther than the background's (by more than its
     # threshold): a reading through or off something (transparent, specular), not a surface
     behind: np.ndarray | None = None
+    # (H, W) bool: the frame is darker than the background there (a shadow only darkens)
+    darker: np.ndarray | None = None
 
     def silence(self, where: np.ndarray) -> None:
         """No 2D evidence at these (H, W) pixels (the background frame did not see them)."""
@@ -238,6 +240,18 @@ def robust_spread(
     return c, s
 
 
+def depth_edges(depth: np.ndarray, grow: int) -> np.ndarray:
+    """(H, W) bool: pixels within `grow` px of a depth discontinuity of `depth` (a jump of
+    more than 1 cm + 2 % of the range across a 3 x 3 neighbourhood, or to no return)."""
+    near = cv2.erode(np.where(depth > 0, depth, np.float32(1e3)), np.ones((3, 3), np.uint8))
+    far = cv2.dilate(depth, np.ones((3, 3), np.uint8))
+    edge = (far - near) > np.float32(0.01) + np.float32(0.02) * far
+    edge &= depth > 0
+    if grow > 0:
+        edge = cv2.dilate(edge.astype(np.uint8), np.ones((2 * grow + 1,) * 2, np.uint8)) > 0
+    return edge
+
+
 def measure_depth_noise(
     depth: np.ndarray, bg_depth: np.ndarray, step: int = 7
 ) -> tuple[float, int]:
@@ -372,6 +386,9 @@ def pipeline2d(
         else:
             d.append(cv2.absdiff(a, c))
     chroma = cv2.magnitude(d[0], d[1])
+    # darker than the background (log brightness below it): what a shadow does; an object
+    # seen through or shining adds light
+    darker = Ff[2] < Fb[2]
     # chromaticity of dark pixels is noise: weight by the darker of the two brightnesses
     chroma *= cv2.min(cv2.min(fsum, bsum) * np.float32(1.0 / 120.0), 1.0)
     if measured:
@@ -434,6 +451,9 @@ def pipeline2d(
     vanished = (~fvalid & bvalid).astype(np.float32)
     vanish_score = cv2.blur(vanished, (5, 5)) * np.float32(cfg.vanished_weight / 0.5)
     vanish_score[fvalid] = 0.0
+    # a sensor drops returns along depth edges (and where its projector casts shadows beside
+    # them): a hole next to one of the background's edges is the edge's, not an object's
+    vanish_score[depth_edges(bgd, 2)] = 0.0
     if not use_vanished:
         vanish_score[:] = 0.0
     t4 = time.perf_counter()
@@ -465,6 +485,7 @@ def pipeline2d(
     )  # fmt: skip
     result.glob = glob
     result.behind = behind
+    result.darker = darker
     return result
 
 
