@@ -58,6 +58,7 @@ RUNTIME_PLAYING = 2
 RECEIVE_VARIABLES = [
     "timestamp",
     "actual_q",
+    "actual_qd",
     "actual_TCP_pose",
     "actual_TCP_speed",
     "robot_mode",
@@ -91,7 +92,9 @@ class URArmConfig:
     motion_margin_s: slack beyond twice the expected motion time before a move fails.
     data_timeout_s: no new RTDE sample for this long means the connection is lost.
     arrival_tolerance_m / arrival_tolerance_rad: how close the reported pose (joints for
-    moveJ) must end to the target.
+    moveJ) must end to the target; rest_speed: and how slow it must be reported moving by
+    then (m/s of the TCP; rad/s of every joint for moveJ): a sample taken in the last
+    millimeters of the deceleration is not "arrived".
     check_ik: ask the controller's own inverse kinematics in check_reachable and move_to
     (PolyScope >= 5.10 or >= 3.15; on older controllers only the box is checked).
     settle_s: how long the arm swings after a move is reported done, before a camera on
@@ -111,6 +114,7 @@ class URArmConfig:
     data_timeout_s: float = 1.0
     arrival_tolerance_m: float = 0.002
     arrival_tolerance_rad: float = 0.002
+    rest_speed: float = 0.001
     check_ik: bool = True
     settle_s: float = 0.25
 
@@ -134,6 +138,7 @@ class URArmConfig:
             "data_timeout_s",
             "arrival_tolerance_m",
             "arrival_tolerance_rad",
+            "rest_speed",
         ):
             if getattr(self, name) <= 0:
                 raise RobotIOError(f"expected {name} > 0, got {getattr(self, name)}")
@@ -559,26 +564,29 @@ class URArm(Arm):
             f"joints {np.round(q_t, 4).tolist()}",
         )
 
-    def _arrived_pose(self, T: np.ndarray) -> float | None:
-        """None when the reported pose is at T, else the position error in meters."""
+    def _arrived_pose(self, T: np.ndarray) -> str | None:
+        """None when the reported pose is at T and at rest, else what is missing."""
         A = from_xyz_rotvec(self._recv.getActualTCPPose())
         err = float(np.linalg.norm(A[:3, 3] - T[:3, 3]))
-        if err <= self.config.arrival_tolerance_m and (
-            rotation_angle(A, T) <= self.config.arrival_tolerance_rad
-        ):
-            return None
-        return err
+        angle = rotation_angle(A, T)
+        if err > self.config.arrival_tolerance_m or angle > self.config.arrival_tolerance_rad:
+            return f"{err:.4g} m and {angle:.4g} rad away"
+        speed = float(np.linalg.norm(np.asarray(self._recv.getActualTCPSpeed())[:3]))
+        return None if speed <= self.config.rest_speed else f"still moving at {speed:.4g} m/s"
 
-    def _arrived_joints(self, q: np.ndarray) -> float | None:
+    def _arrived_joints(self, q: np.ndarray) -> str | None:
         err = float(np.max(np.abs(np.asarray(self._recv.getActualQ()) - q)))
-        return None if err <= self.config.arrival_tolerance_rad else err
+        if err > self.config.arrival_tolerance_rad:
+            return f"{err:.4g} rad away"
+        speed = float(np.max(np.abs(np.asarray(self._recv.getActualQd()))))
+        return None if speed <= self.config.rest_speed else f"still moving at {speed:.4g} rad/s"
 
     def _run_motion(
         self,
         what: str,
         send: Callable[[], bool],
         expected_s: float,
-        arrived: Callable[[], float | None],
+        arrived: Callable[[], str | None],
         target: str,
     ) -> float:
         self._ensure_program_running(what)
@@ -614,15 +622,15 @@ class URArm(Arm):
                     f"within {deadline - t0:.1f} s (expected {expected_s:.2f} s); stopped"
                 )
             time.sleep(0.002)
-        # The receive interface may be a sample or two behind the control interface that saw
-        # "done": the reported pose may catch up until samples stamped 10 periods later (in
-        # the controller's time, so a busy host only waits longer for them) have arrived.
+        # The receive interface may lag the control interface that saw "done" (by many
+        # samples on a busy host): wait for a sample at the target and at rest, for up to
+        # half a second of the controller's own time (a busy host only waits longer).
         ts_done = self._recv.getTimestamp()
         last_ts, last_change = ts_done, time.monotonic()
         while (err := arrived()) is not None:
             ts = self._recv.getTimestamp()
-            if ts >= ts_done + 10.0 / self.config.frequency:
-                break  # the controller's own time says it stays where it is
+            if ts >= ts_done + 0.5:
+                break  # the controller's time says it stays where it is
             now = time.monotonic()
             if ts != last_ts:
                 last_ts, last_change = ts, now
@@ -633,7 +641,8 @@ class URArm(Arm):
             self._check_link(what)
             self._check_safety(what)
             raise RobotIOError(
-                f"{what} on the UR controller at {self.host} ended {err:.4g} away from {target}"
+                f"{what} on the UR controller at {self.host} did not come to rest at {target}: "
+                f"{err}"
             )
         self.last_motion_time = time.monotonic() - t0
         return self.last_motion_time
