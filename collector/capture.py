@@ -9,8 +9,9 @@
     a good frame: its files, then its journal line with the figures of every check and the
     reasons of every re-capture
 
-The figures of the journal line are what a re-captured frame is compared with later: a
-view's background sharpness is read back from its journal line on resume.
+A frame of an object round (or a background re-capture) is compared with its view's
+background frame (decoded once per view); the background pass's own frames with the
+sharpness figures of the background frames before them, read back from their journal lines.
 """
 
 from __future__ import annotations
@@ -57,6 +58,7 @@ class CaptureLoop:
         self.previous_timestamp: float | None = None
         self.seen_timestamps: deque[float] = deque(maxlen=256)
         self._background_sharpness: dict[int, float] = {}
+        self._background_color: dict[int, np.ndarray] = {}
         self.robot_s = 0.0  # the last capture's motion time and the time from then to its line
         self.capture_s = 0.0
 
@@ -72,12 +74,15 @@ class CaptureLoop:
 
     # ---- references ----------------------------------------------------------------------
 
-    def reference_sharpness(self, pass_name: str, view: int) -> float | None:
-        """Sharpness to compare a frame of (pass, view) with: the view's background frame;
-        in the background pass itself, the median of the views taken so far; None for the
-        first one (it is compared with a second read instead)."""
+    def reference_sharpness(self, pass_name: str, view: int) -> float | np.ndarray | None:
+        """What to compare a frame of (pass, view) with: the view's background color frame;
+        in the background pass itself, the median sharpness of the views taken so far; None
+        for the first one (it is compared with a second read instead)."""
         if pass_name != BACKGROUND and self.session.has(BACKGROUND, view):
-            return self._background(view)
+            if view not in self._background_color:
+                cap = self.session.background(view)
+                self._background_color[view] = self.session.read_frame(cap).color
+            return self._background_color[view]
         taken = [self._background(c.view) for c in self.session.captures(BACKGROUND)]
         return float(np.median(taken)) if taken else None
 

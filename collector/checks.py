@@ -8,9 +8,10 @@ Each frame is checked before its journal line is written; every figure goes into
 - dark / saturated: share of pixels with luma <= 8, and with a channel at 254 or more
   (an all-black frame, a blown exposure);
 - sharpness: mean squared Laplacian of the gray image, compared with a reference of the
-  same scene (the view's background frame; for the background pass itself the previous
-  background frame, else a second read of this view): a frame taken while the arm still
-  swings is blurred and loses its fine detail;
+  same scene: the view's background frame, over the pixels that look as they do there
+  (the placed object adds detail of its own, so it is left out); for the background pass
+  itself the median of the views taken so far, for the session's first frame a second
+  read: a frame taken while the arm still swings is blurred and loses its fine detail;
 - fresh: the frame's capture time (its timestamp mapped to the host clock, `FrameClock`;
   live cameras only) is after the end of the motion plus the settle time, and the frame is
   newer than the previous one (a camera that stopped streaming hands out the same frame,
@@ -106,11 +107,38 @@ class FrameClock:
         self.offset = None
 
 
+def _gray(color: np.ndarray) -> np.ndarray:
+    return cv2.cvtColor(color, cv2.COLOR_RGB2GRAY).astype(np.float32)
+
+
+def _detail(gray: np.ndarray) -> np.ndarray:
+    lap = cv2.Laplacian(gray, cv2.CV_32F, ksize=1)
+    return lap * lap
+
+
 def sharpness(color: np.ndarray) -> float:
     """Mean squared Laplacian of the gray image ((H, W, 3) uint8 RGB): fine detail."""
-    gray = cv2.cvtColor(color, cv2.COLOR_RGB2GRAY).astype(np.float32)
-    lap = cv2.Laplacian(gray, cv2.CV_32F, ksize=1)
-    return float(np.mean(lap * lap))
+    return float(np.mean(_detail(_gray(color))))
+
+
+MIN_UNCHANGED_SHARE = 0.2  # below this, the whole frame is compared instead
+
+
+def sharpness_against(color: np.ndarray, background: np.ndarray) -> tuple[float, float]:
+    """(sharpness ratio, share of pixels compared) of a frame against its view's background
+    frame, both (H, W, 3) uint8 RGB: the fine detail of the two over the pixels where the
+    frame (brought to the background's mean brightness) looks like the background, at
+    least 3 px away from any change; the whole frame when too little is unchanged."""
+    f, b = _gray(color), _gray(background)
+    f *= float(b.mean()) / max(float(f.mean()), 1e-6)
+    smooth_f, smooth_b = cv2.GaussianBlur(f, (0, 0), 3.0), cv2.GaussianBlur(b, (0, 0), 3.0)
+    same = (np.abs(smooth_f - smooth_b) < 6.0).astype(np.uint8)
+    same = cv2.erode(same, np.ones((7, 7), np.uint8)) > 0
+    share = float(same.mean())
+    df, db = _detail(f), _detail(b)
+    if share < MIN_UNCHANGED_SHARE:
+        return float(df.mean() / max(float(db.mean()), 1e-9)), 1.0
+    return float(df[same].mean() / max(float(db[same].mean()), 1e-9)), share
 
 
 @dataclass
@@ -136,7 +164,7 @@ def check_frame(
     captured_at: float | None,
     not_before: float,
     previous_timestamp: float | None,
-    reference_sharpness: float | None,
+    reference_sharpness: float | np.ndarray | None,
     tool_speed: float | None,
     seen_timestamps: Collection[float] = (),
 ) -> CheckResult:
@@ -147,7 +175,9 @@ def check_frame(
     (host clock); previous_timestamp: the camera's last frame before this one (None at the
     start, and after a reconnect, when the camera's clock may have restarted);
     seen_timestamps: of frames delivered before (a frame delivered again is stale even
-    across a reconnect); reference_sharpness: of the same scene (None: no reference yet);
+    across a reconnect); reference_sharpness: the view's background color frame ((H, W, 3)
+    uint8, compared where unchanged), or the sharpness of a frame of the same scene, or
+    None (no reference yet);
     tool_speed: m/s when it was read (None: unknown)."""
     r = CheckResult()
     f, c = r.figures, config
@@ -167,8 +197,14 @@ def check_frame(
             f"over-exposed: {f['saturated']:.0%} of pixels saturated > {c.max_saturated:.0%}"
         )
     f["sharpness"] = round(sharpness(frame.color), 3)
-    if reference_sharpness is not None and reference_sharpness > 0:
-        f["sharpness_ratio"] = round(f["sharpness"] / reference_sharpness, 3)
+    ratio = None
+    if isinstance(reference_sharpness, np.ndarray):
+        ratio, f["sharpness_compared"] = sharpness_against(frame.color, reference_sharpness)
+        f["sharpness_compared"] = round(f["sharpness_compared"], 3)
+    elif reference_sharpness is not None and reference_sharpness > 0:
+        ratio = f["sharpness"] / reference_sharpness
+    if ratio is not None:
+        f["sharpness_ratio"] = round(ratio, 3)
         if f["sharpness_ratio"] < c.min_sharpness_ratio:
             r.failures.append(
                 f"blurred: sharpness {f['sharpness_ratio']:.2f} of the reference frame's "

@@ -41,11 +41,12 @@ def test_verification_sees_lost_repeated_corrupt_and_unreported(tmp_path):
 @pytest.mark.slow  # about two minutes: three sessions of 63 captures in child processes
 def test_soak_loses_nothing(tmp_path):
     r = bench_soak(captures=150, seed=1, workdir=tmp_path)
-    assert r["captures"] == 3 * 63
-    assert r["lost"] == r["repeated"] == r["corrupt"] == 0, r
-    assert r["unreported"] == 0 and r["failed"] == 0 and r["incomplete"] == 0
-    assert r["faults_injected"] >= 20 and r["resumes"] >= 1 and r["killed"] >= 1
-    assert r["recaptured"] >= 5 and r["ok"]
+    figures = {k: v for k, v in r.items() if k != "sessions"}
+    assert r["captures"] == 3 * 63, figures
+    assert r["lost"] == r["repeated"] == r["corrupt"] == 0, figures
+    assert r["unreported"] == r["failed"] == r["incomplete"] == 0, r["sessions"]
+    assert r["faults_injected"] >= 20 and r["resumes"] >= 1 and r["killed"] >= 1, figures
+    assert r["recaptured"] >= 5 and r["ok"], figures
 
 
 def test_bench_soak_cli_rejects_zero_captures():

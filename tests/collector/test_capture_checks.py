@@ -158,3 +158,24 @@ def test_skipped_views_are_journaled_and_count_as_done(tmp_path):
     again = runner.invoke(app, ["collect", "--resume", str(out)])
     assert again.exit_code == 0, again.output
     assert len(Session.open(out).captures()) == len(s.captures())  # nothing left to take
+
+
+def test_blur_is_judged_where_the_frame_looks_like_its_background():
+    """A textured box adds detail of its own: smeared, the frame still has more than the
+    empty view's background, so the whole-frame ratio would pass it (bench soak found one);
+    over the unchanged pixels it fails, and the sharp frame passes."""
+    from robot_io.sim.bench import bench_viewpoints
+
+    cam = SimCamera(SimCameraConfig())
+    with cam:
+        cam.set_pose(bench_viewpoints(cam, 15)[7])
+        background = cam.read()
+        cam.world.begin_pass("round", index=0)
+        cam.world.place(["cracker_box"], rng=np.random.default_rng(1))
+        frame = cam.read()
+    blurred = replace(frame, color=motion_blur(frame.color))
+    assert sharpness(blurred.color) > sharpness(background.color)  # the whole-frame trap
+    sharp = _check(frame, reference_sharpness=background.color)
+    assert sharp.ok and sharp.figures["sharpness_compared"] > 0.5, sharp.figures
+    bad = _check(blurred, reference_sharpness=background.color)
+    assert not bad.ok and "blurred" in bad.reason, bad.figures
