@@ -26,8 +26,10 @@ _NESTED = {"checks": CheckConfig, "drift": DriftConfig, "faults": FaultConfig}
 class CollectConfig:
     """One collection session. Rounds are per object: objects x rounds object rounds.
 
-    inject: simulator fault injection, e.g. "drop=0.05,disconnect@40,enospc@60" (see
-    `robolabel collect --help`; empty = none)."""
+    hand_eye / intrinsics / workcell_pose: calibration files (robolabel calibrate ...);
+    empty = the simulator's mount (robot sim only), the camera's own intrinsics, the
+    workcell kind's default pose. inject: simulator fault injection, e.g.
+    "drop=0.05,disconnect@40,enospc@60" (see `robolabel collect --help`; empty = none)."""
 
     robot: str = "sim"
     camera: str = "sim"
@@ -40,6 +42,9 @@ class CollectConfig:
     seed: int = 0
     robot_options: dict[str, Any] = field(default_factory=dict)
     camera_options: dict[str, Any] = field(default_factory=dict)
+    hand_eye: str = ""
+    intrinsics: str = ""
+    workcell_pose: str = ""
     checks: CheckConfig = field(default_factory=CheckConfig)
     drift: DriftConfig = field(default_factory=DriftConfig)
     faults: FaultConfig = field(default_factory=FaultConfig)

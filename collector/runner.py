@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from calibration.grids import ViewpointGrid, check_grid, make_grid
-from calibration.hand_eye import default_T_tool_camera
+from collector.calibration_inputs import calibration_inputs
 from collector.capture import CaptureLoop
 from collector.config import CollectConfig
 from collector.drift import DriftConfig, check_drift, describe
@@ -162,7 +162,7 @@ class SessionRunner:
 
     def _check_drift(self, pass_name: str) -> None:
         """Journal the drift of a finished background re-capture (once; also on resume)."""
-        if any(e.get("pass") == pass_name for e in self.session.events("drift")):
+        if any(e.get("pass") == pass_name for e in self.session.events_of("drift")):
             return
         if not self.session.captures(pass_name):
             return  # every view skipped
@@ -234,16 +234,19 @@ def collect(
 ) -> Session:
     """Start a new session in `out` and run it to the end."""
     validate_objects(cfg)
-    workcell = _workcell(cfg)
+    cal = calibration_inputs(cfg)  # hand-eye, camera file, workcell pose
+    workcell = cal.place(_workcell(cfg))
     grid = make_grid(workcell, cfg.grid)
-    T_tool_camera = default_T_tool_camera()
+    T_tool_camera = cal.T_tool_camera
     plan = Plan.from_config(cfg, grid)  # refuses bad drift views before anything moves
     arm, camera = _build_devices(cfg, workcell)
     with arm, camera:
         camera.follow(arm, T_tool_camera)
         check_grid(grid, arm, T_tool_camera)  # refuse before creating anything
         operator = make_operator(cfg.auto_place, camera, cfg.seed, ask, say)
-        session = Session.create(out, _session_meta(cfg, workcell, camera, grid, T_tool_camera))
+        meta = _session_meta(cfg, workcell, camera, grid, T_tool_camera)
+        cal.apply(meta, camera)
+        session = Session.create(out, meta)
         return SessionRunner(session, arm, camera, operator, grid, plan, progress, cfg).run()
 
 

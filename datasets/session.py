@@ -161,7 +161,7 @@ class Session:
         self.path = Path(path)
         self.meta = meta
         self._captures = captures
-        self._events = list(events or [])
+        self.events = events or []  # journal lines that are not captures, in order
 
     # ---- opening -------------------------------------------------------------------------
 
@@ -201,7 +201,9 @@ class Session:
             raise SessionError(
                 f"{meta_path}: expected schema {SCHEMA!r}, got {meta.get('schema')!r}"
             )
-        return cls(path, meta, *_replay_journal(path / "journal.jsonl", repair))
+        events: list[dict[str, Any]] = []
+        captures = _replay_journal(path / "journal.jsonl", repair, events)
+        return cls(path, meta, captures, events)
 
     @staticmethod
     def is_session(path: Path) -> bool:
@@ -286,7 +288,7 @@ class Session:
         """Round pass -> the background re-capture whose drift check marked it (the workcell
         had moved beyond the bound by then)."""
         marked: dict[str, str] = {}
-        for e in self.events("drift"):
+        for e in self.events_of("drift"):
             for r in e.get("marked_rounds", []):
                 marked.setdefault(r, e["pass"])
         return marked
@@ -313,22 +315,23 @@ class Session:
 
     # ---- events --------------------------------------------------------------------------
 
-    def events(self, kind: str | None = None) -> list[dict[str, Any]]:
-        """Journaled event lines (skip, drift, fault, ...), in journal order."""
-        return [e for e in self._events if kind in (None, e.get("event"))]
+    def events_of(self, kind: str | None = None) -> list[dict[str, Any]]:
+        """Journaled event lines of one kind (skip, drift, fault, workcell_pose, ...), or all,
+        in journal order (`self.events` is the list of all)."""
+        return [e for e in self.events if kind in (None, e.get("event"))]
 
     def append_event(self, kind: str, **fields: Any) -> dict[str, Any]:
         """Journal one event line {"event": kind, "time": ..., **fields}."""
         event = {"event": kind, "time": time.time(), **fields}
         line = (json.dumps(event, separators=(",", ":")) + "\n").encode()
         append_durable(self.path / "journal.jsonl", line)
-        self._events.append(event)
+        self.events.append(event)
         return event
 
     def skipped(self, pass_name: str, view: int) -> bool:
         """Whether the operator skipped this view of this pass (a journaled "skip")."""
         return any(
-            e.get("pass") == pass_name and e.get("view") == view for e in self.events("skip")
+            e.get("pass") == pass_name and e.get("view") == view for e in self.events_of("skip")
         )
 
     def write_capture(
@@ -395,6 +398,38 @@ class Session:
             raise SessionError(f"{p}: round record is missing")
         return json.loads(p.read_text())
 
+    @property
+    def version(self) -> int:
+        """Increases by one with every change of session.json after the collection (e.g. a
+        registered workcell pose); 1 for a session as collected."""
+        return int(self.meta.get("version", 1))
+
+    def set_workcell_pose(self, T_world_workcell: np.ndarray, record: dict[str, Any]) -> None:
+        """A new session version with another workcell pose: the old pose goes to the
+        journal first (an "event" line with `record`), then session.json is replaced."""
+        T = np.asarray(T_world_workcell, np.float64)
+        if T.shape != (4, 4):
+            raise SessionError(f"expected a (4, 4) T_world_workcell, got {T.shape}")
+        version = self.version + 1
+        event = {
+            "event": "workcell_pose",
+            "version": version,
+            "time": time.time(),
+            "old": self.meta["workcell"].get("T_world_workcell"),
+            "old_record": self.meta.get("calibration", {}).get("workcell_pose"),
+            "new": T.tolist(),
+            **record,
+        }
+        line = (json.dumps(event, separators=(",", ":")) + "\n").encode()
+        append_durable(self.path / "journal.jsonl", line)
+        self.events.append(event)
+        meta = json.loads(json.dumps(self.meta))  # a copy: self.meta changes only once written
+        meta["workcell"] = {**meta["workcell"], "T_world_workcell": T.tolist()}
+        meta["version"] = version
+        meta.setdefault("calibration", {})["workcell_pose"] = {"version": version, **record}
+        atomic_write_json(self.path / "session.json", meta)
+        self.meta = meta
+
     # ---- reading frames ------------------------------------------------------------------
 
     def read_bytes(self, capture: Capture, key: str, verify: bool = True) -> bytes:
@@ -457,10 +492,10 @@ class Session:
 
 
 def _replay_journal(
-    path: Path, repair: bool
-) -> tuple[dict[tuple[str, int], Capture], list[dict[str, Any]]]:
-    """Replay journal.jsonl into captures and event lines. A torn last line (a crash
-    mid-append) is cut off; any other unreadable line is an error naming it."""
+    path: Path, repair: bool, events: list[dict[str, Any]] | None = None
+) -> dict[tuple[str, int], Capture]:
+    """Replay journal.jsonl. A torn last line (a crash mid-append) is cut off; any other
+    unreadable line is an error naming it. Event lines (with an "event" key) go to `events`."""
     if not path.is_file():
         raise SessionError(f"{path}: journal is missing")
     data = path.read_bytes()
@@ -474,7 +509,8 @@ def _replay_journal(
         try:
             record = json.loads(raw)
             if isinstance(record, dict) and "event" in record:
-                events.append(record)
+                if events is not None:
+                    events.append(record)
                 continue
             capture = Capture.from_json(record)
         except (ValueError, KeyError, TypeError) as e:

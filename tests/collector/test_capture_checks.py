@@ -151,7 +151,7 @@ def test_skipped_views_are_journaled_and_count_as_done(tmp_path):
     result = collect(out, "--auto-place", "--config", str(config), "--inject", "nodepth@3")
     assert result.exit_code == 0, result.output
     s = Session.open(out)
-    (skip,) = s.events("skip")
+    (skip,) = s.events_of("skip")
     assert (skip["pass"], skip["view"]) == ("background", 7)
     assert "valid depth 0%" in skip["reason"] and s.skipped("background", 7)
     assert not s.has("background", 7) and len(s.captures()) == 5 * 2 + 3 - 1

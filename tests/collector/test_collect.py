@@ -58,7 +58,7 @@ def test_sim_session_two_objects_fifteen_views(tmp_path):
     # three views of the empty workcell again at the end: no drift in a still simulator
     assert s.background_passes() == [BACKGROUND, "background-002"]
     assert [c.view for c in s.captures("background-002")] == [0, 7, 14]
-    (drift,) = s.events("drift")
+    (drift,) = s.events_of("drift")
     assert drift["pass"] == "background-002" and not drift["beyond"]
     assert drift["drift_m"] < 0.002 and drift["marked_rounds"] == []
     for cap in s.captures():  # every frame's checks are in its line; none failed here

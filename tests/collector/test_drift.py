@@ -28,7 +28,7 @@ def test_a_1cm_slide_is_measured_marked_and_labeled_against_the_recapture(tmp_pa
     s = Session.open(out)
     assert s.background_passes() == [BACKGROUND, "background-001", "background-002",
                                       "background-003"]  # fmt: skip
-    drift = {e["pass"]: e for e in s.events("drift")}
+    drift = {e["pass"]: e for e in s.events_of("drift")}
     assert drift["background-001"]["drift_m"] < 0.002 and not drift["background-001"]["beyond"]
     for p, marked in (("background-002", "round-001"), ("background-003", "round-002")):
         e = drift[p]

@@ -55,7 +55,7 @@ def test_camera_disconnect_is_reconnected_and_the_session_goes_on(tmp_path):
     assert result.exit_code == 0, result.output
     s = Session.open(out)
     assert len(s.captures()) == N_CAPTURES
-    faults = {e["fault"]: e for e in s.events("fault")}
+    faults = {e["fault"]: e for e in s.events_of("fault")}
     # the first connect after the dropout fails as well; the second one works
     assert faults["camera_reconnected"]["attempts"] == 2
     assert faults["camera_reconnected"]["at"] == "background view-07"
@@ -85,7 +85,7 @@ def test_protective_stop_is_cleared_by_the_operator_and_the_grid_continues(tmp_p
     result = runner.invoke(app, args(out, "--auto-place", "--inject", "estop@4"))
     assert result.exit_code == 0, result.output
     s = Session.open(out)
-    (stop,) = s.events("fault")
+    (stop,) = s.events_of("fault")
     assert stop["fault"] == "protective_stop" and stop["action"] == "retry"
     assert "protective stop" in stop["detail"] and len(s.captures()) == N_CAPTURES
 

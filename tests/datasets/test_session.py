@@ -171,7 +171,7 @@ def test_background_passes_events_and_background_for(tmp_path):
     assert s.drift_marked_rounds() == {"round-000": "background-001"}
     assert s.background_for("round-000", 0).pass_name == "background-001"
     assert s.background_for("round-000", 1).pass_name == BACKGROUND  # none after it has view 1
-    assert [e["event"] for e in s.events()] == ["skip", "drift"]
+    assert [e["event"] for e in s.events] == ["skip", "drift"]
 
 
 def test_a_full_disk_keeps_no_partial_file_and_no_partial_journal_line(tmp_path):
