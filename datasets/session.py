@@ -500,7 +500,6 @@ def _replay_journal(
         raise SessionError(f"{path}: journal is missing")
     data = path.read_bytes()
     captures: dict[tuple[str, int], Capture] = {}
-    events: list[dict[str, Any]] = []
     lines = data.split(b"\n")
     torn_tail = lines[-1]  # b"" when the file ends with a newline
     for number, raw in enumerate(lines[:-1], start=1):
@@ -525,7 +524,7 @@ def _replay_journal(
         # append starts on a clean line; the capture is redone on resume.
         with open(path, "r+b") as f:
             f.truncate(len(data) - len(torn_tail))
-    return captures, events
+    return captures
 
 
 def iter_sessions(paths: list[Path]) -> Iterator[Path]:

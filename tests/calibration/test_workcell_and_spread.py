@@ -74,7 +74,7 @@ def test_calibrate_workcell_finds_the_true_pose(tote_session, tmp_path):
     assert math.degrees(rotation_angle(T, true_T)) < 0.2
     # a new session version; the old pose stays in the journal
     assert session.version == 2 and session.meta["calibration"]["workcell_pose"]["version"] == 2
-    (event,) = session.events
+    (event,) = session.events_of("workcell_pose")  # (a drift check journals its own)
     assert event["event"] == "workcell_pose" and event["old"] == before
     assert len(session.captures()) == len(Session.open(tote_session).captures())
     T_file, record = read_workcell_pose_file(out)
@@ -107,7 +107,7 @@ def test_a_wrong_model_is_refused_and_nothing_written(tote_session, tmp_path):
     result = runner.invoke(app, ["calibrate", "workcell", str(s), "--model", "box:0.2,0.15,0.1"])
     assert result.exit_code == 1
     assert "workcell registration failed" in result.output and "Traceback" not in result.output
-    assert Session.open(s).version == 1 and not Session.open(s).events
+    assert Session.open(s).version == 1 and not Session.open(s).events_of("workcell_pose")
 
 
 def test_spread_is_quiet_with_the_true_mount(shelf_sessions):
