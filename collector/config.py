@@ -1,7 +1,9 @@
-"""The collection config: which devices, which workcell and grid, which objects and rounds.
+"""The collection config: which devices, which workcell and grid, which objects and rounds,
+and how the session copes with a real day: capture checks, drift checks, device faults.
 
-Loaded from a TOML file's `[collect]`, `[robot.<type>]` and `[camera.<type>]` sections
-(`robolabel config show` prints them all with their defaults), then overridden by flags.
+Loaded from a TOML file's `[collect]` (with `[collect.checks]`, `[collect.drift]`,
+`[collect.faults]`), `[robot.<type>]` and `[camera.<type>]` sections (`robolabel config
+show` prints them all with their defaults), then overridden by flags.
 """
 
 from __future__ import annotations
@@ -12,7 +14,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from collector.checks import CheckConfig
+from collector.drift import DriftConfig
+from collector.faults import FaultConfig
 from datasets.errors import SessionError
+
+_NESTED = {"checks": CheckConfig, "drift": DriftConfig, "faults": FaultConfig}
 
 
 @dataclass
@@ -21,7 +28,8 @@ class CollectConfig:
 
     hand_eye / intrinsics / workcell_pose: calibration files (robolabel calibrate ...);
     empty = the simulator's mount (robot sim only), the camera's own intrinsics, the
-    workcell kind's default pose."""
+    workcell kind's default pose. inject: simulator fault injection, e.g.
+    "drop=0.05,disconnect@40,enospc@60" (see `robolabel collect --help`; empty = none)."""
 
     robot: str = "sim"
     camera: str = "sim"
@@ -37,6 +45,10 @@ class CollectConfig:
     hand_eye: str = ""
     intrinsics: str = ""
     workcell_pose: str = ""
+    checks: CheckConfig = field(default_factory=CheckConfig)
+    drift: DriftConfig = field(default_factory=DriftConfig)
+    faults: FaultConfig = field(default_factory=FaultConfig)
+    inject: str = ""
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -47,6 +59,10 @@ class CollectConfig:
         unknown = sorted(set(d) - known)
         if unknown:
             raise SessionError(f"unknown [collect] key(s) {unknown}; known: {sorted(known)}")
+        d = dict(d)
+        for key, kind in _NESTED.items():
+            if isinstance(d.get(key), dict):
+                d[key] = kind.from_dict(d[key])
         return cls(**d)
 
     def round_objects(self) -> list[str]:
@@ -54,8 +70,11 @@ class CollectConfig:
         return [name for name in self.objects for _ in range(self.rounds)]
 
 
-def load_config_file(path: Path) -> CollectConfig:
-    """Read [collect] and the [robot.<type>] / [camera.<type>] sections of a TOML file."""
+def load_config_file(
+    path: Path, robot: str | None = None, camera: str | None = None
+) -> CollectConfig:
+    """Read [collect] and the [robot.<type>] / [camera.<type>] sections of a TOML file;
+    `robot` / `camera` (the command line's) choose the sections over [collect]'s."""
     path = Path(path)
     try:
         data = tomllib.loads(path.read_text())
@@ -64,6 +83,7 @@ def load_config_file(path: Path) -> CollectConfig:
     except tomllib.TOMLDecodeError as e:
         raise SessionError(f"{path}: not valid TOML ({e})") from None
     cfg = CollectConfig.from_dict(dict(data.get("collect", {})))
+    cfg.robot, cfg.camera = robot or cfg.robot, camera or cfg.camera
     cfg.robot_options = {**data.get("robot", {}).get(cfg.robot, {}), **cfg.robot_options}
     cfg.camera_options = {**data.get("camera", {}).get(cfg.camera, {}), **cfg.camera_options}
     return cfg

@@ -97,8 +97,8 @@ def input_hashes(
 ) -> dict[str, str]:
     """sha256 of every input of a label, from the journal (no re-hashing of images)."""
     inputs = {"color": capture.sha256.get("color", ""), "depth": capture.sha256.get("depth", "")}
-    if session.has(BACKGROUND, capture.view):
-        bg = session.background(capture.view)
+    bg = session.background_for(capture.pass_name, capture.view)  # nearest background pass
+    if bg is not None:
         inputs["background_color"] = bg.sha256.get("color", "")
         inputs["background_depth"] = bg.sha256.get("depth", "")
     inputs["background_model"] = backgrounds.digest(capture.view)
@@ -219,7 +219,11 @@ def label_capture(
         result.bad_input = str(e)
         return result
     try:
-        background = backgrounds.frame(capture.view, capture.T_world_camera)
+        bg = session.background_for(capture.pass_name, capture.view)  # nearest background pass
+        if bg is not None and bg.pass_name != BACKGROUND:  # a background re-capture
+            background = session.read_frame(bg)
+        else:
+            background = backgrounds.frame(capture.view, capture.T_world_camera)
     except SessionError as e:
         result.bad_input = str(e)
         return result

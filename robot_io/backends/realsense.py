@@ -12,9 +12,9 @@ color camera's pixels. (Depth that already has the color stream's intrinsics and
 extrinsics passes unchanged: rs.align would still move some pixels by one through float
 rounding at pixel borders.) Intrinsics are the color stream's, with its distortion
 coefficients (see `stream_distortion`); the depth scale is the depth sensor's
-(`get_depth_scale()`), depth = z16 * depth_scale, 0 = no return. Timestamps are the color
-frame's, in seconds. `collect --intrinsics FILE` replaces these factory intrinsics by a
-calibration of this camera.
+(`get_depth_scale()`), depth = z16 * depth_scale, 0 = no return. `timestamp` is the color
+frame's, `depth_timestamp` the depth frame's, in seconds. `collect --intrinsics FILE`
+replaces these factory intrinsics by a calibration of this camera.
 
 What differs between the two:
 - live: depth z16 and color rgb8 at (width, height, fps) from the config; after
@@ -22,7 +22,10 @@ What differs between the two:
   auto white balance are switched off and the exposure / white balance held at the config's
   values, or at the values the camera converged to (read from the last warm-up frame's
   metadata when it carries them) when the config leaves them at 0, so the background pass
-  and the object rounds see the same exposure. `settings` reports what was locked.
+  and the object rounds see the same exposure. `settings` reports what was locked;
+  read_settings() / apply_settings() read every image setting (exposure, gain, white
+  balance, depth preset, emitter, laser power) for session.json and set them again on
+  `--resume`, so a resumed session sees the exposure of its first run.
 - playback: streams, resolution and rate are the recording's (width/height/fps are not
   applied; the color stream may be rgb8, bgr8, rgba8 or bgra8); playback runs with
   `set_real_time(False)`, set on the resolved device *before* the pipeline starts (set after
@@ -44,7 +47,7 @@ from typing import Any
 import numpy as np
 
 from robot_io.devices import Camera
-from robot_io.errors import ConnectionLostError, RobotIOError
+from robot_io.errors import ConnectionLostError, FrameTimeoutError, RobotIOError
 from robot_io.types import Intrinsics, RGBDFrame
 
 _POLL_MS = 100  # playback: how long one wait lasts before checking whether the file ended
@@ -353,6 +356,42 @@ class RealSenseCamera(Camera):
         self._require_connected()
         return self._depth_scale
 
+    @property
+    def live(self) -> bool:
+        return not self.config.file
+
+    def _sensors(self) -> tuple[Any, Any]:
+        """(color sensor, depth sensor) of the streaming device."""
+        self._require_connected()
+        device = self._pipeline.get_active_profile().get_device()
+        color = next((s for s in device.query_sensors() if s.is_color_sensor()), None)
+        depth = next((s for s in device.query_sensors() if s.is_depth_sensor()), None)
+        return color, depth
+
+    def read_settings(self) -> dict[str, Any]:
+        """Exposure, gain, white balance (and their auto switches), depth preset, emitter
+        and laser power, as set now (see robot_io/backends/rs_settings.py); {} for a
+        recording, whose options are the recording's and cannot be set."""
+        if self.config.file:
+            return {}
+        from robot_io.backends.rs_settings import read_settings
+
+        return read_settings(*self._sensors())
+
+    def apply_settings(self, settings: dict[str, Any]) -> None:
+        """Set recorded settings again (after the warm-up lock of connect()); RobotIOError
+        naming every option that did not take."""
+        if not settings:
+            return
+        if self.config.file:
+            raise RobotIOError(
+                f"{self}: a recording's options cannot be set; the session recorded "
+                f"{sorted(settings)} from a live camera"
+            )
+        from robot_io.backends.rs_settings import apply_settings
+
+        apply_settings(*self._sensors(), settings)
+
     def info(self) -> dict[str, str]:
         out = (
             dict(self._info) if self._info else {"model": "RealSense", "serial": self.config.serial}
@@ -373,7 +412,7 @@ class RealSenseCamera(Camera):
         if self._playback is None:
             ok, fs = self._pipeline.try_wait_for_frames(int(c.timeout_s * 1000))
             if not ok:
-                raise ConnectionLostError(
+                raise FrameTimeoutError(
                     f"{self} sent no frameset within {c.timeout_s} s; check the USB 3 connection"
                 )
             return fs
@@ -421,5 +460,6 @@ class RealSenseCamera(Camera):
             depth=depth,
             intrinsics=self.intrinsics,
             timestamp=color_frame.get_timestamp() / 1000.0,
+            depth_timestamp=depth_frame.get_timestamp() / 1000.0,
             device={"model": self._info.get("model", ""), "serial": self._info.get("serial", "")},
         )

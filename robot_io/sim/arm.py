@@ -28,22 +28,13 @@ from scipy.spatial.transform import Rotation
 
 from robot_io.devices import Arm, WorkspaceBox
 from robot_io.errors import OutsideWorkspaceError, RobotIOError, UnreachableTargetError
+from robot_io.motion_profile import trapezoid_time
 from robot_io.poses import make_pose, small_perturbation, translation_distance
 from robot_io.sim.kinematics import UR5E_JOINT_LIMIT, UR5eKinematics
 
 # The usual UR "ready" pose: flange at about (-0.13, 0.49, 0.49) m above the default tote,
 # tool z pointing down, tool x along world +x.
 DEFAULT_HOME_JOINTS = (-math.pi / 2, -math.pi / 2, math.pi / 2, -math.pi / 2, -math.pi / 2, 0.0)
-
-
-def trapezoid_time(distance: float, max_speed: float, max_accel: float) -> float:
-    """Seconds to travel `distance` from rest to rest under a trapezoidal velocity profile."""
-    distance = abs(float(distance))
-    if distance == 0.0:
-        return 0.0
-    if distance >= max_speed * max_speed / max_accel:  # reaches cruise speed
-        return distance / max_speed + max_speed / max_accel
-    return 2.0 * math.sqrt(distance / max_accel)  # triangular profile
 
 
 @dataclass
@@ -56,7 +47,9 @@ class SimArmConfig:
     from the rotation error as from the translation error. Raising repeatability_m (e.g. to
     simulate a worn arm or a bad hand-eye) scales both. settle_m: amplitude of the residual
     oscillation at the capture (flange position, m; rotation settle_m / rotation_lever_m
-    rad), 0 = at rest; settle_hz: its frequency (see the module docstring).
+    rad), 0 = at rest; settle_hz: its frequency (see the module docstring). realtime:
+    move_to sleeps for the motion time. settle_s: the settle time the arm reports
+    (`Arm.settle_s`, the collector waits it out before a capture; 0: none).
     """
 
     workspace: WorkspaceBox = field(default_factory=WorkspaceBox)
@@ -68,6 +61,7 @@ class SimArmConfig:
     rotation_lever_m: float = 0.3
     seed: int = 0
     realtime: bool = False
+    settle_s: float = 0.0
     home_joints: tuple[float, ...] = DEFAULT_HOME_JOINTS
     joint_limit: float = UR5E_JOINT_LIMIT  # +- on every joint
     settle_m: float = 0.0
@@ -160,6 +154,16 @@ class SimArm(Arm):
         """(4, 4) T_world_tool as reported: forward kinematics of the joints."""
         return self.kinematics.fk(self._q)
 
+    @property
+    def settle_s(self) -> float:
+        return self.config.settle_s
+
+    def tool_speed(self) -> float:
+        """0.0: a simulated move is over (instantly, or after its real-time sleep) when
+        move_to returns. The residual oscillation of settle_m is the structure's, which the
+        joint encoders (hence the reported speed) of a real arm do not see either."""
+        return 0.0
+
     def true_tool_pose(self, dt: float = 0.0) -> np.ndarray:
         """(4, 4) T_world_tool where the flange really is (reported pose @ this move's error),
         dt seconds after the capture instant (only matters while it settles)."""
@@ -251,10 +255,12 @@ class SimArm(Arm):
         """Move to the configured home joints."""
         return self.move_joints(np.array(self.config.home_joints))
 
+    sleep = staticmethod(time.sleep)  # how realtime waits out a motion (a test may swap it)
+
     def _execute(self, q: np.ndarray) -> float:
         seconds = self.motion_time(q)
         if self.config.realtime and seconds > 0:
-            time.sleep(seconds)
+            self.sleep(seconds)
         self._q = np.array(q, dtype=np.float64)
         self._error = self._draw_error()
         self._settle = self._draw_settle()

@@ -6,7 +6,6 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -16,6 +15,7 @@ from typer.testing import CliRunner
 from calibration.grids import ViewpointGrid
 from datasets.session import Session
 from robolabel import app
+from tests.waiting import wait_until
 
 pytest.importorskip("rtde_control", reason="ur_rtde is installed by `make setup` (extra 'ur')")
 from robot_io.sim.ur_controller import URControllerProcess  # noqa: E402
@@ -34,49 +34,56 @@ def hand_eye_file(folder: Path) -> Path:
     return path
 
 
-def collect_args(out: Path) -> list[str]:
+def collect_args(out: Path, command_timeout_s: float = 60.0) -> list[str]:
+    """The collect command, with URArm's timeouts made patient (its defaults are for a real
+    controller; a simulator on a loaded 2-core machine may answer seconds late)."""
+    config = out.parent / f"{out.name}-patient.toml"
+    config.write_text(
+        f"[robot.ur]\ncommand_timeout_s = {command_timeout_s}\ndata_timeout_s = 10.0\n"
+    )
     return [
         "collect", "--robot", "ur", "--robot-host", "127.0.0.1", "--camera", "sim",
         "--objects", OBJECT, "--rounds", "2", "--grid", "five", "--auto-place", "--out", str(out),
-        "--hand-eye", str(hand_eye_file(out.parent)),
+        "--config", str(config), "--hand-eye", str(hand_eye_file(out.parent)),
     ]  # fmt: skip
 
 
 def journal_keys(path: Path) -> list[tuple[str, int]]:
     rows = [json.loads(line) for line in (path / "journal.jsonl").read_text().splitlines() if line]
-    return [(r["pass"], r["view"]) for r in rows]
+    return [(r["pass"], r["view"]) for r in rows if "event" not in r]
 
 
-@pytest.mark.timeout(240)
+@pytest.mark.timeout(400)
 def test_collect_through_ur_rtde_end_to_end(tmp_path):
     with URControllerProcess(time_scale=0.05).start() as controller:
         result = runner.invoke(app, collect_args(tmp_path / "s"))
         assert result.exit_code == 0, result.output
         commands = controller.commands()
     s = Session.open(tmp_path / "s")
-    assert len(s.captures()) == 5 * 3
+    assert len(s.captures()) == 5 * 3 + 3  # and the closing drift check's three views
     grid = ViewpointGrid.from_dict(s.meta["grid"])
     targets = {vp.id: vp.T_world_camera for vp in grid.viewpoints}
     for cap in s.captures():  # the arm reported where it was sent, the camera rendered from there
         np.testing.assert_allclose(cap.T_world_camera, targets[cap.view], atol=1e-6)
-    assert sum(c.get("name") == "moveL" for c in commands) >= 15
+        # each frame was taken after URArm's settle time, the arm reported at rest
+        assert cap.extra["settle_s"] == 0.25 and cap.extra["checks"]["tool_speed"] <= 0.005
+    assert sum(c.get("name") == "moveL" for c in commands) >= 18
 
 
 @pytest.mark.slow
-@pytest.mark.timeout(300)
+@pytest.mark.timeout(600)
 def test_controller_stopped_mid_session_then_resume(tmp_path):
     out = tmp_path / "s"
     controller = URControllerProcess(time_scale=0.3).start()
-    cmd = [sys.executable, "-c", "import robolabel; robolabel.main()", *collect_args(out)]
+    # a controller that went away is noticed within command_timeout_s: patient, not 60 s
+    cmd = [sys.executable, "-c", "import robolabel; robolabel.main()",
+           *collect_args(out, command_timeout_s=20.0)]  # fmt: skip
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        deadline = time.time() + 120
-        while time.time() < deadline and not (
-            (out / "journal.jsonl").exists() and len(journal_keys(out)) >= 4
-        ):
-            time.sleep(0.05)
-        controller.stop()
-        _, stderr = proc.communicate(timeout=60)
+        wait_until(lambda: (out / "journal.jsonl").exists() and len(journal_keys(out)) >= 4,
+                   "4 captures journaled", timeout_s=240, poll_s=0.05)  # fmt: skip
+        controller.stop()  # the controller goes away at a state: after capture 4
+        _, stderr = proc.communicate(timeout=240)
     finally:
         controller.stop()
         if proc.poll() is None:
@@ -84,11 +91,11 @@ def test_controller_stopped_mid_session_then_resume(tmp_path):
     assert proc.returncode == 1, stderr
     assert "127.0.0.1" in stderr and "--resume" in stderr and "Traceback" not in stderr
     partial = journal_keys(out)
-    assert 4 <= len(partial) < 15
+    assert 4 <= len(partial) < 18
 
     with URControllerProcess(time_scale=0.05).start():
         result = runner.invoke(app, ["collect", "--resume", str(out)])
     assert result.exit_code == 0, result.output
     keys = journal_keys(out)
     assert keys[: len(partial)] == partial
-    assert len(keys) == len(set(keys)) == 15
+    assert len(keys) == len(set(keys)) == 18
