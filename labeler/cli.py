@@ -154,6 +154,6 @@ def config_sections() -> dict[str, object]:
             "require_background_frame": cfg.require_background_frame,
         }
     }
-    for name in ("pipeline2d", "pipeline3d", "fuse", "quality"):
+    for name in ("pipeline2d", "pipeline3d", "fuse", "quality", "consensus"):
         sections[f"label.{name}"] = getattr(cfg, name)
     return sections

@@ -4,6 +4,7 @@
     [label.pipeline3d]  background model, distance field, ICP, distance threshold
     [label.fuse]        how the two masks become one
     [label.quality]     the per-frame score and the rejection threshold
+    [label.consensus]   the round consensus of the views of a round (labeler.consensus)
 
 `robolabel config show` prints every default. The config hash (sha256 of the canonical JSON
 of the whole config) goes into run.json and every label.json, so a relabel can tell
@@ -158,11 +159,45 @@ class QualityConfig:
 
 
 @dataclass
+class ConsensusConfig:
+    """Round consensus (labeler.consensus): the views of a round with camera poses fused in
+    a voxel grid of the interior and projected back to correct each view's mask."""
+
+    enabled: bool = True  # off: the per-view labels alone (`--no-consensus`)
+    min_views: int = 3  # a round with fewer posed views skips the consensus
+    voxel_m: float = 0.004  # the carving grid (only around the object; pixels without depth)
+    region_margin_m: float = 0.02  # the grid: the box of the views' object points grown by this
+    coarse_voxel_m: float = 0.01  # ... or, without any, a coarse hull of the masks
+    min_support: float = 1.5  # object votes (view weights) a voxel needs ...
+    free_share: float = 0.3  # ... and free votes at most this share of its votes
+    depth_tol_m: float = 0.002  # a voxel this close to a measured surface is on it
+    # a view whose mask says object on a depth that did not move (seen through a
+    # transparent object, or a thin one flush with the surface) votes object with this weight
+    see_through_weight: float = 0.5
+    depth_noise_a: float = 0.0008  # sigma(z) = a + b z^2 widens that tolerance
+    depth_noise_b: float = 0.002
+    noise_k: float = 2.5
+    neighbours: int = 6  # the views nearest a view's camera vote on its surface points
+    crop_margin_px: int = 24  # around the object's image in a view
+    decisive: float = 0.7  # share of the votes that overrules a view's own mask
+    min_change_px: int = 20
+    accepted_open_px: int = 2  # an accepted view: only disagreements wider than this ...
+    accepted_min_change_px: int = (
+        150  # ... and at least this large  # smaller disagreements keep the view's own mask
+    )
+    # a view's projection more than this share made by the hull (pixels without depth: the
+    # coarse part) leaves the view as it is
+    max_hull_share: float = 0.2
+    rejected_weight: float = 0.3  # vote weight of a view its quality rejected (accepted: 1)
+
+
+@dataclass
 class LabelerConfig:
     pipeline2d: Pipeline2DConfig = field(default_factory=Pipeline2DConfig)
     pipeline3d: Pipeline3DConfig = field(default_factory=Pipeline3DConfig)
     fuse: FuseConfig = field(default_factory=FuseConfig)
     quality: QualityConfig = field(default_factory=QualityConfig)
+    consensus: ConsensusConfig = field(default_factory=ConsensusConfig)
     # pre-scanned background model (a .ply point cloud in workcell coordinates) instead of
     # the one fused from the background pass; None = fuse from the session
     model_file: str | None = None
@@ -189,6 +224,7 @@ class LabelerConfig:
             "pipeline3d": Pipeline3DConfig,
             "fuse": FuseConfig,
             "quality": QualityConfig,
+            "consensus": ConsensusConfig,
         }
         kwargs: dict[str, Any] = {}
         for name, typ in sections.items():

@@ -1,0 +1,457 @@
+"""Round consensus: the per-view masks of one round, fused in 3D and projected back.
+
+    views = [ConsensusView(mask, depth, background_depth, T_world_camera, weight), ...]
+    result = round_consensus(views, K, T_world_box, box, config.consensus)
+    result.masks[i]   (H, W) bool, view i corrected     result.agreement[i]   IoU before/after
+
+Every view of a round sees the same object in the same place from a known pose, so where one
+view lacks evidence (a thin object seen edge-on, a transparent or black object without depth
+return, a hole in the mask) the others supply it. The steps:
+
+1. region: a coarse visual hull (1 cm voxels, masks dilated) over the interior box bounds
+   where the object can be; the fine grid (`voxel_m`) covers only that region.
+2. carve: every fine voxel is projected into every view and collects weighted votes (the
+   view's weight: its quality). A view votes *free* where its mask says background and the
+   voxel lies in front of (or on) the measured surface, or where no depth returned; and where
+   its mask says object but the voxel lies in front of a measured depth that moved toward the
+   camera (the object's own surface: free space before it). It votes *object* where its mask
+   says object and the voxel is on or behind the measured surface, or there is no depth, and
+   casts no vote where its own surface hides the voxel or where its mask says object on a
+   depth that did not change (depth seeing through a transparent object, or a thin object
+   flush with the surface). A voxel is occupied when its object votes reach `min_support`
+   and its free votes are at most `free_share` of its votes: one view that missed the object
+   is outvoted, an object seen by one view only (the others occluded) is kept.
+3. project back: each view's pixels with depth are object where their surface point lies in
+   an occupied voxel; pixels without depth, or whose depth lies behind the nearest occupied
+   voxel (seen through it), are object where an occupied voxel projects (splatted z-buffer).
+4. correct: where the consensus and the view's own mask disagree over a region (not the
+   one- or two-pixel band along the edges that voxel quantisation gives), the consensus wins;
+   elsewhere the view's own, sharper, mask stays.
+
+Arrays: masks (H, W) bool, depth (H, W) float32 m (0 = no return), poses (4, 4) T_world_camera,
+the box (2, 3) min/max corners in the box frame (T_world_box: the workcell's pose).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import cv2
+import numpy as np
+
+from labeler.config import ConsensusConfig
+from robot_io.poses import invert
+from robot_io.types import Intrinsics
+
+
+@dataclass
+class ConsensusView:
+    """One view of the round. mask (H, W) bool: its per-view label; depth (H, W) float32 m;
+    background_depth (H, W) float32 m or None: its background frame's depth (tells a surface
+    that moved toward the camera from one the sensor sees through); weight: 0..1, how much
+    the view's votes count; accepted: whether its own quality accepted it (such a view keeps
+    its mask but for large disagreements)."""
+
+    mask: np.ndarray
+    depth: np.ndarray
+    background_depth: np.ndarray | None
+    T_world_camera: np.ndarray
+    weight: float = 1.0
+    accepted: bool = True
+
+
+@dataclass
+class ConsensusResult:
+    """masks[i]: (H, W) bool, view i after the correction; projected[i]: (H, W) bool, the
+    consensus object as view i sees it; stats[i]: pixels before/after, added, removed and
+    agreement (IoU of the per-view mask with the consensus projection); round_stats: voxels,
+    timing, views."""
+
+    masks: list[np.ndarray]
+    projected: list[np.ndarray]
+    stats: list[dict[str, Any]]
+    round_stats: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def agreement(self) -> list[float]:
+        return [s["agreement"] for s in self.stats]
+
+
+def _grid(lo: np.ndarray, hi: np.ndarray, voxel: float) -> tuple[np.ndarray, tuple[int, ...]]:
+    """(N, 3) voxel centers (box frame) of the box [lo, hi] and the grid's shape (nx, ny, nz)."""
+    n = np.maximum(np.ceil((hi - lo) / voxel).astype(int), 1)
+    axes = [lo[k] + (np.arange(n[k]) + 0.5) * voxel for k in range(3)]
+    g = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+    return g.astype(np.float32), tuple(int(v) for v in n)
+
+
+def _project(
+    points: np.ndarray, T_camera_box: np.ndarray, K: Intrinsics
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Pixel index (N,) int (row-major, -1 outside the image or behind), column/row (N, 2)
+    int and depth z (N,) of (N, 3) box-frame points in one camera."""
+    R = T_camera_box[:3, :3].astype(np.float32)
+    t = T_camera_box[:3, 3].astype(np.float32)
+    pc = points @ R.T + t
+    z = pc[:, 2]
+    front = z > 0.02
+    uv = np.full((len(points), 2), -1, np.int32)
+    if front.any() and not K.distorted:
+        zf = np.where(front, z, 1.0)
+        uv[:, 0] = np.floor(K.fx * pc[:, 0] / zf + (K.cx + 0.5)).astype(np.int32)
+        uv[:, 1] = np.floor(K.fy * pc[:, 1] / zf + (K.cy + 0.5)).astype(np.int32)
+    elif front.any():
+        uv[front] = np.floor(K.project(pc[front]) + 0.5).astype(np.int32)
+    inside = (
+        front & (uv[:, 0] >= 0) & (uv[:, 0] < K.width) & (uv[:, 1] >= 0) & (uv[:, 1] < K.height)
+    )
+    idx = np.where(inside, uv[:, 1] * K.width + uv[:, 0], -1)
+    return idx, uv, z
+
+
+def _tolerance(z: np.ndarray, voxel: float, cfg: ConsensusConfig) -> np.ndarray:
+    """How far (m) from a measured surface a voxel center still counts as on it: the voxel's
+    half diagonal plus the larger of the configured floor and noise_k depth-noise sigmas."""
+    sigma = cfg.depth_noise_a + cfg.depth_noise_b * z * z
+    return 0.87 * voxel + np.maximum(cfg.depth_tol_m, cfg.noise_k * sigma)
+
+
+def _votes(
+    points: np.ndarray,
+    views: list[ConsensusView],
+    masks: list[np.ndarray],
+    K: Intrinsics,
+    T_box_world: np.ndarray,
+    voxel: float,
+    cfg: ConsensusConfig,
+    use_depth: bool = True,
+) -> tuple[np.ndarray, np.ndarray]:
+    """(object votes, free votes), each (N,) float32 weighted, of (N, 3) box-frame voxel
+    centers (see the module docstring, step 2)."""
+    pos = np.zeros(len(points), np.float32)
+    free = np.zeros(len(points), np.float32)
+    for v, m in zip(views, masks, strict=True):
+        T_camera_box = invert(v.T_world_camera) @ invert(T_box_world)
+        idx, _, z = _project(points, T_camera_box, K)
+        seen = idx >= 0
+        if not seen.any():
+            continue
+        j = idx[seen]
+        zs = z[seen]
+        mk = m.ravel()[j]
+        if not use_depth:
+            pos[seen] += v.weight * mk
+            free[seen] += v.weight * ~mk
+            continue
+        d = v.depth.ravel()[j]
+        tol = _tolerance(zs, voxel, cfg)
+        has = d > 0
+        before = has & (zs < d - tol)  # in front of the measured surface
+        on = has & ~before & (zs < d + tol)  # on it (behind it: hidden, no vote)
+        if v.background_depth is not None:
+            b = v.background_depth.ravel()[j]
+            moved = has & ((b <= 0) | (d < b - (tol - 0.87 * voxel)))
+        else:
+            moved = has
+        f = (~mk & (~has | before | on)) | (mk & moved & before)
+        p = (mk & (on | ~has)).astype(np.float32)
+        p += cfg.see_through_weight * (mk & ~moved & before)
+        free[seen] += v.weight * f
+        pos[seen] += v.weight * p
+    return pos, free
+
+
+def _occupied(pos: np.ndarray, free: np.ndarray, cfg: ConsensusConfig) -> np.ndarray:
+    return (pos >= cfg.min_support) & (free <= cfg.free_share * (pos + free))
+
+
+def _object_points(views: list[ConsensusView], K: Intrinsics, rays: np.ndarray) -> np.ndarray:
+    """(N, 3) world points of the views' mask pixels with depth (every 4th row and column)."""
+    out = []
+    for v in views:
+        m = v.mask[::4, ::4] & (v.depth[::4, ::4] > 0)
+        if not m.any():
+            continue
+        pc = rays[::4, ::4][m] * v.depth[::4, ::4][m][:, None]
+        T = v.T_world_camera
+        out.append(pc @ T[:3, :3].T.astype(np.float32) + T[:3, 3].astype(np.float32))
+    return np.concatenate(out) if out else np.zeros((0, 3), np.float32)
+
+
+def _region(
+    points_world: np.ndarray,
+    views: list[ConsensusView],
+    K: Intrinsics,
+    T_box_world: np.ndarray,
+    lo: np.ndarray,
+    hi: np.ndarray,
+    cfg: ConsensusConfig,
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """Step 1: (lo, hi) of the fine grid (box frame): around the views' object points (2nd
+    to 98th percentile, grown by region_margin_m) when most mask pixels have depth; else
+    the coarse hull of the masks dilated by a coarse voxel's image; None when there is no
+    object at all."""
+    m = cfg.region_margin_m
+    mask_px = sum(int(v.mask[::4, ::4].sum()) for v in views)
+    if len(points_world) >= 20 and len(points_world) >= 0.8 * mask_px:
+        p = points_world @ T_box_world[:3, :3].T.astype(np.float32) + T_box_world[:3, 3]
+        a, b = np.percentile(p, [2, 98], axis=0)
+        rlo, rhi = np.maximum(a - m, lo), np.minimum(b + m, hi)
+        return (rlo, rhi) if np.all(rhi > rlo) else None
+    cv = cfg.coarse_voxel_m
+    pts, _ = _grid(lo, hi, cv)
+    depths = [float(np.median(v.depth[v.depth > 0])) for v in views if v.depth.any()]
+    z_typ = float(np.median(depths)) if depths else 0.5
+    r = max(int(np.ceil(0.6 * cv * K.fx / max(z_typ, 0.1))), 1)
+    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+    masks = [cv2.dilate(v.mask.astype(np.uint8), kernel) > 0 for v in views]
+    pos, free = _votes(pts, views, masks, K, T_box_world, cv, cfg)
+    occ = (pos >= cfg.min_support) & (free <= max(cfg.free_share, 0.5) * (pos + free))
+    if not occ.any():
+        return None
+    p = pts[occ]
+    return np.maximum(p.min(0) - cv, lo), np.minimum(p.max(0) + cv, hi)
+
+
+def _render(
+    centers: np.ndarray,
+    T_camera_box: np.ndarray,
+    K: Intrinsics,
+    voxel: float,
+) -> np.ndarray:
+    """(H, W) float32 depth of the nearest occupied voxel at each pixel (0 = none): voxel
+    centers z-buffered and splatted with a square of the voxel's image size."""
+    H, W = K.height, K.width
+    far = np.float32(1e3)
+    zimg = np.full(H * W, far, np.float32)
+    idx, _, z = _project(centers, T_camera_box, K)
+    ok = idx >= 0
+    if ok.any():
+        np.minimum.at(zimg, idx[ok], z[ok].astype(np.float32))
+        zmin = float(z[ok].min())
+    else:
+        return np.zeros((H, W), np.float32)
+    r = max(int(np.ceil(0.5 * voxel * K.fx / max(zmin, 0.05))), 1)
+    zimg = cv2.erode(zimg.reshape(H, W), np.ones((2 * r + 1, 2 * r + 1), np.uint8))
+    zimg[zimg >= far] = 0.0
+    return zimg
+
+
+def _lookup(occ: np.ndarray, lo: np.ndarray, voxel: float, points: np.ndarray) -> np.ndarray:
+    """(N,) bool: whether each (N, 3) box-frame point lies in an occupied voxel."""
+    ijk = np.floor((points - lo) / voxel).astype(np.int64)
+    shape = np.array(occ.shape)
+    inside = np.all((ijk >= 0) & (ijk < shape), axis=1)
+    out = np.zeros(len(points), bool)
+    if inside.any():
+        i = ijk[inside]
+        out[inside] = occ[i[:, 0], i[:, 1], i[:, 2]]
+    return out
+
+
+def _crop_of(
+    views: list[ConsensusView], i: int, K: Intrinsics, hull_depth: np.ndarray, margin: int
+) -> tuple[slice, slice] | None:
+    """The pixels of view i where the object can be: the box around its own mask, the
+    hull's image and the other views' object points seen from view i."""
+    boxes = []
+    for img in (views[i].mask, hull_depth > 0):
+        ys, xs = np.nonzero(img)
+        if len(ys):
+            boxes.append((ys.min(), ys.max(), xs.min(), xs.max()))
+    if not boxes:
+        return None
+    b = np.array(boxes)
+    y0, y1 = max(int(b[:, 0].min()) - margin, 0), min(int(b[:, 1].max()) + margin + 1, K.height)
+    x0, x1 = max(int(b[:, 2].min()) - margin, 0), min(int(b[:, 3].max()) + margin + 1, K.width)
+    return np.s_[y0:y1, x0:x1]
+
+
+def _neighbours(views: list[ConsensusView], i: int, n: int) -> list[int]:
+    """The n other views whose cameras stand nearest view i's (similar sight lines)."""
+    c = np.array([v.T_world_camera[:3, 3] for v in views])
+    order = np.argsort(np.linalg.norm(c - c[i], axis=1))
+    return [int(j) for j in order if j != i][:n]
+
+
+def _surface_vote(
+    views: list[ConsensusView],
+    i: int,
+    crop: tuple[slice, slice],
+    K: Intrinsics,
+    rays: np.ndarray,
+    cfg: ConsensusConfig,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Step 3 for the pixels of view i with depth: their surface points projected into the
+    neighbouring views, each voting with its mask where it sees the point (or sees past it,
+    or has no depth there), not where its own surface hides it. Returns (object votes,
+    background votes, has depth), each (h, w) over the crop."""
+    v = views[i]
+    d = v.depth[crop]
+    has = d > 0
+    obj = np.zeros(d.shape, np.float32)
+    bg = np.zeros(d.shape, np.float32)
+    if not has.any():
+        return obj, bg, has
+    pc = rays[crop][has] * d[has][:, None]
+    T = v.T_world_camera
+    pw = pc @ T[:3, :3].T.astype(np.float32) + T[:3, 3].astype(np.float32)
+    so = np.zeros(len(pw), np.float32)
+    sb = np.zeros(len(pw), np.float32)
+    for j in _neighbours(views, i, cfg.neighbours):
+        u = views[j]
+        idx, _, z = _project(pw, invert(u.T_world_camera), K)
+        seen = idx >= 0
+        if not seen.any():
+            continue
+        k = idx[seen]
+        zs = z[seen]
+        dj = u.depth.ravel()[k]
+        mj = u.mask.ravel()[k]
+        tol = _tolerance(zs, 0.0, cfg)
+        visible = (dj <= 0) | (np.abs(zs - dj) < tol)
+        past = (dj > 0) & (dj >= zs + tol)  # u sees beyond the point: free space for u
+        so[seen] += u.weight * (mj & visible) + cfg.see_through_weight * u.weight * (mj & past)
+        sb[seen] += u.weight * (~mj & (visible | past))
+    obj[has] = so
+    bg[has] = sb
+    return obj, bg, has
+
+
+def _project_back(
+    views: list[ConsensusView],
+    i: int,
+    centers: np.ndarray,
+    K: Intrinsics,
+    T_box_world: np.ndarray,
+    voxel: float,
+    rays: np.ndarray,
+    cfg: ConsensusConfig,
+) -> tuple[np.ndarray, float]:
+    """Step 3: (H, W) bool, the consensus object as view i sees it, and the share of it
+    that only the (coarser) hull gives: pixels with depth by
+    the neighbouring views' vote on their surface point (the view's own mask counts as one
+    vote), pixels without depth where an occupied voxel projects."""
+    v = views[i]
+    T_camera_box = invert(v.T_world_camera) @ invert(T_box_world)
+    zn = (
+        _render(centers, T_camera_box, K, voxel)
+        if len(centers)
+        else np.zeros(v.mask.shape, np.float32)
+    )
+    out = np.zeros(v.mask.shape, bool)
+    crop = _crop_of(views, i, K, zn, cfg.crop_margin_px)
+    if crop is None:
+        return out, 0.0
+    obj, bg, has = _surface_vote(views, i, crop, K, rays, cfg)
+    own = v.mask[crop]
+    obj += v.weight * own
+    bg += v.weight * (has & ~own)
+    total = np.maximum(obj + bg, 1e-6)
+    # decisive votes only: the view's own mask stays where the others are split
+    cons = np.where(own, bg < cfg.decisive * total, obj >= cfg.decisive * total)
+    # pixels without depth: the hull
+    cons[~has] = zn[crop][~has] > 0
+    out[crop] = cons
+    return out, float((cons & ~has).sum() / max(int(cons.sum()), 1))
+
+
+def _apply(
+    mask: np.ndarray, projected: np.ndarray, accepted: bool, cfg: ConsensusConfig
+) -> np.ndarray:
+    """Step 4: the view's mask with the consensus taken over where they disagree over a
+    region at least `min_change_px` large and wider than the edge band (an opening); a view
+    its own quality accepted gives way only to larger, thicker disagreements (a grazing
+    view's sharp sliver is better than any projection of it)."""
+    out = mask.copy()
+    r = cfg.accepted_open_px if accepted else 1
+    min_px = cfg.accepted_min_change_px if accepted else cfg.min_change_px
+    k = np.ones((2 * r + 1, 2 * r + 1), np.uint8)
+    for diff, value in ((projected & ~mask, True), (mask & ~projected, False)):
+        if not diff.any():
+            continue
+        d8 = diff.astype(np.uint8)
+        core = cv2.morphologyEx(d8, cv2.MORPH_OPEN, k)
+        core = (cv2.dilate(core, k) & d8).astype(np.uint8)
+        n, lab, st, _ = cv2.connectedComponentsWithStats(core, connectivity=8)
+        big = np.nonzero(st[1:, cv2.CC_STAT_AREA] >= min_px)[0] + 1
+        if len(big):
+            out[np.isin(lab, big)] = value
+    return out
+
+
+def round_consensus(
+    views: list[ConsensusView],
+    K: Intrinsics,
+    T_world_box: np.ndarray,
+    box: np.ndarray,
+    cfg: ConsensusConfig,
+) -> ConsensusResult:
+    """The round's views corrected by their 3D consensus (see the module docstring).
+    box: (2, 3) min/max corners, in the frame T_world_box, of where the object can be (the
+    workcell interior). Views with an empty mask still vote (free space)."""
+    t0 = time.perf_counter()
+    c0 = time.process_time()
+    T_box_world = invert(np.asarray(T_world_box, np.float64))
+    lo, hi = np.asarray(box[0], np.float64), np.asarray(box[1], np.float64)
+    H, W = K.height, K.width
+    empty = ConsensusResult(
+        [v.mask.copy() for v in views],
+        [np.zeros((H, W), bool) for _ in views],
+        [],
+    )
+    rays = K.rays().astype(np.float32)
+    obj_world = _object_points(views, K, rays)
+    region = _region(obj_world, views, K, T_box_world, lo, hi, cfg)
+    voxel = cfg.voxel_m
+    occ_n = 0
+    if region is None:
+        projected = empty.projected
+        hull_share = [0.0] * len(views)
+        grid_shape: tuple[int, ...] = (0, 0, 0)
+    else:
+        flo, fhi = region
+        pts, grid_shape = _grid(flo, fhi, voxel)
+        masks = [v.mask for v in views]
+        pos, free = _votes(pts, views, masks, K, T_box_world, voxel, cfg)
+        occ_flat = _occupied(pos, free, cfg)
+        occ_n = int(occ_flat.sum())
+        centers = pts[occ_flat]
+        back = [
+            _project_back(views, i, centers, K, T_box_world, voxel, rays, cfg)
+            for i in range(len(views))
+        ]
+        projected = [b[0] for b in back]
+        hull_share = [b[1] for b in back]
+    masks_out, stats = [], []
+    for v, p, hs in zip(views, projected, hull_share, strict=True):
+        # a projection made mostly by the hull (an object without depth: the coarse part)
+        # does not correct the view
+        if region is None or hs > cfg.max_hull_share:
+            new = v.mask.copy()
+        else:
+            new = _apply(v.mask, p, v.accepted, cfg)
+        before, after = int(v.mask.sum()), int(new.sum())
+        u = int((v.mask | p).sum())
+        stats.append(
+            {
+                "pixels_before": before,
+                "pixels_after": after,
+                "added": int((new & ~v.mask).sum()),
+                "removed": int((v.mask & ~new).sum()),
+                "agreement": round(int((v.mask & p).sum()) / u, 4) if u else 1.0,
+                "without_depth": round(hs, 3),
+            }
+        )
+        masks_out.append(new)
+    round_stats = {
+        "views": len(views),
+        "voxel_m": voxel,
+        "grid": list(grid_shape),
+        "occupied_voxels": occ_n,
+        "ms": round((time.perf_counter() - t0) * 1000, 2),
+        "cpu_ms": round((time.process_time() - c0) * 1000, 2),
+    }
+    return ConsensusResult(masks_out, projected, stats, round_stats)
