@@ -14,11 +14,20 @@ MODEL_HELP = (
 )
 
 
-def _config(config: Path | None, model: Path | None):
-    """The labeler config of a command: the TOML file's [label] table, then --model."""
+NO_CONSENSUS_HELP = (
+    "Keep the per-view labels alone: no round consensus (it runs by default on rounds whose "
+    "views have camera poses)."
+)
+
+
+def _config(config: Path | None, model: Path | None, no_consensus: bool = False):
+    """The labeler config of a command: the TOML file's [label] table, then --model and
+    --no-consensus."""
     from labeler.config import load_config
 
     cfg = load_config(config)
+    if no_consensus:
+        cfg.consensus.enabled = False
     if model is not None:
         if not model.is_file():
             raise typer.BadParameter(f"{model}: no such model file", param_hint="--model")
@@ -52,6 +61,7 @@ def relabel_cmd(
     ] = False,
     batch_size: Annotated[int, typer.Option("--batch-size", help="Frames per task.")] = 8,
     model: Annotated[Path | None, typer.Option("--model", help=MODEL_HELP)] = None,
+    no_consensus: Annotated[bool, typer.Option("--no-consensus", help=NO_CONSENSUS_HELP)] = False,
 ) -> None:
     """Relabel sessions into a labels run, on every core or on a Dask cluster.
 
@@ -66,7 +76,7 @@ def relabel_cmd(
     console = Console()
     try:
         summary = relabel(
-            archives, run, _config(config, model), workers, scheduler, local_cluster, skip_bad,
+            archives, run, _config(config, model, no_consensus), workers, scheduler, local_cluster, skip_bad,
             RichRelabelProgress(console), batch_size,
         )  # fmt: skip
     except KeyboardInterrupt:
@@ -86,6 +96,7 @@ def label_cmd(
         typer.Option(help="TOML file with a \\[label] table (see `robolabel config show`)."),
     ] = None,
     model: Annotated[Path | None, typer.Option("--model", help=MODEL_HELP)] = None,
+    no_consensus: Annotated[bool, typer.Option("--no-consensus", help=NO_CONSENSUS_HELP)] = False,
 ) -> None:
     """Label every object frame of a session into a new labels run.
 
@@ -104,7 +115,7 @@ def label_cmd(
     from labeler.run import label_session
 
     console = Console()
-    cfg = _config(config, model)
+    cfg = _config(config, model, no_consensus)
     from labeler.calibration_check import calibration_check
 
     figures, warnings = calibration_check(session)
@@ -138,6 +149,11 @@ def label_cmd(
         f"{summary.accepted} accepted, {len(summary.rejected)} rejected, "
         f"{len(summary.bad_inputs)} bad inputs, {summary.seconds:.1f} s"
     )
+    c = summary.consensus
+    if "skipped" in c:
+        console.print(f"round consensus skipped: {c['skipped']}")
+    else:
+        console.print(f"round consensus: {c.get('rounds', 0)} rounds, {c.get('seconds', 0):.1f} s")
     if summary.overlays is not None:
         console.print(f"mask overlays (one sheet per round): {summary.overlays}")
 

@@ -188,6 +188,10 @@ class ConsensusConfig:
     # a view's projection more than this share made by the hull (pixels without depth: the
     # coarse part) leaves the view as it is
     max_hull_share: float = 0.2
+    # the view's quality is multiplied by a ramp of its agreement with the consensus (IoU of
+    # its per-view mask with the consensus object as it sees it): 0 at the floor, 1 at full
+    agreement_floor: float = 0.2
+    agreement_full: float = 0.45
     rejected_weight: float = 0.3  # vote weight of a view its quality rejected (accepted: 1)
 
 

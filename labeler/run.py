@@ -116,6 +116,10 @@ def label_is_current(
     config: LabelerConfig,
     run_dir: Path,
 ) -> bool:
+    """Current: same config and inputs, and (when the session's rounds get a consensus) the
+    round's consensus finished (a round whose consensus was cut off is relabeled whole)."""
+    from labeler.round_consensus import marker_is_current, skip_reason
+
     path = label_path(session, capture, run_dir)
     if not path.is_file():
         return False
@@ -123,9 +127,13 @@ def label_is_current(
         prov = json.loads(path.read_text())["provenance"]
     except (json.JSONDecodeError, KeyError, TypeError):
         return False  # unreadable label: redo it
-    return prov.get("config_hash") == config_hash(config) and prov.get("inputs") == input_hashes(
+    if prov.get("config_hash") != config_hash(config) or prov.get("inputs") != input_hashes(
         session, capture, backgrounds
-    )
+    ):
+        return False
+    if skip_reason(session, config) is None:
+        return marker_is_current(session, capture.pass_name, config, run_dir)
+    return True
 
 
 @dataclass
@@ -163,7 +171,12 @@ def _objects(session: Session, capture: Capture, mask: np.ndarray | None) -> lis
 
 
 def write_label(
-    session: Session, capture: Capture, label: Label, run_dir: Path, provenance: dict[str, Any]
+    session: Session,
+    capture: Capture,
+    label: Label,
+    run_dir: Path,
+    provenance: dict[str, Any],
+    consensus: dict[str, Any] | None = None,
 ) -> None:
     """mask.png and confidence.png, then label.json (the completion mark), each atomically."""
     folder = session.label_dir(run_dir.name, capture)
@@ -183,8 +196,18 @@ def write_label(
             "stats": label.stats,
             "provenance": provenance,
             "timing_ms": {k: round(v, 3) for k, v in label.timing_ms.items()},
+            "consensus": consensus or {"ran": False, "why": "not part of a labels run"},
         },
     )
+
+
+def consensus_record(session: Session, config: LabelerConfig) -> dict[str, Any]:
+    """label.json's "consensus" as the per-view label is written: skipped and why, or
+    pending (labeler.round_consensus.finish_round replaces it with its figures)."""
+    from labeler.round_consensus import skip_reason
+
+    why = skip_reason(session, config)
+    return {"ran": False, "why": why} if why else {"ran": False, "pending": True}
 
 
 def label_capture(
@@ -239,7 +262,7 @@ def label_capture(
         "config_hash": config_hash(config),
         "inputs": input_hashes(session, capture, backgrounds),
     }
-    write_label(session, capture, label, run_dir, provenance)
+    write_label(session, capture, label, run_dir, provenance, consensus_record(session, config))
     if on_label is not None:
         on_label(capture, frame, label)
     result.accepted, result.quality, result.reason = label.accepted, label.quality, label.reason
@@ -255,6 +278,7 @@ class RunSummary:
     results: list[CaptureResult] = field(default_factory=list)
     seconds: float = 0.0
     overlays: Path | None = None  # labels/<run>/overlays/ (one contact sheet per pass)
+    consensus: dict[str, Any] = field(default_factory=dict)  # finish_rounds' figures
 
     @property
     def labeled(self) -> int:
@@ -305,10 +329,45 @@ def label_session(
         summary.results.append(result)
         if on_frame is not None:
             on_frame(result, i, len(captures))
+    summary.consensus = finish_rounds(session, backgrounds, config, run_dir, summary.results)
     if sheets is not None:
         summary.overlays = sheets.write()
     summary.seconds = time.perf_counter() - t0
     return summary
+
+
+def finish_rounds(
+    session: Session,
+    backgrounds: SessionBackgrounds,
+    config: LabelerConfig,
+    run_dir: Path,
+    results: list[CaptureResult] | None = None,
+) -> dict[str, Any]:
+    """The round consensus of every round whose consensus is not current (all its views
+    labeled first); updates `results` (accepted, quality, reason) from the rewritten
+    labels. Returns {"rounds": n, "seconds": s, "cpu_s": s} or {"skipped": why}."""
+    from labeler.round_consensus import finish_round, marker_is_current, skip_reason
+
+    why = skip_reason(session, config)
+    if why is not None:
+        return {"skipped": why}
+    t0, c0 = time.perf_counter(), time.process_time()
+    n = 0
+    for pass_name in sorted({c.pass_name for c in session.object_captures()}):
+        if marker_is_current(session, pass_name, config, run_dir):
+            continue
+        finish_round(session, pass_name, backgrounds, config, run_dir)
+        n += 1
+    for r in results or []:
+        p = run_dir / r.pass_name / f"view-{r.view:02d}" / "label.json"
+        if r.bad_input is None and p.is_file():
+            rec = json.loads(p.read_text())
+            r.accepted, r.quality, r.reason = rec["accepted"], rec["quality"], rec["reason"]
+    return {
+        "rounds": n,
+        "seconds": round(time.perf_counter() - t0, 3),
+        "cpu_s": round(time.process_time() - c0, 3),
+    }
 
 
 OVERLAYS = "overlays"

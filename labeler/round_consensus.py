@@ -1,0 +1,168 @@
+"""The round consensus of a labels run: after every view of a round has its per-view label,
+fuse them (labeler.consensus) and rewrite the round's labels.
+
+    why = skip_reason(session, config)                 # None: the consensus runs on its rounds
+    record = finish_round(session, pass_name, backgrounds, config, run_dir)
+
+The order keeps every visible label.json whole and the run resumable: each view's per-view
+label is written as labeled (labeler.run.write_label); finish_round removes the round's
+marker (labels/<run>/<pass>/consensus.json), reads the round's labels, rewrites each view's
+mask.png and label.json (atomically, label.json last, with a "consensus" record: pixels
+before/after, agreement) and writes the marker last. A label of a round whose marker is
+missing is not current (labeler.run.label_is_current), so a run killed mid-consensus
+relabels that round whole.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from datasets.atomic import atomic_write_json, read_png, write_png
+from datasets.errors import SessionError
+from datasets.session import Capture, Session
+from labeler.config import LabelerConfig, canonical_json, config_hash
+from labeler.consensus import ConsensusView, round_consensus
+from labeler.errors import LabelError
+from labeler.session_backgrounds import SessionBackgrounds
+
+MARKER = "consensus.json"
+
+
+def skip_reason(session: Session, config: LabelerConfig) -> str | None:
+    """Why the session's rounds get no consensus, or None when they do."""
+    if not config.consensus.enabled:
+        return "turned off (--no-consensus or [label.consensus] enabled = false)"
+    if not session.camera_poses_known:
+        return "the session has no camera poses: its views cannot be placed in one frame"
+    if session.workcell_pose is None:
+        return "the session has no workcell pose: no interior box to carve"
+    return None
+
+
+def round_captures(session: Session, pass_name: str) -> list[Capture]:
+    return [c for c in session.object_captures() if c.pass_name == pass_name]
+
+
+def marker_path(session: Session, pass_name: str, run_dir: Path) -> Path:
+    return session.labels_root() / run_dir.name / pass_name / MARKER
+
+
+def _round_digest(session: Session, pass_name: str, config: LabelerConfig) -> str:
+    """What the round's consensus depends on: the config and every view's frame sha256."""
+    views = [
+        [c.view, c.sha256.get("color", ""), c.sha256.get("depth", "")]
+        for c in round_captures(session, pass_name)
+    ]
+    return hashlib.sha256(canonical_json([config_hash(config), views]).encode()).hexdigest()
+
+
+def marker_is_current(
+    session: Session, pass_name: str, config: LabelerConfig, run_dir: Path
+) -> bool:
+    path = marker_path(session, pass_name, run_dir)
+    try:
+        return json.loads(path.read_text()).get("digest") == _round_digest(
+            session, pass_name, config
+        )
+    except (FileNotFoundError, json.JSONDecodeError, AttributeError):
+        return False
+
+
+def _ramp(x: float, lo: float, hi: float) -> float:
+    return float(np.clip((x - lo) / (hi - lo), 0.0, 1.0)) if hi > lo else float(x >= hi)
+
+
+def finish_round(
+    session: Session,
+    pass_name: str,
+    backgrounds: SessionBackgrounds,
+    config: LabelerConfig,
+    run_dir: Path,
+) -> dict[str, Any]:
+    """Run the consensus of one round whose per-view labels are all written, rewrite them,
+    write the marker; returns the marker's record. LabelError when a view's label is
+    missing (label the round first)."""
+    marker = marker_path(session, pass_name, run_dir)
+    with contextlib.suppress(FileNotFoundError):
+        marker.unlink()  # from here on the round is not current until the marker is back
+    caps = round_captures(session, pass_name)
+    cfg = config.consensus
+    views, records, used = [], [], []
+    for c in caps:
+        folder = session.label_dir(run_dir.name, c)
+        try:
+            rec = json.loads((folder / "label.json").read_text())
+        except (FileNotFoundError, json.JSONDecodeError):
+            raise LabelError(
+                f"{folder / 'label.json'}: missing or unreadable; label the round before its "
+                "consensus"
+            ) from None
+        if not (folder / "mask.png").is_file() or c.T_world_camera is None:
+            records.append((c, folder, rec, None))
+            continue  # a view without a mask (bad input, no pose) keeps its label
+        try:
+            mask = read_png(folder / "mask.png", "mask") > 0
+            frame = session.read_frame(c)
+            bg = backgrounds.frame(c.view, c.T_world_camera)
+        except SessionError as e:
+            raise LabelError(f"consensus of {pass_name}: {e}") from None
+        weight = 1.0 if rec.get("accepted") else cfg.rejected_weight
+        views.append(
+            ConsensusView(
+                mask, frame.depth, None if bg is None else bg.depth, c.T_world_camera,
+                weight, bool(rec.get("accepted")),
+            )
+        )  # fmt: skip
+        records.append((c, folder, rec, len(views) - 1))
+        used.append(c.view)
+    model = backgrounds.model(caps[0].view) if caps else None
+    result = None
+    why = None
+    if len(views) < cfg.min_views:
+        why = f"{len(views)} views with a mask and a pose (need >= {cfg.min_views})"
+    elif model is None:
+        why = "no background model: no interior box to carve"
+    else:
+        T_world_box = np.linalg.inv(model.T_workcell_world)
+        result = round_consensus(views, session.intrinsics, T_world_box, model.keep_box, cfg)
+    for _c, folder, rec, i in records:
+        if result is None or i is None:
+            rec["consensus"] = {"ran": False, "why": why or "the view has no mask or no pose"}
+        else:
+            st = dict(result.stats[i])
+            st["ran"] = True
+            st["views"] = len(views)
+            new = result.masks[i]
+            factor = _ramp(st["agreement"], cfg.agreement_floor, cfg.agreement_full)
+            st["quality_factor"] = round(factor, 3)
+            if st["added"] or st["removed"]:
+                write_png(folder / "mask.png", new.astype(np.uint8))
+                for obj in rec.get("objects", []):
+                    if obj.get("value") == 1:
+                        obj["pixels"] = int(new.sum())
+            q = round(float(rec.get("quality", 0.0)) * factor, 4)
+            if rec.get("accepted") and q < config.quality.min_quality:
+                rec["accepted"] = False
+                rec["reason"] = (
+                    f"low quality {q:.2f} < {config.quality.min_quality}: the round's other "
+                    f"views disagree with this view's mask (agreement {st['agreement']:.2f})"
+                )
+            rec["quality"] = q
+            rec["consensus"] = st
+        atomic_write_json(folder / "label.json", rec)
+    record = {
+        "pass": pass_name,
+        "digest": _round_digest(session, pass_name, config),
+        "ran": result is not None,
+        "why": why,
+        "views": used,
+        "round": None if result is None else result.round_stats,
+    }
+    atomic_write_json(marker, record)
+    return record
