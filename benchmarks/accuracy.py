@@ -42,7 +42,7 @@ CONDITIONS: dict[str, dict[str, dict[str, Any]]] = {
     "depth noise x2": {"camera": {"depth_noise_scale": 2.0}},
     **SENSOR_CONDITIONS,  # harder, as a real sensor: robot_io/sim/conditions.py
 }
-PIPELINES = ("2d", "3d", "fused")
+PIPELINES = ("2d", "3d", "fused", "consensus")
 BAD_IOU, GOOD_IOU = 0.8, 0.9
 # frames in which the object shows fewer pixels than this (hidden behind the front lip from
 # the low viewpoints) have no meaningful IoU; they are counted apart (see `hidden()`)
@@ -81,6 +81,8 @@ class FrameScore:
     quality: float
     reason: str | None
     ms: float
+    accepted_consensus: bool = False  # accepted after the round consensus
+    consensus_ms: float = 0.0  # the round consensus' wall time, shared out over its views
 
     def to_dict(self) -> dict[str, Any]:
         return dict(self.__dict__)
@@ -133,6 +135,7 @@ class AccuracyResult:
                 row[f"iou_{p}"] = float(np.mean([f.iou[p] for f in sel]))
                 row[f"f_{p}"] = float(np.mean([f.f[p] for f in sel]))
             row["rejected"] = float(np.mean([not f.accepted for f in sel]))
+            row["rejected_consensus"] = float(np.mean([not f.accepted_consensus for f in sel]))
             out.append(row)
         return out
 
@@ -147,6 +150,27 @@ class AccuracyResult:
             "accepted_mean_iou": float(
                 np.mean([f.iou["fused"] for f in self.visible if f.accepted] or [0.0])
             ),
+            "consensus": self.consensus_quality(),
+        }
+
+    def consensus_quality(self) -> dict[str, Any]:
+        """The rejection figures after the round consensus (IoU of the corrected masks)."""
+        bad = [f for f in self.visible if f.iou["consensus"] < BAD_IOU]
+        good = [f for f in self.visible if f.iou["consensus"] >= GOOD_IOU]
+        vis = self.visible
+        return {
+            "bad_frames": len(bad),
+            "bad_rejected": float(np.mean([not f.accepted_consensus for f in bad]))
+            if bad
+            else None,
+            "good_frames": len(good),
+            "good_rejected": float(np.mean([not f.accepted_consensus for f in good]))
+            if good
+            else None,
+            "accepted_share": float(np.mean([f.accepted_consensus for f in vis])) if vis else None,
+            "accepted_share_per_view": float(np.mean([f.accepted for f in vis])) if vis else None,
+            "consensus_ms_mean": float(np.mean([f.consensus_ms for f in vis])) if vis else None,
+            "label_ms_mean": float(np.mean([f.ms for f in vis])) if vis else None,
         }
 
     def to_dict(self) -> dict[str, Any]:
@@ -175,9 +199,15 @@ def make_session(out: Path, condition: str, seed: int, objects: list[str], grid:
 
 
 def score_session(path: Path, condition: str, seed: int, config: LabelerConfig) -> list[FrameScore]:
+    """Every object frame scored per pipeline; "consensus": the fused masks of each round
+    corrected by the round consensus (labeler.consensus), accepted as the labeler's
+    round_consensus step decides it."""
+    from labeler.consensus import ConsensusView, round_consensus
+
     session = Session.open(path)
     model = load_background_model(session, config)
     scores = []
+    rounds: dict[str, list[tuple[FrameScore, Any, np.ndarray, np.ndarray | None]]] = {}
     for c in session.object_captures():
         frame = session.read_frame(c)
         bg = (
@@ -215,6 +245,31 @@ def score_session(path: Path, condition: str, seed: int, config: LabelerConfig) 
                 ms,
             )  # fmt: skip
         )
+        view = ConsensusView(
+            np.zeros_like(gt) if fused is None else fused, frame.depth,
+            None if bg is None else bg.depth, frame.T_world_camera,
+            1.0 if label.accepted else config.consensus.rejected_weight, label.accepted,
+        )  # fmt: skip
+        rounds.setdefault(c.pass_name, []).append((scores[-1], view, gt, fused))
+    T_world_box = np.linalg.inv(model.T_workcell_world)
+    for members in rounds.values():
+        result = round_consensus(
+            [m[1] for m in members], session.intrinsics, T_world_box, model.keep_box,
+            config.consensus,
+        )  # fmt: skip
+        for (score, _, gt, _), mask, st in zip(members, result.masks, result.stats, strict=True):
+            score.iou["consensus"], score.f["consensus"] = iou_f(mask, gt)
+            score.consensus_ms = result.round_stats["ms"] / len(members)
+            factor = float(
+                np.clip(
+                    (st["agreement"] - config.consensus.agreement_floor)
+                    / (config.consensus.agreement_full - config.consensus.agreement_floor),
+                    0.0, 1.0,
+                )
+            )  # fmt: skip
+            score.accepted_consensus = bool(
+                score.accepted and score.quality * factor >= config.quality.min_quality
+            )
     return scores
 
 
@@ -276,6 +331,10 @@ def check_targets(result: AccuracyResult) -> list[str]:
                 misses.append(
                     f"{r['name']}: fused {r['iou_fused']:.3f} not 0.05 above the weaker {weaker:.3f}"
                 )
+        if r["name"] in ("thin", "no_depth") and r["iou_consensus"] < 0.95:
+            misses.append(f"{r['name']}: consensus IoU {r['iou_consensus']:.3f} < 0.95")
+        if r["iou_consensus"] < 0.93:
+            misses.append(f"{r['name']}: consensus IoU {r['iou_consensus']:.3f} < 0.93")
     q = result.quality_score()
     if q["bad_rejected"] is not None and q["bad_rejected"] < 0.8:
         misses.append(

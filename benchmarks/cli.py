@@ -161,7 +161,8 @@ def print_accuracy(result, console) -> None:
     from benchmarks.accuracy import BAD_IOU, GOOD_IOU, MIN_VISIBLE_PX, check_targets
 
     table = Table(
-        "row", "frames", "IoU 2D", "IoU 3D", "IoU fused", "F 2D", "F 3D", "F fused", "rejected",
+        "row", "frames", "IoU 2D", "IoU 3D", "IoU fused", "IoU consensus", "F 2D", "F 3D",
+        "F fused", "rejected", "rejected consensus",
         title=f"bench accuracy: seeds {result.seeds}, shelf bin, {result.describe()} "
         f"(objects showing >= {MIN_VISIBLE_PX} px)",
     )  # fmt: skip
@@ -174,7 +175,8 @@ def print_accuracy(result, console) -> None:
         fused = f"{r['iou_fused']:.3f}" + ("" if r["iou_fused"] >= best else " [red]<[/]")
         table.add_row(
             r["name"], str(r["frames"]), f"{r['iou_2d']:.3f}", f"{r['iou_3d']:.3f}", fused,
-            f"{r['f_2d']:.3f}", f"{r['f_3d']:.3f}", f"{r['f_fused']:.3f}", f"{r['rejected']:.0%}",
+            f"{r['iou_consensus']:.3f}", f"{r['f_2d']:.3f}", f"{r['f_3d']:.3f}",
+            f"{r['f_fused']:.3f}", f"{r['rejected']:.0%}", f"{r['rejected_consensus']:.0%}",
         )  # fmt: skip
     console.print(table)
     q = result.quality_score()
