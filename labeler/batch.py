@@ -676,6 +676,7 @@ class Summary:
     cpu_ms_per_frame: float  # worker CPU time per labeled frame (load-independent cost)
     worker_memory: dict[str, dict[str, Any]]
     per_session: dict[str, dict[str, int]]
+    consensus: dict[str, Any] = field(default_factory=dict)  # per session: _finish_rounds
 
     def to_json(self) -> dict[str, Any]:
         return asdict(self)
@@ -864,6 +865,7 @@ def relabel(
                 executor, t0, sessions, run, cfg, chash, skip_bad, progress, batch_size,
                 counts, bad, per_session,
             )  # fmt: skip
+            summary.consensus = _finish_rounds(sessions, run, cfg, bad)
             for s in sessions:
                 sweep_partial(s.labels_root() / run)
                 out = {**summary.to_json(), "this_session": per_session[str(s.path)]}
@@ -873,6 +875,27 @@ def relabel(
             executor.close()
             for lock in locks:
                 lock.release()
+
+
+def _finish_rounds(
+    sessions: list[Session], run: str, cfg: LabelerConfig, bad: list[dict[str, Any]]
+) -> dict[str, Any]:
+    """The hook per round: the round consensus (labeler.run.finish_rounds) of every round
+    whose views are all labeled, in this process, once the batches are back. A session
+    with bad inputs in the run keeps its per-view labels (its rounds are not whole)."""
+    from labeler import run as runmod
+    from labeler.session_backgrounds import SessionBackgrounds
+
+    bad_sessions = {b["session"] for b in bad}
+    out: dict[str, Any] = {}
+    for s in sessions:
+        if str(s.path) in bad_sessions:
+            out[str(s.path)] = {"skipped": "bad inputs in the session"}
+            continue
+        out[str(s.path)] = runmod.finish_rounds(
+            s, SessionBackgrounds(s, cfg), cfg, s.labels_root() / run
+        )
+    return out
 
 
 def _drive(

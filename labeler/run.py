@@ -116,24 +116,28 @@ def label_is_current(
     config: LabelerConfig,
     run_dir: Path,
 ) -> bool:
-    """Current: same config and inputs, and (when the session's rounds get a consensus) the
-    round's consensus finished (a round whose consensus was cut off is relabeled whole)."""
+    """Current: same config and inputs; and, when the session's rounds get a consensus,
+    either still the per-view label (its round's consensus pending) or rewritten by a round
+    consensus that finished (its marker current). A label rewritten by a consensus that was
+    cut off is not current: it is labeled again, so the round's consensus restarts from
+    per-view labels only."""
     from labeler.round_consensus import marker_is_current, skip_reason
 
     path = label_path(session, capture, run_dir)
     if not path.is_file():
         return False
     try:
-        prov = json.loads(path.read_text())["provenance"]
+        rec = json.loads(path.read_text())
+        prov = rec["provenance"]
     except (json.JSONDecodeError, KeyError, TypeError):
         return False  # unreadable label: redo it
     if prov.get("config_hash") != config_hash(config) or prov.get("inputs") != input_hashes(
         session, capture, backgrounds
     ):
         return False
-    if skip_reason(session, config) is None:
-        return marker_is_current(session, capture.pass_name, config, run_dir)
-    return True
+    if skip_reason(session, config) is not None or (rec.get("consensus") or {}).get("pending"):
+        return True
+    return marker_is_current(session, capture.pass_name, config, run_dir)
 
 
 @dataclass

@@ -265,17 +265,18 @@ def test_killed_run_restarted_labels_only_what_is_missing(archive):
             time.sleep(0.05)
         except ProcessLookupError:
             break
-    done = {q: (q.stat().st_ino, q.stat().st_mtime_ns) for q in archive.rglob("kr/**/label.json")}
+    # whatever was written is whole; its per-view labeling time identifies the labeling
+    done = {q: json.loads(q.read_text())["timing_ms"] for q in archive.rglob("kr/**/label.json")}
     assert 2 <= len(done) < total, (len(done), total)
-    for q in done:  # whatever was written is whole
-        json.loads(q.read_text())
     r = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]
     assert_run_complete(archive, "kr")
     summary = json.loads((archive / "s0" / "labels" / "kr" / SUMMARY_JSON).read_text())
     assert (summary["skipped"], summary["labeled"]) == (len(done), total - len(done)), summary
-    # the labels from before the kill were not rewritten
-    assert {q: (q.stat().st_ino, q.stat().st_mtime_ns) for q in done} == done
+    # the frames labeled before the kill were not labeled again (the round consensus then
+    # rewrote their label.json, keeping the per-view record)
+    assert {q: json.loads(q.read_text())["timing_ms"] for q in done} == done
+    assert all(json.loads(q.read_text())["consensus"]["ran"] for q in done)
 
 
 # ---- a real distributed.LocalCluster -----------------------------------------------------
