@@ -165,6 +165,7 @@ class ConsensusConfig:
 
     enabled: bool = True  # off: the per-view labels alone (`--no-consensus`)
     min_views: int = 3  # a round with fewer posed views skips the consensus
+    hull: bool = True  # carve the voxel hull (for pixels without depth)
     voxel_m: float = 0.004  # the carving grid (only around the object; pixels without depth)
     region_margin_m: float = 0.02  # the grid: the box of the views' object points grown by this
     coarse_voxel_m: float = 0.01  # ... or, without any, a coarse hull of the masks
@@ -177,6 +178,7 @@ class ConsensusConfig:
     depth_noise_a: float = 0.0008  # sigma(z) = a + b z^2 widens that tolerance
     depth_noise_b: float = 0.002
     noise_k: float = 2.5
+    vote_step: int = 4  # surface votes on every n-th pixel first, then near what changed
     neighbours: int = 6  # the views nearest a view's camera vote on its surface points
     crop_margin_px: int = 24  # around the object's image in a view
     decisive: float = 0.7  # share of the votes that overrules a view's own mask

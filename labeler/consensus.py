@@ -36,12 +36,14 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from functools import lru_cache
 from typing import Any
 
 import cv2
 import numpy as np
 
 from labeler.config import ConsensusConfig
+from labeler.roi import box_corners
 from robot_io.poses import invert
 from robot_io.types import Intrinsics
 
@@ -77,6 +79,12 @@ class ConsensusResult:
     @property
     def agreement(self) -> list[float]:
         return [s["agreement"] for s in self.stats]
+
+
+@lru_cache(maxsize=4)
+def _rays(K: Intrinsics) -> np.ndarray:
+    """(H, W, 3) float32 camera-frame ray of every pixel (z = 1), kept per camera."""
+    return K.rays().astype(np.float32)
 
 
 def _grid(lo: np.ndarray, hi: np.ndarray, voxel: float) -> tuple[np.ndarray, tuple[int, ...]]:
@@ -252,15 +260,28 @@ def _lookup(occ: np.ndarray, lo: np.ndarray, voxel: float, points: np.ndarray) -
 
 
 def _crop_of(
-    views: list[ConsensusView], i: int, K: Intrinsics, hull_depth: np.ndarray, margin: int
+    views: list[ConsensusView],
+    i: int,
+    K: Intrinsics,
+    hull_depth: np.ndarray | None,
+    points_world: np.ndarray,
+    margin: int,
 ) -> tuple[slice, slice] | None:
     """The pixels of view i where the object can be: the box around its own mask, the
-    hull's image and the other views' object points seen from view i."""
+    hull's image and the region's (8, 3) world corners seen from view i."""
     boxes = []
-    for img in (views[i].mask, hull_depth > 0):
+    for img in (views[i].mask, None if hull_depth is None else hull_depth > 0):
+        if img is None:
+            continue
         ys, xs = np.nonzero(img)
         if len(ys):
             boxes.append((ys.min(), ys.max(), xs.min(), xs.max()))
+    if len(points_world):  # the region's corners (world frame)
+        _, uv, z = _project(points_world, invert(views[i].T_world_camera), K)
+        if np.all(z > 0.02):
+            x = np.clip(uv[:, 0], 0, K.width - 1)
+            y = np.clip(uv[:, 1], 0, K.height - 1)
+            boxes.append((y.min(), y.max(), x.min(), x.max()))
     if not boxes:
         return None
     b = np.array(boxes)
@@ -280,26 +301,26 @@ def _surface_vote(
     views: list[ConsensusView],
     i: int,
     crop: tuple[slice, slice],
+    where: np.ndarray,
     K: Intrinsics,
     rays: np.ndarray,
     cfg: ConsensusConfig,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Step 3 for the pixels of view i with depth: their surface points projected into the
-    neighbouring views, each voting with its mask where it sees the point (or sees past it,
-    or has no depth there), not where its own surface hides it. Returns (object votes,
-    background votes, has depth), each (h, w) over the crop."""
+) -> np.ndarray:
+    """Step 3 for the pixels `where` ((h, w) bool over the crop, all with depth) of view i:
+    their surface points projected into the neighbouring views, each voting with its mask
+    where it sees the point (or sees past it, or has no depth there), not where its own
+    surface hides it; the view's own mask is one more vote. Returns the decision (n,) bool
+    per pixel of `where`: the view's own value unless the votes against it are decisive."""
     v = views[i]
-    d = v.depth[crop]
-    has = d > 0
-    obj = np.zeros(d.shape, np.float32)
-    bg = np.zeros(d.shape, np.float32)
-    if not has.any():
-        return obj, bg, has
-    pc = rays[crop][has] * d[has][:, None]
+    d = v.depth[crop][where]
+    own = v.mask[crop][where]
+    so = v.weight * own.astype(np.float32)
+    sb = v.weight * (~own).astype(np.float32)
+    if len(d) == 0:
+        return own
+    pc = rays[crop][where] * d[:, None]
     T = v.T_world_camera
     pw = pc @ T[:3, :3].T.astype(np.float32) + T[:3, 3].astype(np.float32)
-    so = np.zeros(len(pw), np.float32)
-    sb = np.zeros(len(pw), np.float32)
     for j in _neighbours(views, i, cfg.neighbours):
         u = views[j]
         idx, _, z = _project(pw, invert(u.T_world_camera), K)
@@ -315,15 +336,16 @@ def _surface_vote(
         past = (dj > 0) & (dj >= zs + tol)  # u sees beyond the point: free space for u
         so[seen] += u.weight * (mj & visible) + cfg.see_through_weight * u.weight * (mj & past)
         sb[seen] += u.weight * (~mj & (visible | past))
-    obj[has] = so
-    bg[has] = sb
-    return obj, bg, has
+    total = np.maximum(so + sb, 1e-6)
+    # decisive votes only: the view's own mask stays where the others are split
+    return np.where(own, sb < cfg.decisive * total, so >= cfg.decisive * total)
 
 
 def _project_back(
     views: list[ConsensusView],
     i: int,
-    centers: np.ndarray,
+    centers: np.ndarray | None,
+    corners: np.ndarray,
     K: Intrinsics,
     T_box_world: np.ndarray,
     voxel: float,
@@ -331,29 +353,34 @@ def _project_back(
     cfg: ConsensusConfig,
 ) -> tuple[np.ndarray, float]:
     """Step 3: (H, W) bool, the consensus object as view i sees it, and the share of it
-    that only the (coarser) hull gives: pixels with depth by
-    the neighbouring views' vote on their surface point (the view's own mask counts as one
-    vote), pixels without depth where an occupied voxel projects."""
+    that only the (coarser) hull gives. Pixels with depth by the neighbouring views' vote
+    on their surface point, first on every `vote_step`-th pixel, then on every pixel near
+    a sample that changed; pixels without depth where an occupied voxel projects (without
+    a hull: the view's own mask)."""
     v = views[i]
     T_camera_box = invert(v.T_world_camera) @ invert(T_box_world)
-    zn = (
-        _render(centers, T_camera_box, K, voxel)
-        if len(centers)
-        else np.zeros(v.mask.shape, np.float32)
-    )
-    out = np.zeros(v.mask.shape, bool)
-    crop = _crop_of(views, i, K, zn, cfg.crop_margin_px)
+    zn = None
+    if centers is not None:
+        zn = _render(centers, T_camera_box, K, voxel) if len(centers) else np.zeros_like(v.depth)
+    out = v.mask.copy()
+    crop = _crop_of(views, i, K, zn, corners, cfg.crop_margin_px)
     if crop is None:
         return out, 0.0
-    obj, bg, has = _surface_vote(views, i, crop, K, rays, cfg)
     own = v.mask[crop]
-    obj += v.weight * own
-    bg += v.weight * (has & ~own)
-    total = np.maximum(obj + bg, 1e-6)
-    # decisive votes only: the view's own mask stays where the others are split
-    cons = np.where(own, bg < cfg.decisive * total, obj >= cfg.decisive * total)
-    # pixels without depth: the hull
-    cons[~has] = zn[crop][~has] > 0
+    has = v.depth[crop] > 0
+    cons = own.copy()
+    s = max(int(cfg.vote_step), 1)
+    sampled = np.zeros_like(has)
+    sampled[::s, ::s] = True
+    where = has & sampled
+    cons[where] = _surface_vote(views, i, crop, where, K, rays, cfg)
+    changed = (cons != own) & where
+    if changed.any() and s > 1:
+        near = cv2.dilate(changed.astype(np.uint8), np.ones((2 * s - 1, 2 * s - 1), np.uint8)) > 0
+        where = has & near & ~sampled
+        cons[where] = _surface_vote(views, i, crop, where, K, rays, cfg)
+    if zn is not None:
+        cons[~has] = zn[crop][~has] > 0
     out[crop] = cons
     return out, float((cons & ~has).sum() / max(int(cons.sum()), 1))
 
@@ -402,7 +429,7 @@ def round_consensus(
         [np.zeros((H, W), bool) for _ in views],
         [],
     )
-    rays = K.rays().astype(np.float32)
+    rays = _rays(K)
     obj_world = _object_points(views, K, rays)
     region = _region(obj_world, views, K, T_box_world, lo, hi, cfg)
     voxel = cfg.voxel_m
@@ -413,14 +440,20 @@ def round_consensus(
         grid_shape: tuple[int, ...] = (0, 0, 0)
     else:
         flo, fhi = region
-        pts, grid_shape = _grid(flo, fhi, voxel)
-        masks = [v.mask for v in views]
-        pos, free = _votes(pts, views, masks, K, T_box_world, voxel, cfg)
-        occ_flat = _occupied(pos, free, cfg)
-        occ_n = int(occ_flat.sum())
-        centers = pts[occ_flat]
+        T_world_box_ = np.asarray(T_world_box, np.float64)
+        corners = box_corners(flo, fhi) @ T_world_box_[:3, :3].T + T_world_box_[:3, 3]
+        corners = corners.astype(np.float32)
+        centers = None
+        grid_shape = (0, 0, 0)
+        if cfg.hull:
+            pts, grid_shape = _grid(flo, fhi, voxel)
+            masks = [v.mask for v in views]
+            pos, free = _votes(pts, views, masks, K, T_box_world, voxel, cfg)
+            occ_flat = _occupied(pos, free, cfg)
+            occ_n = int(occ_flat.sum())
+            centers = pts[occ_flat]
         back = [
-            _project_back(views, i, centers, K, T_box_world, voxel, rays, cfg)
+            _project_back(views, i, centers, corners, K, T_box_world, voxel, rays, cfg)
             for i in range(len(views))
         ]
         projected = [b[0] for b in back]

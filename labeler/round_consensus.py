@@ -84,10 +84,12 @@ def finish_round(
     backgrounds: SessionBackgrounds,
     config: LabelerConfig,
     run_dir: Path,
+    depths: dict[tuple[str, int], np.ndarray] | None = None,
 ) -> dict[str, Any]:
     """Run the consensus of one round whose per-view labels are all written, rewrite them,
-    write the marker; returns the marker's record. LabelError when a view's label is
-    missing (label the round first)."""
+    write the marker; returns the marker's record. depths: the views' decoded depth
+    images by capture key, where the caller has them (others are read). LabelError when
+    a view's label is missing (label the round first)."""
     marker = marker_path(session, pass_name, run_dir)
     with contextlib.suppress(FileNotFoundError):
         marker.unlink()  # from here on the round is not current until the marker is back
@@ -108,14 +110,16 @@ def finish_round(
             continue  # a view without a mask (bad input, no pose) keeps its label
         try:
             mask = read_png(folder / "mask.png", "mask") > 0
-            frame = session.read_frame(c)
+            depth = (depths or {}).get(c.key)
+            if depth is None:
+                depth = session.read_frame(c).depth
             bg = backgrounds.frame(c.view, c.T_world_camera)
         except SessionError as e:
             raise LabelError(f"consensus of {pass_name}: {e}") from None
         weight = 1.0 if rec.get("accepted") else cfg.rejected_weight
         views.append(
             ConsensusView(
-                mask, frame.depth, None if bg is None else bg.depth, c.T_world_camera,
+                mask, depth, None if bg is None else bg.depth, c.T_world_camera,
                 weight, bool(rec.get("accepted")),
             )
         )  # fmt: skip

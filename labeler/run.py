@@ -325,15 +325,34 @@ def label_session(
     run_dir = start_run(session, run, config, backgrounds, new=True)
     summary = RunSummary(session.path, run, run_dir)
     sheets = OverlaySheets(run_dir / OVERLAYS) if overlays else None
+    depths: dict[tuple[str, int], np.ndarray] = {}  # this round's decoded depth images
+
+    def on_label(capture: Capture, frame: Any, label: Label) -> None:
+        depths[capture.key] = frame.depth
+        if sheets is not None:
+            sheets.add(capture, frame, label)
+
+    consensus = {"rounds": 0, "seconds": 0.0, "cpu_s": 0.0}
     for i, capture in enumerate(captures, start=1):
-        result = label_capture(
-            session, capture, backgrounds, config, run_dir,
-            on_label=None if sheets is None else sheets.add,
-        )  # fmt: skip
+        result = label_capture(session, capture, backgrounds, config, run_dir, on_label)
         summary.results.append(result)
+        last = i == len(captures) or captures[i].pass_name != capture.pass_name
+        if last:  # the round's views are labeled: its consensus, with the depths in memory
+            done = finish_rounds(session, backgrounds, config, run_dir, summary.results,
+                                 passes=[capture.pass_name], depths=depths)  # fmt: skip
+            depths.clear()
+            for k in ("rounds", "seconds", "cpu_s"):
+                consensus[k] = round(consensus[k] + done.get(k, 0), 3)
+            if "skipped" in done:
+                consensus = done
         if on_frame is not None:
             on_frame(result, i, len(captures))
-    summary.consensus = finish_rounds(session, backgrounds, config, run_dir, summary.results)
+    # rounds whose captures were not contiguous in the journal (a resumed collection)
+    rest = finish_rounds(session, backgrounds, config, run_dir, summary.results)
+    if "skipped" not in rest:
+        for k in ("rounds", "seconds", "cpu_s"):
+            consensus[k] = round(consensus[k] + rest.get(k, 0), 3)
+    summary.consensus = consensus
     if sheets is not None:
         summary.overlays = sheets.write()
     summary.seconds = time.perf_counter() - t0
@@ -346,10 +365,13 @@ def finish_rounds(
     config: LabelerConfig,
     run_dir: Path,
     results: list[CaptureResult] | None = None,
+    passes: list[str] | None = None,
+    depths: dict[tuple[str, int], np.ndarray] | None = None,
 ) -> dict[str, Any]:
-    """The round consensus of every round whose consensus is not current (all its views
-    labeled first); updates `results` (accepted, quality, reason) from the rewritten
-    labels. Returns {"rounds": n, "seconds": s, "cpu_s": s} or {"skipped": why}."""
+    """The round consensus of every round (of `passes`, default all) whose consensus is not
+    current (all its views labeled first); depths: decoded depth images by capture key, to
+    save decoding them again. Updates `results` (accepted, quality, reason) from the
+    rewritten labels. Returns {"rounds": n, "seconds": s, "cpu_s": s} or {"skipped": why}."""
     from labeler.round_consensus import finish_round, marker_is_current, skip_reason
 
     why = skip_reason(session, config)
@@ -357,12 +379,17 @@ def finish_rounds(
         return {"skipped": why}
     t0, c0 = time.perf_counter(), time.process_time()
     n = 0
-    for pass_name in sorted({c.pass_name for c in session.object_captures()}):
+    todo = (
+        passes if passes is not None else sorted({c.pass_name for c in session.object_captures()})
+    )
+    for pass_name in todo:
         if marker_is_current(session, pass_name, config, run_dir):
             continue
-        finish_round(session, pass_name, backgrounds, config, run_dir)
+        finish_round(session, pass_name, backgrounds, config, run_dir, depths)
         n += 1
     for r in results or []:
+        if passes is not None and r.pass_name not in passes:
+            continue
         p = run_dir / r.pass_name / f"view-{r.view:02d}" / "label.json"
         if r.bad_input is None and p.is_file():
             rec = json.loads(p.read_text())
