@@ -261,7 +261,20 @@ def bench_speed_cmd(
         f"{1000 / r['write_ms']:.0f}",
     )
     table.add_row("background frame read (once per view)", f"{r['background_read_ms']:.1f}", "")
+    if r.get("consensus_round_ms") is not None:
+        table.add_section()
+        table.add_row(
+            f"round consensus (per round of {r['consensus_views_per_round']} views; "
+            f"{r['consensus_rounds']} rounds)",
+            f"{r['consensus_round_ms']:.1f}",
+            "",
+        )
     console.print(table)
+    if r.get("consensus_share") is not None:
+        console.print(
+            f"round consensus: {r['consensus_share']:.0%} of a round's labeling time by the "
+            f"wall clock, {r['consensus_share_cpu']:.0%} by CPU time (target <= 20%)"
+        )
     console.print(
         f"background model: {r['model_points']} points, built in {r['model_build_s']} s once per "
         f"session (KD-tree of the reference: {r['kdtree_build_s']} s); ICP ran on "

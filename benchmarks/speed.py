@@ -13,6 +13,9 @@ OpenCV / OpenMP / BLAS thread) measures, frame after frame:
 - whole label: read + label_frame, wall clock;
 - write:       mask.png, confidence.png and label.json written atomically (fsync), reported
                apart (it depends on the disk, not on the core);
+- consensus:   the round consensus (labeler.consensus) of every round whose views were all
+               labeled, on their masks and depth images in memory, as `robolabel label` runs
+               it; its share of the round's labeling time (read + label_frame of its views);
 - reference:   the same frames through the straightforward method in the same process:
                full-resolution ECC (one level, 640 px), every pipeline at full resolution on
                the whole frame, and the distance of every frame point to the background model
@@ -119,6 +122,10 @@ def child_speed(session: str, frames: int, reference_frames: int) -> dict[str, A
     label_frame(s.read_frame(captures[0]), backgrounds[captures[0].view], model, cfg)  # warm
     stages: dict[str, list[float]] = {}
     whole, whole_cpu, write, icp = [], [], [], 0
+    from labeler.consensus import ConsensusView, round_consensus
+
+    rounds: dict[str, list[tuple[Any, float, float]]] = {}  # pass -> (view, ms, cpu ms)
+    per_round = [len(s.captures(p)) for p in {c.pass_name for c in captures}]
     out = Path(tempfile.mkdtemp(prefix="speed-run-", dir=session))
     for c in captures:
         t0, c0 = time.perf_counter(), time.process_time()
@@ -133,10 +140,29 @@ def child_speed(session: str, frames: int, reference_frames: int) -> dict[str, A
         stages.setdefault("label_frame", []).append((t2 - t1) * 1000)
         whole.append((t2 - t0) * 1000)
         icp += bool(label.stats.get("pipeline3d", {}).get("icp_ran"))
+        if label.mask is not None:
+            view = ConsensusView(
+                label.mask > 0, frame.depth, backgrounds[c.view].depth, c.T_world_camera,
+                1.0 if label.accepted else cfg.consensus.rejected_weight, label.accepted,
+            )  # fmt: skip
+            rounds.setdefault(c.pass_name, []).append((view, whole[-1], whole_cpu[-1]))
         prov = {"config_hash": config_hash(cfg), "inputs": input_hashes(s, c, bgs)}
         t3 = time.perf_counter()
         write_label(s, c, label, out, prov)
         write.append((time.perf_counter() - t3) * 1000)
+    T_world_box = np.linalg.inv(model.T_workcell_world)
+    cons, cons_cpu, share, share_cpu = [], [], [], []
+    for pass_name, members in rounds.items():
+        if len(members) < len(s.captures(pass_name)):
+            continue  # a round cut by --frames: not whole
+        t0, c0 = time.perf_counter(), time.process_time()
+        round_consensus(
+            [m[0] for m in members], s.intrinsics, T_world_box, model.keep_box, cfg.consensus
+        )
+        cons.append((time.perf_counter() - t0) * 1000)
+        cons_cpu.append((time.process_time() - c0) * 1000)
+        share.append(cons[-1] / sum(m[1] for m in members))
+        share_cpu.append(cons_cpu[-1] / sum(m[2] for m in members))
     ref, ref_cpu = [], []
     for c in captures[:reference_frames]:
         t0, c0 = time.perf_counter(), time.process_time()
@@ -166,6 +192,12 @@ def child_speed(session: str, frames: int, reference_frames: int) -> dict[str, A
         "reference_ms": float(np.median(ref)),
         "reference_cpu_ms": float(np.median(ref_cpu)),
         "icp_frames": icp,
+        "consensus_rounds": len(cons),
+        "consensus_views_per_round": int(np.median(per_round)) if per_round else 0,
+        "consensus_round_ms": float(np.median(cons)) if cons else None,
+        "consensus_round_cpu_ms": float(np.median(cons_cpu)) if cons else None,
+        "consensus_share": float(np.median(share)) if share else None,
+        "consensus_share_cpu": float(np.median(share_cpu)) if share else None,
         "load_average": list(os.getloadavg()),
     }
 
@@ -216,4 +248,8 @@ def bench_speed(
         "whole >= 40 fps per core": r["whole_fps"] >= 40.0,
         "whole >= 8x reference": r["ratio"] >= 8.0,
     }
+    if r.get("consensus_share_cpu") is not None:
+        r["targets"]["consensus <= 20% of a round's labeling (CPU)"] = (
+            r["consensus_share_cpu"] <= 0.20
+        )
     return r

@@ -166,7 +166,7 @@ class ConsensusConfig:
     enabled: bool = True  # off: the per-view labels alone (`--no-consensus`)
     min_views: int = 3  # a round with fewer posed views skips the consensus
     hull: bool = True  # carve the voxel hull (for pixels without depth)
-    voxel_m: float = 0.004  # the carving grid (only around the object; pixels without depth)
+    voxel_m: float = 0.006  # the carving grid (only around the object; pixels without depth)
     region_margin_m: float = 0.02  # the grid: the box of the views' object points grown by this
     coarse_voxel_m: float = 0.01  # ... or, without any, a coarse hull of the masks
     min_support: float = 1.5  # object votes (view weights) a voxel needs ...

@@ -273,9 +273,9 @@ def _crop_of(
     for img in (views[i].mask, None if hull_depth is None else hull_depth > 0):
         if img is None:
             continue
-        ys, xs = np.nonzero(img)
-        if len(ys):
-            boxes.append((ys.min(), ys.max(), xs.min(), xs.max()))
+        x, y, w, h = cv2.boundingRect(np.ascontiguousarray(img).view(np.uint8))
+        if w and h:
+            boxes.append((y, y + h - 1, x, x + w - 1))
     if len(points_world):  # the region's corners (world frame)
         _, uv, z = _project(points_world, invert(views[i].T_world_camera), K)
         if np.all(z > 0.02):
@@ -351,9 +351,9 @@ def _project_back(
     voxel: float,
     rays: np.ndarray,
     cfg: ConsensusConfig,
-) -> tuple[np.ndarray, float]:
-    """Step 3: (H, W) bool, the consensus object as view i sees it, and the share of it
-    that only the (coarser) hull gives. Pixels with depth by the neighbouring views' vote
+) -> tuple[np.ndarray, float, tuple[slice, slice] | None]:
+    """Step 3: (H, W) bool, the consensus object as view i sees it, the share of it that
+    only the (coarser) hull gives, and the crop outside which it is the view's own mask. Pixels with depth by the neighbouring views' vote
     on their surface point, first on every `vote_step`-th pixel, then on every pixel near
     a sample that changed; pixels without depth where an occupied voxel projects (without
     a hull: the view's own mask)."""
@@ -365,7 +365,7 @@ def _project_back(
     out = v.mask.copy()
     crop = _crop_of(views, i, K, zn, corners, cfg.crop_margin_px)
     if crop is None:
-        return out, 0.0
+        return out, 0.0, None
     own = v.mask[crop]
     has = v.depth[crop] > 0
     cons = own.copy()
@@ -382,17 +382,24 @@ def _project_back(
     if zn is not None:
         cons[~has] = zn[crop][~has] > 0
     out[crop] = cons
-    return out, float((cons & ~has).sum() / max(int(cons.sum()), 1))
+    n = np.count_nonzero(cons)
+    return out, float(np.count_nonzero(cons & ~has) / max(n, 1)), crop
 
 
 def _apply(
-    mask: np.ndarray, projected: np.ndarray, accepted: bool, cfg: ConsensusConfig
+    mask: np.ndarray,
+    projected: np.ndarray,
+    accepted: bool,
+    cfg: ConsensusConfig,
+    crop: tuple[slice, slice],
 ) -> np.ndarray:
     """Step 4: the view's mask with the consensus taken over where they disagree over a
     region at least `min_change_px` large and wider than the edge band (an opening); a view
     its own quality accepted gives way only to larger, thicker disagreements (a grazing
     view's sharp sliver is better than any projection of it)."""
-    out = mask.copy()
+    full = mask.copy()
+    mask, projected = mask[crop], projected[crop]
+    out = full[crop]  # a view: changes land in `full`
     r = cfg.accepted_open_px if accepted else 1
     min_px = cfg.accepted_min_change_px if accepted else cfg.min_change_px
     k = np.ones((2 * r + 1, 2 * r + 1), np.uint8)
@@ -406,7 +413,7 @@ def _apply(
         big = np.nonzero(st[1:, cv2.CC_STAT_AREA] >= min_px)[0] + 1
         if len(big):
             out[np.isin(lab, big)] = value
-    return out
+    return full
 
 
 def round_consensus(
@@ -437,6 +444,7 @@ def round_consensus(
     if region is None:
         projected = empty.projected
         hull_share = [0.0] * len(views)
+        crops = [None] * len(views)
         grid_shape: tuple[int, ...] = (0, 0, 0)
     else:
         flo, fhi = region
@@ -458,23 +466,38 @@ def round_consensus(
         ]
         projected = [b[0] for b in back]
         hull_share = [b[1] for b in back]
+        crops = [b[2] for b in back]
     masks_out, stats = [], []
-    for v, p, hs in zip(views, projected, hull_share, strict=True):
+    for v, p, hs, crop in zip(views, projected, hull_share, crops, strict=True):
         # a projection made mostly by the hull (an object without depth: the coarse part)
-        # does not correct the view
-        if region is None or hs > cfg.max_hull_share:
-            new = v.mask.copy()
+        # does not correct the view; outside its crop the projection is the view's mask
+        before = int(np.count_nonzero(v.mask))
+        if crop is None:
+            new, inter, union = v.mask.copy(), before, before
         else:
-            new = _apply(v.mask, p, v.accepted, cfg)
-        before, after = int(v.mask.sum()), int(new.sum())
-        u = int((v.mask | p).sum())
+            m, q = v.mask[crop], p[crop]
+            rest = before - int(np.count_nonzero(m))
+            inter = rest + int(np.count_nonzero(m & q))
+            union = rest + int(np.count_nonzero(m | q))
+            if hs > cfg.max_hull_share:
+                new = v.mask.copy()
+            else:
+                new = _apply(v.mask, p, v.accepted, cfg, crop)
+        after = int(np.count_nonzero(new))
+        changed = (
+            crop is not None
+            and after != before
+            or crop is not None
+            and np.any(new[crop] != v.mask[crop])
+        )
+        added = int(np.count_nonzero(new[crop] & ~v.mask[crop])) if changed else 0
         stats.append(
             {
                 "pixels_before": before,
                 "pixels_after": after,
-                "added": int((new & ~v.mask).sum()),
-                "removed": int((v.mask & ~new).sum()),
-                "agreement": round(int((v.mask & p).sum()) / u, 4) if u else 1.0,
+                "added": added,
+                "removed": before + added - after,
+                "agreement": round(inter / union, 4) if union else 1.0,
                 "without_depth": round(hs, 3),
             }
         )
