@@ -165,7 +165,14 @@ class ConsensusConfig:
 
     enabled: bool = True  # off: the per-view labels alone (`--no-consensus`)
     min_views: int = 3  # a round with fewer posed views skips the consensus
-    hull: bool = True  # carve the voxel hull (for pixels without depth)
+    # mask pixels without depth: when at least rays_min_depth_share of the round's mask
+    # pixels have depth, each such pixel's ray is tested against the other views (exact);
+    # else (an object without depth return) the voxel hull of the round
+    rays: bool = True
+    rays_min_depth_share: float = 0.8
+    hull: bool = True
+    ray_step_m: float = 0.003  # the points along a ray
+    ray_samples: int = 96
     voxel_m: float = 0.006  # the carving grid (only around the object; pixels without depth)
     region_margin_m: float = 0.02  # the grid: the box of the views' object points grown by this
     coarse_voxel_m: float = 0.01  # ... or, without any, a coarse hull of the masks

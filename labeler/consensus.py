@@ -341,6 +341,73 @@ def _surface_vote(
     return np.where(own, sb < cfg.decisive * total, so >= cfg.decisive * total)
 
 
+def _ray_vote(
+    views: list[ConsensusView],
+    i: int,
+    crop: tuple[slice, slice],
+    where: np.ndarray,
+    K: Intrinsics,
+    rays: np.ndarray,
+    near_far: tuple[float, float],
+    cfg: ConsensusConfig,
+) -> np.ndarray:
+    """Step 3 for the pixels `where` ((h, w) bool over the crop) of view i without depth:
+    points along each pixel's ray (every `ray_step_m` between near and far, camera z) are
+    projected into the neighbouring views, which vote as in step 2 (object where their mask
+    says so and the point lies on their surface or they have no depth, free where their
+    mask says background and the point lies before their surface or in front of their
+    object's surface, none where it lies behind their surface). The pixel is object when some point of its ray gets `min_support` object
+    votes and a `decisive` share; it stops being object when every point of its ray gets a
+    decisive share of free votes. Returns (n,) bool per pixel of `where`."""
+    v = views[i]
+    own = v.mask[crop][where]
+    n = len(own)
+    if n == 0:
+        return own
+    near, far = near_far
+    zs_ = np.arange(near, far, cfg.ray_step_m, dtype=np.float32)[: cfg.ray_samples]
+    if len(zs_) == 0:
+        return own
+    r = rays[crop][where]  # (n, 3), z = 1
+    pts = (r[:, None, :] * zs_[None, :, None]).reshape(-1, 3)  # (n * S, 3) camera frame
+    T = v.T_world_camera
+    pw = pts @ T[:3, :3].T.astype(np.float32) + T[:3, 3].astype(np.float32)
+    so = np.zeros(len(pw), np.float32)
+    sb = np.zeros(len(pw), np.float32)
+    for j in _neighbours(views, i, cfg.neighbours):
+        u = views[j]
+        idx, _, z = _project(pw, invert(u.T_world_camera), K)
+        seen = idx >= 0
+        if not seen.any():
+            continue
+        k = idx[seen]
+        zj = z[seen]
+        dj = u.depth.ravel()[k]
+        mj = u.mask.ravel()[k]
+        tol = _tolerance(zj, 0.0, cfg)
+        has = dj > 0
+        before = has & (zj < dj - tol)
+        behind = has & (zj > dj + tol)
+        if u.background_depth is not None:
+            b = u.background_depth.ravel()[k]
+            moved = has & ((b <= 0) | (dj < b - tol))
+        else:
+            moved = has
+        on = has & ~before & ~behind
+        # object: on its object surface or where it has no depth; weakly where its depth
+        # did not move (seen through); behind its own surface: hidden, no vote
+        so[seen] += u.weight * (mj & (on | ~has)) + cfg.see_through_weight * u.weight * (
+            mj & before & ~moved
+        )
+        sb[seen] += u.weight * ((~mj & ~behind) | (mj & before & moved))
+    so = so.reshape(n, -1)
+    sb = sb.reshape(n, -1)
+    total = np.maximum(so + sb, 1e-6)
+    obj = ((so >= cfg.min_support) & (so >= cfg.decisive * total)).any(axis=1)
+    free = (sb >= cfg.decisive * total).all(axis=1) & (sb.max(axis=1) >= cfg.min_support)
+    return np.where(own, ~free, obj)
+
+
 def _project_back(
     views: list[ConsensusView],
     i: int,
@@ -351,6 +418,7 @@ def _project_back(
     voxel: float,
     rays: np.ndarray,
     cfg: ConsensusConfig,
+    use_rays: bool = False,
 ) -> tuple[np.ndarray, float, tuple[slice, slice] | None]:
     """Step 3: (H, W) bool, the consensus object as view i sees it, the share of it that
     only the (coarser) hull gives, and the crop outside which it is the view's own mask. Pixels with depth by the neighbouring views' vote
@@ -359,6 +427,12 @@ def _project_back(
     a hull: the view's own mask)."""
     v = views[i]
     T_camera_box = invert(v.T_world_camera) @ invert(T_box_world)
+    near_far = None
+    if use_rays:  # camera-z range of the region's corners
+        cz = corners @ invert(v.T_world_camera)[:3, :3].T.astype(np.float32)
+        cz = cz[:, 2] + invert(v.T_world_camera)[2, 3]
+        if np.all(cz > 0.02):
+            near_far = (float(cz.min()), float(cz.max()))
     zn = None
     if centers is not None:
         zn = _render(centers, T_camera_box, K, voxel) if len(centers) else np.zeros_like(v.depth)
@@ -367,7 +441,14 @@ def _project_back(
     if crop is None:
         return out, 0.0, None
     own = v.mask[crop]
-    has = v.depth[crop] > 0
+    d = v.depth[crop]
+    has = d > 0
+    if near_far is not None and v.background_depth is not None:
+        # an object pixel whose depth did not move toward the camera: the surface seen may
+        # lie behind the object (transparent, or thin and flush): its ray decides, not it
+        b = v.background_depth[crop]
+        tol = _tolerance(d, 0.0, cfg)
+        has &= ~(own & (b > 0) & (d >= b - tol))
     cons = own.copy()
     s = max(int(cfg.vote_step), 1)
     sampled = np.zeros_like(has)
@@ -379,7 +460,17 @@ def _project_back(
         near = cv2.dilate(changed.astype(np.uint8), np.ones((2 * s - 1, 2 * s - 1), np.uint8)) > 0
         where = has & near & ~sampled
         cons[where] = _surface_vote(views, i, crop, where, K, rays, cfg)
-    if zn is not None:
+    if near_far is not None:  # pixels without depth: their rays, on a grid first as above
+        where = ~has & sampled
+        cons[where] = _ray_vote(views, i, crop, where, K, rays, near_far, cfg)
+        changed = (cons != own) & where
+        if changed.any() and s > 1:
+            near = (
+                cv2.dilate(changed.astype(np.uint8), np.ones((2 * s - 1, 2 * s - 1), np.uint8)) > 0
+            )
+            where = ~has & near & ~sampled
+            cons[where] = _ray_vote(views, i, crop, where, K, rays, near_far, cfg)
+    elif zn is not None:
         cons[~has] = zn[crop][~has] > 0
     out[crop] = cons
     n = np.count_nonzero(cons)
@@ -439,6 +530,12 @@ def round_consensus(
     rays = _rays(K)
     obj_world = _object_points(views, K, rays)
     region = _region(obj_world, views, K, T_box_world, lo, hi, cfg)
+    mask_px = sum(int(np.count_nonzero(v.mask[::4, ::4])) for v in views)
+    depth_share = len(obj_world) / mask_px if mask_px else 0.0
+    # an object the sensor sees (most mask pixels with depth): its pixels without depth
+    # (edges, a thin object seen edge-on) are tested ray by ray; an object without depth
+    # return gets the voxel hull, which corrects a view only where it is mostly not needed
+    use_rays = cfg.rays and depth_share >= cfg.rays_min_depth_share
     voxel = cfg.voxel_m
     occ_n = 0
     if region is None:
@@ -453,7 +550,7 @@ def round_consensus(
         corners = corners.astype(np.float32)
         centers = None
         grid_shape = (0, 0, 0)
-        if cfg.hull:
+        if cfg.hull and not use_rays:
             pts, grid_shape = _grid(flo, fhi, voxel)
             masks = [v.mask for v in views]
             pos, free = _votes(pts, views, masks, K, T_box_world, voxel, cfg)
@@ -461,7 +558,7 @@ def round_consensus(
             occ_n = int(occ_flat.sum())
             centers = pts[occ_flat]
         back = [
-            _project_back(views, i, centers, corners, K, T_box_world, voxel, rays, cfg)
+            _project_back(views, i, centers, corners, K, T_box_world, voxel, rays, cfg, use_rays)
             for i in range(len(views))
         ]
         projected = [b[0] for b in back]
@@ -479,7 +576,7 @@ def round_consensus(
             rest = before - int(np.count_nonzero(m))
             inter = rest + int(np.count_nonzero(m & q))
             union = rest + int(np.count_nonzero(m | q))
-            if hs > cfg.max_hull_share:
+            if not use_rays and hs > cfg.max_hull_share:
                 new = v.mask.copy()
             else:
                 new = _apply(v.mask, p, v.accepted, cfg, crop)
@@ -507,6 +604,8 @@ def round_consensus(
         "voxel_m": voxel,
         "grid": list(grid_shape),
         "occupied_voxels": occ_n,
+        "without_depth": "rays" if use_rays else "voxel hull",
+        "depth_share": round(depth_share, 3),
         "ms": round((time.perf_counter() - t0) * 1000, 2),
         "cpu_ms": round((time.process_time() - c0) * 1000, 2),
     }
