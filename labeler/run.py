@@ -10,6 +10,11 @@ hashes (frame and background sha256 from the journal, the background model's dig
 a frame is skipped. mask.png and confidence.png are written first and label.json last, each
 atomically, so a killed run leaves whole labels or none. Captures and other runs are never
 touched. The batch relabeler (labeler.batch) calls the same functions.
+
+When a session's rounds have camera poses, each round's labels then get the round
+consensus (labeler.round_consensus, `finish_rounds`): label_session runs it as soon as a
+round's views are labeled, the batch relabeler once its batches are back; a label rewritten
+by a consensus that was cut off is not current (see label_is_current).
 """
 
 from __future__ import annotations
@@ -31,6 +36,7 @@ from datasets.session import BACKGROUND, Capture, Session
 from labeler.config import LABELER_VERSION, LabelerConfig, config_hash
 from labeler.errors import LabelError
 from labeler.label import Label, label_frame
+from labeler.round_consensus import finish_round, marker_is_current, skip_reason
 from labeler.session_backgrounds import SessionBackgrounds
 
 RUN_FILE = "run.json"
@@ -121,8 +127,6 @@ def label_is_current(
     consensus that finished (its marker current). A label rewritten by a consensus that was
     cut off is not current: it is labeled again, so the round's consensus restarts from
     per-view labels only."""
-    from labeler.round_consensus import marker_is_current, skip_reason
-
     path = label_path(session, capture, run_dir)
     if not path.is_file():
         return False
@@ -208,8 +212,6 @@ def write_label(
 def consensus_record(session: Session, config: LabelerConfig) -> dict[str, Any]:
     """label.json's "consensus" as the per-view label is written: skipped and why, or
     pending (labeler.round_consensus.finish_round replaces it with its figures)."""
-    from labeler.round_consensus import skip_reason
-
     why = skip_reason(session, config)
     return {"ran": False, "why": why} if why else {"ran": False, "pending": True}
 
@@ -332,26 +334,29 @@ def label_session(
         if sheets is not None:
             sheets.add(capture, frame, label)
 
-    consensus = {"rounds": 0, "seconds": 0.0, "cpu_s": 0.0}
+    why = skip_reason(session, config)
+    consensus: dict[str, Any] = (
+        {"skipped": why} if why else {"rounds": 0, "seconds": 0.0, "cpu_s": 0.0}
+    )
+
+    def add(done: dict[str, Any]) -> None:
+        for k in ("rounds", "seconds", "cpu_s"):
+            if k in consensus:
+                consensus[k] = round(consensus[k] + done.get(k, 0), 3)
+
     for i, capture in enumerate(captures, start=1):
         result = label_capture(session, capture, backgrounds, config, run_dir, on_label)
         summary.results.append(result)
         last = i == len(captures) or captures[i].pass_name != capture.pass_name
-        if last:  # the round's views are labeled: its consensus, with the depths in memory
-            done = finish_rounds(session, backgrounds, config, run_dir, summary.results,
-                                 passes=[capture.pass_name], depths=depths)  # fmt: skip
+        if last and why is None:  # the round's views are labeled: its consensus, now
+            add(finish_rounds(session, backgrounds, config, run_dir, summary.results,
+                              passes=[capture.pass_name], depths=depths))  # fmt: skip
+        if last:
             depths.clear()
-            for k in ("rounds", "seconds", "cpu_s"):
-                consensus[k] = round(consensus[k] + done.get(k, 0), 3)
-            if "skipped" in done:
-                consensus = done
         if on_frame is not None:
             on_frame(result, i, len(captures))
-    # rounds whose captures were not contiguous in the journal (a resumed collection)
-    rest = finish_rounds(session, backgrounds, config, run_dir, summary.results)
-    if "skipped" not in rest:
-        for k in ("rounds", "seconds", "cpu_s"):
-            consensus[k] = round(consensus[k] + rest.get(k, 0), 3)
+    if why is None:  # rounds whose captures were not contiguous in the journal (a resume)
+        add(finish_rounds(session, backgrounds, config, run_dir, summary.results))
     summary.consensus = consensus
     if sheets is not None:
         summary.overlays = sheets.write()
@@ -372,8 +377,6 @@ def finish_rounds(
     current (all its views labeled first); depths: decoded depth images by capture key, to
     save decoding them again. Updates `results` (accepted, quality, reason) from the
     rewritten labels. Returns {"rounds": n, "seconds": s, "cpu_s": s} or {"skipped": why}."""
-    from labeler.round_consensus import finish_round, marker_is_current, skip_reason
-
     why = skip_reason(session, config)
     if why is not None:
         return {"skipped": why}

@@ -100,10 +100,14 @@ def test_simulated_pair_without_poses_labels_like_the_truth(sim_session, tmp_pat
     own = Session.open(import_images(tmp_path / "rig", tmp_path / "own"))
     summary = label_session(own.path, run="r", overlays=False)
     assert not summary.bad_inputs
+    # no camera poses: the round consensus is skipped, and each label says why
+    assert "no camera poses" in summary.consensus["skipped"]
     frames = own.meta["source"]["frames"]
     ious = []
     for lf in open_run(own, "r").frames():
         assert lf.label["stats"]["pipelines"]["3d"]["frame"] == "camera"
+        assert lf.label["consensus"]["ran"] is False
+        assert "no camera poses" in lf.label["consensus"]["why"]
         gt = sim.read_gt_mask(sim.get(*names[frames[str(lf.view)]])) > 0
         if gt.sum() < 100:  # hidden behind the bin's lip from this view
             continue

@@ -1,0 +1,142 @@
+"""Round consensus: a view's missing evidence filled by the round's other views, and the
+labels run around it (label.json record, marker, resume after a crash mid-consensus)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from datasets.session import Session
+from labeler.background import load_background_model
+from labeler.config import LabelerConfig
+from labeler.consensus import ConsensusView, round_consensus
+from labeler.label import label_frame
+from labeler.round_consensus import MARKER
+from labeler.run import finish_rounds, label_capture, label_session, start_run
+from labeler.session_backgrounds import SessionBackgrounds
+
+
+def _iou(a: np.ndarray, b: np.ndarray) -> float:
+    return float((a & b).sum() / max((a | b).sum(), 1))
+
+
+@pytest.fixture(scope="module")
+def envelope_round(sim_session_master):
+    """The envelope's round of the shared session, labeled view by view: (views, truth)."""
+    s = Session.open(sim_session_master)
+    cfg = LabelerConfig()
+    model = load_background_model(s, cfg)
+    caps = [
+        c
+        for c in s.object_captures()
+        if s.round_info(c.pass_name)["objects"][0]["name"] == "envelope"
+    ]
+    views, truth = [], []
+    for c in caps:
+        frame = s.read_frame(c)
+        bg = s.read_frame(s.background(c.view))
+        label = label_frame(frame, bg, model, cfg)
+        views.append(
+            ConsensusView(label.mask > 0, frame.depth, bg.depth, frame.T_world_camera, 1.0, True)
+        )
+        truth.append(s.read_gt_mask(c) > 0)
+    return s, model, views, truth
+
+
+def test_an_edge_on_thin_view_that_lost_half_its_sliver_gets_it_back(envelope_round):
+    s, model, views, truth = envelope_round
+    cfg = LabelerConfig().consensus
+    # the view that sees the envelope most edge-on: the fewest object pixels (still visible)
+    seen = [i for i, t in enumerate(truth) if t.sum() >= 100]
+    i = min(seen, key=lambda k: truth[k].sum())
+    before = [_iou(v.mask, t) for v, t in zip(views, truth, strict=True)]
+    assert before[i] > 0.9  # the per-view label itself is good here ...
+    damaged = list(views)
+    m = views[i].mask
+    xs = np.nonzero(m)[1]
+    cut = np.median(xs)  # ... so lose its left half, as a rejected per-view label does
+    damaged[i] = ConsensusView(
+        m & (np.arange(m.shape[1])[None, :] > cut), views[i].depth, views[i].background_depth,
+        views[i].T_world_camera, cfg.rejected_weight, False,
+    )  # fmt: skip
+    lost = _iou(damaged[i].mask, truth[i])
+    result = round_consensus(
+        damaged, s.intrinsics, np.linalg.inv(model.T_workcell_world), model.keep_box, cfg
+    )
+    after = [_iou(mk, t) for mk, t in zip(result.masks, truth, strict=True)]
+    assert after[i] >= lost + 0.2 and after[i] >= 0.7, (lost, after[i], result.stats[i])
+    for k in seen:  # the intact views keep their labels
+        if k != i:
+            assert after[k] >= before[k] - 0.01, (k, before[k], after[k])
+    assert result.stats[i]["added"] > 0 and result.stats[i]["pixels_after"] > lost
+
+
+def test_label_records_the_consensus_and_resumes_a_round_cut_off_mid_way(sim_session, monkeypatch):
+    cfg = LabelerConfig()
+    summary = label_session(sim_session, run="full", config=cfg, overlays=False)
+    assert summary.consensus["rounds"] == 2, summary.consensus
+    s = Session.open(sim_session)
+    for c in s.object_captures():
+        rec = json.loads((s.label_dir("full", c) / "label.json").read_text())
+        st = rec["consensus"]
+        assert st["ran"] and st["views"] == 5
+        assert {"pixels_before", "pixels_after", "agreement"} <= set(st)
+    for p in s.round_passes():
+        assert (s.labels_root() / "full" / p / MARKER).is_file()
+
+    # a second run whose consensus dies after rewriting two labels of the first round
+    import labeler.round_consensus as rc
+
+    real = rc.atomic_write_json
+    calls = {"n": 0}
+
+    def dying(path, obj):
+        if path.name == "label.json":
+            calls["n"] += 1
+            if calls["n"] == 3:
+                raise KeyboardInterrupt  # the process is gone from here on
+        real(path, obj)
+
+    monkeypatch.setattr(rc, "atomic_write_json", dying)
+    with pytest.raises(KeyboardInterrupt):
+        label_session(sim_session, run="cut", config=cfg, overlays=False)
+    monkeypatch.setattr(rc, "atomic_write_json", real)
+    first = s.round_passes()[0]
+    assert not (s.labels_root() / "cut" / first / MARKER).exists()
+    written = {
+        c.view: json.loads((s.label_dir("cut", c) / "label.json").read_text())
+        for c in s.object_captures()
+        if c.pass_name == first
+    }
+    assert sum(r["consensus"]["ran"] for r in written.values()) == 2  # cut off mid-round
+    for r in written.values():  # every visible label.json is whole
+        assert {"accepted", "quality", "provenance", "consensus"} <= set(r)
+
+    # resume: the rewritten labels are labeled again, the pending ones are current
+    bgs = SessionBackgrounds(s, cfg)
+    run_dir = start_run(s, "cut", cfg, bgs)
+    results = [label_capture(s, c, bgs, cfg, run_dir) for c in s.object_captures()]
+    redone = {r.view for r in results if r.pass_name == first and not r.skipped}
+    assert redone == {v for v, r in written.items() if r["consensus"]["ran"]}
+    done = finish_rounds(s, bgs, cfg, run_dir, results)
+    assert done["rounds"] == 2  # the cut round and the one never reached
+    for c in s.object_captures():  # the same labels as the uninterrupted run
+        a = json.loads((s.label_dir("full", c) / "label.json").read_text())
+        b = json.loads((s.label_dir("cut", c) / "label.json").read_text())
+        assert a["consensus"] == b["consensus"] and a["quality"] == b["quality"]
+        ma = (s.label_dir("full", c) / "mask.png").read_bytes()
+        assert ma == (s.label_dir("cut", c) / "mask.png").read_bytes()
+
+
+def test_no_consensus_keeps_the_per_view_labels(sim_session):
+    cfg = LabelerConfig()
+    cfg.consensus.enabled = False
+    summary = label_session(sim_session, run="off", config=cfg, overlays=False)
+    assert "turned off" in summary.consensus["skipped"]
+    s = Session.open(sim_session)
+    for c in s.object_captures():
+        rec = json.loads((s.label_dir("off", c) / "label.json").read_text())
+        assert rec["consensus"]["ran"] is False and "turned off" in rec["consensus"]["why"]
+    assert not any((s.labels_root() / "off").rglob(MARKER))
