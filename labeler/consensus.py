@@ -8,25 +8,30 @@ Every view of a round sees the same object in the same place from a known pose, 
 view lacks evidence (a thin object seen edge-on, a transparent or black object without depth
 return, a hole in the mask) the others supply it. The steps:
 
-1. region: a coarse visual hull (1 cm voxels, masks dilated) over the interior box bounds
-   where the object can be; the fine grid (`voxel_m`) covers only that region.
-2. carve: every fine voxel is projected into every view and collects weighted votes (the
-   view's weight: its quality). A view votes *free* where its mask says background and the
-   voxel lies in front of (or on) the measured surface, or where no depth returned; and where
-   its mask says object but the voxel lies in front of a measured depth that moved toward the
-   camera (the object's own surface: free space before it). It votes *object* where its mask
-   says object and the voxel is on or behind the measured surface, or there is no depth, and
-   casts no vote where its own surface hides the voxel or where its mask says object on a
-   depth that did not change (depth seeing through a transparent object, or a thin object
-   flush with the surface). A voxel is occupied when its object votes reach `min_support`
-   and its free votes are at most `free_share` of its votes: one view that missed the object
-   is outvoted, an object seen by one view only (the others occluded) is kept.
-3. project back: each view's pixels with depth are object where their surface point lies in
-   an occupied voxel; pixels without depth, or whose depth lies behind the nearest occupied
-   voxel (seen through it), are object where an occupied voxel projects (splatted z-buffer).
-4. correct: where the consensus and the view's own mask disagree over a region (not the
-   one- or two-pixel band along the edges that voxel quantisation gives), the consensus wins;
-   elsewhere the view's own, sharper, mask stays.
+1. region: the box around the views' object points (mask pixels with depth, 2nd to 98th
+   percentile, grown by `region_margin_m`); for an object mostly without depth, a coarse
+   visual hull (1 cm voxels, masks dilated) over the interior box.
+2. carve (an object mostly without depth): every voxel (`voxel_m`) of the region is
+   projected into every view and collects weighted votes (the view's weight: its quality).
+   A view votes *free* where its mask says background and the voxel lies on or in front of
+   the measured surface, or where no depth returned, and where its mask says object but the
+   voxel lies in front of a depth that moved toward the camera (free space before the
+   object's own surface); *object* where its mask says object and the voxel is on the
+   measured surface or there is no depth (weakly where the depth did not move: seen
+   through, or flush); no vote where its own surface hides the voxel. A voxel is occupied
+   with `min_support` object votes and free votes at most `free_share` of its votes.
+3. project back, per view, on every `vote_step`-th pixel of the view's crop first and then
+   on every pixel near a sample whose decision changed: a pixel with depth (that moved
+   toward the camera where the view says object) has its surface point projected into the
+   `neighbours` nearest views, which vote with their masks where they see the point (not
+   where their own surface hides it); a pixel without depth has points along its ray tested
+   the same way (an object the sensor sees: edges, a thin object edge-on) or takes the
+   carved voxels' image (an object without depth return). The view's own mask counts as one
+   vote and stays unless a `decisive` share of the votes is against it.
+4. correct: where the consensus and the view's mask disagree over a region (not the one- or
+   two-pixel band along the edges), the consensus wins; a view its own quality accepted
+   gives way only to wider, larger disagreements, and a view whose projection the voxel
+   hull made mostly (`max_hull_share`) is left as it is.
 
 Arrays: masks (H, W) bool, depth (H, W) float32 m (0 = no return), poses (4, 4) T_world_camera,
 the box (2, 3) min/max corners in the box frame (T_world_box: the workcell's pose).
@@ -245,18 +250,6 @@ def _render(
     zimg = cv2.erode(zimg.reshape(H, W), np.ones((2 * r + 1, 2 * r + 1), np.uint8))
     zimg[zimg >= far] = 0.0
     return zimg
-
-
-def _lookup(occ: np.ndarray, lo: np.ndarray, voxel: float, points: np.ndarray) -> np.ndarray:
-    """(N,) bool: whether each (N, 3) box-frame point lies in an occupied voxel."""
-    ijk = np.floor((points - lo) / voxel).astype(np.int64)
-    shape = np.array(occ.shape)
-    inside = np.all((ijk >= 0) & (ijk < shape), axis=1)
-    out = np.zeros(len(points), bool)
-    if inside.any():
-        i = ijk[inside]
-        out[inside] = occ[i[:, 0], i[:, 1], i[:, 2]]
-    return out
 
 
 def _crop_of(
