@@ -5,6 +5,12 @@
     [label.fuse]        how the two masks become one
     [label.quality]     the per-frame score and the rejection threshold
 
+Noise-like constants are not the simulator's: what a sensor's noise, a lighting change or the
+background model's own error does to each statistic is measured per session from the background
+pass (robust spreads of colour and depth, ICP residuals, background-point distances); the
+constants below are floors and factors on those measurements, each commented with the physical
+quantity it stands for.
+
 `robolabel config show` prints every default. The config hash (sha256 of the canonical JSON
 of the whole config) goes into run.json and every label.json, so a relabel can tell
 whether a label was made with the same settings.
@@ -46,13 +52,17 @@ class Pipeline2DConfig:
     # residual misregistration (px) tolerated: each frame pixel is compared with the range of
     # background values in this radius (one more after a background-motion compensation)
     tolerance_px: int = 1
+    # floors under the measured spreads: a white-balance drift of an unchanged scene moves rg
+    # chromaticity by a few hundredths, auto exposure and flicker brightness by a few percent
     chroma_min: float = 0.035  # rg-chromaticity distance floor
     value_min: float = 0.10  # relative brightness change floor (after gain compensation)
     alpha_min: float = 0.5  # colour change below this share of the local max is blur spill
     # depth differencing: |d - d_bg| above max(depth_k * sigma(z), depth_min_m)
     depth_k: float = 4.0
-    depth_min_m: float = 0.004
-    depth_noise_a: float = 0.0008  # sigma(z) floor = a + b z^2 (m); raised by the measured noise
+    depth_min_m: float = 0.004  # a few depth quantisation steps of a 0.1-1 mm/unit sensor
+    # sigma(z) floor = a + b z^2 (m): an active-stereo or structured-light sensor at its best
+    # (about 1.3 mm at 0.5 m); the noise measured between the background frames raises it
+    depth_noise_a: float = 0.0008
     depth_noise_b: float = 0.002
     depth_slope_px: float = 1.0  # residual misregistration tolerated on steep surfaces (px)
     # depth that vanished where the background had it (objects with no return): weight of
@@ -71,7 +81,9 @@ class Pipeline3DConfig:
     field_voxel_m: float = 0.002  # distance field resolution
     field_margin_m: float = 0.04  # field box = model interior box grown by this
     field_clamp_m: float = 0.03  # distances beyond this are stored as this
-    fg_distance_m: float = 0.006  # a point farther than this from the model is foreground
+    # a point farther than this from the model is foreground: the smallest object height the 3D
+    # cue claims alone (thinner objects need the 2D cue and the lift test in [label.fuse])
+    fg_distance_m: float = 0.006
     noise_k: float = 3.0  # ... and farther than noise_k * sigma(z) of the depth noise
     # the workcell interior box (workcell frame) grown by this is where objects may be
     interior_margin_m: float = 0.01
@@ -98,7 +110,9 @@ class Pipeline3DConfig:
     icp_min_fitness: float = 0.5  # fraction of frame points with a model point near them
     icp_max_rmse_m: float = 0.006
     icp_max_motion_m: float = 0.05
-    icp_degenerate_eig: float = 0.04  # smallest eigenvalue of the scaled normal matrix
+    # smallest eigenvalue of the scaled normal matrix: below it the surfaces in view do not pin
+    # down all six degrees of freedom (a flat floor alone), and an ICP result is not trusted
+    icp_degenerate_eig: float = 0.04
     densify_px: int = 5  # holes in the depth: the 3D mask is a vote in this window ...
     densify_min_valid: float = 10.0  # ... grown until it holds this many valid pixels
     densify_vote: float = 0.5  # fraction of the window's valid pixels that must be foreground

@@ -112,3 +112,30 @@ def test_simulated_pair_without_poses_labels_like_the_truth(sim_session, tmp_pat
     assert len(ious) >= 8
     assert np.mean(ious) >= 0.93, np.round(ious, 3)
     assert summary.accepted >= 0.7 * len(summary.results)
+
+
+def test_posed_session_without_a_workcell_pose_labels_in_world_frame(sim_session):
+    """An arm's poses but no workcell pose (a rig not yet calibrated for its bin): one
+    background model fused in the world frame from every view, the interior bounded by the
+    background's own surface, nothing of the simulator's bin pose."""
+    meta_path = Path(sim_session) / "session.json"
+    meta = json.loads(meta_path.read_text())
+    meta["workcell"].pop("T_world_workcell")
+    meta["workcell"].pop("size", None)
+    meta_path.write_text(json.dumps(meta))
+    session = Session.open(sim_session)
+    assert session.workcell_pose is None and session.camera_poses_known
+    summary = label_session(session.path, run="r", overlays=False)
+    assert not summary.bad_inputs
+    ious = []
+    for lf in open_run(session, "r").frames():
+        assert lf.label["stats"]["pipelines"]["3d"]["frame"] == "world"
+        assert lf.label["stats"]["roi"]["from"] == "background surface"
+        gt = session.read_gt_mask(session.get(lf.pass_name, lf.view)) > 0
+        if gt.sum() < 100:
+            continue
+        mask = lf.mask() > 0
+        ious.append((mask & gt).sum() / (mask | gt).sum())
+    assert len(ious) >= 8
+    assert np.mean(ious) >= 0.93, np.round(ious, 3)
+    assert summary.accepted >= 0.7 * len(summary.results)
