@@ -9,7 +9,6 @@ show` prints them all with their defaults), then overridden by flags.
 from __future__ import annotations
 
 import dataclasses
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -17,6 +16,7 @@ from typing import Any
 from collector.checks import CheckConfig
 from collector.drift import DriftConfig
 from collector.faults import FaultConfig
+from datasets.config_file import read_toml
 from datasets.errors import SessionError
 
 _NESTED = {"checks": CheckConfig, "drift": DriftConfig, "faults": FaultConfig}
@@ -76,12 +76,7 @@ def load_config_file(
     """Read [collect] and the [robot.<type>] / [camera.<type>] sections of a TOML file;
     `robot` / `camera` (the command line's) choose the sections over [collect]'s."""
     path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise SessionError(f"{path}: config file not found") from None
-    except tomllib.TOMLDecodeError as e:
-        raise SessionError(f"{path}: not valid TOML ({e})") from None
+    data = read_toml(path, SessionError)
     cfg = CollectConfig.from_dict(dict(data.get("collect", {})))
     cfg.robot, cfg.camera = robot or cfg.robot, camera or cfg.camera
     cfg.robot_options = {**data.get("robot", {}).get(cfg.robot, {}), **cfg.robot_options}

@@ -21,11 +21,11 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from datasets.config_file import read_toml
 from labeler.errors import LabelError
 
 LABELER_VERSION = "0.1.0"
@@ -241,12 +241,7 @@ def load_config(path: Path | None) -> LabelerConfig:
     if path is None:
         return LabelerConfig()
     path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise LabelError(f"{path}: config file not found") from None
-    except tomllib.TOMLDecodeError as e:
-        raise LabelError(f"{path}: not valid TOML ({e})") from None
+    data = read_toml(path, LabelError)
     section = data.get("label")
     if section is None:
         raise LabelError(f"{path}: expected a [label] table (see `robolabel config show`)")

@@ -10,11 +10,11 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from datasets.config_file import read_toml
 from training.errors import TrainingError
 
 INPUTS = ("rgb", "rgbd")
@@ -111,12 +111,7 @@ def load_config(path: Path | None, **overrides: Any) -> TrainConfig:
     d: dict[str, Any] = {}
     if path is not None:
         path = Path(path)
-        try:
-            data = tomllib.loads(path.read_text())
-        except FileNotFoundError:
-            raise TrainingError(f"{path}: config file not found") from None
-        except tomllib.TOMLDecodeError as e:
-            raise TrainingError(f"{path}: not valid TOML ({e})") from None
+        data = read_toml(path, TrainingError)
         if not isinstance(data.get("train"), dict):
             raise TrainingError(f"{path}: expected a [train] table (see `robolabel config show`)")
         d = dict(data["train"])
