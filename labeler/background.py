@@ -30,6 +30,7 @@ from robot_io.poses import invert
 FACES = ("xmin", "ymin", "zmin", "xmax", "ymax", "zmax")
 MIN_VOXEL_POINTS = 3  # a fused-model voxel needs this many frame points (drops flying pixels)
 CACHE_DIR = "cache"
+CACHE_FORMAT = 2  # 2: fused models carry their voxels' mean colours
 
 
 @dataclass
@@ -50,8 +51,8 @@ class BackgroundModel:
     field: DistanceField
     source: dict[str, Any]
     sha256: str
-    # a pre-scanned model's (N, 3) uint8 RGB colours and (N,) bool "colour is real" (False
-    # for the faces filled in where the scan had none); None for fused models
+    # (N, 3) uint8 RGB colours: a fused model's voxel means, a pre-scanned model's own; and
+    # (N,) bool "colour is real" (False for a scan's filled-in faces; None: all real)
     colors: np.ndarray | None = field(default=None, repr=False, compare=False)
     known: np.ndarray | None = field(default=None, repr=False, compare=False)
     _icp_target: Any = field(default=None, repr=False, compare=False)
@@ -124,6 +125,8 @@ class BackgroundModel:
             keep_box=self.keep_box,
             source=np.array(json.dumps(self.source)),
             sha256=np.array(self.sha256),
+            **({} if self.colors is None else {"colors": self.colors}),
+            **({} if self.known is None else {"known": self.known}),
             **self.field.to_arrays(),
         )
         return buf.getvalue()
@@ -140,6 +143,8 @@ class BackgroundModel:
                 field=DistanceField.from_arrays(d),
                 source=json.loads(str(d["source"])),
                 sha256=str(d["sha256"]),
+                colors=d.get("colors"),
+                known=d.get("known"),
             )
         except (ValueError, KeyError, OSError) as e:
             raise LabelError(f"{name}: not a readable background model cache ({e})") from None
@@ -210,6 +215,7 @@ def _finish(
     interior: np.ndarray,
     config: LabelerConfig,
     source: dict[str, Any],
+    colors: np.ndarray | None = None,
 ) -> BackgroundModel:
     c3 = config.pipeline3d
     kb = keep_box(interior, config)
@@ -224,6 +230,8 @@ def _finish(
     h.update(np.ascontiguousarray(T_world_workcell, np.float64).tobytes())
     h.update(kb.tobytes())
     h.update(canonical_json([voxel, c3.field_clamp_m, c3.field_margin_m]).encode())
+    if colors is not None:
+        h.update(np.ascontiguousarray(colors, np.uint8).tobytes())
     return BackgroundModel(
         points,
         np.asarray(T_world_workcell, np.float64),
@@ -232,6 +240,7 @@ def _finish(
         field_,
         source,
         h.hexdigest(),
+        colors=colors,
     )
 
 
@@ -312,12 +321,16 @@ def load_model_file(
 
 
 def fuse_points(
-    clouds: list[np.ndarray], voxel: float, min_points: int = MIN_VOXEL_POINTS
-) -> np.ndarray:
-    """(N, 3) means of the voxels of the concatenated clouds that hold >= min_points."""
+    clouds: list[np.ndarray],
+    voxel: float,
+    min_points: int = MIN_VOXEL_POINTS,
+    colors: list[np.ndarray] | None = None,
+) -> tuple[np.ndarray, np.ndarray | None]:
+    """(N, 3) means of the voxels of the concatenated clouds that hold >= min_points, and
+    with `colors` ((n_i, 3) uint8 RGB per cloud) the (N, 3) uint8 mean colour of each."""
     pts = np.concatenate(clouds) if clouds else np.zeros((0, 3))
     if len(pts) == 0:
-        return pts
+        return pts, None if colors is None else np.zeros((0, 3), np.uint8)
     lo = pts.min(axis=0)
     ijk = np.floor((pts - lo) / voxel).astype(np.int64)
     dims = ijk.max(axis=0) + 1
@@ -326,7 +339,12 @@ def fuse_points(
     sums = np.zeros((len(uniq), 3))
     np.add.at(sums, inverse, pts)
     keep = counts >= min_points
-    return sums[keep] / counts[keep, None]
+    means = sums[keep] / counts[keep, None]
+    if colors is None:
+        return means, None
+    rgb = np.zeros((len(uniq), 3))
+    np.add.at(rgb, inverse, np.concatenate(colors).astype(np.float64))
+    return means, np.clip(rgb[keep] / counts[keep, None] + 0.5, 0, 255).astype(np.uint8)
 
 
 def frame_cloud(
@@ -334,7 +352,8 @@ def frame_cloud(
     where: np.ndarray | None = None,
 ) -> np.ndarray:  # fmt: skip
     """(N, 3) float64 model-frame points of every `stride`-th valid-depth pixel (and only
-    where `where`, an (H, W) bool, is set); lens distortion removed."""
+    where `where`, an (H, W) bool, is set); lens distortion removed. `cloud_colors` gives
+    the same pixels' colours, in the same order."""
     d = depth[::stride, ::stride]
     ok = d > 0
     if where is not None:
@@ -344,6 +363,16 @@ def frame_cloud(
     xy = K.normalized()[v * stride, u * stride]
     pc = np.column_stack([xy[:, 0] * z, xy[:, 1] * z, z])
     return pc @ T_model_camera[:3, :3].T + T_model_camera[:3, 3]
+
+
+def cloud_colors(
+    color: np.ndarray, depth: np.ndarray, stride: int = 1, where: np.ndarray | None = None
+) -> np.ndarray:
+    """(N, 3) uint8 RGB of the pixels `frame_cloud` makes points of (same arguments)."""
+    ok = depth[::stride, ::stride] > 0
+    if where is not None:
+        ok &= where[::stride, ::stride]
+    return color[::stride, ::stride][ok]
 
 
 HOLE_FILL_PX = 6  # at 640 px wide: depth holes this close to valid depth are surface
@@ -389,6 +418,7 @@ def session_cache_key(session: Session, config: LabelerConfig, view: int | None 
     blob = canonical_json(
         {
             "version": LABELER_VERSION,
+            "format": CACHE_FORMAT,
             "inputs": inputs,
             "workcell": session.meta.get("workcell", {}),
             "model_voxel_m": c3.model_voxel_m,
@@ -420,7 +450,7 @@ def build_from_session(
     if T_world_workcell is None:
         T_world_workcell = np.eye(4)
     T_wc_world = invert(T_world_workcell)
-    clouds, surfaces, depths = [], [], []
+    clouds, rgbs, surfaces, depths = [], [], [], []
     for c in captures:
         try:
             frame = session.read_frame(c)
@@ -433,6 +463,7 @@ def build_from_session(
         # its noise is the model's (no other view averages it): fill and smooth the surface
         depth = frame.depth if view is None else smooth_surface(fill_small_holes(frame.depth))
         clouds.append(frame_cloud(depth, frame.intrinsics, T, stride))
+        rgbs.append(cloud_colors(frame.color, depth, stride))
         if interior is None:
             from labeler.roi import surface_roi
 
@@ -441,8 +472,8 @@ def build_from_session(
                 surfaces.append(frame_cloud(frame.depth, frame.intrinsics, T, 2, roi))
     # a voxel of a fused model needs MIN_VOXEL_POINTS frame points (drops flying pixels seen
     # by one view only); one view's model keeps every voxel it saw
-    pts = fuse_points(
-        clouds, config.pipeline3d.model_voxel_m, MIN_VOXEL_POINTS if view is None else 1
+    pts, colors = fuse_points(
+        clouds, config.pipeline3d.model_voxel_m, MIN_VOXEL_POINTS if view is None else 1, rgbs
     )
     source: dict[str, Any] = {
         "kind": "fused",
@@ -457,7 +488,7 @@ def build_from_session(
         source["interior_from"] = "background"
     else:
         source["interior_from"] = "config" if config.interior is not None else "workcell"
-    model = _finish(pts, T_world_workcell, interior, config, source)
+    model = _finish(pts, T_world_workcell, interior, config, source, colors)
     model.source["background_residual_m"] = background_residuals(depths, model, config)
     return model
 
@@ -494,10 +525,10 @@ def _capture_cloud(
         frame = session.read_frame(capture)
     except SessionError:
         return np.zeros((0, 3)), np.zeros((0, 3), np.uint8)
-    d = frame.depth[::4, ::4]
-    return frame_cloud(frame.depth, frame.intrinsics, T_model_camera, 4), frame.color[::4, ::4][
-        d > 0
-    ]
+    return (
+        frame_cloud(frame.depth, frame.intrinsics, T_model_camera, 4),
+        cloud_colors(frame.color, frame.depth, 4),
+    )
 
 
 def workcell_pose(session: Session) -> np.ndarray:

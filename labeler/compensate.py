@@ -9,6 +9,7 @@ import numpy as np
 
 from labeler.background import BackgroundModel
 from labeler.pipeline3d import camera_points
+from labeler.prescanned import render_background
 from robot_io.poses import invert
 from robot_io.types import RGBDFrame
 
@@ -105,6 +106,29 @@ def compensate_background(
     jump |= depth_steps(depth)
     unseen = cv2.dilate(unseen | jump, np.ones((3, 3), np.uint8)) > 0
     return color, depth, unseen
+
+
+def fill_from_model(
+    color: np.ndarray,
+    depth: np.ndarray,
+    unseen: np.ndarray,
+    frame: RGBDFrame,
+    model: BackgroundModel,
+    T_corr: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The compensated background's unseen pixels (surfaces the motion uncovered, which this
+    view's background frame never saw) from the coloured model, which other views of the
+    background pass may have seen: the model rendered from the frame's camera after the ICP
+    correction. Returns color, depth and the pixels still unseen."""
+    if model.colors is None or not unseen.any():
+        return color, depth, unseen
+    T_model_camera = T_corr @ model.T_workcell_world @ frame.T_world_camera
+    r = render_background(model.points, model.colors, T_model_camera, frame.intrinsics, model.known)
+    fill = unseen & ~r.unseen
+    color, depth = color.copy(), depth.copy()
+    color[fill] = r.color[fill]
+    depth[fill] = r.depth[fill]
+    return color, depth, unseen & ~fill
 
 
 # A step of the surface (a shelf's lip above its floor) bends the inverse depth, which is

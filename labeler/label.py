@@ -32,7 +32,7 @@ import cv2
 import numpy as np
 
 from labeler.background import BackgroundModel
-from labeler.compensate import compensate_background
+from labeler.compensate import compensate_background, fill_from_model
 from labeler.config import LabelerConfig
 from labeler.passes import (
     PassResult,
@@ -258,13 +258,15 @@ def align(
 class Background2D:
     """Step 4: what the 2D pipeline compares against. color (H, W, 3) / depth (H, W): the
     background frame, re-projected along the background's motion when `compensated`;
-    unseen: (H, W) bool frame pixels no background point maps to (None if not compensated)."""
+    unseen: (H, W) bool frame pixels no background point maps to (None if not compensated);
+    filled_px: unseen pixels of the re-projection that the coloured model filled."""
 
     color: np.ndarray
     depth: np.ndarray
     unseen: np.ndarray | None
     compensated: bool
     registration: Registration
+    filled_px: int = 0
 
 
 def background_for_2d(
@@ -284,8 +286,10 @@ def background_for_2d(
     tc = time.perf_counter()
     c, d, unseen = compensate_background(background, frames.full, model, T_corr)
     registration = register_ecc(gray(frames.full.color), gray(c), cfg.pipeline2d)
+    before = int(unseen.sum())
+    c, d, unseen = fill_from_model(c, d, unseen, frames.full, model, T_corr)
     clock.since("compensate", tc)
-    return Background2D(c, d, unseen, True, registration)
+    return Background2D(c, d, unseen, True, registration, before - int(unseen.sum()))
 
 
 def registration_stats(bg: Background2D | None) -> dict[str, Any] | None:
@@ -298,6 +302,11 @@ def registration_stats(bg: Background2D | None) -> dict[str, Any] | None:
         "shift_px": [round(float(warp[0, 2]), 2), round(float(warp[1, 2]), 2)],
         "note": note,
         "compensated_motion": bg.compensated,
+        **(
+            {"unseen_px": int(bg.unseen.sum()), "filled_from_model_px": bg.filled_px}
+            if bg.compensated and bg.unseen is not None
+            else {}
+        ),
     }
 
 

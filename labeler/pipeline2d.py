@@ -484,6 +484,9 @@ def pipeline2d(
     }
     if reg.get("note"):
         stats["note"] = reg["note"]
+    for key in ("compensated_motion", "unseen_px", "filled_from_model_px"):
+        if key in reg:
+            stats[key] = reg[key]
     warp = np.eye(2, 3, dtype=np.float32) if M is None else M
     result = Result2D(
         mask, score, chroma_score, depth_score, value_score, warp,
