@@ -71,11 +71,6 @@ def test_reduced_accuracy_benchmark():
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(
-    strict=True,
-    raises=AssertionError,
-    reason="issue 10: the labeler does not yet reach the targets on the real-sensor conditions",
-)
 def test_reduced_accuracy_benchmark_real_sensor_conditions():
     """Issue 10's targets on its new conditions: every condition row >= 0.90 fused (a
     little slack for the small sample: 0.88), fused >= each single pipeline."""
