@@ -203,6 +203,7 @@ def score_session(path: Path, condition: str, seed: int, config: LabelerConfig) 
     corrected by the round consensus (labeler.consensus), accepted as the labeler's
     round_consensus step decides it."""
     from labeler.consensus import ConsensusView, round_consensus
+    from labeler.round_consensus import consensus_quality
 
     session = Session.open(path)
     model = load_background_model(session, config)
@@ -260,15 +261,8 @@ def score_session(path: Path, condition: str, seed: int, config: LabelerConfig) 
         for (score, _, gt, _), mask, st in zip(members, result.masks, result.stats, strict=True):
             score.iou["consensus"], score.f["consensus"] = iou_f(mask, gt)
             score.consensus_ms = result.round_stats["ms"] / len(members)
-            factor = float(
-                np.clip(
-                    (st["agreement"] - config.consensus.agreement_floor)
-                    / (config.consensus.agreement_full - config.consensus.agreement_floor),
-                    0.0, 1.0,
-                )
-            )  # fmt: skip
-            score.accepted_consensus = bool(
-                score.accepted and score.quality * factor >= config.quality.min_quality
+            _, score.accepted_consensus, _, _ = consensus_quality(
+                score.quality, score.accepted, score.reason, st["agreement"], config
             )
     return scores
 

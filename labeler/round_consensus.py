@@ -78,6 +78,29 @@ def _ramp(x: float, lo: float, hi: float) -> float:
     return float(np.clip((x - lo) / (hi - lo), 0.0, 1.0)) if hi > lo else float(x >= hi)
 
 
+def consensus_quality(
+    quality: float, accepted: bool, reason: str | None, agreement: float, config: LabelerConfig
+) -> tuple[float, bool, str | None, float]:
+    """(quality, accepted, reason, factor) of a view after its round's consensus: the
+    per-view quality times a ramp of the view's agreement with the consensus; an accepted
+    view that falls below min_quality is rejected with that reason. A rejected view stays
+    rejected (its corrected mask is not trusted more than its own evidence)."""
+    c = config.consensus
+    factor = _ramp(agreement, c.agreement_floor, c.agreement_full)
+    q = round(float(quality) * factor, 4)
+    if accepted and q < config.quality.min_quality:
+        return (
+            q,
+            False,
+            (
+                f"low quality {q:.2f} < {config.quality.min_quality}: the round's other views "
+                f"disagree with this view's mask (agreement {agreement:.2f})"
+            ),
+            factor,
+        )
+    return q, accepted, reason, factor
+
+
 def finish_round(
     session: Session,
     pass_name: str,
@@ -143,21 +166,17 @@ def finish_round(
             st["ran"] = True
             st["views"] = len(views)
             new = result.masks[i]
-            factor = _ramp(st["agreement"], cfg.agreement_floor, cfg.agreement_full)
+            q, acc, why_q, factor = consensus_quality(
+                rec.get("quality", 0.0), bool(rec.get("accepted")), rec.get("reason"),
+                st["agreement"], config,
+            )  # fmt: skip
             st["quality_factor"] = round(factor, 3)
             if st["added"] or st["removed"]:
                 write_png(folder / "mask.png", new.astype(np.uint8))
                 for obj in rec.get("objects", []):
                     if obj.get("value") == 1:
                         obj["pixels"] = int(new.sum())
-            q = round(float(rec.get("quality", 0.0)) * factor, 4)
-            if rec.get("accepted") and q < config.quality.min_quality:
-                rec["accepted"] = False
-                rec["reason"] = (
-                    f"low quality {q:.2f} < {config.quality.min_quality}: the round's other "
-                    f"views disagree with this view's mask (agreement {st['agreement']:.2f})"
-                )
-            rec["quality"] = q
+            rec["quality"], rec["accepted"], rec["reason"] = q, acc, why_q
             rec["consensus"] = st
         atomic_write_json(folder / "label.json", rec)
     record = {
