@@ -185,7 +185,7 @@ class ConsensusConfig:
     rays: bool = True
     rays_min_depth_share: float = 0.8
     hull: bool = True
-    ray_step_m: float = 0.003  # the points along a ray
+    ray_step_m: float = 0.005  # the points along a ray
     ray_samples: int = 96
     voxel_m: float = 0.006  # the carving grid (only around the object; pixels without depth)
     region_margin_m: float = 0.02  # the grid: the box of the views' object points grown by this
