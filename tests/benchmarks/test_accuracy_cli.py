@@ -22,6 +22,10 @@ def test_bench_accuracy_tiny_json():
     assert rows["all frames"]["iou_fused"] >= 0.9
     assert rows["thin"]["iou_fused"] > rows["thin"]["iou_3d"] + 0.3  # 3D cannot see 3 mm
     assert len(data["frames"]) == 10 and "quality_score" in data and "misses" in data
+    # every row carries the round consensus beside the per-view fusion
+    assert all("iou_consensus" in r and "rejected_consensus" in r for r in data["rows"])
+    assert rows["thin"]["iou_consensus"] >= rows["thin"]["iou_fused"] - 0.01, rows["thin"]
+    assert data["quality_score"]["consensus"]["consensus_ms_mean"] > 0
 
 
 def test_bench_accuracy_table_and_bad_condition():
@@ -46,4 +50,11 @@ def test_bench_speed_tiny():
     assert r["whole_ms"] > r["stages_ms"]["read"] > 0
     # the straightforward method costs more CPU (compared in CPU time, not wall clock)
     assert r["reference_cpu_ms"] > r["whole_cpu_ms"] > 0
-    assert set(r["targets"]) == {"whole >= 40 fps per core", "whole >= 8x reference"}
+    # the first round (5 views) is whole: its consensus is measured against its labeling
+    assert r["consensus_rounds"] == 1 and r["consensus_views_per_round"] == 5
+    assert r["consensus_round_cpu_ms"] > 0 and r["consensus_share_cpu"] > 0
+    assert set(r["targets"]) == {
+        "whole >= 40 fps per core",
+        "whole >= 8x reference",
+        "consensus <= 20% of a round's labeling (CPU)",
+    }
