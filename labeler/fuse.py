@@ -94,9 +94,7 @@ def compose(
         # brightness alone at valid depth only when the light did not change (a changed
         # light moves the shading of every surface), and only where it got brighter (a
         # transparent or shiny object adds light; a shadow falling there only takes some)
-        gain = np.asarray(r2.stats.get("gain", [1.0, 1.0, 1.0]), np.float64)
-        steady = bool(np.all(np.abs(gain - 1.0) < cfg.steady_gain))
-        wv = np.float32(cfg.value_weight_valid if steady else 0.0)
+        wv = np.float32(cfg.value_weight_valid if _steady_light(r2, cfg) else 0.0)
         value = r2.value_score * wv
         if r2.darker is not None:
             value = np.where(r2.darker, np.float32(0.0), value)
@@ -140,6 +138,13 @@ def stability(
     hi = compose(r2, r3, roi, cfg, moved_uncompensated, 1.5, 0.5, compensated) & near
     u = int((lo | hi).sum())
     return int((lo & hi).sum()) / u if u else 0.0
+
+
+def _steady_light(r2: Result2D, cfg: FuseConfig) -> bool:
+    """The light did not change: every channel's gain against the background within
+    steady_gain of 1."""
+    gain = np.asarray(r2.stats.get("gain", [1.0, 1.0, 1.0]), np.float64)
+    return bool(np.all(np.abs(gain - 1.0) < cfg.steady_gain))
 
 
 def fuse(
@@ -243,9 +248,19 @@ def _supported(
     bg_d = float(r3.distance[sub][bg].mean()) if bg.any() else 0.0
     lift = max(cfg.lift_min_m, cfg.lift_factor * bg_d)
     mean_d = sum_d / np.maximum(n_valid, 1)
+    no_depth = n_valid < 0.5 * area
+    if r2.darker is not None and r2.vanished is not None:
+        # a brightness change with neither a colour change nor a lost return, over pixels the
+        # sensor never measured (its holes along the workcell's edges), is what a shadow does
+        # there, or any change of the light: not an object without depth (those lose the
+        # return the background had, or change the colour)
+        shade = (r2.chroma_score <= 1.0) & ~r2.vanished
+        if _steady_light(r2, cfg):
+            shade &= r2.darker
+        no_depth &= np.bincount(lab_i, weights=shade.ravel()[idx], minlength=n) < 0.8 * area
     keep = (
         ((n_pos3 >= np.maximum(cfg.support3d_frac * area, 5)) & (n_core3 >= 3))
-        | (n_valid < 0.5 * area)
+        | no_depth
         | ((mean_d >= lift) & (n_valid > 0))
     )
     strong = cfg.strong_chroma * (cfg.strong_chroma_moved if moved > cfg.large_move_m else 1.0)

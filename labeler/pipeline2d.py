@@ -58,6 +58,8 @@ class Result2D:
     behind: np.ndarray | None = None
     # (H, W) bool: the frame is darker than the background there (a shadow only darkens)
     darker: np.ndarray | None = None
+    # (H, W) bool: the frame lost the depth the background had there (no IR return)
+    vanished: np.ndarray | None = None
 
     def silence(self, where: np.ndarray) -> None:
         """No 2D evidence at these (H, W) pixels (the background frame did not see them)."""
@@ -76,8 +78,9 @@ def gray(rgb: np.ndarray) -> np.ndarray:
 def register_ecc(
     frame_gray: np.ndarray, bg_gray: np.ndarray, cfg: Pipeline2DConfig
 ) -> tuple[np.ndarray, float, bool, str]:
-    """(2, 3) warp W with bg(W x) ~ frame(x) at full resolution, the final correlation, ok,
-    and a note. Coarse to fine over cfg.ecc_levels (image widths).
+    """(2, 3) warp W with bg(W x) ~ frame(x) at full resolution, its fit (ECC's correlation,
+    or `unchanged_fit` where nothing changed relative to what the noise allows, whichever is
+    higher), ok, and a note. Coarse to fine over cfg.ecc_levels (image widths).
 
     Robust to what was placed: when the correlation over the whole image is low (a full
     tote does not correlate with the empty one), the pixels that changed are masked out and
@@ -150,16 +153,80 @@ def register_ecc(
     shift = float(np.hypot(warp[0, 2], warp[1, 2]))
     lin = warp[:, :2] - np.eye(2, dtype=np.float32)
     corner = float(np.abs(lin).max() * max(H, W))
+    failure = None
     if shift > cfg.ecc_max_shift_px or corner > cfg.ecc_max_shift_px:
-        return (
-            np.eye(2, 3, dtype=np.float32),
-            float(cc),
-            False,
-            f"ECC shift {shift:.1f} px too large",
-        )
-    if cc < cfg.ecc_min_cc:
-        return np.eye(2, 3, dtype=np.float32), float(cc), False, f"ECC correlation {cc:.2f} too low"
-    return warp.astype(np.float32), float(cc), True, note
+        failure = f"ECC shift {shift:.1f} px too large"
+    elif cc < cfg.ecc_min_cc:
+        failure = f"ECC correlation {cc:.2f} too low"
+    eye = np.eye(2, 3, dtype=np.float32)
+    if failure is None:
+        # the better of ECC's own correlation (which a large object pulls down) and the fit
+        # where nothing changed (which a real sensor's correlated noise pulls down)
+        fit = max(float(cc), unchanged_fit(frame_gray, bg_gray, warp))
+        return warp.astype(np.float32), fit, True, note
+    # a plain background (an empty tote's floor) gives ECC little to hold on to, and a large
+    # object pulls it off: the arm's pose (no warp) is kept when it explains the pixels that
+    # did not change as well as the sensor's noise allows
+    fit = unchanged_fit(frame_gray, bg_gray, eye)
+    if fit >= cfg.ecc_min_cc:
+        return eye, fit, True, f"{failure}; no warp explains the unchanged pixels"
+    return eye, fit, False, failure
+
+
+def unchanged_fit(frame_gray: np.ndarray, bg_gray: np.ndarray, warp: np.ndarray) -> float:
+    """How well the registered background frame explains the frame where nothing changed:
+    the correlation over the pixels that differ by less than 3 robust spreads (the changed
+    regions grown by 3 % of the width), divided by the correlation the sensor's noise allows
+    on that much texture (a plain floor correlates poorly even when perfectly aligned).
+    At 160 px wide; 0 when less than 20 % of the image is unchanged."""
+    H, W = frame_gray.shape
+    w = min(160, W)
+    h = max(int(round(H * w / W)), 8)
+    f = cv2.resize(frame_gray, (w, h), interpolation=cv2.INTER_AREA).astype(np.float32)
+    b = cv2.resize(bg_gray, (w, h), interpolation=cv2.INTER_AREA).astype(np.float32)
+    M = np.asarray(warp, np.float32).copy()
+    M[:, 2] *= w / W
+    b = cv2.warpAffine(b, M, (w, h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                       borderMode=cv2.BORDER_REPLICATE)  # fmt: skip
+    fn, bn = _robust_normalized(f), _robust_normalized(b)
+    d = np.abs(fn - bn)
+    m = unchanged_mask(d, change_threshold(fn, bn, d))
+    if m.mean() < 0.2:
+        return 0.0
+    a, c = f[m] - f[m].mean(), b[m] - b[m].mean()
+    va, vc = float((a * a).mean()), float((c * c).mean())
+    cc = float((a * c).mean()) / max(np.sqrt(va * vc), 1e-9)
+    na, nc = noise_sigma(f, m) ** 2, noise_sigma(b, m) ** 2
+    signal = max(vc - nc, 1e-6)
+    ceiling = signal / np.sqrt((signal + na) * (signal + nc))
+    return float(min(cc / max(ceiling, 1e-3), 1.0))
+
+
+def change_threshold(fn: np.ndarray, bn: np.ndarray, d: np.ndarray) -> float:
+    """3 robust spreads of the difference d = |fn - bn| of two normalised images; 3 x their
+    combined noise when that spread is 0 (most pixels exactly equal: a rendered scene)."""
+    spread = robust_sigma(d.ravel())
+    if spread > 0:
+        return 3.0 * spread
+    return 3.0 * float(np.hypot(noise_sigma(fn), noise_sigma(bn)))
+
+
+def unchanged_mask(diff: np.ndarray, tau: float) -> np.ndarray:
+    """(h, w) bool pixels away from any change: |diff| above tau, grown by 3 % of the
+    width."""
+    w = diff.shape[1]
+    changed = (diff > tau).astype(np.uint8)
+    grow = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (max(w // 32, 1) * 2 + 1,) * 2)
+    return cv2.dilate(changed, grow) == 0
+
+
+def noise_sigma(img: np.ndarray, where: np.ndarray | None = None) -> float:
+    """The image noise's standard deviation (Immerkaer 1996: the mean absolute response of
+    a Laplacian difference kernel that cancels linear texture), over `where` (bool)."""
+    k = np.array([[1, -2, 1], [-2, 4, -2], [1, -2, 1]], np.float32)
+    r = np.abs(cv2.filter2D(img.astype(np.float32), -1, k, borderType=cv2.BORDER_REFLECT))
+    r = r[1:-1, 1:-1] if where is None else r[1:-1, 1:-1][where[1:-1, 1:-1]]
+    return float(np.sqrt(np.pi / 2.0) * r.mean() / 6.0) if r.size else 0.0
 
 
 def _masked_ecc(
@@ -174,10 +241,9 @@ def _masked_ecc(
     fn = (f - f.mean()) / max(float(f.std()), 1e-3)
     bn = (b - b.mean()) / max(float(b.std()), 1e-3)
     h, w = f.shape
-    grow = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (max(w // 32, 1) * 2 + 1,) * 2)
     d0 = np.abs(fn - bn)
     tau = 3.0 * robust_sigma(d0.ravel())
-    mask = (1 - cv2.dilate((d0 > tau).astype(np.uint8), grow)).astype(np.uint8)
+    mask = unchanged_mask(d0, tau).astype(np.uint8)
     if mask.mean() < 0.2:
         return None
     eye = np.eye(2, 3, dtype=np.float32)
@@ -212,6 +278,13 @@ def _improves(f: np.ndarray, b: np.ndarray, warp: np.ndarray) -> bool:
         return False
     tau = 3.0 * robust_sigma(d0.ravel())
     return int((d1 < tau).sum()) > int((d0 < tau).sum())
+
+
+def _robust_normalized(img: np.ndarray) -> np.ndarray:
+    """(img - median) / (1.4826 MAD): the scale of the image's majority (its background)."""
+    c = float(np.median(img))
+    mad = 1.4826 * float(np.median(np.abs(img - c)))
+    return (img - c) / max(mad, 1e-3)
 
 
 def robust_sigma(x: np.ndarray, k: float = 3.0, iterations: int = 5) -> float:
@@ -495,6 +568,7 @@ def pipeline2d(
     result.glob = glob
     result.behind = behind
     result.darker = darker
+    result.vanished = vanish_score > 1.0
     return result
 
 
