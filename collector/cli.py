@@ -98,6 +98,21 @@ def collect_cmd(
             "E.g. drop=0.05,stall=0.02,blur=0.02,disconnect@40,enospc@60,estop@80"
         ),
     ] = None,
+    clutter: Annotated[
+        bool,
+        typer.Option(
+            "--clutter",
+            help="Add the objects one at a time without clearing the workcell (one round "
+            "each; each round's background is the previous round): instance masks in clutter.",
+        ),
+    ] = False,
+    operator_mistakes: Annotated[
+        str | None,
+        typer.Option(
+            help="With --clutter --auto-place: rounds where the simulated operator also "
+            "removes or moves an earlier object, e.g. remove@2,move@4 (the labeler rejects them)."
+        ),
+    ] = None,
     drift_every: Annotated[
         int | None,
         typer.Option(help="Re-capture background views after every N rounds (0: only at the end)."),
@@ -112,6 +127,9 @@ def collect_cmd(
     rounds) to measure whether the workcell moved. A camera that drops out is reconnected;
     Ctrl-C stops after the current capture.
     Example (no hardware): robolabel collect --objects crayola_box,envelope --auto-place --out s1
+
+    With --clutter each object is added once to what is already there (stacked, leaning,
+    touching); `robolabel label` then gives every object its own instance value.
 
     On hardware, give the calibration files (see `robolabel calibrate --help`): --hand-eye
     is required with --robot ur; session.json records every file used with its sha256.
@@ -147,6 +165,9 @@ def collect_cmd(
     if objects is not None:
         cfg.objects = _split(objects)
     cfg.auto_place = cfg.auto_place or auto_place
+    cfg.clutter = cfg.clutter or clutter
+    if operator_mistakes is not None:
+        cfg.operator_mistakes = operator_mistakes
     if inject is not None:
         cfg.inject = inject
     if drift_every is not None:

@@ -29,7 +29,11 @@ class CollectConfig:
     hand_eye / intrinsics / workcell_pose: calibration files (robolabel calibrate ...);
     empty = the simulator's mount (robot sim only), the camera's own intrinsics, the
     workcell kind's default pose. inject: simulator fault injection, e.g.
-    "drop=0.05,disconnect@40,enospc@60" (see `robolabel collect --help`; empty = none)."""
+    "drop=0.05,disconnect@40,enospc@60" (see `robolabel collect --help`; empty = none).
+    clutter: add the objects one at a time without clearing the workcell (one round per
+    object; each round's background is the previous round). operator_mistakes: with
+    clutter and auto_place, rounds in which the simulated operator also removes or moves
+    an earlier object, e.g. "remove@2,move@4" (bad input for the labeler to catch)."""
 
     robot: str = "sim"
     camera: str = "sim"
@@ -49,6 +53,8 @@ class CollectConfig:
     drift: DriftConfig = field(default_factory=DriftConfig)
     faults: FaultConfig = field(default_factory=FaultConfig)
     inject: str = ""
+    clutter: bool = False
+    operator_mistakes: str = ""
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -66,7 +72,9 @@ class CollectConfig:
         return cls(**d)
 
     def round_objects(self) -> list[str]:
-        """Object placed in each round, in round order."""
+        """Object placed in each round, in round order (clutter: each object once)."""
+        if self.clutter:
+            return list(self.objects)
         return [name for name in self.objects for _ in range(self.rounds)]
 
 

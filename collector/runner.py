@@ -1,5 +1,7 @@
 """The session runner: background pass over the grid, then one pass per object round, with
-background re-captures between rounds and at the end (the drift checks).
+background re-captures between rounds and at the end (the drift checks). With `clutter`
+the rounds add one object each without clearing: round.json lists every object in the
+workcell and records which pass the new one was added to (its background).
 
 The plan is fixed when the session starts and stored in session.json, so a resumed
 session (`Session.open(..., repair=True)`) replays the journal and continues at the first
@@ -30,7 +32,14 @@ from collector.operator import Operator, make_operator
 from collector.progress import NoProgress
 from datasets.atomic import DiskFullError
 from datasets.errors import SessionError
-from datasets.session import BACKGROUND, Session, background_pass, is_background_pass, round_pass
+from datasets.session import (
+    BACKGROUND,
+    Session,
+    background_pass,
+    is_background_pass,
+    round_index,
+    round_pass,
+)
 from robot_io.devices import Arm, Camera, make_arm, make_camera
 from robot_io.errors import RobotIOError
 from robot_io.types import WorkcellSpec
@@ -76,6 +85,22 @@ def validate_objects(cfg: CollectConfig) -> None:
 
         for name in cfg.objects:
             get_object(name)
+    if cfg.clutter and cfg.rounds != 1:
+        raise SessionError(
+            f"--clutter adds each object once (one round per object); expected --rounds 1, "
+            f"got {cfg.rounds}"
+        )
+    if cfg.clutter and cfg.drift.every_rounds:
+        raise SessionError(
+            "--clutter never clears the workcell between rounds, so it cannot re-capture the "
+            f"empty background after every {cfg.drift.every_rounds} rounds; drop --drift-every"
+        )
+    if cfg.operator_mistakes and not (cfg.clutter and cfg.auto_place):
+        raise SessionError("--operator-mistakes needs --clutter --auto-place (the simulator)")
+    if cfg.operator_mistakes:
+        from collector.operator import parse_mistakes
+
+        parse_mistakes(cfg.operator_mistakes)
 
 
 def _build_devices(cfg: CollectConfig, workcell: WorkcellSpec) -> tuple[Arm, Camera]:
@@ -83,6 +108,8 @@ def _build_devices(cfg: CollectConfig, workcell: WorkcellSpec) -> tuple[Arm, Cam
     if cfg.camera == "sim":
         camera_options.setdefault("workcell", workcell.kind)
         camera_options.setdefault("seed", cfg.seed)
+        if cfg.clutter:  # occlusion is measured against each object's whole silhouette
+            camera_options.setdefault("full_masks", True)
     arm_options = dict(cfg.robot_options)
     if cfg.robot == "sim":
         arm_options.setdefault("seed", cfg.seed)
@@ -175,9 +202,25 @@ class SessionRunner:
         previous = None
         if (self.session.path / "rounds" / pass_name / "round.json").is_file():
             previous = self.session.round_info(pass_name)["objects"]
+        if self.config.clutter:
+            self._prepare_clutter(pass_name, objects[0], previous)
+            return
         records = self.operator.prepare_round(pass_name, objects, previous)
         if previous is None:
             self.session.write_round(pass_name, records)
+
+    def _prepare_clutter(self, pass_name: str, new: str, previous: list[dict] | None) -> None:
+        """A clutter round: `new` goes into the workcell as the previous round left it."""
+        index = round_index(pass_name)
+        before = round_pass(index - 1) if index else BACKGROUND
+        scene = self.session.round_info(before)["objects"] if index else []
+        records = self.operator.prepare_clutter_round(pass_name, new, scene, previous)
+        if previous is None:
+            made = getattr(self.operator, "mistakes_made", {}).get(pass_name)
+            note = f"simulated operator mistake: {made}" if made else ""
+            self.session.write_round(
+                pass_name, records, note, clutter={"new": new, "background": before}
+            )
 
     def _capture(self, pass_name: str, view: int) -> None:
         where = f"{pass_name} view-{view:02d}"
@@ -243,7 +286,7 @@ def collect(
     with arm, camera:
         camera.follow(arm, T_tool_camera)
         check_grid(grid, arm, T_tool_camera)  # refuse before creating anything
-        operator = make_operator(cfg.auto_place, camera, cfg.seed, ask, say)
+        operator = make_operator(cfg.auto_place, camera, cfg.seed, ask, say, cfg.operator_mistakes)
         meta = _session_meta(cfg, workcell, camera, grid, T_tool_camera)
         cal.apply(meta, camera)
         session = Session.create(out, meta)
@@ -287,7 +330,7 @@ def resume(
     with arm, camera:
         apply_recorded_settings(session, camera)
         camera.follow(arm, session.T_tool_camera)
-        operator = make_operator(cfg.auto_place, camera, cfg.seed, ask, say)
+        operator = make_operator(cfg.auto_place, camera, cfg.seed, ask, say, cfg.operator_mistakes)
         plan = Plan.from_config(cfg, grid)
         return SessionRunner(session, arm, camera, operator, grid, plan, progress, cfg).run()
 
@@ -302,8 +345,11 @@ def collect_sim_session(
     camera_options: dict[str, Any] | None = None,
     arm_options: dict[str, Any] | None = None,
     progress: bool = False,
+    clutter: bool = False,
+    operator_mistakes: str = "",
 ) -> Path:
-    """A whole simulated session with auto-placement (for the demo, tests and benchmarks)."""
+    """A whole simulated session with auto-placement (for the demo, tests and benchmarks);
+    clutter: the objects added one at a time without clearing (collect --clutter)."""
     from collector.progress import RichProgress
 
     cfg = CollectConfig(
@@ -315,6 +361,8 @@ def collect_sim_session(
         seed=seed,
         robot_options=dict(arm_options or {}),
         camera_options=dict(camera_options or {}),
+        clutter=clutter,
+        operator_mistakes=operator_mistakes,
     )
     collect(cfg, out, progress=RichProgress() if progress else None)
     return Path(out)

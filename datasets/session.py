@@ -8,7 +8,8 @@
     background-002/view-00/{color,depth}.png      a background re-capture (drift check)
     rounds/round-000/round.json   rounds/round-000/view-00/{color,depth}.png
     labels/<run>/...              written by the labeler, one folder per run
-    gt/round-000/view-00/mask.png simulator sessions only (gt/faults.jsonl: injected faults)
+    gt/round-000/view-00/mask.png simulator sessions only (gt/faults.jsonl: injected faults;
+                                  full-KK.png: object K's whole silhouette, clutter sessions)
 
 A capture exists when its journal line exists. Files are written atomically before their
 journal line, so a crash leaves at worst an orphan file that the resumed session rewrites.
@@ -365,6 +366,10 @@ class Session:
             gt_rel = f"gt/{pass_name}/{view_dir(view)}/mask.png"
             files["gt_mask"] = gt_rel
             sha["gt_mask"] = write_png(self.path / gt_rel, frame.ground_truth["mask"])
+        for k, full in enumerate((frame.ground_truth or {}).get("full", []), start=1):
+            key = f"gt_full_{k:02d}"  # object k's whole silhouette (clutter sessions)
+            files[key] = f"gt/{pass_name}/{view_dir(view)}/full-{k:02d}.png"
+            sha[key] = write_png(self.path / files[key], np.asarray(full, np.uint8) * 255)
         capture = Capture(
             pass_name=pass_name,
             view=view,
@@ -385,12 +390,30 @@ class Session:
         line = (json.dumps(capture.to_json(), separators=(",", ":")) + "\n").encode()
         append_durable(self.path / "journal.jsonl", line)
 
-    def write_round(self, pass_name: str, objects: list[dict[str, Any]], note: str = "") -> None:
-        """rounds/round-NNN/round.json: which objects were placed (and, in sim, where)."""
-        atomic_write_json(
-            self.path / "rounds" / pass_name / "round.json",
-            {"round": pass_name, "objects": objects, "note": note},
-        )
+    def write_round(
+        self,
+        pass_name: str,
+        objects: list[dict[str, Any]],
+        note: str = "",
+        clutter: dict[str, Any] | None = None,
+    ) -> None:
+        """rounds/round-NNN/round.json: which objects were placed (and, in sim, where).
+        clutter: for a clutter round, {"new": the object added, "background": the pass it
+        was added to (the previous round, or "background" for the first)}; `objects` then
+        lists everything in the workcell, k-th = mask value k."""
+        record = {"round": pass_name, "objects": objects, "note": note}
+        if clutter is not None:
+            record["clutter"] = clutter
+        atomic_write_json(self.path / "rounds" / pass_name / "round.json", record)
+
+    def clutter_round(self, pass_name: str) -> dict[str, Any] | None:
+        """round.json's clutter record ({"new", "background"}) of a clutter round, else None."""
+        try:
+            info = self.round_info(pass_name)
+        except (SessionError, ValueError):
+            return None
+        c = info.get("clutter")
+        return c if isinstance(c, dict) else None
 
     def round_info(self, pass_name: str) -> dict[str, Any]:
         p = self.path / "rounds" / pass_name / "round.json"
@@ -477,6 +500,12 @@ class Session:
         if "gt_mask" not in capture.files:
             return None
         return read_png(self.path / capture.files["gt_mask"], "mask")
+
+    def read_gt_full(self, capture: Capture) -> dict[int, np.ndarray]:
+        """Simulator full silhouettes {mask value k: (H, W) bool} of a clutter capture (each
+        object as if alone in the scene); {} when the capture has none."""
+        keys = sorted(k for k in capture.files if k.startswith("gt_full_"))
+        return {int(k[8:]): read_png(self.path / capture.files[k], "mask") > 0 for k in keys}
 
     # ---- labels runs ---------------------------------------------------------------------
 

@@ -64,7 +64,9 @@ class SimCameraConfig:
     exposure time, which matters only while a SimArm still settles (robot_io.sim.motion).
     threads: ray-casting threads (1 = one core, 0 = all). analytic_workcell: intersect the
     workcell's faces exactly in numpy (fast) instead of ray casting them too (reference; see
-    robot_io.sim.world). The remaining fields tune the sensor model (see SensorParams;
+    robot_io.sim.world). full_masks: also give each object's full silhouette (ground_truth
+    "full", clutter sessions: the amodal masks occlusion is measured against). The remaining
+    fields tune the sensor model (see SensorParams;
     depth_correlated_sigma_m and depth_bias_m: stereo noise and bias, 0 = off).
 
     Calibration truth (all None by default): board: a board.json path (or its contents)
@@ -107,6 +109,7 @@ class SimCameraConfig:
     depth_bias_m: float = 0.0
     threads: int = 1
     analytic_workcell: bool = True
+    full_masks: bool = False
     board: Any = None
     board_pose: Any = None
     mount: Any = None
@@ -246,7 +249,8 @@ class SimCamera(Camera):
 
     def read(self) -> RGBDFrame:
         """One frame with the sensor model; ground_truth = {"mask": visible instance mask
-        (uint8, k = k-th placed object), "depth": exact depth}, at the mid-exposure pose."""
+        (uint8, k = k-th placed object), "depth": exact depth}, at the mid-exposure pose;
+        with full_masks also "full": (N, H, W) bool, object k's whole silhouette in row k-1."""
         self._require_connected()
         c, K = self.config, self.intrinsics
         T = self.current_pose()
@@ -271,6 +275,9 @@ class SimCamera(Camera):
         if shadow is not None:
             depth[shadow] = 0.0
         self.frames_read += 1
+        truth = {"mask": gt.instance, "depth": gt.depth}
+        if c.full_masks:
+            truth["full"] = self.world.silhouettes(T, K)
         return RGBDFrame(
             color=color,
             depth=depth,
@@ -278,5 +285,5 @@ class SimCamera(Camera):
             T_world_camera=None,
             timestamp=time.time(),
             device=self.info(),
-            ground_truth={"mask": gt.instance, "depth": gt.depth},
+            ground_truth=truth,
         )

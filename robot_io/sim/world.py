@@ -63,6 +63,7 @@ SKY_RGB = (92.0, 92.0, 98.0)  # what a ray that leaves the scene sees
 ATLAS_COLS = 16
 PLACE_GAP = 0.005  # minimum clearance between objects and from the walls (m)
 SHINY = 0.3  # materials with at least this specular weight get per-pixel highlights
+REMOVED_Z = -100.0  # m below the floor: where a removed object is kept (mask values stay)
 SHADOW_STEP = 4  # a local shadow's blocked share is computed at every 4th pixel (soft)
 
 
@@ -401,6 +402,77 @@ class SimWorld:
             self._objects.append(_Placed(spec, T, rest, shape_seed, spec.mesh(shape_seed)))
         self._dirty = True
         return self.records()
+
+    def add(self, name: str, rng: np.random.Generator | None = None) -> list[dict]:
+        """Put one more object into the workcell without clearing it (a clutter round):
+        stacked on, leaning on or touching the earlier ones (robot_io.sim.clutter). Returns
+        the records of every object now placed; the new one is the last (mask value = its
+        number)."""
+        from robot_io.sim.clutter import clutter_pose
+
+        rng = self._rng if rng is None else rng
+        if len(self._objects) >= 254:
+            raise RobotIOError("expected at most 254 objects in a scene, got 255")
+        spec = get_object(name)
+        shape_seed = int(rng.integers(2**31)) if spec.deformable else None
+        mesh = spec.mesh(shape_seed)
+        earlier = [(p.T_workcell_object, p.mesh) for p in self._objects]
+        interior = self.model.interior
+        T, rest = clutter_pose(spec, earlier, interior, self.model.center_region, rng)
+        self._objects.append(_Placed(spec, T, rest, shape_seed, mesh))
+        self._dirty = True
+        return self.records()
+
+    def disturb(self, index: int, kind: str, rng: np.random.Generator) -> None:
+        """What a careless operator does to placed object `index` (0-based): "remove" takes
+        it out of the workcell (it stays in the list, far away, so mask values keep their
+        meaning), "move" slides it 5-8 cm across the floor, resting on what is there."""
+        from robot_io.sim.clutter import TopSurface, resting_z
+
+        p = self._objects[index]
+        T = p.T_workcell_object.copy()
+        if kind == "remove":
+            T[:3, 3] = [0.0, 0.0, REMOVED_Z]
+        elif kind == "move":
+            (x0, y0, _), (x1, y1, z1) = self.model.interior
+            ext = np.abs(T[:3, :3]) @ np.asarray(p.spec.size)
+            a = rng.uniform(0.0, 2 * np.pi)
+            c = T[:2, 3] + rng.uniform(0.05, 0.08) * np.array([np.cos(a), np.sin(a)])
+            c = np.clip(c, [x0 + ext[0] / 2, y0 + ext[1] / 2], [x1 - ext[0] / 2, y1 - ext[1] / 2])
+            others = [q.mesh.transformed(q.T_workcell_object) for q in self._objects if q is not p]
+            z = resting_z(T[:3, :3], c, np.asarray(p.spec.size), TopSurface(others, z1 + 0.05))
+            T[:3, 3] = [c[0], c[1], z]
+        else:
+            raise RobotIOError(f"expected a disturbance 'remove' or 'move', got {kind!r}")
+        p.T_workcell_object = T
+        self._dirty = True
+
+    def silhouettes(self, T_world_camera: np.ndarray, intrinsics: Intrinsics) -> np.ndarray:
+        """(N, H, W) bool: each placed object's full silhouette, as if it were alone in the
+        scene (nothing in front of it; transparent objects count), from an OpenCV camera
+        at (4, 4) T_world_camera. Row k-1 is mask value k."""
+        K = intrinsics
+        H, W = K.height, K.width
+        out = np.zeros((len(self._objects), H, W), bool)
+        T_cam_world = invert(np.asarray(T_world_camera, np.float64))
+        _, dirs = _camera_rays(K)
+        for k, mesh in self.meshes()[1:]:
+            if self._objects[k - 1].T_workcell_object[2, 3] < REMOVED_Z / 2:
+                continue  # taken out of the workcell (disturb "remove")
+            v = mesh.vertices @ T_cam_world[:3, :3].T + T_cam_world[:3, 3]
+            rect = self._face_rect(v, K)
+            if rect is None:
+                continue
+            scene = o3d.t.geometry.RaycastingScene()
+            scene.add_triangles(
+                o3d.core.Tensor(v.astype(np.float32)),
+                o3d.core.Tensor(mesh.triangles.astype(np.uint32)),
+            )
+            rs = np.s_[rect[0] : rect[1], rect[2] : rect[3]]
+            d = dirs.reshape(H, W, 3)[rs].reshape(-1, 3)
+            t = self._cast(scene, np.concatenate([np.zeros_like(d), d], axis=1))["t_hit"]
+            out[k - 1][rs] = np.isfinite(t).reshape(rect[1] - rect[0], rect[3] - rect[2])
+        return out
 
     def _arrange(self, halves: list[np.ndarray], rng: np.random.Generator):
         """Greedy random footprints (center, yaw) for rectangles of half sizes `halves`, all
