@@ -127,13 +127,34 @@ def bench_accuracy_cmd(
     objects: Annotated[
         str | None, typer.Option(help="Comma list of objects (default: every benchmark object).")
     ] = None,
-    grid: Annotated[str, typer.Option(help="Viewpoint subset of the shelf-bin grid.")] = "five",
+    grid: Annotated[
+        str | None,
+        typer.Option(
+            help="Viewpoint subset (default: five of the shelf bin; ten of the tote with --clutter)."
+        ),
+    ] = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print JSON (with every frame).")] = False,
+    clutter: Annotated[
+        bool,
+        typer.Option(
+            "--clutter",
+            help="Cluttered tote sessions instead: per-instance IoU by occlusion (clutter.* keys).",
+        ),
+    ] = False,
 ) -> None:
-    """Label fresh simulated sessions; IoU and F of 2D, 3D, fused per category and condition."""
+    """Label fresh simulated sessions; IoU and F of 2D, 3D, fused per category and condition.
+
+    With --clutter: objects added one per round without clearing (collect --clutter), each
+    instance scored against the simulator's visible mask, in rows by its true occlusion."""
     from rich.console import Console
 
     from benchmarks.accuracy import CONDITIONS, bench_accuracy, check_targets
+
+    if clutter:
+        objs = [o.strip() for o in objects.split(",")] if objects else None
+        _bench_clutter(seed, seeds, objs, grid or "ten", as_json)
+        return
+    grid = grid or "five"
 
     conds = [c.strip() for c in conditions.split(",")] if conditions else None
     for c in conds or []:
@@ -153,6 +174,42 @@ def bench_accuracy_cmd(
         typer.echo(json.dumps({**result.to_dict(), "misses": check_targets(result)}, indent=2))
         return
     print_accuracy(result, console)
+
+
+def _bench_clutter(seed: int, seeds: int, objects, grid: str, as_json: bool) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    from benchmarks.clutter import BINS, bench_clutter, bin_name, check_clutter_targets
+
+    console = Console(stderr=as_json)
+    with console.status("bench accuracy --clutter ...") as status:
+        result = bench_clutter(seed=seed, seeds=seeds, objects=objects, grid=grid,
+                               progress=status.update)  # fmt: skip
+    if as_json:
+        typer.echo(json.dumps(result.to_dict(), indent=2))
+        return
+    fig = result.figures()
+    table = Table("occlusion (simulator truth)", "instances", "IoU", title=(
+        f"bench accuracy --clutter: seeds {result.seeds}, tote, {grid} grid, "
+        f"{len(result.objects)} objects added one per round"))  # fmt: skip
+    for lo, hi in BINS:
+        row = fig[bin_name(lo, hi)]
+        iou = "n/a" if row["iou"] is None else f"{row['iou']:.3f}"
+        table.add_row(f"{lo:.0%}-{hi:.0%}", str(row["instances"]), iou)
+    table.add_section()
+    table.add_row("all", str(fig["instances"]), f"{fig['mean_iou']:.3f}")
+    console.print(table)
+    console.print(
+        f"names right: {fig['names_right']} of {fig['names_total']} instances; frames accepted "
+        f"{fig['accepted']:.0%}; hidden (< 100 px) instances {fig['hidden_instances']}; collect "
+        f"{result.seconds['collect']} s, label and score {result.seconds['label_and_score']} s"
+    )
+    misses = check_clutter_targets(result)
+    for m in misses:
+        console.print(f"[red]missed:[/] {m}")
+    if not misses:
+        console.print("[green]all clutter targets met[/]")
 
 
 def print_accuracy(result, console) -> None:

@@ -414,12 +414,15 @@ def label_frame(
     config: LabelerConfig | None = None,
     single_masks: bool = False,
     objects: int = 1,
+    roi: np.ndarray | None = None,
 ) -> Label:
     """Label one object frame; see the module docstring. background_model None: the 2D
     pipeline alone (a view without a 3D background); background_frame None: the 3D pipeline
     alone (when config.require_background_frame allows it). single_masks: also fill
     Label.mask2d / mask3d (each pipeline alone, for benchmarks). objects: how many objects
-    the round placed (the mask may have that many components).
+    the round placed (the mask may have that many components). roi: (H, W) bool where the
+    object may be, instead of the workcell's image (labeler.clutter: the workcell interior
+    when the background frame is a cluttered round, whose surface is not the workcell's).
 
     Coarse to fine: every stage runs once on the frame subsampled by `fuse.coarse_step`
     (which also measures the frame-wide statistics: gain, thresholds, noise), then again at
@@ -510,6 +513,9 @@ def label_frame(
     if model is None or model.interior_from_background:
         roi_full = workcell_image(frame, background_frame)
         stats["roi"] = {"from": "background surface", "pixels": int(roi_full.sum())}
+    if roi is not None:
+        roi_full = roi
+        stats["roi"] = {"from": "given", "pixels": int(roi_full.sum())}
     if background_frame is None and cfg.require_background_frame:
         assert model is not None
         r3 = decide3d(

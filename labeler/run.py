@@ -163,9 +163,17 @@ def _objects(session: Session, capture: Capture, mask: np.ndarray | None) -> lis
 
 
 def write_label(
-    session: Session, capture: Capture, label: Label, run_dir: Path, provenance: dict[str, Any]
+    session: Session,
+    capture: Capture,
+    label: Label,
+    run_dir: Path,
+    provenance: dict[str, Any],
+    objects: list[dict[str, Any]] | None = None,
+    extra: dict[str, Any] | None = None,
 ) -> None:
-    """mask.png and confidence.png, then label.json (the completion mark), each atomically."""
+    """mask.png and confidence.png, then label.json (the completion mark), each atomically.
+    objects: the mask's instances when the caller knows them (labeler.clutter), else the
+    round's placed objects; extra: more label.json keys."""
     folder = session.label_dir(run_dir.name, capture)
     if label.mask is not None:
         write_png(folder / "mask.png", label.mask)
@@ -179,10 +187,11 @@ def write_label(
             "accepted": bool(label.accepted),
             "quality": float(label.quality),
             "reason": label.reason,
-            "objects": _objects(session, capture, label.mask),
+            "objects": _objects(session, capture, label.mask) if objects is None else objects,
             "stats": label.stats,
             "provenance": provenance,
             "timing_ms": {k: round(v, 3) for k, v in label.timing_ms.items()},
+            **(extra or {}),
         },
     )
 
@@ -284,7 +293,10 @@ def label_session(
     overlays: bool = True,
 ) -> RunSummary:
     """Label every object capture of a session into a NEW run (never overwriting one);
-    with `overlays`, one contact sheet per pass in labels/<run>/overlays/."""
+    with `overlays`, one contact sheet per pass in labels/<run>/overlays/. A clutter
+    session's rounds are labeled by labeler.clutter (instances, round by round)."""
+    from labeler.clutter import is_clutter_session, label_clutter_round
+
     t0 = time.perf_counter()
     session = Session.open(Path(session_path))
     config = config or LabelerConfig()
@@ -297,6 +309,16 @@ def label_session(
     run_dir = start_run(session, run, config, backgrounds, new=True)
     summary = RunSummary(session.path, run, run_dir)
     sheets = OverlaySheets(run_dir / OVERLAYS) if overlays else None
+    if is_clutter_session(session):  # round by round: each is labeled on top of the last
+        for pass_name in session.round_passes():
+            for result in label_clutter_round(
+                session, pass_name, backgrounds, config, run_dir,
+                on_label=None if sheets is None else sheets.add,
+            ):  # fmt: skip
+                summary.results.append(result)
+                if on_frame is not None:
+                    on_frame(result, len(summary.results), len(captures))
+        captures = []
     for i, capture in enumerate(captures, start=1):
         result = label_capture(
             session, capture, backgrounds, config, run_dir,
