@@ -45,6 +45,7 @@ from robot_io.types import RGBDFrame
 GONE_FRAC = 0.003  # share of the image whose depth receded: an earlier object was disturbed
 GONE_VIEWS = 1 / 3  # share of a round's views showing it: the whole round is rejected
 GONE_MIN_M = 0.01  # depth must recede by at least this much (and 3 sigma of the noise)
+GONE_SHARE = 0.5  # an earlier instance that lost this share of its pixels so is dropped whole
 
 
 def is_clutter_session(session: Session) -> bool:
@@ -199,7 +200,12 @@ def label_view(
         record["handed_over_px"] = {
             names.get(k, str(k)): int(handed[k]) for k in names if handed[k] and k != new
         }
+        lost = np.bincount(inst[gone], minlength=256)
+        had = np.bincount(inst.ravel(), minlength=256)
         inst[gone] = 0
+        mostly = lost > GONE_SHARE * np.maximum(had, 1)  # per value: mostly gone
+        mostly[0] = False
+        inst[mostly[inst]] = 0  # its last slivers (edges without depth) are no object either
         inst[added] = new
         conf = before.confidence.copy()
         conf[inst == 0] = 0
