@@ -305,14 +305,15 @@ class Sample:
             self.mask_path = s.path / lf.capture.files["gt_mask"]
         self.objects = []
         for o in sorted(self._mask_objects(), key=lambda o: int(o["value"])):
-            self.objects.append(
-                {
-                    "value": int(o["value"]),
-                    "id": objects.id(str(o["name"])),
-                    "name": str(o["name"]),
-                    "pixels": int(o.get("pixels", -1)),
-                }
-            )
+            rec = {
+                "value": int(o["value"]),
+                "id": objects.id(str(o["name"])),
+                "name": str(o["name"]),
+                "pixels": int(o.get("pixels", -1)),
+            }
+            if o.get("placed_pixels"):  # clutter labels: its pixels in the round it was added
+                rec["placed_pixels"] = int(o["placed_pixels"])
+            self.objects.append(rec)
         self._cache: dict[str, Any] = {}
 
     def _mask_objects(self) -> list[dict[str, Any]]:
@@ -366,6 +367,16 @@ class Sample:
         check_png(data, self.mask_path, self.width, self.height, 8, 0)
         self._verify("gt_mask", data)
         return data
+
+    def full_masks(self) -> dict[int, np.ndarray]:
+        """{mask value: (H, W) bool full silhouette}: the simulator's amodal masks of a
+        clutter capture, with gt labels only ({} otherwise: auto labels know no amodal mask)."""
+        if self.labels != "gt":
+            return {}
+        try:
+            return self.session.read_gt_full(self.lf.capture)
+        except ValueError as e:
+            raise SessionError(f"{self.session.path}/gt/{self.pass_name}: {e}") from None
 
     def confidence_png(self) -> bytes | None:
         """The labels run's confidence.png; None when it has none, and with gt labels."""

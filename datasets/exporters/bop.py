@@ -6,6 +6,8 @@ several scenes). Per scene:
     rgb/{im_id:06d}.png                 8-bit RGB (the session's PNG, passed through)
     depth/{im_id:06d}.png               16-bit; depth in mm = value * depth_scale
     mask_visib/{im_id:06d}_{gt_id:06d}.png  0/255 visible mask of annotation gt_id
+    mask/{im_id:06d}_{gt_id:06d}.png        0/255 full silhouette (only where the simulator
+                                            knows it: --labels gt of a clutter session)
     scene_camera.json   {im_id: {cam_K (row-major 3x3), depth_scale (mm per unit: 0.1 for
                         the session's 0.1 mm), cam_R_w2c (row-major 3x3), cam_t_w2c (mm),
                         dist (robolabel's: k1 k2 p1 p2 k3, OpenCV)}}
@@ -30,7 +32,10 @@ case cam_R_m2c / cam_t_m2c (mm) = inverse(T_world_camera) @ T_world_object are w
 that object's own frame. bop_toolkit's loaders treat both keys as optional. Without models
 there is no amodal silhouette: bbox_obj = bbox_visib, px_count_all = px_count_visib and
 visib_fract = 1 (0 when the object is not visible, with bboxes [-1, -1, -1, -1]); there is no
-mask/ folder. Object ids are the export-wide ids of OUT/index.json ("objects").
+mask/ folder. Clutter sessions (one instance per object of the scene): with --labels gt the
+simulator's full silhouettes give mask/{im_id:06d}_{gt_id:06d}.png, px_count_all, bbox_obj
+and visib_fract; with the labeler's masks px_count_all is the instance's pixels in the round
+it was added (label.json placed_pixels), so visib_fract = 1 - its occlusion there. Object ids are the export-wide ids of OUT/index.json ("objects").
 """
 
 from __future__ import annotations
@@ -55,6 +60,31 @@ def bop_json(obj: dict[int, Any]) -> str:
     """bop_toolkit's save_json layout: one sorted key per line."""
     lines = [f'  "{k}": {json.dumps(obj[k], sort_keys=True)}' for k in sorted(obj)]
     return "{\n" + ",\n".join(lines) + "\n}"
+
+
+def png_of(mask: np.ndarray) -> bytes:
+    """A (H, W) bool mask as BOP's 0/255 8-bit PNG."""
+    ok, buf = cv2.imencode(".png", mask.astype(np.uint8) * 255, [cv2.IMWRITE_PNG_COMPRESSION, 1])
+    return buf.tobytes()
+
+
+def amodal(
+    obj: dict[str, Any], visible: int, bbox: list[int], full: np.ndarray | None
+) -> tuple[int, list[int]]:
+    """(px_count_all, bbox_obj) of one annotation: from the simulator's full silhouette
+    when known (gt labels of a clutter session); else the clutter labeler's placed_pixels
+    (its visible pixels in the round it was added, bbox unknown: the visible one); else
+    the visible mask itself."""
+    if full is not None and full.any():
+        ys, xs = np.nonzero(full)
+        box = [
+            int(xs.min()),
+            int(ys.min()),
+            int(xs.max() - xs.min() + 1),
+            int(ys.max() - ys.min() + 1),
+        ]
+        return int(full.sum()), box
+    return max(visible, int(obj.get("placed_pixels", 0))), bbox
 
 
 @register_exporter("bop")
@@ -87,8 +117,9 @@ class BOPWriter:
         for k, rec in enumerate(s.round_objects(), start=1):
             if isinstance(rec, dict) and "T_world_object" in rec:
                 poses[int(rec.get("mask_value", k))] = np.asarray(rec["T_world_object"], np.float64)
-        gts, infos, masks = [], [], []
+        gts, infos, masks, full_masks = [], [], [], {}
         insts = instances(mask, s.objects)
+        full = s.full_masks()
         T_camera_world = invert(s.T_world_camera)
         valid = np.bincount(mask[depth > 0], minlength=256)  # per mask value: pixels with depth
         lut = np.zeros(256, np.uint8)
@@ -102,17 +133,20 @@ class BOPWriter:
                 gt["cam_t_m2c"] = (T[:3, 3] * MM).tolist()
             n = inst["area"]
             bbox = inst["bbox"]  # pycocotools' [x, y, w, h] of the visible mask
+            n_all, bbox_obj = amodal(o, n, bbox, full.get(o["value"]))
             gts.append(gt)
             infos.append(
                 {
-                    "bbox_obj": bbox,
+                    "bbox_obj": bbox_obj,
                     "bbox_visib": bbox,
-                    "px_count_all": n,
+                    "px_count_all": n_all,
                     "px_count_valid": int(valid[o["value"]]),
                     "px_count_visib": n,
-                    "visib_fract": 1.0 if n else 0.0,
+                    "visib_fract": round(n / n_all, 6) if n_all else 0.0,
                 }
             )
+            if o["value"] in full:
+                full_masks[len(gts) - 1] = png_of(full[o["value"]])
             ok, buf = cv2.imencode(".png", cv2.LUT(mask, lut), [cv2.IMWRITE_PNG_COMPRESSION, 1])
             masks.append(buf.tobytes())
         return {
@@ -128,6 +162,7 @@ class BOPWriter:
             "gt": gts,
             "info": infos,
             "masks": masks,
+            "full_masks": full_masks,
             "instances": insts,
             "source": {
                 "key": s.key,
@@ -162,6 +197,10 @@ class BOPWriter:
         (self._tmp / "depth" / f"{im_id:06d}.png").write_bytes(p["depth"])
         for gt_id, data in enumerate(p["masks"]):
             (self._tmp / "mask_visib" / f"{im_id:06d}_{gt_id:06d}.png").write_bytes(data)
+        if p["full_masks"]:
+            (self._tmp / "mask").mkdir(exist_ok=True)
+        for gt_id, data in p["full_masks"].items():
+            (self._tmp / "mask" / f"{im_id:06d}_{gt_id:06d}.png").write_bytes(data)
         self._cam[im_id] = p["camera"]
         self._gt[im_id] = p["gt"]
         self._info[im_id] = p["info"]
