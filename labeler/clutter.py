@@ -6,7 +6,9 @@ Per view of a round:
   and model); its object is instance 1;
 - a later round is labeled against the previous round's frame of the same view, the 2D
   pipeline (registration, HSV and depth differencing) over the workcell interior's image:
-  what changed is the new object, value k = its number in round.json. Pixels of earlier
+  what changed, less the pieces with no nearer surface and no clear colour change (the
+  sensor noise of what was there, see supported()), is the new object, value k = its
+  number in round.json. Pixels of earlier
   objects it now covers are handed over to it; every earlier object keeps the rest of its
   previous visible mask (read from the previous round's label in the same run);
 - evidence that an earlier object was removed or moved: pixels whose depth now lies
@@ -45,6 +47,8 @@ from robot_io.types import RGBDFrame
 GONE_FRAC = 0.003  # share of the image whose depth receded: an earlier object was disturbed
 GONE_VIEWS = 1 / 3  # share of a round's views showing it: the whole round is rejected
 GONE_MIN_M = 0.01  # depth must recede by at least this much (and 3 sigma of the noise)
+SUPPORT_PX = 30  # evidence pixels a piece of the changed region needs (see supported())
+SUPPORT_COLOR = 40  # a clear colour change: this much in one RGB channel (0..255)
 GONE_SHARE = 0.5  # an earlier instance that lost this share of its pixels so is dropped whole
 
 
@@ -89,6 +93,26 @@ def receded(frame: RGBDFrame, before: RGBDFrame, roi: np.ndarray, cfg: LabelerCo
     thr = np.maximum(GONE_MIN_M, 3.0 * (a + b * z0 * z0))
     m = (z1 > 0) & (z0 > 0) & roi & (z1 - z0 > thr)
     return cv2.morphologyEx(m.astype(np.uint8), cv2.MORPH_OPEN, np.ones((5, 5), np.uint8)) > 0
+
+
+def supported(
+    added: np.ndarray, frame: RGBDFrame, before: RGBDFrame, cfg: LabelerConfig
+) -> np.ndarray:
+    """(H, W) bool: the parts of the changed region `added` that can be the new object: its
+    8-connected pieces holding at least SUPPORT_PX pixels of evidence, a pixel being
+    evidence where its surface came nearer (by 3 sigma of the depth noise) or its colour
+    changed clearly. Pieces without such evidence are sensor noise of what was there (the
+    random depth returns of a transparent object, the flicker of a shiny one)."""
+    z1, z0 = frame.depth, before.depth
+    a, b = cfg.pipeline2d.depth_noise_a, cfg.pipeline2d.depth_noise_b
+    nearer = (z1 > 0) & (z0 > 0) & (z0 - z1 > 3.0 * (a + b * z0 * z0))
+    diff = cv2.absdiff(frame.color, before.color).max(axis=2) > SUPPORT_COLOR
+    evidence = added & (nearer | diff)
+    n, lab = cv2.connectedComponents(added.astype(np.uint8), connectivity=8)
+    count = np.bincount(lab[evidence], minlength=n)
+    keep = count >= SUPPORT_PX
+    keep[0] = False
+    return keep[lab]
 
 
 def largest_component(mask: np.ndarray) -> int:
@@ -193,8 +217,8 @@ def label_view(
         label = label_frame(frame, background, None, config, roi=roi)
         gone = receded(frame, background, roi, config)
         gone_px = largest_component(gone)
-        added = np.zeros((H, W), bool) if label.mask is None else label.mask > 0
-        added &= ~gone
+        raw = np.zeros((H, W), bool) if label.mask is None else label.mask > 0
+        added = supported(raw & ~gone, frame, background, config)
         inst = before.instances.copy()
         handed = np.bincount(inst[added], minlength=256)
         record["handed_over_px"] = {
