@@ -801,6 +801,19 @@ class _Task:
         return self.fn is prepare_session
 
 
+def refuse_clutter(session: Session) -> None:
+    """Clutter rounds build on the previous round's labels, so they are not independent
+    frames to spread over workers: LabelError pointing to `robolabel label`."""
+    from labeler.clutter import is_clutter_session
+
+    if is_clutter_session(session):
+        raise LabelError(
+            f"{session.path}: a clutter session (collect --clutter) is labeled round by round, "
+            "each on the previous round's labels; label it with `robolabel label "
+            f"{session.path}` (relabel spreads independent frames only)"
+        )
+
+
 def relabel(
     archives: list[Path],
     run: str | None = None,
@@ -837,7 +850,8 @@ def relabel(
     for path in iter_sessions([Path(a) for a in archives]):
         try:
             s = Session.open(path)
-        except SessionError as e:
+            refuse_clutter(s)
+        except (SessionError, LabelError) as e:
             if not skip_bad:
                 raise
             bad.append({"session": str(path), "file": _named_file(str(e)), "error": str(e)})

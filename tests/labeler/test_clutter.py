@@ -129,3 +129,11 @@ def test_label_cli_reports_the_rejected_round(disturbed, tmp_path):
     r = CliRunner().invoke(app, ["label", str(path), "--run", "r2"])
     assert r.exit_code == 0, r.output
     assert "removed or moved" in r.output
+
+
+def test_relabel_refuses_a_clutter_session_with_one_line(labeled):
+    path, _ = labeled
+    r = CliRunner().invoke(app, ["relabel", str(path), "--run", "x", "--workers", "1"])
+    assert r.exit_code != 0
+    assert "robolabel label" in r.output and "Traceback" not in r.output
+    assert not (path / "labels" / "x").exists()
