@@ -30,7 +30,12 @@ from datasets.session import Session
 from labeler.config import LabelerConfig
 from labeler.run import label_session
 
-CLUTTER_OBJECTS = ["cracker_box", "kraft_box", "tea_box", "soda_can", "book", "chips_tube"]
+# every benchmark category, added in this order: textured and plain boxes, thin, specular,
+# no depth (black, transparent), small, deformable
+CLUTTER_OBJECTS = [
+    "cracker_box", "kraft_box", "envelope", "soda_can", "black_foam_block", "book",
+    "water_bottle", "dice", "tea_box", "cloth",
+]  # fmt: skip
 BINS = ((0.0, 0.25), (0.25, 0.5), (0.5, 0.75), (0.75, 1.0))
 TARGET_MEAN, TARGET_BELOW_HALF = 0.90, 0.90
 
