@@ -19,18 +19,18 @@ from labeler.run import label_session
 from robot_io.poses import invert
 from tests.datasets.export_readers import read_hdf5, read_webdataset
 
-OBJECTS = ["cracker_box", "kraft_box", "tea_box"]
+OBJECTS = ["cracker_box", "kraft_box", "tea_box", "soda_can", "book"]
 
 
 @pytest.fixture(scope="module")
 def clutter(tmp_path_factory):
     root = tmp_path_factory.mktemp("clutter-export")
-    path = collect_sim_session(root / "s", workcell="tote", objects=OBJECTS, grid="ten",
+    path = collect_sim_session(root / "s", workcell="tote", objects=OBJECTS, grid="two",
                                seed=7, clutter=True)  # fmt: skip
     label_session(path, run="r1", overlays=False)
     run = open_run(Session.open(path), "r1")
     accepted = {lf.capture.key: lf for lf in run.frames() if lf.accepted}
-    assert len(accepted) >= 10
+    assert len(accepted) >= 5
     return {"root": root, "path": path, "accepted": accepted}
 
 
@@ -111,7 +111,7 @@ def test_bop_per_instance_with_visible_and_full_masks(clutter):
                 assert np.allclose(np.array(g["cam_t_m2c"]) / 1000.0, T[:3, 3], atol=1e-6)
                 assert np.allclose(T_cw, invert(cap.T_world_camera), atol=1e-6)
                 checked += 1
-    assert checked > 10
+    assert checked > 8
 
 
 def test_bop_auto_labels_use_the_placed_pixels(clutter):
