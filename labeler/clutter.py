@@ -206,7 +206,12 @@ def label_view(
     record: dict[str, Any] = {"new": names[new], "value": new, "before": before_pass}
     if before is None:  # the first object: as any round, against the empty workcell
         model = backgrounds.model(view)
-        label = label_frame(frame, background, model, config)
+        if background is None and config.require_background_frame and model is not None:
+            label = Label(
+                None, None, False, 0.0, f"no background frame of {view_dir(view)} in the session"
+            )
+        else:
+            label = label_frame(frame, background, model, config)
         mask = np.zeros((H, W), np.uint8) if label.mask is None else label.mask
         inst = np.where(mask > 0, new, 0).astype(np.uint8)
         conf = np.zeros((H, W), np.uint8) if label.confidence is None else label.confidence
@@ -215,6 +220,11 @@ def label_view(
     else:
         roi = interior_roi(frame, backgrounds, view)
         label = label_frame(frame, background, None, config, roi=roi)
+        label.stats.setdefault("pipelines", {})["3d"] = {
+            "ran": False,
+            "why": f"clutter round: compared with {before_pass}, whose objects the background "
+            "model (the empty workcell) does not hold",
+        }
         gone = receded(frame, background, roi, config)
         gone_px = largest_component(gone)
         raw = np.zeros((H, W), bool) if label.mask is None else label.mask > 0
