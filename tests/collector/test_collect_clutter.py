@@ -100,3 +100,15 @@ def test_killed_clutter_session_resumes_to_the_same_scene(tmp_path):
             assert oa["T_workcell_object"] == ob["T_workcell_object"]
     for c in b.captures("round-002"):  # the gt of the resumed round matches the scene
         assert sorted(b.read_gt_full(c)) == [1, 2, 3]
+
+
+def test_prompt_operator_asks_to_add_without_moving():
+    from collector.operator import PromptOperator
+
+    asked = []
+    op = PromptOperator(lambda m: asked.append(m) or "")
+    scene = [{"name": "book", "mask_value": 1}]
+    records = op.prepare_clutter_round("round-001", "dice", scene, None)
+    assert [(r["name"], r["mask_value"]) for r in records] == [("book", 1), ("dice", 2)]
+    assert "add dice" in asked[-1] and "without moving" in asked[-1] and "book" in asked[-1]
+    assert op.prepare_clutter_round("round-001", "dice", scene, records) is records
