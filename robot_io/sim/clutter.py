@@ -126,9 +126,10 @@ def clutter_pose(
         _, T, rest = min(found, key=lambda f: f[0])
         return T, rest
     raise RobotIOError(
-        f"could not add {spec.name} to the cluttered workcell in {attempts} tries (the "
-        f"{len(earlier)} objects in it leave no room under the {z1 * 1000:.0f} mm ceiling); "
-        "start a new scene with fewer objects"
+        f"could not add {spec.name} to the cluttered workcell in {attempts} tries: the "
+        f"{len(earlier)} objects in it leave it no room inside the walls and under the "
+        f"{z1 * 1000:.0f} mm ceiling. The rounds so far are saved and can be labeled; for "
+        "more objects use the tote (--workcell tote) or a new session with fewer objects"
     )
 
 
