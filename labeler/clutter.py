@@ -142,11 +142,13 @@ class ViewLabel:
     gone_px: int
 
 
-def _inputs(session, capture, before_capture, before, backgrounds) -> dict[str, str]:
+def _inputs(session, capture, bc, before, backgrounds) -> dict[str, str]:
+    """sha256 of every input of a clutter label: the frame, the capture it is compared with
+    (bc), the previous round's mask (before) and the background model."""
     out = {"color": capture.sha256.get("color", ""), "depth": capture.sha256.get("depth", "")}
-    if before_capture is not None:
-        out["before_color"] = before_capture.sha256.get("color", "")
-        out["before_depth"] = before_capture.sha256.get("depth", "")
+    if bc is not None:
+        out["before_color"] = bc.sha256.get("color", "")
+        out["before_depth"] = bc.sha256.get("depth", "")
     out["before_label"] = "" if before is None else before.digest
     out["background_model"] = backgrounds.digest(capture.view)
     return out
@@ -186,14 +188,13 @@ def label_view(
     view = capture.view
     try:
         frame = session.read_frame(capture)
+        bc = before_capture(session, capture, before_pass)
         if before_pass == BACKGROUND:
-            before_capture = session.background_for(capture.pass_name, view)
             background = backgrounds.frame(view, capture.T_world_camera)
+        elif bc is None:
+            return f"{before_pass} has no capture of {view_dir(view)} to compare with"
         else:
-            if not session.has(before_pass, view):
-                return f"{before_pass} has no capture of {view_dir(view)} to compare with"
-            before_capture = session.get(before_pass, view)
-            background = session.read_frame(before_capture)
+            background = session.read_frame(bc)
     except SessionError as e:
         return str(e)
     H, W = frame.intrinsics.height, frame.intrinsics.width
@@ -202,7 +203,7 @@ def label_view(
         before = previous_label(session, run_dir, before_pass, view)
         if before is None:
             return f"{before_pass} {view_dir(view)} has no label in this run to add {names[new]} to"
-    inputs = _inputs(session, capture, before_capture, before, backgrounds)
+    inputs = _inputs(session, capture, bc, before, backgrounds)
     record: dict[str, Any] = {"new": names[new], "value": new, "before": before_pass}
     if before is None:  # the first object: as any round, against the empty workcell
         model = backgrounds.model(view)
@@ -256,7 +257,18 @@ def label_view(
     )
 
 
-def _current(session, capture, run_dir, digest) -> dict[str, Any] | None:
+def before_capture(session: Session, capture: Capture, before_pass: str) -> Capture | None:
+    """The capture a clutter round's view is compared with: the same view of the pass the
+    object was added to (the nearest background pass for the first round)."""
+    if before_pass == BACKGROUND:
+        return session.background_for(capture.pass_name, capture.view)
+    return (
+        session.get(before_pass, capture.view) if session.has(before_pass, capture.view) else None
+    )
+
+
+def _current(capture: Capture, run_dir: Path, digest: str) -> dict[str, Any] | None:
+    """The view's label.json in the run when it was made with this config, else None."""
     p = run_dir / capture.pass_name / view_dir(capture.view) / "label.json"
     if not p.is_file():
         return None
@@ -281,28 +293,22 @@ def label_clutter_round(
     captures = session.captures(pass_name)
     digest = config_hash(config)
     results: list[CaptureResult] = []
-    done = [_current(session, c, run_dir, digest) for c in captures]
-    if all(d is not None for d in done) and captures:
-        # current when the inputs (and the previous round's labels) are those it was made from
-        fresh = []
+    before_pass = info["clutter"].get("background", BACKGROUND)
+    done = [_current(c, run_dir, digest) for c in captures]
+    if captures and all(
+        d is not None and d["provenance"].get("inputs") == _inputs(
+            session, c, before_capture(session, c, before_pass),
+            None if before_pass == BACKGROUND else previous_label(session, run_dir, before_pass, c.view),
+            backgrounds,
+        )
+        for c, d in zip(captures, done, strict=True)
+    ):  # fmt: skip
+        # current: made by this config from these inputs and the previous round's labels
         for c, d in zip(captures, done, strict=True):
-            before_pass = info["clutter"].get("background", BACKGROUND)
-            before = (
-                None
-                if before_pass == BACKGROUND
-                else previous_label(session, run_dir, before_pass, c.view)
+            results.append(
+                CaptureResult(pass_name, c.view, True, d["accepted"], d["quality"], d["reason"])
             )
-            bc = (session.background_for(pass_name, c.view) if before_pass == BACKGROUND
-                  else session.get(before_pass, c.view) if session.has(before_pass, c.view) else None)  # fmt: skip
-            fresh.append(
-                d["provenance"].get("inputs") == _inputs(session, c, bc, before, backgrounds)
-            )
-        if all(fresh):
-            for d, c in zip(done, captures, strict=True):
-                results.append(
-                    CaptureResult(pass_name, c.view, True, d["accepted"], d["quality"], d["reason"])
-                )
-            return results
+        return results
     views: list[ViewLabel] = []
     for c in captures:
         t0 = time.perf_counter()
@@ -313,14 +319,14 @@ def label_clutter_round(
         views.append(v)
         results.append(CaptureResult(pass_name, c.view, seconds=time.perf_counter() - t0))
     H, W = session.intrinsics.height, session.intrinsics.width
-    flagged = [v for v in views if v.gone_px >= GONE_FRAC * H * W]
+    limit = GONE_FRAC * H * W
+    flagged = [v.gone_px for v in views if v.gone_px >= limit]
     whole_round = bool(views) and len(flagged) >= max(1, math.ceil(GONE_VIEWS * len(views)))
-    before_pass = info["clutter"].get("background", BACKGROUND)
     by_view = {r.view: r for r in results}
     for v in views:
         label = v.label
-        if whole_round or v in flagged:
-            worst = max(f.gone_px for f in flagged) / (H * W)
+        if whole_round or v.gone_px >= limit:
+            worst = max(flagged) / (H * W)
             label.reason = (
                 f"{pass_name}: the scene changed outside the new object {v.record['new']} in "
                 f"{len(flagged)} of {len(views)} views (up to {worst:.1%} of the image lies "

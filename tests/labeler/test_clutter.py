@@ -137,3 +137,13 @@ def test_relabel_refuses_a_clutter_session_with_one_line(labeled):
     assert r.exit_code != 0
     assert "robolabel label" in r.output and "Traceback" not in r.output
     assert not (path / "labels" / "x").exists()
+
+
+def test_views_are_rejected_one_by_one_below_the_round_share(disturbed, monkeypatch):
+    import labeler.clutter as clutter
+
+    path, _ = disturbed
+    monkeypatch.setattr(clutter, "GONE_VIEWS", 1.01)  # no round is rejected as a whole
+    summary = label_session(path, run="one-by-one", overlays=False)
+    bad = [r for r in summary.results if r.pass_name == "round-001"]
+    assert bad and all("removed or moved" in r.reason for r in bad)  # each view shows it
