@@ -189,8 +189,10 @@ def label_view(
     try:
         frame = session.read_frame(capture)
         bc = before_capture(session, capture, before_pass)
-        if before_pass == BACKGROUND:
+        if before_pass == BACKGROUND and (bc is None or bc.pass_name == BACKGROUND):
             background = backgrounds.frame(view, capture.T_world_camera)
+        elif before_pass == BACKGROUND:  # a drift re-capture (Session.background_for)
+            background = session.read_frame(bc)
         elif bc is None:
             return f"{before_pass} has no capture of {view_dir(view)} to compare with"
         else:
