@@ -72,6 +72,7 @@ def _clutter_cmd(out, *extra):
             "--clutter", "--auto-place", "--seed", "9", *extra]  # fmt: skip
 
 
+@pytest.mark.slow  # ~20 s: two collections, one of them killed and resumed
 def test_killed_clutter_session_resumes_to_the_same_scene(tmp_path):
     """Killed while capture 6 (round-001's last view) holds before its journal line: the
     resumed run finishes round-001 on its recorded scene and adds round-002's object to it
