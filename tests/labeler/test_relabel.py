@@ -20,13 +20,8 @@ from typer.testing import CliRunner
 from collector.runner import collect_sim_session
 from datasets.session import Session, view_dir
 from labeler.background import load_background_model
-from labeler.batch import (
-    LOCK_FILE,
-    SUMMARY_JSON,
-    NoProgress,
-    _RunLock,
-    relabel,
-)
+from labeler.batch import SUMMARY_JSON, NoProgress, relabel
+from labeler.batch.run_lock import LOCK_FILE, RunLock
 from labeler.config import LabelerConfig, config_hash
 from labeler.errors import LabelError
 from robolabel import app
@@ -220,7 +215,7 @@ def test_refusals(archive):
         relabel([archive], run="cfg", config=other, workers=1)
     assert {p: p.stat().st_mtime_ns for p in archive.rglob("label.json")} == stamps
     s0 = sessions_of(archive)[0]
-    lock = _RunLock(s0.labels_root() / "busy")
+    lock = RunLock(s0.labels_root() / "busy")
     try:
         with pytest.raises(LabelError, match="another relabel"):
             relabel([archive], run="busy", workers=1)
@@ -328,7 +323,7 @@ def test_local_cluster_worker_sigkill(archive):
 def test_worker_undoes_dask_malloc_trim_setting():
     """With MALLOC_TRIM_THRESHOLD_ set (as Dask's nanny does) a worker re-enables large
     buffer reuse; without it, glibc's own tuning is left alone."""
-    code = "from labeler.batch import _restore_malloc_reuse as r; print(r())"
+    code = "from labeler.batch.worker_env import _restore_malloc_reuse as r; print(r())"
     for value, expect in (("65536", "True"), (None, "False")):
         env = {k: v for k, v in os.environ.items() if not k.startswith("MALLOC_")}
         if value:

@@ -1,0 +1,309 @@
+"""`relabel`: open the sessions, lock their runs, submit prepare and batch tasks to an
+executor, resubmit what a dead worker lost, count the outcomes into a Summary."""
+
+from __future__ import annotations
+
+import queue
+import re
+import time
+from collections import Counter
+from collections.abc import Callable
+from concurrent.futures import CancelledError
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from datasets.atomic import atomic_write_json
+from datasets.errors import SessionError
+from datasets.session import Session, iter_sessions, view_dir
+from labeler.batch.executors import MAX_ATTEMPTS, DaskExecutor, ProcessPool, WorkerLost
+from labeler.batch.progress import Counts, NoProgress
+from labeler.batch.run_lock import RunLock, sweep_partial
+from labeler.batch.summary import SUMMARY_JSON, Summary, reason_key
+from labeler.batch.tasks import (
+    BadInput,
+    Batch,
+    BatchResult,
+    Prepared,
+    SessionJob,
+    WorkerStats,
+    label_batch,
+    named_file,
+    prepare_session,
+)
+from labeler.batch.worker_env import local_cpus, thread_env
+from labeler.config import LABELER_VERSION, LabelerConfig, config_hash, load_config
+from labeler.errors import LabelError
+
+DEFAULT_BATCH = 8  # frames per task: ~1 s of work, small enough to balance the tail
+_RUN_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
+
+
+def default_run_name(config: LabelerConfig) -> str:
+    """Deterministic, so that the same command resumes the same run: version + config hash."""
+    return f"relabel-{LABELER_VERSION}-{config_hash(config)[:8]}"
+
+
+def _check_run_name(run: str) -> None:
+    if not _RUN_NAME.match(run):
+        raise LabelError(
+            f"expected a run name of letters, digits, '.', '_' or '-' (a folder name), got {run!r}"
+        )
+
+
+def _resolve_config(config: LabelerConfig | Path | str | None) -> LabelerConfig:
+    if isinstance(config, LabelerConfig):
+        return config
+    return load_config(None if config is None else Path(config))
+
+
+@dataclass
+class _Task:
+    fn: Callable[[Any], Any]
+    arg: Any
+    session: str
+    frames: int = 0
+    attempts: int = 1
+
+    @property
+    def is_prepare(self) -> bool:
+        return self.fn is prepare_session
+
+
+def relabel(
+    archives: list[Path],
+    run: str | None = None,
+    config: LabelerConfig | Path | str | None = None,
+    workers: int | None = None,
+    scheduler: str | None = None,
+    local_cluster: bool = False,
+    skip_bad: bool = False,
+    progress: NoProgress | None = None,
+    batch_size: int = DEFAULT_BATCH,
+) -> Summary:
+    """Label every object frame of the sessions in `archives` (sessions, or folders of
+    sessions) into labels run `run` of each session, skipping frames whose label there is
+    current. workers: local processes or LocalCluster workers (default: one per core);
+    scheduler: address of a running Dask scheduler; local_cluster: start a LocalCluster.
+    skip_bad: report unreadable inputs and label the rest (default: stop at the first,
+    naming its file). Returns the Summary, also written to each session's run folder as
+    relabel-summary.json."""
+    if scheduler and local_cluster:
+        raise LabelError("give either --scheduler ADDRESS or --local-cluster, not both")
+    if workers is not None and workers < 1:
+        raise LabelError(f"expected --workers >= 1, got {workers}")
+    if batch_size < 1:
+        raise LabelError(f"expected a batch size >= 1, got {batch_size}")
+    cfg = _resolve_config(config)
+    chash = config_hash(cfg)
+    run = run or default_run_name(cfg)
+    _check_run_name(run)
+    progress = progress or NoProgress()
+    counts = Counts()
+    bad: list[dict[str, Any]] = []
+    per_session: dict[str, dict[str, int]] = {}
+    sessions: list[Session] = []
+    for path in iter_sessions([Path(a) for a in archives]):
+        try:
+            s = Session.open(path)
+        except SessionError as e:
+            if not skip_bad:
+                raise
+            bad.append({"session": str(path), "file": named_file(str(e)), "error": str(e)})
+            continue
+        sessions.append(s)
+        n = len(s.object_captures())
+        counts.total += n
+        per_session[str(s.path)] = {"frames": n, "labeled": 0, "skipped": 0, "recovered": 0,
+                                    "rejected": 0, "bad": 0}  # fmt: skip
+    t0 = time.perf_counter()
+    locks: list[RunLock] = []
+    with thread_env():
+        executor: ProcessPool | DaskExecutor
+        if scheduler or local_cluster:
+            executor = DaskExecutor(scheduler, workers)
+        else:
+            executor = ProcessPool(workers or local_cpus())
+        try:
+            for s in sessions:
+                locks.append(RunLock(s.labels_root() / run))
+            for s in sessions:
+                sweep_partial(s.labels_root() / run)
+            summary = _drive(
+                executor, t0, sessions, run, cfg, chash, skip_bad, progress, batch_size,
+                counts, bad, per_session,
+            )  # fmt: skip
+            for s in sessions:
+                sweep_partial(s.labels_root() / run)
+                out = {**summary.to_json(), "this_session": per_session[str(s.path)]}
+                atomic_write_json(s.labels_root() / run / SUMMARY_JSON, out)
+            return summary
+        finally:
+            executor.close()
+            for lock in locks:
+                lock.release()
+
+
+def _drive(
+    executor: ProcessPool | DaskExecutor,
+    t0: float,
+    sessions: list[Session],
+    run: str,
+    cfg: LabelerConfig,
+    chash: str,
+    skip_bad: bool,
+    progress: NoProgress,
+    batch_size: int,
+    counts: Counts,
+    bad: list[dict[str, Any]],
+    per_session: dict[str, dict[str, int]],
+) -> Summary:
+    cfg_dict = cfg.to_dict()
+    reasons: Counter[str] = Counter()
+    accepted = 0
+    retried = 0
+    prepare_done: float | None = None
+    last_batch: float | None = None
+    cpu_s = 0.0
+    memory: dict[str, dict[str, Any]] = {}
+    done_q: queue.SimpleQueue[Any] = queue.SimpleQueue()
+    pending: dict[Any, _Task] = {}
+
+    def submit(task: _Task) -> None:
+        pending[executor.submit(task.fn, task.arg, done_q.put)] = task
+
+    def note_worker(w: WorkerStats, is_batch: bool) -> None:
+        # first/last: peak RSS during the worker's first and last labeling batch (the
+        # prepare tasks count for the maximum only): flat memory = last ~ first
+        key = f"{w.host}:{w.pid}"
+        m = memory.setdefault(key, {"tasks": 0, "first_peak_mb": None, "last_peak_mb": None,
+                                    "max_peak_mb": 0.0, "last_rss_mb": 0.0, "threads": 0,
+                                    "cv2_threads": w.cv2_threads, "omp_threads": w.omp_threads})  # fmt: skip
+        m["tasks"] += 1
+        m["max_peak_mb"] = max(m["max_peak_mb"], w.peak_mb)
+        m["last_rss_mb"] = w.rss_mb
+        m["threads"] = max(m["threads"], w.threads)
+        if is_batch:
+            if m["first_peak_mb"] is None:
+                m["first_peak_mb"] = w.peak_mb
+            m["last_peak_mb"] = w.peak_mb
+            # the peak of the worker's batches number 1, 2, 4, 8, ...: a compact series
+            # that shows whether memory grows with the frames a worker has labeled
+            n = m["batches"] = m.get("batches", 0) + 1
+            if n & (n - 1) == 0:
+                m.setdefault("peak_mb_at_batch", {})[str(n)] = w.peak_mb
+
+    try:
+        progress.start(counts, executor.kind, executor.workers)
+        for s in sessions:
+            job = SessionJob(str(s.path), run, cfg_dict, chash)
+            submit(_Task(prepare_session, job, str(s.path)))
+        n_prepare = len(sessions)
+        while pending:
+            try:
+                fut = done_q.get(timeout=0.25)
+            except queue.Empty:
+                progress.tick(counts)
+                continue
+            task = pending.pop(fut)
+            try:
+                value = executor.result(fut)
+            except WorkerLost:
+                if task.attempts >= MAX_ATTEMPTS:
+                    raise LabelError(
+                        f"{task.session}: the worker died {task.attempts} times while "
+                        f"{'preparing the session' if task.is_prepare else 'labeling a batch'}; "
+                        "see the frames of that session"
+                    ) from None
+                task.attempts += 1
+                retried += 1
+                submit(task)
+                continue
+            except CancelledError:
+                continue
+            except BadInput as e:
+                if task.is_prepare and skip_bad:
+                    n_prepare -= 1
+                    ps = per_session[task.session]
+                    ps["bad"] = ps["frames"]
+                    counts.bad += ps["frames"]
+                    bad.append({"session": task.session, "file": named_file(str(e)),
+                                "error": str(e), "frames": ps["frames"]})  # fmt: skip
+                    progress.tick(counts)
+                    continue
+                raise BadInput(f"{e}; pass --skip-bad to report it and label the rest") from None
+            note_worker(value.worker, isinstance(value, BatchResult))
+            ps = per_session[task.session]
+            if isinstance(value, Prepared):
+                n_prepare -= 1
+                if n_prepare == 0:
+                    prepare_done = time.perf_counter()
+                counts.skipped += value.current
+                ps["skipped"] += value.current
+                job = task.arg
+                # frames of one viewpoint together: a batch decodes each background once
+                todo = sorted(value.todo, key=lambda k: (k[1], k[0]))
+                for i in range(0, len(todo), batch_size):
+                    frames = tuple(tuple(k) for k in todo[i : i + batch_size])
+                    b = Batch(job, frames, skip_bad, i // batch_size)  # type: ignore[arg-type]
+                    submit(_Task(label_batch, b, task.session, len(frames)))
+                    if counts.first_batch_sent is None:
+                        counts.first_batch_sent = time.perf_counter()
+                progress.prepared(value, counts)
+                continue
+            last_batch = time.perf_counter()
+            cpu_s += value.cpu_s
+            for o in value.outcomes:
+                if o.status == "bad":
+                    counts.bad += 1
+                    ps["bad"] += 1
+                    bad.append({"session": task.session, "file": o.file, "error": o.error,
+                                "frame": f"{o.pass_name}/{view_dir(o.view)}"})  # fmt: skip
+                    continue
+                if o.status == "done":
+                    counts.recovered += 1
+                    ps["recovered"] += 1
+                else:
+                    counts.labeled += 1
+                    ps["labeled"] += 1
+                if o.accepted:
+                    accepted += 1
+                else:
+                    counts.rejected += 1
+                    ps["rejected"] += 1
+                    reasons[reason_key(o.reason)] += 1
+            progress.batch_done(value, counts)
+    except BaseException:
+        executor.cancel(list(pending))
+        raise
+    finally:
+        progress.stop(counts)
+    wall = time.perf_counter() - t0
+    done = counts.labeled + counts.recovered
+    label_s = (
+        (last_batch - counts.first_batch_sent) if last_batch and counts.first_batch_sent else 0.0
+    )
+    return Summary(
+        run=run,
+        config_hash=chash,
+        executor=executor.kind,
+        workers=executor.workers,
+        sessions=len(per_session),
+        frames=counts.total,
+        labeled=counts.labeled,
+        skipped=counts.skipped,
+        recovered=counts.recovered,
+        accepted=accepted,
+        rejected=counts.rejected,
+        rejected_reasons=dict(reasons.most_common()),
+        bad=bad,
+        retried_batches=retried,
+        wall_s=round(wall, 3),
+        fps=round(done / wall, 3) if wall > 0 else 0.0,
+        prepare_s=round((prepare_done or time.perf_counter()) - t0, 3),
+        label_s=round(label_s, 3),
+        label_fps=round(done / label_s, 3) if label_s > 0 else 0.0,
+        cpu_ms_per_frame=round(1000 * cpu_s / done, 1) if done else 0.0,
+        worker_memory=memory,
+        per_session=per_session,
+    )

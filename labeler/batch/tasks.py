@@ -1,0 +1,282 @@
+"""What runs on a relabel worker: `prepare_session` and `label_batch`, their work units
+and results. Both are plain functions of picklable dataclasses, so the process pool and
+Dask run the same code; a worker keeps the sessions and background models it opened."""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import socket
+import time
+from collections import OrderedDict
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from datasets.errors import SessionError
+from datasets.session import Session
+from labeler.batch.worker_env import limit_threads
+from labeler.config import LABELER_VERSION, LabelerConfig, config_hash
+from labeler.errors import LabelError
+
+MODEL_CACHE = 2  # background models a worker keeps (a few MB each)
+
+
+class WorkerMismatch(LabelError):
+    """A worker runs another labeler (version or config defaults) than the client."""
+
+
+class BadInput(LabelError):
+    """An unreadable input (a capture file, a session's journal or background frames):
+    with skip_bad it is reported and the rest is labeled; without, it stops the run."""
+
+
+@dataclass(frozen=True)
+class SessionJob:
+    """What a worker needs to prepare one session: the path (shared by all workers), the
+    run, and the config (as a dict, with its hash to check the worker rebuilt the same)."""
+
+    session: str
+    run: str
+    config: dict[str, Any]
+    config_hash: str
+    labeler_version: str = LABELER_VERSION
+
+
+@dataclass(frozen=True)
+class Batch:
+    """A few frames (pass, view) of one session, to be labeled into `job.run`."""
+
+    job: SessionJob
+    frames: tuple[tuple[str, int], ...]
+    skip_bad: bool = False
+    index: int = 0
+
+
+@dataclass
+class FrameOutcome:
+    """status: "labeled" (by this batch), "done" (a current label was already there: a
+    retried batch whose first worker died after labeling it), or "bad" (unreadable input:
+    `file` and `error` say which and why)."""
+
+    pass_name: str
+    view: int
+    status: str
+    accepted: bool | None = None
+    reason: str | None = None
+    file: str | None = None
+    error: str | None = None
+
+
+@dataclass
+class WorkerStats:
+    """The worker process after a task: pid and host, RSS now and the peak RSS during the
+    task (Linux VmHWM, reset at the task's start), threads of the process, OpenCV threads."""
+
+    pid: int
+    host: str
+    rss_mb: float
+    peak_mb: float
+    threads: int
+    cv2_threads: int
+    omp_threads: str | None
+
+
+@dataclass
+class Prepared:
+    session: str
+    todo: list[tuple[str, int]]
+    current: int
+    model_sha256: str
+    seconds: float
+    worker: WorkerStats
+
+
+@dataclass
+class BatchResult:
+    session: str
+    index: int
+    outcomes: list[FrameOutcome]
+    seconds: float
+    cpu_s: float  # CPU time of the worker process during the batch
+    worker: WorkerStats
+
+
+_SESSIONS: OrderedDict[tuple[str, int, int], Session] = OrderedDict()
+_MODELS: OrderedDict[tuple[str, str], Any] = OrderedDict()
+
+
+def _proc_status_mb(field_name: str) -> float:
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith(field_name + ":"):
+                return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+def _reset_peak() -> None:
+    """Reset VmHWM to the current RSS (Linux clear_refs 5) so a task's peak is its own."""
+    with contextlib.suppress(OSError):
+        Path("/proc/self/clear_refs").write_text("5")
+
+
+def _worker_stats() -> WorkerStats:
+    import cv2
+
+    try:
+        threads = len(os.listdir("/proc/self/task"))
+    except OSError:
+        threads = -1
+    return WorkerStats(
+        pid=os.getpid(),
+        host=socket.gethostname(),
+        rss_mb=round(_proc_status_mb("VmRSS"), 1),
+        peak_mb=round(_proc_status_mb("VmHWM"), 1),
+        threads=threads,
+        cv2_threads=int(cv2.getNumThreads()),
+        omp_threads=os.environ.get("OMP_NUM_THREADS"),
+    )
+
+
+def _job_config(job: SessionJob) -> LabelerConfig:
+    if job.labeler_version != LABELER_VERSION:
+        raise WorkerMismatch(
+            f"worker {socket.gethostname()} pid {os.getpid()} runs labeler {LABELER_VERSION}, "
+            f"the client {job.labeler_version}; install the same robolabel on every worker"
+        )
+    try:
+        cfg = LabelerConfig.from_dict(job.config)
+    except (LabelError, TypeError) as e:
+        raise WorkerMismatch(
+            f"worker {socket.gethostname()} pid {os.getpid()} cannot rebuild the client's "
+            f"config ({e}); the labeler code differs (install the same robolabel everywhere; "
+            "restart long-lived workers)"
+        ) from None
+    if config_hash(cfg) != job.config_hash:
+        raise WorkerMismatch(
+            f"worker {socket.gethostname()}: the config rebuilt from the task hashes to "
+            f"{config_hash(cfg)[:12]}, the client's to {job.config_hash[:12]}; the labeler "
+            "code differs (install the same robolabel everywhere; restart long-lived workers)"
+        )
+    return cfg
+
+
+def _open_session(path: str) -> Session:
+    """Session of a path, kept while its journal is unchanged (a few per worker)."""
+    st = (Path(path) / "journal.jsonl").stat()
+    key = (path, st.st_mtime_ns, st.st_size)
+    s = _SESSIONS.get(key)
+    if s is None:
+        s = Session.open(Path(path))
+        _SESSIONS[key] = s
+        while len(_SESSIONS) > 4:
+            _SESSIONS.popitem(last=False)
+    _SESSIONS.move_to_end(key)
+    return s
+
+
+def _session_model(session: Session, cfg: LabelerConfig, cfg_hash: str) -> Any:
+    """The session's background frames and models (SessionBackgrounds): from this worker's
+    memory, else loaded from the session cache (built and cached there when missing)."""
+    from labeler.session_backgrounds import SessionBackgrounds
+
+    key = (str(session.path), cfg_hash)
+    model = _MODELS.get(key)
+    if model is None:
+        model = SessionBackgrounds(session, cfg, keep_frames=4)
+        if not model.per_view:
+            model.describe()  # build or load the session-wide model now (BadInput if it fails)
+        _MODELS[key] = model
+        while len(_MODELS) > MODEL_CACHE:
+            _MODELS.popitem(last=False)
+    _MODELS.move_to_end(key)
+    return model
+
+
+def prepare_session(job: SessionJob) -> Prepared:
+    """Load (or build and cache) the session's background model, start the run, and list
+    the object frames whose label in the run is not current."""
+    from labeler import run as runmod
+
+    t0 = time.perf_counter()
+    limit_threads()
+    _reset_peak()
+    cfg = _job_config(job)
+    try:
+        session = _open_session(job.session)
+        model = _session_model(session, cfg, job.config_hash)
+    except (SessionError, LabelError) as e:
+        raise BadInput(str(e)) from None
+    run_dir = runmod.start_run(session, job.run, cfg, model)  # a config change: LabelError
+    todo: list[tuple[str, int]] = []
+    current = 0
+    for capture in session.object_captures():
+        if runmod.label_is_current(session, capture, model, cfg, run_dir):
+            current += 1
+        else:
+            todo.append(capture.key)
+    return Prepared(
+        job.session, todo, current, model.describe().get("sha256", "per-view"),
+        time.perf_counter() - t0, _worker_stats(),
+    )  # fmt: skip
+
+
+def label_batch(batch: Batch) -> BatchResult:
+    """Label the frames of a batch with labeler.run.label_capture (idempotent: a frame with
+    a current label is reported "done" and not redone). With skip_bad an unreadable input
+    is reported "bad" and the batch goes on; without it, the error ends the batch."""
+    from labeler import run as runmod
+
+    t0 = time.perf_counter()
+    c0 = time.process_time()
+    limit_threads()
+    _reset_peak()
+    job = batch.job
+    cfg = _job_config(job)
+    session = _open_session(job.session)
+    model = _session_model(session, cfg, job.config_hash)
+    run_dir = session.labels_root() / job.run
+    outcomes: list[FrameOutcome] = []
+    for pass_name, view in batch.frames:
+        capture = session.get(pass_name, view)
+        result = runmod.label_capture(session, capture, model, cfg, run_dir)
+        if result.bad_input is not None:  # an unreadable capture file: no label written
+            if not batch.skip_bad:
+                raise BadInput(result.bad_input)
+            outcomes.append(
+                FrameOutcome(
+                    pass_name,
+                    view,
+                    "bad",
+                    file=named_file(result.bad_input),
+                    error=result.bad_input,
+                )
+            )
+            continue
+        outcomes.append(
+            FrameOutcome(
+                pass_name,
+                view,
+                "done" if result.skipped else "labeled",
+                accepted=bool(result.accepted),
+                reason=result.reason,
+            )
+        )
+    return BatchResult(
+        job.session,
+        batch.index,
+        outcomes,
+        time.perf_counter() - t0,
+        time.process_time() - c0,
+        _worker_stats(),
+    )
+
+
+def named_file(message: str) -> str | None:
+    """The path an error message starts with ("<path>: ..."), when it names one."""
+    head = message.split(": ", 1)[0]
+    return head if ("/" in head or head.endswith(".png")) else None
