@@ -1,7 +1,10 @@
 """Crash-safe file writes and checked image reads.
 
 Every file is written to a temporary name in the same folder, fsync'd and renamed, so a
-crash leaves whole files or none. A full disk (ENOSPC, or a quota: EDQUOT) removes the
+crash leaves whole files or none. `DurableGroup` does the same for many files at once (the
+labels of a relabel batch): one filesystem sync per step instead of two fsyncs per file,
+and completion marks (label.json) renamed into place only once the files they vouch for
+are durable. A full disk (ENOSPC, or a quota: EDQUOT) removes the
 temporary file and raises DiskFullError naming the file: nothing partial is kept, and the
 writer can go on once there is space. `simulate_disk_full` makes the same happen on
 purpose (the simulator's fault injection and tests).
@@ -67,7 +70,7 @@ def _disk_full(path: Path, nbytes: int, e: OSError) -> DiskFullError:
 def atomic_write_bytes(path: Path, data: bytes) -> None:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    tmp = _temp_name(path)
     try:
         with open(tmp, "wb", buffering=0) as f:  # unbuffered: close() has nothing left to fail
             _write(f, data)
@@ -99,6 +102,11 @@ def append_durable(path: Path, data: bytes) -> None:
             raise _disk_full(path, len(data), e) from None
 
 
+def _temp_name(path: Path) -> Path:
+    """Where a file is written before its rename (labeler.batch sweeps these: .NAME.tmp-PID)."""
+    return path.with_name(f".{path.name}.tmp-{os.getpid()}")
+
+
 def _fsync_dir(folder: Path) -> None:
     fd = os.open(folder, os.O_RDONLY)
     try:
@@ -107,8 +115,121 @@ def _fsync_dir(folder: Path) -> None:
         os.close(fd)
 
 
+def json_bytes(obj: Any) -> bytes:
+    return (json.dumps(obj, indent=2, sort_keys=False) + "\n").encode()
+
+
 def atomic_write_json(path: Path, obj: Any) -> None:
-    atomic_write_bytes(path, (json.dumps(obj, indent=2, sort_keys=False) + "\n").encode())
+    atomic_write_bytes(path, json_bytes(obj))
+
+
+def _syncfs() -> Any:
+    """libc syncfs(2) (Linux), or None where there is none."""
+    try:
+        import ctypes
+
+        fn = ctypes.CDLL(None, use_errno=True).syncfs
+    except (OSError, AttributeError):
+        return None
+    fn.argtypes = [ctypes.c_int]
+    return fn
+
+
+class DurableGroup:
+    """Many atomic writes made durable together, with completion marks that may only appear
+    once the files they vouch for would survive a power loss.
+
+        group = DurableGroup(run_dir)
+        group.stage(folder / "mask.png", png)                # temp name, no fsync yet
+        group.stage(folder / "label.json", js, mark=True)    # renamed after the files
+        group.commit()
+
+    commit(): (1) sync: every staged temp file's data is on disk; (2) rename the files into
+    place; (3) sync: the renames are on disk; (4) rename the marks; (5) sync. A power loss
+    at any point leaves each mark either absent or with all files staged before it whole.
+    A sync is one syncfs(2) of the filesystem holding `root` where Linux has it (three per
+    commit however many files), else an fsync of each file and folder touched. A crash
+    before commit leaves only temp names (.NAME.tmp-PID, swept by the relabel). A full disk
+    while staging removes every staged temp file and raises DiskFullError naming the file.
+    """
+
+    def __init__(self, root: Path, use_syncfs: bool = True):
+        self.root = Path(root)
+        self._syncfs = _syncfs() if use_syncfs else None
+        self._files: list[tuple[Path, Path]] = []  # (temp, final)
+        self._marks: list[tuple[Path, Path]] = []
+        self._removed: list[Path] = []  # folders of files removed since the last commit
+        self.syncs = 0
+
+    def __len__(self) -> int:
+        return len(self._files) + len(self._marks)
+
+    def stage(self, path: Path, data: bytes, mark: bool = False) -> None:
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = _temp_name(path)
+        try:
+            with open(tmp, "wb", buffering=0) as f:
+                _write(f, data)
+        except OSError as e:
+            with contextlib.suppress(OSError):
+                os.unlink(tmp)
+            if e.errno in _DISK_FULL_ERRNOS:
+                self.discard()
+                raise _disk_full(path, len(data), e) from None
+            raise
+        (self._marks if mark else self._files).append((tmp, path))
+
+    def remove(self, path: Path) -> None:
+        """Remove `path` now; the removal is durable before anything staged is renamed."""
+        try:
+            os.unlink(path)
+        except FileNotFoundError:
+            return
+        self._removed.append(Path(path).parent)
+
+    def discard(self) -> None:
+        """Remove every staged temp file (nothing was renamed into place)."""
+        for tmp, _ in self._files + self._marks:
+            with contextlib.suppress(OSError):
+                os.unlink(tmp)
+        self._files, self._marks = [], []
+
+    def _sync(self, paths: list[Path]) -> None:
+        self.syncs += 1
+        if self._syncfs is not None:
+            fd = os.open(self.root, os.O_RDONLY)
+            try:
+                if self._syncfs(fd) == 0:
+                    return
+            finally:
+                os.close(fd)
+            self._syncfs = None  # refused (EBADF/ENOSYS...): fsync each from now on
+        for p in dict.fromkeys(paths):
+            fd = os.open(p, os.O_RDONLY)
+            try:
+                os.fsync(fd)
+            finally:
+                os.close(fd)
+
+    def commit(self) -> None:
+        files, marks = self._files, self._marks
+        if not files and not marks:
+            return
+        try:
+            self._sync([tmp for tmp, _ in files + marks] + self._removed)
+            self._removed = []
+            for tmp, final in files:
+                os.replace(tmp, final)
+            if marks:
+                self._sync([final.parent for _, final in files])
+                for tmp, final in marks:
+                    os.replace(tmp, final)
+            self._sync([final.parent for _, final in (marks or files)])
+        except BaseException:
+            self.discard()
+            raise
+        self._files, self._marks = [], []
 
 
 def sha256_bytes(data: bytes) -> str:
@@ -124,11 +245,17 @@ def encode_png(image: np.ndarray, compression: int = 1) -> bytes:
 
     Color uses zlib's RLE strategy: on camera images it is both smaller (~15%) and a third
     faster to decode than the default, and decoding is what labeling an archive waits on.
+    8-bit single-channel images (masks, confidence: flat regions) use RLE without PNG's
+    row filters: a third of the encoding time of libpng's adaptive filter search (0.6 vs
+    1.9 ms for a 640x480 mask) and smaller files.
     """
     params = [cv2.IMWRITE_PNG_COMPRESSION, compression]
     if image.ndim == 3:
         image = cv2.cvtColor(image, cv2.COLOR_RGB2BGR)
         params += [cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE]
+    elif image.dtype == np.uint8:
+        params += [cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE]
+        params += [cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_NONE]
     ok, buf = cv2.imencode(".png", image, params)
     if not ok:
         raise SessionError(f"could not encode a {image.dtype} {image.shape} image as PNG")
@@ -142,8 +269,39 @@ def write_png(path: Path, image: np.ndarray) -> str:
     return sha256_bytes(data)
 
 
+# (PNG color type, bit depth) that imagecodecs decodes to what each `expect` wants
+_FAST_PNG = {"color": {(2, 8), (6, 8)}, "depth": {(0, 16)}, "mask": {(0, 8)}}
+
+
+def _decode_fast(data: bytes, expect: str) -> np.ndarray | None:
+    """imagecodecs' libpng decoder, for the PNG kinds that decode to `expect` as they are
+    (8-bit RGB/RGBA, 16-bit gray, 8-bit gray, read from the IHDR chunk) and that end in
+    their IEND chunk (libpng would decode a file cut after its pixels, OpenCV refuses it);
+    None for any other, when imagecodecs is not installed or when it refuses the bytes (cv2
+    then decodes them and words the error). On camera frames it takes ~76 % of OpenCV's CPU time for
+    color and ~90 % for 16-bit depth, for the same pixels (tests/datasets/test_png_codec.py)."""
+    if len(data) < 45 or data[12:16] != b"IHDR" or data[-8:-4] != b"IEND":
+        return None
+    if (data[25], data[24]) not in _FAST_PNG[expect]:
+        return None
+    try:
+        import imagecodecs
+    except ImportError:
+        return None
+    try:
+        arr = imagecodecs.png_decode(data)
+    except Exception:  # imagecodecs.PngError and friends: let cv2 have its say
+        return None
+    if expect == "color":
+        return np.ascontiguousarray(arr[..., :3]) if arr.shape[2] == 4 else arr
+    return arr
+
+
 def decode_png(data: bytes, source: Path | str, expect: str) -> np.ndarray:
     """Decode PNG bytes; `expect` is "color" (uint8 RGB), "depth" (uint16) or "mask" (uint8)."""
+    arr = _decode_fast(data, expect)
+    if arr is not None:
+        return arr
     arr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED) if data else None
     if arr is None:
         raise SessionError(f"{source}: not a readable PNG (truncated or corrupt)")

@@ -8,7 +8,9 @@
 A label is current when its label.json names the same config hash and the same input
 hashes (frame and background sha256 from the journal, the background model's digest); such
 a frame is skipped. mask.png and confidence.png are written first and label.json last, each
-atomically, so a killed run leaves whole labels or none. Captures and other runs are never
+atomically, so a killed run leaves whole labels or none; given a DurableGroup (the batch
+relabeler's), label_capture stages the three files in it and the caller's commit makes a
+batch of labels durable at once (label.json still only once its PNGs are on disk). Captures and other runs are never
 touched. The batch relabeler (labeler.batch) calls the same functions.
 """
 
@@ -25,7 +27,14 @@ from typing import Any
 import cv2
 import numpy as np
 
-from datasets.atomic import atomic_write_json, write_png
+from datasets.atomic import (
+    DurableGroup,
+    atomic_write_bytes,
+    atomic_write_json,
+    encode_png,
+    json_bytes,
+    write_png,
+)
 from datasets.errors import SessionError
 from datasets.session import BACKGROUND, Capture, Session
 from labeler.config import LABELER_VERSION, LabelerConfig, config_hash
@@ -138,6 +147,9 @@ class CaptureResult:
     reason: str | None = None
     bad_input: str | None = None  # an unreadable capture file: no label written
     seconds: float = 0.0
+    # stage -> [wall s, CPU s]: "read" (decoding the frame, and its background frame when
+    # not cached), "label" (label_frame), "write" (encoding and writing or staging the files)
+    stages: dict[str, list[float]] = field(default_factory=dict)
 
 
 def _placed(session: Session, capture: Capture) -> int:
@@ -163,16 +175,23 @@ def _objects(session: Session, capture: Capture, mask: np.ndarray | None) -> lis
 
 
 def write_label(
-    session: Session, capture: Capture, label: Label, run_dir: Path, provenance: dict[str, Any]
+    session: Session,
+    capture: Capture,
+    label: Label,
+    run_dir: Path,
+    provenance: dict[str, Any],
+    group: DurableGroup | None = None,
 ) -> None:
-    """mask.png and confidence.png, then label.json (the completion mark), each atomically."""
+    """mask.png and confidence.png, then label.json (the completion mark), each atomically;
+    with `group`, staged in it instead (visible once the caller commits the group) and an
+    older label.json of the frame removed first, so it can never vouch for the new PNGs."""
     folder = session.label_dir(run_dir.name, capture)
+    files = []
     if label.mask is not None:
-        write_png(folder / "mask.png", label.mask)
+        files.append((folder / "mask.png", encode_png(label.mask)))
     if label.confidence is not None:
-        write_png(folder / "confidence.png", label.confidence)
-    atomic_write_json(
-        folder / "label.json",
+        files.append((folder / "confidence.png", encode_png(label.confidence)))
+    doc = json_bytes(
         {
             "pass": capture.pass_name,
             "view": capture.view,
@@ -183,8 +202,17 @@ def write_label(
             "stats": label.stats,
             "provenance": provenance,
             "timing_ms": {k: round(v, 3) for k, v in label.timing_ms.items()},
-        },
+        }
     )
+    if group is None:
+        for path, data in files:
+            atomic_write_bytes(path, data)
+        atomic_write_bytes(folder / "label.json", doc)
+        return
+    group.remove(folder / "label.json")
+    for path, data in files:
+        group.stage(path, data)
+    group.stage(folder / "label.json", doc, mark=True)
 
 
 def label_capture(
@@ -194,6 +222,7 @@ def label_capture(
     config: LabelerConfig,
     run_dir: Path,
     on_label: Callable[[Capture, Any, Label], None] | None = None,
+    group: DurableGroup | None = None,
 ) -> CaptureResult:
     """Label one object capture into the run unless its label is already current.
 
@@ -201,7 +230,8 @@ def label_capture(
     labeled by the next run; every other problem is a rejected label with its reason.
     backgrounds: the session's background frames and models (each background frame is
     decoded once per session, not once per round, and each model built once).
-    on_label(capture, frame, label): called after a label is written (overlays)."""
+    on_label(capture, frame, label): called after a label is written (overlays).
+    group: stage the label's files in it (see write_label); the caller commits it."""
     t0 = time.perf_counter()
     result = CaptureResult(capture.pass_name, capture.view)
     if label_is_current(session, capture, backgrounds, config, run_dir):
@@ -213,6 +243,7 @@ def label_capture(
             prev["reason"],
         )
         return result
+    clock = [(time.perf_counter(), time.process_time())]
     try:
         frame = session.read_frame(capture)
     except SessionError as e:
@@ -228,6 +259,7 @@ def label_capture(
         result.bad_input = str(e)
         return result
     model = backgrounds.model(capture.view)
+    clock.append((time.perf_counter(), time.process_time()))
     if background is None and config.require_background_frame and model is not None:
         label = Label(
             None, None, False, 0.0, f"no background frame of view-{capture.view:02d} in the session"
@@ -239,7 +271,11 @@ def label_capture(
         "config_hash": config_hash(config),
         "inputs": input_hashes(session, capture, backgrounds),
     }
-    write_label(session, capture, label, run_dir, provenance)
+    clock.append((time.perf_counter(), time.process_time()))
+    write_label(session, capture, label, run_dir, provenance, group)
+    clock.append((time.perf_counter(), time.process_time()))
+    for name, a, b in zip(("read", "label", "write"), clock, clock[1:], strict=False):
+        result.stages[name] = [b[0] - a[0], b[1] - a[1]]
     if on_label is not None:
         on_label(capture, frame, label)
     result.accepted, result.quality, result.reason = label.accepted, label.quality, label.reason

@@ -165,6 +165,8 @@ def _drive(
     prepare_done: float | None = None
     last_batch: float | None = None
     cpu_s = 0.0
+    stage_s: dict[str, list[float]] = {}
+    stage_frames = 0
     memory: dict[str, dict[str, Any]] = {}
     done_q: queue.SimpleQueue[Any] = queue.SimpleQueue()
     pending: dict[Any, _Task] = {}
@@ -253,6 +255,11 @@ def _drive(
                 continue
             last_batch = time.perf_counter()
             cpu_s += value.cpu_s
+            for k, (wall, cpu) in value.stages.items():
+                acc = stage_s.setdefault(k, [0.0, 0.0])
+                acc[0] += wall
+                acc[1] += cpu
+            stage_frames += sum(o.status == "labeled" for o in value.outcomes)
             for o in value.outcomes:
                 if o.status == "bad":
                     counts.bad += 1
@@ -304,6 +311,8 @@ def _drive(
         label_s=round(label_s, 3),
         label_fps=round(done / label_s, 3) if label_s > 0 else 0.0,
         cpu_ms_per_frame=round(1000 * cpu_s / done, 1) if done else 0.0,
+        stages_ms={k: round(1000 * v[0] / max(stage_frames, 1), 2) for k, v in stage_s.items()},
+        stages_cpu_ms={k: round(1000 * v[1] / max(stage_frames, 1), 2) for k, v in stage_s.items()},
         worker_memory=memory,
         per_session=per_session,
     )

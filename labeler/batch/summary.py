@@ -35,6 +35,10 @@ class Summary:
     label_s: float  # from the first batch sent to the last batch back
     label_fps: float  # frames / label_s: the steady rate, without the start-up
     cpu_ms_per_frame: float  # worker CPU time per labeled frame (load-independent cost)
+    # where a worker's time goes, ms per labeled frame: read, label, write (the batch's
+    # commit included), other (the rest of the batch task); wall and CPU time
+    stages_ms: dict[str, float]
+    stages_cpu_ms: dict[str, float]
     worker_memory: dict[str, dict[str, Any]]
     per_session: dict[str, dict[str, int]]
 
@@ -67,6 +71,13 @@ def print_summary(summary: Summary, console: Any = None) -> None:
     t.add_row("bad inputs", str(len(summary.bad)))
     t.add_row("wall time", f"{summary.wall_s:.1f} s")
     t.add_row("frames/s", f"{summary.fps:.2f} ({summary.executor}, {summary.workers} workers)")
+    if summary.stages_ms:
+        st = summary.stages_ms
+        cpu = summary.stages_cpu_ms
+        t.add_row(
+            "ms per frame (wall / CPU)",
+            ", ".join(f"{k} {st[k]:.1f}/{cpu.get(k, 0.0):.1f}" for k in st),
+        )
     if summary.retried_batches:
         t.add_row("batches retried", f"{summary.retried_batches} (a worker died)")
     console.print(t)

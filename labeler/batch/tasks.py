@@ -9,7 +9,7 @@ import os
 import socket
 import time
 from collections import OrderedDict
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -100,6 +100,9 @@ class BatchResult:
     seconds: float
     cpu_s: float  # CPU time of the worker process during the batch
     worker: WorkerStats
+    # stage -> [wall s, CPU s] summed over the batch's labeled frames: read, label, write
+    # (the commit that makes the batch durable included), other (the rest of the task)
+    stages: dict[str, list[float]] = field(default_factory=dict)
 
 
 _SESSIONS: OrderedDict[tuple[str, int, int], Session] = OrderedDict()
@@ -228,7 +231,11 @@ def prepare_session(job: SessionJob) -> Prepared:
 def label_batch(batch: Batch) -> BatchResult:
     """Label the frames of a batch with labeler.run.label_capture (idempotent: a frame with
     a current label is reported "done" and not redone). With skip_bad an unreadable input
-    is reported "bad" and the batch goes on; without it, the error ends the batch."""
+    is reported "bad" and the batch goes on; without it, the error ends the batch. The
+    batch's labels are staged in one DurableGroup and committed together at the end (three
+    filesystem syncs per batch instead of six fsyncs per label); a worker killed before the
+    commit leaves temp files only, and its frames are labeled again."""
+    from datasets.atomic import DurableGroup
     from labeler import run as runmod
 
     t0 = time.perf_counter()
@@ -241,39 +248,49 @@ def label_batch(batch: Batch) -> BatchResult:
     model = _session_model(session, cfg, job.config_hash)
     run_dir = session.labels_root() / job.run
     outcomes: list[FrameOutcome] = []
-    for pass_name, view in batch.frames:
-        capture = session.get(pass_name, view)
-        result = runmod.label_capture(session, capture, model, cfg, run_dir)
-        if result.bad_input is not None:  # an unreadable capture file: no label written
-            if not batch.skip_bad:
-                raise BadInput(result.bad_input)
-            outcomes.append(
-                FrameOutcome(
-                    pass_name,
-                    view,
-                    "bad",
-                    file=named_file(result.bad_input),
-                    error=result.bad_input,
-                )
-            )
-            continue
-        outcomes.append(
-            FrameOutcome(
-                pass_name,
-                view,
-                "done" if result.skipped else "labeled",
-                accepted=bool(result.accepted),
-                reason=result.reason,
-            )
-        )
+    stages: dict[str, list[float]] = {k: [0.0, 0.0] for k in ("read", "label", "write")}
+    group = DurableGroup(run_dir)
+    try:
+        for pass_name, view in batch.frames:
+            capture = session.get(pass_name, view)
+            result = runmod.label_capture(session, capture, model, cfg, run_dir, group=group)
+            for k, (wall, cpu) in result.stages.items():
+                stages[k][0] += wall
+                stages[k][1] += cpu
+            outcomes.append(_outcome(result, batch.skip_bad))
+        w0, c1 = time.perf_counter(), time.process_time()
+        group.commit()
+    except BadInput:
+        group.commit()  # the frames before it keep their labels
+        raise
+    except BaseException:
+        group.discard()
+        raise
+    stages["write"][0] += time.perf_counter() - w0
+    stages["write"][1] += time.process_time() - c1
+    seconds, cpu_s = time.perf_counter() - t0, time.process_time() - c0
+    stages["other"] = [
+        seconds - sum(v[0] for v in stages.values()),
+        cpu_s - sum(v[1] for v in stages.values()),
+    ]
     return BatchResult(
-        job.session,
-        batch.index,
-        outcomes,
-        time.perf_counter() - t0,
-        time.process_time() - c0,
-        _worker_stats(),
-    )
+        job.session, batch.index, outcomes, seconds, cpu_s, _worker_stats(), stages
+    )  # fmt: skip
+
+
+def _outcome(result: Any, skip_bad: bool) -> FrameOutcome:
+    """The FrameOutcome of a CaptureResult; an unreadable input without skip_bad: BadInput."""
+    if result.bad_input is not None:  # an unreadable capture file: no label written
+        if not skip_bad:
+            raise BadInput(result.bad_input)
+        return FrameOutcome(
+            result.pass_name, result.view, "bad",
+            file=named_file(result.bad_input), error=result.bad_input,
+        )  # fmt: skip
+    return FrameOutcome(
+        result.pass_name, result.view, "done" if result.skipped else "labeled",
+        accepted=bool(result.accepted), reason=result.reason,
+    )  # fmt: skip
 
 
 def named_file(message: str) -> str | None:
