@@ -101,6 +101,13 @@ def bench_relabel_cmd(
             mem.add_row(name, m["worker"], str(m["batches"]), series,
                         f"{m['last_task_peak_mb']:.0f}", f"{m['max_peak_mb']:.0f}")  # fmt: skip
     console.print(table)
+    stages = Table("run", *(f"{k} ms" for k in result["stages_ms"]), "CPU ms/frame",
+                   title="where a worker's time goes, per labeled frame: wall (CPU)")  # fmt: skip
+    for name, r in result["runs"].items():
+        wall, cpu = r["stages_ms"], r["stages_cpu_ms"]
+        stages.add_row(name, *(f"{wall[k]:.1f} ({cpu.get(k, 0.0):.1f})" for k in wall),
+                       f"{r['cpu_ms_per_frame']:.1f}")  # fmt: skip
+    console.print(stages)
     console.print(mem)
     ratios, spread, proj = result["ratios"], result["ratio_spread"], result["projection"]
 

@@ -20,7 +20,12 @@ Measured, each as a fresh labels run of the whole archive through `labeler.batch
   slows the wall rates);
 - memory: peak RSS of each worker during its first task and during its last task, and the
   largest over the run (VmHWM, reset at the start of each task): flat = last ~ first;
-- the projected wall time to relabel 136,575 frames here at the best steady rate.
+- the projected wall time to relabel 136,575 frames here at the best steady rate;
+- `stages_ms`: where a worker's time goes, ms per labeled frame (read: decode the frame's
+  PNGs; label: label_frame; write: encode and stage the label files, and the batch's
+  commit; other: the rest of the batch task), wall and CPU (`stages_cpu_ms`), summed by
+  the workers in the same run as its frames/s: each run has its own, and the headline is
+  the 1-worker run's (no second worker competing for the core or the disk).
 
 Rounds: the three run `repeat` times (default 4), in the order pool-1, pool-2, cluster and
 then reversed, and so on (ABC CBA: pool-2 always runs next to each of the others, and over
@@ -151,6 +156,8 @@ def _measure(sessions: list[Path], name: str, kwargs: dict[str, Any], keep: bool
         "fps": round(s.fps, 2),
         "label_fps": round(s.label_fps, 2),
         "cpu_ms_per_frame": s.cpu_ms_per_frame,
+        "stages_ms": s.stages_ms,
+        "stages_cpu_ms": s.stages_cpu_ms,
         "loadavg_1min_after": round(os.getloadavg()[0], 2),
         "memory": _memory(s),
     }
@@ -245,6 +252,9 @@ def bench_relabel(
         "steady_cluster_within_10pct_of_pool": abs(r["steady_cluster2_over_pool2"] - 1.0) <= 0.10,
     }
     runs = report["runs"]
+    report["stages_run"] = "pool-1"
+    report["stages_ms"] = runs["pool-1"]["stages_ms"]
+    report["stages_cpu_ms"] = runs["pool-1"]["stages_cpu_ms"]
     best = max(x["label_fps"] for x in runs.values())
     growth = [m["growth_mb"] for run in runs.values() for m in run["memory"]]
     late = [m["growth_second_half_mb"] for run in runs.values() for m in run["memory"]]

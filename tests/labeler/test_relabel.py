@@ -353,6 +353,11 @@ def test_bench_relabel_cli(tmp_path):
         assert rep["ratio_spread"][key] == [min(a, b), max(a, b)]
     for run in rep["runs"].values():
         assert run["labeled"] == 75 and run["fps"] > 0 and run["memory"]
+        # the stages of a run add up to its workers' time: CPU per frame within rounding
+        assert set(run["stages_ms"]) == {"read", "label", "write", "other"}
+        assert sum(run["stages_cpu_ms"].values()) == pytest.approx(run["cpu_ms_per_frame"], abs=0.5)
+        assert min(run["stages_ms"][k] for k in ("read", "label", "write")) > 0
+    assert rep["stages_ms"] == rep["runs"]["pool-1"]["stages_ms"]
     assert len(rep["runs"]["pool-2"]["memory"]) == 2
     assert rep["projection"]["seconds"] > 0
     # the bench's runs are gone, the archive stays for the next bench
