@@ -214,11 +214,22 @@ def print_accuracy(result, console) -> None:
 def bench_speed_cmd(
     frames: Annotated[int, typer.Option(help="Object frames to label.")] = 60,
     reference_frames: Annotated[
-        int, typer.Option("--reference-frames", help="Frames for the reference method.")
+        int,
+        typer.Option(
+            "--reference-frames", help="Frames of each session also run through the reference."
+        ),
     ] = 12,
+    moved_frames: Annotated[
+        int | None,
+        typer.Option(
+            "--moved-frames",
+            help="Frames of the background-moved session (default half of --frames; 0: none).",
+        ),
+    ] = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print JSON.")] = False,
 ) -> None:
-    """Labeler frames/s per core at 640x480 per stage and whole, beside the reference method."""
+    """Labeler frames/s per core at 640x480 per stage, whole and end to end (with the
+    write), on nominal and background-moved frames, beside the reference on the same frames."""
     from rich.console import Console
     from rich.table import Table
 
@@ -226,7 +237,7 @@ def bench_speed_cmd(
 
     console = Console(stderr=as_json)
     with console.status("bench speed: collecting a session, then labeling on one core ..."):
-        r = bench_speed(frames=frames, reference_frames=reference_frames)
+        r = bench_speed(frames=frames, reference_frames=reference_frames, moved_frames=moved_frames)
     if as_json:
         typer.echo(json.dumps(r, indent=2))
         return
@@ -261,12 +272,29 @@ def bench_speed_cmd(
     table.add_row("[bold]speed-up over the reference[/]", "", f"[bold]{r['ratio']:.1f}x[/]")
     table.add_section()
     table.add_row(
-        "write label files (PNG + JSON, fsync)",
+        "write label files (PNG + JSON, durable per batch of 8)",
         f"{r['write_ms']:.1f}",
         f"{1000 / r['write_ms']:.0f}",
     )
+    table.add_row(
+        "[bold]end to end (read + label_frame + write)[/]",
+        f"{r['end_to_end_ms']:.1f}",
+        f"[bold]{r['end_to_end_fps']:.1f}[/]",
+    )
     table.add_row("background frame read (once per view)", f"{r['background_read_ms']:.1f}", "")
     console.print(table)
+    rows = Table(
+        "condition", "frames", "ICP", "whole fps", "(CPU ms)", "end-to-end fps", "(CPU ms)",
+        "reference ms", "ratio (same frames)", title="per condition (median per frame)",
+    )  # fmt: skip
+    for name, x in r["rows"].items():
+        rows.add_row(
+            name, str(x["frames"]), str(x["icp_frames"]), f"{x['whole_fps']:.1f}",
+            f"{x['whole_cpu_ms']:.1f}", f"{x['end_to_end_fps']:.1f}",
+            f"{x['end_to_end_cpu_ms']:.1f}",
+            f"{x['reference_ms']:.0f} ({x['reference_frames']})", f"{x['ratio']:.1f}x",
+        )  # fmt: skip
+    console.print(rows)
     console.print(
         f"background model: {r['model_points']} points, built in {r['model_build_s']} s once per "
         f"session (KD-tree of the reference: {r['kdtree_build_s']} s); ICP ran on "

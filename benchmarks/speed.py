@@ -1,25 +1,32 @@
 """`robolabel bench speed`: frames/s per core of the labeler, per stage and whole, beside the
 straightforward reference implementation, on the same 640x480 frames of a PNG session.
 
-A fresh simulated shelf-bin session (nominal conditions: no background motion, so ICP does
-not run, as in most real frames) is collected, then a child process pinned to one CPU (one
-OpenCV / OpenMP / BLAS thread) measures, frame after frame:
+Two fresh simulated shelf-bin sessions are collected: nominal (no background motion, so
+ICP does not run, as in most real frames) and moved (the workcell shifted 2 cm in the
+object rounds, bench accuracy's "background moved", where the 3D pipeline must re-align).
+A child process pinned to one CPU (one OpenCV / OpenMP / BLAS thread) measures, frame
+after frame, per frame in wall and CPU time:
 
 - read:        the object frame's color and depth PNGs decoded (sha256 checked against the
                journal); background frames are decoded once per viewpoint and kept, as
                `robolabel label` does;
 - the stages of label_frame (3D alignment, image registration, coarse pass, full-resolution
                crop, quality) from its own timers;
-- whole label: read + label_frame, wall clock;
-- write:       mask.png, confidence.png and label.json written atomically (fsync), reported
-               apart (it depends on the disk, not on the core);
-- reference:   the same frames through the straightforward method in the same process:
-               full-resolution ECC (one level, 640 px), every pipeline at full resolution on
-               the whole frame, and the distance of every frame point to the background model
-               from a KD-tree query per frame (scipy cKDTree over the model points, built once),
-               instead of the pyramid, the coarse-to-fine crop and the distance field.
+- whole label: read + label_frame;
+- write:       mask.png, confidence.png and label.json staged and committed as the batch
+               relabeler does (a DurableGroup of 8 frames, its commit shared by them);
+- end to end:  read + label_frame + write;
+- reference:   the first `reference_frames` frames of each session again, through the
+               straightforward method in the same process: full-resolution ECC (one level,
+               640 px), every pipeline at full resolution on the whole frame, and the
+               distance of every frame point to the background model from a KD-tree query
+               per frame (scipy cKDTree over the model points, built once), instead of the
+               pyramid, the coarse-to-fine crop and the distance field. `ratio` compares it
+               with the fast path on those same frames.
 
-Each figure is the median over the frames (ms), shown as frames/s = 1000 / ms.
+Each figure is the median over the frames (ms), shown as frames/s = 1000 / ms. `rows` has
+one set of figures per condition: nominal, moved, and icp (the frames of both sessions
+where ICP ran); the top-level figures are the nominal row's, as before.
 """
 
 from __future__ import annotations
@@ -37,6 +44,7 @@ from typing import Any
 import numpy as np
 
 SPEED_CATEGORIES = ("textured", "dark_specular", "thin", "small")  # one object of each
+MOVED_SHIFT_M = 0.02  # the moved-background session: bench accuracy's "background moved"
 
 
 def speed_objects() -> list[str]:
@@ -87,11 +95,20 @@ def reference_label(frame: Any, background: Any, model: Any, tree: Any, config: 
     return fuse(r2, r3, roi, config.fuse).mask
 
 
-def child_speed(session: str, frames: int, reference_frames: int) -> dict[str, Any]:
-    """The measurement, in a fresh process pinned to one CPU."""
-    cpu = _pin_one_core()
+def _median(values: list[float]) -> float:
+    return float(np.median(values)) if values else 0.0
+
+
+def _measure_session(
+    session: str, frames: int, reference_frames: int, batch: int
+) -> tuple[dict[str, Any], list[dict[str, Any]]]:
+    """Every frame of one session through read + label_frame + write (the relabel's write:
+    a DurableGroup committed every `batch` frames, its commit shared by the batch's
+    frames), then the first `reference_frames` through the reference. Per frame: wall and
+    CPU ms of each step. Returns the session's figures and the per-frame records."""
     from scipy.spatial import cKDTree
 
+    from datasets.atomic import DurableGroup
     from datasets.session import Session
     from labeler.background import load_background_model
     from labeler.config import LabelerConfig, config_hash
@@ -117,55 +134,145 @@ def child_speed(session: str, frames: int, reference_frames: int) -> dict[str, A
             backgrounds[c.view] = s.read_frame(s.background(c.view))
             bg_ms.append((time.perf_counter() - t) * 1000)
     label_frame(s.read_frame(captures[0]), backgrounds[captures[0].view], model, cfg)  # warm
-    stages: dict[str, list[float]] = {}
-    whole, whole_cpu, write, icp = [], [], [], 0
     out = Path(tempfile.mkdtemp(prefix="speed-run-", dir=session))
+    group = DurableGroup(out)
+    records: list[dict[str, Any]] = []
+    open_batch: list[dict[str, Any]] = []
+
+    def commit() -> None:
+        t, c = time.perf_counter(), time.process_time()
+        group.commit()
+        wall, cpu = (time.perf_counter() - t) * 1000, (time.process_time() - c) * 1000
+        for r in open_batch:  # the batch's commit, shared by its frames
+            r["write_ms"] += wall / len(open_batch)
+            r["write_cpu_ms"] += cpu / len(open_batch)
+        open_batch.clear()
+
     for c in captures:
         t0, c0 = time.perf_counter(), time.process_time()
         frame = s.read_frame(c)
         t1 = time.perf_counter()
         label = label_frame(frame, backgrounds[c.view], model, cfg)
         t2, c2 = time.perf_counter(), time.process_time()
-        whole_cpu.append((c2 - c0) * 1000)
-        stages.setdefault("read", []).append((t1 - t0) * 1000)
-        for k in ("align3d", "register", "coarse", "fine", "quality"):
-            stages.setdefault(k, []).append(float(label.timing_ms.get(k, 0.0)))
-        stages.setdefault("label_frame", []).append((t2 - t1) * 1000)
-        whole.append((t2 - t0) * 1000)
-        icp += bool(label.stats.get("pipeline3d", {}).get("icp_ran"))
         prov = {"config_hash": config_hash(cfg), "inputs": input_hashes(s, c, bgs)}
-        t3 = time.perf_counter()
-        write_label(s, c, label, out, prov)
-        write.append((time.perf_counter() - t3) * 1000)
-    ref, ref_cpu = [], []
-    for c in captures[:reference_frames]:
+        write_label(s, c, label, out, prov, group)
+        t3, c3 = time.perf_counter(), time.process_time()
+        r = {
+            "read": (t1 - t0) * 1000,
+            "label_frame": (t2 - t1) * 1000,
+            "whole_ms": (t2 - t0) * 1000,
+            "whole_cpu_ms": (c2 - c0) * 1000,
+            "write_ms": (t3 - t2) * 1000,
+            "write_cpu_ms": (c3 - c2) * 1000,
+            "icp": bool(label.stats.get("pipeline3d", {}).get("icp_ran")),
+        }
+        for k in ("align3d", "register", "coarse", "fine", "quality"):
+            r[k] = float(label.timing_ms.get(k, 0.0))
+        records.append(r)
+        open_batch.append(r)
+        if len(open_batch) == batch:
+            commit()
+    if open_batch:
+        commit()
+    for r in records:
+        r["end_to_end_ms"] = r["whole_ms"] + r["write_ms"]
+        r["end_to_end_cpu_ms"] = r["whole_cpu_ms"] + r["write_cpu_ms"]
+    # the reference on the first frames, spread over the viewpoints like the fast path's
+    for c, r in zip(captures[:reference_frames], records, strict=False):
         t0, c0 = time.perf_counter(), time.process_time()
         frame = s.read_frame(c)
         reference_label(frame, backgrounds[c.view], model, tree, cfg)
-        ref.append((time.perf_counter() - t0) * 1000)
-        ref_cpu.append((time.process_time() - c0) * 1000)
+        r["reference_ms"] = (time.perf_counter() - t0) * 1000
+        r["reference_cpu_ms"] = (time.process_time() - c0) * 1000
     import shutil
 
     shutil.rmtree(out, ignore_errors=True)
-    med = {k: float(np.median(v)) for k, v in stages.items()}
-    return {
-        "cpu": cpu,
-        "frames": len(captures),
-        "reference_frames": len(ref),
+    info = {
         "width": int(s.intrinsics.width),
         "height": int(s.intrinsics.height),
         "model_points": int(len(model.points)),
         "model_build_s": round(model_s, 2),
         "kdtree_build_s": round(tree_s, 3),
-        "background_read_ms": float(np.median(bg_ms)),
-        "stages_ms": med,
-        "whole_ms": float(np.median(whole)),
-        "whole_mean_ms": float(np.mean(whole)),
-        "whole_cpu_ms": float(np.median(whole_cpu)),  # CPU time: what a busy machine keeps
-        "write_ms": float(np.median(write)),
-        "reference_ms": float(np.median(ref)),
-        "reference_cpu_ms": float(np.median(ref_cpu)),
-        "icp_frames": icp,
+        "background_read_ms": _median(bg_ms),
+    }
+    return info, records
+
+
+STAGES = ("read", "align3d", "register", "coarse", "fine", "quality", "label_frame")
+
+
+def summarize(records: list[dict[str, Any]]) -> dict[str, Any]:
+    """Medians of a set of frames (one condition), and the reference beside the fast path
+    on the same frames: `ratio` = median reference / median whole label over the frames
+    the reference ran on."""
+    med = lambda key, rs=records: _median([r[key] for r in rs if key in r])  # noqa: E731
+    same = [r for r in records if "reference_ms" in r]
+    row = {
+        "frames": len(records),
+        "icp_frames": sum(r["icp"] for r in records),
+        "stages_ms": {k: med(k) for k in STAGES},
+        "whole_ms": med("whole_ms"),
+        "whole_cpu_ms": med("whole_cpu_ms"),
+        "write_ms": med("write_ms"),
+        "write_cpu_ms": med("write_cpu_ms"),
+        "end_to_end_ms": med("end_to_end_ms"),
+        "end_to_end_cpu_ms": med("end_to_end_cpu_ms"),
+        "reference_frames": len(same),
+        "reference_ms": med("reference_ms", same),
+        "reference_cpu_ms": med("reference_cpu_ms", same),
+        "whole_ms_on_reference_frames": med("whole_ms", same),
+        "whole_cpu_ms_on_reference_frames": med("whole_cpu_ms", same),
+    }
+    for key in ("whole", "end_to_end"):
+        row[f"{key}_fps"] = 1000.0 / row[f"{key}_ms"] if row[f"{key}_ms"] else 0.0
+        row[f"{key}_cpu_fps"] = 1000.0 / row[f"{key}_cpu_ms"] if row[f"{key}_cpu_ms"] else 0.0
+    fast = row["whole_ms_on_reference_frames"]
+    row["ratio"] = row["reference_ms"] / fast if fast else 0.0
+    fast_cpu = row["whole_cpu_ms_on_reference_frames"]
+    row["ratio_cpu"] = row["reference_cpu_ms"] / fast_cpu if fast_cpu else 0.0
+    return row
+
+
+def child_speed(
+    session: str,
+    frames: int,
+    reference_frames: int,
+    moved_session: str | None = None,
+    moved_frames: int = 0,
+    batch: int = 8,
+) -> dict[str, Any]:
+    """The measurement, in a fresh process pinned to one CPU: the nominal session's figures
+    at the top level (as before), and `rows` per condition: nominal, moved (the second
+    session, background shifted) and icp (the frames of both where ICP ran)."""
+    cpu = _pin_one_core()
+    info, nominal = _measure_session(session, frames, reference_frames, batch)
+    moved: list[dict[str, Any]] = []
+    if moved_session and moved_frames > 0:
+        _, moved = _measure_session(moved_session, moved_frames, reference_frames, batch)
+    rows = {"nominal": summarize(nominal)}
+    if moved:
+        rows["moved"] = summarize(moved)
+    icp = [r for r in nominal + moved if r["icp"]]
+    if icp:
+        rows["icp"] = summarize(icp)
+    top = rows["nominal"]
+    return {
+        "cpu": cpu,
+        "frames": top["frames"],
+        "reference_frames": top["reference_frames"],
+        **info,
+        "stages_ms": top["stages_ms"],
+        "whole_ms": top["whole_ms"],
+        "whole_mean_ms": float(np.mean([r["whole_ms"] for r in nominal])),
+        "whole_cpu_ms": top["whole_cpu_ms"],  # CPU time: what a busy machine keeps
+        "write_ms": top["write_ms"],
+        "write_cpu_ms": top["write_cpu_ms"],
+        "end_to_end_ms": top["end_to_end_ms"],
+        "end_to_end_cpu_ms": top["end_to_end_cpu_ms"],
+        "reference_ms": top["reference_ms"],
+        "reference_cpu_ms": top["reference_cpu_ms"],
+        "icp_frames": sum(r["icp"] for r in nominal),
+        "rows": rows,
         "load_average": list(os.getloadavg()),
     }
 
@@ -193,27 +300,49 @@ def _run_child(**kwargs: Any) -> dict[str, Any]:
 
 
 def bench_speed(
-    frames: int = 60, reference_frames: int = 12, seed: int = 0, workdir: Path | None = None
+    frames: int = 60,
+    reference_frames: int = 12,
+    seed: int = 0,
+    workdir: Path | None = None,
+    moved_frames: int | None = None,
 ) -> dict[str, Any]:
-    """Collect a session, measure in a pinned child, return the figures (see module doc)."""
+    """Collect a nominal and a background-moved session, measure in a pinned child, return
+    the figures (see module doc). moved_frames: frames of the moved session (default half
+    of `frames`; 0 leaves it out)."""
     from collector.runner import collect_sim_session
 
     objects = speed_objects()
     grid, views = ("full", 15) if frames > 20 else ("five", 5)  # small runs (tests): 5 views
-    rounds = max(1, -(-frames // (views * len(objects))))
+    moved_frames = max(1, frames // 2) if moved_frames is None else moved_frames
     with tempfile.TemporaryDirectory(prefix="robolabel-speed-", dir=workdir) as tmp:
         session = Path(tmp) / "session"
+        moved = Path(tmp) / "moved"
         t = time.perf_counter()
+        rounds = max(1, -(-frames // (views * len(objects))))
         collect_sim_session(session, objects=objects, rounds=rounds, grid=grid, seed=seed)
+        if moved_frames:
+            rounds = max(1, -(-moved_frames // (views * len(objects))))
+            collect_sim_session(
+                moved, objects=objects, rounds=rounds, grid=grid, seed=seed + 1,
+                camera_options={"background_shift_m": MOVED_SHIFT_M},
+            )  # fmt: skip
         collect_s = time.perf_counter() - t
-        r = _run_child(session=str(session), frames=frames, reference_frames=reference_frames)
+        r = _run_child(
+            session=str(session), frames=frames, reference_frames=reference_frames,
+            moved_session=str(moved) if moved_frames else None, moved_frames=moved_frames,
+        )  # fmt: skip
     r["collect_s"] = round(collect_s, 1)
     r["fps"] = {k: 1000.0 / v for k, v in r["stages_ms"].items() if v > 0}
     r["whole_fps"] = 1000.0 / r["whole_ms"]
+    r["end_to_end_fps"] = 1000.0 / r["end_to_end_ms"]
     r["reference_fps"] = 1000.0 / r["reference_ms"]
-    r["ratio"] = r["reference_ms"] / r["whole_ms"]
+    r["ratio"] = r["rows"]["nominal"]["ratio"]  # reference / fast path on the same frames
+    rows = r["rows"].values()
     r["targets"] = {
         "whole >= 40 fps per core": r["whole_fps"] >= 40.0,
         "whole >= 8x reference": r["ratio"] >= 8.0,
+        "whole >= 60 fps per core, every row": all(x["whole_fps"] >= 60.0 for x in rows),
+        "end_to_end >= 45 fps per core, every row": all(x["end_to_end_fps"] >= 45.0 for x in rows),
+        "ratio >= 8x on the same frames, every row": all(x["ratio"] >= 8.0 for x in rows),
     }
     return r

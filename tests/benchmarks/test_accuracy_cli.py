@@ -46,4 +46,12 @@ def test_bench_speed_tiny():
     assert r["whole_ms"] > r["stages_ms"]["read"] > 0
     # the straightforward method costs more CPU (compared in CPU time, not wall clock)
     assert r["reference_cpu_ms"] > r["whole_cpu_ms"] > 0
-    assert set(r["targets"]) == {"whole >= 40 fps per core", "whole >= 8x reference"}
+    assert {"whole >= 40 fps per core", "whole >= 8x reference"} <= set(r["targets"])
+    # the write is inside the end-to-end figure; a row per condition, the reference on the
+    # same frames as the fast path
+    assert r["end_to_end_ms"] > r["whole_ms"] and r["write_ms"] > 0
+    assert set(r["rows"]) >= {"nominal", "moved"}
+    for row in r["rows"].values():
+        assert row["reference_frames"] == 1 and row["ratio"] > 0 and row["whole_fps"] > 0
+    moved = r["rows"]["moved"]
+    assert moved["frames"] == 3 and moved["end_to_end_fps"] > 0
