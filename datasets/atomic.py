@@ -123,16 +123,41 @@ def atomic_write_json(path: Path, obj: Any) -> None:
     atomic_write_bytes(path, json_bytes(obj))
 
 
-def _syncfs() -> Any:
-    """libc syncfs(2) (Linux), or None where there is none."""
-    try:
-        import ctypes
+_SYNCFS: list[Any] = []
 
-        fn = ctypes.CDLL(None, use_errno=True).syncfs
-    except (OSError, AttributeError):
-        return None
-    fn.argtypes = [ctypes.c_int]
-    return fn
+
+def _syncfs() -> Any:
+    """libc syncfs(2) (Linux), or None where there is none (looked up once)."""
+    if not _SYNCFS:
+        try:
+            import ctypes
+
+            fn = ctypes.CDLL(None, use_errno=True).syncfs
+            fn.argtypes = [ctypes.c_int]
+        except (OSError, AttributeError):
+            fn = None
+        _SYNCFS.append(fn)
+    return _SYNCFS[0]
+
+
+def make_durable(root: Path, paths: list[Path]) -> None:
+    """Make what was written to `paths` (files, or folders whose entries changed) survive a
+    power loss: one syncfs(2) of the filesystem holding `root` where Linux has it (all
+    paths are on that filesystem), else an fsync of each path."""
+    syncfs = _syncfs()
+    if syncfs is not None:
+        fd = os.open(root, os.O_RDONLY)
+        try:
+            if syncfs(fd) == 0:
+                return
+        finally:
+            os.close(fd)
+    for p in dict.fromkeys(paths):
+        fd = os.open(p, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
 
 
 class DurableGroup:
@@ -153,9 +178,8 @@ class DurableGroup:
     while staging removes every staged temp file and raises DiskFullError naming the file.
     """
 
-    def __init__(self, root: Path, use_syncfs: bool = True):
+    def __init__(self, root: Path):
         self.root = Path(root)
-        self._syncfs = _syncfs() if use_syncfs else None
         self._files: list[tuple[Path, Path]] = []  # (temp, final)
         self._marks: list[tuple[Path, Path]] = []
         self._removed: list[Path] = []  # folders of files removed since the last commit
@@ -197,20 +221,7 @@ class DurableGroup:
 
     def _sync(self, paths: list[Path]) -> None:
         self.syncs += 1
-        if self._syncfs is not None:
-            fd = os.open(self.root, os.O_RDONLY)
-            try:
-                if self._syncfs(fd) == 0:
-                    return
-            finally:
-                os.close(fd)
-            self._syncfs = None  # refused (EBADF/ENOSYS...): fsync each from now on
-        for p in dict.fromkeys(paths):
-            fd = os.open(p, os.O_RDONLY)
-            try:
-                os.fsync(fd)
-            finally:
-                os.close(fd)
+        make_durable(self.root, paths)
 
     def commit(self) -> None:
         files, marks = self._files, self._marks

@@ -35,7 +35,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from datasets.atomic import atomic_write_json, decode_png
+from datasets.atomic import atomic_write_json, decode_png, make_durable
 from datasets.errors import SessionError
 from datasets.labels import LabeledFrame, open_run
 from datasets.session import Session, iter_sessions, view_dir
@@ -468,25 +468,17 @@ def tmp_name(path: Path) -> Path:
     return path.with_name(f".{path.name}.tmp-{os.getpid()}")
 
 
-def fsync_path(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
 def publish(tmp: Path, final: Path) -> None:
-    """Rename a finished temporary shard (file or folder) to its final name, durably."""
+    """Rename a finished temporary shard (file or folder) to its final name, durably: its
+    files made durable first (one filesystem sync for a whole shard folder where Linux has
+    syncfs, rather than an fsync per image), then the rename."""
+    paths = [tmp]
     if tmp.is_dir():
         for d, _, files in os.walk(tmp):
-            for f in files:
-                fsync_path(Path(d) / f)
-            fsync_path(Path(d))
-    else:
-        fsync_path(tmp)
+            paths += [Path(d) / f for f in files] + [Path(d)]
+    make_durable(tmp.parent, paths)
     os.replace(tmp, final)
-    fsync_path(final.parent)
+    make_durable(final.parent, [final.parent])
 
 
 def discard(tmp: Path | None) -> None:

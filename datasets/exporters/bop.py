@@ -42,7 +42,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from datasets.atomic import atomic_write_json, decode_png
+from datasets.atomic import atomic_write_json, decode_png, encode_png
 from datasets.exporters import register_exporter
 from datasets.exporters.base import ExportOptions, ObjectTable, Sample, discard, publish, tmp_name
 from datasets.exporters.coco import categories, coco_info, instances
@@ -91,10 +91,7 @@ class BOPWriter:
         insts = instances(mask, s.objects)
         T_camera_world = invert(s.T_world_camera)
         valid = np.bincount(mask[depth > 0], minlength=256)  # per mask value: pixels with depth
-        lut = np.zeros(256, np.uint8)
         for o, inst in zip(s.objects, insts, strict=True):
-            lut[:] = 0
-            lut[o["value"]] = 255
             gt: dict[str, Any] = {"obj_id": o["id"]}
             if o["value"] in poses:
                 T = T_camera_world @ poses[o["value"]]
@@ -113,8 +110,7 @@ class BOPWriter:
                     "visib_fract": 1.0 if n else 0.0,
                 }
             )
-            ok, buf = cv2.imencode(".png", cv2.LUT(mask, lut), [cv2.IMWRITE_PNG_COMPRESSION, 1])
-            masks.append(buf.tobytes())
+            masks.append(encode_png(cv2.compare(mask, o["value"], cv2.CMP_EQ)))  # 0/255
         return {
             "rgb": rgb,
             "depth": depth_png,

@@ -33,14 +33,18 @@ from datasets.exporters.base import ExportOptions, ObjectTable, Sample, discard,
 
 def instances(mask: np.ndarray, objects: list[dict[str, Any]]) -> list[dict[str, Any]]:
     """Per object (in `objects` order): its binary mask's compressed RLE (counts as str),
-    area and [x, y, w, h] bbox; area 0 and bbox [-1, -1, -1, -1] when it has no pixels."""
+    area and [x, y, w, h] bbox; area 0 and bbox [-1, -1, -1, -1] when it has no pixels.
+
+    COCO runs go down the columns: the mask is transposed once ((W, H), C order = the
+    (H, W) mask in Fortran order) and each object's binary mask is handed to pycocotools
+    as a view of it, instead of building and re-ordering an (H, W, objects) stack."""
     if not objects:
         return []
-    values = np.array([o["value"] for o in objects], np.uint8)
-    stack = np.asfortranarray((mask[:, :, None] == values[None, None, :]).astype(np.uint8))
-    rles = mask_utils.encode(stack)
+    columns = np.ascontiguousarray(mask.T)  # (W, H)
     out = []
-    for o, rle in zip(objects, rles, strict=True):
+    for o in objects:
+        binary = (columns == o["value"]).view(np.uint8).T[:, :, None]  # (H, W, 1), Fortran
+        rle = mask_utils.encode(binary)[0]
         area = int(mask_utils.area(rle))
         bbox = [int(round(v)) for v in mask_utils.toBbox(rle)] if area else [-1, -1, -1, -1]
         rle["counts"] = rle["counts"].decode("ascii")
