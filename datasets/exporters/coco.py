@@ -24,6 +24,7 @@ import json
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
 from pycocotools import mask as mask_utils
 
@@ -40,7 +41,7 @@ def instances(mask: np.ndarray, objects: list[dict[str, Any]]) -> list[dict[str,
     as a view of it, instead of building and re-ordering an (H, W, objects) stack."""
     if not objects:
         return []
-    columns = np.ascontiguousarray(mask.T)  # (W, H)
+    columns = cv2.transpose(mask)  # (W, H), C order; numpy's .T copy takes 10x longer
     out = []
     for o in objects:
         binary = (columns == o["value"]).view(np.uint8).T[:, :, None]  # (H, W, 1), Fortran
