@@ -16,7 +16,7 @@ after frame, per frame in wall and CPU time:
 - write:       mask.png, confidence.png and label.json staged and committed as the batch
                relabeler does (a DurableGroup of 8 frames, its commit shared by them);
 - end to end:  read + label_frame + write;
-- reference:   the first `reference_frames` frames of each session again, through the
+- reference:   `reference_frames` frames of each session (spread evenly over it) again, through the
                straightforward method in the same process: full-resolution ECC (one level,
                640 px), every pipeline at full resolution on the whole frame, and the
                distance of every frame point to the background model from a KD-tree query
@@ -177,8 +177,12 @@ def _measure_session(
     for r in records:
         r["end_to_end_ms"] = r["whole_ms"] + r["write_ms"]
         r["end_to_end_cpu_ms"] = r["whole_cpu_ms"] + r["write_cpu_ms"]
-    # the reference on the first frames, spread over the viewpoints like the fast path's
-    for c, r in zip(captures[:reference_frames], records, strict=False):
+    # the reference on `reference_frames` frames spread evenly over the session (every
+    # object and viewpoint, not only the first round's), the fast path's figures beside
+    picks = sorted({round(i * (len(captures) - 1) / max(reference_frames - 1, 1))
+                    for i in range(min(reference_frames, len(captures)))})  # fmt: skip
+    for i in picks:
+        c, r = captures[i], records[i]
         t0, c0 = time.perf_counter(), time.process_time()
         frame = s.read_frame(c)
         reference_label(frame, backgrounds[c.view], model, tree, cfg)
