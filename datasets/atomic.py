@@ -183,7 +183,6 @@ class DurableGroup:
         self._files: list[tuple[Path, Path]] = []  # (temp, final)
         self._marks: list[tuple[Path, Path]] = []
         self._removed: list[Path] = []  # folders of files removed since the last commit
-        self.syncs = 0
 
     def __len__(self) -> int:
         return len(self._files) + len(self._marks)
@@ -213,30 +212,27 @@ class DurableGroup:
         self._removed.append(Path(path).parent)
 
     def discard(self) -> None:
-        """Remove every staged temp file (nothing was renamed into place)."""
+        """Remove the staged temp files (what an interrupted commit renamed already stays:
+        whole files whose marks are not in place)."""
         for tmp, _ in self._files + self._marks:
             with contextlib.suppress(OSError):
                 os.unlink(tmp)
         self._files, self._marks = [], []
-
-    def _sync(self, paths: list[Path]) -> None:
-        self.syncs += 1
-        make_durable(self.root, paths)
 
     def commit(self) -> None:
         files, marks = self._files, self._marks
         if not files and not marks:
             return
         try:
-            self._sync([tmp for tmp, _ in files + marks] + self._removed)
+            make_durable(self.root, [tmp for tmp, _ in files + marks] + self._removed)
             self._removed = []
             for tmp, final in files:
                 os.replace(tmp, final)
             if marks:
-                self._sync([final.parent for _, final in files])
+                make_durable(self.root, [final.parent for _, final in files])
                 for tmp, final in marks:
                     os.replace(tmp, final)
-            self._sync([final.parent for _, final in (marks or files)])
+            make_durable(self.root, [final.parent for _, final in (marks or files)])
         except BaseException:
             self.discard()
             raise

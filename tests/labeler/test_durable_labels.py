@@ -167,7 +167,7 @@ def test_the_checker_catches_a_label_json_renamed_too_early(tmp_path, monkeypatc
 
     class TooEager(DurableGroup):
         def commit(self):  # one sync, then everything renamed at once
-            self._sync([t for t, _ in self._files + self._marks])
+            atomic.make_durable(self.root, [t for t, _ in self._files + self._marks])
             for tmp, final in self._files + self._marks:
                 os.replace(tmp, final)
             self._files, self._marks = [], []
