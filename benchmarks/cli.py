@@ -101,6 +101,13 @@ def bench_relabel_cmd(
             mem.add_row(name, m["worker"], str(m["batches"]), series,
                         f"{m['last_task_peak_mb']:.0f}", f"{m['max_peak_mb']:.0f}")  # fmt: skip
     console.print(table)
+    stages = Table("run", *(f"{k} ms" for k in result["stages_ms"]), "CPU ms/frame",
+                   title="where a worker's time goes, per labeled frame: wall (CPU)")  # fmt: skip
+    for name, r in result["runs"].items():
+        wall, cpu = r["stages_ms"], r["stages_cpu_ms"]
+        stages.add_row(name, *(f"{wall[k]:.1f} ({cpu.get(k, 0.0):.1f})" for k in wall),
+                       f"{r['cpu_ms_per_frame']:.1f}")  # fmt: skip
+    console.print(stages)
     console.print(mem)
     ratios, spread, proj = result["ratios"], result["ratio_spread"], result["projection"]
 
@@ -264,11 +271,22 @@ def print_accuracy(result, console) -> None:
 def bench_speed_cmd(
     frames: Annotated[int, typer.Option(help="Object frames to label.")] = 60,
     reference_frames: Annotated[
-        int, typer.Option("--reference-frames", help="Frames for the reference method.")
+        int,
+        typer.Option(
+            "--reference-frames", help="Frames of each session also run through the reference."
+        ),
     ] = 12,
+    moved_frames: Annotated[
+        int | None,
+        typer.Option(
+            "--moved-frames",
+            help="Frames of the background-moved session (default half of --frames; 0: none).",
+        ),
+    ] = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print JSON.")] = False,
 ) -> None:
-    """Labeler frames/s per core at 640x480 per stage and whole, beside the reference method."""
+    """Labeler frames/s per core at 640x480 per stage, whole and end to end (with the
+    write), on nominal and background-moved frames, beside the reference on the same frames."""
     from rich.console import Console
     from rich.table import Table
 
@@ -276,7 +294,7 @@ def bench_speed_cmd(
 
     console = Console(stderr=as_json)
     with console.status("bench speed: collecting a session, then labeling on one core ..."):
-        r = bench_speed(frames=frames, reference_frames=reference_frames)
+        r = bench_speed(frames=frames, reference_frames=reference_frames, moved_frames=moved_frames)
     if as_json:
         typer.echo(json.dumps(r, indent=2))
         return
@@ -311,12 +329,29 @@ def bench_speed_cmd(
     table.add_row("[bold]speed-up over the reference[/]", "", f"[bold]{r['ratio']:.1f}x[/]")
     table.add_section()
     table.add_row(
-        "write label files (PNG + JSON, fsync)",
+        "write label files (PNG + JSON, durable per batch of 8)",
         f"{r['write_ms']:.1f}",
         f"{1000 / r['write_ms']:.0f}",
     )
+    table.add_row(
+        "[bold]end to end (read + label_frame + write)[/]",
+        f"{r['end_to_end_ms']:.1f}",
+        f"[bold]{r['end_to_end_fps']:.1f}[/]",
+    )
     table.add_row("background frame read (once per view)", f"{r['background_read_ms']:.1f}", "")
     console.print(table)
+    rows = Table(
+        "condition", "frames", "ICP", "whole fps", "(CPU ms)", "end-to-end fps", "(CPU ms)",
+        "reference ms", "ratio (same frames)", title="per condition (median per frame)",
+    )  # fmt: skip
+    for name, x in r["rows"].items():
+        rows.add_row(
+            name, str(x["frames"]), str(x["icp_frames"]), f"{x['whole_fps']:.1f}",
+            f"{x['whole_cpu_ms']:.1f}", f"{x['end_to_end_fps']:.1f}",
+            f"{x['end_to_end_cpu_ms']:.1f}",
+            f"{x['reference_ms']:.0f} ({x['reference_frames']})", f"{x['ratio']:.1f}x",
+        )  # fmt: skip
+    console.print(rows)
     console.print(
         f"background model: {r['model_points']} points, built in {r['model_build_s']} s once per "
         f"session (KD-tree of the reference: {r['kdtree_build_s']} s); ICP ran on "

@@ -47,7 +47,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from datasets.atomic import atomic_write_json, decode_png
+from datasets.atomic import atomic_write_json, decode_png, encode_png
 from datasets.exporters import register_exporter
 from datasets.exporters.base import ExportOptions, ObjectTable, Sample, discard, publish, tmp_name
 from datasets.exporters.coco import categories, coco_info, instances
@@ -64,8 +64,7 @@ def bop_json(obj: dict[int, Any]) -> str:
 
 def png_of(mask: np.ndarray) -> bytes:
     """A (H, W) bool mask as BOP's 0/255 8-bit PNG."""
-    ok, buf = cv2.imencode(".png", mask.astype(np.uint8) * 255, [cv2.IMWRITE_PNG_COMPRESSION, 1])
-    return buf.tobytes()
+    return encode_png(mask.astype(np.uint8) * 255)
 
 
 def amodal(
@@ -122,10 +121,7 @@ class BOPWriter:
         full = s.full_masks()
         T_camera_world = invert(s.T_world_camera)
         valid = np.bincount(mask[depth > 0], minlength=256)  # per mask value: pixels with depth
-        lut = np.zeros(256, np.uint8)
         for o, inst in zip(s.objects, insts, strict=True):
-            lut[:] = 0
-            lut[o["value"]] = 255
             gt: dict[str, Any] = {"obj_id": o["id"]}
             if o["value"] in poses:
                 T = T_camera_world @ poses[o["value"]]
@@ -147,8 +143,7 @@ class BOPWriter:
             )
             if o["value"] in full:
                 full_masks[len(gts) - 1] = png_of(full[o["value"]])
-            ok, buf = cv2.imencode(".png", cv2.LUT(mask, lut), [cv2.IMWRITE_PNG_COMPRESSION, 1])
-            masks.append(buf.tobytes())
+            masks.append(encode_png(cv2.compare(mask, o["value"], cv2.CMP_EQ)))  # 0/255
         return {
             "rgb": rgb,
             "depth": depth_png,
