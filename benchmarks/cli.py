@@ -101,6 +101,13 @@ def bench_relabel_cmd(
             mem.add_row(name, m["worker"], str(m["batches"]), series,
                         f"{m['last_task_peak_mb']:.0f}", f"{m['max_peak_mb']:.0f}")  # fmt: skip
     console.print(table)
+    stages = Table("run", *(f"{k} ms" for k in result["stages_ms"]), "CPU ms/frame",
+                   title="where a worker's time goes, per labeled frame: wall (CPU)")  # fmt: skip
+    for name, r in result["runs"].items():
+        wall, cpu = r["stages_ms"], r["stages_cpu_ms"]
+        stages.add_row(name, *(f"{wall[k]:.1f} ({cpu.get(k, 0.0):.1f})" for k in wall),
+                       f"{r['cpu_ms_per_frame']:.1f}")  # fmt: skip
+    console.print(stages)
     console.print(mem)
     ratios, spread, proj = result["ratios"], result["ratio_spread"], result["projection"]
 
@@ -127,13 +134,34 @@ def bench_accuracy_cmd(
     objects: Annotated[
         str | None, typer.Option(help="Comma list of objects (default: every benchmark object).")
     ] = None,
-    grid: Annotated[str, typer.Option(help="Viewpoint subset of the shelf-bin grid.")] = "five",
+    grid: Annotated[
+        str | None,
+        typer.Option(
+            help="Viewpoint subset (default: five of the shelf bin; ten of the tote with --clutter)."
+        ),
+    ] = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print JSON (with every frame).")] = False,
+    clutter: Annotated[
+        bool,
+        typer.Option(
+            "--clutter",
+            help="Cluttered tote sessions instead: per-instance IoU by occlusion (clutter.* keys).",
+        ),
+    ] = False,
 ) -> None:
-    """Label fresh simulated sessions; IoU and F of 2D, 3D, fused per category and condition."""
+    """Label fresh simulated sessions; IoU and F of 2D, 3D, fused per category and condition.
+
+    With --clutter: objects added one per round without clearing (collect --clutter), each
+    instance scored against the simulator's visible mask, in rows by its true occlusion."""
     from rich.console import Console
 
     from benchmarks.accuracy import CONDITIONS, bench_accuracy, check_targets
+
+    if clutter:
+        objs = [o.strip() for o in objects.split(",")] if objects else None
+        _bench_clutter(seed, seeds, objs, grid or "ten", as_json)
+        return
+    grid = grid or "five"
 
     conds = [c.strip() for c in conditions.split(",")] if conditions else None
     for c in conds or []:
@@ -153,6 +181,42 @@ def bench_accuracy_cmd(
         typer.echo(json.dumps({**result.to_dict(), "misses": check_targets(result)}, indent=2))
         return
     print_accuracy(result, console)
+
+
+def _bench_clutter(seed: int, seeds: int, objects, grid: str, as_json: bool) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    from benchmarks.clutter import BINS, bench_clutter, bin_name, check_clutter_targets
+
+    console = Console(stderr=as_json)
+    with console.status("bench accuracy --clutter ...") as status:
+        result = bench_clutter(seed=seed, seeds=seeds, objects=objects, grid=grid,
+                               progress=status.update)  # fmt: skip
+    if as_json:
+        typer.echo(json.dumps(result.to_dict(), indent=2))
+        return
+    fig = result.figures()
+    table = Table("occlusion (simulator truth)", "instances", "IoU", title=(
+        f"bench accuracy --clutter: seeds {result.seeds}, tote, {grid} grid, "
+        f"{len(result.objects)} objects added one per round"))  # fmt: skip
+    for lo, hi in BINS:
+        row = fig[bin_name(lo, hi)]
+        iou = "n/a" if row["iou"] is None else f"{row['iou']:.3f}"
+        table.add_row(f"{lo:.0%}-{hi:.0%}", str(row["instances"]), iou)
+    table.add_section()
+    table.add_row("all", str(fig["instances"]), f"{fig['mean_iou']:.3f}")
+    console.print(table)
+    console.print(
+        f"names right: {fig['names_right']} of {fig['names_total']} instances; frames accepted "
+        f"{fig['accepted']:.0%}; hidden (< 100 px) instances {fig['hidden_instances']}; collect "
+        f"{result.seconds['collect']} s, label and score {result.seconds['label_and_score']} s"
+    )
+    misses = check_clutter_targets(result)
+    for m in misses:
+        console.print(f"[red]missed:[/] {m}")
+    if not misses:
+        console.print("[green]all clutter targets met[/]")
 
 
 def print_accuracy(result, console) -> None:
@@ -209,11 +273,22 @@ def print_accuracy(result, console) -> None:
 def bench_speed_cmd(
     frames: Annotated[int, typer.Option(help="Object frames to label.")] = 60,
     reference_frames: Annotated[
-        int, typer.Option("--reference-frames", help="Frames for the reference method.")
+        int,
+        typer.Option(
+            "--reference-frames", help="Frames of each session also run through the reference."
+        ),
     ] = 12,
+    moved_frames: Annotated[
+        int | None,
+        typer.Option(
+            "--moved-frames",
+            help="Frames of the background-moved session (default half of --frames; 0: none).",
+        ),
+    ] = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print JSON.")] = False,
 ) -> None:
-    """Labeler frames/s per core at 640x480 per stage and whole, beside the reference method."""
+    """Labeler frames/s per core at 640x480 per stage, whole and end to end (with the
+    write), on nominal and background-moved frames, beside the reference on the same frames."""
     from rich.console import Console
     from rich.table import Table
 
@@ -221,7 +296,7 @@ def bench_speed_cmd(
 
     console = Console(stderr=as_json)
     with console.status("bench speed: collecting a session, then labeling on one core ..."):
-        r = bench_speed(frames=frames, reference_frames=reference_frames)
+        r = bench_speed(frames=frames, reference_frames=reference_frames, moved_frames=moved_frames)
     if as_json:
         typer.echo(json.dumps(r, indent=2))
         return
@@ -256,9 +331,14 @@ def bench_speed_cmd(
     table.add_row("[bold]speed-up over the reference[/]", "", f"[bold]{r['ratio']:.1f}x[/]")
     table.add_section()
     table.add_row(
-        "write label files (PNG + JSON, fsync)",
+        "write label files (PNG + JSON, durable per batch of 8)",
         f"{r['write_ms']:.1f}",
         f"{1000 / r['write_ms']:.0f}",
+    )
+    table.add_row(
+        "[bold]end to end (read + label_frame + write)[/]",
+        f"{r['end_to_end_ms']:.1f}",
+        f"[bold]{r['end_to_end_fps']:.1f}[/]",
     )
     table.add_row("background frame read (once per view)", f"{r['background_read_ms']:.1f}", "")
     if r.get("consensus_round_ms") is not None:
@@ -270,6 +350,18 @@ def bench_speed_cmd(
             "",
         )
     console.print(table)
+    rows = Table(
+        "condition", "frames", "ICP", "whole fps", "(CPU ms)", "end-to-end fps", "(CPU ms)",
+        "reference ms", "ratio (same frames)", title="per condition (median per frame)",
+    )  # fmt: skip
+    for name, x in r["rows"].items():
+        rows.add_row(
+            name, str(x["frames"]), str(x["icp_frames"]), f"{x['whole_fps']:.1f}",
+            f"{x['whole_cpu_ms']:.1f}", f"{x['end_to_end_fps']:.1f}",
+            f"{x['end_to_end_cpu_ms']:.1f}",
+            f"{x['reference_ms']:.0f} ({x['reference_frames']})", f"{x['ratio']:.1f}x",
+        )  # fmt: skip
+    console.print(rows)
     if r.get("consensus_share") is not None:
         console.print(
             f"round consensus: {r['consensus_share']:.0%} of a round's labeling time by the "

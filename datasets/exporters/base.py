@@ -35,7 +35,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from datasets.atomic import atomic_write_json, decode_png
+from datasets.atomic import atomic_write_json, decode_png, make_durable
 from datasets.errors import SessionError
 from datasets.labels import LabeledFrame, open_run
 from datasets.session import Session, iter_sessions, view_dir
@@ -305,14 +305,15 @@ class Sample:
             self.mask_path = s.path / lf.capture.files["gt_mask"]
         self.objects = []
         for o in sorted(self._mask_objects(), key=lambda o: int(o["value"])):
-            self.objects.append(
-                {
-                    "value": int(o["value"]),
-                    "id": objects.id(str(o["name"])),
-                    "name": str(o["name"]),
-                    "pixels": int(o.get("pixels", -1)),
-                }
-            )
+            rec = {
+                "value": int(o["value"]),
+                "id": objects.id(str(o["name"])),
+                "name": str(o["name"]),
+                "pixels": int(o.get("pixels", -1)),
+            }
+            if o.get("placed_pixels"):  # clutter labels: its pixels in the round it was added
+                rec["placed_pixels"] = int(o["placed_pixels"])
+            self.objects.append(rec)
         self._cache: dict[str, Any] = {}
 
     def _mask_objects(self) -> list[dict[str, Any]]:
@@ -366,6 +367,16 @@ class Sample:
         check_png(data, self.mask_path, self.width, self.height, 8, 0)
         self._verify("gt_mask", data)
         return data
+
+    def full_masks(self) -> dict[int, np.ndarray]:
+        """{mask value: (H, W) bool full silhouette}: the simulator's amodal masks of a
+        clutter capture, with gt labels only ({} otherwise: auto labels know no amodal mask)."""
+        if self.labels != "gt":
+            return {}
+        try:
+            return self.session.read_gt_full(self.lf.capture)
+        except ValueError as e:
+            raise SessionError(f"{self.session.path}/gt/{self.pass_name}: {e}") from None
 
     def confidence_png(self) -> bytes | None:
         """The labels run's confidence.png; None when it has none, and with gt labels."""
@@ -468,25 +479,17 @@ def tmp_name(path: Path) -> Path:
     return path.with_name(f".{path.name}.tmp-{os.getpid()}")
 
 
-def fsync_path(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
 def publish(tmp: Path, final: Path) -> None:
-    """Rename a finished temporary shard (file or folder) to its final name, durably."""
+    """Rename a finished temporary shard (file or folder) to its final name, durably: its
+    files made durable first (one filesystem sync for a whole shard folder where Linux has
+    syncfs, rather than an fsync per image), then the rename."""
+    paths = [tmp]
     if tmp.is_dir():
         for d, _, files in os.walk(tmp):
-            for f in files:
-                fsync_path(Path(d) / f)
-            fsync_path(Path(d))
-    else:
-        fsync_path(tmp)
+            paths += [Path(d) / f for f in files] + [Path(d)]
+    make_durable(tmp.parent, paths)
     os.replace(tmp, final)
-    fsync_path(final.parent)
+    make_durable(final.parent, [final.parent])
 
 
 def discard(tmp: Path | None) -> None:
