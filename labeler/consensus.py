@@ -523,6 +523,9 @@ def round_consensus(
     rays = _rays(K)
     obj_world = _object_points(views, K, rays)
     region = _region(obj_world, views, K, T_box_world, lo, hi, cfg)
+    accepted = sum(v.accepted for v in views)
+    if accepted < cfg.min_accepted_share * len(views):
+        region = None  # a round most of whose views failed: no consensus to trust
     mask_px = sum(int(np.count_nonzero(v.mask[::4, ::4])) for v in views)
     depth_share = len(obj_world) / mask_px if mask_px else 0.0
     # an object the sensor sees (most mask pixels with depth): its pixels without depth
@@ -594,6 +597,7 @@ def round_consensus(
         masks_out.append(new)
     round_stats = {
         "views": len(views),
+        "accepted_views": accepted,
         "voxel_m": voxel,
         "grid": list(grid_shape),
         "occupied_voxels": occ_n,
