@@ -51,6 +51,7 @@ from robot_io.errors import ConnectionLostError, FrameTimeoutError, RobotIOError
 from robot_io.types import Intrinsics, RGBDFrame
 
 _POLL_MS = 100  # playback: how long one wait lasts before checking whether the file ended
+_DRAIN_MS = 1000  # playback: after the file ended, how long the last framesets may still take
 
 
 @dataclass
@@ -423,6 +424,11 @@ class RealSenseCamera(Camera):
             if ok:
                 return fs
             if self._playback.current_status() == rs.playback_status.stopped:
+                # the player stops once it has read the file, which can be before the syncer
+                # has handed over the last framesets (a busy machine): drain them first
+                ok, fs = self._pipeline.try_wait_for_frames(_DRAIN_MS)
+                if ok:
+                    return fs
                 self._ended = True
                 raise RobotIOError(
                     f"no more frames: end of recording {c.file} after {self.frames_read} frameset(s)"
