@@ -155,7 +155,7 @@ def _measure_session(
         label = label_frame(frame, backgrounds[c.view], model, cfg)
         t2, c2 = time.perf_counter(), time.process_time()
         prov = {"config_hash": config_hash(cfg), "inputs": input_hashes(s, c, bgs)}
-        write_label(s, c, label, out, prov, group)
+        write_label(s, c, label, out, prov, group=group)
         t3, c3 = time.perf_counter(), time.process_time()
         r = {
             "read": (t1 - t0) * 1000,

@@ -339,7 +339,13 @@ def label_clutter_round(
             v.record["disturbed"] = True
         provenance = {"labeler_version": LABELER_VERSION, "config_hash": digest, "inputs": v.inputs}
         write_label(
-            session, v.capture, label, run_dir, provenance, v.objects, {"clutter": v.record}
+            session,
+            v.capture,
+            label,
+            run_dir,
+            provenance,
+            objects=v.objects,
+            extra={"clutter": v.record},
         )
         if on_label is not None:
             on_label(v.capture, v.frame, label)

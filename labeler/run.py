@@ -180,6 +180,7 @@ def write_label(
     label: Label,
     run_dir: Path,
     provenance: dict[str, Any],
+    *,
     objects: list[dict[str, Any]] | None = None,
     extra: dict[str, Any] | None = None,
     group: DurableGroup | None = None,
@@ -277,7 +278,7 @@ def label_capture(
         "inputs": input_hashes(session, capture, backgrounds),
     }
     clock.append((time.perf_counter(), time.process_time()))
-    write_label(session, capture, label, run_dir, provenance, group)
+    write_label(session, capture, label, run_dir, provenance, group=group)
     clock.append((time.perf_counter(), time.process_time()))
     for name, a, b in zip(("read", "label", "write"), clock, clock[1:], strict=False):
         result.stages[name] = [b[0] - a[0], b[1] - a[1]]
