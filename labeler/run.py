@@ -196,6 +196,7 @@ def write_label(
     label: Label,
     run_dir: Path,
     provenance: dict[str, Any],
+    *,
     objects: list[dict[str, Any]] | None = None,
     extra: dict[str, Any] | None = None,
     group: DurableGroup | None = None,
