@@ -277,7 +277,12 @@ def write_png(path: Path, image: np.ndarray) -> str:
 
 
 # (PNG color type, bit depth) that imagecodecs decodes to what each `expect` wants
-_FAST_PNG = {"color": {(2, 8), (6, 8)}, "depth": {(0, 16)}, "mask": {(0, 8)}}
+_FAST_PNG = {
+    "color": {(2, 8), (6, 8)},
+    "depth": {(0, 16)},
+    "mask": {(0, 8)},
+    "confidence": {(0, 8)},
+}
 
 
 def _decode_fast(data: bytes, expect: str) -> np.ndarray | None:
@@ -289,7 +294,7 @@ def _decode_fast(data: bytes, expect: str) -> np.ndarray | None:
     color and ~90 % for 16-bit depth, for the same pixels (tests/datasets/test_png_codec.py)."""
     if len(data) < 45 or data[12:16] != b"IHDR" or data[-8:-4] != b"IEND":
         return None
-    if (data[25], data[24]) not in _FAST_PNG[expect]:
+    if (data[25], data[24]) not in _FAST_PNG.get(expect, ()):
         return None
     try:
         import imagecodecs
@@ -305,7 +310,7 @@ def _decode_fast(data: bytes, expect: str) -> np.ndarray | None:
 
 
 def decode_png(data: bytes, source: Path | str, expect: str) -> np.ndarray:
-    """Decode PNG bytes; `expect` is "color" (uint8 RGB), "depth" (uint16) or "mask" (uint8)."""
+    """Decode PNG bytes; `expect` is "color" (uint8 RGB), "depth" (uint16) or "mask" / "confidence" (uint8)."""
     arr = _decode_fast(data, expect)
     if arr is not None:
         return arr
