@@ -221,24 +221,15 @@ def replicate_rounds(session_path: Path, rounds: int) -> None:
 class _CachedSample:
     """A Sample whose reads are served from memory: what a writer costs by itself."""
 
+    READS = ("color_png", "depth_png", "mask_png", "confidence_png", "color", "depth_units",
+             "mask", "confidence", "meta", "round_objects", "full_masks")  # fmt: skip
+
     def __init__(self, sample: Any):
         self.__dict__.update(sample.__dict__)
-        self._data = {
-            "color_png": sample.color_png(),
-            "depth_png": sample.depth_png(),
-            "mask_png": sample.mask_png(),
-            "confidence_png": sample.confidence_png(),
-            "color": sample.color(),
-            "depth_units": sample.depth_units(),
-            "mask": sample.mask(),
-            "confidence": sample.confidence(),
-            "meta": sample.meta(),
-            "round_objects": sample.round_objects(),
-        }
+        self._data = {name: getattr(sample, name)() for name in self.READS}
 
     def __getattribute__(self, name: str) -> Any:
-        if name in ("color_png", "depth_png", "mask_png", "confidence_png", "color", "depth_units", "mask",
-                    "confidence", "meta", "round_objects"):  # fmt: skip
+        if name in _CachedSample.READS:
             data = object.__getattribute__(self, "_data")
             return lambda: data[name]
         return object.__getattribute__(self, name)
