@@ -576,7 +576,10 @@ def bench_calibration_cmd(
         "hand_eye.r_err_deg": ("hand-eye rotation (deg)", "{:.3f}"),
         "workcell.t_err_mm": ("workcell translation (mm)", "{:.2f}"),
         "workcell.r_err_deg": ("workcell rotation (deg)", "{:.3f}"),
-        "session.fused_iou_diff": ("fused IoU: |calibrated - truth|", "{:.4f}"),
+        "session.accepted_iou_diff": (
+            "fused IoU of the frames both accept: |calibrated - truth|",
+            "{:.4f}",
+        ),
     }
     for key, (name, fmt) in shown.items():
         t = r["targets"].get(key)
@@ -597,6 +600,8 @@ def bench_calibration_cmd(
         console.print(f"fused IoU over {s['frames']} frames: truth {s['fused_iou_truth']:.4f}, "
                       f"calibrated {s['fused_iou_calibrated']:.4f}, uncalibrated (nominal "
                       f"values) {s['fused_iou_nominal']:.4f}")  # fmt: skip
+        console.print(f"fused IoU over the {s['accepted_frames']} frames both accept: truth "
+                      f"{s['accepted_iou_truth']:.4f}, calibrated {s['accepted_iou_calibrated']:.4f}")  # fmt: skip
     for name, sp in r["spread"].items():
         console.print(f"background spread ({name} files): max {sp['max_mm']:.2f} mm, implied "
                       f"mount offset {sp['mount_offset_mm']:.2f} mm"

@@ -19,6 +19,7 @@ def test_calibrated_rig_meets_every_target(tmp_path):
     assert r["stations"] >= 12
     assert set(r["hand_eye"]["methods"]) == {"tsai", "park", "horaud", "andreff", "daniilidis"}
     assert r["session"]["frames"] >= 40
+    assert r["session"]["accepted_frames"] >= 30  # the paired figure compares enough frames
     assert r["spread"]["truth"]["warnings"] == [] and r["spread"]["calibrated"]["warnings"] == []
 
 
