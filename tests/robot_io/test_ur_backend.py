@@ -117,7 +117,9 @@ def test_connect_movel_movej_read_back(sim, arm):
     np.testing.assert_allclose(arm.joints(), HOME, atol=1e-12)
 
     target = _offset(T0, [0.06, -0.04, -0.10], [0.0, 0.0, 0.25])
-    seconds = arm.move_to(target)
+    arm.move_to(target)
+    after = sim.state()  # move_to returned after the motion, not before: nothing moves
+    assert not after["moving"], after["motion_fraction"]
     T = arm.tool_pose()
     assert translation_distance(T, target) < 1e-6
     assert rotation_angle(T, target) < 1e-6
@@ -128,7 +130,6 @@ def test_connect_movel_movej_read_back(sim, arm):
     ran = sim.state()["last_motion"]
     assert ran["kind"] == "moveL" and ran["length"] == pytest.approx(d, rel=1e-9)
     assert ran["duration"] == pytest.approx(expected, rel=1e-9)
-    assert seconds >= ran["duration"]  # move_to returned after the motion, not before
     moves = [c for c in sim.commands() if c["name"] == "moveL"]
     assert len(moves) == 1 and moves[0]["doubles"][6:8] == [0.25, 0.5]
     assert moves[0]["int1"] == 1  # sent asynchronously, watched by URArm
@@ -136,13 +137,14 @@ def test_connect_movel_movej_read_back(sim, arm):
     q = arm.joints()
     q[0] += 0.3
     q[5] -= 0.4
-    seconds = arm.move_joints(q)
+    arm.move_joints(q)
+    after = sim.state()
+    assert not after["moving"], after["motion_fraction"]
     np.testing.assert_allclose(arm.joints(), q, atol=1e-9)
     assert translation_distance(arm.tool_pose(), KIN.fk(q)) < 1e-9
     ran = sim.state()["last_motion"]
     assert ran["kind"] == "moveJ" and ran["length"] == pytest.approx(0.4, rel=1e-9)
     assert ran["duration"] == pytest.approx(trapezoid_time(0.4, 1.0, 1.0) * TIME_SCALE)
-    assert seconds >= ran["duration"]
     assert _motion_names(sim) == ["moveL", "moveJ"]
 
 
