@@ -18,6 +18,7 @@ import cv2
 import numpy as np
 from typer.testing import CliRunner
 
+from benchmarks.accuracy import iou_f
 from datasets.atomic import depth_to_png16
 from datasets.importers.images import import_images
 from datasets.labels import open_run
@@ -112,7 +113,7 @@ def test_simulated_pair_without_poses_labels_like_the_truth(sim_session, tmp_pat
         if gt.sum() < 100:  # hidden behind the bin's lip from this view
             continue
         mask = lf.mask() > 0
-        ious.append((mask & gt).sum() / (mask | gt).sum())
+        ious.append(iou_f(mask, gt)[0])
     assert len(ious) >= 8
     assert np.mean(ious) >= 0.93, np.round(ious, 3)
     assert summary.accepted >= 0.7 * len(summary.results)
@@ -139,7 +140,7 @@ def test_posed_session_without_a_workcell_pose_labels_in_world_frame(sim_session
         if gt.sum() < 100:
             continue
         mask = lf.mask() > 0
-        ious.append((mask & gt).sum() / (mask | gt).sum())
+        ious.append(iou_f(mask, gt)[0])
     assert len(ious) >= 8
     assert np.mean(ious) >= 0.93, np.round(ious, 3)
     assert summary.accepted >= 0.7 * len(summary.results)

@@ -9,6 +9,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from benchmarks.accuracy import iou_f
 from collector.runner import collect_sim_session
 from datasets.session import Session
 from labeler.background import load_background_model
@@ -39,7 +40,7 @@ def test_no_depth_objects_in_a_displaced_workcell(tmp_path):
         assert label.stats["pipeline2d"]["compensated_motion"], (c.key, label.reason)
         filled += label.stats["pipeline2d"]["filled_from_model_px"]
         mask = np.zeros_like(gt) if label.mask is None else label.mask > 0
-        ious.append((mask & gt).sum() / (mask | gt).sum())
+        ious.append(iou_f(mask, gt)[0])
     assert len(ious) >= 12 and filled > 0
     # without the model's colours in the uncovered strip: mean 0.81, two views 0.0
     assert np.mean(ious) >= 0.93 and min(ious) >= 0.7, np.round(ious, 3)
