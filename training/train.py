@@ -264,14 +264,7 @@ def train(
     _device(config)  # a missing CUDA device fails before the shards are read
     exports = open_exports([Path(s) for s in shards])
     classes = class_names(exports, config.binary)
-    frames = load_frames(
-        exports,
-        config.split,
-        (config.width, config.height),
-        config.binary,
-        workers,
-        getattr(progress, "loading", None),
-    )
+    frames = _load(exports, config, workers, progress)
     return fit(frames, classes, exports, Path(out), config, progress)
 
 
@@ -316,14 +309,7 @@ def resume(
     ckpt = load_checkpoint(out) if (out / CHECKPOINT).is_file() or record["epochs_done"] else None
     if ckpt is not None and int(ckpt["epoch"]) + 1 >= config.epochs:
         raise TrainingError(f"{out}: all {config.epochs} epochs are done; nothing to resume")
-    frames = load_frames(
-        exports,
-        config.split,
-        (config.width, config.height),
-        config.binary,
-        workers,
-        getattr(progress, "loading", None),
-    )
+    frames = _load(exports, config, workers, progress)
     if len(frames) != record["frames"]["available"]:
         raise TrainingError(
             f"{out / 'model.json'}: trained on {record['frames']['available']} frames, the shards hold {len(frames)}"
@@ -336,4 +322,12 @@ def resume(
         config,
         progress,
         {"record": record, "checkpoint": ckpt},
+    )
+
+
+def _load(exports: Any, config: TrainConfig, workers: int, progress: Any) -> Any:
+    """The exports' frames at the config's split, input size and classes."""
+    loading = getattr(progress, "loading", None)
+    return load_frames(
+        exports, config.split, (config.width, config.height), config.binary, workers, loading
     )
