@@ -40,6 +40,7 @@ the box (2, 3) min/max corners in the box frame (T_world_box: the workcell's pos
 from __future__ import annotations
 
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from functools import lru_cache
 from typing import Any
@@ -311,9 +312,29 @@ def _surface_vote(
     sb = v.weight * (~own).astype(np.float32)
     if len(d) == 0:
         return own
-    pc = rays[crop][where] * d[:, None]
+    pw = _to_world(rays[crop][where] * d[:, None], v)
+    for u, seen, _k, zs, dj, mj, tol in _neighbour_samples(views, i, pw, K, cfg):
+        visible = (dj <= 0) | (np.abs(zs - dj) < tol)
+        past = (dj > 0) & (dj >= zs + tol)  # u sees beyond the point: free space for u
+        so[seen] += u.weight * (mj & visible) + cfg.see_through_weight * u.weight * (mj & past)
+        sb[seen] += u.weight * (~mj & (visible | past))
+    total = np.maximum(so + sb, 1e-6)
+    # decisive votes only: the view's own mask stays where the others are split
+    return np.where(own, sb < cfg.decisive * total, so >= cfg.decisive * total)
+
+
+def _to_world(points: np.ndarray, v: ConsensusView) -> np.ndarray:
+    """(n, 3) float32 camera-frame points of view v in the world frame."""
     T = v.T_world_camera
-    pw = pc @ T[:3, :3].T.astype(np.float32) + T[:3, 3].astype(np.float32)
+    return points @ T[:3, :3].T.astype(np.float32) + T[:3, 3].astype(np.float32)
+
+
+def _neighbour_samples(
+    views: list[ConsensusView], i: int, pw: np.ndarray, K: Intrinsics, cfg: ConsensusConfig
+) -> Iterator[tuple[ConsensusView, np.ndarray, ...]]:
+    """For each neighbouring view u of view i that sees some of the (n, 3) world points pw:
+    u, seen ((n,) bool), and for the seen points u's pixel indices, their depths in u,
+    u's measured depth and mask there, and the depth tolerance."""
     for j in _neighbours(views, i, cfg.neighbours):
         u = views[j]
         idx, _, z = _project(pw, invert(u.T_world_camera), K)
@@ -322,16 +343,7 @@ def _surface_vote(
             continue
         k = idx[seen]
         zs = z[seen]
-        dj = u.depth.ravel()[k]
-        mj = u.mask.ravel()[k]
-        tol = _tolerance(zs, 0.0, cfg)
-        visible = (dj <= 0) | (np.abs(zs - dj) < tol)
-        past = (dj > 0) & (dj >= zs + tol)  # u sees beyond the point: free space for u
-        so[seen] += u.weight * (mj & visible) + cfg.see_through_weight * u.weight * (mj & past)
-        sb[seen] += u.weight * (~mj & (visible | past))
-    total = np.maximum(so + sb, 1e-6)
-    # decisive votes only: the view's own mask stays where the others are split
-    return np.where(own, sb < cfg.decisive * total, so >= cfg.decisive * total)
+        yield u, seen, k, zs, u.depth.ravel()[k], u.mask.ravel()[k], _tolerance(zs, 0.0, cfg)
 
 
 def _ray_vote(
@@ -363,21 +375,10 @@ def _ray_vote(
         return own
     r = rays[crop][where]  # (n, 3), z = 1
     pts = (r[:, None, :] * zs_[None, :, None]).reshape(-1, 3)  # (n * S, 3) camera frame
-    T = v.T_world_camera
-    pw = pts @ T[:3, :3].T.astype(np.float32) + T[:3, 3].astype(np.float32)
+    pw = _to_world(pts, v)
     so = np.zeros(len(pw), np.float32)
     sb = np.zeros(len(pw), np.float32)
-    for j in _neighbours(views, i, cfg.neighbours):
-        u = views[j]
-        idx, _, z = _project(pw, invert(u.T_world_camera), K)
-        seen = idx >= 0
-        if not seen.any():
-            continue
-        k = idx[seen]
-        zj = z[seen]
-        dj = u.depth.ravel()[k]
-        mj = u.mask.ravel()[k]
-        tol = _tolerance(zj, 0.0, cfg)
+    for u, seen, k, zj, dj, mj, tol in _neighbour_samples(views, i, pw, K, cfg):
         has = dj > 0
         before = has & (zj < dj - tol)
         behind = has & (zj > dj + tol)
