@@ -22,6 +22,7 @@ by a consensus that was cut off is not current (see label_is_current).
 from __future__ import annotations
 
 import json
+import re
 import time
 from collections import Counter
 from collections.abc import Callable
@@ -55,9 +56,19 @@ def default_run_name() -> str:
     return time.strftime("run-%Y%m%d-%H%M%S")
 
 
+_RUN_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
+
+
+def check_run_name(run: str) -> None:
+    """LabelError unless `run` is a plain folder name (label and relabel share this rule)."""
+    if not run or not _RUN_NAME.match(run):
+        raise LabelError(
+            f"expected a run name like 'run-1' (letters, digits, '.', '_' or '-'), got {run!r}"
+        )
+
+
 def run_dir_of(session: Session, run: str) -> Path:
-    if not run or "/" in run or run.startswith("."):
-        raise LabelError(f"expected a plain run name like 'run-1', got {run!r}")
+    check_run_name(run)
     return session.labels_root() / run
 
 

@@ -4,7 +4,6 @@ executor, resubmit what a dead worker lost, count the outcomes into a Summary.""
 from __future__ import annotations
 
 import queue
-import re
 import time
 from collections import Counter
 from collections.abc import Callable
@@ -34,21 +33,14 @@ from labeler.batch.tasks import (
 from labeler.batch.worker_env import local_cpus, thread_env
 from labeler.config import LABELER_VERSION, LabelerConfig, config_hash, load_config
 from labeler.errors import LabelError
+from labeler.run import check_run_name
 
 DEFAULT_BATCH = 8  # frames per task: ~1 s of work, small enough to balance the tail
-_RUN_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
 
 
 def default_run_name(config: LabelerConfig) -> str:
     """Deterministic, so that the same command resumes the same run: version + config hash."""
     return f"relabel-{LABELER_VERSION}-{config_hash(config)[:8]}"
-
-
-def _check_run_name(run: str) -> None:
-    if not _RUN_NAME.match(run):
-        raise LabelError(
-            f"expected a run name of letters, digits, '.', '_' or '-' (a folder name), got {run!r}"
-        )
 
 
 def _resolve_config(config: LabelerConfig | Path | str | None) -> LabelerConfig:
@@ -110,7 +102,7 @@ def relabel(
     cfg = _resolve_config(config)
     chash = config_hash(cfg)
     run = run or default_run_name(cfg)
-    _check_run_name(run)
+    check_run_name(run)
     progress = progress or NoProgress()
     counts = Counts()
     bad: list[dict[str, Any]] = []

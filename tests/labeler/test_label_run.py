@@ -14,7 +14,7 @@ from datasets.session import Session
 from labeler.background import load_background_model
 from labeler.config import LabelerConfig, config_hash, load_config
 from labeler.errors import LabelError
-from labeler.run import label_capture, label_session, start_run
+from labeler.run import check_run_name, label_capture, label_session, start_run
 from labeler.session_backgrounds import SessionBackgrounds
 
 
@@ -72,6 +72,13 @@ def test_a_run_is_never_overwritten(sim_session):
     assert result.exit_code == 1 and "never overwritten" in " ".join(result.output.split())
     # a second run goes beside the first; captures are untouched
     label_session(sim_session, run="r2")
+    assert sorted(p.name for p in (sim_session / "labels").iterdir()) == ["r1", "r2"]
+    # label and relabel share one rule for run names: a folder name, nothing outside labels/
+    for bad in ("../x", ".hidden", "a b"):
+        with pytest.raises(LabelError, match="run name"):
+            label_session(sim_session, run=bad)
+    with pytest.raises(LabelError, match="run name"):
+        check_run_name("")
     assert sorted(p.name for p in (sim_session / "labels").iterdir()) == ["r1", "r2"]
 
 
