@@ -29,7 +29,7 @@ from typing import Any
 from datasets.config_file import read_toml
 from labeler.errors import LabelError
 
-LABELER_VERSION = "0.1.0"
+LABELER_VERSION = "0.2.0"  # the method: bumped when labels of the same inputs and config change
 
 
 @dataclass

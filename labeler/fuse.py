@@ -9,7 +9,9 @@
   through them, so 3D sees the background behind). A brightness-only change there is
   shading (a changed light) and is ignored.
 - Where depth is missing, 2D decides (including brightness and vanished depth); where 2D is
-  silent, the 3D vote of the valid pixels around the hole fills it (holes along edges).
+  silent, the 3D vote of the valid pixels around the hole that 2D does not see fills it
+  (holes along edges of an object 2D cannot tell from the background; where 2D sees the
+  object, its edge is 2D's to place).
 - If the background moved and 2D could not be compensated for it, 2D only fills holes next
   to 3D foreground.
 - Keep the components that belong to the placed object: inside the projected workcell
@@ -110,6 +112,10 @@ def compose(
             outside = r3.outside if r2.behind is None else r3.outside & ~r2.behind
             two_d_valid &= ~outside
         two_d_missing = r2.score > t2
+        # ... of the surrounding points that 2D does not see: where 2D sees the object next
+        # to a hole, the edge is 2D's to place (the vote of the points inside would grow the
+        # mask by a pixel into the dropout band along the edge and the projector's shadow)
+        hole_fill = densify(pos3 & ~two_d_missing, valid, 5)
     raw = np.where(valid, pos3 | two_d_valid, two_d_missing | hole_fill)
     if roi is not None:
         raw &= roi
