@@ -83,6 +83,8 @@ class FrameScore:
     ms: float
     accepted_consensus: bool = False  # accepted after the round consensus
     consensus_ms: float = 0.0  # the round consensus' wall time, shared out over its views
+    factors: dict[str, float] = field(default_factory=dict)  # the per-view quality factors
+    agreement: float | None = None  # IoU of the per-view mask with the round's consensus
 
     def to_dict(self) -> dict[str, Any]:
         return dict(self.__dict__)
@@ -244,6 +246,7 @@ def score_session(path: Path, condition: str, seed: int, config: LabelerConfig) 
                 label.quality,
                 label.reason,
                 ms,
+                factors=dict((label.stats.get("quality") or {}).get("factors") or {}),
             )  # fmt: skip
         )
         view = ConsensusView(
@@ -261,6 +264,7 @@ def score_session(path: Path, condition: str, seed: int, config: LabelerConfig) 
         for (score, _, gt, _), mask, st in zip(members, result.masks, result.stats, strict=True):
             score.iou["consensus"], score.f["consensus"] = iou_f(mask, gt)
             score.consensus_ms = result.round_stats["ms"] / len(members)
+            score.agreement = st["agreement"]
             _, score.accepted_consensus, _, _ = consensus_quality(
                 score.quality, score.accepted, score.reason, st["agreement"], config
             )
@@ -337,5 +341,21 @@ def check_targets(result: AccuracyResult) -> list[str]:
     if q["good_rejected"] is not None and q["good_rejected"] > 0.1:
         misses.append(
             f"quality score rejects {q['good_rejected']:.0%} of frames with IoU >= 0.9 (need <= 10%)"
+        )
+    c = q["consensus"]
+    if c["bad_rejected"] is not None and c["bad_rejected"] < 0.8:
+        misses.append(
+            f"after the consensus, {c['bad_rejected']:.0%} of frames with IoU < 0.8 rejected "
+            "(need >= 80%)"
+        )
+    if c["good_rejected"] is not None and c["good_rejected"] > 0.1:
+        misses.append(
+            f"after the consensus, {c['good_rejected']:.0%} of frames with IoU >= 0.9 rejected "
+            "(need <= 10%)"
+        )
+    if c["accepted_share"] is not None and c["accepted_share"] <= c["accepted_share_per_view"]:
+        misses.append(
+            f"the consensus accepts {c['accepted_share']:.1%} of frames, not more than the "
+            f"per-view labels' {c['accepted_share_per_view']:.1%}"
         )
     return misses

@@ -214,8 +214,13 @@ class ConsensusConfig:
     max_hull_share: float = 0.2
     # the view's quality is multiplied by a ramp of its agreement with the consensus (IoU of
     # its per-view mask with the consensus object as it sees it): 0 at the floor, 1 at full
-    agreement_floor: float = 0.2
-    agreement_full: float = 0.45
+    agreement_floor: float = 0.5
+    agreement_full: float = 0.85
+    # ... and a view its own score rejected for weak evidence (quality at least
+    # confirm_min_quality) that agrees with the consensus at confirm_agreement or more is
+    # confirmed by the round: its quality becomes that agreement
+    confirm_agreement: float = 0.9
+    confirm_min_quality: float = 0.3
     rejected_weight: float = 0.3  # vote weight of a view its quality rejected (accepted: 1)
 
 

@@ -25,6 +25,9 @@ from labeler.config import QualityConfig
 from labeler.pipeline2d import Result2D
 from labeler.pipeline3d import Result3D
 
+# the start of every reason this score gives (the other reasons name the input or the step)
+LOW_QUALITY = "low quality"
+
 
 def _ramp(x: float, lo: float, hi: float) -> float:
     """0 at or below lo, 1 at or above hi, linear between."""
@@ -104,6 +107,6 @@ def score_frame(
             "boundary": "the mask boundary is uncertain",
             "stability": "the mask changes a lot with the thresholds (weak evidence)",
         }
-        reason = f"low quality {q:.2f} < {cfg.min_quality}: {explain.get(worst, worst)}"
+        reason = f"{LOW_QUALITY} {q:.2f} < {cfg.min_quality}: {explain.get(worst, worst)}"
     factors_r = {k: round(v, 3) for k, v in factors.items()}
     return q, reason, {"factors": factors_r, "pixels": n, "components": components}

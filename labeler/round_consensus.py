@@ -29,6 +29,7 @@ from datasets.session import Capture, Session
 from labeler.config import LabelerConfig, canonical_json, config_hash
 from labeler.consensus import ConsensusView, round_consensus
 from labeler.errors import LabelError
+from labeler.quality import LOW_QUALITY
 from labeler.session_backgrounds import SessionBackgrounds
 
 MARKER = "consensus.json"
@@ -85,17 +86,27 @@ def consensus_quality(
 ) -> tuple[float, bool, str | None, float]:
     """(quality, accepted, reason, factor) of a view after its round's consensus: the
     per-view quality times a ramp of the view's agreement with the consensus; an accepted
-    view that falls below min_quality is rejected with that reason. A rejected view stays
-    rejected (its corrected mask is not trusted more than its own evidence)."""
+    view that falls below min_quality is rejected with that reason. A view the quality
+    score rejected for weak evidence (not bad input, not an empty mask: quality at least
+    confirm_min_quality) whose mask the round's consensus confirms (agreement at least
+    confirm_agreement) is accepted with that agreement as its quality: the other views saw
+    the same object there. Any other rejected view stays rejected."""
     c = config.consensus
     factor = _ramp(agreement, c.agreement_floor, c.agreement_full)
     q = round(float(quality) * factor, 4)
+    if (
+        not accepted
+        and (reason or "").startswith(LOW_QUALITY)
+        and quality >= c.confirm_min_quality
+        and agreement >= c.confirm_agreement
+    ):
+        return max(q, round(float(agreement), 4)), True, None, factor
     if accepted and q < config.quality.min_quality:
         return (
             q,
             False,
             (
-                f"low quality {q:.2f} < {config.quality.min_quality}: the round's other views "
+                f"{LOW_QUALITY} {q:.2f} < {config.quality.min_quality}: the round's other views "
                 f"disagree with this view's mask (agreement {agreement:.2f})"
             ),
             factor,
@@ -173,6 +184,7 @@ def finish_round(
                 st["agreement"], config,
             )  # fmt: skip
             st["quality_factor"] = round(factor, 3)
+            st["confirmed"] = acc and not rec.get("accepted")  # accepted by the round
             if st["added"] or st["removed"]:
                 write_png(folder / "mask.png", new.astype(np.uint8))
                 for obj in rec.get("objects", []):

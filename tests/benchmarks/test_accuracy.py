@@ -1,12 +1,11 @@
 """A reduced accuracy benchmark that fails below bounds close to issue 3's targets.
 
 One seed, the original conditions (the ones issue 3 set targets for), one or two objects per
-category, five views: about 200 frames (a few minutes on one core), 16 of them bad labels
-(fused IoU < 0.8) that the quality score must reject. The full benchmark
+category, five views: about 200 frames (a few minutes on one core). The full benchmark
 (`robolabel bench accuracy`) has two seeds and every object; the bounds here sit a little
 below its targets because a smaller sample is noisier. The real-sensor conditions of issue
-10 have their own reduced run with issue 10's targets, expected to fail until the labeler
-meets them (strict: it fails once they pass, so the mark gets removed).
+10 have their own reduced run with issue 10's targets; it holds the rejection check too,
+because those conditions still give bad frames (fused IoU < 0.8) to reject.
 """
 
 from __future__ import annotations

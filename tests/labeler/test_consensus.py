@@ -13,7 +13,7 @@ from labeler.background import load_background_model
 from labeler.config import LabelerConfig
 from labeler.consensus import ConsensusView, round_consensus
 from labeler.label import label_frame
-from labeler.round_consensus import MARKER
+from labeler.round_consensus import MARKER, consensus_quality
 from labeler.run import finish_rounds, label_capture, label_session, start_run
 from labeler.session_backgrounds import SessionBackgrounds
 
@@ -140,3 +140,22 @@ def test_no_consensus_keeps_the_per_view_labels(sim_session):
         rec = json.loads((s.label_dir("off", c) / "label.json").read_text())
         assert rec["consensus"]["ran"] is False and "turned off" in rec["consensus"]["why"]
     assert not any((s.labels_root() / "off").rglob(MARKER))
+
+
+def test_the_round_confirms_a_weak_view_and_rejects_one_it_contradicts():
+    cfg = LabelerConfig()
+    weak = "low quality 0.55 < 0.8: the mask changes a lot with the thresholds (weak evidence)"
+    # a view rejected for weak evidence whose mask the other views confirm is accepted
+    q, acc, why, _ = consensus_quality(0.55, False, weak, 0.95, cfg)
+    assert acc and why is None and q == 0.95
+    # ... but not on a lukewarm agreement, nor with almost no evidence of its own
+    assert not consensus_quality(0.55, False, weak, 0.85, cfg)[1]
+    assert not consensus_quality(0.1, False, weak.replace("0.55", "0.10"), 0.97, cfg)[1]
+    # a rejection that is not the quality score's (bad input, an empty mask) stays
+    for reason in ("the background frame of this viewpoint is missing", "no object found"):
+        q, acc, why, _ = consensus_quality(0.0, False, reason, 0.99, cfg)
+        assert not acc and why == reason
+    # an accepted view the round disagrees with falls below min_quality, with that reason
+    q, acc, why, factor = consensus_quality(1.0, True, None, 0.6, cfg)
+    assert not acc and q < cfg.quality.min_quality and "disagree" in why and factor < 0.8
+    assert consensus_quality(1.0, True, None, 0.9, cfg)[:3] == (1.0, True, None)
