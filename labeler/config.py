@@ -218,7 +218,7 @@ class ConsensusConfig:
     agreement_full: float = 0.85
     # ... and a view its own score rejected for weak evidence (quality at least
     # confirm_min_quality) that agrees with the consensus at confirm_agreement or more is
-    # confirmed by the round: its quality becomes that agreement
+    # confirmed by the round: accepted, its quality raised to that agreement
     confirm_agreement: float = 0.9
     confirm_min_quality: float = 0.3
     rejected_weight: float = 0.3  # vote weight of a view its quality rejected (accepted: 1)

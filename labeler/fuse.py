@@ -87,11 +87,11 @@ def compose(
     valid = r3.valid
     pos3 = (r3.evidence > t3) & valid  # no depth is no evidence, whatever the threshold
     # where depth is missing: 2D (any cue), else the 3D vote of the surrounding points
-    hole_fill = densify(pos3, valid, 5)
     if moved_uncompensated:
         near3 = cv2.dilate(r3.mask.astype(np.uint8), _disk(3)) > 0
         two_d_valid = np.zeros_like(valid)
         two_d_missing = (r2.score > t2) & near3
+        hole_fill = densify(pos3, valid, 5)
     else:
         # brightness alone at valid depth only when the light did not change (a changed
         # light moves the shading of every surface), and only where it got brighter (a

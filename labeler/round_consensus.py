@@ -89,8 +89,8 @@ def consensus_quality(
     view that falls below min_quality is rejected with that reason. A view the quality
     score rejected for weak evidence (not bad input, not an empty mask: quality at least
     confirm_min_quality) whose mask the round's consensus confirms (agreement at least
-    confirm_agreement) is accepted with that agreement as its quality: the other views saw
-    the same object there. Any other rejected view stays rejected."""
+    confirm_agreement) is accepted, its quality raised to that agreement: the other views
+    saw the same object there. Any other rejected view stays rejected."""
     c = config.consensus
     factor = _ramp(agreement, c.agreement_floor, c.agreement_full)
     q = round(float(quality) * factor, 4)
