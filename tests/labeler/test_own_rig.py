@@ -55,7 +55,8 @@ def test_arc2017_pair_labels_the_items_and_not_the_tote(tmp_path):
     assert session.workcell_pose is None and not session.camera_poses_known
     result = runner.invoke(app, ["label", str(out), "--run", "r"])
     assert result.exit_code == 0, result.output
-    assert "1 accepted" in result.output
+    # the summary line wraps at the console width, where the run path ends: read it whole
+    assert "1 accepted" in " ".join(result.output.split())
     lf = next(open_run(session, "r").frames())
     assert lf.accepted, lf.label["reason"]
     pipelines = lf.label["stats"]["pipelines"]
