@@ -68,6 +68,10 @@ class ConsensusView:
     T_world_camera: np.ndarray
     weight: float = 1.0
     accepted: bool = True
+    T_camera_world: np.ndarray = field(init=False, repr=False)  # the inverse, kept
+
+    def __post_init__(self) -> None:
+        self.T_camera_world = invert(np.asarray(self.T_world_camera, np.float64))
 
 
 @dataclass
@@ -102,26 +106,31 @@ def _grid(lo: np.ndarray, hi: np.ndarray, voxel: float) -> tuple[np.ndarray, tup
 
 
 def _project(
-    points: np.ndarray, T_camera_box: np.ndarray, K: Intrinsics
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    points: np.ndarray, T_camera_box: np.ndarray, K: Intrinsics, with_uv: bool = False
+) -> tuple[np.ndarray, np.ndarray | None, np.ndarray]:
     """Pixel index (N,) int (row-major, -1 outside the image or behind), column/row (N, 2)
-    int and depth z (N,) of (N, 3) box-frame points in one camera."""
-    R = T_camera_box[:3, :3].astype(np.float32)
-    t = T_camera_box[:3, 3].astype(np.float32)
-    pc = points @ R.T + t
-    z = pc[:, 2]
-    front = z > 0.02
-    uv = np.full((len(points), 2), -1, np.int32)
-    if front.any() and not K.distorted:
-        zf = np.where(front, z, 1.0)
-        uv[:, 0] = np.floor(K.fx * pc[:, 0] / zf + (K.cx + 0.5)).astype(np.int32)
-        uv[:, 1] = np.floor(K.fy * pc[:, 1] / zf + (K.cy + 0.5)).astype(np.int32)
-    elif front.any():
-        uv[front] = np.floor(K.project(pc[front]) + 0.5).astype(np.int32)
-    inside = (
-        front & (uv[:, 0] >= 0) & (uv[:, 0] < K.width) & (uv[:, 1] >= 0) & (uv[:, 1] < K.height)
-    )
-    idx = np.where(inside, uv[:, 1] * K.width + uv[:, 0], -1)
+    int (with_uv, else None) and camera depth z (N,) of (N, 3) box-frame points in one
+    camera. Undistorted: one 3x4 transform (OpenCV) by the pixel projection matrix."""
+    pts = np.ascontiguousarray(points, np.float32).reshape(-1, 1, 3)
+    if K.distorted:
+        pc = cv2.transform(pts, T_camera_box[:3].astype(np.float32)).reshape(-1, 3)
+        z = pc[:, 2]
+        front = z > 0.02
+        uv = np.full((len(pc), 2), -1, np.int32)
+        if front.any():
+            uv[front] = np.floor(K.project(pc[front]) + 0.5).astype(np.int32)
+        u, v = uv[:, 0], uv[:, 1]
+    else:
+        P = np.array([[K.fx, 0.0, K.cx + 0.5], [0.0, K.fy, K.cy + 0.5], [0.0, 0.0, 1.0]])
+        q = cv2.transform(pts, (P @ T_camera_box[:3]).astype(np.float32)).reshape(-1, 3)
+        z = q[:, 2]
+        front = z > 0.02
+        zf = np.where(front, z, np.float32(1.0))
+        u = np.floor(q[:, 0] / zf).astype(np.int32)
+        v = np.floor(q[:, 1] / zf).astype(np.int32)
+        uv = np.stack([u, v], axis=1) if with_uv else None
+    inside = front & (u >= 0) & (u < K.width) & (v >= 0) & (v < K.height)
+    idx = np.where(inside, v * K.width + u, -1)
     return idx, uv, z
 
 
@@ -132,6 +141,14 @@ def _tolerance(z: np.ndarray, voxel: float, cfg: ConsensusConfig) -> np.ndarray:
     return 0.87 * voxel + np.maximum(cfg.depth_tol_m, cfg.noise_k * sigma)
 
 
+def _seen(idx: np.ndarray) -> np.ndarray | slice | None:
+    """Which of the projected points a view sees (idx >= 0): None for none, a whole slice
+    for all (the usual case near the object: no gather and scatter), else (N,) bool."""
+    seen = idx >= 0
+    n = np.count_nonzero(seen)
+    return None if n == 0 else slice(None) if n == len(idx) else seen
+
+
 def _votes(
     points: np.ndarray,
     views: list[ConsensusView],
@@ -140,32 +157,27 @@ def _votes(
     T_box_world: np.ndarray,
     voxel: float,
     cfg: ConsensusConfig,
-    use_depth: bool = True,
 ) -> tuple[np.ndarray, np.ndarray]:
     """(object votes, free votes), each (N,) float32 weighted, of (N, 3) box-frame voxel
     centers (see the module docstring, step 2)."""
     pos = np.zeros(len(points), np.float32)
     free = np.zeros(len(points), np.float32)
+    T_world_box = invert(T_box_world)
     for v, m in zip(views, masks, strict=True):
-        T_camera_box = invert(v.T_world_camera) @ invert(T_box_world)
-        idx, _, z = _project(points, T_camera_box, K)
-        seen = idx >= 0
-        if not seen.any():
+        idx, _, z = _project(points, v.T_camera_world @ T_world_box, K)
+        seen = _seen(idx)
+        if seen is None:
             continue
         j = idx[seen]
         zs = z[seen]
-        mk = m.ravel()[j]
-        if not use_depth:
-            pos[seen] += v.weight * mk
-            free[seen] += v.weight * ~mk
-            continue
-        d = v.depth.ravel()[j]
+        mk = np.take(m, j)
+        d = np.take(v.depth, j)
         tol = _tolerance(zs, voxel, cfg)
         has = d > 0
         before = has & (zs < d - tol)  # in front of the measured surface
         on = has & ~before & (zs < d + tol)  # on it (behind it: hidden, no vote)
         if v.background_depth is not None:
-            b = v.background_depth.ravel()[j]
+            b = np.take(v.background_depth, j)
             moved = has & ((b <= 0) | (d < b - (tol - 0.87 * voxel)))
         else:
             moved = has
@@ -220,13 +232,26 @@ def _region(
     z_typ = float(np.median(depths)) if depths else 0.5
     r = max(int(np.ceil(0.6 * cv * K.fx / max(z_typ, 0.1))), 1)
     kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
-    masks = [cv2.dilate(v.mask.astype(np.uint8), kernel) > 0 for v in views]
+    masks = [_dilated(v.mask, kernel, r) for v in views]
     pos, free = _votes(pts, views, masks, K, T_box_world, cv, cfg)
     occ = (pos >= cfg.min_support) & (free <= max(cfg.free_share, 0.5) * (pos + free))
     if not occ.any():
         return None
     p = pts[occ]
     return np.maximum(p.min(0) - cv, lo), np.minimum(p.max(0) + cv, hi)
+
+
+def _dilated(mask: np.ndarray, kernel: np.ndarray, r: int) -> np.ndarray:
+    """(H, W) bool: mask dilated by kernel (radius r), computed only in the box around the
+    mask grown by r (the same result as the whole image, at a fraction of the cost)."""
+    out = np.zeros_like(mask, dtype=bool)
+    x, y, w, h = cv2.boundingRect(np.ascontiguousarray(mask).view(np.uint8))
+    if not (w and h):
+        return out
+    H, W = mask.shape
+    box = np.s_[max(y - r, 0) : min(y + h + r, H), max(x - r, 0) : min(x + w + r, W)]
+    out[box] = cv2.dilate(mask[box].astype(np.uint8), kernel) > 0
+    return out
 
 
 def _render(
@@ -271,7 +296,7 @@ def _crop_of(
         if w and h:
             boxes.append((y, y + h - 1, x, x + w - 1))
     if len(points_world):  # the region's corners (world frame)
-        _, uv, z = _project(points_world, invert(views[i].T_world_camera), K)
+        _, uv, z = _project(points_world, views[i].T_camera_world, K, with_uv=True)
         if np.all(z > 0.02):
             x = np.clip(uv[:, 0], 0, K.width - 1)
             y = np.clip(uv[:, 1], 0, K.height - 1)
@@ -331,19 +356,20 @@ def _to_world(points: np.ndarray, v: ConsensusView) -> np.ndarray:
 
 def _neighbour_samples(
     views: list[ConsensusView], i: int, pw: np.ndarray, K: Intrinsics, cfg: ConsensusConfig
-) -> Iterator[tuple[ConsensusView, np.ndarray, ...]]:
+) -> Iterator[tuple[Any, ...]]:
     """For each neighbouring view u of view i that sees some of the (n, 3) world points pw:
-    u, seen ((n,) bool), and for the seen points u's pixel indices, their depths in u,
+    u, seen ((n,) bool, or a whole slice when u sees them all), and for the seen points u's pixel indices, their depths in u,
     u's measured depth and mask there, and the depth tolerance."""
     for j in _neighbours(views, i, cfg.neighbours):
         u = views[j]
-        idx, _, z = _project(pw, invert(u.T_world_camera), K)
-        seen = idx >= 0
-        if not seen.any():
+        idx, _, z = _project(pw, u.T_camera_world, K)
+        seen = _seen(idx)
+        if seen is None:
             continue
         k = idx[seen]
         zs = z[seen]
-        yield u, seen, k, zs, u.depth.ravel()[k], u.mask.ravel()[k], _tolerance(zs, 0.0, cfg)
+        dj, mj = np.take(u.depth, k), np.take(u.mask, k)  # (take: flat, faster than a[k])
+        yield u, seen, k, zs, dj, mj, _tolerance(zs, 0.0, cfg)
 
 
 def _ray_vote(
@@ -383,7 +409,7 @@ def _ray_vote(
         before = has & (zj < dj - tol)
         behind = has & (zj > dj + tol)
         if u.background_depth is not None:
-            b = u.background_depth.ravel()[k]
+            b = np.take(u.background_depth, k)
             moved = has & ((b <= 0) | (dj < b - tol))
         else:
             moved = has
@@ -420,11 +446,11 @@ def _project_back(
     a sample that changed; pixels without depth where an occupied voxel projects (without
     a hull: the view's own mask)."""
     v = views[i]
-    T_camera_box = invert(v.T_world_camera) @ invert(T_box_world)
+    T_camera_box = v.T_camera_world @ invert(T_box_world)
     near_far = None
     if use_rays:  # camera-z range of the region's corners
-        cz = corners @ invert(v.T_world_camera)[:3, :3].T.astype(np.float32)
-        cz = cz[:, 2] + invert(v.T_world_camera)[2, 3]
+        cz = corners @ v.T_camera_world[:3, :3].T.astype(np.float32)
+        cz = cz[:, 2] + v.T_camera_world[2, 3]
         if np.all(cz > 0.02):
             near_far = (float(cz.min()), float(cz.max()))
     zn = None

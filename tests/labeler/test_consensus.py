@@ -159,3 +159,36 @@ def test_the_round_confirms_a_weak_view_and_rejects_one_it_contradicts():
     q, acc, why, factor = consensus_quality(1.0, True, None, 0.6, cfg)
     assert not acc and q < cfg.quality.min_quality and "disagree" in why and factor < 0.8
     assert consensus_quality(1.0, True, None, 0.9, cfg)[:3] == (1.0, True, None)
+
+
+def test_the_fast_projection_and_dilation_agree_with_the_plain_ones():
+    """The consensus projects through one 3x4 matrix and dilates only around a mask: the same
+    pixels as Intrinsics.project (rounded) and a whole-image dilation."""
+    import cv2
+
+    from labeler.consensus import _dilated, _project
+    from robot_io.types import Intrinsics
+
+    K = Intrinsics(width=64, height=48, fx=60.0, fy=61.0, cx=31.5, cy=24.2)
+    rng = np.random.default_rng(3)
+    pts = np.column_stack([rng.uniform(-0.4, 0.4, (2000, 2)), rng.uniform(-0.1, 1.0, 2000)])
+    T = np.eye(4)
+    T[:3, 3] = [0.01, -0.02, 0.05]
+    idx, uv, z = _project(pts.astype(np.float32), T, K, with_uv=True)
+    pc = pts + T[:3, 3]
+    assert np.allclose(z, pc[:, 2], atol=1e-6)
+    front = pc[:, 2] > 0.02
+    want = np.full(len(pts), -1)
+    plain = np.floor(K.project(pc[front]) + 0.5).astype(int)
+    inside = (plain[:, 0] >= 0) & (plain[:, 0] < 64) & (plain[:, 1] >= 0) & (plain[:, 1] < 48)
+    want[np.flatnonzero(front)[inside]] = plain[inside, 1] * 64 + plain[inside, 0]
+    assert (idx >= 0).sum() > 500 and (idx == want).mean() > 0.995  # float32 rounding aside
+    assert np.array_equal(uv[idx >= 0][:, 1] * 64 + uv[idx >= 0][:, 0], idx[idx >= 0])
+
+    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (7, 7))
+    for corner in (np.s_[0:5, 0:4], np.s_[20:26, 30:33], np.s_[44:48, 60:64]):
+        mask = np.zeros((48, 64), bool)
+        mask[corner] = rng.random(mask[corner].shape) > 0.3
+        whole = cv2.dilate(mask.astype(np.uint8), kernel) > 0
+        assert np.array_equal(_dilated(mask, kernel, 3), whole)
+    assert not _dilated(np.zeros((48, 64), bool), kernel, 3).any()
