@@ -365,7 +365,9 @@ def bench_speed_cmd(
     if r.get("consensus_share") is not None:
         console.print(
             f"round consensus: {r['consensus_share']:.0%} of a round's labeling time by the "
-            f"wall clock, {r['consensus_share_cpu']:.0%} by CPU time (target <= 20%)"
+            f"wall clock, {r['consensus_share_cpu']:.0%} by CPU time (target <= 20%; medians "
+            f"over the rounds; by CPU per round: "
+            f"{', '.join(f'{x:.0%}' for x in r.get('consensus_round_shares_cpu', []))})"
         )
     console.print(
         f"background model: {r['model_points']} points, built in {r['model_build_s']} s once per "

@@ -19,7 +19,8 @@ after frame, per frame in wall and CPU time:
 - consensus:   the round consensus (labeler.consensus) of every whole round of the nominal
                session, on its views' masks and depth images in memory, as `robolabel label`
                runs it; its share of the round's labeling time (read + label_frame of its
-               views), by wall clock and by CPU time;
+               views), by wall clock and by CPU time: the median over the rounds, and by
+               CPU each round's share and their mean;
 - reference:   `reference_frames` frames of each session (spread evenly over it) again, through the
                straightforward method in the same process: full-resolution ECC (one level,
                640 px), every pipeline at full resolution on the whole frame, and the
@@ -225,6 +226,9 @@ def _measure_session(
         "consensus_round_cpu_ms": _median(cons_cpu) if cons else None,
         "consensus_share": _median(share) if share else None,
         "consensus_share_cpu": _median(share_cpu) if share else None,
+        # each round's CPU share (the median above is over these), and their mean
+        "consensus_round_shares_cpu": [round(x, 4) for x in share_cpu],
+        "consensus_share_cpu_mean": float(np.mean(share_cpu)) if share else None,
         "width": int(s.intrinsics.width),
         "height": int(s.intrinsics.height),
         "model_points": int(len(model.points)),

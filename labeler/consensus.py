@@ -228,7 +228,9 @@ def _region(
         return (rlo, rhi) if np.all(rhi > rlo) else None
     cv = cfg.coarse_voxel_m
     pts, _ = _grid(lo, hi, cv)
-    depths = [float(np.median(v.depth[v.depth > 0])) for v in views if v.depth.any()]
+    # the views' typical depth (a median over every 4th row and column is as good)
+    sub = [v.depth[::4, ::4] for v in views]
+    depths = [float(np.median(d[d > 0])) for d in sub if d.any()]
     z_typ = float(np.median(depths)) if depths else 0.5
     r = max(int(np.ceil(0.6 * cv * K.fx / max(z_typ, 0.1))), 1)
     kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
@@ -273,7 +275,13 @@ def _render(
     else:
         return np.zeros((H, W), np.float32)
     r = max(int(np.ceil(0.5 * voxel * K.fx / max(zmin, 0.05))), 1)
-    zimg = cv2.erode(zimg.reshape(H, W), np.ones((2 * r + 1, 2 * r + 1), np.uint8))
+    zimg = zimg.reshape(H, W)
+    rows, cols = np.divmod(idx[ok], W)  # the splat, only around the pixels hit
+    box = np.s_[
+        max(int(rows.min()) - r, 0) : min(int(rows.max()) + r + 1, H),
+        max(int(cols.min()) - r, 0) : min(int(cols.max()) + r + 1, W),
+    ]
+    zimg[box] = cv2.erode(zimg[box], np.ones((2 * r + 1, 2 * r + 1), np.uint8))
     zimg[zimg >= far] = 0.0
     return zimg
 
@@ -515,8 +523,8 @@ def _apply(
     min_px = cfg.accepted_min_change_px if accepted else cfg.min_change_px
     k = np.ones((2 * r + 1, 2 * r + 1), np.uint8)
     for diff, value in ((projected & ~mask, True), (mask & ~projected, False)):
-        if not diff.any():
-            continue
+        if np.count_nonzero(diff) < min_px:
+            continue  # no region of it can be min_px large
         d8 = diff.astype(np.uint8)
         core = cv2.morphologyEx(d8, cv2.MORPH_OPEN, k)
         core = (cv2.dilate(core, k) & d8).astype(np.uint8)
