@@ -120,6 +120,7 @@ def _project(
         if front.any():
             uv[front] = np.floor(K.project(pc[front]) + 0.5).astype(np.int32)
         u, v = uv[:, 0], uv[:, 1]
+        uv = uv if with_uv else None
     else:
         P = np.array([[K.fx, 0.0, K.cx + 0.5], [0.0, K.fy, K.cy + 0.5], [0.0, 0.0, 1.0]])
         q = cv2.transform(pts, (P @ T_camera_box[:3]).astype(np.float32)).reshape(-1, 3)
@@ -366,8 +367,9 @@ def _neighbour_samples(
     views: list[ConsensusView], i: int, pw: np.ndarray, K: Intrinsics, cfg: ConsensusConfig
 ) -> Iterator[tuple[Any, ...]]:
     """For each neighbouring view u of view i that sees some of the (n, 3) world points pw:
-    u, seen ((n,) bool, or a whole slice when u sees them all), and for the seen points u's pixel indices, their depths in u,
-    u's measured depth and mask there, and the depth tolerance."""
+    u, seen ((n,) bool, or a whole slice when u sees them all), and for the seen points u's
+    pixel indices, their depths in u, u's measured depth and mask there, and the depth
+    tolerance."""
     for j in _neighbours(views, i, cfg.neighbours):
         u = views[j]
         idx, _, z = _project(pw, u.T_camera_world, K)

@@ -169,21 +169,23 @@ def test_the_fast_projection_and_dilation_agree_with_the_plain_ones():
     from labeler.consensus import _dilated, _project
     from robot_io.types import Intrinsics
 
-    K = Intrinsics(width=64, height=48, fx=60.0, fy=61.0, cx=31.5, cy=24.2)
     rng = np.random.default_rng(3)
     pts = np.column_stack([rng.uniform(-0.4, 0.4, (2000, 2)), rng.uniform(-0.1, 1.0, 2000)])
     T = np.eye(4)
     T[:3, 3] = [0.01, -0.02, 0.05]
-    idx, uv, z = _project(pts.astype(np.float32), T, K, with_uv=True)
     pc = pts + T[:3, 3]
-    assert np.allclose(z, pc[:, 2], atol=1e-6)
     front = pc[:, 2] > 0.02
-    want = np.full(len(pts), -1)
-    plain = np.floor(K.project(pc[front]) + 0.5).astype(int)
-    inside = (plain[:, 0] >= 0) & (plain[:, 0] < 64) & (plain[:, 1] >= 0) & (plain[:, 1] < 48)
-    want[np.flatnonzero(front)[inside]] = plain[inside, 1] * 64 + plain[inside, 0]
-    assert (idx >= 0).sum() > 500 and (idx == want).mean() > 0.995  # float32 rounding aside
-    assert np.array_equal(uv[idx >= 0][:, 1] * 64 + uv[idx >= 0][:, 0], idx[idx >= 0])
+    for dist in ((0.0,) * 5, (-0.2, 0.05, 0.001, -0.002, 0.0)):  # pinhole, then distorted
+        K = Intrinsics(width=64, height=48, fx=60.0, fy=61.0, cx=31.5, cy=24.2, dist=dist)
+        idx, uv, z = _project(pts.astype(np.float32), T, K, with_uv=True)
+        assert np.allclose(z, pc[:, 2], atol=1e-6)
+        want = np.full(len(pts), -1)
+        plain = np.floor(K.project(pc[front]) + 0.5).astype(int)
+        ok = (plain[:, 0] >= 0) & (plain[:, 0] < 64) & (plain[:, 1] >= 0) & (plain[:, 1] < 48)
+        want[np.flatnonzero(front)[ok]] = plain[ok, 1] * 64 + plain[ok, 0]
+        assert (idx >= 0).sum() > 500 and (idx == want).mean() > 0.995  # float32 rounding aside
+        assert np.array_equal(uv[idx >= 0][:, 1] * 64 + uv[idx >= 0][:, 0], idx[idx >= 0])
+        assert _project(pts.astype(np.float32), T, K)[1] is None
 
     kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (7, 7))
     for corner in (np.s_[0:5, 0:4], np.s_[20:26, 30:33], np.s_[44:48, 60:64]):
