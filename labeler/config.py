@@ -209,6 +209,10 @@ class ConsensusConfig:
     accepted_min_change_px: int = (
         150  # ... and at least this large  # smaller disagreements keep the view's own mask
     )
+    # a view its quality rejected that holds less than this share of the object as the
+    # consensus projects it (an empty or nearly empty mask: no edge band to protect) takes
+    # what the consensus adds whole, without the opening (a sliver seen edge-on is 1-3 px)
+    bare_share: float = 0.25
     # a view's projection more than this share made by the hull (pixels without depth: the
     # coarse part) leaves the view as it is
     max_hull_share: float = 0.2

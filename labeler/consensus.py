@@ -30,8 +30,10 @@ return, a hole in the mask) the others supply it. The steps:
    vote and stays unless a `decisive` share of the votes is against it.
 4. correct: where the consensus and the view's mask disagree over a region (not the one- or
    two-pixel band along the edges), the consensus wins; a view its own quality accepted
-   gives way only to wider, larger disagreements, and a view whose projection the voxel
-   hull made mostly (`max_hull_share`) is left as it is.
+   gives way only to wider, larger disagreements, a rejected view that holds little of the
+   object (`bare_share`) takes what the consensus adds whole (a sliver seen edge-on is
+   thinner than the edge band), and a view whose projection the voxel hull made mostly
+   (`max_hull_share`) is left as it is.
 
 Arrays: masks (H, W) bool, depth (H, W) float32 m (0 = no return), poses (4, 4) T_world_camera,
 the box (2, 3) min/max corners in the box frame (T_world_box: the workcell's pose).
@@ -524,12 +526,18 @@ def _apply(
     r = cfg.accepted_open_px if accepted else 1
     min_px = cfg.accepted_min_change_px if accepted else cfg.min_change_px
     k = np.ones((2 * r + 1, 2 * r + 1), np.uint8)
+    # a rejected view that holds little of the object has no edge band to protect: what the
+    # consensus adds there is taken whole (an opening would erase a sliver seen edge-on)
+    bare = not accepted and np.count_nonzero(mask) < cfg.bare_share * np.count_nonzero(projected)
     for diff, value in ((projected & ~mask, True), (mask & ~projected, False)):
         if np.count_nonzero(diff) < min_px:
             continue  # no region of it can be min_px large
         d8 = diff.astype(np.uint8)
-        core = cv2.morphologyEx(d8, cv2.MORPH_OPEN, k)
-        core = (cv2.dilate(core, k) & d8).astype(np.uint8)
+        if value and bare:
+            core = d8
+        else:
+            core = cv2.morphologyEx(d8, cv2.MORPH_OPEN, k)
+            core = (cv2.dilate(core, k) & d8).astype(np.uint8)
         n, lab, st, _ = cv2.connectedComponentsWithStats(core, connectivity=8)
         big = np.nonzero(st[1:, cv2.CC_STAT_AREA] >= min_px)[0] + 1
         if len(big):

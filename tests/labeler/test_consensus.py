@@ -73,6 +73,51 @@ def test_an_edge_on_thin_view_that_lost_half_its_sliver_gets_it_back(envelope_ro
     assert result.stats[i]["added"] > 0 and result.stats[i]["pixels_after"] > lost
 
 
+@pytest.fixture(scope="module")
+def index_cards_round(tmp_path_factory):
+    """The index cards' round of a session where the low views see them edge-on (a sliver
+    of ~300 px), labeled view by view: (session, model, views, truth)."""
+    from collector.runner import collect_sim_session
+
+    out = tmp_path_factory.mktemp("thin") / "session"
+    collect_sim_session(out, objects=["envelope", "index_cards"], rounds=1, grid="five", seed=1)
+    s = Session.open(out)
+    cfg = LabelerConfig()
+    model = load_background_model(s, cfg)
+    views, truth = [], []
+    for c in s.object_captures():
+        if s.round_info(c.pass_name)["objects"][0]["name"] != "index_cards":
+            continue
+        frame = s.read_frame(c)
+        bg = s.read_frame(s.background(c.view))
+        label = label_frame(frame, bg, model, cfg)
+        views.append(
+            ConsensusView(label.mask > 0, frame.depth, bg.depth, frame.T_world_camera, 1.0, True)
+        )
+        truth.append(s.read_gt_mask(c) > 0)
+    return s, model, views, truth
+
+
+def test_an_edge_on_thin_view_that_lost_its_whole_sliver_gets_it_back(index_cards_round):
+    """A rejected view with an empty mask has no edge band to protect: the sliver the other
+    views place there is taken whole, not opened away (opened, it kept 0.41 IoU here)."""
+    s, model, views, truth = index_cards_round
+    cfg = LabelerConfig().consensus
+    seen = [i for i, t in enumerate(truth) if t.sum() >= 100]
+    i = min(seen, key=lambda k: truth[k].sum())  # the most edge-on view
+    assert truth[i].sum() < 1000
+    damaged = list(views)
+    damaged[i] = ConsensusView(
+        np.zeros_like(views[i].mask), views[i].depth, views[i].background_depth,
+        views[i].T_world_camera, cfg.rejected_weight, False,
+    )  # fmt: skip
+    result = round_consensus(
+        damaged, s.intrinsics, np.linalg.inv(model.T_workcell_world), model.keep_box, cfg
+    )
+    assert _iou(result.masks[i], truth[i]) >= 0.5, result.stats[i]
+    assert result.stats[i]["pixels_before"] == 0 and result.stats[i]["added"] > 0
+
+
 def test_label_records_the_consensus_and_resumes_a_round_cut_off_mid_way(sim_session, monkeypatch):
     cfg = LabelerConfig()
     summary = label_session(sim_session, run="full", config=cfg, overlays=False)
