@@ -22,19 +22,16 @@ def _iou(a: np.ndarray, b: np.ndarray) -> float:
     return float((a & b).sum() / max((a | b).sum(), 1))
 
 
-@pytest.fixture(scope="module")
-def envelope_round(sim_session_master):
-    """The envelope's round of the shared session, labeled view by view: (views, truth)."""
-    s = Session.open(sim_session_master)
+def _labeled_round(path, name: str):
+    """The round of object `name` in a session, labeled view by view: (session, model,
+    views, truth)."""
+    s = Session.open(path)
     cfg = LabelerConfig()
     model = load_background_model(s, cfg)
-    caps = [
-        c
-        for c in s.object_captures()
-        if s.round_info(c.pass_name)["objects"][0]["name"] == "envelope"
-    ]
     views, truth = [], []
-    for c in caps:
+    for c in s.object_captures():
+        if s.round_info(c.pass_name)["objects"][0]["name"] != name:
+            continue
         frame = s.read_frame(c)
         bg = s.read_frame(s.background(c.view))
         label = label_frame(frame, bg, model, cfg)
@@ -43,6 +40,12 @@ def envelope_round(sim_session_master):
         )
         truth.append(s.read_gt_mask(c) > 0)
     return s, model, views, truth
+
+
+@pytest.fixture(scope="module")
+def envelope_round(sim_session_master):
+    """The envelope's round of the shared session."""
+    return _labeled_round(sim_session_master, "envelope")
 
 
 def test_an_edge_on_thin_view_that_lost_half_its_sliver_gets_it_back(envelope_round):
@@ -75,27 +78,13 @@ def test_an_edge_on_thin_view_that_lost_half_its_sliver_gets_it_back(envelope_ro
 
 @pytest.fixture(scope="module")
 def index_cards_round(tmp_path_factory):
-    """The index cards' round of a session where the low views see them edge-on (a sliver
-    of ~300 px), labeled view by view: (session, model, views, truth)."""
+    """The index cards' round of a session whose low views see them edge-on (a sliver of
+    ~300 px)."""
     from collector.runner import collect_sim_session
 
     out = tmp_path_factory.mktemp("thin") / "session"
     collect_sim_session(out, objects=["envelope", "index_cards"], rounds=1, grid="five", seed=1)
-    s = Session.open(out)
-    cfg = LabelerConfig()
-    model = load_background_model(s, cfg)
-    views, truth = [], []
-    for c in s.object_captures():
-        if s.round_info(c.pass_name)["objects"][0]["name"] != "index_cards":
-            continue
-        frame = s.read_frame(c)
-        bg = s.read_frame(s.background(c.view))
-        label = label_frame(frame, bg, model, cfg)
-        views.append(
-            ConsensusView(label.mask > 0, frame.depth, bg.depth, frame.T_world_camera, 1.0, True)
-        )
-        truth.append(s.read_gt_mask(c) > 0)
-    return s, model, views, truth
+    return _labeled_round(out, "index_cards")
 
 
 def test_an_edge_on_thin_view_that_lost_its_whole_sliver_gets_it_back(index_cards_round):
