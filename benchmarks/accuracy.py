@@ -334,25 +334,18 @@ def check_targets(result: AccuracyResult) -> list[str]:
         if r["iou_consensus"] < 0.93:
             misses.append(f"{r['name']}: consensus IoU {r['iou_consensus']:.3f} < 0.93")
     q = result.quality_score()
-    if q["bad_rejected"] is not None and q["bad_rejected"] < 0.8:
-        misses.append(
-            f"quality score rejects {q['bad_rejected']:.0%} of frames with IoU < 0.8 (need >= 80%)"
-        )
-    if q["good_rejected"] is not None and q["good_rejected"] > 0.1:
-        misses.append(
-            f"quality score rejects {q['good_rejected']:.0%} of frames with IoU >= 0.9 (need <= 10%)"
-        )
     c = q["consensus"]
-    if c["bad_rejected"] is not None and c["bad_rejected"] < 0.8:
-        misses.append(
-            f"after the consensus, {c['bad_rejected']:.0%} of frames with IoU < 0.8 rejected "
-            "(need >= 80%)"
-        )
-    if c["good_rejected"] is not None and c["good_rejected"] > 0.1:
-        misses.append(
-            f"after the consensus, {c['good_rejected']:.0%} of frames with IoU >= 0.9 rejected "
-            "(need <= 10%)"
-        )
+    # the rejection figures, per view and after the round consensus
+    for fig, bad, good in (
+        (q, "quality score rejects {:.0%} of frames with IoU < 0.8 (need >= 80%)",
+         "quality score rejects {:.0%} of frames with IoU >= 0.9 (need <= 10%)"),
+        (c, "after the consensus, {:.0%} of frames with IoU < 0.8 rejected (need >= 80%)",
+         "after the consensus, {:.0%} of frames with IoU >= 0.9 rejected (need <= 10%)"),
+    ):  # fmt: skip
+        if fig["bad_rejected"] is not None and fig["bad_rejected"] < 0.8:
+            misses.append(bad.format(fig["bad_rejected"]))
+        if fig["good_rejected"] is not None and fig["good_rejected"] > 0.1:
+            misses.append(good.format(fig["good_rejected"]))
     if c["accepted_share"] is not None and c["accepted_share"] <= c["accepted_share_per_view"]:
         misses.append(
             f"the consensus accepts {c['accepted_share']:.1%} of frames, not more than the "

@@ -246,15 +246,32 @@ def _region(
     return np.maximum(p.min(0) - cv, lo), np.minimum(p.max(0) + cv, hi)
 
 
+def _bounds(mask: np.ndarray) -> tuple[int, int, int, int] | None:
+    """(first row, last row, first column, last column) of a (H, W) bool mask; None if
+    it is empty."""
+    x, y, w, h = cv2.boundingRect(np.ascontiguousarray(mask).view(np.uint8))
+    return (y, y + h - 1, x, x + w - 1) if w and h else None
+
+
+def _grown(
+    bounds: tuple[int, int, int, int], r: int, shape: tuple[int, ...]
+) -> tuple[slice, slice]:
+    """The pixel box `bounds` (first/last row, first/last column) grown by r on every side,
+    clipped to an image of `shape`."""
+    y0, y1, x0, x1 = (int(b) for b in bounds)
+    return np.s_[
+        max(y0 - r, 0) : min(y1 + r + 1, shape[0]), max(x0 - r, 0) : min(x1 + r + 1, shape[1])
+    ]
+
+
 def _dilated(mask: np.ndarray, kernel: np.ndarray, r: int) -> np.ndarray:
     """(H, W) bool: mask dilated by kernel (radius r), computed only in the box around the
     mask grown by r (the same result as the whole image, at a fraction of the cost)."""
     out = np.zeros_like(mask, dtype=bool)
-    x, y, w, h = cv2.boundingRect(np.ascontiguousarray(mask).view(np.uint8))
-    if not (w and h):
+    bounds = _bounds(mask)
+    if bounds is None:
         return out
-    H, W = mask.shape
-    box = np.s_[max(y - r, 0) : min(y + h + r, H), max(x - r, 0) : min(x + w + r, W)]
+    box = _grown(bounds, r, mask.shape)
     out[box] = cv2.dilate(mask[box].astype(np.uint8), kernel) > 0
     return out
 
@@ -280,10 +297,7 @@ def _render(
     r = max(int(np.ceil(0.5 * voxel * K.fx / max(zmin, 0.05))), 1)
     zimg = zimg.reshape(H, W)
     rows, cols = np.divmod(idx[ok], W)  # the splat, only around the pixels hit
-    box = np.s_[
-        max(int(rows.min()) - r, 0) : min(int(rows.max()) + r + 1, H),
-        max(int(cols.min()) - r, 0) : min(int(cols.max()) + r + 1, W),
-    ]
+    box = _grown((rows.min(), rows.max(), cols.min(), cols.max()), r, (H, W))
     zimg[box] = cv2.erode(zimg[box], np.ones((2 * r + 1, 2 * r + 1), np.uint8))
     zimg[zimg >= far] = 0.0
     return zimg
@@ -299,13 +313,8 @@ def _crop_of(
 ) -> tuple[slice, slice] | None:
     """The pixels of view i where the object can be: the box around its own mask, the
     hull's image and the region's (8, 3) world corners seen from view i."""
-    boxes = []
-    for img in (views[i].mask, None if hull_depth is None else hull_depth > 0):
-        if img is None:
-            continue
-        x, y, w, h = cv2.boundingRect(np.ascontiguousarray(img).view(np.uint8))
-        if w and h:
-            boxes.append((y, y + h - 1, x, x + w - 1))
+    boxes = [_bounds(views[i].mask), None if hull_depth is None else _bounds(hull_depth > 0)]
+    boxes = [b for b in boxes if b is not None]
     if len(points_world):  # the region's corners (world frame)
         _, uv, z = _project(points_world, views[i].T_camera_world, K, with_uv=True)
         if np.all(z > 0.02):
@@ -315,9 +324,8 @@ def _crop_of(
     if not boxes:
         return None
     b = np.array(boxes)
-    y0, y1 = max(int(b[:, 0].min()) - margin, 0), min(int(b[:, 1].max()) + margin + 1, K.height)
-    x0, x1 = max(int(b[:, 2].min()) - margin, 0), min(int(b[:, 3].max()) + margin + 1, K.width)
-    return np.s_[y0:y1, x0:x1]
+    union = (b[:, 0].min(), b[:, 1].max(), b[:, 2].min(), b[:, 3].max())
+    return _grown(union, margin, (K.height, K.width))
 
 
 def _neighbours(views: list[ConsensusView], i: int, n: int) -> list[int]:
