@@ -37,7 +37,8 @@ from typing import Any
 
 import numpy as np
 
-from datasets.atomic import atomic_write_json, write_png
+from datasets.atomic import atomic_write_bytes, atomic_write_json, encode_png, write_png
+from datasets.labels import VALID_DEPTH, valid_depth_record
 from datasets.session import BACKGROUND, Session, round_pass
 from robot_io.poses import make_pose
 from robot_io.types import Intrinsics, RGBDFrame
@@ -97,7 +98,9 @@ def write_labels_run(
     for (pass_name, view), mask in masks.items():
         names = [o["name"] for o in session.round_info(pass_name)["objects"]]
         d = run_dir / pass_name / f"view-{view:02d}"
-        write_png(d / "mask.png", mask)
+        mask_png = encode_png(mask)
+        atomic_write_bytes(d / "mask.png", mask_png)
+        depth = session.read_frame(session.get(pass_name, view), verify=False).depth
         if confidence:
             write_png(d / "confidence.png", np.where(mask > 0, 200, 240).astype(np.uint8))
         q = 0.9 if quality is None else float(quality(pass_name, view))
@@ -117,6 +120,7 @@ def write_labels_run(
                 "stats": {},
                 "provenance": {"labeler_version": "0.1.0", "config_hash": "0" * 64, "inputs": {}},
                 "timing_ms": {},
+                VALID_DEPTH: valid_depth_record(mask_png, mask, depth),  # as the labeler writes it
             },
         )
     return run_dir
@@ -222,7 +226,8 @@ class _CachedSample:
     """A Sample whose reads are served from memory: what a writer costs by itself."""
 
     READS = ("color_png", "depth_png", "mask_png", "confidence_png", "color", "depth_units",
-             "mask", "confidence", "meta", "round_objects", "full_masks")  # fmt: skip
+             "mask", "confidence", "meta", "round_objects", "full_masks",
+             "valid_depth_pixels")  # fmt: skip
 
     def __init__(self, sample: Any):
         self.__dict__.update(sample.__dict__)

@@ -17,6 +17,8 @@ import errno
 import hashlib
 import json
 import os
+import struct
+import zlib
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -25,6 +27,8 @@ import cv2
 import numpy as np
 
 from datasets.errors import SessionError
+
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
 
 class DiskFullError(SessionError):
@@ -247,15 +251,41 @@ def sha256_file(path: Path) -> str:
     return sha256_bytes(Path(path).read_bytes())
 
 
+def _chunk(tag: bytes, data: bytes) -> bytes:
+    return struct.pack(">I", len(data)) + tag + data + struct.pack(">I", zlib.crc32(tag + data))
+
+
+def _encode_gray8_zlibng(image: np.ndarray) -> bytes | None:
+    """An 8-bit gray PNG (rows unfiltered) whose pixels zlib-ng deflates at level 2; None
+    without imagecodecs. No PNG library at hand links zlib-ng (OpenCV's, libpng's and
+    libspng's encoders all take 0.4-0.6 ms per 640x480 mask in zlib), and zlib-ng takes
+    0.2 ms for files a tenth larger: the container around it is three chunks."""
+    try:
+        import imagecodecs
+    except ImportError:
+        return None
+    h, w = image.shape
+    rows = np.zeros((h, w + 1), np.uint8)  # each row: filter type 0 (none), then its pixels
+    rows[:, 1:] = image
+    header = struct.pack(">IIBBBBB", w, h, 8, 0, 0, 0, 0)  # 8-bit, gray, no interlace
+    idat = imagecodecs.zlibng_encode(rows, level=2)  # a zlib stream, as PNG's IDAT wants
+    return PNG_SIGNATURE + _chunk(b"IHDR", header) + _chunk(b"IDAT", idat) + _chunk(b"IEND", b"")
+
+
 def encode_png(image: np.ndarray, compression: int = 1) -> bytes:
     """Lossless PNG bytes of uint8 (H, W), (H, W, 3) RGB, or uint16 (H, W) images.
 
     Color uses zlib's RLE strategy: on camera images it is both smaller (~15%) and a third
     faster to decode than the default, and decoding is what labeling an archive waits on.
-    8-bit single-channel images (masks, confidence: flat regions) use RLE without PNG's
-    row filters: a third of the encoding time of libpng's adaptive filter search (0.6 vs
-    1.9 ms for a 640x480 mask) and smaller files.
+    8-bit single-channel images (masks, confidence: flat regions) are written unfiltered
+    and deflated by zlib-ng (_encode_gray8_zlibng: 0.2 ms for a 640x480 mask against 0.45
+    for OpenCV's RLE without filters, and 1.9 for libpng's adaptive filter search); OpenCV
+    writes them when imagecodecs is missing, or when asked for another compression level.
     """
+    if image.ndim == 2 and image.dtype == np.uint8 and compression == 1:
+        data = _encode_gray8_zlibng(np.ascontiguousarray(image))
+        if data is not None:
+            return data
     params = [cv2.IMWRITE_PNG_COMPRESSION, compression]
     if image.ndim == 3:
         image = cv2.cvtColor(image, cv2.COLOR_RGB2BGR)

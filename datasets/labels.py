@@ -19,15 +19,41 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
 
-from datasets.atomic import decode_png
+from datasets.atomic import decode_png, sha256_bytes
 from datasets.errors import SessionError
 from datasets.session import Capture, Session, view_dir
 from robot_io.types import RGBDFrame
 
 LABEL_JSON = "label.json"
 RUN_JSON = "run.json"
+VALID_DEPTH = "valid_depth"  # label.json's key of valid_depth_record
+
+
+def valid_depth_record(mask_png: bytes, mask: np.ndarray, depth: np.ndarray) -> dict[str, Any]:
+    """label.json's "valid_depth": {"mask_sha256", "pixels": {value: n}}, the pixels of each
+    mask value that have a depth return (depth > 0; values with none are left out), for the
+    mask.png whose sha256 it names. An export that counts them (BOP's px_count_valid) reads
+    them here instead of decoding the depth image (3-4 ms a frame); a mask.png rewritten
+    without a new record no longer matches the sha256, and the export decodes the depth."""
+    valid = cv2.compare(depth, 0, cv2.CMP_GT)
+    hist = cv2.calcHist([np.ascontiguousarray(mask, np.uint8)], [0], valid, [256], [0, 256])
+    pixels = {str(v): int(n) for v, n in enumerate(hist.ravel()) if v and n}
+    return {"mask_sha256": sha256_bytes(mask_png), "pixels": pixels}
+
+
+def valid_depth_counts(label: dict[str, Any], mask_png: bytes) -> np.ndarray | None:
+    """(256,) int64: label.json's valid-depth pixels per mask value, when its record vouches
+    for exactly these mask.png bytes; None when there is no record or it is stale."""
+    rec = label.get(VALID_DEPTH)
+    if not isinstance(rec, dict) or rec.get("mask_sha256") != sha256_bytes(mask_png):
+        return None
+    out = np.zeros(256, np.int64)
+    for value, n in rec.get("pixels", {}).items():
+        out[int(value)] = int(n)
+    return out
 
 
 @dataclass
@@ -90,7 +116,11 @@ class LabeledFrame:
 
     def mask(self) -> np.ndarray:
         """(H, W) uint8: 0 = background, k = k-th object of the round."""
-        return self._decode(self.mask_path, self.mask_bytes())
+        return self.decode_mask(self.mask_bytes())
+
+    def decode_mask(self, data: bytes) -> np.ndarray:
+        """mask() of mask.png bytes already read (mask_bytes())."""
+        return self._decode(self.mask_path, data)
 
     def confidence(self) -> np.ndarray | None:
         """(H, W) uint8 0..255, or None when the labeler wrote no confidence map."""

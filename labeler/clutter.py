@@ -346,6 +346,7 @@ def label_clutter_round(
             provenance,
             objects=v.objects,
             extra={"clutter": v.record},
+            depth=v.frame.depth,
         )
         if on_label is not None:
             on_label(v.capture, v.frame, label)

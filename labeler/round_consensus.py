@@ -23,8 +23,9 @@ from typing import Any
 
 import numpy as np
 
-from datasets.atomic import atomic_write_json, read_png, write_png
+from datasets.atomic import atomic_write_bytes, atomic_write_json, encode_png, read_png
 from datasets.errors import SessionError
+from datasets.labels import VALID_DEPTH, valid_depth_record
 from datasets.session import Capture, Session
 from labeler.config import LabelerConfig, canonical_json, config_hash
 from labeler.consensus import ConsensusView, round_consensus
@@ -186,7 +187,10 @@ def finish_round(
             st["quality_factor"] = round(factor, 3)
             st["confirmed"] = acc and not rec.get("accepted")  # accepted by the round
             if st["added"] or st["removed"]:
-                write_png(folder / "mask.png", new.astype(np.uint8))
+                new_u8 = new.astype(np.uint8)
+                mask_png = encode_png(new_u8)
+                atomic_write_bytes(folder / "mask.png", mask_png)
+                rec[VALID_DEPTH] = valid_depth_record(mask_png, new_u8, views[i].depth)
                 for obj in rec.get("objects", []):
                     if obj.get("value") == 1:
                         obj["pixels"] = int(new.sum())

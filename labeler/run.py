@@ -42,6 +42,7 @@ from datasets.atomic import (
     write_png,
 )
 from datasets.errors import SessionError
+from datasets.labels import VALID_DEPTH, valid_depth_record
 from datasets.session import BACKGROUND, Capture, Session
 from labeler.config import LABELER_VERSION, LabelerConfig, config_hash
 from labeler.errors import LabelError
@@ -211,16 +212,23 @@ def write_label(
     objects: list[dict[str, Any]] | None = None,
     extra: dict[str, Any] | None = None,
     group: DurableGroup | None = None,
+    depth: np.ndarray | None = None,
 ) -> None:
     """mask.png and confidence.png, then label.json (the completion mark), each atomically;
     with `group`, staged in it instead (visible once the caller commits the group) and an
     older label.json of the frame removed first, so it can never vouch for the new PNGs.
     objects: the mask's instances when the caller knows them (labeler.clutter), else the
-    round's placed objects; extra: more label.json keys."""
+    round's placed objects; extra: more label.json keys; depth: the frame's depth image, for
+    label.json's count of each object's pixels with a depth return (datasets.labels.
+    valid_depth_record)."""
     folder = session.label_dir(run_dir.name, capture)
     files = []
+    valid = {}
     if label.mask is not None:
-        files.append((folder / "mask.png", encode_png(label.mask)))
+        mask_png = encode_png(label.mask)
+        files.append((folder / "mask.png", mask_png))
+        if depth is not None:
+            valid[VALID_DEPTH] = valid_depth_record(mask_png, label.mask, depth)
     if label.confidence is not None:
         files.append((folder / "confidence.png", encode_png(label.confidence)))
     doc = json_bytes(
@@ -234,6 +242,7 @@ def write_label(
             "stats": label.stats,
             "provenance": provenance,
             "timing_ms": {k: round(v, 3) for k, v in label.timing_ms.items()},
+            **valid,
             **(extra or {}),
         }
     )
@@ -314,7 +323,7 @@ def label_capture(
     clock.append((time.perf_counter(), time.process_time()))
     write_label(
         session, capture, label, run_dir, provenance,
-        extra={"consensus": consensus_record(session, config)}, group=group,
+        extra={"consensus": consensus_record(session, config)}, group=group, depth=frame.depth,
     )  # fmt: skip
     clock.append((time.perf_counter(), time.process_time()))
     for name, a, b in zip(("read", "label", "write"), clock, clock[1:], strict=False):

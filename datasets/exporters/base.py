@@ -35,16 +35,15 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from datasets.atomic import atomic_write_json, decode_png, make_durable
+from datasets.atomic import PNG_SIGNATURE, atomic_write_json, decode_png, make_durable
 from datasets.errors import SessionError
-from datasets.labels import LabeledFrame, open_run
+from datasets.labels import LabeledFrame, open_run, valid_depth_counts
 from datasets.session import Session, iter_sessions, view_dir
 
 INDEX = "index.json"
 INDEX_SCHEMA = "robolabel.export/1"
 DEFAULT_SHARD_SIZE = 1000
 LABEL_SOURCES = ("auto", "gt")  # the labels run's masks, or the simulator's exact masks
-_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 _PNG_IEND = b"IEND\xaeB`\x82"
 
 
@@ -254,7 +253,7 @@ def check_png(
 ) -> None:
     """Cheap integrity check of PNG bytes passed through without decoding: signature, IHDR
     size/bit depth/color type, and the IEND trailer (a truncated file has none)."""
-    if len(data) < 45 or not data.startswith(_PNG_SIGNATURE) or data[12:16] != b"IHDR":
+    if len(data) < 45 or not data.startswith(PNG_SIGNATURE) or data[12:16] != b"IHDR":
         raise SessionError(f"{source}: not a readable PNG (truncated or corrupt)")
     w, h, depth, ctype = struct.unpack(">IIBB", data[16:26])
     if not data.endswith(_PNG_IEND):
@@ -337,8 +336,12 @@ class Sample:
 
     def _bytes(self, key: str) -> bytes:
         """A capture file's bytes, unverified (the caller checks the PNG first, so that a
-        truncated file is reported as such, then the journal's sha256)."""
-        return self.session.read_bytes(self.lf.capture, key, verify=False)
+        truncated file is reported as such, then the journal's sha256); read once."""
+        if ("bytes", key) not in self._cache:
+            self._cache[("bytes", key)] = self.session.read_bytes(
+                self.lf.capture, key, verify=False
+            )
+        return self._cache[("bytes", key)]
 
     def _verify(self, key: str, data: bytes) -> None:
         want = self.lf.capture.sha256.get(key)
@@ -362,11 +365,23 @@ class Sample:
 
     def mask_png(self) -> bytes:
         if self.labels != "gt":
-            return self.lf.mask_bytes()
+            if "mask_png" not in self._cache:
+                self._cache["mask_png"] = self.lf.mask_bytes()
+            return self._cache["mask_png"]
         data = self._bytes("gt_mask")
         check_png(data, self.mask_path, self.width, self.height, 8, 0)
         self._verify("gt_mask", data)
         return data
+
+    def valid_depth_pixels(self) -> np.ndarray:
+        """(256,) int64: per mask value, its pixels with a depth return. label.json's count
+        when its record vouches for this mask.png (datasets.labels.valid_depth_counts: no
+        depth decode), else counted on the decoded depth image."""
+        if self.labels != "gt":
+            counts = valid_depth_counts(self.lf.label, self.mask_png())
+            if counts is not None:
+                return counts
+        return np.bincount(self.mask()[self.depth_units() > 0], minlength=256)
 
     def full_masks(self) -> dict[int, np.ndarray]:
         """{mask value: (H, W) bool full silhouette}: the simulator's amodal masks of a
@@ -413,7 +428,7 @@ class Sample:
                 mask = decode_png(self.mask_png(), self.mask_path, "mask")
                 self._cache["mask"] = self._sized(mask, "gt_mask")
             else:
-                self._cache["mask"] = self.lf.mask()
+                self._cache["mask"] = self.lf.decode_mask(self.mask_png())
         return self._cache["mask"]
 
     def confidence(self) -> np.ndarray:

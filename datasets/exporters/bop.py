@@ -14,7 +14,9 @@ several scenes). Per scene:
     scene_gt.json       {im_id: [{obj_id}, ...]}: gt_id = position in the list = mask value - 1
                         (the frame's objects ordered by mask value)
     scene_gt_info.json  {im_id: [{bbox_obj, bbox_visib, px_count_all, px_count_valid,
-                        px_count_visib, visib_fract}, ...]}
+                        px_count_visib, visib_fract}, ...]} (px_count_valid: the visible
+                        pixels with depth, from label.json's valid_depth when it vouches
+                        for the mask, else counted on the depth image)
     scene_gt_coco.json  COCO file of the scene with compressed RLE masks (pycocotools),
                         image file names relative to the scene folder ("rgb/000000.png")
     scene_source.json   (robolabel's) {im_id: {key, session, pass, view, quality}}
@@ -47,7 +49,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from datasets.atomic import atomic_write_json, decode_png, encode_png
+from datasets.atomic import atomic_write_json, encode_png
 from datasets.exporters import register_exporter
 from datasets.exporters.base import ExportOptions, ObjectTable, Sample, discard, publish, tmp_name
 from datasets.exporters.coco import categories, coco_info, instances
@@ -110,7 +112,6 @@ class BOPWriter:
 
     def prepare(self, s: Sample) -> dict[str, Any]:
         rgb, depth_png = s.color_png(), s.depth_png()
-        depth = decode_png(depth_png, s.session.path / s.lf.capture.files["depth"], "depth")
         mask = s.mask()
         poses = {}
         for k, rec in enumerate(s.round_objects(), start=1):
@@ -120,7 +121,7 @@ class BOPWriter:
         insts = instances(mask, s.objects)
         full = s.full_masks()
         T_camera_world = invert(s.T_world_camera)
-        valid = np.bincount(mask[depth > 0], minlength=256)  # per mask value: pixels with depth
+        valid = s.valid_depth_pixels()  # per mask value: pixels with a depth return
         for o, inst in zip(s.objects, insts, strict=True):
             gt: dict[str, Any] = {"obj_id": o["id"]}
             if o["value"] in poses:

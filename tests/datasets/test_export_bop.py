@@ -152,3 +152,29 @@ def test_scene_gt_coco_loads_with_pycocotools(bop):
         )
         np.testing.assert_array_equal(m, (visib > 0).astype(np.uint8))
         assert (d / coco.imgs[ann["image_id"]]["file_name"]).is_file()
+
+
+def test_px_count_valid_never_trusts_a_count_made_for_another_mask(tmp_path):
+    """label.json's valid_depth spares the depth decode only for the mask.png it was counted
+    on: a mask rewritten after labeling (record stale) or a label without a record is
+    counted on the depth image, and all three give the depth image's counts."""
+    from datasets.atomic import encode_png
+    from datasets.labels import VALID_DEPTH
+
+    s = write_synthetic_session(tmp_path / "sess", rounds=1, views=3)
+    folder = s / "labels" / "run-a" / "round-000"
+    stale = folder / "view-01"
+    mask = cv2.imread(str(stale / "mask.png"), cv2.IMREAD_UNCHANGED)
+    (stale / "mask.png").write_bytes(encode_png(np.roll(mask, 9, axis=1)))  # record now stale
+    bare = folder / "view-02" / "label.json"
+    doc = json.loads(bare.read_text())
+    del doc[VALID_DEPTH]
+    bare.write_text(json.dumps(doc))
+    export([s], "bop", tmp_path / "out", ExportOptions())
+    d = tmp_path / "out" / "train" / "000000"
+    infos = load_json_int_keys(d / "scene_gt_info.json")
+    for im_id in (0, 1, 2):
+        raw = cv2.imread(str(d / "depth" / f"{im_id:06d}.png"), cv2.IMREAD_UNCHANGED)
+        for gt_id, info in enumerate(infos[im_id]):
+            m = cv2.imread(str(d / "mask_visib" / f"{im_id:06d}_{gt_id:06d}.png"), 0) > 0
+            assert info["px_count_valid"] == int((m & (raw > 0)).sum()), (im_id, gt_id)

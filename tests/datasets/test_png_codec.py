@@ -8,6 +8,7 @@ session), and bad bytes must still be refused with the file named.
 
 from __future__ import annotations
 
+import io
 from pathlib import Path
 
 import cv2
@@ -63,11 +64,19 @@ def test_sim_session_frames_and_labels_decode_to_opencvs_pixels(tmp_path):
 @pytest.mark.parametrize("image", [
     np.kron(np.arange(12, dtype=np.uint8).reshape(3, 4), np.ones((160, 160), np.uint8)),
     np.random.default_rng(0).integers(0, 256, (480, 640), dtype=np.uint8),
+    np.random.default_rng(1).integers(0, 3, (640, 480), dtype=np.uint8).T,  # not contiguous
+    np.full((1, 1), 7, np.uint8),
 ])  # fmt: skip
-def test_label_pngs_round_trip_through_both_decoders(image):
+def test_label_pngs_round_trip_through_every_decoder(image):
+    from PIL import Image
+
     data = encode_png(image)
     assert np.array_equal(decode_png(data, "m.png", "mask"), image)
     assert np.array_equal(_cv2_decode(data, "mask"), image)
+    with Image.open(io.BytesIO(data)) as im:
+        im.verify()  # the chunks' CRCs and the container
+    with Image.open(io.BytesIO(data)) as im:
+        assert im.mode == "L" and np.array_equal(np.asarray(im), image)
 
 
 def test_bad_bytes_are_refused_naming_the_file(tmp_path):

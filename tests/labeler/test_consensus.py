@@ -8,6 +8,8 @@ import json
 import numpy as np
 import pytest
 
+from datasets.atomic import encode_png, read_png
+from datasets.labels import valid_depth_counts
 from datasets.session import Session
 from labeler.background import load_background_model
 from labeler.config import LabelerConfig
@@ -113,10 +115,18 @@ def test_label_records_the_consensus_and_resumes_a_round_cut_off_mid_way(sim_ses
     assert summary.consensus["rounds"] == 2, summary.consensus
     s = Session.open(sim_session)
     for c in s.object_captures():
-        rec = json.loads((s.label_dir("full", c) / "label.json").read_text())
+        folder = s.label_dir("full", c)
+        rec = json.loads((folder / "label.json").read_text())
         st = rec["consensus"]
         assert st["ran"] and st["views"] == 5
         assert {"pixels_before", "pixels_after", "agreement"} <= set(st)
+        # the valid-depth counts vouch for the mask as labeled
+        data = (folder / "mask.png").read_bytes()
+        counts = valid_depth_counts(rec, data)
+        assert counts is not None, f"{folder}: valid_depth does not match mask.png"
+        mask = read_png(folder / "mask.png", "mask")
+        want = np.bincount(mask[s.read_frame(c).depth > 0], minlength=256)
+        assert np.array_equal(counts[1:], want[1:]), folder  # value 0 is no object
     for p in s.round_passes():
         assert (s.labels_root() / "full" / p / MARKER).is_file()
 
@@ -162,6 +172,31 @@ def test_label_records_the_consensus_and_resumes_a_round_cut_off_mid_way(sim_ses
         assert a["consensus"] == b["consensus"] and a["quality"] == b["quality"]
         ma = (s.label_dir("full", c) / "mask.png").read_bytes()
         assert ma == (s.label_dir("cut", c) / "mask.png").read_bytes()
+
+
+def test_a_mask_the_consensus_rewrites_gets_its_valid_depth_counts_anew(sim_session):
+    """A weak view that lost its mask is refilled by the round, and label.json's
+    valid-depth counts (what a BOP export reads instead of the depth) follow the new mask."""
+    from labeler.round_consensus import finish_round
+
+    cfg = LabelerConfig()
+    label_session(sim_session, run="r", config=cfg, overlays=False)
+    s = Session.open(sim_session)
+    c = max(s.captures("round-000"), key=lambda c: (s.read_gt_mask(c) > 0).sum())
+    folder = s.label_dir("r", c)
+    rec = json.loads((folder / "label.json").read_text())
+    rec.update(accepted=False, quality=0.1, reason="low quality: test")
+    (folder / "label.json").write_text(json.dumps(rec))
+    (folder / "mask.png").write_bytes(
+        encode_png(np.zeros_like(read_png(folder / "mask.png", "mask")))
+    )
+    finish_round(s, "round-000", SessionBackgrounds(s, cfg), cfg, s.labels_root() / "r")
+    rec = json.loads((folder / "label.json").read_text())
+    assert rec["consensus"]["added"] > 1000, rec["consensus"]
+    mask = read_png(folder / "mask.png", "mask")
+    counts = valid_depth_counts(rec, (folder / "mask.png").read_bytes())
+    assert counts is not None, "label.json's valid_depth was left for the old mask"
+    assert counts[1] == int(((mask == 1) & (s.read_frame(c).depth > 0)).sum()) > 1000
 
 
 def test_no_consensus_keeps_the_per_view_labels(sim_session):
