@@ -169,7 +169,7 @@ def _measure_session(
             )  # fmt: skip
             rounds.setdefault(c.pass_name, []).append((view, (t2 - t0) * 1000, (c2 - c0) * 1000))
         prov = {"config_hash": config_hash(cfg), "inputs": input_hashes(s, c, bgs)}
-        write_label(s, c, label, out, prov, group=group)
+        write_label(s, c, label, out, prov, group=group, depth=frame.depth)  # as a relabel does
         t3, c3 = time.perf_counter(), time.process_time()
         r = {
             "read": (t1 - t0) * 1000,
