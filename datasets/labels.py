@@ -38,9 +38,14 @@ def valid_depth_record(mask_png: bytes, mask: np.ndarray, depth: np.ndarray) -> 
     mask.png whose sha256 it names. An export that counts them (BOP's px_count_valid) reads
     them here instead of decoding the depth image (3-4 ms a frame); a mask.png rewritten
     without a new record no longer matches the sha256, and the export decodes the depth."""
-    valid = cv2.compare(depth, 0, cv2.CMP_GT)
-    hist = cv2.calcHist([np.ascontiguousarray(mask, np.uint8)], [0], valid, [256], [0, 256])
-    pixels = {str(v): int(n) for v, n in enumerate(hist.ravel()) if v and n}
+    mask = np.ascontiguousarray(mask, np.uint8)
+    x, y, w, h = cv2.boundingRect(mask)  # the objects' box: a histogram of it, not the image
+    pixels: dict[str, int] = {}
+    if w and h:
+        box = np.s_[y : y + h, x : x + w]
+        valid = cv2.compare(np.ascontiguousarray(depth[box]), 0, cv2.CMP_GT)
+        hist = cv2.calcHist([np.ascontiguousarray(mask[box])], [0], valid, [256], [0, 256])
+        pixels = {str(v): int(n) for v, n in enumerate(hist.ravel()) if v and n}
     return {"mask_sha256": sha256_bytes(mask_png), "pixels": pixels}
 
 
