@@ -16,12 +16,14 @@ from robot_io.types import RGBDFrame
 
 def compensate_background(
     background: RGBDFrame, frame: RGBDFrame, model: BackgroundModel, T_corr: np.ndarray
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """The background frame as it would look after the workcell moved by the ICP correction
     (T_corr maps the frame's points onto the model, so the workcell moved by inv(T_corr)):
     each background pixel's point is moved and projected into the frame's camera; the
     background image is resampled along that flow (backward map x - flow(x)). Returns the
-    color, the depth and (H, W) bool `unseen`: frame pixels no background point maps to."""
+    color, the depth, (H, W) bool `unseen`: frame pixels no background point maps to, and
+    (H, W) bool `hidden`: frame pixels whose resampled surface lies behind a nearer moved
+    background point (hidden_behind)."""
     K = background.intrinsics
     H, W = K.height, K.width
     cam, idx, _ = camera_points(background.depth, K)
@@ -105,7 +107,31 @@ def compensate_background(
     jump[:-1] |= jy
     jump |= depth_steps(depth)
     unseen = cv2.dilate(unseen | jump, np.ones((3, 3), np.uint8)) > 0
-    return color, depth, unseen
+    return color, depth, unseen, hidden_behind(depth, p[:, 2], u, v, frame.depth)
+
+
+def hidden_behind(
+    depth: np.ndarray, z: np.ndarray, u: np.ndarray, v: np.ndarray, frame_depth: np.ndarray
+) -> np.ndarray:
+    """(H, W) bool: pixels where the resampled background `depth` shows a surface that a
+    nearer moved point (z at u, v) covers, and the frame sees the nearer one. Where a near
+    surface moved over a far one (the bin's lip over its floor), the backward map's fixed
+    point finds the far side, so the re-projected image shows floor where the frame sees
+    the lip: a band as wide as the two sides' flows differ, which the 2D pipeline would
+    take for a change. A z-buffer of the moved points knows which side is in front; the
+    frame's own depth says whether it sees that side (a thin object on the floor behind the
+    lip is seen at the floor's depth and keeps its 2D evidence, and so does an object
+    without a return: 3D could not stand in for 2D there)."""
+    H, W = depth.shape
+    iu, iv = np.rint(u).astype(np.int64), np.rint(v).astype(np.int64)
+    inside = (iu >= 0) & (iu < W) & (iv >= 0) & (iv < H) & (z > 1e-3)  # not behind the camera
+    nearest = np.full(H * W, np.inf, np.float32)
+    np.minimum.at(nearest, iv[inside] * W + iu[inside], z[inside].astype(np.float32))
+    # a pixel that no point lands on (the moved surface stretched) takes its neighbours'
+    nearest = cv2.erode(nearest.reshape(H, W), np.ones((3, 3), np.uint8))
+    tol = 0.015 + 0.02 * depth  # as for the jumps: 1.5 cm + 2 % of the range
+    hidden = (depth > 0) & np.isfinite(nearest) & (depth > nearest + tol)
+    return hidden & (frame_depth > 0) & (frame_depth < 0.5 * (depth + nearest))
 
 
 def fill_from_model(

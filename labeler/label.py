@@ -258,7 +258,10 @@ def align(
 class Background2D:
     """Step 4: what the 2D pipeline compares against. color (H, W, 3) / depth (H, W): the
     background frame, re-projected along the background's motion when `compensated`;
-    unseen: (H, W) bool frame pixels no background point maps to (None if not compensated);
+    unseen: (H, W) bool frame pixels the background says nothing about (None if not
+    compensated): no background point maps to them and the coloured model could not fill
+    them, or the re-projection shows a surface that a nearer one covers (those are not
+    filled: the model's colours at an occluding edge mix its two sides too);
     filled_px: unseen pixels of the re-projection that the coloured model filled."""
 
     color: np.ndarray
@@ -284,12 +287,13 @@ def background_for_2d(
         unseen = getattr(background, "unseen", None)
         return Background2D(background.color, background.depth, unseen, False, registration)
     tc = time.perf_counter()
-    c, d, unseen = compensate_background(background, frames.full, model, T_corr)
+    c, d, unseen, hidden = compensate_background(background, frames.full, model, T_corr)
     registration = register_ecc(gray(frames.full.color), gray(c), cfg.pipeline2d)
     before = int(unseen.sum())
     c, d, unseen = fill_from_model(c, d, unseen, frames.full, model, T_corr)
+    filled = before - int(unseen.sum())
     clock.since("compensate", tc)
-    return Background2D(c, d, unseen, True, registration, before - int(unseen.sum()))
+    return Background2D(c, d, unseen | hidden, True, registration, filled)
 
 
 def registration_stats(bg: Background2D | None) -> dict[str, Any] | None:

@@ -60,9 +60,12 @@ class Result2D:
     darker: np.ndarray | None = None
     # (H, W) bool: the frame lost the depth the background had there (no IR return)
     vanished: np.ndarray | None = None
+    # (H, W) bool: pixels silence() took the 2D evidence from (no background to compare with)
+    silenced: np.ndarray | None = None
 
     def silence(self, where: np.ndarray) -> None:
         """No 2D evidence at these (H, W) pixels (the background frame did not see them)."""
+        self.silenced = where if self.silenced is None else self.silenced | where
         self.mask &= ~where
         if self.behind is not None:
             self.behind &= ~where

@@ -4,7 +4,8 @@ The score is the product of factors that each fall when one way of failing shows
 - 3D support: of the fused mask's valid-depth pixels, how many the 3D pipeline or a 2D cue
   that shading cannot fake supports (a mask made of brightness changes alone is suspect);
 - agreement: where the 3D pipeline is sure of foreground, 2D should see a change too (a
-  failed registration or ICP shows as disagreement);
+  failed registration or ICP shows as disagreement); pixels where 2D had no background to
+  compare with (silenced: a re-projected background's unseen pixels) count in neither;
 - registration: ECC correlation; ICP fitness and RMSE when it ran;
 - fragmentation: the mask should be one or few components, not confetti;
 - boundary confidence: the mean per-pixel confidence along the mask's edge;
@@ -70,10 +71,13 @@ def score_frame(
     if r2 is not None:
         strong2 = np.maximum(r2.chroma_score, r2.depth_score) > 1.0
         change2 = r2.score > 1.0
-        nv = int(valid.sum())
-        supported = int((valid & (pos3 | strong2)).sum())
+        # where 2D was silenced (no background to compare with) it neither supports nor
+        # disagrees: those pixels are left out of both ratios
+        heard = ~r2.silenced if r2.silenced is not None else np.ones_like(valid)
+        nv = int((valid & heard).sum())
+        supported = int((valid & heard & (pos3 | strong2)).sum())
         factors["support"] = _ramp(supported / nv, 0.6, 0.9) if nv > 20 else 1.0
-        sure3 = (r3.evidence > 0.5) & r3.mask
+        sure3 = (r3.evidence > 0.5) & r3.mask & heard
         ns = int(sure3.sum())
         agree = int((sure3 & change2).sum()) / ns if ns > 20 else 1.0
         factors["agreement"] = _ramp(agree, cfg.agreement_floor, 0.85)

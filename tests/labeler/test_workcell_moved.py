@@ -44,3 +44,35 @@ def test_no_depth_objects_in_a_displaced_workcell(tmp_path):
     assert len(ious) >= 12 and filled > 0
     # without the model's colours in the uncovered strip: mean 0.81, two views 0.0
     assert np.mean(ious) >= 0.93 and min(ious) >= 0.7, np.round(ious, 3)
+
+
+def test_the_re_projection_knows_a_near_edge_that_moved_over_a_far_surface():
+    """A lip (0.5 m) below a wall (1.0 m) moves up by 2 cm: 4 px for the lip, 2 px for the
+    wall. The backward map's fixed point shows the wall in the 2 px band the lip now covers
+    (the 2D pipeline would call that band a change); those pixels, where the frame sees the
+    lip, are marked hidden, and no pixel of either flat surface is."""
+    from types import SimpleNamespace
+
+    from labeler.compensate import compensate_background
+    from robot_io.poses import make_pose
+    from robot_io.types import Intrinsics, RGBDFrame
+
+    K = Intrinsics(64, 48, 100.0, 100.0, 31.5, 23.5)
+    depth = np.full((48, 64), 1.0, np.float32)
+    depth[24:] = 0.5  # the lip, nearer, in the lower half
+    color = np.zeros((48, 64, 3), np.uint8)
+    color[24:] = 200
+    background = RGBDFrame(color, depth, K, np.eye(4))
+    moved = np.full((48, 64), 1.0, np.float32)
+    moved[20:] = 0.5  # what the frame sees: the lip 4 px higher
+    frame = RGBDFrame(color, moved, K, np.eye(4))
+    workcell = SimpleNamespace(T_world_workcell=np.eye(4), T_workcell_world=np.eye(4))
+    T_corr = make_pose(t=[0.0, 0.02, 0.0])  # the workcell moved by its inverse: 2 cm up
+    c, d, unseen, hidden = compensate_background(background, frame, workcell, T_corr)
+    band = np.s_[20:22, 8:56]  # the lip now starts at row 20; the map shows the wall at 20-21
+    assert (d[band] > 0.9).all(), "the backward map was expected to show the far wall here"
+    assert hidden[band].all()
+    assert not hidden[:20].any() and not hidden[22:].any()
+    # a frame that sees the far wall there (a thin object lying on it) keeps the pixels
+    _, _, _, kept = compensate_background(background, background, workcell, T_corr)
+    assert not kept.any()
