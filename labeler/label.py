@@ -262,7 +262,8 @@ class Background2D:
     compensated): no background point maps to them and the coloured model could not fill
     them, or the re-projection shows a surface that a nearer one covers (those are not
     filled: the model's colours at an occluding edge mix its two sides too);
-    filled_px: unseen pixels of the re-projection that the coloured model filled."""
+    filled_px: unseen pixels of the re-projection that the coloured model filled;
+    hidden_px: pixels whose re-projected surface a nearer one covers (compensate.hidden_behind)."""
 
     color: np.ndarray
     depth: np.ndarray
@@ -270,6 +271,7 @@ class Background2D:
     compensated: bool
     registration: Registration
     filled_px: int = 0
+    hidden_px: int = 0
 
 
 def background_for_2d(
@@ -293,7 +295,7 @@ def background_for_2d(
     c, d, unseen = fill_from_model(c, d, unseen, frames.full, model, T_corr)
     filled = before - int(unseen.sum())
     clock.since("compensate", tc)
-    return Background2D(c, d, unseen | hidden, True, registration, filled)
+    return Background2D(c, d, unseen | hidden, True, registration, filled, int(hidden.sum()))
 
 
 def registration_stats(bg: Background2D | None) -> dict[str, Any] | None:
@@ -307,7 +309,11 @@ def registration_stats(bg: Background2D | None) -> dict[str, Any] | None:
         "note": note,
         "compensated_motion": bg.compensated,
         **(
-            {"unseen_px": int(bg.unseen.sum()), "filled_from_model_px": bg.filled_px}
+            {
+                "unseen_px": int(bg.unseen.sum()),
+                "filled_from_model_px": bg.filled_px,
+                "hidden_px": bg.hidden_px,
+            }
             if bg.compensated and bg.unseen is not None
             else {}
         ),
