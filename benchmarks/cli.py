@@ -36,10 +36,14 @@ def bench_export_cmd(
     from rich.console import Console
     from rich.table import Table
 
-    table = Table("format", "fps (export)", "fps (writer)", "bytes/frame", title=(
+    table = Table("format", "fps (export)", "target", "fps (writer)", "bytes/frame", title=(
         f"export, one core, {result['width']}x{result['height']}: {result['input']}"))  # fmt: skip
+    targets, met = result["target"]["formats_fps"], result["target"]["met_formats_fps"]
     for name, r in result["formats"].items():
-        table.add_row(name, f"{r['fps']:.0f}", f"{r['write_fps']:.0f}", f"{r['bytes_per_frame']:,}")
+        want = "" if name not in targets else (
+            f"{'[green]' if met[name] else '[red]'}>= {targets[name]}[/]")  # fmt: skip
+        table.add_row(name, f"{r['fps']:.0f}", want, f"{r['write_fps']:.0f}",
+                      f"{r['bytes_per_frame']:,}")  # fmt: skip
     console = Console()
     console.print(table)
     runs = next(iter(result["memory"].values()), {})

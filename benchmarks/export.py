@@ -5,7 +5,8 @@ imported as a session, labeled with the sample's segm/ masks as a stand-in label
 round copied to make larger archives; without the sample, a synthetic labeled session of
 640x480 frames (smooth structure plus sensor-like noise, depth with holes, two objects).
 Each measurement runs in a fresh child process pinned to one CPU (sched_setaffinity, one
-OpenCV thread), so its timing is one core's and its peak RSS is its own:
+OpenCV thread), after a filesystem flush (os.sync: the export's closing sync then waits for
+its own files only), so its timing is one core's and its peak RSS is its own:
 
 - fps:        frames/s of the whole export (read + check the session files, decode where the
               format stores pixels, encode, write shards): what `robolabel export` achieves.
@@ -44,6 +45,7 @@ from robot_io.poses import make_pose
 from robot_io.types import Intrinsics, RGBDFrame
 
 FORMATS = ("hdf5", "webdataset", "bop", "coco")
+FORMAT_TARGET_FPS = {"bop": 200, "coco": 300, "hdf5": 300, "webdataset": 300}  # export fps
 # hdf5 runs besides the default (layout png): the array layout, with LZF rgb and with none.
 HDF5_VARIANTS = {
     "hdf5 array": {"layout": "array"},
@@ -372,6 +374,10 @@ def _run_child(func: str, **kwargs: Any) -> dict[str, Any]:
     }
     root = Path(__file__).resolve().parents[1]
     env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(root), env.get("PYTHONPATH", "")]))
+    # an export ends with one filesystem sync (datasets.atomic.make_durable: syncfs), which
+    # also waits for whatever else is still dirty: flush the earlier children's ~100 MB
+    # first, so each child pays for its own writes (200 MB left dirty halve hdf5's rate)
+    os.sync()
     r = subprocess.run(
         [sys.executable, "-c", code, json.dumps(kwargs)],
         capture_output=True,
@@ -465,6 +471,12 @@ def bench_export(
             "met_by_export_fps": hdf5.get("fps", 0) >= 150,
             "met_by_writer_fps": hdf5.get("write_fps", 0) >= 150,
             "met_by_array_layout_export_fps": array.get("fps", 0) >= 150,
+            # the throughput issue's export rates (hdf5 in its default png layout)
+            "formats_fps": FORMAT_TARGET_FPS,
+            "met_formats_fps": {
+                f: report["formats"].get(f, {}).get("fps", 0) >= t
+                for f, t in FORMAT_TARGET_FPS.items()
+            },
         }
         return report
     finally:

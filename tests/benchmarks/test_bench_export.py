@@ -42,6 +42,11 @@ def test_bench_export_json_small():
         for v in runs.values():
             assert 0 <= v["export_mb"] < 100
     assert set(result["target"]) >= {"hdf5_fps", "met_by_export_fps", "met_by_writer_fps"}
+    targets = result["target"]["formats_fps"]
+    assert targets == {"bop": 200, "coco": 300, "hdf5": 300, "webdataset": 300}
+    assert result["target"]["met_formats_fps"] == {
+        f: result["formats"][f]["fps"] >= t for f, t in targets.items()
+    }
     # The png layout copies the session's PNGs; the array layout decodes and LZF-compresses
     # them (~10x the CPU time on real frames) into larger shards. Compared per CPU second:
     # wall-clock rates of two runs minutes apart on a shared machine are not comparable.
