@@ -266,8 +266,9 @@ def score_session(path: Path, condition: str, seed: int, config: LabelerConfig) 
             score.consensus_ms = result.round_stats["ms"] / len(members)
             score.agreement = st["agreement"]
             _, score.accepted_consensus, _, _ = consensus_quality(
-                score.quality, score.accepted, score.reason, st["agreement"], config
-            )
+                score.quality, score.accepted, score.reason, st["agreement"], config,
+                st.get("judged", True),
+            )  # fmt: skip
     return scores
 
 

@@ -80,7 +80,8 @@ class ConsensusView:
 class ConsensusResult:
     """masks[i]: (H, W) bool, view i after the correction; projected[i]: (H, W) bool, the
     consensus object as view i sees it; stats[i]: pixels before/after, added, removed and
-    agreement (IoU of the per-view mask with the consensus projection); round_stats: voxels,
+    agreement (IoU of the per-view mask with the consensus projection; 1 where the round did
+    not judge the view, stats[i]["judged"] False); round_stats: voxels,
     timing, views."""
 
     masks: list[np.ndarray]
@@ -645,6 +646,10 @@ def round_consensus(
                 "removed": before + added - after,
                 "agreement": round(inter / union, 4) if union else 1.0,
                 "without_depth": round(hs, 3),
+                # False: the round had nothing to compare this view with (no consensus
+                # region: most views failed, or the object is nowhere); agreement is then 1
+                # by definition and must not vouch for the view
+                "judged": crop is not None,
             }
         )
         masks_out.append(new)

@@ -83,7 +83,12 @@ def _ramp(x: float, lo: float, hi: float) -> float:
 
 
 def consensus_quality(
-    quality: float, accepted: bool, reason: str | None, agreement: float, config: LabelerConfig
+    quality: float,
+    accepted: bool,
+    reason: str | None,
+    agreement: float,
+    config: LabelerConfig,
+    judged: bool = True,
 ) -> tuple[float, bool, str | None, float]:
     """(quality, accepted, reason, factor) of a view after its round's consensus: the
     per-view quality times a ramp of the view's agreement with the consensus; an accepted
@@ -91,7 +96,10 @@ def consensus_quality(
     score rejected for weak evidence (not bad input, not an empty mask: quality at least
     confirm_min_quality) whose mask the round's consensus confirms (agreement at least
     confirm_agreement) is accepted, its quality raised to that agreement: the other views
-    saw the same object there. Any other rejected view stays rejected."""
+    saw the same object there. Any other rejected view stays rejected, and a view the round
+    did not judge (judged False: no consensus to compare with) keeps its own verdict."""
+    if not judged:
+        return round(float(quality), 4), accepted, reason, 1.0
     c = config.consensus
     factor = _ramp(agreement, c.agreement_floor, c.agreement_full)
     q = round(float(quality) * factor, 4)
@@ -182,7 +190,7 @@ def finish_round(
             new = result.masks[i]
             q, acc, why_q, factor = consensus_quality(
                 rec.get("quality", 0.0), bool(rec.get("accepted")), rec.get("reason"),
-                st["agreement"], config,
+                st["agreement"], config, st.get("judged", True),
             )  # fmt: skip
             st["quality_factor"] = round(factor, 3)
             st["confirmed"] = acc and not rec.get("accepted")  # accepted by the round

@@ -3,6 +3,7 @@ labels run around it (label.json record, marker, resume after a crash mid-consen
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -228,6 +229,28 @@ def test_the_round_confirms_a_weak_view_and_rejects_one_it_contradicts():
     q, acc, why, factor = consensus_quality(1.0, True, None, 0.6, cfg)
     assert not acc and q < cfg.quality.min_quality and "disagree" in why and factor < 0.8
     assert consensus_quality(1.0, True, None, 0.9, cfg)[:3] == (1.0, True, None)
+
+
+def test_a_round_most_of_whose_views_failed_confirms_none_of_them(envelope_round):
+    """Without a consensus to trust (most views rejected) the round judges no view: its
+    agreement of 1 (nothing to compare with) must not turn a rejection into an acceptance."""
+    s, model, views, truth = envelope_round
+    cfg = LabelerConfig()
+    weak = [dataclasses.replace(v, accepted=False, weight=cfg.consensus.rejected_weight)
+            for v in views]  # fmt: skip
+    r = round_consensus(weak, s.intrinsics, np.linalg.inv(model.T_workcell_world),
+                        model.keep_box, cfg.consensus)  # fmt: skip
+    reason = "low quality 0.60 < 0.8: the mask changes a lot with the thresholds (weak evidence)"
+    for st in r.stats:
+        assert st["judged"] is False and st["agreement"] == 1.0
+        q, acc, why, factor = consensus_quality(
+            0.6, False, reason, st["agreement"], cfg, st["judged"]
+        )
+        assert (q, acc, why, factor) == (0.6, False, reason, 1.0)
+    # the same round with its views accepted is judged
+    r = round_consensus(views, s.intrinsics, np.linalg.inv(model.T_workcell_world),
+                        model.keep_box, cfg.consensus)  # fmt: skip
+    assert all(st["judged"] for st, t in zip(r.stats, truth, strict=True) if t.any())
 
 
 def test_the_fast_projection_and_dilation_agree_with_the_plain_ones():
