@@ -220,6 +220,10 @@ class ConsensusConfig:
     # its per-view mask with the consensus object as it sees it): 0 at the floor, 1 at full
     agreement_floor: float = 0.5
     agreement_full: float = 0.85
+    # the projection's own edge error (px): the agreement counts relative to the IoU an
+    # edge this far off leaves a compact mask of the view's size (n px: 4 sqrt(n) on its
+    # edge), so that a small object is not judged by a pixel of outline
+    edge_px: float = 0.5
     # ... and a view its own score rejected for weak evidence (quality at least
     # confirm_min_quality) that agrees with the consensus at confirm_agreement or more is
     # confirmed by the round: accepted, its quality raised to that agreement

@@ -18,6 +18,7 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import json
+import math
 from pathlib import Path
 from typing import Any
 
@@ -82,6 +83,15 @@ def _ramp(x: float, lo: float, hi: float) -> float:
     return float(np.clip((x - lo) / (hi - lo), 0.0, 1.0)) if hi > lo else float(x >= hi)
 
 
+def edge_allowance(pixels: int, edge_px: float) -> float:
+    """The IoU that an outline edge_px off leaves a compact mask of `pixels` (4 sqrt(n) of
+    its n pixels lie on its edge), at least 0.5: at half a pixel ~0.87 for a 250-pixel
+    die, ~0.99 for a box of 20,000 pixels."""
+    if pixels <= 0 or edge_px <= 0:
+        return 1.0
+    return max(0.5, 1.0 - edge_px * 4.0 * math.sqrt(pixels) / pixels)
+
+
 def consensus_quality(
     quality: float,
     accepted: bool,
@@ -89,6 +99,7 @@ def consensus_quality(
     agreement: float,
     config: LabelerConfig,
     judged: bool = True,
+    pixels: int = 0,
 ) -> tuple[float, bool, str | None, float]:
     """(quality, accepted, reason, factor) of a view after its round's consensus: the
     per-view quality times a ramp of the view's agreement with the consensus; an accepted
@@ -97,10 +108,13 @@ def consensus_quality(
     confirm_min_quality) whose mask the round's consensus confirms (agreement at least
     confirm_agreement) is accepted, its quality raised to that agreement: the other views
     saw the same object there. Any other rejected view stays rejected, and a view the round
-    did not judge (judged False: no consensus to compare with) keeps its own verdict."""
+    did not judge (judged False: no consensus to compare with) keeps its own verdict.
+    pixels: the view's mask pixels; the agreement is read against what an outline
+    consensus.edge_px off would leave a compact mask of that size (edge_allowance)."""
     if not judged:
         return round(float(quality), 4), accepted, reason, 1.0
     c = config.consensus
+    agreement = min(1.0, float(agreement) / edge_allowance(pixels, c.edge_px))
     factor = _ramp(agreement, c.agreement_floor, c.agreement_full)
     q = round(float(quality) * factor, 4)
     if (
@@ -190,7 +204,7 @@ def finish_round(
             new = result.masks[i]
             q, acc, why_q, factor = consensus_quality(
                 rec.get("quality", 0.0), bool(rec.get("accepted")), rec.get("reason"),
-                st["agreement"], config, st.get("judged", True),
+                st["agreement"], config, st.get("judged", True), st["pixels_before"],
             )  # fmt: skip
             st["quality_factor"] = round(factor, 3)
             st["confirmed"] = acc and not rec.get("accepted")  # accepted by the round

@@ -16,7 +16,7 @@ from labeler.background import load_background_model
 from labeler.config import LabelerConfig
 from labeler.consensus import ConsensusView, round_consensus
 from labeler.label import label_frame
-from labeler.round_consensus import MARKER, consensus_quality
+from labeler.round_consensus import MARKER, consensus_quality, edge_allowance
 from labeler.run import finish_rounds, label_capture, label_session, start_run
 from labeler.session_backgrounds import SessionBackgrounds
 
@@ -251,6 +251,24 @@ def test_a_round_most_of_whose_views_failed_confirms_none_of_them(envelope_round
     r = round_consensus(views, s.intrinsics, np.linalg.inv(model.T_workcell_world),
                         model.keep_box, cfg.consensus)  # fmt: skip
     assert all(st["judged"] for st, t in zip(r.stats, truth, strict=True) if t.any())
+
+
+def test_a_small_view_is_not_judged_by_a_pixel_of_outline():
+    """A die of 250 px whose outline the projection misses by half a pixel has an IoU near
+    0.75; read against what that costs a mask of its size, it agrees. A box of 20,000 px
+    with the same IoU does not: half a pixel of outline costs it 1.4 %."""
+    cfg = LabelerConfig()
+    assert cfg.consensus.edge_px == 0.5
+    assert edge_allowance(250, 0.5) == pytest.approx(1 - 2 / 250**0.5)
+    assert edge_allowance(20_000, 0.5) > 0.98 and edge_allowance(0, 0.5) == 1.0
+    assert edge_allowance(10, 1.0) == 0.5  # never less than half
+    q, acc, why, factor = consensus_quality(1.0, True, None, 0.75, cfg, True, 250)
+    assert acc and why is None and factor > 0.8
+    q, acc, why, factor = consensus_quality(1.0, True, None, 0.75, cfg, True, 20_000)
+    assert not acc and "disagree" in why
+    # no allowance asked for (edge_px 0): the plain IoU
+    plain = dataclasses.replace(cfg, consensus=dataclasses.replace(cfg.consensus, edge_px=0.0))
+    assert not consensus_quality(1.0, True, None, 0.75, plain, True, 250)[1]
 
 
 def test_the_fast_projection_and_dilation_agree_with_the_plain_ones():
