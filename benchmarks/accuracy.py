@@ -267,7 +267,7 @@ def score_session(path: Path, condition: str, seed: int, config: LabelerConfig) 
             score.agreement = st["agreement"]
             _, score.accepted_consensus, _, _ = consensus_quality(
                 score.quality, score.accepted, score.reason, st["agreement"], config,
-                st.get("judged", True), st["pixels_before"],
+                st["judged"], st["pixels_before"],
             )  # fmt: skip
     return scores
 

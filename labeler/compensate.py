@@ -98,7 +98,7 @@ def compensate_background(
     dz = depth.copy()
     dz[dz == 0] = np.nan
     jump = np.zeros((H, W), np.uint8)
-    tol = 0.015 + 0.02 * np.nan_to_num(dz, nan=0.0)
+    tol = _step_tolerance(np.nan_to_num(dz, nan=0.0))
     jx = np.abs(np.diff(dz, axis=1)) > tol[:, 1:]
     jy = np.abs(np.diff(dz, axis=0)) > tol[1:]
     jump[:, 1:] |= jx
@@ -108,6 +108,12 @@ def compensate_background(
     jump |= depth_steps(depth)
     unseen = cv2.dilate(unseen | jump, np.ones((3, 3), np.uint8)) > 0
     return color, depth, unseen, hidden_behind(depth, p[:, 2], u, v, frame.depth)
+
+
+def _step_tolerance(z: np.ndarray) -> np.ndarray:
+    """Depth difference (m) between neighbouring surfaces that counts as a step: 1.5 cm + 2 %
+    of the range (the sensor's noise and the re-projection's rounding stay below it)."""
+    return 0.015 + 0.02 * z
 
 
 def hidden_behind(
@@ -129,8 +135,7 @@ def hidden_behind(
     np.minimum.at(nearest, iv[inside] * W + iu[inside], z[inside].astype(np.float32))
     # a pixel that no point lands on (the moved surface stretched) takes its neighbours'
     nearest = cv2.erode(nearest.reshape(H, W), np.ones((3, 3), np.uint8))
-    tol = 0.015 + 0.02 * depth  # as for the jumps: 1.5 cm + 2 % of the range
-    hidden = (depth > 0) & np.isfinite(nearest) & (depth > nearest + tol)
+    hidden = (depth > 0) & (depth > nearest + _step_tolerance(depth))  # inf: no point landed
     return hidden & (frame_depth > 0) & (frame_depth < 0.5 * (depth + nearest))
 
 

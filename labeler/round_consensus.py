@@ -204,7 +204,7 @@ def finish_round(
             new = result.masks[i]
             q, acc, why_q, factor = consensus_quality(
                 rec.get("quality", 0.0), bool(rec.get("accepted")), rec.get("reason"),
-                st["agreement"], config, st.get("judged", True), st["pixels_before"],
+                st["agreement"], config, st["judged"], st["pixels_before"],
             )  # fmt: skip
             st["quality_factor"] = round(factor, 3)
             st["confirmed"] = acc and not rec.get("accepted")  # accepted by the round
