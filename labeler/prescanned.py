@@ -203,12 +203,17 @@ def render_background(
     K: Intrinsics,
     known: np.ndarray | None = None,
     T_world_camera: np.ndarray | None = None,
+    quick_fill: bool = False,
 ) -> RenderedBackground:
     """The view of a colored point cloud ((N, 3) workcell frame, (N, 3) uint8 RGB or None)
     from a camera at T_workcell_camera: each point splatted into a z-buffer at the
     resolution where the points are about a pixel apart, small gaps filled, then brought to
     full resolution. known: (N,) bool points whose colour is real (default: all of them when
-    colors are given). T_world_camera: the pose the rendered frame carries."""
+    colors are given). T_world_camera: the pose the rendered frame carries. The gaps are
+    inpainted (Telea, ~75 ms for a 640x480 view), or with quick_fill the weighted mean of
+    the splatted cells around each (~3 ms; _fill_gaps): for a caller that takes only a few
+    pixels of the view (the motion compensation's fill), where the background frames
+    rendered for the 2D pipeline keep the inpainting their labels were measured with."""
     H, W = K.height, K.width
     T = np.linalg.inv(T_workcell_camera)
     p = points @ T[:3, :3].T + T[:3, 3]
@@ -226,9 +231,7 @@ def render_background(
     iu = np.clip(np.rint(uv[:, 0] / s).astype(int), 0, w - 1)
     iv = np.clip(np.rint(uv[:, 1] / s).astype(int), 0, h - 1)
     pix = iv * w + iu
-    order = np.argsort(p[:, 2], kind="stable")  # nearest first
-    first = np.unique(pix[order], return_index=True)[1]
-    near = order[first]
+    near = nearest_per_pixel(pix, p[:, 2], h * w)
     depth = np.zeros(h * w, np.float32)
     color = np.zeros((h * w, 3), np.uint8)
     seen = np.zeros(h * w, np.uint8)
@@ -237,13 +240,29 @@ def render_background(
     seen[pix[near]] = real[near]
     depth, color, seen = depth.reshape(h, w), color.reshape(h, w, 3), seen.reshape(h, w)
     hole = (depth == 0).astype(np.uint8)
-    depth = cv2.inpaint(depth, hole, 2, cv2.INPAINT_TELEA) * (_small(hole, 2) | (hole == 0))
-    color = cv2.inpaint(color, hole | (1 - seen), 2, cv2.INPAINT_TELEA)
+    if quick_fill:
+        depth = _fill_gaps(depth, hole) * (_small(hole, 2) | (hole == 0))
+        color = _fill_gaps(color, hole | (1 - seen))
+    else:
+        depth = cv2.inpaint(depth, hole, 2, cv2.INPAINT_TELEA) * (_small(hole, 2) | (hole == 0))
+        color = cv2.inpaint(color, hole | (1 - seen), 2, cv2.INPAINT_TELEA)
     seen = (seen > 0) | (_small(hole, 2) & (cv2.dilate(seen, np.ones((3, 3), np.uint8)) > 0))
     depth_f = cv2.resize(depth, (W, H), interpolation=cv2.INTER_NEAREST).astype(np.float32)
     color_f = cv2.resize(color, (W, H), interpolation=cv2.INTER_LINEAR)
     seen_f = cv2.resize(seen.astype(np.uint8), (W, H), interpolation=cv2.INTER_NEAREST) > 0
     return RenderedBackground(color_f, depth_f, K, T_world_camera, unseen=~seen_f | (depth_f == 0))
+
+
+def nearest_per_pixel(pix: np.ndarray, z: np.ndarray, n_pixels: int) -> np.ndarray:
+    """The z-buffer's winners: for each pixel some point lands on, the index of its nearest
+    point (of equally near ones the first). Two scatter-minimum passes (np.minimum.at), ~1 ms
+    for 100,000 points, where a stable argsort and np.unique took ~20 ms."""
+    zmin = np.full(n_pixels, np.inf, z.dtype)
+    np.minimum.at(zmin, pix, z)
+    cand = np.flatnonzero(z == zmin[pix])
+    first = np.full(n_pixels, len(z), np.int64)
+    np.minimum.at(first, pix[cand], cand)
+    return first[first < len(z)]
 
 
 def _render_step(n: int, H: int, W: int) -> int:
@@ -253,6 +272,23 @@ def _render_step(n: int, H: int, W: int) -> int:
     while s < 8 and n < 0.5 * (H // s) * (W // s):
         s *= 2
     return s
+
+
+_GAP_KERNEL = np.array([1, 4, 6, 4, 1], np.float32)  # binomial 5-tap: nearer cells weigh more
+
+
+def _fill_gaps(img: np.ndarray, hole: np.ndarray) -> np.ndarray:
+    """img with each hole pixel the weighted mean of the non-hole pixels within 2 px
+    (normalised convolution); hole pixels with none stay as they are."""
+    known = (hole == 0).astype(np.float32)
+    f = img.astype(np.float32) * (known if img.ndim == 2 else known[..., None])
+    num = cv2.sepFilter2D(f, -1, _GAP_KERNEL, _GAP_KERNEL, borderType=cv2.BORDER_CONSTANT)
+    den = cv2.sepFilter2D(known, -1, _GAP_KERNEL, _GAP_KERNEL, borderType=cv2.BORDER_CONSTANT)
+    fill = (hole > 0) & (den > 0)
+    out = img.copy()
+    mean = num[fill] / (den[fill] if img.ndim == 2 else den[fill][:, None])
+    out[fill] = np.rint(mean) if img.dtype == np.uint8 else mean
+    return out
 
 
 def _small(hole: np.ndarray, r: int) -> np.ndarray:
