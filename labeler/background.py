@@ -382,15 +382,20 @@ def fill_small_holes(depth: np.ndarray, max_px: int = HOLE_FILL_PX) -> np.ndarra
     """(H, W) depth with its small holes (every pixel within max_px, scaled to the image
     width, of a valid one) filled from the surrounding depth (cv2.inpaint, Telea): the
     sensor's holes along edges and on dark or shiny spots of the empty workcell are surface,
-    not free space. Large regions without return stay empty."""
+    not free space. Large regions without return stay empty. The inpainting runs on 16-bit
+    depth (steps of 0.1 mm, coarser beyond 6.5 m): OpenCV's Telea on float32 fills the holes
+    of the ARC 2017 tote, 0.29 to 0.76 m away, with -1.2 to 2.6 m."""
     hole = depth <= 0
-    if not hole.any():
+    top = float(depth.max())
+    if not hole.any() or top <= 0:
         return depth
     r = max(int(round(max_px * depth.shape[1] / 640)), 1)
     dist = cv2.distanceTransform(hole.astype(np.uint8), cv2.DIST_L2, 3)
     small = hole & (dist <= r)
-    filled = cv2.inpaint(depth.astype(np.float32), hole.astype(np.uint8), r, cv2.INPAINT_TELEA)
-    return np.where(small, filled, depth).astype(np.float32)
+    step = max(top / 65000.0, 1e-4)
+    units = np.rint(np.maximum(depth, 0) / step).astype(np.uint16)
+    filled = cv2.inpaint(units, hole.astype(np.uint8), r, cv2.INPAINT_TELEA)
+    return np.where(small, filled.astype(np.float32) * np.float32(step), depth).astype(np.float32)
 
 
 def smooth_surface(depth: np.ndarray) -> np.ndarray:

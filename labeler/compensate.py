@@ -154,9 +154,7 @@ def fill_from_model(
     if model.colors is None or not unseen.any():
         return color, depth, unseen
     T_model_camera = T_corr @ model.T_workcell_world @ frame.T_world_camera
-    r = render_background(
-        model.points, model.colors, T_model_camera, frame.intrinsics, model.known, quick_fill=True
-    )
+    r = render_background(model.points, model.colors, T_model_camera, frame.intrinsics, model.known)
     fill = unseen & ~r.unseen
     color, depth = color.copy(), depth.copy()
     color[fill] = r.color[fill]

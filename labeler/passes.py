@@ -118,7 +118,7 @@ def run_pass(
         view.color, view.depth, bg_color, bg_depth, cfg.pipeline2d, scene.noise[1], view.M,
         tolerance_px=cfg.pipeline2d.tolerance_px + (1 if scene.compensated else 0),
         glob=view.glob, registration=scene.registration, min_area=min2d, make_mask=not coarse,
-        use_vanished=not scene.rendered,
+        use_depth=not scene.rendered,
         known=None if view.unseen is None or not scene.rendered else ~view.unseen,
     )  # fmt: skip
     if view.unseen is not None:

@@ -428,20 +428,24 @@ def pipeline2d(
     registration: dict[str, Any] | None = None,
     min_area: int | None = None,
     make_mask: bool = True,
-    use_vanished: bool = True,
+    use_depth: bool = True,
     known: np.ndarray | None = None,
 ) -> Result2D:
     """The 2D change of a view (a whole frame, a subsampled frame or a crop) against the
     background (resampled with M, see warp_background). `glob`: frame-wide statistics
-    (measured on this view when None). use_vanished: use the cue of depth that vanished where
-    the background had it (only when the background is the same sensor's frame: a rendered
-    background has depth everywhere, the sensor does not). known: (H, W) bool pixels whose
+    (measured on this view when None). use_depth: the depth cues (depth that changed, or
+    vanished, against the background's), only when the background is the same sensor's
+    frame: a background rendered from a model has the model's depth, which is the 3D
+    pipeline's evidence (and that allows for the model's own misfit), and depth everywhere,
+    where the sensor has holes. known: (H, W) bool pixels whose
     background colour is known (a rendered background's seen pixels; None: all): the
     frame-wide statistics are measured there only."""
     timing: dict[str, float] = {}
     t1 = time.perf_counter()
     H, W = depth.shape
     bgc, bgd = warp_background(bg_color, bg_depth, M, (W, H))
+    if not use_depth:
+        bgd = np.zeros_like(bgd)  # no background depth: both depth cues stay silent
     t2 = time.perf_counter()
     timing["warp"] = (t2 - t1) * 1000
     measured = glob is None
@@ -536,8 +540,6 @@ def pipeline2d(
     # a sensor drops returns along depth edges (and where its projector casts shadows beside
     # them): a hole next to one of the background's edges is the edge's, not an object's
     vanish_score[depth_edges(bgd, 2)] = 0.0
-    if not use_vanished:
-        vanish_score[:] = 0.0
     t4 = time.perf_counter()
     timing["depth"] = (t4 - t3) * 1000
 

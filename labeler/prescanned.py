@@ -203,17 +203,15 @@ def render_background(
     K: Intrinsics,
     known: np.ndarray | None = None,
     T_world_camera: np.ndarray | None = None,
-    quick_fill: bool = False,
 ) -> RenderedBackground:
     """The view of a colored point cloud ((N, 3) workcell frame, (N, 3) uint8 RGB or None)
     from a camera at T_workcell_camera: each point splatted into a z-buffer at the
     resolution where the points are about a pixel apart, small gaps filled, then brought to
     full resolution. known: (N,) bool points whose colour is real (default: all of them when
-    colors are given). T_world_camera: the pose the rendered frame carries. The gaps are
-    inpainted (Telea, ~75 ms for a 640x480 view), or with quick_fill the weighted mean of
-    the splatted cells around each (~3 ms; _fill_gaps): for a caller that takes only a few
-    pixels of the view (the motion compensation's fill), where the background frames
-    rendered for the 2D pipeline keep the inpainting their labels were measured with."""
+    colors are given). T_world_camera: the pose the rendered frame carries. A gap between
+    splatted cells takes the weighted mean of the cells around it (_fill_gaps, ~3 ms for a
+    640x480 view; OpenCV's Telea inpainting took ~75 ms, and its float32 depth there ranged
+    from -2.3 to 3.3 m between points 0.3 to 0.8 m away)."""
     H, W = K.height, K.width
     T = np.linalg.inv(T_workcell_camera)
     p = points @ T[:3, :3].T + T[:3, 3]
@@ -240,12 +238,8 @@ def render_background(
     seen[pix[near]] = real[near]
     depth, color, seen = depth.reshape(h, w), color.reshape(h, w, 3), seen.reshape(h, w)
     hole = (depth == 0).astype(np.uint8)
-    if quick_fill:
-        depth = _fill_gaps(depth, hole) * (_small(hole, 2) | (hole == 0))
-        color = _fill_gaps(color, hole | (1 - seen))
-    else:
-        depth = cv2.inpaint(depth, hole, 2, cv2.INPAINT_TELEA) * (_small(hole, 2) | (hole == 0))
-        color = cv2.inpaint(color, hole | (1 - seen), 2, cv2.INPAINT_TELEA)
+    depth = _fill_gaps(depth, hole) * (_small(hole, 2) | (hole == 0))
+    color = _fill_gaps(color, hole | (1 - seen))
     seen = (seen > 0) | (_small(hole, 2) & (cv2.dilate(seen, np.ones((3, 3), np.uint8)) > 0))
     depth_f = cv2.resize(depth, (W, H), interpolation=cv2.INTER_NEAREST).astype(np.float32)
     color_f = cv2.resize(color, (W, H), interpolation=cv2.INTER_LINEAR)
