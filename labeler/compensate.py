@@ -81,15 +81,16 @@ def compensate_background(
     )
     # frame pixels no background point lands on (surfaces the background frame never saw,
     # uncovered by the motion): the background image says nothing about them
-    covered = np.zeros(H * W, np.uint8)
+    # each point covers the 2 x 2 pixels around it: mark its top-left one on a grid padded
+    # by a row and a column, then spread the marks right and down
     u0 = np.floor(u).astype(np.int32)
     v0 = np.floor(v).astype(np.int32)
-    for du in (0, 1):  # splat each point on the 2 x 2 pixels around it
-        for dv in (0, 1):
-            ui, vi = u0 + du, v0 + dv
-            inside = (ui >= 0) & (ui < W) & (vi >= 0) & (vi < H)
-            covered[vi[inside] * W + ui[inside]] = 1
-    covered = cv2.morphologyEx(covered.reshape(H, W), cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8))
+    near = (u0 >= -1) & (u0 < W) & (v0 >= -1) & (v0 < H)
+    corner = np.zeros((H + 1) * (W + 1), np.uint8)
+    corner[(v0[near] + 1) * (W + 1) + u0[near] + 1] = 1
+    corner = corner.reshape(H + 1, W + 1)
+    covered = corner[1:, 1:] | corner[:-1, 1:] | corner[1:, :-1] | corner[:-1, :-1]
+    covered = cv2.morphologyEx(covered, cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8))
     # where the background itself had no depth, there was no point to move: not "unseen"
     covered |= (background.depth == 0).astype(np.uint8)
     unseen = 1 - covered
