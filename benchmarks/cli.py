@@ -356,7 +356,8 @@ def bench_speed_cmd(
     console.print(table)
     rows = Table(
         "condition", "frames", "ICP", "whole fps", "(CPU ms)", "end-to-end fps", "(CPU ms)",
-        "reference ms", "ratio (same frames)", title="per condition (median per frame)",
+        "reference ms", "ratio (same frames)", "reference ~ fast (IoU)",
+        title="per condition (median per frame; the reference aligns where ICP ran)",
     )  # fmt: skip
     for name, x in r["rows"].items():
         rows.add_row(
@@ -364,6 +365,7 @@ def bench_speed_cmd(
             f"{x['whole_cpu_ms']:.1f}", f"{x['end_to_end_fps']:.1f}",
             f"{x['end_to_end_cpu_ms']:.1f}",
             f"{x['reference_ms']:.0f} ({x['reference_frames']})", f"{x['ratio']:.1f}x",
+            f"{x['reference_agreement_iou']:.3f}",
         )  # fmt: skip
     console.print(rows)
     if r.get("consensus_share") is not None:

@@ -26,8 +26,15 @@ after frame, per frame in wall and CPU time:
                640 px), every pipeline at full resolution on the whole frame, and the
                distance of every frame point to the background model from a KD-tree query
                per frame (scipy cKDTree over the model points, built once), instead of the
-               pyramid, the coarse-to-fine crop and the distance field. `ratio` compares it
-               with the fast path on those same frames.
+               pyramid, the coarse-to-fine crop and the distance field. On a frame where
+               the fast path's ICP ran, the reference aligns too, the straightforward way
+               (ICP on every frame point at full resolution, where the fast path takes a
+               half-resolution subsample; the same re-projection of the background frame
+               along the correction). `ratio` compares it with the fast path on those same
+               frames; `reference_agreement_iou` is the median IoU of its masks with the
+               fast path's. Until stop 20 the reference did not align: on the moved
+               session its masks met the truth at IoU 0.04 (median of 8 frames; aligned
+               0.995, the fast path 0.994), a yardstick that labeled the moved background.
 
 Each figure is the median over the frames (ms), shown as frames/s = 1000 / ms. `rows` has
 one set of figures per condition: nominal, moved, and icp (the frames of both sessions
@@ -67,37 +74,68 @@ def _pin_one_core() -> int:
     return cpu
 
 
-def reference_label(frame: Any, background: Any, model: Any, tree: Any, config: Any) -> Any:
+def reference_label(
+    frame: Any, background: Any, model: Any, tree: Any, config: Any, align: bool = False
+) -> Any:
     """The straightforward labeler: full-resolution ECC, full-resolution pipelines on the
-    whole frame, KD-tree distances per frame. Returns the fused mask."""
+    whole frame, KD-tree distances per frame. align (the frames where the fast path's ICP
+    ran): first the same alignment the straightforward way, ICP on every frame point at
+    full resolution and the background frame re-projected along its correction (the same
+    compensation and fill from the model: they have no faster form). Returns the fused mask."""
+    import cv2
+
+    from labeler.compensate import compensate_background, fill_from_model
     from labeler.fuse import fuse
     from labeler.label import _noise
     from labeler.pipeline2d import gray, measure_depth_noise, pipeline2d, register_ecc
-    from labeler.pipeline3d import Aligned3D, camera_points, decide3d
+    from labeler.pipeline3d import Aligned3D, camera_points, decide3d, run_icp, transform_points
     from labeler.roi import project_roi
 
-    cfg2 = dataclasses.replace(config.pipeline2d, ecc_levels=[frame.intrinsics.width])
-    warp, cc, ok, note = register_ecc(gray(frame.color), gray(background.color), cfg2)
     T_model_camera = model.T_workcell_world @ frame.T_world_camera
     cam, idx, z = camera_points(frame.depth, frame.intrinsics)
-    import cv2
-
+    T_corr, bg_color, bg_depth, unseen = np.eye(4), background.color, background.depth, None
+    if align:
+        T, _, failure = run_icp(transform_points(cam, T_model_camera), model, config.pipeline3d)
+        T_corr = T if failure is None else T_corr
+    moved = float(np.linalg.norm(T_corr[:3, 3]))
+    if moved > config.fuse.moved_m:
+        bg_color, bg_depth, unseen, hidden = compensate_background(background, frame, model, T_corr)
+        bg_color, bg_depth, unseen = fill_from_model(
+            bg_color, bg_depth, unseen, frame, model, T_corr
+        )
+        unseen |= hidden
+    T_model_camera = T_corr @ T_model_camera
+    cfg2 = dataclasses.replace(config.pipeline2d, ecc_levels=[frame.intrinsics.width])
+    warp, cc, ok, note = register_ecc(gray(frame.color), gray(bg_color), cfg2)
     pts = cv2.transform(cam, T_model_camera[:3].astype(np.float32)).reshape(-1, 3)
     clamp = model.field.clamp
     dist, _ = tree.query(pts, distance_upper_bound=clamp)
     dist = np.minimum(dist, clamp).astype(np.float32)
     q = cv2.transform(cam, (model.field.T_voxel_model @ T_model_camera)[:3].astype(np.float32))
-    a = Aligned3D(frame.depth.shape, idx, z, q, dist, np.eye(4), {}, None, {})
-    b, n = measure_depth_noise(frame.depth, background.depth)
+    a = Aligned3D(frame.depth.shape, idx, z, q, dist, T_corr, {}, None, {})
+    b, n = measure_depth_noise(frame.depth, bg_depth)
     noise = _noise(config, b if n >= 200 and b > 0 else None)
     r3 = decide3d(a, model, config.pipeline3d, noise)
     reg = {"registered": ok, "ecc_cc": cc, "note": note}
     r2 = pipeline2d(
-        frame.color, frame.depth, background.color, background.depth, config.pipeline2d,
-        noise[1], warp, registration=reg,
+        frame.color, frame.depth, bg_color, bg_depth, config.pipeline2d, noise[1], warp,
+        tolerance_px=config.pipeline2d.tolerance_px + (1 if unseen is not None else 0),
+        registration=reg,
     )  # fmt: skip
-    roi = project_roi(model, frame.T_world_camera, frame.intrinsics, np.eye(4))
-    return fuse(r2, r3, roi, config.fuse).mask
+    if unseen is not None:
+        r2.silence(unseen)
+    roi = project_roi(model, frame.T_world_camera, frame.intrinsics, T_corr)
+    if roi is not None:
+        r2.mask &= roi
+    return fuse(r2, r3, roi, config.fuse, compensated=unseen is not None, moved=moved).mask
+
+
+def _agreement(reference: Any, fast: Any) -> float:
+    """IoU of the reference's foreground with the fast path's (both empty: 1)."""
+    a = np.zeros(0, bool) if reference is None else reference > 0
+    b = np.zeros_like(a) if fast is None else fast > 0
+    union = int((a | b).sum())
+    return float((a & b).sum()) / union if union else 1.0
 
 
 def _median(values: list[float]) -> float:
@@ -156,12 +194,19 @@ def _measure_session(
     from labeler.consensus import ConsensusView, round_consensus
 
     rounds: dict[str, list[tuple[Any, float, float]]] = {}  # pass -> (view, ms, cpu ms)
-    for c in captures:
+    # the reference runs on `reference_frames` frames spread evenly over the session (every
+    # object and viewpoint, not only the first round's); their fast masks are kept beside
+    picks = sorted({round(i * (len(captures) - 1) / max(reference_frames - 1, 1))
+                    for i in range(min(reference_frames, len(captures)))})  # fmt: skip
+    fast_masks: dict[int, Any] = {}
+    for i, c in enumerate(captures):
         t0, c0 = time.perf_counter(), time.process_time()
         frame = s.read_frame(c)
         t1 = time.perf_counter()
         label = label_frame(frame, backgrounds[c.view], model, cfg)
         t2, c2 = time.perf_counter(), time.process_time()
+        if i in picks:
+            fast_masks[i] = label.mask
         if label.mask is not None:
             view = ConsensusView(
                 label.mask > 0, frame.depth, backgrounds[c.view].depth, c.T_world_camera,
@@ -191,17 +236,15 @@ def _measure_session(
     for r in records:
         r["end_to_end_ms"] = r["whole_ms"] + r["write_ms"]
         r["end_to_end_cpu_ms"] = r["whole_cpu_ms"] + r["write_cpu_ms"]
-    # the reference on `reference_frames` frames spread evenly over the session (every
-    # object and viewpoint, not only the first round's), the fast path's figures beside
-    picks = sorted({round(i * (len(captures) - 1) / max(reference_frames - 1, 1))
-                    for i in range(min(reference_frames, len(captures)))})  # fmt: skip
     for i in picks:
         c, r = captures[i], records[i]
         t0, c0 = time.perf_counter(), time.process_time()
         frame = s.read_frame(c)
-        reference_label(frame, backgrounds[c.view], model, tree, cfg)
+        ref = reference_label(frame, backgrounds[c.view], model, tree, cfg, align=r["icp"])
         r["reference_ms"] = (time.perf_counter() - t0) * 1000
         r["reference_cpu_ms"] = (time.process_time() - c0) * 1000
+        r["reference_aligned"] = r["icp"]
+        r["reference_agreement"] = _agreement(ref, fast_masks[i])
     import shutil
 
     shutil.rmtree(out, ignore_errors=True)
@@ -263,6 +306,10 @@ def summarize(records: list[dict[str, Any]]) -> dict[str, Any]:
         "reference_cpu_ms": med("reference_cpu_ms", same),
         "whole_ms_on_reference_frames": med("whole_ms", same),
         "whole_cpu_ms_on_reference_frames": med("whole_cpu_ms", same),
+        # the reference frames it aligned (ICP and the re-projected background), and the
+        # IoU of its masks with the fast path's: the two do the same job
+        "reference_aligned_frames": sum(r["reference_aligned"] for r in same),
+        "reference_agreement_iou": med("reference_agreement", same),
     }
     for key in ("whole", "end_to_end"):
         row[f"{key}_fps"] = 1000.0 / row[f"{key}_ms"] if row[f"{key}_ms"] else 0.0

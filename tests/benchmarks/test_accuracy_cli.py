@@ -59,6 +59,10 @@ def test_bench_speed_tiny():
         assert row["reference_frames"] == 1 and row["ratio"] > 0 and row["whole_fps"] > 0
     moved = r["rows"]["moved"]
     assert moved["frames"] == 3 and moved["end_to_end_fps"] > 0
+    # where the fast path re-aligned, so did the reference, and it labeled what it labeled
+    assert moved["reference_aligned_frames"] == 1 and moved["icp_frames"] >= 1
+    assert moved["reference_agreement_iou"] > 0.9, moved
+    assert r["rows"]["nominal"]["reference_aligned_frames"] == 0
     # the first round (5 views) is whole: its consensus is measured against its labeling
     assert r["consensus_rounds"] == 1 and r["consensus_views_per_round"] == 5
     assert r["consensus_round_cpu_ms"] > 0 and r["consensus_share_cpu"] > 0
