@@ -165,7 +165,9 @@ def run_icp(
             T,
             est,
             reg.ICPConvergenceCriteria(
-                relative_fitness=1e-6, relative_rmse=1e-6, max_iteration=cfg.icp_iterations
+                relative_fitness=cfg.icp_relative_change,
+                relative_rmse=cfg.icp_relative_change,
+                max_iteration=cfg.icp_iterations,
             ),
         )
         T = np.asarray(result.transformation)
