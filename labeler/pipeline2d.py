@@ -348,6 +348,34 @@ def measure_depth_noise(
     return robust_spread(diff)[1] / np.sqrt(2.0), int(m.sum())
 
 
+# the 5x5 median of depth noise independent from pixel to pixel has a quarter of its spread
+# (1.25 / sqrt(25)); noise correlated over more than the window keeps up to all of it
+MEDIAN_IID_REDUCTION = 0.25
+
+
+def median_noise_factor(
+    diff: np.ndarray, med: np.ndarray, den: np.ndarray, z: np.ndarray, calm: np.ndarray
+) -> float:
+    """How many times more depth noise the view's 5x5 median keeps than noise independent
+    from pixel to pixel would (>= 1): the robust spread of the median of the frame -
+    background depth difference over that of the difference itself (both / z^2), against
+    MEDIAN_IID_REDUCTION; on every 4th pixel whose window is all valid and whose colour did
+    not change (`calm`: the background; the objects of a full tote are most of the view
+    and would measure their own shape). 1 for the simulator's independent noise; ~3 for a
+    stereo sensor's noise, which is correlated over blobs wider than the window and which
+    the median does not average out."""
+    sub = (slice(2, None, 4), slice(2, None, 4))
+    full = (den[sub] >= 24.5) & calm[sub]
+    if np.count_nonzero(full) < 200:
+        return 1.0
+    w = np.float32(1.0) / np.square(z[sub][full])
+    spread = robust_spread(diff[sub][full] * w)[1]
+    if spread <= 0:
+        return 1.0
+    kept = robust_spread(med[sub][full] * w)[1] / spread
+    return max(1.0, kept / MEDIAN_IID_REDUCTION)
+
+
 @dataclass
 class Global2D:
     """Frame-wide photometric statistics, measured once (on the coarse pass) and reused on
@@ -360,6 +388,7 @@ class Global2D:
     noise_b: float
     sig_c: float = 0.0
     sig_v: float = 0.0
+    median_factor: float = 1.0  # median_noise_factor of the whole view
 
 
 def warp_background(
@@ -520,8 +549,14 @@ def pipeline2d(
     med = cv2.medianBlur(diff, k)
     z = np.where(fvalid, depth, bgd)
     # noise of the median of differences of two frames: sqrt(2) * 1.25 / sqrt(count) sigma
+    # for noise independent from pixel to pixel, times what the frame's noise measures
+    # beyond that (median_noise_factor: a stereo sensor's noise is correlated over blobs),
+    # on the whole view (a crop is mostly object: its statistics would measure the object)
+    if measured:
+        calm = (chroma_score < 0.5) & (value_score < 0.5)
+        glob.median_factor = median_noise_factor(diff, med, den, z, calm)
     sigma = (np.float32(cfg.depth_noise_a) + np.float32(b_eff) * z * z) * np.float32(
-        np.sqrt(2.0) * 1.25
+        np.sqrt(2.0) * 1.25 * glob.median_factor
     )
     sigma /= cv2.sqrt(cv2.max(den, 1.0))
     # a steep surface (seen at a grazing angle) changes depth by its slope times any residual
@@ -558,6 +593,7 @@ def pipeline2d(
         "chroma_threshold": round(glob.thr_c, 5),
         "value_threshold": round(glob.thr_v, 5),
         "depth_noise_b": round(float(glob.noise_b), 6),
+        "median_noise_factor": round(float(glob.median_factor), 3),
         "pixels": int(mask.sum()),
     }
     if reg.get("note"):

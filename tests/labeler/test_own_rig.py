@@ -5,7 +5,8 @@ view, the workcell bounded by the background's own surface) and label with both 
 - the real ARC 2017 SR300 pair (tests/data/arc2017-suction), imported and labeled with the
   commands a user runs: every hand-drawn item core covered, nothing of the empty tote's
   walls or of the world outside the tote (a neighbouring tote appeared there);
-- a simulated pair exported the same way (intrinsics only) against the simulator's truth.
+- a simulated pair exported the same way (intrinsics only) against the simulator's truth,
+  and one from a stereo sensor (depth noise correlated over blobs, a planar bias).
 """
 
 from __future__ import annotations
@@ -19,12 +20,14 @@ import numpy as np
 from typer.testing import CliRunner
 
 from benchmarks.accuracy import iou_f
+from collector.runner import collect_sim_session
 from datasets.atomic import depth_to_png16
 from datasets.importers.images import import_images
 from datasets.labels import open_run
 from datasets.session import Session
 from labeler.run import label_session
 from robolabel import app
+from robot_io.sim.conditions import SENSOR_CONDITIONS
 
 ARC = Path(__file__).resolve().parents[1] / "data" / "arc2017-suction"
 
@@ -145,3 +148,26 @@ def test_posed_session_without_a_workcell_pose_labels_in_world_frame(sim_session
     assert len(ious) >= 8
     assert np.mean(ious) >= 0.93, np.round(ious, 3)
     assert summary.accepted >= 0.7 * len(summary.results)
+
+
+def test_a_stereo_sensors_pair_without_poses_keeps_its_noise_out_of_the_labels(tmp_path):
+    # a stereo sensor's depth noise is correlated over blobs wider than the 2D pipeline's 5x5
+    # median, which then does not average it out: assumed independent, the blobs became
+    # labels (the dice at IoU 0.14-0.35, 3 of its 5 frames rejected as fragmented)
+    sim = Session.open(
+        collect_sim_session(
+            tmp_path / "sim", objects=["dice", "cracker_box"], rounds=1, grid="five", seed=9,
+            camera_options=SENSOR_CONDITIONS["stereo noise and bias"]["camera"],
+        )
+    )  # fmt: skip
+    names = _export_own_rig(sim, tmp_path / "rig")
+    own = Session.open(import_images(tmp_path / "rig", tmp_path / "own"))
+    summary = label_session(own.path, run="r", overlays=False)
+    frames = own.meta["source"]["frames"]
+    ious = []
+    for lf in open_run(own, "r").frames():
+        assert lf.label["stats"]["pipeline2d"]["median_noise_factor"] > 1.5, lf.label["stats"]
+        gt = sim.read_gt_mask(sim.get(*names[frames[str(lf.view)]])) > 0
+        ious.append(iou_f(lf.mask() > 0, gt)[0])
+    assert min(ious) >= 0.9 and np.mean(ious) >= 0.95, np.round(ious, 3)
+    assert summary.accepted == len(summary.results)
