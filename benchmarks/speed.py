@@ -130,14 +130,6 @@ def reference_label(
     return fuse(r2, r3, roi, config.fuse, compensated=unseen is not None, moved=moved).mask
 
 
-def _agreement(reference: Any, fast: Any) -> float:
-    """IoU of the reference's foreground with the fast path's (both empty: 1)."""
-    a = np.zeros(0, bool) if reference is None else reference > 0
-    b = np.zeros_like(a) if fast is None else fast > 0
-    union = int((a | b).sum())
-    return float((a & b).sum()) / union if union else 1.0
-
-
 def _median(values: list[float]) -> float:
     return float(np.median(values)) if values else 0.0
 
@@ -151,6 +143,7 @@ def _measure_session(
     CPU ms of each step. Returns the session's figures and the per-frame records."""
     from scipy.spatial import cKDTree
 
+    from benchmarks.accuracy import iou_f
     from datasets.atomic import DurableGroup
     from datasets.session import Session
     from labeler.background import load_background_model
@@ -243,8 +236,8 @@ def _measure_session(
         ref = reference_label(frame, backgrounds[c.view], model, tree, cfg, align=r["icp"])
         r["reference_ms"] = (time.perf_counter() - t0) * 1000
         r["reference_cpu_ms"] = (time.process_time() - c0) * 1000
-        r["reference_aligned"] = r["icp"]
-        r["reference_agreement"] = _agreement(ref, fast_masks[i])
+        fast = fast_masks[i]
+        r["reference_agreement"] = iou_f(None if fast is None else fast > 0, ref > 0)[0]
     import shutil
 
     shutil.rmtree(out, ignore_errors=True)
@@ -308,7 +301,7 @@ def summarize(records: list[dict[str, Any]]) -> dict[str, Any]:
         "whole_cpu_ms_on_reference_frames": med("whole_cpu_ms", same),
         # the reference frames it aligned (ICP and the re-projected background), and the
         # IoU of its masks with the fast path's: the two do the same job
-        "reference_aligned_frames": sum(r["reference_aligned"] for r in same),
+        "reference_aligned_frames": sum(r["icp"] for r in same),
         "reference_agreement_iou": med("reference_agreement", same),
     }
     for key in ("whole", "end_to_end"):

@@ -14,6 +14,7 @@ from __future__ import annotations
 import json
 import shutil
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -99,21 +100,29 @@ def _export_own_rig(session: Session, folder: Path) -> dict[str, tuple[str, int]
     return names
 
 
-def test_simulated_pair_without_poses_labels_like_the_truth(sim_session, tmp_path):
-    sim = Session.open(sim_session)
-    names = _export_own_rig(sim, tmp_path / "rig")
-    own = Session.open(import_images(tmp_path / "rig", tmp_path / "own"))
+def _label_as_own_rig(sim: Session, folder: Path) -> tuple[Any, list[tuple[Any, np.ndarray]]]:
+    """Export a simulated session as an own-rig folder, import and label it as a user would:
+    the labeling summary and, per labeled frame, (LabeledFrame, the simulator's truth)."""
+    names = _export_own_rig(sim, folder / "rig")
+    own = Session.open(import_images(folder / "rig", folder / "own"))
     summary = label_session(own.path, run="r", overlays=False)
+    frames = own.meta["source"]["frames"]
+    return summary, [
+        (lf, sim.read_gt_mask(sim.get(*names[frames[str(lf.view)]])) > 0)
+        for lf in open_run(own, "r").frames()
+    ]
+
+
+def test_simulated_pair_without_poses_labels_like_the_truth(sim_session, tmp_path):
+    summary, labeled = _label_as_own_rig(Session.open(sim_session), tmp_path)
     assert not summary.bad_inputs
     # no camera poses: the round consensus is skipped, and each label says why
     assert "no camera poses" in summary.consensus["skipped"]
-    frames = own.meta["source"]["frames"]
     ious = []
-    for lf in open_run(own, "r").frames():
+    for lf, gt in labeled:
         assert lf.label["stats"]["pipelines"]["3d"]["frame"] == "camera"
         assert lf.label["consensus"]["ran"] is False
         assert "no camera poses" in lf.label["consensus"]["why"]
-        gt = sim.read_gt_mask(sim.get(*names[frames[str(lf.view)]])) > 0
         if gt.sum() < 100:  # hidden behind the bin's lip from this view
             continue
         mask = lf.mask() > 0
@@ -153,21 +162,17 @@ def test_posed_session_without_a_workcell_pose_labels_in_world_frame(sim_session
 def test_a_stereo_sensors_pair_without_poses_keeps_its_noise_out_of_the_labels(tmp_path):
     # a stereo sensor's depth noise is correlated over blobs wider than the 2D pipeline's 5x5
     # median, which then does not average it out: assumed independent, the blobs became
-    # labels (the dice at IoU 0.14-0.35, 3 of its 5 frames rejected as fragmented)
+    # labels (this session's worst frame at IoU 0.16)
     sim = Session.open(
         collect_sim_session(
             tmp_path / "sim", objects=["dice", "cracker_box"], rounds=1, grid="five", seed=9,
             camera_options=SENSOR_CONDITIONS["stereo noise and bias"]["camera"],
         )
     )  # fmt: skip
-    names = _export_own_rig(sim, tmp_path / "rig")
-    own = Session.open(import_images(tmp_path / "rig", tmp_path / "own"))
-    summary = label_session(own.path, run="r", overlays=False)
-    frames = own.meta["source"]["frames"]
+    summary, labeled = _label_as_own_rig(sim, tmp_path)
     ious = []
-    for lf in open_run(own, "r").frames():
+    for lf, gt in labeled:
         assert lf.label["stats"]["pipeline2d"]["median_noise_factor"] > 1.5, lf.label["stats"]
-        gt = sim.read_gt_mask(sim.get(*names[frames[str(lf.view)]])) > 0
         ious.append(iou_f(lf.mask() > 0, gt)[0])
     assert min(ious) >= 0.9 and np.mean(ious) >= 0.95, np.round(ious, 3)
     assert summary.accepted == len(summary.results)
