@@ -152,11 +152,22 @@ def bench_accuracy_cmd(
             help="Cluttered tote sessions instead: per-instance IoU by occlusion (clutter.* keys).",
         ),
     ] = False,
+    own_rig: Annotated[
+        bool,
+        typer.Option(
+            "--own-rig",
+            help="Label each condition's session as a user's own rig would be: written as an "
+            "image folder with intrinsics only (no poses, no workcell), imported, labeled "
+            "(own_rig.* keys).",
+        ),
+    ] = False,
 ) -> None:
     """Label fresh simulated sessions; IoU and F of 2D, 3D, fused per category and condition.
 
     With --clutter: objects added one per round without clearing (collect --clutter), each
-    instance scored against the simulator's visible mask, in rows by its true occlusion."""
+    instance scored against the simulator's visible mask, in rows by its true occlusion.
+    With --own-rig: per condition, the labeled mask of each frame against the truth when the
+    labeler has only what a real pair of frames gives (first seed only)."""
     from rich.console import Console
 
     from benchmarks.accuracy import CONDITIONS, bench_accuracy, check_targets
@@ -175,6 +186,9 @@ def bench_accuracy_cmd(
                 param_hint="--conditions",
             )
     objs = [o.strip() for o in objects.split(",")] if objects else None
+    if own_rig:
+        _bench_own_rig(seed, conds, objs, grid, as_json)
+        return
     console = Console(stderr=as_json)
     with console.status("bench accuracy ...") as status:
         result = bench_accuracy(
@@ -221,6 +235,40 @@ def _bench_clutter(seed: int, seeds: int, objects, grid: str, as_json: bool) -> 
         console.print(f"[red]missed:[/] {m}")
     if not misses:
         console.print("[green]all clutter targets met[/]")
+
+
+def _bench_own_rig(seed: int, conditions, objects, grid: str, as_json: bool) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    from benchmarks.own_rig import bench_own_rig, check_own_rig_targets
+
+    console = Console(stderr=as_json)
+    with console.status("bench accuracy --own-rig ...") as status:
+        result = bench_own_rig(seed=seed, conditions=conditions, objects=objects, grid=grid,
+                               progress=status.update)  # fmt: skip
+    if as_json:
+        typer.echo(json.dumps(result.to_dict(), indent=2))
+        return
+    rows = result.rows()
+    table = Table("condition", "frames", "mean IoU", "worst", "accepted", "worst object", title=(
+        f"bench accuracy --own-rig: seed {seed}, shelf bin, {grid} grid, labeled from "
+        "intrinsics only (no poses, no workcell)"))  # fmt: skip
+    for cond, row in rows.items():
+        if row["mean_iou"] is None:
+            table.add_row(cond, "0", "n/a", "n/a", "n/a", "")
+            continue
+        worst = min(row["objects"], key=row["objects"].get)
+        table.add_row(cond, str(row["frames"]), f"{row['mean_iou']:.3f}", f"{row['min_iou']:.3f}",
+                      f"{row['accepted']:.0%}", f"{worst} {row['objects'][worst]:.3f}")  # fmt: skip
+    console.print(table)
+    console.print(f"collect {result.seconds['collect']} s, label and score "
+                  f"{result.seconds['label_and_score']} s")  # fmt: skip
+    misses = check_own_rig_targets(result)
+    for m in misses:
+        console.print(f"[red]missed:[/] {m}")
+    if not misses:
+        console.print("[green]all own-rig targets met[/]")
 
 
 def print_accuracy(result, console) -> None:

@@ -14,16 +14,14 @@ from __future__ import annotations
 import json
 import shutil
 from pathlib import Path
-from typing import Any
 
 import cv2
 import numpy as np
 from typer.testing import CliRunner
 
 from benchmarks.accuracy import iou_f
+from benchmarks.own_rig import label_as_own_rig
 from collector.runner import collect_sim_session
-from datasets.atomic import depth_to_png16
-from datasets.importers.images import import_images
 from datasets.labels import open_run
 from datasets.session import Session
 from labeler.run import label_session
@@ -77,49 +75,13 @@ def test_arc2017_pair_labels_the_items_and_not_the_tote(tmp_path):
     assert (out / "labels" / "r" / "overlays" / "round-000.png").is_file()
 
 
-def _export_own_rig(session: Session, folder: Path) -> dict[str, tuple[str, int]]:
-    """Write a simulated session's object frames and background frames as a user's own-rig
-    folder (NAME.color.png / NAME.depth.png, background/, camera.json with K only)."""
-    (folder / "background").mkdir(parents=True)
-    K = session.intrinsics
-    (folder / "camera.json").write_text(
-        json.dumps({"width": K.width, "height": K.height, "K": K.K.tolist(), "depth_scale": 0.0001})
-    )
-    names = {}
-    for c in session.object_captures():
-        name = f"{c.pass_name}-view-{c.view:02d}"
-        names[name] = c.key
-        for where, frame in (
-            (folder, session.read_frame(c)),
-            (folder / "background", session.read_frame(session.background(c.view))),
-        ):
-            cv2.imwrite(
-                str(where / f"{name}.color.png"), cv2.cvtColor(frame.color, cv2.COLOR_RGB2BGR)
-            )
-            cv2.imwrite(str(where / f"{name}.depth.png"), depth_to_png16(frame.depth, 0.0001))
-    return names
-
-
-def _label_as_own_rig(sim: Session, folder: Path) -> tuple[Any, list[tuple[Any, np.ndarray]]]:
-    """Export a simulated session as an own-rig folder, import and label it as a user would:
-    the labeling summary and, per labeled frame, (LabeledFrame, the simulator's truth)."""
-    names = _export_own_rig(sim, folder / "rig")
-    own = Session.open(import_images(folder / "rig", folder / "own"))
-    summary = label_session(own.path, run="r", overlays=False)
-    frames = own.meta["source"]["frames"]
-    return summary, [
-        (lf, sim.read_gt_mask(sim.get(*names[frames[str(lf.view)]])) > 0)
-        for lf in open_run(own, "r").frames()
-    ]
-
-
 def test_simulated_pair_without_poses_labels_like_the_truth(sim_session, tmp_path):
-    summary, labeled = _label_as_own_rig(Session.open(sim_session), tmp_path)
+    summary, labeled = label_as_own_rig(Session.open(sim_session), tmp_path)
     assert not summary.bad_inputs
     # no camera poses: the round consensus is skipped, and each label says why
     assert "no camera poses" in summary.consensus["skipped"]
     ious = []
-    for lf, gt in labeled:
+    for lf, gt, _ in labeled:
         assert lf.label["stats"]["pipelines"]["3d"]["frame"] == "camera"
         assert lf.label["consensus"]["ran"] is False
         assert "no camera poses" in lf.label["consensus"]["why"]
@@ -169,9 +131,9 @@ def test_a_stereo_sensors_pair_without_poses_keeps_its_noise_out_of_the_labels(t
             camera_options=SENSOR_CONDITIONS["stereo noise and bias"]["camera"],
         )
     )  # fmt: skip
-    summary, labeled = _label_as_own_rig(sim, tmp_path)
+    summary, labeled = label_as_own_rig(sim, tmp_path)
     ious = []
-    for lf, gt in labeled:
+    for lf, gt, _ in labeled:
         assert lf.label["stats"]["pipeline2d"]["median_noise_factor"] > 1.5, lf.label["stats"]
         ious.append(iou_f(lf.mask() > 0, gt)[0])
     assert min(ious) >= 0.9 and np.mean(ious) >= 0.95, np.round(ious, 3)
