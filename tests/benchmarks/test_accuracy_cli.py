@@ -67,3 +67,46 @@ def test_bench_speed_tiny():
     assert r["consensus_rounds"] == 1 and r["consensus_views_per_round"] == 5
     assert r["consensus_round_cpu_ms"] > 0 and r["consensus_share_cpu"] > 0
     assert "consensus <= 20% of a round's labeling (CPU)" in r["targets"]
+
+
+def test_bench_accuracy_own_rig_tiny_json():
+    result = CliRunner().invoke(
+        app,
+        ["bench", "accuracy", "--own-rig", "--conditions", "nominal,lens distortion",
+         "--objects", "dice,cracker_box", "--json"],
+    )  # fmt: skip
+    assert result.exit_code == 0, result.output
+    data = json.loads(result.stdout)
+    assert set(data["own_rig"]) == {"nominal", "lens distortion"}
+    assert len(data["frames"]) == 20 and data["objects"] == ["dice", "cracker_box"]
+    for cond in ("nominal", "lens distortion"):
+        row = data["own_rig"][cond]
+        assert data[f"own_rig.{cond}.mean_iou"] == row["mean_iou"]
+        assert set(row["objects"]) == {"dice", "cracker_box"}, row
+        assert row["min_iou"] <= row["mean_iou"] and 0 <= row["accepted"] <= 1
+    # issue 10: a clean pair with intrinsics only reaches fused IoU >= 0.93
+    assert data["own_rig"]["nominal"]["mean_iou"] >= 0.93, data["own_rig"]
+    assert data["own_rig"]["lens distortion"]["mean_iou"] >= 0.90, data["own_rig"]
+    assert data["misses"] == []
+
+
+def test_own_rig_folder_carries_the_lens_distortion(tmp_path):
+    from benchmarks.own_rig import write_own_rig_folder
+    from collector.runner import collect_sim_session
+    from datasets.importers.images import import_images
+    from datasets.session import Session
+    from robot_io.sim.conditions import SENSOR_CONDITIONS
+
+    sim = Session.open(collect_sim_session(
+        tmp_path / "sim", objects=["dice"], grid="five",
+        camera_options=SENSOR_CONDITIONS["lens distortion"]["camera"]))  # fmt: skip
+    names = write_own_rig_folder(sim, tmp_path / "rig")
+    own = Session.open(import_images(tmp_path / "rig", tmp_path / "own"))
+    assert any(sim.intrinsics.dist)
+    assert list(own.intrinsics.dist) == list(sim.intrinsics.dist)
+    assert not own.camera_poses_known and own.workcell_pose is None
+    frames = own.meta["source"]["frames"]
+    assert sorted(names) == sorted(frames[str(v)] for v in range(len(names)))
+    c = own.object_captures()[0]
+    truth = sim.read_frame(sim.get(*names[frames[str(c.view)]]))
+    assert abs(own.read_frame(c).depth - truth.depth).max() < 1e-4  # 0.1 mm units
