@@ -25,12 +25,13 @@ from datasets.session import BACKGROUND, Session
 from labeler.config import LABELER_VERSION, LabelerConfig, canonical_json
 from labeler.distance_field import DistanceField
 from labeler.errors import LabelError
+from labeler.projector_shadows import measure_projector_offset
 from robot_io.poses import invert
 
 FACES = ("xmin", "ymin", "zmin", "xmax", "ymax", "zmax")
 MIN_VOXEL_POINTS = 3  # a fused-model voxel needs this many frame points (drops flying pixels)
 CACHE_DIR = "cache"
-CACHE_FORMAT = 2  # 2: fused models carry their voxels' mean colours
+CACHE_FORMAT = 3  # 2: fused models carry their voxels' mean colours; 3: the projector offset
 
 
 @dataclass
@@ -495,6 +496,8 @@ def build_from_session(
         source["interior_from"] = "config" if config.interior is not None else "workcell"
     model = _finish(pts, T_world_workcell, interior, config, source, colors)
     model.source["background_residual_m"] = background_residuals(depths, model, config)
+    offset, evidence = measure_projector_offset([d for d, _, _ in depths], depths[0][1].fx)
+    model.source["projector"] = {"offset_m": offset, **evidence}
     return model
 
 

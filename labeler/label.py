@@ -527,6 +527,8 @@ def label_frame(
         model, frame.T_world_camera, T_corr, {} if a3 is None else a3.stats, noise,
         compensated=bg is not None and bg.compensated, moved=moved,
         registration=registration_stats(bg), rendered=rendered, misfit=misfit,
+        projector_offset_m=None if model is None or rendered
+        else model.source.get("projector", {}).get("offset_m"),
     )  # fmt: skip
     roi_full = None
     if model is None or model.interior_from_background:

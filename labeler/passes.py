@@ -48,6 +48,9 @@ class Scene:
     registration: dict[str, Any] | None = None
     rendered: bool = False  # the background frame is rendered from a model, not measured
     misfit: float = 0.0  # m: how much farther the frame's background sits from the model
+    # the depth sensor's projector offset along x measured on the background pass (m; None:
+    # not measured, no shadows explained: labeler.projector_shadows)
+    projector_offset_m: float | None = None
 
     @property
     def T_model_camera(self) -> np.ndarray:
@@ -119,6 +122,8 @@ def run_pass(
         tolerance_px=cfg.pipeline2d.tolerance_px + (1 if scene.compensated else 0),
         glob=view.glob, registration=scene.registration, min_area=min2d, make_mask=not coarse,
         use_depth=not scene.rendered,
+        projector=None if scene.projector_offset_m is None
+        else (scene.projector_offset_m, view.K.fx, view.K.cx),
         known=None if view.unseen is None or not scene.rendered else ~view.unseen,
     )  # fmt: skip
     if view.unseen is not None:

@@ -29,6 +29,7 @@ import numpy as np
 
 from labeler.config import Pipeline2DConfig
 from labeler.pipeline3d import clean_mask
+from labeler.projector_shadows import projector_shadow
 
 MOTIONS = {
     "translation": cv2.MOTION_TRANSLATION,
@@ -459,6 +460,7 @@ def pipeline2d(
     make_mask: bool = True,
     use_depth: bool = True,
     known: np.ndarray | None = None,
+    projector: tuple[float, float, float] | None = None,
 ) -> Result2D:
     """The 2D change of a view (a whole frame, a subsampled frame or a crop) against the
     background (resampled with M, see warp_background). `glob`: frame-wide statistics
@@ -468,7 +470,9 @@ def pipeline2d(
     pipeline's evidence (and that allows for the model's own misfit), and depth everywhere,
     where the sensor has holes. known: (H, W) bool pixels whose
     background colour is known (a rendered background's seen pixels; None: all): the
-    frame-wide statistics are measured there only."""
+    frame-wide statistics are measured there only. projector: (offset_m, fx, cx) of the
+    depth sensor's projector and of this view: new holes in its shadow of the frame's
+    surfaces are not vanished depth (labeler.projector_shadows)."""
     timing: dict[str, float] = {}
     t1 = time.perf_counter()
     H, W = depth.shape
@@ -575,6 +579,11 @@ def pipeline2d(
     # a sensor drops returns along depth edges (and where its projector casts shadows beside
     # them): a hole next to one of the background's edges is the edge's, not an object's
     vanish_score[depth_edges(bgd, 2)] = 0.0
+    shadow_px = None
+    if projector is not None and use_depth:
+        shadow = projector_shadow(depth, bgd, projector[1], projector[2], projector[0])
+        vanish_score[shadow] = 0.0
+        shadow_px = int(shadow.sum())
     t4 = time.perf_counter()
     timing["depth"] = (t4 - t3) * 1000
 
@@ -596,6 +605,8 @@ def pipeline2d(
         "median_noise_factor": round(float(glob.median_factor), 3),
         "pixels": int(mask.sum()),
     }
+    if shadow_px is not None:  # the projector measured on the background pass, its shadow here
+        stats["projector"] = {"offset_m": projector[0], "shadow_px": shadow_px}
     if reg.get("note"):
         stats["note"] = reg["note"]
     for key in ("compensated_motion", "unseen_px", "filled_from_model_px"):

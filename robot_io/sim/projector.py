@@ -12,46 +12,19 @@ left of near things); < 0 on its -x side.
 
 The visibility is exact: a ray from each candidate pixel's surface point to the projector
 is cast against the opaque scene (`SimWorld.segments_blocked`; clear objects let IR
-through). Candidates come from the depth image: with the projector along x, the segment
-from a pixel's point to the projector projects onto the pixel's own row (in normalized
-coordinates), and if something blocks it, the depth image somewhere along that row, on the
-projector's side, lies in front of the segment. So a pixel is a candidate where some pixel
-further along its row, toward the projector, has a projector coordinate x - b/z at or
-beyond its own (a running minimum / maximum per row), grown by one pixel. Occluders
-outside the camera's view (beyond the image's edge) are not seen this way; next to a
-camera nothing is there.
+through). Candidates come from the exact depth image (robot_io.projector: some pixel
+further along the row, toward the projector, lies in front of the pixel's segment to it).
+Occluders outside the camera's view (beyond the image's edge) are not seen this way; next
+to a camera nothing is there.
 """
 
 from __future__ import annotations
 
-import cv2
 import numpy as np
 
+from robot_io.projector import projector_candidates
 from robot_io.sim.world import Render, SimWorld, _camera_dirs
 from robot_io.types import Intrinsics
-
-_KERNEL3 = np.ones((3, 3), np.uint8)
-
-
-def projector_candidates(xn: np.ndarray, depth: np.ndarray, offset_m: float, fx: float):
-    """(H, W) bool: pixels whose segment to the projector may be blocked. xn: (H, W)
-    normalized x of every pixel; depth: (H, W) exact z-depth (0 = nothing)."""
-    valid = depth > 0
-    with np.errstate(divide="ignore"):
-        xp = np.where(valid, xn - np.float32(offset_m) / depth, xn).astype(np.float32)
-    margin = np.float32(0.5 / fx)
-    if offset_m > 0:  # blocked iff some u' > u has xp(u') <= xp(u)
-        run = np.minimum.accumulate(xp[:, ::-1], axis=1)[:, ::-1]
-        nxt = np.full_like(xp, np.inf)
-        nxt[:, :-1] = run[:, 1:]
-        cand = nxt <= xp + margin
-    else:  # blocked iff some u' < u has xp(u') >= xp(u)
-        run = np.maximum.accumulate(xp, axis=1)
-        prv = np.full_like(xp, -np.inf)
-        prv[:, 1:] = run[:, :-1]
-        cand = prv >= xp - margin
-    cand &= valid
-    return cv2.dilate(cand.view(np.uint8), _KERNEL3).view(bool) & valid
 
 
 def projector_shadow(
