@@ -7,7 +7,10 @@ no depth on f * |offset| * (1/zn - 1/zf) columns beside it, on its left for offs
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
+import pytest
 
 from collector.runner import collect_sim_session
 from datasets.session import Session
@@ -15,6 +18,7 @@ from labeler.background import load_background_model
 from labeler.config import LabelerConfig
 from labeler.label import label_frame
 from labeler.projector_shadows import measure_projector_offset, projector_shadow
+from robot_io.devices import make_camera
 from robot_io.sim.conditions import SENSOR_CONDITIONS
 
 F, CX, H, W, FLOOR = 600.0, 320.0, 120, 640, 0.6
@@ -96,3 +100,18 @@ def test_a_soda_can_under_projector_shadows_is_labeled_without_its_shadow(tmp_pa
                 assert (mask & gt).sum() / (mask | gt).sum() >= 0.97, c.view
                 assert (mask & ~gt).sum() < 0.01 * gt.sum(), c.view
     assert fp["blind"] > 10 * max(fp["measured"], 10), fp
+
+
+def test_a_real_d435_frame_shows_its_second_imager_on_the_right():
+    """A D435 (tests/data/realsense) has no depth where its right imager, 50 mm along +x,
+    does not see the surface: the band on the left of near things. Read as the labeler
+    reads it (the RealSense backend aligns the depth to the colour camera)."""
+    pytest.importorskip("pyrealsense2", reason="pyrealsense2 (the RealSense SDK) is not installed")
+    bag = Path(__file__).parents[1] / "data" / "realsense" / "single_depth_color_640x480.bag"
+    with make_camera("realsense", {"file": str(bag)}) as cam:
+        frame = cam.read()
+    measured, evidence = measure_projector_offset([frame.depth], frame.intrinsics.fx)
+    assert evidence["runs"] >= 100 and evidence["share"] > 0.9, evidence
+    # the bands are wider than the bare geometry of a 50 mm baseline (the stereo matcher
+    # drops pixels near edges too), in proportion: an effective 60-90 mm
+    assert measured is not None and 0.04 < measured < 0.1, (measured, evidence)
