@@ -202,17 +202,13 @@ def bench_accuracy_cmd(
 
 
 def _bench_clutter(seed: int, seeds: int, objects, grid: str, as_json: bool) -> None:
-    from rich.console import Console
     from rich.table import Table
 
     from benchmarks.clutter import BINS, bench_clutter, bin_name, check_clutter_targets
 
-    console = Console(stderr=as_json)
-    with console.status("bench accuracy --clutter ...") as status:
-        result = bench_clutter(seed=seed, seeds=seeds, objects=objects, grid=grid,
-                               progress=status.update)  # fmt: skip
+    console, result = _run_with_status("bench accuracy --clutter ...", as_json, lambda p: bench_clutter(
+        seed=seed, seeds=seeds, objects=objects, grid=grid, progress=p))  # fmt: skip
     if as_json:
-        typer.echo(json.dumps(result.to_dict(), indent=2))
         return
     fig = result.figures()
     table = Table("occlusion (simulator truth)", "instances", "IoU", title=(
@@ -230,25 +226,17 @@ def _bench_clutter(seed: int, seeds: int, objects, grid: str, as_json: bool) -> 
         f"{fig['accepted']:.0%}; hidden (< 100 px) instances {fig['hidden_instances']}; collect "
         f"{result.seconds['collect']} s, label and score {result.seconds['label_and_score']} s"
     )
-    misses = check_clutter_targets(result)
-    for m in misses:
-        console.print(f"[red]missed:[/] {m}")
-    if not misses:
-        console.print("[green]all clutter targets met[/]")
+    _print_misses(console, check_clutter_targets(result), "all clutter targets met")
 
 
 def _bench_own_rig(seed: int, conditions, objects, grid: str, as_json: bool) -> None:
-    from rich.console import Console
     from rich.table import Table
 
     from benchmarks.own_rig import bench_own_rig, check_own_rig_targets
 
-    console = Console(stderr=as_json)
-    with console.status("bench accuracy --own-rig ...") as status:
-        result = bench_own_rig(seed=seed, conditions=conditions, objects=objects, grid=grid,
-                               progress=status.update)  # fmt: skip
+    console, result = _run_with_status("bench accuracy --own-rig ...", as_json, lambda p: bench_own_rig(
+        seed=seed, conditions=conditions, objects=objects, grid=grid, progress=p))  # fmt: skip
     if as_json:
-        typer.echo(json.dumps(result.to_dict(), indent=2))
         return
     rows = result.rows()
     table = Table("condition", "frames", "mean IoU", "worst", "accepted", "worst object", title=(
@@ -264,11 +252,27 @@ def _bench_own_rig(seed: int, conditions, objects, grid: str, as_json: bool) -> 
     console.print(table)
     console.print(f"collect {result.seconds['collect']} s, label and score "
                   f"{result.seconds['label_and_score']} s")  # fmt: skip
-    misses = check_own_rig_targets(result)
+    _print_misses(console, check_own_rig_targets(result), "all own-rig targets met")
+
+
+def _run_with_status(title: str, as_json: bool, run):
+    """Run a benchmark under a status line (on stderr with --json, whose result it prints as
+    JSON): (the console for the table, the result)."""
+    from rich.console import Console
+
+    console = Console(stderr=as_json)
+    with console.status(title) as status:
+        result = run(status.update)
+    if as_json:
+        typer.echo(json.dumps(result.to_dict(), indent=2))
+    return console, result
+
+
+def _print_misses(console, misses: list[str], all_met: str) -> None:
     for m in misses:
         console.print(f"[red]missed:[/] {m}")
     if not misses:
-        console.print("[green]all own-rig targets met[/]")
+        console.print(f"[green]{all_met}[/]")
 
 
 def print_accuracy(result, console) -> None:
