@@ -28,7 +28,7 @@ from collector.runner import collect_sim_session
 from datasets.atomic import depth_to_png16
 from datasets.importers.images import import_images
 from datasets.labels import open_run
-from datasets.session import Session
+from datasets.session import BACKGROUND, Session
 from labeler.run import label_session
 
 # plain and textured boxes, no depth (black foam, a transparent bottle), thin, small, specular
@@ -47,8 +47,9 @@ DEPTH_SCALE = 0.0001  # 0.1 mm per unit: the simulator's depth survives the PNG 
 
 
 def write_own_rig_folder(session: Session, folder: Path) -> dict[str, tuple[str, int]]:
-    """Write a session's object frames, each with its view's background frame, as a user's
-    own-rig folder (see `datasets.importers.images`): intrinsics and distortion only.
+    """Write a session's object frames, each with its view's background frame (where the
+    background pass has one), as a user's own-rig folder (see `datasets.importers.images`):
+    intrinsics and distortion only.
     Returns frame NAME -> the capture key (pass, view) it came from."""
     (folder / "background").mkdir(parents=True)
     K = session.intrinsics
@@ -60,10 +61,11 @@ def write_own_rig_folder(session: Session, folder: Path) -> dict[str, tuple[str,
     for c in session.object_captures():
         name = f"{c.pass_name}-view-{c.view:02d}"
         names[name] = c.key
-        for where, frame in (
-            (folder, session.read_frame(c)),
-            (folder / "background", session.read_frame(session.background(c.view))),
-        ):
+        pairs = [(folder, c)]
+        if session.has(BACKGROUND, c.view):  # else the frame is labeled without (and says so)
+            pairs.append((folder / "background", session.background(c.view)))
+        for where, capture in pairs:
+            frame = session.read_frame(capture)
             bgr = cv2.cvtColor(frame.color, cv2.COLOR_RGB2BGR)
             cv2.imwrite(str(where / f"{name}.color.png"), bgr)
             cv2.imwrite(str(where / f"{name}.depth.png"), depth_to_png16(frame.depth, DEPTH_SCALE))

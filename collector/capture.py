@@ -158,8 +158,9 @@ class CaptureLoop:
         return speed
 
     def _read_and_check(
-        self, not_before: float, reference: float | None
+        self, not_before: float, reference: float | np.ndarray | None
     ) -> tuple[RGBDFrame, CheckResult, np.ndarray]:
+        other_views = isinstance(reference, float)  # the median of other views' sharpness
         speed = self._wait_until_still(not_before)
         frame = self.recovery.read()
         self.clock.observe(frame.timestamp, time.time())
@@ -180,6 +181,17 @@ class CaptureLoop:
             tool_speed=speed,
             seen_timestamps=self.seen_timestamps,
         )
+        if (
+            other_views
+            and result.failures
+            and all(f.startswith("blurred") for f in result.failures)
+        ):  # other views' median: the view's own content, or blur? a second read tells
+            second = self.recovery.read()
+            steady = sharpness(frame.color) / max(sharpness(second.color), 1e-9)
+            result.figures["sharpness_second_read"] = round(steady, 3)
+            newest = max(newest, second.timestamp)
+            if steady >= self.checks.min_steady_ratio:
+                result.failures.clear()
         self.seen_timestamps.extend({frame.timestamp, newest})
         if self.previous_timestamp is None or newest > self.previous_timestamp:
             self.previous_timestamp = newest

@@ -11,7 +11,10 @@ Each frame is checked before its journal line is written; every figure goes into
   same scene: the view's background frame, over the pixels that look as they do there
   (the placed object adds detail of its own, so it is left out); for the background pass
   itself the median of the views taken so far, for the session's first frame a second
-  read: a frame taken while the arm still swings is blurred and loses its fine detail;
+  read: a frame taken while the arm still swings is blurred and loses its fine detail.
+  Views differ in how much detail they hold (a low view of a plain wall, a top view over a
+  cluttered bench), so a background frame below the other views' median is kept when a
+  second read of its own view is no sharper (`sharpness_second_read`): a still camera;
 - fresh: the frame's capture time (its timestamp mapped to the host clock, `FrameClock`;
   live cameras only) is after the end of the motion plus the settle time, and the frame is
   newer than the previous one (a camera that stopped streaming hands out the same frame,
@@ -46,7 +49,10 @@ class CheckConfig:
     be below this (m/s) before the frame is read; settle_timeout_s: how long to wait for it.
     min_valid_depth: least share of pixels with depth. max_dark / max_saturated: largest
     share of near-black / saturated pixels. min_sharpness_ratio: least sharpness relative
-    to the reference frame of the same scene. max_pair_skew_s: largest color-to-depth
+    to the reference frame of the same scene. min_steady_ratio: where the reference is
+    other views (the background pass), a frame below it is still kept when a second read
+    of the same view is at most this much sharper (the camera is still: the view itself
+    has less fine detail than the others). max_pair_skew_s: largest color-to-depth
     timestamp gap. recaptures: re-captures after a failed check (each reason journaled);
     then on_failure: "ask" the operator (skip view, retry, stop; the simulated operator
     skips), or always "skip", "retry" or "stop".
@@ -59,6 +65,7 @@ class CheckConfig:
     max_dark: float = 0.5
     max_saturated: float = 0.3
     min_sharpness_ratio: float = 0.6
+    min_steady_ratio: float = 0.85
     max_pair_skew_s: float = 0.02
     recaptures: int = 3
     on_failure: str = "ask"

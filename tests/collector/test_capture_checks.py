@@ -179,3 +179,35 @@ def test_blur_is_judged_where_the_frame_looks_like_its_background():
     assert sharp.ok and sharp.figures["sharpness_compared"] > 0.5, sharp.figures
     bad = _check(blurred, reference_sharpness=background.color)
     assert not bad.ok and "blurred" in bad.reason, bad.figures
+
+
+def test_a_background_view_with_less_detail_than_the_others_is_kept_a_blurred_one_is_not(
+    tmp_path,
+):
+    """The background pass compares each frame with the other views' median sharpness.
+    Things outside the workcell that add detail to the high views (the "outside changes"
+    condition) leave a low view at 0.43 of it: a second read of the same view, as sharp,
+    says the camera is still, and the view is kept. A smeared frame there is no sharper
+    than its second read allows: re-captured."""
+    from collector.runner import collect_sim_session
+    from robot_io.sim.conditions import SENSOR_CONDITIONS
+
+    out = collect_sim_session(
+        tmp_path / "oc", objects=["cracker_box", "dice"], grid="five", seed=0,
+        camera_options=SENSOR_CONDITIONS["outside changes"]["camera"],
+    )  # fmt: skip
+    lines = journal(out)
+    assert not [r for r in lines if r.get("event") == "skip"]
+    s = Session.open(out)
+    assert [c.view for c in s.captures("background")] == [0, 4, 7, 10, 14]
+    kept = [r for r in lines if "sharpness_second_read" in r.get("checks", {})]
+    assert kept and all(r["checks"]["sharpness_ratio"] < 0.6 for r in kept)
+    assert all(r["checks"]["sharpness_second_read"] >= 0.85 for r in kept)
+
+    out = tmp_path / "blur"
+    result = collect(out, "--auto-place", "--inject", "blur@4")  # background view-10
+    assert result.exit_code == 0, result.output
+    line = next(r for r in journal(out) if r.get("capture") == 4 and "event" not in r)
+    assert line["pass"] == "background"
+    (again,) = line["recaptured"]
+    assert "blurred" in again["reason"] and again["checks"]["sharpness_second_read"] < 0.85
