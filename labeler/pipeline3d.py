@@ -56,6 +56,12 @@ class Result3D:
             np.zeros(depth.shape, bool), z, depth > 0, z, np.eye(4), {"ran": False}, absent=True
         )
 
+    def silence(self, where: np.ndarray) -> None:
+        """No foreground evidence at these (H, W) pixels (the model did not see them)."""
+        self.mask &= ~where
+        np.minimum(self.evidence, 0.0, out=self.evidence, where=where)
+        self.stats["silenced_px"] = int(where.sum())
+
 
 @lru_cache(maxsize=8)
 def _rays(K: Intrinsics) -> tuple[np.ndarray, np.ndarray]:

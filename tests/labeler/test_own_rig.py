@@ -138,3 +138,19 @@ def test_a_stereo_sensors_pair_without_poses_keeps_its_noise_out_of_the_labels(t
         ious.append(iou_f(lf.mask() > 0, gt)[0])
     assert min(ious) >= 0.9 and np.mean(ious) >= 0.95, np.round(ious, 3)
     assert summary.accepted == len(summary.results)
+
+
+def test_a_pair_whose_workcell_moved_does_not_label_the_border_the_motion_uncovers(tmp_path):
+    """The shelf moved 2 cm between the background frame and the object frame (no poses):
+    ICP aligns the view's own model and the background frame is re-projected along the
+    motion. The border the motion uncovers is seen by neither the frame nor the model built
+    from it: no evidence there, for 3D as for 2D (it was labeled: IoU 0.03)."""
+    from benchmarks.accuracy import CONDITIONS
+
+    sim = Session.open(collect_sim_session(
+        tmp_path / "sim", objects=["dice"], grid="five", seed=0,
+        camera_options=CONDITIONS["background moved"]["camera"]))  # fmt: skip
+    summary, labeled = label_as_own_rig(sim, tmp_path / "own")
+    ious = [iou_f(lf.mask() > 0, gt)[0] for lf, gt, _ in labeled]
+    assert len(ious) == 5 and min(ious) >= 0.9, ious
+    assert summary.accepted == 5
