@@ -6,7 +6,10 @@ tote, a person, cables, the rack) never become labels.
   whose ray passes through the keep box (`box_roi`).
 - Without one: the background frame's own surface bounds it (`surface_roi`): the smooth
   surface the camera looks at (the connected valid-depth region under the image center,
-  split from the rest of the world at depth discontinuities, with its holes filled).
+  split from the rest of the world at depth discontinuities, with its holes filled), and
+  within it the recess under the image center (`recess_roi`): a tote or a bin is a cavity
+  deeper than its rim, and the shelf face or bench around it, where a cable may hang or a
+  box appear, is not in it.
 """
 
 from __future__ import annotations
@@ -32,6 +35,14 @@ SURFACE_JUMP_M = 0.01
 # gaps in the background surface narrower than this (px at 640 wide) are bridged: streaks
 # of missing depth along a wall are part of the workcell, not a way out of it
 SURFACE_GAP_PX = 15
+# the recess: pixels at least RECESS_M deeper than the nearest surface within a window
+# RECESS_WINDOW of the image width around them (a grey-level opening: the rim bridged over
+# the opening, which must be narrower than the window); RECESS_GROW_PX (at 640 wide) more
+# around it, for objects that stand out of the opening. Found on a 1/RECESS_STEP image.
+RECESS_M = 0.03
+RECESS_WINDOW = 0.6
+RECESS_GROW_PX = 16
+RECESS_STEP = 8
 
 
 def box_corners(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
@@ -92,7 +103,8 @@ def surface_roi(depth: np.ndarray) -> np.ndarray | None:
     Neighbouring pixels are joined unless the depth jumps between them (SURFACE_JUMP_*);
     the component holding most of the central half of the image is the workcell; gaps of up
     to SURFACE_GAP_PX are bridged and enclosed holes (no return, occluding edges inside the
-    workcell) filled."""
+    workcell) filled. Where the view shows a recess under its center (`recess_roi`), only
+    the recess is kept."""
     H, W = depth.shape
     z = depth
     valid = z > 0
@@ -117,7 +129,37 @@ def surface_roi(depth: np.ndarray) -> np.ndarray | None:
     m = cv2.morphologyEx(
         m, cv2.MORPH_CLOSE, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (gap, gap))
     )
-    return _fill_enclosed(m > 0)
+    surface = _fill_enclosed(m > 0)
+    recess = recess_roi(depth)
+    return surface if recess is None else surface & recess
+
+
+def recess_roi(depth: np.ndarray) -> np.ndarray | None:
+    """(H, W) bool: the cavity under the image center in a background depth image (m, 0 =
+    no return), grown by RECESS_GROW_PX, its holes filled; None when the view shows none (a
+    flat surface: nothing narrows the workcell down)."""
+    H, W = depth.shape
+    s = RECESS_STEP
+    d = depth[s // 2 :: s, s // 2 :: s].copy()
+    valid = d > 0
+    if not valid.any():
+        return None
+    d[~valid] = float(d[valid].max())  # a hole does not bridge the rim over the opening
+    k = max(3, int(RECESS_WINDOW * d.shape[1]) | 1)
+    kernel = np.ones((k, k), np.uint8)
+    rim = cv2.dilate(cv2.erode(d, kernel, borderType=cv2.BORDER_REPLICATE), kernel,
+                     borderType=cv2.BORDER_REPLICATE)  # fmt: skip
+    deep = ((d - rim > RECESS_M) & valid).astype(np.uint8)
+    n, lab = cv2.connectedComponents(deep, connectivity=8)
+    h, w = deep.shape
+    central = np.bincount(lab[h // 4 : 3 * h // 4, w // 4 : 3 * w // 4].ravel(), minlength=n)
+    central[0] = 0
+    if n <= 1 or central.max() == 0:
+        return None
+    m = (lab == int(np.argmax(central))).astype(np.uint8)
+    grow = 2 * max(int(round(RECESS_GROW_PX * W / 640 / s)), 1) + 1
+    m = cv2.dilate(m, np.ones((grow, grow), np.uint8))
+    return _fill_enclosed(cv2.resize(m, (W, H), interpolation=cv2.INTER_NEAREST) > 0)
 
 
 def _fill_enclosed(mask: np.ndarray) -> np.ndarray:

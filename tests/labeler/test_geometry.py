@@ -61,3 +61,17 @@ def test_frame_points_and_box():
     box = np.array([[1.0, -1.0, 1.0], [2.0, 1.0, 3.0]])
     assert inside_box(pts, box).tolist() == [True]
     assert inside_box(pts, box + [[0, 0, 2.5], [0, 0, 0]]).tolist() == [False]
+
+
+def test_the_recess_under_the_image_center_is_the_workcell():
+    from labeler.roi import recess_roi
+
+    face = np.full((480, 640), 0.5, np.float32)  # a shelf face ...
+    assert recess_roi(face) is None  # ... alone: nothing narrows the workcell down
+    shelf = face.copy()
+    shelf[120:360, 160:480] = 0.9  # ... with a bin opening 40 cm deep
+    shelf[400:440, 20:200] = 0.0  # no return on part of the face
+    roi = recess_roi(shelf)
+    assert roi is not None and roi[120:360, 160:480].all()
+    assert not roi[:90].any() and not roi[390:].any() and not roi[:, :130].any()
+    assert roi.sum() < 1.3 * 240 * 320  # the opening grown by 16 px, not the face

@@ -154,3 +154,19 @@ def test_a_pair_whose_workcell_moved_does_not_label_the_border_the_motion_uncove
     ious = [iou_f(lf.mask() > 0, gt)[0] for lf, gt, _ in labeled]
     assert len(ious) == 5 and min(ious) >= 0.9, ious
     assert summary.accepted == 5
+
+
+def test_changes_on_the_shelf_face_around_the_bin_are_not_labels(tmp_path):
+    """Without a workcell pose the background's surface bounds the workcell, and a shelf's
+    face is as much surface as its bin: cables swinging across it and a box appearing on
+    the shelf below became labels (IoU 0.03-0.74). The bin is the recess under the image
+    center (labeler.roi.recess_roi), and only it can hold the objects."""
+    sim = Session.open(collect_sim_session(
+        tmp_path / "sim", objects=["cracker_box", "dice"], grid="five", seed=0,
+        camera_options=SENSOR_CONDITIONS["outside changes"]["camera"]))  # fmt: skip
+    summary, labeled = label_as_own_rig(sim, tmp_path / "own")
+    ious = [iou_f(lf.mask() > 0, gt)[0] for lf, gt, _ in labeled]
+    assert len(ious) == 10 and min(ious) >= 0.95, ious
+    assert summary.accepted == 10
+    roi = labeled[0][0].label["stats"]["roi"]
+    assert roi["from"] == "background surface" and roi["pixels"] < 0.6 * 640 * 480, roi
