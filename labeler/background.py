@@ -31,7 +31,8 @@ from robot_io.poses import invert
 FACES = ("xmin", "ymin", "zmin", "xmax", "ymax", "zmax")
 MIN_VOXEL_POINTS = 3  # a fused-model voxel needs this many frame points (drops flying pixels)
 CACHE_DIR = "cache"
-CACHE_FORMAT = 3  # 2: fused models carry their voxels' mean colours; 3: the projector offset
+CACHE_FORMAT = 4  # 2: fused models carry their voxels' mean colours; 3: the projector offset
+# (4: a view's model carries the session's)
 
 
 @dataclass
@@ -496,9 +497,37 @@ def build_from_session(
         source["interior_from"] = "config" if config.interior is not None else "workcell"
     model = _finish(pts, T_world_workcell, interior, config, source, colors)
     model.source["background_residual_m"] = background_residuals(depths, model, config)
-    offset, evidence = measure_projector_offset([d for d, _, _ in depths], depths[0][1].fx)
-    model.source["projector"] = {"offset_m": offset, **evidence}
+    if view is None:  # every background frame of the session went into the model
+        offset, evidence = measure_projector_offset([d for d, _, _ in depths], depths[0][1].fx)
+        model.source["projector"] = {"offset_m": offset, **evidence}
+    else:  # one view's frame: the projector is the session's one sensor's, seen in all views
+        model.source["projector"] = session_projector(session)
     return model
+
+
+def session_projector(session: Session, use_cache: bool = True) -> dict[str, Any]:
+    """The depth sensor's projector measured on every frame of the session's background pass
+    (labeler.projector_shadows): {"offset_m": m or None, "runs", "share"}; cached in
+    <session>/cache/projector-<key>.json. One view alone may show too few depth edges, or
+    only the holes along a wall it sees edge-on, all on one side."""
+    captures = session.captures(BACKGROUND)
+    key = hashlib.sha256(
+        canonical_json([[c.view, c.sha256.get("depth", "")] for c in captures]).encode()
+    ).hexdigest()[:16]
+    path = session.path / CACHE_DIR / f"projector-{key}.json"
+    if use_cache and path.is_file():
+        return dict(json.loads(path.read_text()))
+    depths = []
+    for c in captures:
+        try:
+            depths.append(session.read_frame(c).depth)
+        except SessionError as e:
+            raise LabelError(f"background frames: {e}") from None
+    offset, evidence = measure_projector_offset(depths, session.intrinsics.fx)
+    record = {"offset_m": offset, **evidence}
+    if use_cache:
+        atomic_write_bytes(path, json.dumps(record).encode())
+    return record
 
 
 def background_residuals(

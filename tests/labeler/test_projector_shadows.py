@@ -115,3 +115,21 @@ def test_a_real_d435_frame_shows_its_second_imager_on_the_right():
     # the bands are wider than the bare geometry of a 50 mm baseline (the stereo matcher
     # drops pixels near edges too), in proportion: an effective 60-90 mm
     assert measured is not None and 0.04 < measured < 0.1, (measured, evidence)
+
+
+def test_an_own_rig_session_measures_one_projector_over_all_its_views(tmp_path):
+    """Without poses each view has a model of its own background frame, but the sensor is
+    the session's: a view alone shows too few depth edges (a top view: none) or only the
+    holes along a wall seen edge-on, all on one side (-0.0145 m measured there)."""
+    from benchmarks.own_rig import label_as_own_rig
+
+    cam = SENSOR_CONDITIONS["projector shadows"]["camera"]
+    sim = Session.open(collect_sim_session(
+        tmp_path / "s", objects=["soda_can"], grid="five", seed=0, camera_options=cam))  # fmt: skip
+    summary, labeled = label_as_own_rig(sim, tmp_path / "own")
+    assert summary.accepted == 5
+    for lf, gt, _ in labeled:
+        measured = lf.label["stats"]["pipeline2d"]["projector"]["offset_m"]
+        assert abs(measured / cam["projector_offset_m"] - 1) < 0.1, (lf.view, measured)
+        mask = lf.mask() > 0
+        assert (mask & gt).sum() / (mask | gt).sum() >= 0.97, lf.view
