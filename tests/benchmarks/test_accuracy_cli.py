@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 
+import pytest
 from typer.testing import CliRunner
 
 from robolabel import app
@@ -69,6 +70,7 @@ def test_bench_speed_tiny():
     assert "consensus <= 20% of a round's labeling (CPU)" in r["targets"]
 
 
+@pytest.mark.slow  # two own-rig sessions, each view's model built from its own frame: ~1 min
 def test_bench_accuracy_own_rig_tiny_json():
     result = CliRunner().invoke(
         app,
