@@ -18,8 +18,8 @@
 Frames sorted by NAME become views 0, 1, ...; all of them form one object round
 `round-000`. Without poses every T_world_camera is the identity and session.json says
 "camera_poses": false: the labeler then treats every view on its own (a camera-frame
-background model from that view's background frame, the workcell bounded by the
-background's surface) and exports carry no usable object poses.
+background model from that view's background frame, the workcell the recess under the
+image center within the background's surface) and exports carry no usable object poses.
 """
 
 from __future__ import annotations
