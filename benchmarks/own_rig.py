@@ -7,7 +7,8 @@ empty workcell in background/, camera.json with the intrinsics and lens distorti
 camera poses, no workcell), imported, labeled with the default config and scored against the
 simulator's exact masks. This is the robustness check of issue 10: what the labeler does with
 only what a real pair of frames provides (a camera-frame background model per view, the
-workcell bounded by the background's surface, no round consensus).
+workcell the recess under the image center within the background's surface, no round
+consensus).
 """
 
 from __future__ import annotations
@@ -23,8 +24,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from benchmarks.accuracy import CONDITIONS, MIN_VISIBLE_PX, iou_f
-from collector.runner import collect_sim_session
+from benchmarks.accuracy import CONDITIONS, MIN_VISIBLE_PX, iou_f, make_session
 from datasets.atomic import depth_to_png16
 from datasets.importers.images import import_images
 from datasets.labels import open_run
@@ -168,14 +168,10 @@ def bench_own_rig(
     gen = lab = 0.0
     with tempfile.TemporaryDirectory(prefix="robolabel-own-rig-", dir=workdir) as tmp:
         for i, cond in enumerate(conditions):
-            opts = CONDITIONS[cond]
             if progress:
                 progress(f"{cond}: collecting {len(objects)} rounds")
             t = time.perf_counter()
-            sim = Session.open(
-                collect_sim_session(Path(tmp) / f"sim{i}", objects=objects, grid=grid, seed=seed,
-                                    camera_options=opts.get("camera"), arm_options=opts.get("arm"))
-            )  # fmt: skip
+            sim = Session.open(make_session(Path(tmp) / f"sim{i}", cond, seed, objects, grid))
             gen += time.perf_counter() - t
             if progress:
                 progress(f"{cond}: labeling as an own rig (intrinsics only)")

@@ -67,6 +67,12 @@ class BackgroundModel:
         not the box's projection."""
         return self.source.get("interior_from") == "background"
 
+    @property
+    def of_one_view(self) -> bool:
+        """Built from one view's background frame alone, in its camera frame (a session
+        without camera poses): it sees exactly what that frame saw."""
+        return self.source.get("frame") == "camera"
+
     def residual_floor(self, cfg: Any) -> float:
         """The residual of a still background against this model: the largest of the
         background frames' (measured when the model was fused), else what a fused model of

@@ -128,7 +128,7 @@ def run_pass(
     )  # fmt: skip
     if view.unseen is not None:
         r2.silence(view.unseen)
-        if model is not None and model.source.get("frame") == "camera":
+        if model is not None and model.of_one_view:
             # a model of this view's background frame alone sees what that frame saw: where
             # the re-projected frame says nothing (the border a motion uncovers), nor does it
             r3.silence(view.unseen)

@@ -55,7 +55,7 @@ def hole_run_offsets(depth: np.ndarray, fx: float) -> np.ndarray:
     n = (j2 - j1).astype(np.float64)
     slope = 0.5 * ((zl - zl2) + (zr2 - zr))
     residual = np.abs(zr - zl - slope * (n + 1))
-    inverse_step = 1.0 / np.where(zr > 0, zr, 1.0) - 1.0 / np.where(zl > 0, zl, 1.0)
+    inverse_step = 1.0 / zr - 1.0 / zl  # a run is bounded by valid depth on both sides
     keep = (
         (zl2 > 0)
         & (zr2 > 0)

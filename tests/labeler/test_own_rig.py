@@ -1,12 +1,14 @@
 """Own-rig data: PNG pairs and intrinsics, nothing else (no camera poses, no workcell pose).
 
 The labeler must build its geometry from the data (a camera-frame background model per
-view, the workcell bounded by the background's own surface) and label with both pipelines:
+view, the workcell the recess under the image center within the background's own surface)
+and label with both pipelines:
 - the real ARC 2017 SR300 pair (tests/data/arc2017-suction), imported and labeled with the
   commands a user runs: every hand-drawn item core covered, nothing of the empty tote's
   walls or of the world outside the tote (a neighbouring tote appeared there);
 - a simulated pair exported the same way (intrinsics only) against the simulator's truth,
-  and one from a stereo sensor (depth noise correlated over blobs, a planar bias).
+  one from a stereo sensor (depth noise correlated over blobs, a planar bias), one whose
+  shelf moved between the frames, one with changes on the shelf face around the bin.
 """
 
 from __future__ import annotations
