@@ -115,8 +115,9 @@ class Pipeline3DConfig:
     icp_min_fitness: float = 0.5  # fraction of frame points with a model point near them
     icp_max_rmse_m: float = 0.006
     icp_max_motion_m: float = 0.05
-    # smallest eigenvalue of the scaled normal matrix: below it the surfaces in view do not pin
-    # down all six degrees of freedom (a flat floor alone), and an ICP result is not trusted
+    # eigenvalue of the scaled normal matrix (trace 2, a fair share 1/3) below which the
+    # surfaces in view do not pin a direction of the motion down (a floor seen alone: sliding
+    # across it); ICP's correction along such a direction is dropped and the arm's pose kept
     icp_degenerate_eig: float = 0.04
     densify_px: int = 5  # holes in the depth: the 3D mask is a vote in this window ...
     densify_min_valid: float = 10.0  # ... grown until it holds this many valid pixels

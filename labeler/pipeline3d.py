@@ -6,8 +6,9 @@ The frame's points go to workcell coordinates with T_workcell_camera = inv(T_wor
 is above the noise, the background moved: point-to-plane ICP (legacy Open3D, Tukey loss,
 coarse-to-fine correspondence distances) seeded with the arm's pose aligns them. The
 alignment is checked: enough overlap (fitness), a small residual (RMSE), a plausible motion,
-and a well-conditioned normal matrix (a model that is mostly two parallel walls lets ICP
-slide along them; then the alignment is refused and the arm's pose kept). A point farther
+and the normal matrix's conditioning: along a direction the surfaces in view do not pin
+down (sliding along two parallel walls, across a floor seen alone), the correction is taken
+out and the arm's pose kept there. A point farther
 from the model than max(fg_distance_m, noise_k * sigma) and inside the keep box is
 foreground; the points are pixels, so the mask comes directly from them.
 """
@@ -122,22 +123,58 @@ def background_residual(dist: np.ndarray, near: float) -> tuple[float, float]:
     return float(dist[m].mean()), float(m.mean())
 
 
-def normal_matrix_eigs(src: np.ndarray, normals: np.ndarray) -> np.ndarray:
-    """Eigenvalues (ascending) of the scaled point-to-plane normal matrix (6x6, trace 2).
+@dataclass
+class NormalMatrix:
+    """The scaled point-to-plane normal matrix (6x6, trace 2) of a set of correspondences.
 
     Each correspondence contributes J = [((p - c) x n) / L, n] with c the centroid and L the
     RMS radius of the points: rotation and translation in comparable units. A direction
     the correspondences do not constrain (sliding along parallel walls) gives an eigenvalue
     near 0; a well-constrained alignment has every eigenvalue a fair share of the trace.
+    eigs ascending, vectors[:, i] the direction of eigs[i] in (L * rotation, translation).
     """
-    if len(src) < 6:
-        return np.zeros(6)
-    c = src.mean(axis=0)
-    q = src - c
-    L = float(np.sqrt((q**2).sum(axis=1).mean())) or 1.0
-    J = np.hstack([np.cross(q, normals) / L, normals])
-    H = J.T @ J / len(src)
-    return np.linalg.eigvalsh(H)
+
+    eigs: np.ndarray
+    vectors: np.ndarray
+    centroid: np.ndarray
+    radius: float
+
+    @classmethod
+    def of(cls, src: np.ndarray, normals: np.ndarray) -> NormalMatrix:
+        if len(src) < 6:
+            return cls(np.zeros(6), np.eye(6), np.zeros(3), 1.0)
+        c = src.mean(axis=0)
+        q = src - c
+        L = float(np.sqrt((q**2).sum(axis=1).mean())) or 1.0
+        J = np.hstack([np.cross(q, normals) / L, normals])
+        eigs, vectors = np.linalg.eigh(J.T @ J / len(src))
+        return cls(eigs, vectors, c, L)
+
+    def twist(self, T: np.ndarray) -> np.ndarray:
+        """T as a 6-vector about the centroid: (L * rotation vector, translation of c)."""
+        rotvec = cv2.Rodrigues(np.ascontiguousarray(T[:3, :3]))[0].ravel()
+        c = self.centroid
+        return np.concatenate([self.radius * rotvec, T[:3, :3] @ c + T[:3, 3] - c])
+
+    def pose(self, x: np.ndarray) -> np.ndarray:
+        """The inverse of twist: the rigid motion of a 6-vector about the centroid."""
+        R = cv2.Rodrigues(np.ascontiguousarray(x[:3] / self.radius))[0]
+        T = np.eye(4)
+        T[:3, :3] = R
+        T[:3, 3] = self.centroid + x[3:] - R @ self.centroid
+        return T
+
+    def constrained(self, T: np.ndarray, min_eig: float) -> tuple[np.ndarray, int]:
+        """T with its motion along the directions weaker than min_eig taken out (there the
+        arm's pose is kept: the surfaces in view cannot say how far to slide), and how many
+        of the six directions are kept."""
+        keep = self.vectors[:, self.eigs >= min_eig]
+        return self.pose(keep @ (keep.T @ self.twist(T))), int(keep.shape[1])
+
+
+def normal_matrix_eigs(src: np.ndarray, normals: np.ndarray) -> np.ndarray:
+    """Eigenvalues (ascending) of the scaled point-to-plane normal matrix (NormalMatrix)."""
+    return NormalMatrix.of(src, normals).eigs
 
 
 def run_icp(
@@ -181,11 +218,11 @@ def run_icp(
     corr = np.asarray(result.correspondence_set)
     src = np.asarray(source.points)
     src_t = src @ T[:3, :3].T + T[:3, 3]
-    eig = (
-        normal_matrix_eigs(src_t[corr[:, 0]], np.asarray(target.normals)[corr[:, 1]])
-        if len(corr)
-        else np.zeros(6)
+    H = NormalMatrix.of(
+        src_t[corr[:, 0]] if len(corr) else src_t[:0],
+        np.asarray(target.normals)[corr[:, 1]] if len(corr) else src_t[:0],
     )
+    eig = H.eigs
     motion = float(np.linalg.norm(T[:3, 3]))
     angle = float(np.degrees(np.arccos(np.clip((np.trace(T[:3, :3]) - 1) / 2, -1, 1))))
     stats.update(
@@ -209,16 +246,26 @@ def run_icp(
             f"ICP did not converge: it moved the frame {motion * 1000:.0f} mm (expected at most "
             f"{cfg.icp_max_motion_m * 1000:.0f} mm)",
         )
-    if eig[0] < cfg.icp_degenerate_eig:
-        stats["icp_degenerate"] = True
+    stats["icp_degenerate"] = bool(eig[0] < cfg.icp_degenerate_eig)
+    if not stats["icp_degenerate"]:
+        return T, stats, None
+    # a view of mostly one plane (a floor) or of two parallel walls pins some directions
+    # down and not others: keep ICP's correction along the first, the arm's pose along the
+    # rest (ICP would slide there by whatever the objects and the noise pull it)
+    T, kept = H.constrained(T, cfg.icp_degenerate_eig)
+    stats["icp_constrained_dof"] = kept
+    if kept == 0:
         return (
             np.eye(4),
             stats,
-            f"ICP alignment refused as degenerate: smallest normal-matrix eigenvalue "
-            f"{eig[0]:.3f} < {cfg.icp_degenerate_eig} (the model cannot pin the motion down, "
-            "e.g. two parallel walls)",
+            f"ICP alignment refused as degenerate: largest normal-matrix eigenvalue "
+            f"{eig[-1]:.3f} < {cfg.icp_degenerate_eig} (the surfaces in view pin no "
+            "direction of the motion down)",
         )
-    stats["icp_degenerate"] = False
+    angle = float(np.degrees(np.arccos(np.clip((np.trace(T[:3, :3]) - 1) / 2, -1, 1))))
+    stats.update(
+        icp_translation_m=[round(float(v), 5) for v in T[:3, 3]], icp_rotation_deg=round(angle, 3)
+    )
     return T, stats, None
 
 

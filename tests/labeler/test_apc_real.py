@@ -114,10 +114,12 @@ def test_label_session_on_real_scene_writes_labels(apc_session, tmp_path):
     assert (summary.run_dir / "overlays" / "round-000.png").is_file()
 
 
-def test_icp_on_the_two_wall_model_is_refused(apc_session):
+def test_icp_on_the_two_wall_model_keeps_the_pose_where_it_cannot_slide(apc_session):
     """binB.ply alone (its interior given, no faces filled in) is mostly two parallel side
-    walls: an alignment along them is not determined; the check must refuse it, not let ICP
-    slide (this is real data). label-binB.toml only gives that interior."""
+    walls: an alignment along them is not determined. ICP must not slide there: the
+    correction keeps the arm's pose along the weak directions, and what is left does not
+    bring the frame onto the model, so it is refused (this is real data). label-binB.toml
+    only gives that interior."""
     cfg = load_config(DATA / "label-binB.toml")
     cfg.pipeline3d.icp = "always"
     cfg.pipeline3d.icp_min_fitness = 0.1  # let the degeneracy check, not fitness, decide
@@ -125,6 +127,7 @@ def test_icp_on_the_two_wall_model_is_refused(apc_session):
     model = load_background_model(apc_session, cfg)
     for capture in apc_session.object_captures()[:3]:
         r3 = pipeline3d(apc_session.read_frame(capture), model, cfg.pipeline3d)
-        assert r3.failure is not None and "degenerate" in r3.failure
+        assert r3.stats["icp_degenerate"]
         assert r3.stats["icp_min_eig"] < cfg.pipeline3d.icp_degenerate_eig
-        assert np.allclose(r3.T_correction, np.eye(4))
+        assert r3.stats["icp_constrained_dof"] < 6
+        assert r3.failure is not None and np.allclose(r3.T_correction, np.eye(4))

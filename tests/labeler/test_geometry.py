@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 from scipy.spatial import cKDTree
 
 from labeler.distance_field import DistanceField
-from labeler.pipeline3d import frame_points, inside_box, normal_matrix_eigs
+from labeler.pipeline3d import NormalMatrix, frame_points, inside_box, normal_matrix_eigs
 from robot_io.poses import make_pose
 from robot_io.types import Intrinsics
 
@@ -48,6 +49,32 @@ def test_two_parallel_walls_are_degenerate_a_corner_is_not():
     n_corner = np.zeros_like(corner)
     n_corner[:2000, 0] = n_corner[2000:4000, 1] = n_corner[4000:, 2] = 1.0
     assert normal_matrix_eigs(corner, n_corner)[0] > 0.05
+
+
+def test_a_correction_along_two_parallel_walls_keeps_only_what_they_pin_down():
+    rng = np.random.default_rng(2)
+    walls = np.concatenate([_plane(rng, 2000, 1, -0.15), _plane(rng, 2000, 1, 0.15)])
+    normals = np.zeros_like(walls)
+    normals[:, 1] = 1.0
+    H = NormalMatrix.of(walls, normals)
+    R = cv2.Rodrigues(np.radians([0.5, 1.0, 2.0]))[0]
+    T = make_pose(R, [0.004, 0.003, -0.002])
+    assert np.allclose(H.pose(H.twist(T)), T, atol=1e-9)
+    Tc, kept = H.constrained(T, 0.04)
+    # the walls (normal y) fix the motion across them and the tilts about x and z; the
+    # slides along x and z and the turn about y are the arm's
+    assert kept == 3
+    x, xc = H.twist(T), H.twist(Tc)  # (L * rotation about x, y, z, translation x, y, z)
+    assert np.abs(xc[[1, 3, 5]]).max() < 1e-9
+    assert np.allclose(xc[[0, 2, 4]], x[[0, 2, 4]], atol=1e-9)
+    # a corner pins every direction down: the correction is ICP's own
+    corner = np.concatenate(
+        [_plane(rng, 2000, 0, -0.1), _plane(rng, 2000, 1, 0.15), _plane(rng, 2000, 2, 0.0)]
+    )
+    n_corner = np.zeros_like(corner)
+    n_corner[:2000, 0] = n_corner[2000:4000, 1] = n_corner[4000:, 2] = 1.0
+    Tk, kept = NormalMatrix.of(corner, n_corner).constrained(T, 0.04)
+    assert kept == 6 and np.allclose(Tk, T, atol=1e-9)
 
 
 def test_frame_points_and_box():
