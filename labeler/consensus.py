@@ -401,6 +401,7 @@ def _ray_vote(
     K: Intrinsics,
     rays: np.ndarray,
     near_far: tuple[float, float],
+    region: tuple[np.ndarray, np.ndarray, np.ndarray],
     cfg: ConsensusConfig,
 ) -> np.ndarray:
     """Step 3 for the pixels `where` ((h, w) bool over the crop) of view i without depth:
@@ -410,7 +411,9 @@ def _ray_vote(
     mask says background and the point lies before their surface or in front of their
     object's surface, none where it lies behind their surface). The pixel is object when some point of its ray gets `min_support` object
     votes and a `decisive` share; it stops being object when every point of its ray gets a
-    decisive share of free votes. Returns (n,) bool per pixel of `where`."""
+    decisive share of free votes. Only the points inside the region (`region`: T_box_camera
+    and the region's min/max corners in the box frame) are tested: the object is in it, so
+    a point outside is free. Returns (n,) bool per pixel of `where`."""
     v = views[i]
     own = v.mask[crop][where]
     n = len(own)
@@ -422,7 +425,11 @@ def _ray_vote(
         return own
     r = rays[crop][where]  # (n, 3), z = 1
     pts = (r[:, None, :] * zs_[None, :, None]).reshape(-1, 3)  # (n * S, 3) camera frame
-    pw = _to_world(pts, v)
+    T_box_camera, lo, hi = region
+    pb = cv2.transform(pts.reshape(-1, 1, 3), T_box_camera[:3].astype(np.float32))
+    inside = np.all((pb >= lo.astype(np.float32)) & (pb <= hi.astype(np.float32)), axis=2)
+    inside = inside.ravel()
+    pw = _to_world(pts[inside], v)
     so = np.zeros(len(pw), np.float32)
     sb = np.zeros(len(pw), np.float32)
     for u, seen, k, zj, dj, mj, tol in _neighbour_samples(views, i, pw, K, cfg):
@@ -441,11 +448,15 @@ def _ray_vote(
             mj & before & ~moved
         )
         sb[seen] += u.weight * ((~mj & ~behind) | (mj & before & moved))
-    so = so.reshape(n, -1)
-    sb = sb.reshape(n, -1)
     total = np.maximum(so + sb, 1e-6)
-    obj = ((so >= cfg.min_support) & (so >= cfg.decisive * total)).any(axis=1)
-    free = (sb >= cfg.decisive * total).all(axis=1) & (sb.max(axis=1) >= cfg.min_support)
+    obj_at = np.zeros(len(inside), bool)
+    obj_at[inside] = (so >= cfg.min_support) & (so >= cfg.decisive * total)
+    free_at = np.ones(len(inside), bool)
+    free_at[inside] = sb >= cfg.decisive * total
+    supported = np.zeros(len(inside), bool)
+    supported[inside] = sb >= cfg.min_support
+    obj = obj_at.reshape(n, -1).any(axis=1)
+    free = free_at.reshape(n, -1).all(axis=1) & supported.reshape(n, -1).any(axis=1)
     return np.where(own, ~free, obj)
 
 
@@ -453,6 +464,7 @@ def _project_back(
     views: list[ConsensusView],
     i: int,
     centers: np.ndarray | None,
+    region: tuple[np.ndarray, np.ndarray],
     corners: np.ndarray,
     K: Intrinsics,
     T_box_world: np.ndarray,
@@ -465,9 +477,11 @@ def _project_back(
     only the (coarser) hull gives, and the crop outside which it is the view's own mask. Pixels with depth by the neighbouring views' vote
     on their surface point, first on every `vote_step`-th pixel, then on every pixel near
     a sample that changed; pixels without depth where an occupied voxel projects (without
-    a hull: the view's own mask)."""
+    a hull: the view's own mask). region: its min/max corners (box frame), corners: its
+    eight corners (world frame)."""
     v = views[i]
     T_camera_box = v.T_camera_world @ invert(T_box_world)
+    ray_region = (invert(T_camera_box), region[0], region[1])
     near_far = None
     if use_rays:  # camera-z range of the region's corners
         cz = corners @ v.T_camera_world[:3, :3].T.astype(np.float32)
@@ -503,14 +517,14 @@ def _project_back(
         cons[where] = _surface_vote(views, i, crop, where, K, rays, cfg)
     if near_far is not None:  # pixels without depth: their rays, on a grid first as above
         where = ~has & sampled
-        cons[where] = _ray_vote(views, i, crop, where, K, rays, near_far, cfg)
+        cons[where] = _ray_vote(views, i, crop, where, K, rays, near_far, ray_region, cfg)
         changed = (cons != own) & where
         if changed.any() and s > 1:
             near = (
                 cv2.dilate(changed.astype(np.uint8), np.ones((2 * s - 1, 2 * s - 1), np.uint8)) > 0
             )
             where = ~has & near & ~sampled
-            cons[where] = _ray_vote(views, i, crop, where, K, rays, near_far, cfg)
+            cons[where] = _ray_vote(views, i, crop, where, K, rays, near_far, ray_region, cfg)
     elif zn is not None:
         cons[~has] = zn[crop][~has] > 0
     out[crop] = cons
@@ -608,7 +622,9 @@ def round_consensus(
             occ_n = int(occ_flat.sum())
             centers = pts[occ_flat]
         back = [
-            _project_back(views, i, centers, corners, K, T_box_world, voxel, rays, cfg, use_rays)
+            _project_back(
+                views, i, centers, region, corners, K, T_box_world, voxel, rays, cfg, use_rays
+            )
             for i in range(len(views))
         ]
         projected = [b[0] for b in back]
