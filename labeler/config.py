@@ -221,6 +221,10 @@ class ConsensusConfig:
     # a view's projection more than this share made by the hull (pixels without depth: the
     # coarse part) leaves the view as it is
     max_hull_share: float = 0.2
+    # ... but in such a round a gap in a view's mask up to this wide (m, at the object's
+    # depth: a transparent object's blotches against a surface of its own tint) is closed
+    # where the hull projects too
+    gap_close_m: float = 0.015
     # the view's quality is multiplied by a ramp of its agreement with the consensus (IoU of
     # its per-view mask with the consensus object as it sees it): 0 at the floor, 1 at full
     agreement_floor: float = 0.5

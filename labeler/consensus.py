@@ -33,7 +33,8 @@ return, a hole in the mask) the others supply it. The steps:
    gives way only to wider, larger disagreements, a rejected view that holds little of the
    object (`bare_share`) takes what the consensus adds whole (a sliver seen edge-on is
    thinner than the edge band), and a view whose projection the voxel hull made mostly
-   (`max_hull_share`) is left as it is.
+   (`max_hull_share`) is left as it is, but for its gaps: in a round with a hull, what a
+   closing `gap_close_m` wide adds to a view's mask is taken where the hull projects too.
 
 Arrays: masks (H, W) bool, depth (H, W) float32 m (0 = no return), poses (4, 4) T_world_camera,
 the box (2, 3) min/max corners in the box frame (T_world_box: the workcell's pose).
@@ -51,6 +52,7 @@ import cv2
 import numpy as np
 
 from labeler.config import ConsensusConfig
+from labeler.fuse import fill_holes
 from labeler.roi import box_corners
 from robot_io.poses import invert
 from robot_io.types import Intrinsics
@@ -472,9 +474,10 @@ def _project_back(
     rays: np.ndarray,
     cfg: ConsensusConfig,
     use_rays: bool = False,
-) -> tuple[np.ndarray, float, tuple[slice, slice] | None]:
+) -> tuple[np.ndarray, float, tuple[slice, slice] | None, np.ndarray | None]:
     """Step 3: (H, W) bool, the consensus object as view i sees it, the share of it that
-    only the (coarser) hull gives, and the crop outside which it is the view's own mask. Pixels with depth by the neighbouring views' vote
+    only the (coarser) hull gives, the crop outside which it is the view's own mask, and
+    the hull's depth image in view i (None without a hull). Pixels with depth by the neighbouring views' vote
     on their surface point, first on every `vote_step`-th pixel, then on every pixel near
     a sample that changed; pixels without depth where an occupied voxel projects (without
     a hull: the view's own mask). region: its min/max corners (box frame), corners: its
@@ -494,7 +497,7 @@ def _project_back(
     out = v.mask.copy()
     crop = _crop_of(views, i, K, zn, corners, cfg.crop_margin_px)
     if crop is None:
-        return out, 0.0, None
+        return out, 0.0, None, zn
     own = v.mask[crop]
     d = v.depth[crop]
     has = d > 0
@@ -529,7 +532,7 @@ def _project_back(
         cons[~has] = zn[crop][~has] > 0
     out[crop] = cons
     n = np.count_nonzero(cons)
-    return out, float(np.count_nonzero(cons & ~has) / max(n, 1)), crop
+    return out, float(np.count_nonzero(cons & ~has) / max(n, 1)), crop, zn
 
 
 def _apply(
@@ -566,6 +569,27 @@ def _apply(
         if len(big):
             out[np.isin(lab, big)] = value
     return full
+
+
+def _close_gaps(
+    mask: np.ndarray, hull_depth: np.ndarray, crop: tuple[slice, slice], K: Intrinsics, gap_m: float
+) -> np.ndarray:
+    """Step 4 of a hull round: the gaps of the view's mask (a closing `gap_m` wide at the
+    object's depth, and what it encloses) taken in where the hull projects too. A
+    transparent object seen against a surface of its own tint leaves blotches the view
+    could not tell from the background; the hull holds every view's silhouette, so what
+    both the closing and the hull claim is the object, and a real concavity that another
+    view sees through is carved out of the hull and stays open."""
+    m, zn = mask[crop], hull_depth[crop]
+    z = zn[m & (zn > 0)]
+    if gap_m <= 0 or len(z) < 20:
+        return mask
+    r = int(np.ceil(gap_m * K.fx / max(float(np.median(z)), 0.05)))
+    k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+    closed = fill_holes(cv2.morphologyEx(m.astype(np.uint8), cv2.MORPH_CLOSE, k) > 0)
+    out = mask.copy()
+    out[crop] |= closed & (zn > 0)
+    return out
 
 
 def round_consensus(
@@ -606,6 +630,7 @@ def round_consensus(
         projected = empty.projected
         hull_share = [0.0] * len(views)
         crops = [None] * len(views)
+        hulls = [None] * len(views)
         grid_shape: tuple[int, ...] = (0, 0, 0)
     else:
         flo, fhi = region
@@ -630,8 +655,9 @@ def round_consensus(
         projected = [b[0] for b in back]
         hull_share = [b[1] for b in back]
         crops = [b[2] for b in back]
+        hulls = [b[3] for b in back]
     masks_out, stats = [], []
-    for v, p, hs, crop in zip(views, projected, hull_share, crops, strict=True):
+    for v, p, hs, crop, zn in zip(views, projected, hull_share, crops, hulls, strict=True):
         # a projection made mostly by the hull (an object without depth: the coarse part)
         # does not correct the view; outside its crop the projection is the view's mask
         before = int(np.count_nonzero(v.mask))
@@ -646,6 +672,8 @@ def round_consensus(
                 new = v.mask.copy()
             else:
                 new = _apply(v.mask, p, v.accepted, cfg, crop)
+            if zn is not None:
+                new = _close_gaps(new, zn, crop, K, cfg.gap_close_m)
         after = int(np.count_nonzero(new))
         changed = (
             crop is not None

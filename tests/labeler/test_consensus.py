@@ -14,11 +14,12 @@ from datasets.labels import valid_depth_counts
 from datasets.session import Session
 from labeler.background import load_background_model
 from labeler.config import LabelerConfig
-from labeler.consensus import ConsensusView, round_consensus
+from labeler.consensus import ConsensusView, _close_gaps, round_consensus
 from labeler.label import label_frame
 from labeler.round_consensus import MARKER, consensus_quality, edge_allowance
 from labeler.run import finish_rounds, label_capture, label_session, start_run
 from labeler.session_backgrounds import SessionBackgrounds
+from robot_io.types import Intrinsics
 
 
 def _iou(a: np.ndarray, b: np.ndarray) -> float:
@@ -304,3 +305,52 @@ def test_the_fast_projection_and_dilation_agree_with_the_plain_ones():
         whole = cv2.dilate(mask.astype(np.uint8), kernel) > 0
         assert np.array_equal(_dilated(mask, kernel, 3), whole)
     assert not _dilated(np.zeros((48, 64), bool), kernel, 3).any()
+
+
+@pytest.fixture(scope="module")
+def water_bottle_round(tmp_path_factory):
+    """A transparent bottle lying in the bin (seed 1): the low views see it against the
+    back wall, of its own grey, and their masks come out blotched (IoU 0.55 and 0.62)."""
+    from collector.runner import collect_sim_session
+
+    out = tmp_path_factory.mktemp("bottle") / "session"
+    collect_sim_session(out, objects=["water_bottle"], rounds=1, grid="five", seed=1)
+    return _labeled_round(out, "water_bottle")
+
+
+def test_a_transparent_objects_blotched_views_are_closed_where_the_hull_agrees(
+    water_bottle_round,
+):
+    s, model, views, truth = water_bottle_round
+    cfg = LabelerConfig().consensus
+    result = round_consensus(
+        views, s.intrinsics, np.linalg.inv(model.T_workcell_world), model.keep_box, cfg
+    )
+    assert result.round_stats["without_depth"] == "voxel hull"
+    before = [_iou(v.mask, t) for v, t in zip(views, truth, strict=True)]
+    after = [_iou(m, t) for m, t in zip(result.masks, truth, strict=True)]
+    blotched = [i for i, b in enumerate(before) if b < 0.8]
+    assert len(blotched) == 2, np.round(before, 3)
+    for i in blotched:
+        assert after[i] >= before[i] + 0.15, (before[i], after[i])
+    for i, (v, m, t) in enumerate(zip(views, result.masks, truth, strict=True)):
+        assert after[i] >= before[i] - 1e-9
+        assert (m & ~v.mask & ~t).sum() <= 0.01 * t.sum()  # what it adds is the bottle
+
+
+def test_gap_closing_keeps_a_notch_the_hull_carved_open():
+    """A U-shaped mask with a blotch in one arm: the closing would bridge the notch too,
+    but the hull (what no view sees through) has no voxel there, so the notch stays."""
+    K = Intrinsics(200, 120, 300.0, 300.0, 100.0, 60.0)
+    mask = np.zeros((120, 200), bool)
+    mask[20:100, 40:160] = True
+    mask[20:80, 85:115] = False  # the notch, 30 px wide
+    mask[40:50, 50:58] = False  # a blotch, open to nothing but the arm
+    mask[90:100, 60:64] = False  # a bite out of the bottom edge, 4 px
+    hull = np.zeros((120, 200), np.float32)
+    hull[18:102, 38:162] = 0.5
+    hull[18:80, 83:117] = 0.0  # carved: a view saw through the notch
+    out = _close_gaps(mask, hull, np.s_[0:120, 0:200], K, 0.015)  # 9 px at 0.5 m
+    assert out[40:50, 50:58].all() and out[90:99, 60:64].all()  # (a closing leaves the rim row)
+    assert not out[20:78, 85:115].any()
+    assert not (out & ~mask & ~(hull > 0)).any()  # it adds only where the hull projects
