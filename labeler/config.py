@@ -184,7 +184,9 @@ class ConsensusConfig:
 
     enabled: bool = True  # off: the per-view labels alone (`--no-consensus`)
     min_views: int = 3  # a round with fewer posed views skips the consensus
-    min_accepted_share: float = 0.5  # ... and one with fewer of its views accepted is left as is
+    # ... and one whose views' weights (1 accepted, rejected_weight rejected) sum to less than
+    # this share of its views is left as is: most of its views failed
+    min_accepted_share: float = 0.5
     # mask pixels without depth: when at least rays_min_depth_share of the round's mask
     # pixels have depth, each such pixel's ray is tested against the other views (exact);
     # else (an object without depth return) the voxel hull of the round

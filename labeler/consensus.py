@@ -212,6 +212,19 @@ def _object_points(views: list[ConsensusView], K: Intrinsics, rays: np.ndarray) 
     return np.concatenate(out) if out else np.zeros((0, 3), np.float32)
 
 
+def _depth_share(views: list[ConsensusView]) -> float:
+    """The share of the views' mask pixels (every 4th row and column) with depth, each view
+    counted by its weight: a view its quality rejected (a shadow's band without depth
+    taken for object) must not turn a round of an object the sensor sees into one without
+    depth."""
+    with_depth = total = 0.0
+    for v in views:
+        m = v.mask[::4, ::4]
+        total += v.weight * np.count_nonzero(m)
+        with_depth += v.weight * np.count_nonzero(m & (v.depth[::4, ::4] > 0))
+    return float(with_depth / total) if total else 0.0
+
+
 def _region(
     points_world: np.ndarray,
     views: list[ConsensusView],
@@ -220,14 +233,14 @@ def _region(
     lo: np.ndarray,
     hi: np.ndarray,
     cfg: ConsensusConfig,
+    seen: bool,
 ) -> tuple[np.ndarray, np.ndarray] | None:
     """Step 1: (lo, hi) of the fine grid (box frame): around the views' object points (2nd
-    to 98th percentile, grown by region_margin_m) when most mask pixels have depth; else
-    the coarse hull of the masks dilated by a coarse voxel's image; None when there is no
-    object at all."""
+    to 98th percentile, grown by region_margin_m) when the sensor sees the object (`seen`:
+    most mask pixels have depth); else the coarse hull of the masks dilated by a coarse
+    voxel's image; None when there is no object at all."""
     m = cfg.region_margin_m
-    mask_px = sum(int(v.mask[::4, ::4].sum()) for v in views)
-    if len(points_world) >= 20 and len(points_world) >= 0.8 * mask_px:
+    if seen and len(points_world) >= 20:
         p = points_world @ T_box_world[:3, :3].T.astype(np.float32) + T_box_world[:3, 3]
         a, b = np.percentile(p, [2, 98], axis=0)
         rlo, rhi = np.maximum(a - m, lo), np.minimum(b + m, hi)
@@ -614,16 +627,16 @@ def round_consensus(
     )
     rays = _rays(K)
     obj_world = _object_points(views, K, rays)
-    region = _region(obj_world, views, K, T_box_world, lo, hi, cfg)
-    accepted = sum(v.accepted for v in views)
-    if accepted < cfg.min_accepted_share * len(views):
-        region = None  # a round most of whose views failed: no consensus to trust
-    mask_px = sum(int(np.count_nonzero(v.mask[::4, ::4])) for v in views)
-    depth_share = len(obj_world) / mask_px if mask_px else 0.0
     # an object the sensor sees (most mask pixels with depth): its pixels without depth
     # (edges, a thin object seen edge-on) are tested ray by ray; an object without depth
     # return gets the voxel hull, which corrects a view only where it is mostly not needed
-    use_rays = cfg.rays and depth_share >= cfg.rays_min_depth_share
+    depth_share = _depth_share(views)
+    seen = depth_share >= cfg.rays_min_depth_share
+    region = _region(obj_world, views, K, T_box_world, lo, hi, cfg, seen)
+    accepted = sum(v.accepted for v in views)
+    if sum(v.weight for v in views) < cfg.min_accepted_share * len(views):
+        region = None  # a round most of whose views failed: no consensus to trust
+    use_rays = cfg.rays and seen
     voxel = cfg.voxel_m
     occ_n = 0
     if region is None:
