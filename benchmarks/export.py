@@ -38,8 +38,9 @@ from typing import Any
 
 import numpy as np
 
-from datasets.atomic import atomic_write_bytes, atomic_write_json, encode_png, write_png
+from datasets.atomic import atomic_write_bytes, atomic_write_json
 from datasets.labels import VALID_DEPTH, valid_depth_record
+from datasets.png import encode_png, write_png
 from datasets.session import BACKGROUND, Session, round_pass
 from robot_io.poses import make_pose
 from robot_io.types import Intrinsics, RGBDFrame

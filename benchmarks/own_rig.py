@@ -25,9 +25,9 @@ import cv2
 import numpy as np
 
 from benchmarks.accuracy import CONDITIONS, MIN_VISIBLE_PX, iou_f, make_session
-from datasets.atomic import depth_to_png16
 from datasets.importers.images import import_images
 from datasets.labels import open_run
+from datasets.png import depth_to_png16
 from datasets.session import BACKGROUND, Session
 from labeler.run import label_session
 

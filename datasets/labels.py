@@ -22,8 +22,9 @@ from typing import Any
 import cv2
 import numpy as np
 
-from datasets.atomic import decode_png, sha256_bytes
+from datasets.atomic import sha256_bytes
 from datasets.errors import SessionError
+from datasets.png import decode_png
 from datasets.session import Capture, Session, view_dir
 from robot_io.types import RGBDFrame
 

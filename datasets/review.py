@@ -31,7 +31,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from datasets.atomic import atomic_write_bytes, atomic_write_json, decode_png
+from datasets.atomic import atomic_write_bytes, atomic_write_json
 from datasets.errors import SessionError
 from datasets.labels import LabeledFrame, LabelsRun, open_run
 from datasets.overlay import (
@@ -42,6 +42,7 @@ from datasets.overlay import (
     palette_color,
     thumbnail,
 )
+from datasets.png import decode_png
 from datasets.session import Capture, Session, view_dir
 
 MARKER = ".robolabel-review"  # marks a folder as a report this module may overwrite

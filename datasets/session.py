@@ -35,17 +35,9 @@ from typing import Any
 
 import numpy as np
 
-from datasets.atomic import (
-    append_durable,
-    atomic_write_json,
-    decode_png,
-    depth_to_png16,
-    png16_to_depth,
-    read_png,
-    sha256_bytes,
-    write_png,
-)
+from datasets.atomic import append_durable, atomic_write_json, sha256_bytes
 from datasets.errors import SessionError
+from datasets.png import decode_png, depth_to_png16, png16_to_depth, read_png, write_png
 from robot_io.types import Intrinsics, RGBDFrame
 
 SCHEMA = "robolabel.session/1"

@@ -34,8 +34,8 @@ from typing import Any
 import cv2
 import numpy as np
 
-from datasets.atomic import read_png
 from datasets.errors import SessionError
+from datasets.png import read_png
 from datasets.session import BACKGROUND, Capture, Session, view_dir
 from labeler.config import LABELER_VERSION, LabelerConfig, config_hash
 from labeler.label import Label, label_frame

@@ -24,9 +24,10 @@ from typing import Any
 
 import numpy as np
 
-from datasets.atomic import atomic_write_bytes, atomic_write_json, encode_png, read_png
+from datasets.atomic import atomic_write_bytes, atomic_write_json
 from datasets.errors import SessionError
 from datasets.labels import VALID_DEPTH, valid_depth_record
+from datasets.png import encode_png, read_png
 from datasets.session import Capture, Session
 from labeler.config import LabelerConfig, canonical_json, config_hash
 from labeler.consensus import ConsensusView, round_consensus

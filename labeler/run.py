@@ -33,16 +33,10 @@ from typing import Any
 import cv2
 import numpy as np
 
-from datasets.atomic import (
-    DurableGroup,
-    atomic_write_bytes,
-    atomic_write_json,
-    encode_png,
-    json_bytes,
-    write_png,
-)
+from datasets.atomic import DurableGroup, atomic_write_bytes, atomic_write_json, json_bytes
 from datasets.errors import SessionError
 from datasets.labels import VALID_DEPTH, valid_depth_record
+from datasets.png import encode_png, write_png
 from datasets.session import BACKGROUND, Capture, Session
 from labeler.config import LABELER_VERSION, LabelerConfig, config_hash
 from labeler.errors import LabelError

@@ -7,7 +7,7 @@ import json
 import pytest
 from typer.testing import CliRunner
 
-from datasets.atomic import read_png
+from datasets.png import read_png
 from datasets.session import Session
 from robolabel import app
 

@@ -31,14 +31,9 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from datasets.atomic import (
-    atomic_write_bytes,
-    atomic_write_json,
-    png16_to_depth,
-    read_png,
-    write_png,
-)
+from datasets.atomic import atomic_write_bytes, atomic_write_json
 from datasets.errors import SessionError
+from datasets.png import png16_to_depth, read_png, write_png
 from datasets.session import Session, view_dir
 from training.errors import TrainingError
 from training.model_dir import load_model

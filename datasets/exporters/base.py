@@ -35,9 +35,10 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from datasets.atomic import PNG_SIGNATURE, atomic_write_json, decode_png, make_durable
+from datasets.atomic import atomic_write_json, make_durable
 from datasets.errors import SessionError
 from datasets.labels import LabeledFrame, open_run, valid_depth_counts
+from datasets.png import PNG_SIGNATURE, decode_png
 from datasets.session import Session, iter_sessions, view_dir
 
 INDEX = "index.json"

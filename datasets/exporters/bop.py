@@ -49,10 +49,11 @@ from typing import Any
 import cv2
 import numpy as np
 
-from datasets.atomic import atomic_write_json, encode_png
+from datasets.atomic import atomic_write_json
 from datasets.exporters import register_exporter
 from datasets.exporters.base import ExportOptions, ObjectTable, Sample, discard, publish, tmp_name
 from datasets.exporters.coco import categories, coco_info, instances
+from datasets.png import encode_png
 from robot_io.poses import invert
 
 MM = 1000.0

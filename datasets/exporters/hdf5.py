@@ -55,7 +55,6 @@ from typing import Any
 import h5py
 import numpy as np
 
-from datasets.atomic import encode_png
 from datasets.errors import SessionError
 from datasets.exporters import register_exporter
 from datasets.exporters.base import (
@@ -67,6 +66,7 @@ from datasets.exporters.base import (
     publish,
     tmp_name,
 )
+from datasets.png import encode_png
 
 SCHEMA = "robolabel.hdf5/2"
 LAYOUTS = ("png", "array")

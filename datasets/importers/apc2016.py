@@ -40,9 +40,9 @@ from typing import IO, Any
 
 import numpy as np
 
-from datasets.atomic import read_png
 from datasets.errors import SessionError
 from datasets.importers import register_importer, staged_session_folder
+from datasets.png import read_png
 from datasets.session import BACKGROUND, DEFAULT_DEPTH_SCALE, Session, round_pass
 from robot_io.poses import rotation_angle, translation_distance
 from robot_io.types import Intrinsics, RGBDFrame, WorkcellSpec

@@ -30,9 +30,10 @@ from typing import Any
 
 import numpy as np
 
-from datasets.atomic import png16_to_depth, read_png, sha256_file
+from datasets.atomic import sha256_file
 from datasets.errors import SessionError
 from datasets.importers import register_importer, staged_session_folder
+from datasets.png import png16_to_depth, read_png
 from datasets.session import BACKGROUND, DEFAULT_DEPTH_SCALE, Session, round_pass
 from robot_io.errors import RobotIOError
 from robot_io.types import WORKCELL_KINDS, Intrinsics, RGBDFrame, WorkcellSpec

@@ -158,8 +158,8 @@ def test_px_count_valid_never_trusts_a_count_made_for_another_mask(tmp_path):
     """label.json's valid_depth spares the depth decode only for the mask.png it was counted
     on: a mask rewritten after labeling (record stale) or a label without a record is
     counted on the depth image, and all three give the depth image's counts."""
-    from datasets.atomic import encode_png
     from datasets.labels import VALID_DEPTH
+    from datasets.png import encode_png
 
     s = write_synthetic_session(tmp_path / "sess", rounds=1, views=3)
     folder = s / "labels" / "run-a" / "round-000"

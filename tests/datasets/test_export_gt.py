@@ -9,10 +9,10 @@ import pytest
 from typer.testing import CliRunner
 
 from benchmarks.export import write_synthetic_session
-from datasets.atomic import write_png
 from datasets.errors import SessionError
 from datasets.exporters import ExportOptions, export
 from datasets.labels import open_run
+from datasets.png import write_png
 from datasets.session import Session
 from robolabel import app
 from tests.datasets.export_readers import READERS

@@ -2,7 +2,7 @@
 
 decode_png takes its own Up-filter decoder (zlib-ng's inflate and a numpy add per row) for
 the color and depth that encode_png writes, imagecodecs' libpng decoder for the other kinds
-it returns as they are (faster on camera frames, see datasets/atomic.py) and OpenCV for
+it returns as they are (faster on camera frames, see datasets/png.py) and OpenCV for
 everything else; all must give the same arrays on real frames (APC 2016, a RealSense-like
 arc2017 pair, a simulated session), real frames (adaptive filters) must not be taken by the
 Up decoder, and bad bytes must still be refused with the file named, never decoded wrong.
@@ -19,8 +19,8 @@ import cv2
 import numpy as np
 import pytest
 
-from datasets.atomic import _decode_fast, _decode_up_filtered, decode_png, encode_png
 from datasets.errors import SessionError
+from datasets.png import _decode_fast, _decode_up_filtered, decode_png, encode_png
 
 DATA = Path(__file__).resolve().parents[1] / "data"
 

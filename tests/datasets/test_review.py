@@ -25,9 +25,10 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from datasets.atomic import atomic_write_json, write_png
+from datasets.atomic import atomic_write_json
 from datasets.errors import SessionError
 from datasets.overlay import OVERLAY_ALPHA, PALETTE, REJECTED_RGB, contact_sheet, overlay
+from datasets.png import write_png
 from datasets.review import build_report
 from datasets.session import Session, round_pass
 from robot_io.poses import make_pose

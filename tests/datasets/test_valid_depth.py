@@ -6,8 +6,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from datasets.atomic import encode_png
 from datasets.labels import valid_depth_counts, valid_depth_record
+from datasets.png import encode_png
 
 
 @pytest.mark.parametrize("seed", range(4))

@@ -9,8 +9,8 @@ import json
 import numpy as np
 import pytest
 
-from datasets.atomic import encode_png, read_png
 from datasets.labels import valid_depth_counts
+from datasets.png import encode_png, read_png
 from datasets.session import Session
 from labeler.background import load_background_model
 from labeler.config import LabelerConfig

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from datasets.atomic import depth_to_png16, write_png
+from datasets.png import depth_to_png16, write_png
 from datasets.session import Session
 from labeler.background import load_background_model
 from labeler.config import LabelerConfig

@@ -15,9 +15,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import datasets.atomic as atomic
-from datasets.atomic import read_png
+import datasets.png as png_codec
 from datasets.importers.apc2016 import import_apc2016
+from datasets.png import read_png
 from datasets.session import Session
 from labeler.config import LabelerConfig, config_hash
 from labeler.label import label_frame
@@ -38,7 +38,7 @@ def _relabel_in_process(path: Path, cfg: LabelerConfig, run: str) -> None:
 
 def _assert_identical(path: Path, cfg: LabelerConfig, monkeypatch) -> int:
     _relabel_in_process(path, cfg, "fast")
-    monkeypatch.setattr(atomic, "_decode_fast", lambda data, expect: None)  # OpenCV only
+    monkeypatch.setattr(png_codec, "_decode_fast", lambda data, expect: None)  # OpenCV only
     s = Session.open(path)
     bgs = SessionBackgrounds(s, cfg)
     n = 0

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from datasets.atomic import read_png
+from datasets.png import read_png
 from datasets.session import Session
 from labeler.background import load_background_model
 from labeler.config import LabelerConfig, config_hash, load_config

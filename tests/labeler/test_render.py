@@ -9,7 +9,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from datasets.atomic import read_png
+from datasets.png import read_png
 from labeler.background import fill_small_holes
 from labeler.prescanned import nearest_per_pixel, render_background
 from robot_io.types import Intrinsics
