@@ -105,6 +105,11 @@ class Pipeline3DConfig:
     # when the image registration cannot tell, a failed ICP fails the frame only when the
     # residual was this many times the trigger (evidently moved); else the arm's pose is kept
     icp_reject_factor: float = 3.0
+    # an aligned frame counts as on the model when its residual is at most the trigger, or
+    # at most this many times it and less than half the residual before: the trigger bounds
+    # a still background's residual, and the aligned points land between the field's voxel
+    # steps (quantised distances) in other places than the background frames' did
+    icp_settled_factor: float = 1.25
     icp_voxel_m: float = 0.01
     icp_max_corr_m: list[float] = field(default_factory=lambda: [0.04, 0.02, 0.008])
     icp_iterations: int = 30

@@ -387,7 +387,10 @@ def align3d(
             dist1 = model.field.lookup_voxels(q1)
             res1, frac1 = background_residual(dist1, near)
             stats.update(residual_after_m=round(res1, 5), near_fraction_after=round(frac1, 4))
-            if res1 <= trigger:
+            settled = res1 <= trigger or (
+                res1 <= cfg.icp_settled_factor * trigger and res1 < 0.5 * res0
+            )
+            if settled:
                 q, dist = q1, dist1
             else:
                 # an alignment that leaves the frame farther from the model than a still
