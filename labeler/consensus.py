@@ -598,7 +598,7 @@ def _close_gaps(
     if gap_m <= 0 or len(z) < 20:
         return mask
     r = int(np.ceil(gap_m * K.fx / max(float(np.median(z)), 0.05)))
-    k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+    k = np.ones((2 * r + 1, 2 * r + 1), np.uint8)  # a square: OpenCV runs it as two 1-D passes
     closed = fill_holes(cv2.morphologyEx(m.astype(np.uint8), cv2.MORPH_CLOSE, k) > 0)
     out = mask.copy()
     out[crop] |= closed & (zn > 0)
