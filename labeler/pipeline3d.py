@@ -336,6 +336,15 @@ class Aligned3D:
     timing_ms: dict[str, float]
 
 
+def settled_on_model(before: float, after: float, trigger: float, cfg: Pipeline3DConfig) -> bool:
+    """Whether an aligned frame lies on the model: its residual (m) within what a still
+    background gives (the trigger), or within icp_settled_factor of it and less than half
+    the residual before the alignment (the aligned points fall between the field's voxel
+    steps elsewhere than the background frames' did). Farther off, ICP slid or fit the
+    objects: that is not the background's motion."""
+    return after <= trigger or (after <= cfg.icp_settled_factor * trigger and after < 0.5 * before)
+
+
 def align3d(
     frame: RGBDFrame,
     model: BackgroundModel,
@@ -387,10 +396,7 @@ def align3d(
             dist1 = model.field.lookup_voxels(q1)
             res1, frac1 = background_residual(dist1, near)
             stats.update(residual_after_m=round(res1, 5), near_fraction_after=round(frac1, 4))
-            settled = res1 <= trigger or (
-                res1 <= cfg.icp_settled_factor * trigger and res1 < 0.5 * res0
-            )
-            if settled:
+            if settled_on_model(res0, res1, trigger, cfg):
                 q, dist = q1, dist1
             else:
                 # an alignment that leaves the frame farther from the model than a still

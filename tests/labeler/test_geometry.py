@@ -6,8 +6,15 @@ import cv2
 import numpy as np
 from scipy.spatial import cKDTree
 
+from labeler.config import Pipeline3DConfig
 from labeler.distance_field import DistanceField
-from labeler.pipeline3d import NormalMatrix, frame_points, inside_box, normal_matrix_eigs
+from labeler.pipeline3d import (
+    NormalMatrix,
+    frame_points,
+    inside_box,
+    normal_matrix_eigs,
+    settled_on_model,
+)
 from robot_io.poses import make_pose
 from robot_io.types import Intrinsics
 
@@ -102,3 +109,12 @@ def test_the_recess_under_the_image_center_is_the_workcell():
     assert roi is not None and roi[120:360, 160:480].all()
     assert not roi[:90].any() and not roi[390:].any() and not roi[:, :130].any()
     assert roi.sum() < 1.3 * 240 * 320  # the opening grown by 16 px, not the face
+
+
+def test_an_aligned_frame_is_on_the_model_within_the_trigger_or_just_above_it_when_icp_did_most():
+    cfg = Pipeline3DConfig()  # icp_settled_factor 1.25
+    trigger = 0.002
+    assert settled_on_model(0.0077, 0.0020, trigger, cfg)  # on the limit
+    assert settled_on_model(0.0077, 0.00245, trigger, cfg)  # just above, the residual quartered
+    assert not settled_on_model(0.0045, 0.00245, trigger, cfg)  # ... but ICP did not halve it
+    assert not settled_on_model(0.0200, 0.0026, trigger, cfg)  # beyond 1.25x: slid or fit
