@@ -497,7 +497,7 @@ def _project_back(
     eight corners (world frame)."""
     v = views[i]
     T_camera_box = v.T_camera_world @ invert(T_box_world)
-    ray_region = (invert(T_camera_box), region[0], region[1])
+    ray_region = (T_box_world @ v.T_world_camera, region[0], region[1])
     near_far = None
     if use_rays:  # camera-z range of the region's corners
         cz = corners @ v.T_camera_world[:3, :3].T.astype(np.float32)

@@ -25,6 +25,7 @@ import numpy as np
 
 from labeler.background import BackgroundModel
 from labeler.config import Pipeline3DConfig
+from robot_io.poses import rotation_angle
 from robot_io.types import Intrinsics, RGBDFrame
 
 
@@ -172,11 +173,6 @@ class NormalMatrix:
         return self.pose(keep @ (keep.T @ self.twist(T))), int(keep.shape[1])
 
 
-def normal_matrix_eigs(src: np.ndarray, normals: np.ndarray) -> np.ndarray:
-    """Eigenvalues (ascending) of the scaled point-to-plane normal matrix (NormalMatrix)."""
-    return NormalMatrix.of(src, normals).eigs
-
-
 def run_icp(
     pts: np.ndarray, model: BackgroundModel, cfg: Pipeline3DConfig
 ) -> tuple[np.ndarray, dict[str, Any], str | None]:
@@ -224,7 +220,7 @@ def run_icp(
     )
     eig = H.eigs
     motion = float(np.linalg.norm(T[:3, 3]))
-    angle = float(np.degrees(np.arccos(np.clip((np.trace(T[:3, :3]) - 1) / 2, -1, 1))))
+    angle = float(np.degrees(rotation_angle(np.eye(4), T)))
     stats.update(
         icp_fitness=round(float(result.fitness), 4),
         icp_rmse=round(float(result.inlier_rmse), 5),
@@ -262,7 +258,7 @@ def run_icp(
             f"{eig[-1]:.3f} < {cfg.icp_degenerate_eig} (the surfaces in view pin no "
             "direction of the motion down)",
         )
-    angle = float(np.degrees(np.arccos(np.clip((np.trace(T[:3, :3]) - 1) / 2, -1, 1))))
+    angle = float(np.degrees(rotation_angle(np.eye(4), T)))
     stats.update(
         icp_translation_m=[round(float(v), 5) for v in T[:3, 3]], icp_rotation_deg=round(angle, 3)
     )

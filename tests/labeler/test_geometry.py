@@ -12,7 +12,6 @@ from labeler.pipeline3d import (
     NormalMatrix,
     frame_points,
     inside_box,
-    normal_matrix_eigs,
     settled_on_model,
 )
 from robot_io.poses import make_pose
@@ -49,13 +48,13 @@ def test_two_parallel_walls_are_degenerate_a_corner_is_not():
     walls = np.concatenate([_plane(rng, 2000, 1, -0.15), _plane(rng, 2000, 1, 0.15)])
     n_walls = np.zeros_like(walls)
     n_walls[:, 1] = 1.0
-    assert normal_matrix_eigs(walls, n_walls)[0] < 0.01
+    assert NormalMatrix.of(walls, n_walls).eigs[0] < 0.01
     corner = np.concatenate(
         [_plane(rng, 2000, 0, -0.1), _plane(rng, 2000, 1, 0.15), _plane(rng, 2000, 2, 0.0)]
     )
     n_corner = np.zeros_like(corner)
     n_corner[:2000, 0] = n_corner[2000:4000, 1] = n_corner[4000:, 2] = 1.0
-    assert normal_matrix_eigs(corner, n_corner)[0] > 0.05
+    assert NormalMatrix.of(corner, n_corner).eigs[0] > 0.05
 
 
 def test_a_correction_along_two_parallel_walls_keeps_only_what_they_pin_down():
