@@ -41,7 +41,8 @@ def relabel_cmd(
         list[Path], typer.Argument(help="Sessions, or folders of sessions, to relabel.")
     ],
     run: Annotated[
-        str | None, typer.Option(help="Labels run to write (default: from version + config).")
+        str | None,
+        typer.Option(help="Labels run to write (default: relabel-VERSION-CONFIG-METHOD)."),
     ] = None,
     config: Annotated[
         Path | None,

@@ -37,7 +37,7 @@ import numpy as np
 from datasets.errors import SessionError
 from datasets.png import read_png
 from datasets.session import BACKGROUND, Capture, Session, view_dir
-from labeler.config import LABELER_VERSION, LabelerConfig, config_hash
+from labeler.config import LABELER_VERSION, LabelerConfig, config_hash, method_digest
 from labeler.label import Label, label_frame
 from labeler.roi import project_roi
 from labeler.run import CaptureResult, write_label
@@ -337,7 +337,12 @@ def label_clutter_round(
             )
             label.accepted, label.quality = False, 0.0
             v.record["disturbed"] = True
-        provenance = {"labeler_version": LABELER_VERSION, "config_hash": digest, "inputs": v.inputs}
+        provenance = {
+            "labeler_version": LABELER_VERSION,
+            "method_digest": method_digest(),
+            "config_hash": digest,
+            "inputs": v.inputs,
+        }
         write_label(
             session,
             v.capture,

@@ -20,6 +20,7 @@ whether a label was made with the same settings.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
 from dataclasses import dataclass, field
@@ -29,7 +30,21 @@ from typing import Any
 from datasets.config_file import read_toml
 from labeler.errors import LabelError
 
-LABELER_VERSION = "0.2.0"  # the method: bumped when labels of the same inputs and config change
+LABELER_VERSION = "0.3.0"  # the method: bumped when labels of the same inputs and config change
+
+
+@functools.lru_cache(maxsize=1)
+def method_digest() -> str:
+    """sha256 (first 12 hex digits) of the labeler package's source: the method as code. A
+    run and its labels record it beside LABELER_VERSION, so that labels of a changed method
+    never pass for current ones when the version was not bumped (a relabel after an upgrade
+    would otherwise resume the old run and keep the old labels)."""
+    h = hashlib.sha256()
+    root = Path(__file__).resolve().parent
+    for path in sorted(root.rglob("*.py")):
+        h.update(path.relative_to(root).as_posix().encode() + b"\0")
+        h.update(path.read_bytes())
+    return h.hexdigest()[:12]
 
 
 @dataclass

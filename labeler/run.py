@@ -38,7 +38,7 @@ from datasets.errors import SessionError
 from datasets.labels import VALID_DEPTH, valid_depth_record
 from datasets.png import encode_png, write_png
 from datasets.session import BACKGROUND, Capture, Session
-from labeler.config import LABELER_VERSION, LabelerConfig, config_hash
+from labeler.config import LABELER_VERSION, LabelerConfig, config_hash, method_digest
 from labeler.errors import LabelError
 from labeler.label import Label, label_frame
 from labeler.round_consensus import finish_round, marker_is_current, skip_reason
@@ -85,9 +85,10 @@ def start_run(
     backgrounds: SessionBackgrounds,
     new: bool = False,
 ) -> Path:
-    """Create the run (run.json) or reopen it. A run is tied to one config: reopening it with
-    another config is refused, so relabeling never mixes configs in one run. `new` refuses an
-    existing run (`robolabel label` never overwrites one)."""
+    """Create the run (run.json) or reopen it. A run is tied to one config and one labeler
+    method (LABELER_VERSION and method_digest): reopening it with another is refused, so
+    relabeling never mixes configs or methods in one run. `new` refuses an existing run
+    (`robolabel label` never overwrites one)."""
     run_dir = refuse_existing_run(session, run) if new else run_dir_of(session, run)
     digest = config_hash(config)
     record = run_dir / RUN_FILE
@@ -98,12 +99,21 @@ def start_run(
                 f"{record}: run {run!r} was made with config {existing.get('config_hash', '?')[:12]}, "
                 f"this config is {digest[:12]}; use a new --run for a new config"
             )
+        made = (existing.get("labeler_version"), existing.get("method_digest"))
+        if made != (LABELER_VERSION, method_digest()):
+            raise LabelError(
+                f"{record}: run {run!r} was made by labeler {made[0] or '?'} (method "
+                f"{made[1] or '?'}), this is {LABELER_VERSION} (method {method_digest()}); its "
+                "labels would mix two methods: use a new --run (the default run name follows "
+                "the method)"
+            )
         return run_dir
     atomic_write_json(
         record,
         {
             "run": run,
             "labeler_version": LABELER_VERSION,
+            "method_digest": method_digest(),
             "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
             "config": config.to_dict(),
             "config_hash": digest,
@@ -137,7 +147,7 @@ def label_is_current(
     config: LabelerConfig,
     run_dir: Path,
 ) -> bool:
-    """Current: same config and inputs; and, when the session's rounds get a consensus,
+    """Current: same method, config and inputs; and, when the session's rounds get a consensus,
     either still the per-view label (its round's consensus pending) or rewritten by a round
     consensus that finished (its marker current). A label rewritten by a consensus that was
     cut off is not current: it is labeled again, so the round's consensus restarts from
@@ -150,9 +160,12 @@ def label_is_current(
         prov = rec["provenance"]
     except (json.JSONDecodeError, KeyError, TypeError):
         return False  # unreadable label: redo it
-    if prov.get("config_hash") != config_hash(config) or prov.get("inputs") != input_hashes(
-        session, capture, backgrounds
-    ):
+    if (prov.get("labeler_version"), prov.get("method_digest")) != (
+        LABELER_VERSION,
+        method_digest(),
+    ) or prov.get("config_hash") != config_hash(config):
+        return False
+    if prov.get("inputs") != input_hashes(session, capture, backgrounds):
         return False
     if skip_reason(session, config) is not None or (rec.get("consensus") or {}).get("pending"):
         return True
@@ -311,6 +324,7 @@ def label_capture(
         label = label_frame(frame, background, model, config, objects=_placed(session, capture))
     provenance = {
         "labeler_version": LABELER_VERSION,
+        "method_digest": method_digest(),
         "config_hash": config_hash(config),
         "inputs": input_hashes(session, capture, backgrounds),
     }

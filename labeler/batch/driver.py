@@ -31,7 +31,7 @@ from labeler.batch.tasks import (
     prepare_session,
 )
 from labeler.batch.worker_env import local_cpus, thread_env
-from labeler.config import LABELER_VERSION, LabelerConfig, config_hash, load_config
+from labeler.config import LABELER_VERSION, LabelerConfig, config_hash, load_config, method_digest
 from labeler.errors import LabelError
 from labeler.run import check_run_name
 
@@ -39,8 +39,9 @@ DEFAULT_BATCH = 8  # frames per task: ~1 s of work, small enough to balance the 
 
 
 def default_run_name(config: LabelerConfig) -> str:
-    """Deterministic, so that the same command resumes the same run: version + config hash."""
-    return f"relabel-{LABELER_VERSION}-{config_hash(config)[:8]}"
+    """Deterministic, so that the same command resumes the same run: version, config hash
+    and method digest (a changed method starts a run of its own)."""
+    return f"relabel-{LABELER_VERSION}-{config_hash(config)[:8]}-{method_digest()[:6]}"
 
 
 def _resolve_config(config: LabelerConfig | Path | str | None) -> LabelerConfig:

@@ -16,7 +16,7 @@ from typing import Any
 from datasets.errors import SessionError
 from datasets.session import Session
 from labeler.batch.worker_env import limit_threads
-from labeler.config import LABELER_VERSION, LabelerConfig, config_hash
+from labeler.config import LABELER_VERSION, LabelerConfig, config_hash, method_digest
 from labeler.errors import LabelError
 
 MODEL_CACHE = 2  # background models a worker keeps (a few MB each)
@@ -41,6 +41,7 @@ class SessionJob:
     config: dict[str, Any]
     config_hash: str
     labeler_version: str = LABELER_VERSION
+    method_digest: str = field(default_factory=method_digest)
 
 
 @dataclass(frozen=True)
@@ -146,10 +147,11 @@ def _worker_stats() -> WorkerStats:
 
 
 def _job_config(job: SessionJob) -> LabelerConfig:
-    if job.labeler_version != LABELER_VERSION:
+    if (job.labeler_version, job.method_digest) != (LABELER_VERSION, method_digest()):
         raise WorkerMismatch(
-            f"worker {socket.gethostname()} pid {os.getpid()} runs labeler {LABELER_VERSION}, "
-            f"the client {job.labeler_version}; install the same robolabel on every worker"
+            f"worker {socket.gethostname()} pid {os.getpid()} runs labeler {LABELER_VERSION} "
+            f"(method {method_digest()}), the client {job.labeler_version} (method "
+            f"{job.method_digest}); install the same robolabel on every worker"
         )
     try:
         cfg = LabelerConfig.from_dict(job.config)

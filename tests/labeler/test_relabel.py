@@ -214,6 +214,13 @@ def test_refusals(archive):
     with pytest.raises(LabelError, match="new --run"):
         relabel([archive], run="cfg", config=other, workers=1)
     assert {p: p.stat().st_mtime_ns for p in archive.rglob("label.json")} == stamps
+    # and to one method: a run an older labeler made (its run.json says so) is refused too
+    for record in archive.glob("*/labels/cfg/run.json"):
+        doc = json.loads(record.read_text())
+        record.write_text(json.dumps({**doc, "labeler_version": "0.2.0"}))
+    with pytest.raises(LabelError, match="mix two methods"):
+        relabel([archive], run="cfg", workers=1)
+    assert {p: p.stat().st_mtime_ns for p in archive.rglob("label.json")} == stamps
     s0 = sessions_of(archive)[0]
     lock = RunLock(s0.labels_root() / "busy")
     try:
@@ -221,6 +228,24 @@ def test_refusals(archive):
             relabel([archive], run="busy", workers=1)
     finally:
         lock.release()
+
+
+def test_a_label_of_another_method_is_not_current(archive, monkeypatch):
+    """A label the same config made with other labeler code is redone, not kept: the
+    method digest is part of what makes a label current."""
+    from labeler import run as runmod
+    from labeler.session_backgrounds import SessionBackgrounds
+
+    relabel([archive], run="m", workers=1)
+    s = sessions_of(archive)[0]
+    cfg = LabelerConfig()
+    bgs, run_dir = SessionBackgrounds(s, cfg), s.labels_root() / "m"
+    capture = s.object_captures()[0]
+    assert runmod.label_is_current(s, capture, bgs, cfg, run_dir)
+    monkeypatch.setattr(runmod, "method_digest", lambda: "0" * 12)
+    assert not runmod.label_is_current(s, capture, bgs, cfg, run_dir)
+    with pytest.raises(LabelError, match="mix two methods"):
+        runmod.start_run(s, "m", cfg, bgs)
 
 
 def test_cli_relabel(archive):
