@@ -4,6 +4,8 @@ like (an image warp cannot model the parallax of a 3D motion)."""
 
 from __future__ import annotations
 
+import functools
+
 import cv2
 import numpy as np
 
@@ -26,7 +28,7 @@ def compensate_background(
     background point (hidden_behind)."""
     K = background.intrinsics
     H, W = K.height, K.width
-    cam, idx, _ = camera_points(background.depth, K)
+    cam, _, _ = camera_points(background.depth, K)
     T = (
         invert(frame.T_world_camera)
         @ model.T_world_workcell
@@ -38,30 +40,33 @@ def compensate_background(
     p[:, 2] = np.maximum(p[:, 2], 1e-6)
     uv = K.project(p)
     u, v = uv[:, 0], uv[:, 1]
-    vv, uu = np.divmod(idx, W)
-    flow = np.zeros((H * W, 2), np.float32)
-    flow[idx, 0] = u - uu
-    flow[idx, 1] = v - vv
-    wgt = np.zeros(H * W, np.float32)
-    wgt[idx] = 1.0
-    newz = np.zeros(H * W, np.float32)
-    newz[idx] = p[:, 2]
-    # fill the flow into depth holes: normalised box filter at quarter resolution
-    fl = flow.reshape(H, W, 2)
-    wg = wgt.reshape(H, W)
+    # the flow (each point's new pixel minus its old one, in float64 as projected) on the
+    # pixel grid, by the valid-depth mask (the order of camera_points' indices): cheaper than
+    # splitting the indices into rows and columns and scattering into each channel
+    valid = background.depth > 0
+    flow = np.empty((H, W, 2), np.float32)
+    grids = _pixel_grid(W, H, np.float64)
+    for c, (moved, grid) in enumerate(zip((u, v), grids, strict=True)):
+        at = grid.copy()  # pixels without a point: their own coordinate, a flow of 0
+        at[valid] = moved
+        at -= grid
+        flow[..., c] = at
+    wg = valid.astype(np.float32)
+    newz = np.zeros((H, W), np.float32)
+    newz[valid] = p[:, 2]
+    # fill the flow into depth holes: normalised box filter at quarter resolution (the flow
+    # is 0 where the weight is, so it is its own weighted flow)
     small = (W // 4, H // 4)
-    fs = cv2.resize(fl * wg[..., None], small, interpolation=cv2.INTER_AREA)
+    fs = cv2.resize(flow, small, interpolation=cv2.INTER_AREA)
     ws = cv2.resize(wg, small, interpolation=cv2.INTER_AREA)
     fs = cv2.blur(fs, (9, 9))
     ws = cv2.blur(ws, (9, 9))
-    filled = cv2.resize(
-        fs / np.maximum(ws, 1e-3)[..., None], (W, H), interpolation=cv2.INTER_LINEAR
-    )
-    fl = np.where(wg[..., None] > 0, fl, filled)
-    gu, gv = np.meshgrid(np.arange(W, dtype=np.float32), np.arange(H, dtype=np.float32))
+    fl = cv2.resize(fs / np.maximum(ws, 1e-3)[..., None], (W, H), interpolation=cv2.INTER_LINEAR)
+    # (cv2.copyTo: a masked copy of both channels at once; np.copyto's broadcast mask took ~7 ms)
+    fl = cv2.copyTo(flow, valid.view(np.uint8), fl)
+    gu, gv = _pixel_grid(W, H, np.float32)
     # backward map: the source x' of frame pixel x solves x' + flow(x') = x; two fixed-point
     # steps (the flow varies fast on surfaces seen at a grazing angle)
-    fl = np.ascontiguousarray(fl, np.float32)
     map_x = gu - fl[..., 0]
     map_y = gv - fl[..., 1]
     for _ in range(2):
@@ -87,7 +92,7 @@ def compensate_background(
     v0 = np.floor(v).astype(np.int32)
     near = (u0 >= -1) & (u0 < W) & (v0 >= -1) & (v0 < H)
     corner = np.zeros((H + 1) * (W + 1), np.uint8)
-    corner[(v0[near] + 1) * (W + 1) + u0[near] + 1] = 1
+    corner[((v0 + 1) * (W + 1) + u0 + 1)[near]] = 1
     corner = corner.reshape(H + 1, W + 1)
     covered = corner[1:, 1:] | corner[:-1, 1:] | corner[1:, :-1] | corner[:-1, :-1]
     covered = cv2.morphologyEx(covered, cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8))
@@ -99,7 +104,10 @@ def compensate_background(
     dz = depth.copy()
     dz[dz == 0] = np.nan
     jump = np.zeros((H, W), np.uint8)
-    tol = _step_tolerance(np.nan_to_num(dz, nan=0.0))
+    # (where dz is nan the comparisons below are false whatever the tolerance: clipping, as
+    # nan_to_num would, is all that matters, and costs a pass where nan_to_num took five)
+    big = np.finfo(dz.dtype).max
+    tol = _step_tolerance(np.clip(dz, -big, big))
     jx = np.abs(np.diff(dz, axis=1)) > tol[:, 1:]
     jy = np.abs(np.diff(dz, axis=0)) > tol[1:]
     jump[:, 1:] |= jx
@@ -133,7 +141,7 @@ def hidden_behind(
     iu, iv = np.rint(u).astype(np.int64), np.rint(v).astype(np.int64)
     inside = (iu >= 0) & (iu < W) & (iv >= 0) & (iv < H) & (z > 1e-3)  # not behind the camera
     nearest = np.full(H * W, np.inf, np.float32)
-    np.minimum.at(nearest, iv[inside] * W + iu[inside], z[inside].astype(np.float32))
+    np.minimum.at(nearest, (iv * W + iu)[inside], z[inside].astype(np.float32, copy=False))
     # a pixel that no point lands on (the moved surface stretched) takes its neighbours'
     nearest = cv2.erode(nearest.reshape(H, W), np.ones((3, 3), np.uint8))
     hidden = (depth > 0) & (depth > nearest + _step_tolerance(depth))  # inf: no point landed
@@ -158,8 +166,9 @@ def fill_from_model(
     r = render_background(model.points, model.colors, T_model_camera, frame.intrinsics, model.known)
     fill = unseen & ~r.unseen
     color, depth = color.copy(), depth.copy()
-    color[fill] = r.color[fill]
-    depth[fill] = r.depth[fill]
+    # masked copies: a boolean gather and scatter of the colour took ~9 ms
+    color = cv2.copyTo(r.color, fill.view(np.uint8), color)
+    np.copyto(depth, r.depth, where=fill)
     return color, depth, unseen & ~fill
 
 
@@ -172,13 +181,38 @@ STEP_INV_DEPTH = 0.03
 
 def depth_steps(depth: np.ndarray) -> np.ndarray:
     """(H, W) uint8: 1 where the inverse depth bends by more than STEP_INV_DEPTH between
-    row or column neighbours (all three valid)."""
+    row or column neighbours (all three valid; the first and last row or column take the
+    opposite edge's as their outer neighbour, as np.roll gave them)."""
     valid = depth > 0
-    w = np.where(valid, 1.0 / np.maximum(depth, 1e-6), 0.0).astype(np.float32)
+    w = (1.0 / np.maximum(depth, 1e-6)).astype(np.float32, copy=False)
+    w[~valid] = 0.0
+    w2 = 2 * w
     out = np.zeros(depth.shape, np.uint8)
     for axis in (0, 1):
-        a = np.roll(w, 1, axis)
-        b = np.roll(w, -1, axis)
-        ok = valid & np.roll(valid, 1, axis) & np.roll(valid, -1, axis)
-        out |= (ok & (np.abs(a + b - 2 * w) > STEP_INV_DEPTH)).astype(np.uint8)
+        wa, wb = _neighbours(w, axis)
+        va, vb = _neighbours(valid, axis)
+        bend = wa + wb
+        bend -= w2
+        np.abs(bend, out=bend)
+        out |= valid & va & vb & (bend > STEP_INV_DEPTH)
     return out
+
+
+def _neighbours(a: np.ndarray, axis: int) -> tuple[np.ndarray, np.ndarray]:
+    """a's previous and next element along axis, wrapping around (np.roll's values): views of
+    one padded copy, where two rolls made two."""
+    n = a.shape[axis]
+    pad = np.concatenate([a.take([n - 1], axis), a, a.take([0], axis)], axis)
+    before = [slice(None)] * a.ndim
+    after = [slice(None)] * a.ndim
+    before[axis], after[axis] = slice(0, n), slice(2, n + 2)
+    return pad[tuple(before)], pad[tuple(after)]
+
+
+@functools.lru_cache(maxsize=4)
+def _pixel_grid(W: int, H: int, dtype: type) -> tuple[np.ndarray, np.ndarray]:
+    """(H, W) column and row coordinates of every pixel (read-only, kept per image size)."""
+    gu, gv = np.meshgrid(np.arange(W, dtype=dtype), np.arange(H, dtype=dtype))
+    gu.flags.writeable = False
+    gv.flags.writeable = False
+    return gu, gv

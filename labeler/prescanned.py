@@ -209,33 +209,35 @@ def render_background(
     resolution where the points are about a pixel apart, small gaps filled, then brought to
     full resolution. known: (N,) bool points whose colour is real (default: all of them when
     colors are given). T_world_camera: the pose the rendered frame carries. A gap between
-    splatted cells takes the weighted mean of the cells around it (_fill_gaps, ~3 ms for a
+    splatted cells takes the weighted mean of the cells around it (_fill_gaps, ~1.5 ms for a
     640x480 view; OpenCV's Telea inpainting took ~75 ms, and its float32 depth there ranged
     from -2.3 to 3.3 m between points 0.3 to 0.8 m away)."""
     H, W = K.height, K.width
     T = np.linalg.inv(T_workcell_camera)
     p = points @ T[:3, :3].T + T[:3, 3]
-    front = p[:, 2] > 0.05
-    p = p[front]
-    rgb = np.zeros((len(p), 3), np.uint8) if colors is None else colors[front]
-    real = np.ones(len(p), bool) if known is None else known[front]
-    if colors is None:
-        real[:] = False
-    uv = K.project(p)
+    # the points' attributes are gathered once, for the z-buffer's winners only: indices
+    # compose (front, then inside, then nearest) where gathering every array at each step
+    # took ~12 ms of a 640x480 view
+    front = np.flatnonzero(p[:, 2] > 0.05)
+    uv = K.project(p if len(front) == len(p) else p[front])
     inside = (uv[:, 0] > -0.5) & (uv[:, 0] < W - 0.5) & (uv[:, 1] > -0.5) & (uv[:, 1] < H - 0.5)
-    p, uv, rgb, real = p[inside], uv[inside], rgb[inside], real[inside]
-    s = _render_step(len(p), H, W)
+    kept = front[inside]
+    s = _render_step(len(kept), H, W)
     h, w = -(-H // s), -(-W // s)
     iu = np.clip(np.rint(uv[:, 0] / s).astype(int), 0, w - 1)
     iv = np.clip(np.rint(uv[:, 1] / s).astype(int), 0, h - 1)
-    pix = iv * w + iu
-    near = nearest_per_pixel(pix, p[:, 2], h * w)
+    pix = (iv * w + iu)[inside]
+    z = p[kept, 2]
+    near = nearest_per_pixel(pix, z, h * w)
+    won, at = kept[near], pix[near]
     depth = np.zeros(h * w, np.float32)
     color = np.zeros((h * w, 3), np.uint8)
     seen = np.zeros(h * w, np.uint8)
-    depth[pix[near]] = p[near, 2]
-    color[pix[near]] = rgb[near]
-    seen[pix[near]] = real[near]
+    depth[at] = z[near]
+    if colors is not None:
+        for ch in range(3):  # a channel at a time: row gathers of 3 bytes are slower
+            color[at, ch] = colors[won, ch]
+        seen[at] = 1 if known is None else known[won]
     depth, color, seen = depth.reshape(h, w), color.reshape(h, w, 3), seen.reshape(h, w)
     hole = (depth == 0).astype(np.uint8)
     depth = _fill_gaps(depth, hole) * (_small(hole, 2) | (hole == 0))
@@ -279,10 +281,14 @@ def _fill_gaps(img: np.ndarray, hole: np.ndarray) -> np.ndarray:
     num = cv2.sepFilter2D(f, -1, _GAP_KERNEL, _GAP_KERNEL, borderType=cv2.BORDER_CONSTANT)
     den = cv2.sepFilter2D(known, -1, _GAP_KERNEL, _GAP_KERNEL, borderType=cv2.BORDER_CONSTANT)
     fill = (hole > 0) & (den > 0)
-    out = img.copy()
-    mean = num[fill] / (den[fill] if img.ndim == 2 else den[fill][:, None])
-    out[fill] = np.rint(mean) if img.dtype == np.uint8 else mean
-    return out
+    # the whole image divided, then copied where it fills (the quotients of den 0 are nan
+    # and stay out): gathering and scattering the hole pixels cost ~2 ms more
+    with np.errstate(divide="ignore", invalid="ignore"):
+        mean = num / (den if img.ndim == 2 else den[..., None])
+        if img.dtype == np.uint8:
+            mean = np.rint(mean, out=mean)
+        mean = mean.astype(img.dtype, copy=False)
+    return cv2.copyTo(mean, fill.view(np.uint8), img.copy())
 
 
 def _small(hole: np.ndarray, r: int) -> np.ndarray:

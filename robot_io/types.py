@@ -125,12 +125,19 @@ class Intrinsics:
     def project(self, points: np.ndarray) -> np.ndarray:
         """(N, 2) float64 pixel coordinates of (N, 3) camera-frame points (z > 0), with the
         distortion applied."""
-        p = np.asarray(points, np.float64).reshape(-1, 3)
         if not self.distorted:
-            z = p[:, 2]
-            return np.column_stack(
-                [self.fx * p[:, 0] / z + self.cx, self.fy * p[:, 1] / z + self.cy]
-            )
+            # f x / z + c in float64, one column at a time and in place (float32 points are
+            # widened as each column is read, not copied whole first)
+            p = np.asarray(points).reshape(-1, 3)
+            z = p[:, 2].astype(np.float64)
+            uv = np.empty((len(p), 2))
+            for i, (f, c) in enumerate(((self.fx, self.cx), (self.fy, self.cy))):
+                q = np.multiply(p[:, i], f, dtype=np.float64)
+                q /= z
+                q += c
+                uv[:, i] = q
+            return uv
+        p = np.asarray(points, np.float64).reshape(-1, 3)
         uv, _ = cv2.projectPoints(p.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), self.K, self.D)
         return uv.reshape(-1, 2)
 
