@@ -77,15 +77,27 @@ def keep_components(
     mask: np.ndarray, roi: np.ndarray | None, min_area: int
 ) -> tuple[np.ndarray, int]:
     """Components of at least min_area pixels that lie mostly inside the ROI."""
+    kept, n, _ = _keep_components(mask, roi, min_area)
+    return kept, n
+
+
+# connectedComponentsWithStats' (count, labels, stats) and which labels are kept
+Components = tuple[int, np.ndarray, np.ndarray, np.ndarray]
+
+
+def _keep_components(
+    mask: np.ndarray, roi: np.ndarray | None, min_area: int
+) -> tuple[np.ndarray, int, Components | None]:
+    """keep_components, and the components it chose from (None when there were none)."""
     n, lab, st, _ = cv2.connectedComponentsWithStats(mask.astype(np.uint8), connectivity=8)
     if n <= 1:
-        return mask, 0
+        return mask, 0, None
     keep = np.zeros(n, bool)
     keep[1:] = st[1:, cv2.CC_STAT_AREA] >= min_area
     if roi is not None:
         inside = np.bincount(lab[roi].ravel(), minlength=n)
         keep &= inside >= 0.5 * st[:, cv2.CC_STAT_AREA]
-    return keep[lab], int(keep.sum())
+    return keep[lab], int(keep.sum()), (n, lab, st, keep)
 
 
 def compose(
@@ -97,12 +109,14 @@ def compose(
     t2: float = 1.0,
     t3: float = 0.0,
     compensated: bool = False,
+    cue: tuple[np.ndarray, np.ndarray | None] | None = None,
 ) -> np.ndarray:
     """The per-pixel fused decision before the component rules, with the 2D cues compared
     against t2 (1 = their thresholds) and the 3D evidence against t3 (0 = its threshold).
     compensated: the background frame was re-projected along a background motion; its
     depth is then no judge where the aligned model is sure of background (the re-projection
-    mixes the two sides of every step of the surface)."""
+    mixes the two sides of every step of the surface). cue: valid_depth_cue's result, when
+    the caller composes more than once."""
     valid = r3.valid
     pos3 = (r3.evidence > t3) & valid  # no depth is no evidence, whatever the threshold
     # where depth is missing: 2D (any cue), else the 3D vote of the surrounding points
@@ -112,24 +126,10 @@ def compose(
         two_d_missing = (r2.score > t2) & near3
         hole_fill = densify(pos3, valid, 5)
     else:
-        # brightness alone at valid depth only when the light did not change (a changed
-        # light moves the shading of every surface), and only where it got brighter (a
-        # transparent or shiny object adds light; a shadow falling there only takes some)
-        wv = np.float32(cfg.value_weight_valid if _steady_light(r2, cfg) else 0.0)
-        value = r2.value_score * wv
-        if r2.darker is not None:
-            value = np.where(r2.darker, np.float32(0.0), value)
-        depth2 = r2.depth_score
-        if compensated:
-            depth2 = np.where(r3.evidence <= -0.5, np.float32(0.0), depth2)
-        strong = np.maximum(np.maximum(r2.chroma_score, depth2), value)
+        strong, inside = cue or valid_depth_cue(r2, r3, cfg, compensated)
         two_d_valid = strong > t2
-        if r3.outside is not None:
-            # a surface seen outside the workcell interior is not an object of it, whatever
-            # changed there (a neighbouring tote, a person, the rack); a reading farther than
-            # the empty workcell's surface is no surface (seen through or off an object)
-            outside = r3.outside if r2.behind is None else r3.outside & ~r2.behind
-            two_d_valid &= ~outside
+        if inside is not None:
+            two_d_valid &= inside
         two_d_missing = r2.score > t2
         # ... of the surrounding points that 2D does not see: where 2D sees the object next
         # to a hole, the edge is 2D's to place (the vote of the points inside would grow the
@@ -145,6 +145,33 @@ def compose(
     return clean_mask(raw, cfg.open_px, 2, 0)
 
 
+def valid_depth_cue(
+    r2: Result2D, r3: Result3D, cfg: FuseConfig, compensated: bool = False
+) -> tuple[np.ndarray, np.ndarray | None]:
+    """compose's 2D evidence at valid depth, whatever the thresholds: (the strongest cue
+    (h, w) float32, (h, w) bool where a change may count (None: everywhere))."""
+    # brightness alone at valid depth only when the light did not change (a changed
+    # light moves the shading of every surface), and only where it got brighter (a
+    # transparent or shiny object adds light; a shadow falling there only takes some)
+    wv = np.float32(cfg.value_weight_valid if _steady_light(r2, cfg) else 0.0)
+    value = r2.value_score * wv
+    if r2.darker is not None:
+        np.copyto(value, np.float32(0.0), where=r2.darker)
+    depth2 = r2.depth_score
+    if compensated:
+        depth2 = np.where(r3.evidence <= -0.5, np.float32(0.0), depth2)
+    strong = np.maximum(r2.chroma_score, depth2)
+    np.maximum(strong, value, out=strong)
+    inside = None
+    if r3.outside is not None:
+        # a surface seen outside the workcell interior is not an object of it, whatever
+        # changed there (a neighbouring tote, a person, the rack); a reading farther than
+        # the empty workcell's surface is no surface (seen through or off an object)
+        outside = r3.outside if r2.behind is None else r3.outside & ~r2.behind
+        inside = ~outside
+    return strong, inside
+
+
 def stability(
     mask: np.ndarray,
     r2: Result2D,
@@ -153,16 +180,20 @@ def stability(
     cfg: FuseConfig,
     moved_uncompensated: bool,
     compensated: bool = False,
+    cue: tuple[np.ndarray, np.ndarray | None] | None = None,
 ) -> float:
     """IoU, near the mask, of the decisions made with looser and stricter thresholds: close
-    to 1 when every cue is far from its threshold, low when the mask hangs on weak evidence."""
+    to 1 when every cue is far from its threshold, low when the mask hangs on weak evidence.
+    cue: as for compose."""
     if not mask.any():
         return 0.0
     near = cv2.dilate(mask.astype(np.uint8), _disk(6)) > 0
-    lo = compose(r2, r3, roi, cfg, moved_uncompensated, 0.7, -0.3, compensated) & near
-    hi = compose(r2, r3, roi, cfg, moved_uncompensated, 1.5, 0.5, compensated) & near
-    u = int((lo | hi).sum())
-    return int((lo & hi).sum()) / u if u else 0.0
+    if cue is None and not moved_uncompensated:
+        cue = valid_depth_cue(r2, r3, cfg, compensated)
+    lo = compose(r2, r3, roi, cfg, moved_uncompensated, 0.7, -0.3, compensated, cue) & near
+    hi = compose(r2, r3, roi, cfg, moved_uncompensated, 1.5, 0.5, compensated, cue) & near
+    u = int(np.count_nonzero(lo | hi))
+    return int(np.count_nonzero(lo & hi)) / u if u else 0.0
 
 
 def _steady_light(r2: Result2D, cfg: FuseConfig) -> bool:
@@ -200,7 +231,9 @@ def fuse(
         conf = (conf_f * 255).astype(np.uint8)
         mask, n = keep_components(raw, roi, min_area)
     else:
-        raw = compose(r2, r3, roi, cfg, moved_uncompensated, compensated=compensated)
+        # the cue at valid depth serves every compose (the stability's two as well)
+        cue = None if moved_uncompensated else valid_depth_cue(r2, r3, cfg, compensated)
+        raw = compose(r2, r3, roi, cfg, moved_uncompensated, compensated=compensated, cue=cue)
         # confidence: margin of the deciding cue
         c3 = np.clip(np.abs(r3.evidence), 0, 1)
         c2 = np.clip(np.abs(r2.score - 1.0), 0, 1)
@@ -208,19 +241,19 @@ def fuse(
             valid & pos3, np.maximum(c3, 0.5), np.where(valid, np.maximum(c3, c2), c2)
         )
         conf = (conf_f * 255).astype(np.uint8)
-        mask, n = keep_components(raw, roi, min_area)
+        mask, n, comps = _keep_components(raw, roi, min_area)
         if r3.absent:
             mask, n = _supported_2d(mask, r2, r3.valid, cfg)
         else:
-            mask, n = _supported(mask, r2, r3, cfg, moved)
+            mask, n = _supported(mask, r2, r3, cfg, moved, comps)
         if with_stability:
             stats["stability"] = round(
-                stability(mask, r2, r3, roi, cfg, moved_uncompensated, compensated), 4
+                stability(mask, r2, r3, roi, cfg, moved_uncompensated, compensated, cue), 4
             )
     if cfg.fill_holes:
         mask = fill_holes(mask)
     conf = np.where(mask, np.maximum(conf, 1), conf).astype(np.uint8)
-    return Fused(mask, conf, {"components": n, "pixels": int(mask.sum()), **stats})
+    return Fused(mask, conf, {"components": n, "pixels": int(np.count_nonzero(mask)), **stats})
 
 
 def _supported_2d(
@@ -244,20 +277,30 @@ def _supported_2d(
 
 
 def _supported(
-    mask: np.ndarray, r2: Result2D, r3: Result3D, cfg: FuseConfig, moved: float
+    mask: np.ndarray,
+    r2: Result2D,
+    r3: Result3D,
+    cfg: FuseConfig,
+    moved: float,
+    comps: Components | None = None,
 ) -> tuple[np.ndarray, int]:
     """Keep the components that belong to a placed object: those the 3D pipeline supports,
     those mostly without depth (2D's domain), those lifted off the background surface
     (thin objects: their points sit a few mm off the model, background points do not), and
     unless the background moved, those with a strong colour change (transparent objects:
-    the sensor sees the background through them)."""
-    n, lab, st, _ = cv2.connectedComponentsWithStats(mask.astype(np.uint8), connectivity=8)
-    if n <= 1:
+    the sensor sees the background through them). comps: the components keep_components
+    made `mask` of (its kept ones are the mask's components: no second labeling)."""
+    kept = None
+    if comps is None:
+        n, lab, st, _ = cv2.connectedComponentsWithStats(mask.astype(np.uint8), connectivity=8)
+    else:
+        n, lab, st, kept = comps
+    if n <= 1 or (kept is not None and not kept.any()):
         return mask, 0
     valid = r3.valid
     area = st[:, cv2.CC_STAT_AREA].astype(np.float64)
     # sums over the mask's pixels only (the mask is small, the image is not)
-    idx = np.flatnonzero(lab)
+    idx = np.flatnonzero(mask)
     lab_i = lab.ravel()[idx]
     val_i = valid.ravel()[idx]
     n_valid = np.bincount(lab_i, weights=val_i, minlength=n)
@@ -266,7 +309,8 @@ def _supported(
     # hysteresis: 3D support counts when part of it is clearly off the model (twice the
     # threshold), not only just above it (where a model's own errors put background points)
     n_core3 = np.bincount(lab_i, weights=ev_i > 1.0, minlength=n)
-    sum_d = np.bincount(lab_i, weights=np.where(val_i, r3.distance.ravel()[idx], 0), minlength=n)
+    # (distance is 0 without depth)
+    sum_d = np.bincount(lab_i, weights=r3.distance.ravel()[idx], minlength=n)
     sum_c = np.bincount(lab_i, weights=r2.chroma_score.ravel()[idx], minlength=n)
     sub = (slice(None, None, 3), slice(None, None, 3))
     bg = (valid & ~mask)[sub]
@@ -291,4 +335,6 @@ def _supported(
     strong = cfg.strong_chroma * (cfg.strong_chroma_moved if moved > cfg.large_move_m else 1.0)
     keep |= sum_c / area >= strong
     keep[0] = False
+    if kept is not None:
+        keep &= kept  # the components keep_components dropped are not in the mask
     return keep[lab], int(keep.sum())

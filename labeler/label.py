@@ -609,8 +609,8 @@ def label_frame(
     if result.r2 is not None and model is not None:
         v = result.r3.valid
         a, b = result.r2.mask & v, result.r3.mask & v
-        u = int((a | b).sum())
-        stats["agreement_iou"] = round(int((a & b).sum()) / u, 4) if u else 1.0
+        u = int(np.count_nonzero(a | b))
+        stats["agreement_iou"] = round(int(np.count_nonzero(a & b)) / u, 4) if u else 1.0
     stats["quality"] = qstats
     stats["fuse"] = result.fused.stats
     if model is None:
@@ -654,6 +654,10 @@ def left_in_background(
     also makes depth recede, but both frames agree with the model there."""
     r2 = coarse.r2
     if r2 is None or r2.behind is None or bg is None or scene.model is None:
+        return None
+    if np.count_nonzero(r2.behind) < GONE_FRAC * r2.behind.size:
+        # what is gone lies where the depth receded: too few such pixels for any region
+        # to reach the limit (the usual frame: the background frame's points are not needed)
         return None
     gone = r2.behind & (coarse.r3.evidence > 0)
     a = align_view(

@@ -75,6 +75,24 @@ class Result2D:
         self.stats["silenced_px"] = int(where.sum())
 
 
+def median(x: np.ndarray, overwrite: bool = False) -> float:
+    """float(np.median(x)), to the bit, with one selection: np.median selects its two middle
+    values and the maximum (for its NaN check) at once, several times slower on samples
+    with many ties (~175 against ~25 us on 19k values). overwrite: x may be reordered."""
+    p = np.ravel(x) if overwrite else np.array(x).ravel()
+    n = p.size
+    if n == 0:
+        return float(np.median(p))  # NaN and its warning, as np.median gives
+    h = n // 2
+    p.partition(h)
+    # p[:h] are the h smallest (in any order): the lower middle value is their maximum
+    pair = p[h : h + 1] if n % 2 else np.array([p[:h].max(), p[h]], p.dtype)
+    if np.isnan(p[h:].max()):  # NaNs sort last: np.median's answer is NaN
+        return float("nan")
+    s = np.add.reduce(pair)  # np.mean of the middle value(s), as np.median takes it
+    return float(s.dtype.type(s / np.intp(pair.size)))
+
+
 def gray(rgb: np.ndarray) -> np.ndarray:
     return cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
 
@@ -100,6 +118,7 @@ def register_ecc(
     levels = list(cfg.ecc_levels)
     mask = None  # (h, w) uint8 at the current level: the unchanged pixels ECC may use
     note = ""
+    resized: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # by width, for unchanged_fit
     for li, width in enumerate(levels):
         width = min(int(width), W)
         if li > 0:
@@ -123,6 +142,7 @@ def register_ecc(
             warp[:, 2] *= width / prev_w
         f = cv2.resize(frame_gray, (width, height), interpolation=cv2.INTER_AREA).astype(np.float32)
         b = cv2.resize(bg_gray, (width, height), interpolation=cv2.INTER_AREA).astype(np.float32)
+        resized[width] = (f, b)
         if mask is not None and mask.shape != f.shape:
             mask = cv2.resize(mask, (width, height), interpolation=cv2.INTER_NEAREST)
         try:
@@ -166,28 +186,37 @@ def register_ecc(
     if failure is None:
         # the better of ECC's own correlation (which a large object pulls down) and the fit
         # where nothing changed (which a real sensor's correlated noise pulls down)
-        fit = max(float(cc), unchanged_fit(frame_gray, bg_gray, warp))
+        fit = max(float(cc), unchanged_fit(frame_gray, bg_gray, warp, resized))
         return warp.astype(np.float32), fit, True, note
     # a plain background (an empty tote's floor) gives ECC little to hold on to, and a large
     # object pulls it off: the arm's pose (no warp) is kept when it explains the pixels that
     # did not change as well as the sensor's noise allows
-    fit = unchanged_fit(frame_gray, bg_gray, eye)
+    fit = unchanged_fit(frame_gray, bg_gray, eye, resized)
     if fit >= cfg.ecc_min_cc:
         return eye, fit, True, f"{failure}; no warp explains the unchanged pixels"
     return eye, fit, False, failure
 
 
-def unchanged_fit(frame_gray: np.ndarray, bg_gray: np.ndarray, warp: np.ndarray) -> float:
+def unchanged_fit(
+    frame_gray: np.ndarray,
+    bg_gray: np.ndarray,
+    warp: np.ndarray,
+    resized: dict[int, tuple[np.ndarray, np.ndarray]] | None = None,
+) -> float:
     """How well the registered background frame explains the frame where nothing changed:
     the correlation over the pixels that differ by less than 3 robust spreads (the changed
     regions grown by 3 % of the width), divided by the correlation the sensor's noise allows
     on that much texture (a plain floor correlates poorly even when perfectly aligned).
-    At 160 px wide; 0 when less than 20 % of the image is unchanged."""
+    At 160 px wide; 0 when less than 20 % of the image is unchanged. resized: the two images
+    already resized as here (float32), by width (register_ecc's pyramid level)."""
     H, W = frame_gray.shape
     w = min(160, W)
     h = max(int(round(H * w / W)), 8)
-    f = cv2.resize(frame_gray, (w, h), interpolation=cv2.INTER_AREA).astype(np.float32)
-    b = cv2.resize(bg_gray, (w, h), interpolation=cv2.INTER_AREA).astype(np.float32)
+    if resized is not None and w in resized:
+        f, b = resized[w]
+    else:
+        f = cv2.resize(frame_gray, (w, h), interpolation=cv2.INTER_AREA).astype(np.float32)
+        b = cv2.resize(bg_gray, (w, h), interpolation=cv2.INTER_AREA).astype(np.float32)
     M = np.asarray(warp, np.float32).copy()
     M[:, 2] *= w / W
     b = cv2.warpAffine(b, M, (w, h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
@@ -195,9 +224,10 @@ def unchanged_fit(frame_gray: np.ndarray, bg_gray: np.ndarray, warp: np.ndarray)
     fn, bn = _robust_normalized(f), _robust_normalized(b)
     d = np.abs(fn - bn)
     m = unchanged_mask(d, change_threshold(fn, bn, d))
-    if m.mean() < 0.2:
+    if int(np.count_nonzero(m)) / m.size < 0.2:
         return 0.0
-    a, c = f[m] - f[m].mean(), b[m] - b[m].mean()
+    fm, bm = f[m], b[m]
+    a, c = fm - fm.mean(), bm - bm.mean()
     va, vc = float((a * a).mean()), float((c * c).mean())
     cc = float((a * c).mean()) / max(np.sqrt(va * vc), 1e-9)
     na, nc = noise_sigma(f, m) ** 2, noise_sigma(b, m) ** 2
@@ -278,16 +308,16 @@ def _improves(f: np.ndarray, b: np.ndarray, warp: np.ndarray) -> bool:
     inner = (slice(h // 16, h - h // 16), slice(w // 16, w - w // 16))
     warped = cv2.warpAffine(bn, warp, (w, h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP)
     d0, d1 = np.abs(fn - bn)[inner], np.abs(fn - warped)[inner]
-    if float(np.median(d1)) >= float(np.median(d0)):
+    if median(d1) >= median(d0):
         return False
     tau = 3.0 * robust_sigma(d0.ravel())
-    return int((d1 < tau).sum()) > int((d0 < tau).sum())
+    return int(np.count_nonzero(d1 < tau)) > int(np.count_nonzero(d0 < tau))
 
 
 def _robust_normalized(img: np.ndarray) -> np.ndarray:
     """(img - median) / (1.4826 MAD): the scale of the image's majority (its background)."""
-    c = float(np.median(img))
-    mad = 1.4826 * float(np.median(np.abs(img - c)))
+    c = median(img)
+    mad = 1.4826 * median(np.abs(img - c), overwrite=True)
     return (img - c) / max(mad, 1e-3)
 
 
@@ -306,16 +336,17 @@ def robust_spread(
     x = np.asarray(x, np.float32).ravel()
     if x.size == 0:
         return 0.0, 0.0
-    c = float(np.median(x)) if centered else 0.0
-    s = 1.4826 * float(np.median(np.abs(x - c)))
+    c = median(x) if centered else 0.0
+    s = 1.4826 * median(np.abs(x - c), overwrite=True)
     for _ in range(iterations):
         if s <= 0:
             break
         inl = x[np.abs(x - c) < k * s]
         if inl.size < 50:
             break
-        c_new = float(np.median(inl)) if centered else 0.0
-        s_new = 1.4826 * float(np.median(np.abs(inl - c_new)))
+        # (the selection reorders inl, which does not change its median)
+        c_new = median(inl, overwrite=True) if centered else 0.0
+        s_new = 1.4826 * median(np.abs(inl - c_new), overwrite=True)
         done = abs(s_new - s) < 1e-3 * s
         c, s = c_new, s_new
         if done:
@@ -343,10 +374,11 @@ def measure_depth_noise(
     d = depth[::step, ::step]
     e = bg_depth[::step, ::step]
     m = (d > 0) & (e > 0)
-    if m.sum() < 200:
-        return 0.0, int(m.sum())
+    n = int(np.count_nonzero(m))
+    if n < 200:
+        return 0.0, n
     diff = (d[m] - e[m]) / (e[m] * e[m])
-    return robust_spread(diff)[1] / np.sqrt(2.0), int(m.sum())
+    return robust_spread(diff)[1] / np.sqrt(2.0), n
 
 
 # the 5x5 median of depth noise independent from pixel to pixel has a quarter of its spread
@@ -437,12 +469,14 @@ def measure_gain(
     if known is not None:
         ok &= known[sub]
     gain = np.ones(3, np.float32)
-    if int(ok.sum()) > 100:
-        gain = np.array([np.median(f[ok] / b[ok]) for f, b in zip(fc, bc, strict=True)], np.float32)
+    if int(np.count_nonzero(ok)) > 100:
+        gain = np.array(
+            [median(f[ok] / b[ok], overwrite=True) for f, b in zip(fc, bc, strict=True)], np.float32
+        )
     fs = fc[0] + fc[1] + fc[2] + 3.0
     bs = bc[0] * gain[0] + bc[1] * gain[1] + bc[2] * gain[2] + 3.0
     lratio = cv2.log(fs) - cv2.log(bs)
-    return gain, float(np.median(lratio if known is None else lratio[known[sub]]))
+    return gain, median(lratio if known is None else lratio[known[sub]], overwrite=True)
 
 
 def pipeline2d(
@@ -603,7 +637,7 @@ def pipeline2d(
         "value_threshold": round(glob.thr_v, 5),
         "depth_noise_b": round(float(glob.noise_b), 6),
         "median_noise_factor": round(float(glob.median_factor), 3),
-        "pixels": int(mask.sum()),
+        "pixels": int(np.count_nonzero(mask)),
     }
     if shadow_px is not None:  # the projector measured on the background pass, its shadow here
         stats["projector"] = {"offset_m": projector[0], "shadow_px": shadow_px}

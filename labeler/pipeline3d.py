@@ -121,7 +121,7 @@ def background_residual(dist: np.ndarray, near: float) -> tuple[float, float]:
     m = dist < near
     if not m.any():
         return float("inf"), 0.0
-    return float(dist[m].mean()), float(m.mean())
+    return float(dist[m].mean()), int(np.count_nonzero(m)) / m.size
 
 
 @dataclass
@@ -466,13 +466,14 @@ def decide3d(
     outside[a.idx] = ~inside
     outside = outside.reshape(H, W)
     sparse = evidence > 0
-    mask = densify(sparse, valid, densify_window(float(valid.mean()), cfg), cfg.densify_vote)
+    k = densify_window(int(np.count_nonzero(valid)) / valid.size if valid.size else np.nan, cfg)
+    mask = densify(sparse, valid, k, cfg.densify_vote)
     if make_mask:
         area = H * W if image_px is None else image_px
         mask = clean_mask(mask, cfg.open_px, cfg.close_px, int(cfg.min_component_frac * area))
     timing = dict(a.timing_ms)
     timing["mask"] = (time.perf_counter() - t3) * 1000
-    stats = {**a.stats, "pixels": int(mask.sum())}
+    stats = {**a.stats, "pixels": int(np.count_nonzero(mask))}
     return Result3D(
         mask, evidence, valid, dist_img, a.T_correction, stats, a.failure, timing, outside=outside
     )
@@ -536,7 +537,7 @@ def gap_fraction(depth: np.ndarray) -> float:
     re-projected into the colour camera (a regular grid of hole lines)."""
     v = depth > 0
     gap = ~v[:, 1:-1] & v[:, :-2] & v[:, 2:]
-    return float(gap.mean())
+    return int(np.count_nonzero(gap)) / gap.size if gap.size else float("nan")
 
 
 GAPPY = 0.02  # above this gap_fraction the depth's grid of hole lines is bridged

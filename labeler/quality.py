@@ -51,7 +51,7 @@ def score_frame(
     """(quality, reason or None, factors). `mask` may be a crop of the frame; image_px is
     the whole frame's pixel count."""
     H, W = mask.shape
-    n = int(mask.sum())
+    n = int(np.count_nonzero(mask))
     factors: dict[str, float] = {}
     if n < cfg.min_pixels:
         return (
@@ -74,12 +74,12 @@ def score_frame(
         # where 2D was silenced (no background to compare with) it neither supports nor
         # disagrees: those pixels are left out of both ratios
         heard = ~r2.silenced if r2.silenced is not None else np.ones_like(valid)
-        nv = int((valid & heard).sum())
-        supported = int((valid & heard & (pos3 | strong2)).sum())
+        nv = int(np.count_nonzero(valid & heard))
+        supported = int(np.count_nonzero(valid & heard & (pos3 | strong2)))
         factors["support"] = _ramp(supported / nv, 0.6, 0.9) if nv > 20 else 1.0
         sure3 = (r3.evidence > 0.5) & r3.mask & heard
-        ns = int(sure3.sum())
-        agree = int((sure3 & change2).sum()) / ns if ns > 20 else 1.0
+        ns = int(np.count_nonzero(sure3))
+        agree = int(np.count_nonzero(sure3 & change2)) / ns if ns > 20 else 1.0
         factors["agreement"] = _ramp(agree, cfg.agreement_floor, 0.85)
         factors["registration"] = _ramp(float(r2.stats.get("ecc_cc", 0.0)), 0.5, 0.8)
     if r3.stats.get("icp_ran") and r3.failure is None and not r3.stats.get("pose_kept"):
