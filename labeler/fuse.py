@@ -8,7 +8,9 @@
   the bottom of an object where it touches the floor, transparent objects (the sensor sees
   through them, so 3D sees the background behind). A brightness-only change there is
   shading (a changed light) and is ignored.
-- Where depth is missing, 2D decides (including brightness and vanished depth); where 2D is
+- Where depth is missing, 2D decides (including brightness and vanished depth; a change of
+  brightness alone where the background had no depth either, a shadow's along the sensor's
+  holes, counts only beside other evidence); where 2D is
   silent, the 3D vote of the valid pixels around the hole that 2D does not see fills it
   (holes along edges of an object 2D cannot tell from the background; where 2D sees the
   object, its edge is 2D's to place).
@@ -125,17 +127,27 @@ def compose(
         two_d_valid = np.zeros_like(valid)
         two_d_missing = (r2.score > t2) & near3
         hole_fill = densify(pos3, valid, 5)
+        shade = None
     else:
         strong, inside = cue or valid_depth_cue(r2, r3, cfg, compensated)
         two_d_valid = strong > t2
         if inside is not None:
             two_d_valid &= inside
         two_d_missing = r2.score > t2
+        # at pixels without depth, a brightness change with neither a colour change nor a
+        # lost return is what a shadow (or any change of the light) does there (_shade): it
+        # counts only beside the other evidence (an object's edge, where the lost-return cue
+        # fades), or a shadow's band along the workcell's sensor holes joins the object it
+        # touches
+        shade = two_d_missing & ~valid & _shade(r2, cfg, t2)
+        two_d_missing &= ~shade
         # ... of the surrounding points that 2D does not see: where 2D sees the object next
         # to a hole, the edge is 2D's to place (the vote of the points inside would grow the
         # mask by a pixel into the dropout band along the edge and the projector's shadow)
         hole_fill = densify(pos3 & ~two_d_missing, valid, 5)
     raw = np.where(valid, pos3 | two_d_valid, two_d_missing | hole_fill)
+    if shade is not None and shade.any():
+        raw |= shade & (cv2.dilate(raw.astype(np.uint8), _SHADE_REACH) > 0)
     if roi is not None:
         raw &= roi
     if cfg.median_px > 0:
@@ -194,6 +206,24 @@ def stability(
     hi = compose(r2, r3, roi, cfg, moved_uncompensated, 1.5, 0.5, compensated, cue) & near
     u = int(np.count_nonzero(lo | hi))
     return int(np.count_nonzero(lo & hi)) / u if u else 0.0
+
+
+_SHADE_REACH = np.ones((7, 7), np.uint8)  # 3 px: the band where the blurred lost-return cue fades
+
+
+def _shade(r2: Result2D, cfg: FuseConfig, t2: float = 1.0) -> np.ndarray | bool:
+    """(H, W) bool: a brightness change with neither a colour change (chroma within t2 of
+    its threshold) nor a lost return. Over pixels the sensor never measured (its holes
+    along the workcell's edges) that is what a shadow does, or any change of the light: not
+    an object without depth (those lose the return the background had, or change the
+    colour). With a steady light only where it got darker (a shadow only takes light).
+    False when 2D did not say (no darker or vanished map)."""
+    if r2.darker is None or r2.vanished is None:
+        return False
+    shade = (r2.chroma_score <= t2) & ~r2.vanished
+    if _steady_light(r2, cfg):
+        shade &= r2.darker
+    return shade
 
 
 def _steady_light(r2: Result2D, cfg: FuseConfig) -> bool:
@@ -319,13 +349,8 @@ def _supported(
     mean_d = sum_d / np.maximum(n_valid, 1)
     no_depth = n_valid < 0.5 * area
     if r2.darker is not None and r2.vanished is not None:
-        # a brightness change with neither a colour change nor a lost return, over pixels the
-        # sensor never measured (its holes along the workcell's edges), is what a shadow does
-        # there, or any change of the light: not an object without depth (those lose the
-        # return the background had, or change the colour)
-        shade = (r2.chroma_score <= 1.0) & ~r2.vanished
-        if _steady_light(r2, cfg):
-            shade &= r2.darker
+        # a component made mostly of shade is not an object without depth (_shade)
+        shade = _shade(r2, cfg)
         no_depth &= np.bincount(lab_i, weights=shade.ravel()[idx], minlength=n) < 0.8 * area
     keep = (
         ((n_pos3 >= np.maximum(cfg.support3d_frac * area, 5)) & (n_core3 >= 3))
