@@ -94,7 +94,7 @@ def test_labels_overlap_the_reference(scores):
 
 @pytest.mark.xfail(
     strict=True,
-    reason="issue 10 target not met: 3D 0.77 / fused 0.62 mean IoU vs segm today; the 74 % "
+    reason="issue 10 target not met: 3D 0.77 / fused 0.62 mean IoU vs segm today; the 73 % "
     "of pixels without depth and a background rendered from a sparse scan leave the fused "
     "mask short of the reference",
 )
