@@ -312,20 +312,19 @@ def _supported(
     r3: Result3D,
     cfg: FuseConfig,
     moved: float,
-    comps: Components | None = None,
+    comps: Components | None,
 ) -> tuple[np.ndarray, int]:
     """Keep the components that belong to a placed object: those the 3D pipeline supports,
     those mostly without depth (2D's domain), those lifted off the background surface
     (thin objects: their points sit a few mm off the model, background points do not), and
     unless the background moved, those with a strong colour change (transparent objects:
-    the sensor sees the background through them). comps: the components keep_components
-    made `mask` of (its kept ones are the mask's components: no second labeling)."""
-    kept = None
+    the sensor sees the background through them). comps: the components _keep_components
+    made `mask` of (its kept ones are the mask's components: no second labeling); None when
+    there were none."""
     if comps is None:
-        n, lab, st, _ = cv2.connectedComponentsWithStats(mask.astype(np.uint8), connectivity=8)
-    else:
-        n, lab, st, kept = comps
-    if n <= 1 or (kept is not None and not kept.any()):
+        return mask, 0
+    n, lab, st, kept = comps
+    if not kept.any():
         return mask, 0
     valid = r3.valid
     area = st[:, cv2.CC_STAT_AREA].astype(np.float64)
@@ -359,7 +358,5 @@ def _supported(
     )
     strong = cfg.strong_chroma * (cfg.strong_chroma_moved if moved > cfg.large_move_m else 1.0)
     keep |= sum_c / area >= strong
-    keep[0] = False
-    if kept is not None:
-        keep &= kept  # the components keep_components dropped are not in the mask
+    keep &= kept  # the components _keep_components dropped are not in the mask (nor is 0)
     return keep[lab], int(keep.sum())
