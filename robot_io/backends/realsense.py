@@ -5,12 +5,14 @@
     with cam:
         frame = cam.read()   # color uint8 RGB, depth float32 m registered to color
 
-Live and playback share one code path: an `rs.pipeline` started from an `rs.config`
-(`enable_device(serial)` or `enable_device_from_file(path, repeat_playback=False)`), every
+Live: an `rs.pipeline` started from an `rs.config` (`enable_device(serial)`), every
 frameset passed through `rs.align(rs.stream.color)`, so depth leaves this module in the
 color camera's pixels. (Depth that already has the color stream's intrinsics and identity
 extrinsics passes unchanged: rs.align would still move some pixels by one through float
-rounding at pixel borders.) Intrinsics are the color stream's, with its distortion
+rounding at pixel borders.) A recording: the same streams, the same alignment, read by
+`rs_playback.RecordingReader` from the playback device's sensors instead of a pipeline,
+whose syncer pairs frames by a wall-clock rule that changes with the machine's load.
+Intrinsics are the color stream's, with its distortion
 coefficients (see `stream_distortion`); the depth scale is the depth sensor's
 (`get_depth_scale()`), depth = z16 * depth_scale, 0 = no return. `timestamp` is the color
 frame's, `depth_timestamp` the depth frame's, in seconds. `collect --intrinsics FILE`
@@ -27,11 +29,11 @@ What differs between the two:
   balance, depth preset, emitter, laser power) for session.json and set them again on
   `--resume`, so a resumed session sees the exposure of its first run.
 - playback: streams, resolution and rate are the recording's (width/height/fps are not
-  applied; the color stream may be rgb8, bgr8, rgba8 or bgra8); playback runs with
-  `set_real_time(False)`, set on the resolved device *before* the pipeline starts (set after
-  start, the first framesets are sometimes lost), so every recorded frameset comes out,
-  none skipped and none waited for; options are read-only, so nothing is locked. After the
-  last frameset, read() raises RobotIOError("... end of recording FILE").
+  applied; the color stream may be rgb8, bgr8, rgba8 or bgra8); every color frame of the
+  file comes out once, in file order, with the depth frame nearest to it in time, whatever
+  the machine's load (see robot_io/backends/rs_playback.py); options are read-only, so
+  nothing is locked. After the last frameset, read() raises RobotIOError("... end of
+  recording FILE").
 pyrealsense2 is imported in connect() only.
 """
 
@@ -40,18 +42,15 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import os
-import time
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
+from robot_io.backends.rs_playback import RecordingReader, same_geometry
 from robot_io.devices import Camera
 from robot_io.errors import ConnectionLostError, FrameTimeoutError, RobotIOError
 from robot_io.types import Intrinsics, RGBDFrame
-
-_POLL_MS = 100  # playback: how long one wait lasts before checking whether the file ended
-_DRAIN_MS = 1000  # playback: after the file ended, how long the last framesets may still take
 
 
 @dataclass
@@ -113,23 +112,6 @@ def stream_distortion(rs: Any, k: Any, source: str) -> tuple[float, ...]:
         f"the color stream of {source} reports {str(model).rsplit('.', 1)[-1]} distortion; "
         "robolabel models Brown-Conrady (k1 k2 p1 p2 k3) only"
     )
-
-
-def _same_geometry(depth: Any, color: Any) -> bool:
-    """Whether depth pixels already are color pixels: equal intrinsics, identity extrinsics."""
-    a, b = depth.get_intrinsics(), color.get_intrinsics()
-    same_k = (a.width, a.height, a.fx, a.fy, a.ppx, a.ppy, a.model, list(a.coeffs)) == (
-        b.width,
-        b.height,
-        b.fx,
-        b.fy,
-        b.ppx,
-        b.ppy,
-        b.model,
-        list(b.coeffs),
-    )
-    e = depth.get_extrinsics_to(color)
-    return same_k and list(e.rotation) == [1, 0, 0, 0, 1, 0, 0, 0, 1] and not any(e.translation)
 
 
 def lock_color_settings(
@@ -196,9 +178,9 @@ class RealSenseCamera(Camera):
             raise RobotIOError(
                 f"expected a positive live mode, got {c.width}x{c.height} @ {c.fps} fps"
             )
-        self._pipeline: Any = None
-        self._align: Any = None
-        self._playback: Any = None
+        self._pipeline: Any = None  # live
+        self._align: Any = None  # live, when depth and color geometries differ
+        self._reader: RecordingReader | None = None  # a recording
         self._intrinsics: Intrinsics | None = None
         self._depth_scale = 0.0
         self._color_format = ""
@@ -232,35 +214,29 @@ class RealSenseCamera(Camera):
 
     def _start(self, rs: Any) -> None:
         c = self.config
-        cfg = rs.config()
         if c.file:
             if not os.path.isfile(c.file):
                 raise RobotIOError(
                     f"expected a RealSense recording (.bag/.db3) at {c.file}, found no file"
                 )
-            cfg.enable_device_from_file(c.file, repeat_playback=False)
-            cfg.enable_stream(rs.stream.depth)
-            cfg.enable_stream(rs.stream.color)
+            self._reader = reader = RecordingReader(rs, c.file)
+            device, depth, color = reader.device, reader.depth_profile, reader.color_profile
         else:
+            cfg = rs.config()
             if c.serial:
                 cfg.enable_device(c.serial)
             cfg.enable_stream(rs.stream.depth, c.width, c.height, rs.format.z16, c.fps)
             cfg.enable_stream(rs.stream.color, c.width, c.height, rs.format.rgb8, c.fps)
-        pipeline = rs.pipeline()
-        try:
-            resolved = cfg.resolve(rs.pipeline_wrapper(pipeline))
-        except RuntimeError as e:
-            raise RobotIOError(self._resolve_error(rs, e)) from e
-        device = resolved.get_device()
-        if c.file:
-            self._playback = device.as_playback()
-            self._playback.set_real_time(False)
-        profile = pipeline.start(cfg)
-        self._pipeline = pipeline
-        device = profile.get_device()
-
-        color = profile.get_stream(rs.stream.color).as_video_stream_profile()
-        depth = profile.get_stream(rs.stream.depth).as_video_stream_profile()
+            pipeline = rs.pipeline()
+            try:
+                cfg.resolve(rs.pipeline_wrapper(pipeline))
+            except RuntimeError as e:
+                raise RobotIOError(self._resolve_error(rs, e)) from e
+            profile = pipeline.start(cfg)
+            self._pipeline = pipeline
+            device = profile.get_device()
+            color = profile.get_stream(rs.stream.color).as_video_stream_profile()
+            depth = profile.get_stream(rs.stream.depth).as_video_stream_profile()
         if depth.format() != rs.format.z16:
             raise RobotIOError(
                 f"expected a z16 depth stream, got {depth.format()} in {self._source()}"
@@ -290,20 +266,20 @@ class RealSenseCamera(Camera):
             "serial": info(rs.camera_info.serial_number),
         }
         self._firmware = info(rs.camera_info.firmware_version)
-        # Depth already in the color camera's geometry (same intrinsics, identity extrinsics)
-        # passes through unchanged: rs.align would still move some pixels by one, through
-        # float rounding at pixel borders.
-        self._align = None if _same_geometry(depth, color) else rs.align(rs.stream.color)
         self._ended = False
         self.frames_read = 0
-        self.settings = (
-            {"locked": False, "reason": "playback: options are the recording's"} if c.file else {}
-        )
+        if c.file:
+            self.settings = {"locked": False, "reason": "playback: options are the recording's"}
+            reader.start()
+        else:
+            # Depth already in the color camera's geometry (same intrinsics, identity
+            # extrinsics) passes through unchanged: rs.align would still move some pixels by
+            # one, through float rounding at pixel borders.
+            self._align = None if same_geometry(depth, color) else rs.align(rs.stream.color)
+            self.settings = {}
 
     def _resolve_error(self, rs: Any, e: Exception) -> str:
         c = self.config
-        if c.file:
-            return f"could not open {c.file} as a RealSense recording with depth and color streams ({e})"
         found = [
             f"{d.get_info(rs.camera_info.name)} {d.get_info(rs.camera_info.serial_number)}"
             for d in rs.context().query_devices()
@@ -333,15 +309,17 @@ class RealSenseCamera(Camera):
 
     def disconnect(self) -> None:
         pipeline, self._pipeline = self._pipeline, None
+        reader, self._reader = self._reader, None
         self._align = None
-        self._playback = None
+        if reader is not None:
+            reader.close()
         if pipeline is not None:
             with contextlib.suppress(RuntimeError):
                 pipeline.stop()
 
     @property
     def is_connected(self) -> bool:
-        return self._pipeline is not None
+        return self._pipeline is not None or self._reader is not None
 
     # -- data ---------------------------------------------------------------------------
 
@@ -408,35 +386,26 @@ class RealSenseCamera(Camera):
             else f"camera {self._info.get('serial') or self.config.serial or '(first found)'}"
         )
 
-    def _wait(self) -> Any:
+    def _live_frameset(self) -> tuple[np.ndarray, np.ndarray, float, float]:
         c = self.config
-        if self._playback is None:
-            ok, fs = self._pipeline.try_wait_for_frames(int(c.timeout_s * 1000))
-            if not ok:
-                raise FrameTimeoutError(
-                    f"{self} sent no frameset within {c.timeout_s} s; check the USB 3 connection"
-                )
-            return fs
-        rs = _import_rs()
-        deadline = time.monotonic() + c.timeout_s
-        while True:
-            ok, fs = self._pipeline.try_wait_for_frames(_POLL_MS)
-            if ok:
-                return fs
-            if self._playback.current_status() == rs.playback_status.stopped:
-                # the player stops once it has read the file, which can be before the syncer
-                # has handed over the last framesets (a busy machine): drain them first
-                ok, fs = self._pipeline.try_wait_for_frames(_DRAIN_MS)
-                if ok:
-                    return fs
-                self._ended = True
-                raise RobotIOError(
-                    f"no more frames: end of recording {c.file} after {self.frames_read} frameset(s)"
-                )
-            if time.monotonic() > deadline:
-                raise RobotIOError(
-                    f"{self} produced no frameset within {c.timeout_s} s from {c.file}"
-                )
+        ok, frames = self._pipeline.try_wait_for_frames(int(c.timeout_s * 1000))
+        if not ok:
+            raise FrameTimeoutError(
+                f"{self} sent no frameset within {c.timeout_s} s; check the USB 3 connection"
+            )
+        aligned = self._align.process(frames) if self._align is not None else frames
+        depth_frame = aligned.get_depth_frame()
+        color_frame = aligned.get_color_frame()
+        if not depth_frame or not color_frame:
+            raise RobotIOError(
+                f"expected a depth and a color frame from {self._source()}, got {aligned.size()} frame(s)"
+            )
+        return (
+            np.array(np.asanyarray(color_frame.get_data()), dtype=np.uint8, copy=True),
+            np.asanyarray(depth_frame.get_data()),
+            float(color_frame.get_timestamp()),
+            float(depth_frame.get_timestamp()),
+        )
 
     def read(self) -> RGBDFrame:
         """The next frameset, depth aligned to color (see the module docstring)."""
@@ -445,19 +414,22 @@ class RealSenseCamera(Camera):
             raise RobotIOError(
                 f"no more frames: end of recording {self.config.file} after {self.frames_read} frameset(s)"
             )
-        frames = self._wait()
-        aligned = self._align.process(frames) if self._align is not None else frames
-        depth_frame = aligned.get_depth_frame()
-        color_frame = aligned.get_color_frame()
-        if not depth_frame or not color_frame:
-            raise RobotIOError(
-                f"expected a depth and a color frame from {self._source()}, got {aligned.size()} frame(s)"
-            )
-        z16 = np.asanyarray(depth_frame.get_data())
+        if self._reader is not None:
+            fs = self._reader.next(self.config.timeout_s)
+            if fs is None:
+                self._ended = True
+                lost = self._reader.unpaired_colors
+                raise RobotIOError(
+                    f"no more frames: end of recording {self.config.file} after "
+                    f"{self.frames_read} frameset(s)"
+                    + (f" ({lost} color frame(s) without any depth frame)" if lost else "")
+                )
+            color, z16 = fs.color, fs.z16
+            color_ts, depth_ts = fs.color_timestamp_ms, fs.depth_timestamp_ms
+        else:
+            color, z16, color_ts, depth_ts = self._live_frameset()
         depth = z16.astype(np.float32) * np.float32(self._depth_scale)
-        color = np.array(np.asanyarray(color_frame.get_data()), dtype=np.uint8, copy=True)
-        fmt = self._color_format
-        if fmt.startswith("bgr"):
+        if self._color_format.startswith("bgr"):
             color = color[..., 2::-1]
         color = np.ascontiguousarray(color[..., :3])
         self.frames_read += 1
@@ -465,7 +437,7 @@ class RealSenseCamera(Camera):
             color=color,
             depth=depth,
             intrinsics=self.intrinsics,
-            timestamp=color_frame.get_timestamp() / 1000.0,
-            depth_timestamp=depth_frame.get_timestamp() / 1000.0,
+            timestamp=color_ts / 1000.0,
+            depth_timestamp=depth_ts / 1000.0,
             device={"model": self._info.get("model", ""), "serial": self._info.get("serial", "")},
         )

@@ -139,19 +139,20 @@ def test_real_d435_recording_plays_back_with_its_intrinsics():
         assert cam.depth_scale == pytest.approx(0.001, rel=1e-6)
         assert cam.info()["model"] == "Intel RealSense D435"
         assert cam.info()["serial"] == "728612070259"
-        assert cam._align is not None  # depth (fx 390.4) and color (fx 613.2) differ: rs.align runs
+        assert cam._reader.aligned  # depth (fx 390.4) and color (fx 613.2) differ: rs.align runs
         frames = _read_all(cam)
     assert len(frames) == 1
     f = frames[0]
     assert f.timestamp == pytest.approx(360.713523, abs=1e-6)  # the color frame's, in seconds
-    # this recording's one depth frame was taken 268 ms after its color frame: the pair
-    # is not one moment, and the collector's pairing check says so
-    assert f.depth_timestamp == pytest.approx(360.981765, abs=1e-6)
+    # the recording holds one color frame and two depth frames (360.815 s and 360.982 s, in
+    # file order before and after it); the nearer one is 102 ms from the color frame: the
+    # pair is not one moment, and the collector's pairing check says so
+    assert f.depth_timestamp == pytest.approx(360.815089, abs=1e-6)
     from collector.checks import CheckConfig, check_frame
 
     r = check_frame(f, CheckConfig(), captured_at=None, not_before=0.0, previous_timestamp=None,
                     reference_sharpness=None, tool_speed=None)  # fmt: skip
-    assert r.failures == ["color and depth 268.2 ms apart > 20 ms (not one moment)"]
+    assert r.failures == ["color and depth 101.6 ms apart > 20 ms (not one moment)"]
     valid = f.depth > 0
     assert 0.9 < valid.mean() < 1.0  # aligned depth covers the color image, with a few holes
     assert 1.3 < float(np.median(f.depth[valid])) < 1.8  # a scene ~1.5 m away
