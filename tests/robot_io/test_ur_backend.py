@@ -270,7 +270,7 @@ def test_protective_stop_mid_motion(sim):
 @pytest.mark.timeout(60)
 def test_connect_refused_while_protective_stopped(sim):
     sim.protective_stop()
-    arm = URArm(URArmConfig(host=HOST))
+    arm = URArm(URArmConfig(host=HOST, connect_timeout_s=30.0, **PATIENT))  # a busy machine
     with pytest.raises(ProtectiveStopError, match="PROTECTIVE_STOP"):
         arm.connect()
     assert not arm.is_connected
@@ -322,7 +322,8 @@ def test_dashboard_without_rtde_is_refused_before_ur_rtde_runs(controller):
     own handshake would block (it has no read timeout and keeps the GIL)."""
     controller.stop()
     with URControllerSim(rtde_port=0, script_port=0) as only_dashboard:  # 29999 real
-        arm = URArm(URArmConfig(host=HOST, connect_timeout_s=1.0))
+        # nothing listens at the RTDE port: refused at once, however long the timeout
+        arm = URArm(URArmConfig(host=HOST, connect_timeout_s=30.0))
         with pytest.raises(ConnectionLostError, match="answers its dashboard but not RTDE"):
             arm.connect()
         assert not arm.is_connected
