@@ -5,7 +5,9 @@ with a wall-clock rule (a stream that has not arrived for some frame periods is 
 so on a busy machine the framesets it hands out from one file differ from run to run, and
 the last ones may never come out. Here the recording's playback device is opened sensor by
 sensor with `set_real_time(False)`, in which librealsense hands each frame to the callback
-and waits for it to return before it reads the next one (`playback_sensor::handle_frame`).
+and waits for it to return before it reads the next one (`playback_sensor::handle_frame`);
+the first read waits until every sensor is started (frames of a sensor not started yet
+are dropped: the pipeline, which starts its sensors one by one, loses them at random).
 The callback pairs every color frame with the depth frame nearest to it in time (waiting for
 the first depth frame at or after it), aligns the pair with `rs.align` when the geometries
 differ, and queues numpy copies. Once the playback reports `stopped`, every frame of the file
@@ -85,6 +87,7 @@ class RecordingReader:
         self._played = self._stopped = self._closing = False
         self.unpaired_colors = 0
         self._started: list[Any] = []
+        self._all_started = threading.Event()
 
     def _choose_streams(self) -> tuple[Any, Any, list[tuple[Any, list[Any]]]]:
         rs = self._rs
@@ -111,12 +114,17 @@ class RecordingReader:
     # -- playing ------------------------------------------------------------------------
 
     def start(self) -> None:
+        """Start every sensor; the file is read from its first frame only once all are
+        started (`_on_status`)."""
         self._playback.set_status_changed_callback(self._on_status)
         for sensor, profiles in self._sensors:
             sensor.open(profiles)
-        for sensor, _ in self._sensors:
-            sensor.start(self._on_frame)
-            self._started.append(sensor)
+        try:
+            for sensor, _ in self._sensors:
+                sensor.start(self._on_frame)
+                self._started.append(sensor)
+        finally:
+            self._all_started.set()
 
     def close(self) -> None:
         """Stop the playback and let go of every librealsense object (the callbacks refer
@@ -124,6 +132,7 @@ class RecordingReader:
         with self._lock:
             self._closing = True
             self._lock.notify_all()
+        self._all_started.set()
         for sensor in self._started:
             with contextlib.suppress(RuntimeError):
                 sensor.stop()
@@ -141,7 +150,13 @@ class RecordingReader:
         self.depth_profile = self.color_profile = None
 
     def _on_status(self, status: Any) -> None:
+        """librealsense's playback thread. The playback starts reading the file when its
+        first sensor starts, and drops the frames of a sensor not started yet: `playing`
+        is raised on that thread just before the first read, so holding it here until
+        every sensor is started loses no frame."""
         rs = self._rs
+        if status == rs.playback_status.playing:
+            self._all_started.wait(_HOLD_S)
         with self._lock:
             if status == rs.playback_status.playing:
                 self._played = True

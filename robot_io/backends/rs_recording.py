@@ -43,13 +43,16 @@ def write_rs_recording(
     T_color_depth: np.ndarray | None = None,
     name: str = "Synthetic RealSense",
     serial: str = "000000000001",
+    depth_offset_ms: float = 0.0,
 ) -> Path:
     """Record depth (N, Hd, Wd) uint16 z16 and color (N, Hc, Wc, 3) uint8 RGB frames.
 
     depth_intrinsics / color_intrinsics: each stream's model, Brown-Conrady with the
     Intrinsics' distortion coefficients (sizes must match the
     arrays). T_color_depth: (4, 4) pose of the depth camera in the color camera's frame
-    (p_color = R p_depth + t, meters); identity by default. Returns the path (.db3).
+    (p_color = R p_depth + t, meters); identity by default. depth_offset_ms: the depth
+    frames' timestamps this far after the color frames' (`frame_timestamps_ms`), as two
+    sensors that do not expose together would stamp them. Returns the path (.db3).
     """
     import pyrealsense2 as rs
 
@@ -126,9 +129,9 @@ def write_rs_recording(
     color_sensor.start(sync)
     try:
         for k, ts in enumerate(frame_timestamps_ms(n, fps)):
-            for sensor, profile, pixels, bpp in (
-                (depth_sensor, depth_profile, depth[k], 2),
-                (color_sensor, color_profile, color[k], 3),
+            for sensor, profile, pixels, bpp, stamp in (
+                (depth_sensor, depth_profile, depth[k], 2, ts + depth_offset_ms),
+                (color_sensor, color_profile, color[k], 3, ts),
             ):
                 buf = np.ascontiguousarray(pixels).copy()
                 keep.append(buf)
@@ -136,7 +139,7 @@ def write_rs_recording(
                 f.pixels = buf
                 f.stride = buf.shape[1] * bpp
                 f.bpp = bpp
-                f.timestamp = ts
+                f.timestamp = stamp
                 f.domain = rs.timestamp_domain.hardware_clock
                 f.frame_number = k + 1
                 f.profile = profile.as_video_stream_profile()

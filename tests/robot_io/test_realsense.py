@@ -72,6 +72,29 @@ def test_generated_recording_plays_back_exactly(registered_recording):
         assert f.intrinsics == K
 
 
+@pytest.mark.parametrize("offset_ms, partner", [(20.0, lambda k, n: max(k - 1, 0)),
+                                               (-20.0, lambda k, n: min(k + 1, n - 1))])  # fmt: skip
+def test_each_color_frame_takes_the_depth_frame_nearest_in_time(tmp_path, offset_ms, partner):
+    """Depth stamped 20 ms after (before) color at 30 fps: the depth frame 13.3 ms before
+    (after) each color frame is nearer than its own; the first (last) color frame has only
+    its own on that side. Every color frame comes out once, in order."""
+    n, h, w = 6, 12, 16
+    K = Intrinsics(w, h, 20.0, 20.0, 7.5, 5.5)
+    depth = np.stack([np.full((h, w), 1000 + 100 * k, np.uint16) for k in range(n)])
+    color = np.stack([np.full((h, w, 3), 10 * k, np.uint8) for k in range(n)])
+    path = write_rs_recording(tmp_path / "offset.db3", depth, color, K, K, fps=FPS,
+                              depth_offset_ms=offset_ms)  # fmt: skip
+    with make_camera("realsense", {"file": str(path)}) as cam:
+        frames = _read_all(cam)
+    assert len(frames) == n
+    stamps = frame_timestamps_ms(n, FPS)
+    for k, f in enumerate(frames):
+        j = partner(k, n)
+        assert int(f.color[0, 0, 0]) == 10 * k
+        assert f.depth[0, 0] == pytest.approx((1000 + 100 * j) * 0.001, abs=1e-6)
+        assert f.depth_timestamp == pytest.approx((stamps[j] + offset_ms) / 1000.0, abs=1e-9)
+
+
 def test_depth_is_aligned_to_color_with_both_intrinsics_and_the_baseline(tmp_path):
     """A depth camera with twice the field of view, 5 cm to the left of the color camera,
     sees a far plane (1.0 m) left of depth column 40 and a near one (0.8 m) right of it.
