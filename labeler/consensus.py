@@ -43,7 +43,7 @@ the box (2, 3) min/max corners in the box frame (T_world_box: the workcell's pos
 from __future__ import annotations
 
 import time
-from collections.abc import Iterator
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from functools import lru_cache
 from typing import Any
@@ -351,53 +351,71 @@ def _neighbours(views: list[ConsensusView], i: int, n: int) -> list[int]:
     return [int(j) for j in order if j != i][:n]
 
 
-def _surface_vote(
-    views: list[ConsensusView],
-    i: int,
-    crop: tuple[slice, slice],
-    where: np.ndarray,
-    K: Intrinsics,
-    rays: np.ndarray,
-    cfg: ConsensusConfig,
-) -> np.ndarray:
-    """Step 3 for the pixels `where` ((h, w) bool over the crop, all with depth) of view i:
-    their surface points projected into the neighbouring views, each voting with its mask
-    where it sees the point (or sees past it, or has no depth there), not where its own
-    surface hides it; the view's own mask is one more vote. Returns the decision (n,) bool
-    per pixel of `where`: the view's own value unless the votes against it are decisive."""
-    v = views[i]
-    d = v.depth[crop][where]
-    own = v.mask[crop][where]
-    so = v.weight * own.astype(np.float32)
-    sb = v.weight * (~own).astype(np.float32)
-    if len(d) == 0:
-        return own
-    pw = _to_world(rays[crop][where] * d[:, None], v)
-    for u, seen, _k, zs, dj, mj, tol in _neighbour_samples(views, i, pw, K, cfg):
-        visible = (dj <= 0) | (np.abs(zs - dj) < tol)
-        past = (dj > 0) & (dj >= zs + tol)  # u sees beyond the point: free space for u
-        so[seen] += u.weight * (mj & visible) + cfg.see_through_weight * u.weight * (mj & past)
-        sb[seen] += u.weight * (~mj & (visible | past))
-    total = np.maximum(so + sb, 1e-6)
-    # decisive votes only: the view's own mask stays where the others are split
-    return np.where(own, sb < cfg.decisive * total, so >= cfg.decisive * total)
-
-
 def _to_world(points: np.ndarray, v: ConsensusView) -> np.ndarray:
     """(n, 3) float32 camera-frame points of view v in the world frame."""
     T = v.T_world_camera
     return points @ T[:3, :3].T.astype(np.float32) + T[:3, 3].astype(np.float32)
 
 
-def _neighbour_samples(
-    views: list[ConsensusView], i: int, pw: np.ndarray, K: Intrinsics, cfg: ConsensusConfig
-) -> Iterator[tuple[Any, ...]]:
-    """For each neighbouring view u of view i that sees some of the (n, 3) world points pw:
-    u, seen ((n,) bool, or a whole slice when u sees them all), and for the seen points u's
-    pixel indices, their depths in u, u's measured depth and mask there, and the depth
-    tolerance."""
-    for j in _neighbours(views, i, cfg.neighbours):
+# A view u's votes on the points of another that it sees (step 3): (n,) float64 object
+# and free votes, from u, the points' pixel indices k in u, their depths zs in u, u's
+# measured depth dj and mask mj there, the depth tolerance, and the config.
+Increment = Callable[..., tuple[np.ndarray, np.ndarray]]
+
+
+def _surface_increment(u: ConsensusView, k, zs, dj, mj, tol, cfg: ConsensusConfig):
+    """u's votes on surface points: object where its mask says so and it sees the point
+    (or sees past it: weakly), free where its mask says background; none where its own
+    surface hides the point."""
+    visible = (dj <= 0) | (np.abs(zs - dj) < tol)
+    past = (dj > 0) & (dj >= zs + tol)  # u sees beyond the point: free space for u
+    inc_o = u.weight * (mj & visible) + cfg.see_through_weight * u.weight * (mj & past)
+    return inc_o, u.weight * (~mj & (visible | past))
+
+
+def _ray_increment(u: ConsensusView, k, zs, dj, mj, tol, cfg: ConsensusConfig):
+    """u's votes on points along a ray, as in step 2: object on its object surface or where
+    it has no depth, weakly where its depth did not move (seen through); free where its mask
+    says background and the point lies before its surface, or in front of its object's
+    surface; behind its own surface: hidden, no vote."""
+    has = dj > 0
+    before = has & (zs < dj - tol)
+    behind = has & (zs > dj + tol)
+    if u.background_depth is not None:
+        b = np.take(u.background_depth, k)
+        moved = has & ((b <= 0) | (dj < b - tol))
+    else:
+        moved = has
+    on = has & ~before & ~behind
+    inc_o = u.weight * (mj & (on | ~has)) + cfg.see_through_weight * u.weight * (
+        mj & before & ~moved
+    )
+    return inc_o, u.weight * ((~mj & ~behind) | (mj & before & moved))
+
+
+def _neighbour_votes(
+    views: list[ConsensusView],
+    sources: list[tuple[int, np.ndarray]],
+    K: Intrinsics,
+    cfg: ConsensusConfig,
+    increment: Increment,
+    votes: list[tuple[np.ndarray, np.ndarray]],
+) -> None:
+    """Add to votes[t] (object, free; (n,) float32 each) the votes of the `neighbours`
+    views nearest source t's view on its (n, 3) world points, for every source (view i,
+    points) of the round at once: each view projects the points of every source it is a
+    neighbour of in one call, and each source adds its neighbours' votes in their order
+    (nearest first), as one view at a time would."""
+    ranked = [_neighbours(views, i, cfg.neighbours) for i, _ in sources]
+    by_target: dict[int, list[int]] = {}
+    for t, nbrs in enumerate(ranked):
+        if len(sources[t][1]):
+            for j in nbrs:
+                by_target.setdefault(j, []).append(t)
+    got: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
+    for j, ts in by_target.items():
         u = views[j]
+        pw = np.concatenate([sources[t][1] for t in ts]) if len(ts) > 1 else sources[ts[0]][1]
         idx, _, z = _project(pw, u.T_camera_world, K)
         seen = _seen(idx)
         if seen is None:
@@ -405,99 +423,157 @@ def _neighbour_samples(
         k = idx[seen]
         zs = z[seen]
         dj, mj = np.take(u.depth, k), np.take(u.mask, k)  # (take: flat, faster than a[k])
-        yield u, seen, k, zs, dj, mj, _tolerance(zs, 0.0, cfg)
+        inc_o, inc_b = increment(u, k, zs, dj, mj, _tolerance(zs, 0.0, cfg), cfg)
+        if isinstance(seen, slice):
+            full_o, full_b = inc_o, inc_b
+        else:
+            full_o = np.zeros(len(pw))
+            full_b = np.zeros(len(pw))
+            full_o[seen] = inc_o
+            full_b[seen] = inc_b
+        start = 0
+        for t in ts:
+            n = len(sources[t][1])
+            got[(t, j)] = (full_o[start : start + n], full_b[start : start + n])
+            start += n
+    for t, nbrs in enumerate(ranked):
+        so, sb = votes[t]
+        for j in nbrs:
+            if (t, j) in got:
+                inc_o, inc_b = got[(t, j)]
+                so += inc_o
+                sb += inc_b
 
 
-def _ray_vote(
+def _surface_votes(
     views: list[ConsensusView],
-    i: int,
-    crop: tuple[slice, slice],
-    where: np.ndarray,
+    tasks: list[tuple[int, tuple[slice, slice], np.ndarray]],
     K: Intrinsics,
     rays: np.ndarray,
-    near_far: tuple[float, float],
-    region: tuple[np.ndarray, np.ndarray, np.ndarray],
     cfg: ConsensusConfig,
-) -> np.ndarray:
-    """Step 3 for the pixels `where` ((h, w) bool over the crop) of view i without depth:
-    points along each pixel's ray (every `ray_step_m` between near and far, camera z) are
-    projected into the neighbouring views, which vote as in step 2 (object where their mask
-    says so and the point lies on their surface or they have no depth, free where their
-    mask says background and the point lies before their surface or in front of their
-    object's surface, none where it lies behind their surface). The pixel is object when some point of its ray gets `min_support` object
-    votes and a `decisive` share; it stops being object when every point of its ray gets a
-    decisive share of free votes. Only the points inside the region (`region`: T_box_camera
-    and the region's min/max corners in the box frame) are tested: the object is in it, so
-    a point outside is free. Returns (n,) bool per pixel of `where`."""
-    v = views[i]
-    own = v.mask[crop][where]
-    n = len(own)
-    if n == 0:
-        return own
-    near, far = near_far
-    zs_ = np.arange(near, far, cfg.ray_step_m, dtype=np.float32)[: cfg.ray_samples]
-    if len(zs_) == 0:
-        return own
-    r = rays[crop][where]  # (n, 3), z = 1
-    pts = (r[:, None, :] * zs_[None, :, None]).reshape(-1, 3)  # (n * S, 3) camera frame
-    T_box_camera, lo, hi = region
-    pb = cv2.transform(pts.reshape(-1, 1, 3), T_box_camera[:3].astype(np.float32))
-    inside = np.all((pb >= lo.astype(np.float32)) & (pb <= hi.astype(np.float32)), axis=2)
-    inside = inside.ravel()
-    pw = _to_world(pts[inside], v)
-    so = np.zeros(len(pw), np.float32)
-    sb = np.zeros(len(pw), np.float32)
-    for u, seen, k, zj, dj, mj, tol in _neighbour_samples(views, i, pw, K, cfg):
-        has = dj > 0
-        before = has & (zj < dj - tol)
-        behind = has & (zj > dj + tol)
-        if u.background_depth is not None:
-            b = np.take(u.background_depth, k)
-            moved = has & ((b <= 0) | (dj < b - tol))
-        else:
-            moved = has
-        on = has & ~before & ~behind
-        # object: on its object surface or where it has no depth; weakly where its depth
-        # did not move (seen through); behind its own surface: hidden, no vote
-        so[seen] += u.weight * (mj & (on | ~has)) + cfg.see_through_weight * u.weight * (
-            mj & before & ~moved
-        )
-        sb[seen] += u.weight * ((~mj & ~behind) | (mj & before & moved))
-    total = np.maximum(so + sb, 1e-6)
-    obj_at = np.zeros(len(inside), bool)
-    obj_at[inside] = (so >= cfg.min_support) & (so >= cfg.decisive * total)
-    free_at = np.ones(len(inside), bool)
-    free_at[inside] = sb >= cfg.decisive * total
-    supported = np.zeros(len(inside), bool)
-    supported[inside] = sb >= cfg.min_support
-    obj = obj_at.reshape(n, -1).any(axis=1)
-    free = free_at.reshape(n, -1).all(axis=1) & supported.reshape(n, -1).any(axis=1)
-    return np.where(own, ~free, obj)
+) -> list[np.ndarray]:
+    """Step 3 for the pixels `where` ((h, w) bool over the crop, all with depth) of each
+    task's view i: their surface points projected into the neighbouring views, each voting
+    with its mask where it sees the point (or sees past it, or has no depth there), not where
+    its own surface hides it; the view's own mask is one more vote. Returns per task the
+    decision (n,) bool per pixel of `where`: the view's own value unless the votes against
+    it are decisive."""
+    sources, votes, owns = [], [], []
+    for i, crop, where in tasks:
+        v = views[i]
+        d = v.depth[crop][where]
+        own = v.mask[crop][where]
+        owns.append(own)
+        votes.append((v.weight * own.astype(np.float32), v.weight * (~own).astype(np.float32)))
+        sources.append((i, _to_world(rays[crop][where] * d[:, None], v)))
+    _neighbour_votes(views, sources, K, cfg, _surface_increment, votes)
+    out = []
+    for own, (so, sb) in zip(owns, votes, strict=True):
+        total = np.maximum(so + sb, 1e-6)
+        # decisive votes only: the view's own mask stays where the others are split
+        out.append(np.where(own, sb < cfg.decisive * total, so >= cfg.decisive * total))
+    return out
 
 
-def _project_back(
+@dataclass
+class _RayTask:
+    """One view's pixels without depth for the ray vote: own (n,) bool, the ray samples per
+    pixel, which samples lie in the region (n * samples,) bool."""
+
+    own: np.ndarray
+    samples: int
+    inside: np.ndarray | None
+
+
+def _ray_votes(
+    views: list[ConsensusView],
+    tasks: list[tuple[int, tuple[slice, slice], np.ndarray, tuple[float, float], tuple]],
+    K: Intrinsics,
+    rays: np.ndarray,
+    cfg: ConsensusConfig,
+) -> list[np.ndarray]:
+    """Step 3 for the pixels `where` ((h, w) bool over the crop) of each task's view i
+    without depth: points along each pixel's ray (every `ray_step_m` between near and far,
+    camera z) are projected into the neighbouring views, which vote as in step 2 (object
+    where their mask says so and the point lies on their surface or they have no depth,
+    free where their mask says background and the point lies before their surface or in
+    front of their object's surface, none where it lies behind their surface). The pixel is
+    object when some point of its ray gets `min_support` object votes and a `decisive`
+    share; it stops being object when every point of its ray gets a decisive share of free
+    votes. Only the points inside the region (a task's `region`: T_box_camera and the
+    region's min/max corners in the box frame) are tested: the object is in it, so a point
+    outside is free. Returns per task (n,) bool per pixel of `where`."""
+    sources, votes, rts = [], [], []
+    for i, crop, where, (near, far), region in tasks:
+        v = views[i]
+        own = v.mask[crop][where]
+        zs_ = np.arange(near, far, cfg.ray_step_m, dtype=np.float32)[: cfg.ray_samples]
+        if len(own) == 0 or len(zs_) == 0:
+            rts.append(_RayTask(own, 0, None))
+            sources.append((i, np.zeros((0, 3), np.float32)))
+            votes.append((np.zeros(0, np.float32), np.zeros(0, np.float32)))
+            continue
+        r = rays[crop][where]  # (n, 3), z = 1
+        pts = (r[:, None, :] * zs_[None, :, None]).reshape(-1, 3)  # (n * S, 3) camera frame
+        T_box_camera, lo, hi = region
+        pb = cv2.transform(pts.reshape(-1, 1, 3), T_box_camera[:3].astype(np.float32))
+        inside = np.all((pb >= lo.astype(np.float32)) & (pb <= hi.astype(np.float32)), axis=2)
+        inside = inside.ravel()
+        pw = _to_world(pts[inside], v)
+        rts.append(_RayTask(own, len(zs_), inside))
+        sources.append((i, pw))
+        votes.append((np.zeros(len(pw), np.float32), np.zeros(len(pw), np.float32)))
+    _neighbour_votes(views, sources, K, cfg, _ray_increment, votes)
+    out = []
+    for rt, (so, sb) in zip(rts, votes, strict=True):
+        if rt.inside is None:
+            out.append(rt.own)
+            continue
+        n, inside = len(rt.own), rt.inside
+        total = np.maximum(so + sb, 1e-6)
+        obj_at = np.zeros(len(inside), bool)
+        obj_at[inside] = (so >= cfg.min_support) & (so >= cfg.decisive * total)
+        free_at = np.ones(len(inside), bool)
+        free_at[inside] = sb >= cfg.decisive * total
+        supported = np.zeros(len(inside), bool)
+        supported[inside] = sb >= cfg.min_support
+        obj = obj_at.reshape(n, -1).any(axis=1)
+        free = free_at.reshape(n, -1).all(axis=1) & supported.reshape(n, -1).any(axis=1)
+        out.append(np.where(rt.own, ~free, obj))
+    return out
+
+
+@dataclass
+class _Back:
+    """One view's step 3 in progress: its consensus over the crop (cons, starting as its
+    own mask), which crop pixels have a depth that decides (has), the vote grid (sampled),
+    the rays' camera-z range and region (None: the hull's image decides)."""
+
+    out: np.ndarray
+    crop: tuple[slice, slice] | None
+    zn: np.ndarray | None
+    own: np.ndarray | None = None
+    has: np.ndarray | None = None
+    cons: np.ndarray | None = None
+    sampled: np.ndarray | None = None
+    near_far: tuple[float, float] | None = None
+    ray_region: tuple | None = None
+
+
+def _back_start(
     views: list[ConsensusView],
     i: int,
     centers: np.ndarray | None,
-    region: tuple[np.ndarray, np.ndarray],
     corners: np.ndarray,
+    region: tuple[np.ndarray, np.ndarray],
     K: Intrinsics,
     T_box_world: np.ndarray,
     voxel: float,
-    rays: np.ndarray,
     cfg: ConsensusConfig,
-    use_rays: bool = False,
-) -> tuple[np.ndarray, float, tuple[slice, slice] | None, np.ndarray | None]:
-    """Step 3: (H, W) bool, the consensus object as view i sees it, the share of it that
-    only the (coarser) hull gives, the crop outside which it is the view's own mask, and
-    the hull's depth image in view i (None without a hull). Pixels with depth by the neighbouring views' vote
-    on their surface point, first on every `vote_step`-th pixel, then on every pixel near
-    a sample that changed; pixels without depth where an occupied voxel projects (without
-    a hull: the view's own mask). region: its min/max corners (box frame), corners: its
-    eight corners (world frame)."""
+    use_rays: bool,
+) -> _Back:
     v = views[i]
     T_camera_box = v.T_camera_world @ invert(T_box_world)
-    ray_region = (T_box_world @ v.T_world_camera, region[0], region[1])
     near_far = None
     if use_rays:  # camera-z range of the region's corners
         cz = corners @ v.T_camera_world[:3, :3].T.astype(np.float32)
@@ -507,45 +583,94 @@ def _project_back(
     zn = None
     if centers is not None:
         zn = _render(centers, T_camera_box, K, voxel) if len(centers) else np.zeros_like(v.depth)
-    out = v.mask.copy()
-    crop = _crop_of(views, i, K, zn, corners, cfg.crop_margin_px)
-    if crop is None:
-        return out, 0.0, None, zn
-    own = v.mask[crop]
-    d = v.depth[crop]
-    has = d > 0
+    b = _Back(v.mask.copy(), _crop_of(views, i, K, zn, corners, cfg.crop_margin_px), zn)
+    if b.crop is None:
+        return b
+    b.own = v.mask[b.crop]
+    d = v.depth[b.crop]
+    b.has = d > 0
     if near_far is not None and v.background_depth is not None:
         # an object pixel whose depth did not move toward the camera: the surface seen may
         # lie behind the object (transparent, or thin and flush): its ray decides, not it
-        b = v.background_depth[crop]
+        bg = v.background_depth[b.crop]
         tol = _tolerance(d, 0.0, cfg)
-        has &= ~(own & (b > 0) & (d >= b - tol))
-    cons = own.copy()
+        b.has &= ~(b.own & (bg > 0) & (d >= bg - tol))
+    b.cons = b.own.copy()
     s = max(int(cfg.vote_step), 1)
-    sampled = np.zeros_like(has)
-    sampled[::s, ::s] = True
-    where = has & sampled
-    cons[where] = _surface_vote(views, i, crop, where, K, rays, cfg)
-    changed = (cons != own) & where
-    if changed.any() and s > 1:
-        near = cv2.dilate(changed.astype(np.uint8), np.ones((2 * s - 1, 2 * s - 1), np.uint8)) > 0
-        where = has & near & ~sampled
-        cons[where] = _surface_vote(views, i, crop, where, K, rays, cfg)
-    if near_far is not None:  # pixels without depth: their rays, on a grid first as above
-        where = ~has & sampled
-        cons[where] = _ray_vote(views, i, crop, where, K, rays, near_far, ray_region, cfg)
-        changed = (cons != own) & where
-        if changed.any() and s > 1:
-            near = (
-                cv2.dilate(changed.astype(np.uint8), np.ones((2 * s - 1, 2 * s - 1), np.uint8)) > 0
-            )
-            where = ~has & near & ~sampled
-            cons[where] = _ray_vote(views, i, crop, where, K, rays, near_far, ray_region, cfg)
-    elif zn is not None:
-        cons[~has] = zn[crop][~has] > 0
-    out[crop] = cons
-    n = np.count_nonzero(cons)
-    return out, float(np.count_nonzero(cons & ~has) / max(n, 1)), crop, zn
+    b.sampled = np.zeros_like(b.has)
+    b.sampled[::s, ::s] = True
+    b.near_far = near_far
+    b.ray_region = (T_box_world @ v.T_world_camera, region[0], region[1])
+    return b
+
+
+def _project_back(
+    views: list[ConsensusView],
+    centers: np.ndarray | None,
+    region: tuple[np.ndarray, np.ndarray],
+    corners: np.ndarray,
+    K: Intrinsics,
+    T_box_world: np.ndarray,
+    voxel: float,
+    rays: np.ndarray,
+    cfg: ConsensusConfig,
+    use_rays: bool = False,
+) -> list[tuple[np.ndarray, float, tuple[slice, slice] | None, np.ndarray | None]]:
+    """Step 3, for every view: (H, W) bool, the consensus object as the view sees it, the
+    share of it that only the (coarser) hull gives, the crop outside which it is the view's
+    own mask, and the hull's depth image in the view (None without a hull). Pixels with
+    depth by the neighbouring views' vote on their surface point, first on every
+    `vote_step`-th pixel, then on every pixel near a sample that changed; pixels without
+    depth where an occupied voxel projects (without a hull: the view's own mask). region:
+    its min/max corners (box frame), corners: its eight corners (world frame). The views
+    vote together, pass by pass (_neighbour_votes)."""
+    backs = [
+        _back_start(views, i, centers, corners, region, K, T_box_world, voxel, cfg, use_rays)
+        for i in range(len(views))
+    ]
+    live = [(i, b) for i, b in enumerate(backs) if b.crop is not None]
+    s = max(int(cfg.vote_step), 1)
+    grow = np.ones((2 * s - 1, 2 * s - 1), np.uint8)
+
+    def surface(items: list[tuple[int, _Back, np.ndarray]]) -> None:
+        decided = _surface_votes(views, [(i, b.crop, w) for i, b, w in items], K, rays, cfg)
+        for (_, b, w), dec in zip(items, decided, strict=True):
+            b.cons[w] = dec
+
+    def ray(items: list[tuple[int, _Back, np.ndarray]]) -> None:
+        tasks = [(i, b.crop, w, b.near_far, b.ray_region) for i, b, w in items]
+        for (_, b, w), dec in zip(items, _ray_votes(views, tasks, K, rays, cfg), strict=True):
+            b.cons[w] = dec
+
+    def near_changes(items, rest) -> list[tuple[int, _Back, np.ndarray]]:
+        """The pixels (of rest(b)) off the grid near a sample whose decision changed."""
+        out = []
+        for i, b, w in items:
+            changed = (b.cons != b.own) & w
+            if changed.any() and s > 1:
+                near = cv2.dilate(changed.astype(np.uint8), grow) > 0
+                out.append((i, b, rest(b) & near & ~b.sampled))
+        return out
+
+    # pixels with depth: their surface points, on the grid first, then near what changed
+    items = [(i, b, b.has & b.sampled) for i, b in live]
+    surface(items)
+    surface(near_changes(items, lambda b: b.has))
+    # pixels without depth: their rays, the same way
+    items = [(i, b, ~b.has & b.sampled) for i, b in live if b.near_far is not None]
+    ray(items)
+    ray(near_changes(items, lambda b: ~b.has))
+    out = []
+    for b in backs:
+        if b.crop is None:
+            out.append((b.out, 0.0, None, b.zn))
+            continue
+        if b.near_far is None and b.zn is not None:
+            b.cons[~b.has] = b.zn[b.crop][~b.has] > 0
+        b.out[b.crop] = b.cons
+        n = np.count_nonzero(b.cons)
+        out.append((b.out, float(np.count_nonzero(b.cons & ~b.has) / max(n, 1)), b.crop, b.zn))
+    return out
 
 
 def _apply(
@@ -659,12 +784,9 @@ def round_consensus(
             occ_flat = _occupied(pos, free, cfg)
             occ_n = int(occ_flat.sum())
             centers = pts[occ_flat]
-        back = [
-            _project_back(
-                views, i, centers, region, corners, K, T_box_world, voxel, rays, cfg, use_rays
-            )
-            for i in range(len(views))
-        ]
+        back = _project_back(
+            views, centers, region, corners, K, T_box_world, voxel, rays, cfg, use_rays
+        )
         projected = [b[0] for b in back]
         hull_share = [b[1] for b in back]
         crops = [b[2] for b in back]
