@@ -176,6 +176,7 @@ class OpenNI2Camera(Camera):
         self._fps = 0
         self._ended = False
         self._opened_at = 0.0
+        self._streaming = False  # both streams started
         self._info: dict[str, str] = {}
         self.registration = ""
         self.frames_read = 0
@@ -277,6 +278,7 @@ class OpenNI2Camera(Camera):
         self.frames_read = 0
         self._depth.start()
         self._color.start()
+        self._streaming = True
 
     def _set_modes(self) -> None:
         openni2, c = self._openni2, self.config
@@ -342,6 +344,16 @@ class OpenNI2Camera(Camera):
 
     def disconnect(self) -> None:
         streams = [s for s in (self._depth, self._color) if s is not None]
+        # OpenNI2 2.2's file player thread sets its "running" flag when it starts: a file
+        # device closed before that thread ran is never joined, gets killed, and the
+        # runtime segfaults at exit (oniShutdown). A frame read, or ready, comes from that
+        # thread: it has started. Only without streaming is a fixed wait left.
+        player_started = bool(self.config.file and self._streaming and self.frames_read)
+        if self.config.file and self._streaming and not self.frames_read and self._openni2:
+            with contextlib.suppress(Exception):
+                ready = self._openni2.wait_for_any_stream(streams, self.config.timeout_s)
+                player_started = ready is not None
+        self._streaming = False
         device, self._device = self._device, None
         self._depth = self._color = None
         for s in streams:
@@ -353,10 +365,7 @@ class OpenNI2Camera(Camera):
             with contextlib.suppress(Exception):
                 s.close()
         if device is not None:
-            # OpenNI2 2.2's file player thread sets its "running" flag when it starts: a file
-            # device closed before that thread ran is never joined, gets killed, and the
-            # runtime segfaults at exit (oniShutdown). Give the thread time to start.
-            if self.config.file:
+            if self.config.file and not player_started:
                 time.sleep(max(0.0, self._opened_at + _FILE_THREAD_START_S - time.monotonic()))
             with contextlib.suppress(Exception):
                 device.close()
