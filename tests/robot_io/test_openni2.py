@@ -264,10 +264,12 @@ def test_layout_matches_openni2s_own_recorder(openni2, tmp_path):
             assert openni2.wait_for_any_stream([s], 2.0) is s
             s.read_frame().close()
     rec.stop()
-    rec.close()
+    # the streams stop before the recorder is destroyed: destroying it while the Dummy's
+    # frames still arrive deadlocked oniRecorderDestroy now and then (1 run in ~20 under load)
     depth_s.stop()
     color_s.stop()
     time.sleep(0.2)  # not a wait for a state: the Dummy driver needs it between stop and close
+    rec.close()
     depth_s.close()
     color_s.close()
     dev.close()
