@@ -200,8 +200,6 @@ def stability(
     if not mask.any():
         return 0.0
     near = cv2.dilate(mask.astype(np.uint8), _disk(6)) > 0
-    if cue is None and not moved_uncompensated:
-        cue = valid_depth_cue(r2, r3, cfg, compensated)
     lo = compose(r2, r3, roi, cfg, moved_uncompensated, 0.7, -0.3, compensated, cue) & near
     hi = compose(r2, r3, roi, cfg, moved_uncompensated, 1.5, 0.5, compensated, cue) & near
     u = int(np.count_nonzero(lo | hi))

@@ -407,23 +407,24 @@ class RealSenseCamera(Camera):
             float(depth_frame.get_timestamp()),
         )
 
+    def _end_error(self) -> RobotIOError:
+        lost = self._reader.unpaired_colors if self._reader is not None else 0
+        return RobotIOError(
+            f"no more frames: end of recording {self.config.file} after "
+            f"{self.frames_read} frameset(s)"
+            + (f" ({lost} color frame(s) without any depth frame)" if lost else "")
+        )
+
     def read(self) -> RGBDFrame:
         """The next frameset, depth aligned to color (see the module docstring)."""
         self._require_connected()
         if self._ended:
-            raise RobotIOError(
-                f"no more frames: end of recording {self.config.file} after {self.frames_read} frameset(s)"
-            )
+            raise self._end_error()
         if self._reader is not None:
             fs = self._reader.next(self.config.timeout_s)
             if fs is None:
                 self._ended = True
-                lost = self._reader.unpaired_colors
-                raise RobotIOError(
-                    f"no more frames: end of recording {self.config.file} after "
-                    f"{self.frames_read} frameset(s)"
-                    + (f" ({lost} color frame(s) without any depth frame)" if lost else "")
-                )
+                raise self._end_error()
             color, z16 = fs.color, fs.z16
             color_ts, depth_ts = fs.color_timestamp_ms, fs.depth_timestamp_ms
         else:
