@@ -3,8 +3,9 @@
 
 Colour and depth are written with every row filtered Up, which `decode_png` undoes after
 zlib-ng's inflate faster than libpng decodes the adaptive filters other writers choose;
-any other PNG (a real dataset's, an archive written before) goes to libpng or OpenCV. A
-damaged file is refused with a SessionError naming it, never decoded to other pixels.
+masks and confidence maps are written unfiltered and read back the same way. Any other
+PNG (a real dataset's, an archive written before) goes to libpng or OpenCV. A damaged
+file is refused with a SessionError naming it, never decoded to other pixels.
 """
 
 from __future__ import annotations
@@ -136,7 +137,7 @@ _FAST_PNG = {
     "confidence": {(0, 8)},
 }
 # (bit depth, PNG color type, bytes per pixel) that _decode_up_filtered reads for `expect`
-_UP_PNG = {"color": (8, 2, 3), "depth": (16, 0, 2)}
+_UP_PNG = {"color": (8, 2, 3), "depth": (16, 0, 2), "mask": (8, 0, 1), "confidence": (8, 0, 1)}
 _UP_MAX_BYTES = 1 << 28  # bigger images (no camera's) go to libpng, which has its own limits
 _IEND = _chunk(b"IEND", b"")
 _PEEK_ROWS = 16  # libpng's adaptive filters show by then (tests/data's frames: by row 15)
@@ -238,9 +239,12 @@ def _unfilter_up(rows: np.ndarray, out: np.ndarray) -> bool:
     False if any row uses another filter (Sub, Average, Paeth: libpng's adaptive choice).
     One numpy add per row: cumsum along the rows is several times slower."""
     filters = rows[:, 0]
+    pixels = rows[:, 1:]
+    if not filters.any():  # all None (masks): one copy
+        out[...] = pixels
+        return True
     if not ((filters == _FILTER_NONE) | (filters == _FILTER_UP)).all():
         return False
-    pixels = rows[:, 1:]
     for i, f in enumerate(filters.tolist()):
         if f == _FILTER_UP and i > 0:
             np.add(pixels[i], out[i - 1], out=out[i])  # uint8: modulo 256, as PNG's filters
@@ -250,10 +254,11 @@ def _unfilter_up(rows: np.ndarray, out: np.ndarray) -> bool:
 
 
 def _decode_up_filtered(data: bytes, expect: str) -> np.ndarray | None:
-    """Color (8-bit RGB) and depth (16-bit gray) PNGs whose rows are all filtered None or
-    Up, as encode_png writes them: zlib-ng inflates the IDAT stream (it must give exactly
-    the scanlines the IHDR sizes) and _unfilter_up undoes the filter, faster than libpng
-    (figures in encode_png). None for any other PNG, for damaged bytes and without
+    """Color (8-bit RGB), depth (16-bit gray), mask and confidence (8-bit gray) PNGs whose
+    rows are all filtered None or Up, as encode_png writes them: zlib-ng inflates the IDAT
+    stream (it must give exactly the scanlines the IHDR sizes) and _unfilter_up undoes the
+    filter, faster than libpng (figures in encode_png; a 640x480 mask in 0.11 ms against
+    libpng's 0.85). None for any other PNG, for damaged bytes and without
     imagecodecs: the libpng or OpenCV path then decodes it, or words the error."""
     if expect not in _UP_PNG:
         return None
@@ -275,15 +280,15 @@ def _decode_up_filtered(data: bytes, expect: str) -> np.ndarray | None:
         return None
     if len(raw) != size:
         return None
-    if expect == "color":
-        out = np.empty((h, row_bytes), np.uint8)  # the returned pixels
-    else:
+    if expect == "depth":
         out = _scratch_bytes("depth", h * row_bytes).reshape(h, row_bytes)
+    else:
+        out = np.empty((h, row_bytes), np.uint8)  # the returned pixels
     if not _unfilter_up(raw.reshape(h, row_bytes + 1), out):
         return None
     if expect == "depth":
         return out.view(">u2").astype(np.uint16)  # PNG's samples are big-endian
-    return out.reshape(h, w, 3)
+    return out.reshape(h, w, 3) if expect == "color" else out
 
 
 def _decode_fast(data: bytes, expect: str) -> np.ndarray | None:

@@ -1,7 +1,7 @@
 """PNG reads through imagecodecs give OpenCV's pixels, and label PNGs round-trip.
 
 decode_png takes its own Up-filter decoder (zlib-ng's inflate and a numpy add per row) for
-the color and depth that encode_png writes, imagecodecs' libpng decoder for the other kinds
+the color, depth and label PNGs that encode_png writes, imagecodecs' libpng decoder for the other kinds
 it returns as they are (faster on camera frames, see datasets/png.py) and OpenCV for
 everything else; all must give the same arrays on real frames (APC 2016, a RealSense-like
 arc2017 pair, a simulated session), real frames (adaptive filters) must not be taken by the
@@ -63,8 +63,7 @@ def test_sim_session_frames_and_labels_decode_to_opencvs_pixels(tmp_path):
             expect = "mask" if key == "gt_mask" else key
             data = (s.path / c.files[key]).read_bytes()
             assert _decode_fast(data, expect) is not None
-            if key != "gt_mask":
-                assert _decode_up_filtered(data, expect) is not None, c.files[key]
+            assert _decode_up_filtered(data, expect) is not None, c.files[key]
             assert np.array_equal(decode_png(data, c.files[key], expect), _cv2_decode(data, expect))
 
 
@@ -78,7 +77,9 @@ def test_label_pngs_round_trip_through_every_decoder(image):
     from PIL import Image
 
     data = encode_png(image)
+    assert _decode_up_filtered(data, "mask") is not None, "encode_png's masks are unfiltered"
     assert np.array_equal(decode_png(data, "m.png", "mask"), image)
+    assert np.array_equal(decode_png(data, "m.png", "confidence"), image)
     assert np.array_equal(_cv2_decode(data, "mask"), image)
     with Image.open(io.BytesIO(data)) as im:
         im.verify()  # the chunks' CRCs and the container
@@ -168,16 +169,20 @@ def _random_frame(seed: int, expect: str, h: int, w: int, depth_top: int = 65536
     rng = np.random.default_rng(seed)
     if expect == "color":
         return rng.integers(0, 256, (h, w, 3), np.uint8)
+    if expect == "mask":
+        return rng.integers(0, 256, (h, w), np.uint8)
     return rng.integers(0, depth_top, (h, w), np.uint16)
 
 
-@pytest.mark.parametrize("expect", ["color", "depth"])
+@pytest.mark.parametrize("expect", ["color", "depth", "mask"])
 def test_a_mix_of_none_and_up_rows_decodes_right(expect):
     h, w = 12, 5
     image = _random_frame(3, expect, h, w)
     rows = (image.astype(">u2").view(np.uint8) if expect == "depth" else image).reshape(h, -1)
     filters = [2, 0, 0, 2, 2, 2, 0, 2, 0, 0, 0, 2]  # first row Up: zeros above it
-    bit_depth, color_type, bpp = (8, 2, 3) if expect == "color" else (16, 0, 2)
+    bit_depth, color_type, bpp = {"color": (8, 2, 3), "depth": (16, 0, 2), "mask": (8, 0, 1)}[
+        expect
+    ]
     data = _png(w, h, bit_depth, color_type, _scanlines(rows, filters, bpp), idat_parts=3)
     up = _decode_up_filtered(data, expect)
     assert up is not None and np.array_equal(up, image)
@@ -220,7 +225,7 @@ def test_scanlines_of_the_wrong_length_are_left_to_libpng():
     assert _decode_up_filtered(_png(4, 7, 8, 2, up[: 6 * row]), "color") is None
 
 
-@pytest.mark.parametrize("expect", ["color", "depth"])
+@pytest.mark.parametrize("expect", ["color", "depth", "mask"])
 def test_damaged_up_files_are_refused_naming_the_file(expect):
     image = _random_frame(5, expect, 48, 64, depth_top=4000)
     good = encode_png(image)
@@ -244,7 +249,7 @@ def test_damaged_up_files_are_refused_naming_the_file(expect):
             decode_png(data, "x/f.png", expect)
 
 
-@pytest.mark.parametrize("expect", ["color", "depth"])
+@pytest.mark.parametrize("expect", ["color", "depth", "mask"])
 def test_any_flipped_byte_gives_the_pixels_or_an_error_never_others(expect):
     image = _random_frame(6, expect, 5, 6)
     good = encode_png(image)
