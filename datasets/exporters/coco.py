@@ -36,16 +36,31 @@ def instances(mask: np.ndarray, objects: list[dict[str, Any]]) -> list[dict[str,
     """Per object (in `objects` order): its binary mask's compressed RLE (counts as str),
     area and [x, y, w, h] bbox; area 0 and bbox [-1, -1, -1, -1] when it has no pixels.
 
-    COCO runs go down the columns: the mask is transposed once ((W, H), C order = the
-    (H, W) mask in Fortran order) and each object's binary mask is handed to pycocotools
-    as a view of it, instead of building and re-ordering an (H, W, objects) stack."""
+    COCO runs go down the columns. The label map is read in that order once, cut into runs
+    of one value (numpy), and each object's runs with the gaps between them are its RLE
+    counts, which pycocotools compresses (frPyObjects): the same strings as its encode of
+    each binary mask, without building and scanning a full-size mask per object."""
     if not objects:
         return []
-    columns = cv2.transpose(mask)  # (W, H), C order; numpy's .T copy takes 10x longer
+    h, w = mask.shape
+    flat = cv2.transpose(mask).ravel()  # column-major; numpy's .T copy takes 10x longer
+    change = np.flatnonzero(flat[1:] != flat[:-1]) + 1
+    starts = np.concatenate(([0], change))
+    ends = np.concatenate((change, [flat.size]))
+    values = flat[starts]
     out = []
     for o in objects:
-        binary = (columns == o["value"]).view(np.uint8).T[:, :, None]  # (H, W, 1), Fortran
-        rle = mask_utils.encode(binary)[0]
+        mine = values == o["value"]
+        s, e = starts[mine], ends[mine]
+        counts = np.empty(2 * s.size + 1, np.int64)  # zeros, ones, zeros, ..., zeros
+        counts[0] = s[0] if s.size else flat.size
+        counts[2:-1:2] = s[1:] - e[:-1]
+        counts[1::2] = e - s
+        if s.size:
+            counts[-1] = flat.size - e[-1]
+            if counts[-1] == 0:  # ends on the last pixel: no trailing zeros, as encode
+                counts = counts[:-1]
+        rle = mask_utils.frPyObjects({"size": [h, w], "counts": counts.tolist()}, h, w)
         area = int(mask_utils.area(rle))
         bbox = [int(round(v)) for v in mask_utils.toBbox(rle)] if area else [-1, -1, -1, -1]
         rle["counts"] = rle["counts"].decode("ascii")
