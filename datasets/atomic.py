@@ -17,6 +17,7 @@ import errno
 import hashlib
 import json
 import os
+import threading
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -155,6 +156,35 @@ def make_durable(root: Path, paths: list[Path]) -> None:
             os.fsync(fd)
         finally:
             os.close(fd)
+
+
+@contextlib.contextmanager
+def write_ahead(root: Path, pause_s: float = 0.05) -> Iterator[None]:
+    """While the block runs, a background thread keeps writing what is dirty on the
+    filesystem holding `root` to disk (syncfs(2) after syncfs, `pause_s` apart), so the
+    disk works while the block computes and a make_durable at the end waits for the last
+    writes only, not for all of them. It makes nothing durable by itself: the block's own
+    make_durable calls still do (the thread only shortens them). Without syncfs (not
+    Linux) it does nothing."""
+    syncfs = _syncfs()
+    if syncfs is None:
+        yield
+        return
+    fd = os.open(root, os.O_RDONLY)
+    stop = threading.Event()
+
+    def flush() -> None:
+        while not stop.wait(pause_s):
+            syncfs(fd)  # ctypes lets go of the GIL for the call
+
+    thread = threading.Thread(target=flush, name="write-ahead", daemon=True)
+    thread.start()
+    try:
+        yield
+    finally:
+        stop.set()
+        thread.join()
+        os.close(fd)
 
 
 class DurableGroup:

@@ -4,7 +4,9 @@ read lazily from the session, the streaming driver, and shard atomicity.
 Streaming: the driver walks one split at a time, one round at a time, one frame at a time;
 a writer holds at most one open shard (its per-shard metadata), never the whole export. A
 shard is written under a temporary name (`.NAME.tmp-PID`) and renamed when complete, so a
-crash or an error leaves complete shards or none; index.json is written last.
+crash or an error leaves complete shards or none; index.json is written last. While the
+export runs, a thread writes its dirty pages to disk (datasets.atomic.write_ahead), so a
+shard's closing sync waits for its last writes, not for the whole shard.
 
 Split by round: a round is one placement of the objects, so all frames of a round go to the
 same split (no placement is seen in both train and val). Rounds are ordered by the sha256 of
@@ -35,7 +37,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from datasets.atomic import atomic_write_json, make_durable
+from datasets.atomic import atomic_write_json, make_durable, write_ahead
 from datasets.errors import SessionError
 from datasets.labels import LabeledFrame, open_run, valid_depth_counts
 from datasets.png import PNG_SIGNATURE, decode_png
@@ -541,6 +543,68 @@ def _frames(unit: Unit, run_cache: dict[Path, Any]) -> Iterator[tuple[Any, Any]]
             yield c, e
 
 
+def _stream_split(
+    split: str,
+    units: list[Unit],
+    writer: Writer,
+    plan: Plan,
+    options: ExportOptions,
+    progress: Progress,
+    counts: dict[str, int],
+    skipped: list[dict[str, str]],
+) -> dict[str, Any]:
+    """Every accepted frame of one split's rounds through the writer, shard by shard; the
+    split's index record. Left-out frames are counted in `counts`, bad ones (with
+    skip_bad) listed in `skipped`."""
+    run_cache: dict[Path, Any] = {}
+    info = {"frames": 0, "rounds": [u.id for u in units], "shards": []}
+    open_ = False
+    in_shard = 0
+    shard_index = 0
+    for unit in units:
+        if unit.session_path not in run_cache:
+            run_cache = {unit.session_path: open_run(Session.open(unit.session_path), unit.run)}
+        if open_ and writer.shard_per_round and in_shard:
+            info["shards"].append(writer.close_shard())
+            open_, in_shard = False, 0
+        for capture, lf in _frames(unit, run_cache):
+            progress.advance()
+            where = f"{unit.session_path}/{capture.pass_name}/{view_dir(capture.view)}"
+            try:
+                if isinstance(lf, SessionError):
+                    raise lf
+                if lf is None:
+                    counts["unlabeled"] += 1
+                    continue
+                if not lf.accepted:
+                    counts["rejected"] += 1
+                    continue
+                if options.min_quality is not None and not (lf.quality >= options.min_quality):
+                    counts["below_min_quality"] += 1
+                    continue
+                prepared = writer.prepare(
+                    Sample(lf, unit, split, plan.objects, options.verify, options.labels)
+                )
+            except SessionError as e:
+                if not options.skip_bad:
+                    raise
+                skipped.append({"what": where, "reason": str(e)})
+                continue
+            if open_ and (in_shard >= options.shard_size or not writer.fits(prepared)):
+                info["shards"].append(writer.close_shard())
+                open_, in_shard = False, 0
+            if not open_:
+                writer.open_shard(split, shard_index)
+                shard_index += 1
+                open_ = True
+            writer.write(prepared)
+            in_shard += 1
+            info["frames"] += 1
+    if open_:
+        info["shards"].append(writer.close_shard())
+    return info
+
+
 def run_export(
     sessions: list[Path],
     out: Path,
@@ -560,61 +624,14 @@ def run_export(
     skipped = list(plan.skipped)
     counts = {"rejected": 0, "below_min_quality": 0, "unlabeled": 0}
     splits: dict[str, dict[str, Any]] = {}
-    run_cache: dict[Path, Any] = {}
     t0 = time.perf_counter()
     progress.start(plan.total)
     try:
-        for split, units in plan.splits.items():
-            info = {"frames": 0, "rounds": [u.id for u in units], "shards": []}
-            splits[split] = info
-            open_ = False
-            in_shard = 0
-            shard_index = 0
-            for unit in units:
-                if unit.session_path not in run_cache:
-                    run_cache = {
-                        unit.session_path: open_run(Session.open(unit.session_path), unit.run)
-                    }
-                if open_ and writer.shard_per_round and in_shard:
-                    info["shards"].append(writer.close_shard())
-                    open_, in_shard = False, 0
-                for capture, lf in _frames(unit, run_cache):
-                    progress.advance()
-                    where = f"{unit.session_path}/{capture.pass_name}/{view_dir(capture.view)}"
-                    try:
-                        if isinstance(lf, SessionError):
-                            raise lf
-                        if lf is None:
-                            counts["unlabeled"] += 1
-                            continue
-                        if not lf.accepted:
-                            counts["rejected"] += 1
-                            continue
-                        if options.min_quality is not None and not (
-                            lf.quality >= options.min_quality
-                        ):
-                            counts["below_min_quality"] += 1
-                            continue
-                        prepared = writer.prepare(
-                            Sample(lf, unit, split, plan.objects, options.verify, options.labels)
-                        )
-                    except SessionError as e:
-                        if not options.skip_bad:
-                            raise
-                        skipped.append({"what": where, "reason": str(e)})
-                        continue
-                    if open_ and (in_shard >= options.shard_size or not writer.fits(prepared)):
-                        info["shards"].append(writer.close_shard())
-                        open_, in_shard = False, 0
-                    if not open_:
-                        writer.open_shard(split, shard_index)
-                        shard_index += 1
-                        open_ = True
-                    writer.write(prepared)
-                    in_shard += 1
-                    info["frames"] += 1
-            if open_:
-                info["shards"].append(writer.close_shard())
+        with write_ahead(out):  # the disk writes while the next frames are read
+            for split, units in plan.splits.items():
+                splits[split] = _stream_split(
+                    split, units, writer, plan, options, progress, counts, skipped
+                )
     except BaseException:
         writer.abort_shard()
         raise

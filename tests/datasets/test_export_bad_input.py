@@ -8,6 +8,7 @@ import os
 import subprocess
 import sys
 import textwrap
+import threading
 from pathlib import Path
 
 import h5py
@@ -167,6 +168,30 @@ def test_atomic_shard_on_error(tmp_path, layout):
     assert sorted(p.name for p in (out / "train").iterdir()) == ["shard-000000.h5"]
     with h5py.File(out / "train" / "shard-000000.h5") as f:
         assert f.attrs["frames"] == 3 and f["rgb"].shape[0] == 3
+    assert not _write_ahead_threads(), "the export's disk thread outlived the failed export"
+
+
+def _write_ahead_threads() -> list[threading.Thread]:
+    return [t for t in threading.enumerate() if t.name == "write-ahead"]
+
+
+def test_the_write_ahead_thread_ends_with_the_export(tmp_path, monkeypatch):
+    """The thread that writes dirty pages back while an export runs (datasets.atomic.
+    write_ahead) runs during the export, and is gone when it returns or fails."""
+    import datasets.exporters.base as base
+
+    seen = []
+    real_mask = base.Sample.mask
+
+    def mask(self):
+        seen.append(len(_write_ahead_threads()))
+        return real_mask(self)
+
+    monkeypatch.setattr(base.Sample, "mask", mask)
+    s = write_synthetic_session(tmp_path / "s", rounds=2, views=2)
+    export([s], "webdataset", tmp_path / "o", ExportOptions(shard_size=1))
+    assert seen and all(n == 1 for n in seen)
+    assert not _write_ahead_threads()
 
 
 @pytest.mark.parametrize("variant", ["hdf5", "hdf5-array", "webdataset", "coco"])
