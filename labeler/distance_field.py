@@ -2,9 +2,15 @@
 
 Asking a KD-tree for the nearest model point of every frame point costs ~140 ms for 90k
 points; a grid of precomputed distances answers the same question with one gather (~2 ms).
-The grid is axis-aligned in the frame of the model (the workcell frame), computed with an
-exact Euclidean distance transform of the occupancy grid (scipy.ndimage), clamped at
-`clamp` and stored as uint8 steps of clamp / 255.
+The grid is axis-aligned in the frame of the model (the workcell frame), clamped at `clamp`
+and stored as uint8 steps of clamp / 255. Only distances below the clamp matter, which no
+library's 3D transform exploits: OpenCV's exact 2D transform of each slice, then along the
+third axis a minimum over the slices within the clamp (squared distances are separable),
+gives the exact squared distances up to the clamp, 4-9x faster than scipy.ndimage's exact
+3D transform of the whole grid (1.9 s for a camera-frame field of 14M voxels, one per view
+of a session without poses). A table turns the integer squared distance into the step, as
+scipy's distances were turned into steps: the same steps (unless a distance lies exactly
+half-way between two steps, where the float rounding of scipy's own sum decided).
 """
 
 from __future__ import annotations
@@ -13,7 +19,6 @@ from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
-from scipy import ndimage
 
 from labeler.errors import LabelError
 
@@ -65,9 +70,9 @@ class DistanceField:
             )
         occupied = np.zeros(tuple(shape), bool)
         occupied[tuple(idx[inside].T)] = True
-        dist = ndimage.distance_transform_edt(~occupied, sampling=voxel)
-        steps = np.round(np.minimum(dist, clamp) * (255.0 / clamp)).astype(np.uint8)
-        return cls(lo, float(voxel), float(clamp), steps)
+        table, reach = _step_table(voxel, clamp)
+        n = _squared_distances(occupied, reach, len(table) - 1)
+        return cls(lo, float(voxel), float(clamp), table[n])
 
     @property
     def T_voxel_model(self) -> np.ndarray:
@@ -124,3 +129,45 @@ class DistanceField:
             float(d["field_clamp"]),
             np.asarray(d["field_steps"], np.uint8),
         )
+
+
+def _step_table(voxel: float, clamp: float) -> tuple[np.ndarray, int]:
+    """(table, reach): table[n] = the uint8 step of a voxel whose nearest occupied voxel
+    is sqrt(n) voxels away (255 at the clamp and beyond, and for the last entry: the cap
+    of larger n), computed from the voxel offsets (a, b, c) with a^2 + b^2 + c^2 = n as
+    scipy.ndimage computed a distance from them; reach: offsets beyond it on any axis
+    are past the clamp."""
+    reach = int(np.ceil(clamp / voxel)) + 1
+    a = np.stack(np.meshgrid(*[np.arange(reach + 1)] * 3, indexing="ij"))  # (3, r, r, r)
+    offsets = a.astype(np.float64) * voxel
+    dist = np.sqrt(np.add.reduce(offsets * offsets, axis=0))
+    step = np.round(np.minimum(dist, clamp) * (255.0 / clamp)).astype(np.uint8)
+    n = (a * a).sum(axis=0)
+    table = np.full(int(n.max()) + 2, 255, np.uint8)
+    table[n.ravel()] = step.ravel()
+    return table, reach
+
+
+def _squared_distances(occupied: np.ndarray, reach: int, cap: int) -> np.ndarray:
+    """(X, Y, Z) squared distances in voxels to the nearest occupied voxel, exact up to
+    reach^2 and at most `cap` (larger ones are at least what they say, then capped):
+    OpenCV's exact 2D transform of each (Y, Z) slice, then the minimum over the slices
+    x + k, |k| <= reach, of k^2 plus the slice's value."""
+    dtype = np.uint16 if cap + reach * reach < 2**16 else np.uint32
+    free = (~occupied).view(np.uint8)
+    plane = np.empty(occupied.shape, dtype)
+    for i in range(occupied.shape[0]):
+        if free[i].all():  # no occupied voxel in the slice
+            plane[i] = cap
+            continue
+        d = cv2.distanceTransform(free[i], cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+        np.minimum(np.rint(d * d), cap, out=d)
+        plane[i] = d
+    out = plane.copy()
+    shifted = np.empty_like(plane)
+    for k in range(1, min(reach, occupied.shape[0] - 1) + 1):
+        np.add(plane[k:], k * k, out=shifted[k:])
+        np.minimum(out[:-k], shifted[k:], out=out[:-k])
+        np.add(plane[:-k], k * k, out=shifted[:-k])
+        np.minimum(out[k:], shifted[:-k], out=out[k:])
+    return np.minimum(out, cap, out=out)

@@ -43,6 +43,28 @@ def test_distance_field_matches_kdtree():
     assert np.array_equal(again.lookup(q), got)
 
 
+def test_distance_field_steps_equal_scipys_exact_transform():
+    """The clamped transform (OpenCV's 2D slices and a pass over the slices within the
+    clamp) gives every step scipy.ndimage's exact 3D transform gives, on clouds, thin and
+    one-voxel boxes, voxels that are not a divisor of the clamp, and slices left empty."""
+    from scipy import ndimage
+
+    rng = np.random.default_rng(4)
+    for trial in range(24):
+        voxel = (0.002, 0.0021, 0.0037, 0.005)[trial % 4]
+        clamp = (0.03, 0.012)[trial % 2]
+        hi = rng.uniform(0.002, 0.2, 3)
+        hi[trial % 3] = (0.001, 0.3, 0.006)[trial % 3]  # a one-voxel, a long, a thin box
+        pts = rng.uniform(0.0, hi, (int(rng.integers(1, 300)), 3))
+        pts[: len(pts) // 2, 0] = 0.0  # a wall on the first slice: the others empty of points
+        field = DistanceField.build(pts, np.zeros(3), hi, voxel, clamp)
+        occupied = np.zeros(field.shape, bool)
+        occupied[tuple(np.floor(pts / voxel).astype(int).T)] = True
+        dist = ndimage.distance_transform_edt(~occupied, sampling=voxel)
+        want = np.round(np.minimum(dist, clamp) * (255.0 / clamp)).astype(np.uint8)
+        assert np.array_equal(field.steps, want), (trial, voxel, clamp, field.shape)
+
+
 def test_two_parallel_walls_are_degenerate_a_corner_is_not():
     rng = np.random.default_rng(1)
     walls = np.concatenate([_plane(rng, 2000, 1, -0.15), _plane(rng, 2000, 1, 0.15)])
