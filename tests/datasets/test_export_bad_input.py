@@ -258,3 +258,62 @@ def test_png_layout_catches_a_corrupt_mask_it_does_not_decode(tmp_path):
         export([s], "hdf5", tmp_path / "o", ExportOptions())
     r = export([s], "hdf5", tmp_path / "o2", ExportOptions(skip_bad=True))
     assert r.frames == 1 and str(mask) in r.skipped[0]["reason"]
+
+
+@pytest.mark.parametrize("syncfs", [True, False], ids=["syncfs", "fsync-each"])
+@pytest.mark.parametrize("fmt", FORMATS)
+def test_shards_are_renamed_after_a_sync_and_the_index_after_every_rename(
+    tmp_path, monkeypatch, fmt, syncfs
+):
+    """What a power loss may keep: a shard under its final name only once its files were
+    synced (with the per-file fallback: each of them), and index.json only once every
+    shard's rename was synced. The write-ahead thread is off: the promise needs no help."""
+    import contextlib
+
+    import datasets.atomic as atomic
+    import datasets.exporters.base as base
+
+    monkeypatch.setattr(base, "write_ahead", lambda out: contextlib.nullcontext())
+    ops: list[tuple[str, str]] = []  # ("rename", src) / ("sync", path or ALL)
+    real_replace, real_fsync, real_syncfs = os.replace, os.fsync, atomic._syncfs()
+
+    def replace(src, dst):
+        real_replace(src, dst)
+        ops.append(("rename", str(src), str(dst)))
+
+    def fsync(fd):
+        real_fsync(fd)
+        ops.append(("sync", os.readlink(f"/proc/self/fd/{fd}"), ""))
+
+    def recording_syncfs():
+        if not syncfs or real_syncfs is None:
+            return None
+        return lambda fd: (ops.append(("sync", "ALL", "")), real_syncfs(fd))[1]
+
+    monkeypatch.setattr(os, "replace", replace)
+    monkeypatch.setattr(os, "fsync", fsync)
+    monkeypatch.setattr(atomic, "_syncfs", recording_syncfs)
+    s = write_synthetic_session(tmp_path / "s", rounds=3, views=2)
+    out = tmp_path / "o"
+    export([s], fmt, out, ExportOptions(shard_size=2))
+
+    split = str(out / "train")
+    renames = [i for i, op in enumerate(ops) if op[0] == "rename"]
+    shards = [i for i in renames if str(Path(ops[i][2]).parent) == split]
+    assert len(shards) == 3, ops
+    for prev, i in zip([-1, *shards], shards, strict=False):
+        synced = {p for kind, p, _ in ops[prev + 1 : i] if kind == "sync"}
+        if "ALL" in synced:
+            continue
+        tmp, final = Path(ops[i][1]), Path(ops[i][2])
+        # the shard has moved on: its files, by their names under the temporary folder
+        want = [tmp] + (
+            [tmp / f.relative_to(final) for f in final.rglob("*")] if final.is_dir() else []
+        )
+        missing = [str(w) for w in want if str(w) not in synced]
+        assert not missing, f"{ops[i][2]} renamed before {missing[:3]} were synced"
+    index = max(i for i in renames if ops[i][2] == str(out / "index.json"))
+    after = {p for kind, p, _ in ops[shards[-1] + 1 : index] if kind == "sync"}
+    assert "ALL" in after or split in after, (
+        "index.json renamed before the shard renames were synced"
+    )
