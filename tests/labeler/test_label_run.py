@@ -109,6 +109,11 @@ def test_background_model_is_cached_in_the_session(sim_session):
     assert len(cached) == 1
     m2 = load_background_model(s, cfg)
     assert m2.sha256 == m1.sha256 and np.array_equal(m2.field.steps, m1.field.steps)
+    assert np.array_equal(m2.points, m1.points.astype(np.float32))  # stored as float32
+    for name in ("T_world_workcell", "interior", "keep_box"):
+        assert np.array_equal(getattr(m2, name), getattr(m1, name)), name
+    assert m2.source == {**m1.source} and m2.field.voxel == m1.field.voxel
+    assert np.load(cached[0])["field_steps"].shape == m1.field.shape  # plain .npz for numpy
 
 
 def test_config_file(tmp_path):
