@@ -6,11 +6,11 @@ The grid is axis-aligned in the frame of the model (the workcell frame), clamped
 and stored as uint8 steps of clamp / 255. Only distances below the clamp matter, which no
 library's 3D transform exploits: OpenCV's exact 2D transform of each slice, then along the
 third axis a minimum over the slices within the clamp (squared distances are separable),
-gives the exact squared distances up to the clamp, 4-9x faster than scipy.ndimage's exact
-3D transform of the whole grid (1.9 s for a camera-frame field of 14M voxels, one per view
-of a session without poses). A table turns the integer squared distance into the step, as
-scipy's distances were turned into steps: the same steps (unless a distance lies exactly
-half-way between two steps, where the float rounding of scipy's own sum decided).
+gives the exact squared distances up to the clamp: a field of 12M voxels (a camera-frame
+field, one per view of a session without poses) in 0.21 s against 1.8 s for scipy.ndimage's
+exact 3D transform of the whole grid. A table turns the integer squared distance into the
+step as scipy's distances were turned into steps: the same steps, but where a distance lies
+exactly half-way between two steps (the float rounding of scipy's own sum decided there).
 """
 
 from __future__ import annotations
@@ -70,9 +70,8 @@ class DistanceField:
             )
         occupied = np.zeros(tuple(shape), bool)
         occupied[tuple(idx[inside].T)] = True
-        table, reach = _step_table(voxel, clamp)
-        n = _squared_distances(occupied, reach, len(table) - 1)
-        return cls(lo, float(voxel), float(clamp), table[n])
+        table, reach, far = _step_table(voxel, clamp)
+        return cls(lo, float(voxel), float(clamp), table[_squared_distances(occupied, reach, far)])
 
     @property
     def T_voxel_model(self) -> np.ndarray:
@@ -131,43 +130,46 @@ class DistanceField:
         )
 
 
-def _step_table(voxel: float, clamp: float) -> tuple[np.ndarray, int]:
-    """(table, reach): table[n] = the uint8 step of a voxel whose nearest occupied voxel
-    is sqrt(n) voxels away (255 at the clamp and beyond, and for the last entry: the cap
-    of larger n), computed from the voxel offsets (a, b, c) with a^2 + b^2 + c^2 = n as
-    scipy.ndimage computed a distance from them; reach: offsets beyond it on any axis
-    are past the clamp."""
+def _step_table(voxel: float, clamp: float) -> tuple[np.ndarray, int, int]:
+    """(table, reach, far): table[n] = the uint8 step of a voxel whose nearest occupied
+    voxel is sqrt(n) voxels away, computed from the voxel offsets (a, b, c) with
+    a^2 + b^2 + c^2 = n as scipy.ndimage computed a distance from them; far: the smallest
+    n whose step is 255 (the clamp), as is every larger one's (table[far] = 255); reach:
+    an offset beyond it on any axis is past the clamp."""
     reach = int(np.ceil(clamp / voxel)) + 1
     a = np.stack(np.meshgrid(*[np.arange(reach + 1)] * 3, indexing="ij"))  # (3, r, r, r)
     offsets = a.astype(np.float64) * voxel
     dist = np.sqrt(np.add.reduce(offsets * offsets, axis=0))
-    step = np.round(np.minimum(dist, clamp) * (255.0 / clamp)).astype(np.uint8)
-    n = (a * a).sum(axis=0)
-    table = np.full(int(n.max()) + 2, 255, np.uint8)
-    table[n.ravel()] = step.ravel()
-    return table, reach
+    step = np.round(np.minimum(dist, clamp) * (255.0 / clamp)).astype(np.uint8).ravel()
+    n = (a * a).sum(axis=0).ravel()
+    far = int(n[step == 255].min())
+    table = np.full(far + 1, 255, np.uint8)
+    near = n < far
+    table[n[near]] = step[near]
+    return table, reach, far
 
 
-def _squared_distances(occupied: np.ndarray, reach: int, cap: int) -> np.ndarray:
-    """(X, Y, Z) squared distances in voxels to the nearest occupied voxel, exact up to
-    reach^2 and at most `cap` (larger ones are at least what they say, then capped):
-    OpenCV's exact 2D transform of each (Y, Z) slice, then the minimum over the slices
-    x + k, |k| <= reach, of k^2 plus the slice's value."""
-    dtype = np.uint16 if cap + reach * reach < 2**16 else np.uint32
+def _squared_distances(occupied: np.ndarray, reach: int, far: int) -> np.ndarray:
+    """(X, Y, Z) squared distances in voxels to the nearest occupied voxel, exact below
+    `far` (<= reach^2) and `far` for every larger one: OpenCV's exact 2D transform of each
+    (Y, Z) slice, then the minimum over the slices x + k, |k| <= reach, of k^2 plus the
+    slice's value (OpenCV's saturating adds: uint8 when far fits, as with the defaults)."""
+    dtype = np.uint8 if far <= 255 else np.uint16 if far <= 65535 else np.int32
     free = (~occupied).view(np.uint8)
+    X = occupied.shape[0]
     plane = np.empty(occupied.shape, dtype)
-    for i in range(occupied.shape[0]):
+    for i in range(X):
         if free[i].all():  # no occupied voxel in the slice
-            plane[i] = cap
+            plane[i] = far
             continue
         d = cv2.distanceTransform(free[i], cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
-        np.minimum(np.rint(d * d), cap, out=d)
+        np.minimum(np.rint(d * d), far, out=d)
         plane[i] = d
-    out = plane.copy()
-    shifted = np.empty_like(plane)
-    for k in range(1, min(reach, occupied.shape[0] - 1) + 1):
-        np.add(plane[k:], k * k, out=shifted[k:])
-        np.minimum(out[:-k], shifted[k:], out=out[:-k])
-        np.add(plane[:-k], k * k, out=shifted[:-k])
-        np.minimum(out[k:], shifted[:-k], out=out[k:])
-    return np.minimum(out, cap, out=out)
+    rows = plane.reshape(X, -1)  # slice x = row x
+    out = rows.copy()
+    for k in range(1, min(reach, X - 1) + 1):
+        if k * k >= far:
+            break
+        np.minimum(out[:-k], cv2.add(rows[k:], k * k), out=out[:-k])
+        np.minimum(out[k:], cv2.add(rows[:-k], k * k), out=out[k:])
+    return np.minimum(out, far, out=out).reshape(occupied.shape)

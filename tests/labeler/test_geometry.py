@@ -46,13 +46,14 @@ def test_distance_field_matches_kdtree():
 def test_distance_field_steps_equal_scipys_exact_transform():
     """The clamped transform (OpenCV's 2D slices and a pass over the slices within the
     clamp) gives every step scipy.ndimage's exact 3D transform gives, on clouds, thin and
-    one-voxel boxes, voxels that are not a divisor of the clamp, and slices left empty."""
+    one-voxel boxes, voxels that are not a divisor of the clamp, slices left empty, and
+    clamps whose squared distances do not fit in uint8."""
     from scipy import ndimage
 
     rng = np.random.default_rng(4)
     for trial in range(24):
         voxel = (0.002, 0.0021, 0.0037, 0.005)[trial % 4]
-        clamp = (0.03, 0.012)[trial % 2]
+        clamp = (0.03, 0.012, 0.05)[trial % 3]  # 0.05 / 0.002: squared steps past uint8
         hi = rng.uniform(0.002, 0.2, 3)
         hi[trial % 3] = (0.001, 0.3, 0.006)[trial % 3]  # a one-voxel, a long, a thin box
         pts = rng.uniform(0.0, hi, (int(rng.integers(1, 300)), 3))
@@ -61,8 +62,14 @@ def test_distance_field_steps_equal_scipys_exact_transform():
         occupied = np.zeros(field.shape, bool)
         occupied[tuple(np.floor(pts / voxel).astype(int).T)] = True
         dist = ndimage.distance_transform_edt(~occupied, sampling=voxel)
-        want = np.round(np.minimum(dist, clamp) * (255.0 / clamp)).astype(np.uint8)
-        assert np.array_equal(field.steps, want), (trial, voxel, clamp, field.shape)
+        scaled = np.minimum(dist, clamp) * (255.0 / clamp)
+        want = np.round(scaled).astype(np.uint8)
+        differ = field.steps != want
+        # a distance half-way between two steps: scipy's sum of squared offsets rounds up
+        # or down by the nearest voxel it picked among equally near ones (0.006 m of 0.012)
+        halfway = np.abs(scaled - np.floor(scaled) - 0.5) < 1e-9
+        assert not (differ & ~halfway).any(), (trial, voxel, clamp, field.shape)
+        assert np.abs(field.steps.astype(int) - want)[differ].max(initial=0) <= 1
 
 
 def test_two_parallel_walls_are_degenerate_a_corner_is_not():
