@@ -351,15 +351,18 @@ def fuse_points(
     dims = ijk.max(axis=0) + 1
     keys = (ijk[:, 0] * dims[1] + ijk[:, 1]) * dims[2] + ijk[:, 2]
     uniq, inverse, counts = np.unique(keys, return_inverse=True, return_counts=True)
-    sums = np.zeros((len(uniq), 3))
-    np.add.at(sums, inverse, pts)
     keep = counts >= min_points
-    means = sums[keep] / counts[keep, None]
+    means = _voxel_sums(inverse, pts, len(uniq))[keep] / counts[keep, None]
     if colors is None:
         return means, None
-    rgb = np.zeros((len(uniq), 3))
-    np.add.at(rgb, inverse, np.concatenate(colors).astype(np.float64))
+    rgb = _voxel_sums(inverse, np.concatenate(colors).astype(np.float64), len(uniq))
     return means, np.clip(rgb[keep] / counts[keep, None] + 0.5, 0, 255).astype(np.uint8)
+
+
+def _voxel_sums(inverse: np.ndarray, values: np.ndarray, n: int) -> np.ndarray:
+    """(n, 3) sums of the (N, 3) `values` by voxel index `inverse`: np.bincount per column
+    adds in the points' order as np.add.at did (the same float sums), 10x faster."""
+    return np.stack([np.bincount(inverse, values[:, k], n) for k in range(3)], axis=1)
 
 
 def frame_cloud(

@@ -146,3 +146,18 @@ def test_an_aligned_frame_is_on_the_model_within_the_trigger_or_just_above_it_wh
     assert settled_on_model(0.0077, 0.00245, trigger, cfg)  # just above, the residual quartered
     assert not settled_on_model(0.0045, 0.00245, trigger, cfg)  # ... but ICP did not halve it
     assert not settled_on_model(0.0200, 0.0026, trigger, cfg)  # beyond 1.25x: slid or fit
+
+
+def test_fused_voxel_means_add_up_as_numpys_unbuffered_add():
+    """fuse_points sums each voxel's points with np.bincount, which must add in the points'
+    order as np.add.at does: the same float64 sums, bit for bit."""
+    from labeler.background import _voxel_sums, fuse_points
+
+    rng = np.random.default_rng(5)
+    pts = rng.normal(0.0, 0.1, (50_000, 3))
+    voxel = rng.integers(0, 4_000, len(pts))
+    want = np.zeros((4_000, 3))
+    np.add.at(want, voxel, pts)
+    assert np.array_equal(_voxel_sums(voxel, pts, 4_000), want)
+    means, _ = fuse_points([pts[:20_000], pts[20_000:]], voxel=0.01, min_points=3)
+    assert len(means) and np.all(np.abs(means) < 1.0)
