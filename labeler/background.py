@@ -361,7 +361,7 @@ def fuse_points(
 
 def _voxel_sums(inverse: np.ndarray, values: np.ndarray, n: int) -> np.ndarray:
     """(n, 3) sums of the (N, 3) `values` by voxel index `inverse`: np.bincount per column
-    adds in the points' order as np.add.at did (the same float sums), 10x faster."""
+    adds in the points' order as np.add.at did (the same float sums), 3x faster on 300k."""
     return np.stack([np.bincount(inverse, values[:, k], n) for k in range(3)], axis=1)
 
 
