@@ -487,6 +487,20 @@ class Session:
             },
         )
 
+    def read_depth(self, capture: Capture, verify: bool = True) -> np.ndarray:
+        """The capture's depth image in meters (float32, 0 = no return), its colour left
+        undecoded (a colour PNG takes ~2x a depth PNG to decode)."""
+        units = decode_png(
+            self.read_bytes(capture, "depth", verify), self.path / capture.files["depth"], "depth"
+        )
+        K = self.intrinsics
+        if units.shape != (K.height, K.width):
+            raise SessionError(
+                f"{self.path / capture.files['depth']}: expected {K.width}x{K.height} as in "
+                f"session.json, got {units.shape[1]}x{units.shape[0]}"
+            )
+        return png16_to_depth(units, self.depth_scale)
+
     def read_gt_mask(self, capture: Capture) -> np.ndarray | None:
         """Simulator ground-truth mask, or None when the session has none for this capture."""
         if "gt_mask" not in capture.files:

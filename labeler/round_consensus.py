@@ -172,7 +172,7 @@ def finish_round(
             mask = read_png(folder / "mask.png", "mask") > 0
             depth = (depths or {}).get(c.key)
             if depth is None:
-                depth = session.read_frame(c).depth
+                depth = session.read_depth(c)
             bg = backgrounds.frame(c.view, c.T_world_camera)
         except SessionError as e:
             raise LabelError(f"consensus of {pass_name}: {e}") from None

@@ -74,6 +74,9 @@ def test_write_read_round_trip(tmp_path):
         np.testing.assert_allclose(back.T_world_camera, f.T_world_camera)
         assert back.intrinsics == f.intrinsics
         np.testing.assert_array_equal(again.read_gt_mask(cap), f.ground_truth["mask"])
+        # the depth alone (colour not decoded): the same array
+        depth = again.read_depth(cap)
+        assert depth.dtype == np.float32 and np.array_equal(depth, back.depth)
 
 
 def test_capture_twice_is_refused(tmp_path):
@@ -142,6 +145,8 @@ def test_missing_file_is_named(tmp_path):
     (tmp_path / "s" / cap.files["depth"]).unlink()
     with pytest.raises(SessionError, match="depth.png: file is missing"):
         s.read_frame(cap)
+    with pytest.raises(SessionError, match="depth.png: file is missing"):
+        s.read_depth(cap)
 
 
 # ---- background re-captures, events, a full disk -------------------------------------------
