@@ -11,8 +11,10 @@ Measured, each as a fresh labels run of the whole archive through `labeler.batch
 (the command's code path, start-up of the workers included):
 
 - 1 local worker process, 2 local worker processes, a 2-worker `distributed.LocalCluster`;
-- frames/s over the wall time of the whole relabel (start-up, model loading and the run
-  scan included) and the steady rate (from the first batch sent to the last batch back);
+- frames/s over the wall time of the whole relabel (start-up, model loading, the run scan
+  and the round consensus included) and the steady rate (from the first batch sent to the
+  last batch back); the round consensus runs after the batches, in the driver's process
+  (`consensus_s`), so `steady_fps_with_consensus` = frames / (steady time + consensus_s);
   the ratios 2 workers / 1 worker (target >= 1.8) and LocalCluster / 2-worker pool (target
   within 10%) of both; worker CPU ms per frame (equal for 1 and 2 workers = no
   oversubscription; it moves less than the wall rates with other load on the machine, but
@@ -20,7 +22,8 @@ Measured, each as a fresh labels run of the whole archive through `labeler.batch
   slows the wall rates);
 - memory: peak RSS of each worker during its first task and during its last task, and the
   largest over the run (VmHWM, reset at the start of each task): flat = last ~ first;
-- the projected wall time to relabel 136,575 frames here at the best steady rate;
+- the projected wall time to relabel 136,575 frames here at the best steady rate with
+  the round consensus (`projection.batches_fps`: the batches alone);
 - `stages_ms`: where a worker's time goes, ms per labeled frame (read: decode the frame's
   PNGs; label: label_frame; write: encode and stage the label files, and the batch's
   commit; other: the rest of the batch task), wall and CPU (`stages_cpu_ms`), summed by
@@ -155,6 +158,14 @@ def _measure(sessions: list[Path], name: str, kwargs: dict[str, Any], keep: bool
         "prepare_s": s.prepare_s,
         "fps": round(s.fps, 2),
         "label_fps": round(s.label_fps, 2),
+        "consensus_s": s.consensus_s,
+        # the steady rate of a whole relabel: the batches' steady time plus the round
+        # consensus that follows them (what the projection uses)
+        "steady_fps_with_consensus": round(
+            (s.labeled + s.recovered) / (s.label_s + s.consensus_s), 2
+        )
+        if s.label_s + s.consensus_s > 0
+        else 0.0,
         "cpu_ms_per_frame": s.cpu_ms_per_frame,
         "stages_ms": s.stages_ms,
         "stages_cpu_ms": s.stages_cpu_ms,
@@ -265,10 +276,17 @@ def bench_relabel(
         "holds one background model, later ones up to MODEL_CACHE=2, ~10 MB each); second "
         "half: last batch - the batch at about half of its batches",
     }
-    seconds = PAPER_FRAMES / best if best > 0 else float("inf")
+    # the projection: the best steady rate with the round consensus that follows the
+    # batches (which runs in the driver's one process, so it does not scale with workers)
+    whole = max(x["steady_fps_with_consensus"] for x in runs.values())
+    seconds = PAPER_FRAMES / whole if whole > 0 else float("inf")
     report["projection"] = {
         "frames": PAPER_FRAMES,
-        "at_fps": best,
+        "at_fps": whole,
+        "batches_fps": best,  # the batches alone (the best steady rate)
+        "consensus_ms_per_frame": round(
+            min(1000 * x["consensus_s"] / max(x["labeled"], 1) for x in runs.values()), 2
+        ),
         "seconds": round(seconds),
         "hours": round(seconds / 3600, 2),
     }

@@ -140,7 +140,12 @@ def relabel(
                 executor, t0, sessions, run, cfg, chash, skip_bad, progress, batch_size,
                 counts, bad, per_session,
             )  # fmt: skip
+            c0 = time.perf_counter()
             summary.consensus = _finish_rounds(sessions, run, cfg, bad)
+            summary.consensus_s = round(time.perf_counter() - c0, 3)
+            summary.wall_s = round(time.perf_counter() - t0, 3)  # the consensus included
+            done = summary.labeled + summary.recovered
+            summary.fps = round(done / summary.wall_s, 3) if summary.wall_s > 0 else 0.0
             for s in sessions:
                 sweep_partial(s.labels_root() / run)
                 out = {**summary.to_json(), "this_session": per_session[str(s.path)]}

@@ -29,8 +29,8 @@ class Summary:
     rejected_reasons: dict[str, int]
     bad: list[dict[str, Any]]
     retried_batches: int
-    wall_s: float
-    fps: float  # (labeled + recovered) / wall_s, start-up and model loading included
+    wall_s: float  # the whole relabel: start-up, model loading, batches, round consensus
+    fps: float  # (labeled + recovered) / wall_s
     prepare_s: float  # until every session was prepared (models loaded, runs scanned)
     label_s: float  # from the first batch sent to the last batch back
     label_fps: float  # frames / label_s: the steady rate, without the start-up
@@ -42,6 +42,8 @@ class Summary:
     worker_memory: dict[str, dict[str, Any]]
     per_session: dict[str, dict[str, int]]
     consensus: dict[str, Any] = field(default_factory=dict)  # per session: finish_rounds
+    # the round consensus after the batches, in the driver's process (one core): wall s
+    consensus_s: float = 0.0
 
     def to_json(self) -> dict[str, Any]:
         return asdict(self)
@@ -71,6 +73,8 @@ def print_summary(summary: Summary, console: Any = None) -> None:
     t.add_row("skipped (already current)", str(summary.skipped))
     t.add_row("bad inputs", str(len(summary.bad)))
     t.add_row("wall time", f"{summary.wall_s:.1f} s")
+    if summary.consensus_s:
+        t.add_row("of it, round consensus", f"{summary.consensus_s:.1f} s (one process)")
     t.add_row("frames/s", f"{summary.fps:.2f} ({summary.executor}, {summary.workers} workers)")
     if summary.stages_ms:
         st = summary.stages_ms

@@ -129,6 +129,10 @@ def test_pool_labels_everything_then_skips_everything(archive):
     assert (s.labeled, s.skipped, s.recovered, len(s.bad)) == (20, 0, 0, 0)
     assert s.accepted + s.rejected == 20
     assert s.accepted >= 14, s.rejected_reasons  # simulated frames: most are labelable
+    # the wall time and frames/s are the whole relabel's: the round consensus after the
+    # batches included
+    assert 0 < s.consensus_s < s.wall_s and s.fps == pytest.approx(20 / s.wall_s, rel=1e-3)
+    assert s.label_s + s.consensus_s < s.wall_s
     assert_run_complete(archive, "r1")
     # workers ran with one compute thread
     assert s.worker_memory and all(
@@ -386,6 +390,12 @@ def test_bench_relabel_cli(tmp_path):
     assert rep["stages_ms"] == rep["runs"]["pool-1"]["stages_ms"]
     assert len(rep["runs"]["pool-2"]["memory"]) == 2
     assert rep["projection"]["seconds"] > 0
+    # the projection counts the round consensus that follows the batches (one process)
+    for run in rep["runs"].values():
+        assert run["consensus_s"] > 0 and run["steady_fps_with_consensus"] < run["label_fps"]
+    proj = rep["projection"]
+    assert proj["at_fps"] == max(r["steady_fps_with_consensus"] for r in rep["runs"].values())
+    assert proj["at_fps"] < proj["batches_fps"] and proj["consensus_ms_per_frame"] > 0
     # the bench's runs are gone, the archive stays for the next bench
     assert not list(tmp_path.rglob("labels/bench-*/*"))
 
