@@ -126,7 +126,7 @@ def bench_relabel_cmd(
                   f"{shown('steady_cluster2_over_pool2')}; target within 10%")  # fmt: skip
     console.print(f"136,575 frames here at {proj['at_fps']:.2f} frames/s: {proj['hours']:.1f} h "
                   f"(the batches at {proj['batches_fps']:.2f} frames/s, then the round consensus "
-                  f"at {proj['consensus_ms_per_frame']:.1f} ms per frame in one process)")  # fmt: skip
+                  f"at {proj['consensus_ms_per_frame']:.1f} ms per frame)")  # fmt: skip
 
 
 @bench.command("accuracy")

@@ -13,8 +13,9 @@ Measured, each as a fresh labels run of the whole archive through `labeler.batch
 - 1 local worker process, 2 local worker processes, a 2-worker `distributed.LocalCluster`;
 - frames/s over the wall time of the whole relabel (start-up, model loading, the run scan
   and the round consensus included) and the steady rate (from the first batch sent to the
-  last batch back); the round consensus runs after the batches, in the driver's process
-  (`consensus_s`), so `steady_fps_with_consensus` = frames / (steady time + consensus_s);
+  last batch back); the round consensus runs after the batches, a task per round on the
+  workers (`consensus_s`), so `steady_fps_with_consensus` = frames / (steady time +
+  consensus_s);
   the ratios 2 workers / 1 worker (target >= 1.8) and LocalCluster / 2-worker pool (target
   within 10%) of both; worker CPU ms per frame (equal for 1 and 2 workers = no
   oversubscription; it moves less than the wall rates with other load on the machine, but
@@ -276,8 +277,7 @@ def bench_relabel(
         "holds one background model, later ones up to MODEL_CACHE=2, ~10 MB each); second "
         "half: last batch - the batch at about half of its batches",
     }
-    # the projection: the best steady rate with the round consensus that follows the
-    # batches (which runs in the driver's one process, so it does not scale with workers)
+    # the projection: the best steady rate with the round consensus that follows the batches
     whole = max(x["steady_fps_with_consensus"] for x in runs.values())
     seconds = PAPER_FRAMES / whole if whole > 0 else float("inf")
     report["projection"] = {

@@ -1,5 +1,6 @@
 """`relabel`: open the sessions, lock their runs, submit prepare and batch tasks to an
-executor, resubmit what a dead worker lost, count the outcomes into a Summary."""
+executor, then a consensus task per round, resubmit what a dead worker lost, count the
+outcomes into a Summary."""
 
 from __future__ import annotations
 
@@ -24,8 +25,10 @@ from labeler.batch.tasks import (
     Batch,
     BatchResult,
     Prepared,
+    RoundJob,
     SessionJob,
     WorkerStats,
+    finish_round,
     label_batch,
     named_file,
     prepare_session,
@@ -141,7 +144,7 @@ def relabel(
                 counts, bad, per_session,
             )  # fmt: skip
             c0 = time.perf_counter()
-            summary.consensus = _finish_rounds(sessions, run, cfg, bad)
+            summary.consensus = _finish_rounds(executor, sessions, run, cfg, chash, bad)
             summary.consensus_s = round(time.perf_counter() - c0, 3)
             summary.wall_s = round(time.perf_counter() - t0, 3)  # the consensus included
             done = summary.labeled + summary.recovered
@@ -158,24 +161,66 @@ def relabel(
 
 
 def _finish_rounds(
-    sessions: list[Session], run: str, cfg: LabelerConfig, bad: list[dict[str, Any]]
+    executor: ProcessPool | DaskExecutor,
+    sessions: list[Session],
+    run: str,
+    cfg: LabelerConfig,
+    chash: str,
+    bad: list[dict[str, Any]],
 ) -> dict[str, Any]:
-    """The hook per round: the round consensus (labeler.run.finish_rounds) of every round
-    whose views are all labeled, in this process, once the batches are back. A session
-    with bad inputs in the run keeps its per-view labels (its rounds are not whole)."""
-    from labeler import run as runmod
-    from labeler.session_backgrounds import SessionBackgrounds
+    """The hook per round: the round consensus of every round, once the batches are back,
+    one task per round on the workers (tasks.finish_round; a round whose consensus is
+    current is left alone). A session with bad inputs in the run keeps its per-view labels
+    (its rounds are not whole), and so does one the consensus skips (no poses). Per
+    session: {"rounds": fused, "seconds": s, "cpu_s": s} (the workers' time) or
+    {"skipped": why}."""
+    from labeler.round_consensus import skip_reason
 
     bad_sessions = {b["session"] for b in bad}
     out: dict[str, Any] = {}
+    tasks = []
     for s in sessions:
-        if str(s.path) in bad_sessions:
-            out[str(s.path)] = {"skipped": "bad inputs in the session"}
+        why = "bad inputs in the session" if str(s.path) in bad_sessions else skip_reason(s, cfg)
+        if why is not None:
+            out[str(s.path)] = {"skipped": why}
             continue
-        out[str(s.path)] = runmod.finish_rounds(
-            s, SessionBackgrounds(s, cfg), cfg, s.labels_root() / run
-        )
+        out[str(s.path)] = {"rounds": 0, "seconds": 0.0, "cpu_s": 0.0}
+        job = SessionJob(str(s.path), run, cfg.to_dict(), chash)
+        tasks += [RoundJob(job, p) for p in sorted({c.pass_name for c in s.object_captures()})]
+    for done in _run_rounds(executor, tasks):
+        rec = out[done.session]
+        rec["rounds"] += int(done.ran)
+        rec["seconds"] = round(rec["seconds"] + done.seconds, 3)
+        rec["cpu_s"] = round(rec["cpu_s"] + done.cpu_s, 3)
     return out
+
+
+def _run_rounds(executor: ProcessPool | DaskExecutor, tasks: list[RoundJob]) -> list[Any]:
+    """tasks.finish_round of every round on the executor, all at once; a round whose worker
+    died (or whose task the pool dropped) is resubmitted, up to MAX_ATTEMPTS times, then
+    LabelError; any other error is raised."""
+    done_q: queue.SimpleQueue[Any] = queue.SimpleQueue()
+    pending: dict[Any, tuple[RoundJob, int]] = {}
+    results = []
+    for rj in tasks:
+        pending[executor.submit(finish_round, rj, done_q.put)] = (rj, 1)
+    try:
+        while pending:
+            fut = done_q.get()
+            rj, attempts = pending.pop(fut)
+            try:
+                results.append(executor.result(fut))
+            except (WorkerLost, CancelledError):
+                if attempts >= MAX_ATTEMPTS:
+                    raise LabelError(
+                        f"{rj.job.session}: the worker died {attempts} times during the "
+                        f"consensus of {rj.pass_name}"
+                    ) from None
+                pending[executor.submit(finish_round, rj, done_q.put)] = (rj, attempts + 1)
+    except BaseException:
+        executor.cancel(list(pending))
+        raise
+    return results
 
 
 def _drive(

@@ -42,7 +42,7 @@ class Summary:
     worker_memory: dict[str, dict[str, Any]]
     per_session: dict[str, dict[str, int]]
     consensus: dict[str, Any] = field(default_factory=dict)  # per session: finish_rounds
-    # the round consensus after the batches, in the driver's process (one core): wall s
+    # the round consensus after the batches (a task per round on the workers): wall s
     consensus_s: float = 0.0
 
     def to_json(self) -> dict[str, Any]:
@@ -74,7 +74,7 @@ def print_summary(summary: Summary, console: Any = None) -> None:
     t.add_row("bad inputs", str(len(summary.bad)))
     t.add_row("wall time", f"{summary.wall_s:.1f} s")
     if summary.consensus_s:
-        t.add_row("of it, round consensus", f"{summary.consensus_s:.1f} s (one process)")
+        t.add_row("of it, round consensus", f"{summary.consensus_s:.1f} s")
     t.add_row("frames/s", f"{summary.fps:.2f} ({summary.executor}, {summary.workers} workers)")
     if summary.stages_ms:
         st = summary.stages_ms

@@ -1,5 +1,5 @@
-"""What runs on a relabel worker: `prepare_session` and `label_batch`, their work units
-and results. Both are plain functions of picklable dataclasses, so the process pool and
+"""What runs on a relabel worker: `prepare_session`, `label_batch` and `finish_round`
+(a round's consensus, once its views are labeled), their work units and results. Both are plain functions of picklable dataclasses, so the process pool and
 Dask run the same code; a worker keeps the sessions and background models it opened."""
 
 from __future__ import annotations
@@ -52,6 +52,24 @@ class Batch:
     frames: tuple[tuple[str, int], ...]
     skip_bad: bool = False
     index: int = 0
+
+
+@dataclass(frozen=True)
+class RoundJob:
+    """One round of a session whose views are all labeled into `job.run`: its consensus."""
+
+    job: SessionJob
+    pass_name: str
+
+
+@dataclass
+class RoundDone:
+    session: str
+    pass_name: str
+    ran: bool  # False: the round's consensus was current already (a resumed run)
+    seconds: float
+    cpu_s: float
+    worker: WorkerStats
 
 
 @dataclass
@@ -277,6 +295,29 @@ def label_batch(batch: Batch) -> BatchResult:
     ]
     return BatchResult(
         job.session, batch.index, outcomes, seconds, cpu_s, _worker_stats(), stages
+    )  # fmt: skip
+
+
+def finish_round(rj: RoundJob) -> RoundDone:
+    """The round consensus of one round (labeler.round_consensus.finish_round: the views'
+    masks corrected and rewritten, then the round's marker), on a worker, so that the
+    rounds of a run are fused in parallel; a round whose marker is current is left alone."""
+    from labeler import round_consensus as rc
+
+    t0 = time.perf_counter()
+    c0 = time.process_time()
+    limit_threads()
+    _reset_peak()
+    cfg = _job_config(rj.job)
+    session = _open_session(rj.job.session)
+    model = _session_model(session, cfg, rj.job.config_hash)
+    run_dir = session.labels_root() / rj.job.run
+    ran = not rc.marker_is_current(session, rj.pass_name, cfg, run_dir)
+    if ran:
+        rc.finish_round(session, rj.pass_name, model, cfg, run_dir)
+    return RoundDone(
+        rj.job.session, rj.pass_name, ran, time.perf_counter() - t0,
+        time.process_time() - c0, _worker_stats(),
     )  # fmt: skip
 
 

@@ -153,6 +153,28 @@ def test_pool_labels_everything_then_skips_everything(archive):
     assert {p: p.stat().st_mtime_ns for p in archive.rglob("label.json")} == stamps
 
 
+def test_the_workers_round_consensus_equals_label_sessions(archive):
+    """relabel fuses each round on a worker (a task per round, once the batches are back):
+    the same masks, confidence maps and verdicts as `robolabel label`, which fuses each
+    round in its own process as soon as the round's views are labeled."""
+    from labeler.run import label_session
+
+    s = relabel([archive], run="pool", workers=2, batch_size=3)
+    rounds = sum(len(sess.round_passes()) for sess in sessions_of(archive))
+    assert rounds >= 2 and sum(v["rounds"] for v in s.consensus.values()) == rounds
+    for sess in sessions_of(archive):
+        label_session(sess.path, run="plain", overlays=False)
+        for c in sess.object_captures():
+            pool, plain = sess.label_dir("pool", c), sess.label_dir("plain", c)
+            for name in ("mask.png", "confidence.png"):
+                assert (pool / name).read_bytes() == (plain / name).read_bytes(), pool / name
+            a, b = (json.loads((d / "label.json").read_text()) for d in (pool, plain))
+            assert a["consensus"]["ran"] and a["consensus"] == b["consensus"], pool
+            assert (a["accepted"], a["quality"], a["reason"]) == (
+                b["accepted"], b["quality"], b["reason"],
+            )  # fmt: skip
+
+
 def test_pool_worker_sigkill_retries_its_batches(archive):
     rec = Recorder(kill_after=1)
     s = relabel([archive], run="k", workers=2, batch_size=2, progress=rec)
@@ -390,7 +412,7 @@ def test_bench_relabel_cli(tmp_path):
     assert rep["stages_ms"] == rep["runs"]["pool-1"]["stages_ms"]
     assert len(rep["runs"]["pool-2"]["memory"]) == 2
     assert rep["projection"]["seconds"] > 0
-    # the projection counts the round consensus that follows the batches (one process)
+    # the projection counts the round consensus that follows the batches
     for run in rep["runs"].values():
         assert run["consensus_s"] > 0 and run["steady_fps_with_consensus"] < run["label_fps"]
     proj = rep["projection"]
