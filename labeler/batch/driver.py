@@ -144,7 +144,7 @@ def relabel(
                 counts, bad, per_session,
             )  # fmt: skip
             c0 = time.perf_counter()
-            summary.consensus = _finish_rounds(executor, sessions, run, cfg, chash, bad)
+            summary.consensus = _finish_rounds(executor, sessions, run, cfg, chash, bad, progress)
             summary.consensus_s = round(time.perf_counter() - c0, 3)
             summary.wall_s = round(time.perf_counter() - t0, 3)  # the consensus included
             done = summary.labeled + summary.recovered
@@ -167,6 +167,7 @@ def _finish_rounds(
     cfg: LabelerConfig,
     chash: str,
     bad: list[dict[str, Any]],
+    progress: NoProgress,
 ) -> dict[str, Any]:
     """The hook per round: the round consensus of every round, once the batches are back,
     one task per round on the workers (tasks.finish_round; a round whose consensus is
@@ -187,7 +188,7 @@ def _finish_rounds(
         out[str(s.path)] = {"rounds": 0, "seconds": 0.0, "cpu_s": 0.0}
         job = SessionJob(str(s.path), run, cfg.to_dict(), chash)
         tasks += [RoundJob(job, p) for p in sorted({c.pass_name for c in s.object_captures()})]
-    for done in _run_rounds(executor, tasks):
+    for done in _run_rounds(executor, tasks, progress):
         rec = out[done.session]
         rec["rounds"] += int(done.ran)
         rec["seconds"] = round(rec["seconds"] + done.seconds, 3)
@@ -195,21 +196,27 @@ def _finish_rounds(
     return out
 
 
-def _run_rounds(executor: ProcessPool | DaskExecutor, tasks: list[RoundJob]) -> list[Any]:
+def _run_rounds(
+    executor: ProcessPool | DaskExecutor, tasks: list[RoundJob], progress: NoProgress
+) -> list[Any]:
     """tasks.finish_round of every round on the executor, all at once; a round whose worker
     died (or whose task the pool dropped) is resubmitted, up to MAX_ATTEMPTS times, then
     LabelError; any other error is raised."""
+    if not tasks:
+        return []
     done_q: queue.SimpleQueue[Any] = queue.SimpleQueue()
     pending: dict[Any, tuple[RoundJob, int]] = {}
     results = []
     for rj in tasks:
         pending[executor.submit(finish_round, rj, done_q.put)] = (rj, 1)
+    progress.rounds_start(len(tasks))
     try:
         while pending:
             fut = done_q.get()
             rj, attempts = pending.pop(fut)
             try:
                 results.append(executor.result(fut))
+                progress.round_done(len(results))
             except (WorkerLost, CancelledError):
                 if attempts >= MAX_ATTEMPTS:
                     raise LabelError(
@@ -220,6 +227,8 @@ def _run_rounds(executor: ProcessPool | DaskExecutor, tasks: list[RoundJob]) -> 
     except BaseException:
         executor.cancel(list(pending))
         raise
+    finally:
+        progress.rounds_stop()
     return results
 
 

@@ -43,6 +43,10 @@ class NoProgress:
     def batch_done(self, result: BatchResult, counts: Counts) -> None: ...
     def tick(self, counts: Counts) -> None: ...
     def stop(self, counts: Counts) -> None: ...
+    # the round consensus, after the batches: a task per round
+    def rounds_start(self, total: int) -> None: ...
+    def round_done(self, finished: int) -> None: ...
+    def rounds_stop(self) -> None: ...
 
 
 class RichRelabelProgress(NoProgress):
@@ -99,3 +103,30 @@ class RichRelabelProgress(NoProgress):
     def stop(self, counts: Counts) -> None:
         self._update(counts)
         self.progress.stop()
+
+    def rounds_start(self, total: int) -> None:
+        from rich.progress import (
+            BarColumn,
+            MofNCompleteColumn,
+            Progress,
+            TextColumn,
+            TimeRemainingColumn,
+        )
+
+        self.rounds = Progress(
+            TextColumn("[bold]round consensus[/]"),
+            BarColumn(),
+            MofNCompleteColumn(),
+            TextColumn("rounds  ETA"),
+            TimeRemainingColumn(),
+            console=self.progress.console,
+            refresh_per_second=4,
+        )
+        self.rounds.start()
+        self.rounds_task = self.rounds.add_task("rounds", total=total)
+
+    def round_done(self, finished: int) -> None:
+        self.rounds.update(self.rounds_task, completed=finished)
+
+    def rounds_stop(self) -> None:
+        self.rounds.stop()

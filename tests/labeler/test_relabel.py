@@ -278,6 +278,10 @@ def test_cli_relabel(archive):
     r = cli.invoke(app, ["relabel", str(archive), "--run", "cli", "--workers", "1"])
     assert r.exit_code == 0, r.output
     assert "labeled" in r.output and "20" in r.output
+    # the round consensus after the batches has a bar of its own, and its time is shown
+    bar = [line for line in r.output.splitlines() if line.startswith("round consensus")]
+    assert bar and "rounds" in bar[-1], r.output
+    assert "of it, round consensus" in r.output
     assert_run_complete(archive, "cli")
     r = cli.invoke(app, ["relabel", str(archive), "--scheduler", "tcp://x:1", "--local-cluster"])
     assert r.exit_code != 0
