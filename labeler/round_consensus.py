@@ -173,13 +173,13 @@ def finish_round(
             depth = (depths or {}).get(c.key)
             if depth is None:
                 depth = session.read_depth(c)
-            bg = backgrounds.frame(c.view, c.T_world_camera)
+            bg_depth = backgrounds.depth(c.view, c.T_world_camera)
         except SessionError as e:
             raise LabelError(f"consensus of {pass_name}: {e}") from None
         weight = 1.0 if rec.get("accepted") else cfg.rejected_weight
         views.append(
             ConsensusView(
-                mask, depth, None if bg is None else bg.depth, c.T_world_camera,
+                mask, depth, bg_depth, c.T_world_camera,
                 weight, bool(rec.get("accepted")),
             )
         )  # fmt: skip

@@ -77,6 +77,15 @@ class SessionBackgrounds:
                 self._frames.popitem(last=False)
         return frame
 
+    def depth(self, view: int, T_world_camera: np.ndarray | None = None) -> np.ndarray | None:
+        """The background depth of a view (meters, float32), as frame() gives it; a
+        recorded frame not kept decoded has its depth read alone (the round consensus
+        needs no colour, whose decode takes ~2x the depth's)."""
+        if view not in self._frames and self.has_frame(view):
+            return self.session.read_depth(self.session.background(view))
+        frame = self.frame(view, T_world_camera)
+        return None if frame is None else frame.depth
+
     def _render(self, view: int, T_world_camera: np.ndarray) -> RGBDFrame | None:
         model = self.model(view)
         if model is None:

@@ -128,3 +128,18 @@ def test_config_file(tmp_path):
     p.write_text("[collect]\nseed = 1\n")
     with pytest.raises(LabelError, match=r"\[label\]"):
         load_config(p)
+
+
+def test_a_background_depth_read_alone_is_the_frames_depth(sim_session):
+    """SessionBackgrounds.depth (the round consensus's, which decodes no colour when the
+    frame is not kept) gives the decoded frame's depth, kept or not."""
+    from labeler.session_backgrounds import SessionBackgrounds
+
+    s = Session.open(sim_session)
+    few = SessionBackgrounds(s, LabelerConfig(), keep_frames=1)
+    every = SessionBackgrounds(s, LabelerConfig())
+    for view in s.view_ids:
+        want = every.frame(view).depth
+        assert np.array_equal(few.depth(view), want)  # read alone
+        few.frame(view)
+        assert np.array_equal(few.depth(view), want)  # the kept frame's
