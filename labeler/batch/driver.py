@@ -212,7 +212,10 @@ def _run_rounds(
     progress.rounds_start(len(tasks))
     try:
         while pending:
-            fut = done_q.get()
+            try:
+                fut = done_q.get(timeout=0.25)  # a timeout: Ctrl-C is seen at once
+            except queue.Empty:
+                continue
             rj, attempts = pending.pop(fut)
             try:
                 results.append(executor.result(fut))
