@@ -1,6 +1,7 @@
 """What runs on a relabel worker: `prepare_session`, `label_batch` and `finish_round`
-(a round's consensus, once its views are labeled), their work units and results. Both are plain functions of picklable dataclasses, so the process pool and
-Dask run the same code; a worker keeps the sessions and background models it opened."""
+(a round's consensus, once its views are labeled), their work units and results. All
+three are plain functions of picklable dataclasses, so the process pool and Dask run the
+same code; a worker keeps the sessions and background models it opened."""
 
 from __future__ import annotations
 
