@@ -13,9 +13,10 @@ Measured, each as a fresh labels run of the whole archive through `labeler.batch
 - 1 local worker process, 2 local worker processes, a 2-worker `distributed.LocalCluster`;
 - frames/s over the wall time of the whole relabel (start-up, model loading, the run scan
   and the round consensus included) and the steady rate (from the first batch sent to the
-  last batch back); the round consensus runs after the batches, a task per round on the
-  workers (`consensus_s`), so `steady_fps_with_consensus` = frames / (steady time +
-  consensus_s);
+  last batch back); each batch holds whole rounds and runs their consensus (its worker
+  time per frame is `stages_ms.consensus`), and a round no batch could fuse gets it in a
+  phase after the batches (`consensus_s`, 0 on a fresh run), so
+  `steady_fps_with_consensus` = frames / (steady time + consensus_s);
   the ratios 2 workers / 1 worker (target >= 1.8) and LocalCluster / 2-worker pool (target
   within 10%) of both; worker CPU ms per frame (equal for 1 and 2 workers = no
   oversubscription; it moves less than the wall rates with other load on the machine, but
@@ -27,7 +28,8 @@ Measured, each as a fresh labels run of the whole archive through `labeler.batch
   the round consensus (`projection.batches_fps`: the batches alone);
 - `stages_ms`: where a worker's time goes, ms per labeled frame (read: decode the frame's
   PNGs; label: label_frame; write: encode and stage the label files, and the batch's
-  commit; other: the rest of the batch task), wall and CPU (`stages_cpu_ms`), summed by
+  commit; consensus: the round consensus of the batch's rounds, its writes staged; other:
+  the rest of the batch task), wall and CPU (`stages_cpu_ms`), summed by
   the workers in the same run as its frames/s: each run has its own, and the headline is
   the 1-worker run's (no second worker competing for the core or the disk).
 
@@ -167,6 +169,10 @@ def _measure(sessions: list[Path], name: str, kwargs: dict[str, Any], keep: bool
         )
         if s.label_s + s.consensus_s > 0
         else 0.0,
+        # the round consensus's worker time per frame: in the batches, and in the phase
+        "consensus_ms_per_frame": round(
+            s.stages_ms.get("consensus", 0.0) + 1000 * s.consensus_s / max(s.labeled, 1), 2
+        ),
         "cpu_ms_per_frame": s.cpu_ms_per_frame,
         "stages_ms": s.stages_ms,
         "stages_cpu_ms": s.stages_cpu_ms,
@@ -277,16 +283,15 @@ def bench_relabel(
         "holds one background model, later ones up to MODEL_CACHE=2, ~10 MB each); second "
         "half: last batch - the batch at about half of its batches",
     }
-    # the projection: the best steady rate with the round consensus that follows the batches
+    # the projection: the best steady rate with the round consensus (in the batches, and
+    # in a phase after them for rounds no batch fused)
     whole = max(x["steady_fps_with_consensus"] for x in runs.values())
     seconds = PAPER_FRAMES / whole if whole > 0 else float("inf")
     report["projection"] = {
         "frames": PAPER_FRAMES,
         "at_fps": whole,
         "batches_fps": best,  # the batches alone (the best steady rate)
-        "consensus_ms_per_frame": round(
-            min(1000 * x["consensus_s"] / max(x["labeled"], 1) for x in runs.values()), 2
-        ),
+        "consensus_ms_per_frame": min(x["consensus_ms_per_frame"] for x in runs.values()),
         "seconds": round(seconds),
         "hours": round(seconds / 3600, 2),
     }

@@ -60,7 +60,14 @@ def relabel_cmd(
     skip_bad: Annotated[
         bool, typer.Option("--skip-bad", help="Report unreadable frames and label the rest.")
     ] = False,
-    batch_size: Annotated[int, typer.Option("--batch-size", help="Frames per task.")] = 8,
+    batch_size: Annotated[
+        int,
+        typer.Option(
+            "--batch-size",
+            help="Frames per task; where rounds get a consensus, whole rounds per task (as "
+            "many as fit, at least one).",
+        ),
+    ] = 8,
     model: Annotated[Path | None, typer.Option("--model", help=MODEL_HELP)] = None,
     no_consensus: Annotated[bool, typer.Option("--no-consensus", help=NO_CONSENSUS_HELP)] = False,
 ) -> None:

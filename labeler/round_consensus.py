@@ -1,16 +1,20 @@
-"""The round consensus of a labels run: after every view of a round has its per-view label,
-fuse them (labeler.consensus) and rewrite the round's labels.
+"""The round consensus of a labels run: once every view of a round is labeled, fuse the
+views' labels (labeler.consensus) and rewrite them.
 
     why = skip_reason(session, config)                 # None: the consensus runs on its rounds
     record = finish_round(session, pass_name, backgrounds, config, run_dir)
+    record = finish_round(..., held=labels, group=group)   # labels not written yet (relabel)
 
-The order keeps every visible label.json whole and the run resumable: each view's per-view
-label is written as labeled (labeler.run.write_label); finish_round removes the round's
-marker (labels/<run>/<pass>/consensus.json), reads the round's labels, rewrites each view's
-mask.png and label.json (atomically, label.json last, with a "consensus" record: pixels
-before/after, agreement) and writes the marker last. A label of a round whose marker is
-missing is not current (labeler.run.label_is_current), so a run killed mid-consensus
-relabels that round whole.
+Two orders, each keeping every visible label.json whole and the run resumable:
+- `robolabel label`: each view's per-view label is written as labeled (labeler.run.
+  write_label); finish_round removes the round's marker (labels/<run>/<pass>/consensus.json),
+  reads the round's labels, rewrites each view's mask.png and label.json (atomically,
+  label.json last, with a "consensus" record: pixels before/after, agreement) and writes the
+  marker last. A label of a round whose marker is missing is not current (labeler.run.
+  label_is_current), so a run killed mid-consensus relabels that round whole.
+- the batch relabeler: the round's labels are held in memory (`held`), corrected, and staged
+  with the marker in one DurableGroup: the caller's commit makes the round's final labels
+  visible at once, and none is written twice.
 """
 
 from __future__ import annotations
@@ -24,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from datasets.atomic import atomic_write_bytes, atomic_write_json
+from datasets.atomic import DurableGroup, atomic_write_json, json_bytes
 from datasets.errors import SessionError
 from datasets.labels import VALID_DEPTH, valid_depth_record
 from datasets.png import encode_png, read_png
@@ -32,6 +36,7 @@ from datasets.session import Capture, Session
 from labeler.config import LabelerConfig, canonical_json, config_hash
 from labeler.consensus import ConsensusView, round_consensus
 from labeler.errors import LabelError
+from labeler.label_files import LABEL_JSON, LabelFiles
 from labeler.quality import LOW_QUALITY
 from labeler.session_backgrounds import SessionBackgrounds
 
@@ -138,6 +143,33 @@ def consensus_quality(
     return q, accepted, reason, factor
 
 
+def _read_label(
+    session: Session,
+    capture: Capture,
+    run_dir: Path,
+    depths: dict[tuple[str, int], np.ndarray] | None,
+) -> LabelFiles:
+    """A view's written label, for its rewrite: label.json, and the decoded mask and depth
+    when the view has a mask and a pose (the depth from `depths` when the caller has it).
+    LabelError when label.json is missing or a file unreadable."""
+    folder = session.label_dir(run_dir.name, capture)
+    try:
+        label = LabelFiles(folder, json.loads((folder / LABEL_JSON).read_text()))
+    except (FileNotFoundError, json.JSONDecodeError):
+        raise LabelError(
+            f"{folder / LABEL_JSON}: missing or unreadable; label the round before its consensus"
+        ) from None
+    if (folder / "mask.png").is_file() and capture.T_world_camera is not None:
+        try:
+            label.mask = read_png(folder / "mask.png", "mask")
+            label.depth = (depths or {}).get(capture.key)
+            if label.depth is None:
+                label.depth = session.read_depth(capture)
+        except SessionError as e:
+            raise LabelError(f"consensus of {capture.pass_name}: {e}") from None
+    return label
+
+
 def finish_round(
     session: Session,
     pass_name: str,
@@ -145,45 +177,39 @@ def finish_round(
     config: LabelerConfig,
     run_dir: Path,
     depths: dict[tuple[str, int], np.ndarray] | None = None,
+    held: dict[tuple[str, int], LabelFiles] | None = None,
+    group: DurableGroup | None = None,
 ) -> dict[str, Any]:
-    """Run the consensus of one round whose per-view labels are all written, rewrite them,
-    write the marker; returns the marker's record. depths: the views' decoded depth
-    images by capture key, where the caller has them (others are read). LabelError when
-    a view's label is missing (label the round first)."""
+    """Run the consensus of one round, rewrite its views' labels, write the marker; returns
+    the marker's record. A view's label is the caller's in `held` (labeled, not written
+    yet: it is written here, corrected), else read from the run (LabelError when missing:
+    label the round first). depths: decoded depth images by capture key, where the caller
+    has them (others are read). group: every write staged in it, the marker last; the
+    caller's commit makes the round visible at once."""
     marker = marker_path(session, pass_name, run_dir)
-    with contextlib.suppress(FileNotFoundError):
-        marker.unlink()  # from here on the round is not current until the marker is back
+    if group is not None:
+        group.remove(marker)  # from here on the round is not current until the marker is back
+    else:
+        with contextlib.suppress(FileNotFoundError):
+            marker.unlink()
     caps = round_captures(session, pass_name)
     cfg = config.consensus
     views, records, used = [], [], []
     for c in caps:
-        folder = session.label_dir(run_dir.name, c)
-        try:
-            rec = json.loads((folder / "label.json").read_text())
-        except (FileNotFoundError, json.JSONDecodeError):
-            raise LabelError(
-                f"{folder / 'label.json'}: missing or unreadable; label the round before its "
-                "consensus"
-            ) from None
-        if not (folder / "mask.png").is_file() or c.T_world_camera is None:
-            records.append((c, folder, rec, None))
+        label = (held or {}).get(c.key) or _read_label(session, c, run_dir, depths)
+        if label.mask is None or c.T_world_camera is None:
+            records.append((label, None))
             continue  # a view without a mask (bad input, no pose) keeps its label
         try:
-            mask = read_png(folder / "mask.png", "mask") > 0
-            depth = (depths or {}).get(c.key)
-            if depth is None:
-                depth = session.read_depth(c)
             bg_depth = backgrounds.depth(c.view, c.T_world_camera)
         except SessionError as e:
             raise LabelError(f"consensus of {pass_name}: {e}") from None
-        weight = 1.0 if rec.get("accepted") else cfg.rejected_weight
+        accepted = bool(label.doc.get("accepted"))
+        weight = 1.0 if accepted else cfg.rejected_weight
         views.append(
-            ConsensusView(
-                mask, depth, bg_depth, c.T_world_camera,
-                weight, bool(rec.get("accepted")),
-            )
-        )  # fmt: skip
-        records.append((c, folder, rec, len(views) - 1))
+            ConsensusView(label.mask > 0, label.depth, bg_depth, c.T_world_camera, weight, accepted)
+        )
+        records.append((label, len(views) - 1))
         used.append(c.view)
     model = backgrounds.model(caps[0].view) if caps else None
     result = None
@@ -195,7 +221,8 @@ def finish_round(
     else:
         T_world_box = np.linalg.inv(model.T_workcell_world)
         result = round_consensus(views, session.intrinsics, T_world_box, model.keep_box, cfg)
-    for _c, folder, rec, i in records:
+    for label, i in records:
+        rec = label.doc
         if result is None or i is None:
             rec["consensus"] = {"ran": False, "why": why or "the view has no mask or no pose"}
         else:
@@ -212,14 +239,14 @@ def finish_round(
             if st["added"] or st["removed"]:
                 new_u8 = new.astype(np.uint8)
                 mask_png = encode_png(new_u8)
-                atomic_write_bytes(folder / "mask.png", mask_png)
+                label.files["mask.png"] = mask_png
                 rec[VALID_DEPTH] = valid_depth_record(mask_png, new_u8, views[i].depth)
                 for obj in rec.get("objects", []):
                     if obj.get("value") == 1:
                         obj["pixels"] = int(new.sum())
             rec["quality"], rec["accepted"], rec["reason"] = q, acc, why_q
             rec["consensus"] = st
-        atomic_write_json(folder / "label.json", rec)
+        label.write(group)
     record = {
         "pass": pass_name,
         "digest": _round_digest(session, pass_name, config),
@@ -228,5 +255,8 @@ def finish_round(
         "views": used,
         "round": None if result is None else result.round_stats,
     }
-    atomic_write_json(marker, record)
+    if group is not None:
+        group.stage(marker, json_bytes(record), mark=True)
+    else:
+        atomic_write_json(marker, record)
     return record

@@ -33,7 +33,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from datasets.atomic import DurableGroup, atomic_write_bytes, atomic_write_json, json_bytes
+from datasets.atomic import DurableGroup, atomic_write_json
 from datasets.errors import SessionError
 from datasets.labels import VALID_DEPTH, valid_depth_record
 from datasets.png import encode_png, write_png
@@ -41,6 +41,7 @@ from datasets.session import BACKGROUND, Capture, Session
 from labeler.config import LABELER_VERSION, LabelerConfig, config_hash, method_digest
 from labeler.errors import LabelError
 from labeler.label import Label, label_frame
+from labeler.label_files import LabelFiles
 from labeler.round_consensus import finish_round, marker_is_current, skip_reason
 from labeler.session_backgrounds import SessionBackgrounds
 
@@ -185,6 +186,7 @@ class CaptureResult:
     # stage -> [wall s, CPU s]: "read" (decoding the frame, and its background frame when
     # not cached), "label" (label_frame), "write" (encoding and writing or staging the files)
     stages: dict[str, list[float]] = field(default_factory=dict)
+    held: LabelFiles | None = None  # label_capture(hold=True): the label, not written yet
 
 
 def _placed(session: Session, capture: Capture) -> int:
@@ -209,6 +211,46 @@ def _objects(session: Session, capture: Capture, mask: np.ndarray | None) -> lis
     return [{"value": 1, "name": "+".join(names), "names": names, "pixels": pixels}]
 
 
+def build_label(
+    session: Session,
+    capture: Capture,
+    label: Label,
+    run_dir: Path,
+    provenance: dict[str, Any],
+    *,
+    objects: list[dict[str, Any]] | None = None,
+    extra: dict[str, Any] | None = None,
+    depth: np.ndarray | None = None,
+) -> LabelFiles:
+    """The label's files, in memory: mask.png, confidence.png and label.json. objects: the
+    mask's instances when the caller knows them (labeler.clutter), else the round's placed
+    objects; extra: more label.json keys; depth: the frame's depth image, for label.json's
+    count of each object's pixels with a depth return (datasets.labels.valid_depth_record)."""
+    files = {}
+    valid = {}
+    if label.mask is not None:
+        mask_png = encode_png(label.mask)
+        files["mask.png"] = mask_png
+        if depth is not None:
+            valid[VALID_DEPTH] = valid_depth_record(mask_png, label.mask, depth)
+    if label.confidence is not None:
+        files["confidence.png"] = encode_png(label.confidence)
+    doc = {
+        "pass": capture.pass_name,
+        "view": capture.view,
+        "accepted": bool(label.accepted),
+        "quality": float(label.quality),
+        "reason": label.reason,
+        "objects": _objects(session, capture, label.mask) if objects is None else objects,
+        "stats": label.stats,
+        "provenance": provenance,
+        "timing_ms": {k: round(v, 3) for k, v in label.timing_ms.items()},
+        **valid,
+        **(extra or {}),
+    }
+    return LabelFiles(session.label_dir(run_dir.name, capture), doc, files, label.mask, depth)
+
+
 def write_label(
     session: Session,
     capture: Capture,
@@ -221,47 +263,10 @@ def write_label(
     group: DurableGroup | None = None,
     depth: np.ndarray | None = None,
 ) -> None:
-    """mask.png and confidence.png, then label.json (the completion mark), each atomically;
-    with `group`, staged in it instead (visible once the caller commits the group) and an
-    older label.json of the frame removed first, so it can never vouch for the new PNGs.
-    objects: the mask's instances when the caller knows them (labeler.clutter), else the
-    round's placed objects; extra: more label.json keys; depth: the frame's depth image, for
-    label.json's count of each object's pixels with a depth return (datasets.labels.
-    valid_depth_record)."""
-    folder = session.label_dir(run_dir.name, capture)
-    files = []
-    valid = {}
-    if label.mask is not None:
-        mask_png = encode_png(label.mask)
-        files.append((folder / "mask.png", mask_png))
-        if depth is not None:
-            valid[VALID_DEPTH] = valid_depth_record(mask_png, label.mask, depth)
-    if label.confidence is not None:
-        files.append((folder / "confidence.png", encode_png(label.confidence)))
-    doc = json_bytes(
-        {
-            "pass": capture.pass_name,
-            "view": capture.view,
-            "accepted": bool(label.accepted),
-            "quality": float(label.quality),
-            "reason": label.reason,
-            "objects": _objects(session, capture, label.mask) if objects is None else objects,
-            "stats": label.stats,
-            "provenance": provenance,
-            "timing_ms": {k: round(v, 3) for k, v in label.timing_ms.items()},
-            **valid,
-            **(extra or {}),
-        }
-    )
-    if group is None:
-        for path, data in files:
-            atomic_write_bytes(path, data)
-        atomic_write_bytes(folder / "label.json", doc)
-        return
-    group.remove(folder / "label.json")
-    for path, data in files:
-        group.stage(path, data)
-    group.stage(folder / "label.json", doc, mark=True)
+    """build_label, then its files written (or staged in `group`: LabelFiles.write)."""
+    build_label(
+        session, capture, label, run_dir, provenance, objects=objects, extra=extra, depth=depth
+    ).write(group)
 
 
 def consensus_record(session: Session, config: LabelerConfig) -> dict[str, Any]:
@@ -279,6 +284,7 @@ def label_capture(
     run_dir: Path,
     on_label: Callable[[Capture, Any, Label], None] | None = None,
     group: DurableGroup | None = None,
+    hold: bool = False,
 ) -> CaptureResult:
     """Label one object capture into the run unless its label is already current.
 
@@ -287,7 +293,9 @@ def label_capture(
     backgrounds: the session's background frames and models (each background frame is
     decoded once per session, not once per round, and each model built once).
     on_label(capture, frame, label): called after a label is written (overlays).
-    group: stage the label's files in it (see write_label); the caller commits it."""
+    group: stage the label's files in it (see write_label); the caller commits it.
+    hold: write nothing; the label's files are result.held, for the caller to correct (the
+    round consensus) and write."""
     t0 = time.perf_counter()
     result = CaptureResult(capture.pass_name, capture.view)
     if label_is_current(session, capture, backgrounds, config, run_dir):
@@ -329,10 +337,14 @@ def label_capture(
         "inputs": input_hashes(session, capture, backgrounds),
     }
     clock.append((time.perf_counter(), time.process_time()))
-    write_label(
+    files = build_label(
         session, capture, label, run_dir, provenance,
-        extra={"consensus": consensus_record(session, config)}, group=group, depth=frame.depth,
+        extra={"consensus": consensus_record(session, config)}, depth=frame.depth,
     )  # fmt: skip
+    if hold:
+        result.held = files
+    else:
+        files.write(group)
     clock.append((time.perf_counter(), time.process_time()))
     for name, a, b in zip(("read", "label", "write"), clock, clock[1:], strict=False):
         result.stages[name] = [b[0] - a[0], b[1] - a[1]]

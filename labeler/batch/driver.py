@@ -1,5 +1,6 @@
 """`relabel`: open the sessions, lock their runs, submit prepare and batch tasks to an
-executor, then a consensus task per round, resubmit what a dead worker lost, count the
+executor (whole rounds per batch where rounds get a consensus: the batch fuses them), then a
+consensus task per round no batch fused, resubmit what a dead worker lost, count the
 outcomes into a Summary."""
 
 from __future__ import annotations
@@ -144,8 +145,10 @@ def relabel(
                 counts, bad, per_session,
             )  # fmt: skip
             c0 = time.perf_counter()
-            summary.consensus = _finish_rounds(executor, sessions, run, cfg, chash, bad, progress)
-            summary.consensus_s = round(time.perf_counter() - c0, 3)
+            if _finish_rounds(
+                executor, sessions, run, cfg, chash, bad, progress, summary.consensus
+            ):
+                summary.consensus_s = round(time.perf_counter() - c0, 3)
             summary.wall_s = round(time.perf_counter() - t0, 3)  # the consensus included
             done = summary.labeled + summary.recovered
             summary.fps = round(done / summary.wall_s, 3) if summary.wall_s > 0 else 0.0
@@ -168,32 +171,33 @@ def _finish_rounds(
     chash: str,
     bad: list[dict[str, Any]],
     progress: NoProgress,
-) -> dict[str, Any]:
-    """The hook per round: the round consensus of every round, once the batches are back,
-    one task per round on the workers (tasks.finish_round; a round whose consensus is
-    current is left alone). A session with bad inputs in the run keeps its per-view labels
-    (its rounds are not whole), and so does one the consensus skips (no poses). Per
-    session: {"rounds": fused, "seconds": s, "cpu_s": s} (the workers' time) or
-    {"skipped": why}."""
-    from labeler.round_consensus import skip_reason
-
+    out: dict[str, Any],
+) -> int:
+    """The consensus phase, after the batches: the rounds no batch fused (out[session]
+    ["unfused"], listed by the batches and the prepare tasks), one task per round on the
+    workers (tasks.finish_round). A session with bad inputs in the run keeps the per-view
+    labels of those rounds (they are not whole). out: per session, {"rounds": fused,
+    "seconds": s, "cpu_s": s} (the workers' time, in the batches and here) or {"skipped":
+    why}; "unfused" is replaced by "why_unfused" where rounds stay per-view. Returns the
+    number of rounds it had to fuse."""
     bad_sessions = {b["session"] for b in bad}
-    out: dict[str, Any] = {}
     tasks = []
     for s in sessions:
-        why = "bad inputs in the session" if str(s.path) in bad_sessions else skip_reason(s, cfg)
-        if why is not None:
-            out[str(s.path)] = {"skipped": why}
+        rec = out.get(str(s.path))
+        if rec is None or "skipped" in rec:
             continue
-        out[str(s.path)] = {"rounds": 0, "seconds": 0.0, "cpu_s": 0.0}
+        unfused = sorted(rec.pop("unfused", ()))
+        if unfused and str(s.path) in bad_sessions:
+            rec["why_unfused"] = {p: "bad inputs in the session" for p in unfused}
+            continue
         job = SessionJob(str(s.path), run, cfg.to_dict(), chash)
-        tasks += [RoundJob(job, p) for p in sorted({c.pass_name for c in s.object_captures()})]
+        tasks += [RoundJob(job, p) for p in unfused]
     for done in _run_rounds(executor, tasks, progress):
         rec = out[done.session]
         rec["rounds"] += int(done.ran)
         rec["seconds"] = round(rec["seconds"] + done.seconds, 3)
         rec["cpu_s"] = round(rec["cpu_s"] + done.cpu_s, 3)
-    return out
+    return len(tasks)
 
 
 def _run_rounds(
@@ -249,7 +253,16 @@ def _drive(
     bad: list[dict[str, Any]],
     per_session: dict[str, dict[str, int]],
 ) -> Summary:
+    from labeler.round_consensus import skip_reason
+
     cfg_dict = cfg.to_dict()
+    consensus: dict[str, Any] = {}  # per session: the rounds the batches fused, see Summary
+    for s in sessions:
+        why = skip_reason(s, cfg)
+        consensus[str(s.path)] = (
+            {"skipped": why} if why
+            else {"rounds": 0, "seconds": 0.0, "cpu_s": 0.0, "unfused": set()}
+        )  # fmt: skip
     reasons: Counter[str] = Counter()
     accepted = 0
     retried = 0
@@ -320,6 +333,7 @@ def _drive(
                     ps = per_session[task.session]
                     ps["bad"] = ps["frames"]
                     counts.bad += ps["frames"]
+                    consensus[task.session] = {"skipped": "bad input: the session not prepared"}
                     bad.append({"session": task.session, "file": named_file(str(e)),
                                 "error": str(e), "frames": ps["frames"]})  # fmt: skip
                     progress.tick(counts)
@@ -334,11 +348,17 @@ def _drive(
                 counts.skipped += value.current
                 ps["skipped"] += value.current
                 job = task.arg
-                # frames of one viewpoint together: a batch decodes each background once
-                todo = sorted(value.todo, key=lambda k: (k[1], k[0]))
-                for i in range(0, len(todo), batch_size):
-                    frames = tuple(tuple(k) for k in todo[i : i + batch_size])
-                    b = Batch(job, frames, skip_bad, i // batch_size)  # type: ignore[arg-type]
+                rec = consensus[task.session]
+                if "skipped" in rec:
+                    # frames of one viewpoint together: a batch decodes each background once
+                    todo = sorted(value.todo, key=lambda k: (k[1], k[0]))
+                    chunks = [todo[i : i + batch_size] for i in range(0, len(todo), batch_size)]
+                else:  # whole rounds: each gets its consensus in its batch
+                    rec["unfused"].update(value.unfused)
+                    chunks = round_batches(value.todo, batch_size)
+                for i, chunk in enumerate(chunks):
+                    frames = tuple((p, v) for p, v in chunk)
+                    b = Batch(job, frames, skip_bad, i, rounds="skipped" not in rec)
                     submit(_Task(label_batch, b, task.session, len(frames)))
                     if counts.first_batch_sent is None:
                         counts.first_batch_sent = time.perf_counter()
@@ -351,6 +371,13 @@ def _drive(
                 acc[0] += wall
                 acc[1] += cpu
             stage_frames += sum(o.status == "labeled" for o in value.outcomes)
+            rec = consensus[task.session]
+            if "skipped" not in rec:
+                wall, cpu = value.stages.get("consensus", (0.0, 0.0))
+                rec["rounds"] += len(value.fused)
+                rec["seconds"] = round(rec["seconds"] + wall, 3)
+                rec["cpu_s"] = round(rec["cpu_s"] + cpu, 3)
+                rec["unfused"].update(value.unfused)
             for o in value.outcomes:
                 if o.status == "bad":
                     counts.bad += 1
@@ -406,4 +433,20 @@ def _drive(
         stages_cpu_ms={k: round(1000 * v[1] / max(stage_frames, 1), 2) for k, v in stage_s.items()},
         worker_memory=memory,
         per_session=per_session,
+        consensus=consensus,
     )
+
+
+def round_batches(todo: list[tuple[str, int]], batch_size: int) -> list[list[tuple[str, int]]]:
+    """The frames to do in whole rounds, as many rounds as fit in batch_size frames (at
+    least one), each round's views in order."""
+    rounds: dict[str, list[tuple[str, int]]] = {}
+    for key in sorted(todo):
+        rounds.setdefault(key[0], []).append(key)
+    out: list[list[tuple[str, int]]] = []
+    for frames in rounds.values():
+        if out and len(out[-1]) + len(frames) <= batch_size:
+            out[-1] += frames
+        else:
+            out.append(list(frames))
+    return out

@@ -41,8 +41,9 @@ class Summary:
     stages_cpu_ms: dict[str, float]
     worker_memory: dict[str, dict[str, Any]]
     per_session: dict[str, dict[str, int]]
-    consensus: dict[str, Any] = field(default_factory=dict)  # per session: finish_rounds
-    # the round consensus after the batches (a task per round on the workers): wall s
+    # per session: the rounds fused (in the batches and after them), their workers' time
+    consensus: dict[str, Any] = field(default_factory=dict)
+    # the consensus phase after the batches (a task per round no batch fused): wall s
     consensus_s: float = 0.0
 
     def to_json(self) -> dict[str, Any]:
@@ -72,9 +73,12 @@ def print_summary(summary: Summary, console: Any = None) -> None:
         t.add_row("recovered", f"{summary.recovered} (labeled by a worker that died)")
     t.add_row("skipped (already current)", str(summary.skipped))
     t.add_row("bad inputs", str(len(summary.bad)))
+    fused = sum(c.get("rounds", 0) for c in summary.consensus.values())
+    if fused:
+        t.add_row("rounds fused (round consensus)", str(fused))
     t.add_row("wall time", f"{summary.wall_s:.1f} s")
     if summary.consensus_s:
-        t.add_row("of it, round consensus", f"{summary.consensus_s:.1f} s")
+        t.add_row("of it, rounds fused after the batches", f"{summary.consensus_s:.1f} s")
     t.add_row("frames/s", f"{summary.fps:.2f} ({summary.executor}, {summary.workers} workers)")
     if summary.stages_ms:
         st = summary.stages_ms

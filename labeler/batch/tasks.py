@@ -47,12 +47,15 @@ class SessionJob:
 
 @dataclass(frozen=True)
 class Batch:
-    """A few frames (pass, view) of one session, to be labeled into `job.run`."""
+    """A few frames (pass, view) of one session, to be labeled into `job.run`. rounds: the
+    frames are whole rounds (what is to do of them), each round's together: a round gets
+    its consensus in the batch, once its views are labeled."""
 
     job: SessionJob
     frames: tuple[tuple[str, int], ...]
     skip_bad: bool = False
     index: int = 0
+    rounds: bool = False
 
 
 @dataclass(frozen=True)
@@ -110,6 +113,9 @@ class Prepared:
     model_sha256: str
     seconds: float
     worker: WorkerStats
+    # rounds with no frame to do whose consensus is not current (their per-view labels are
+    # written, the consensus is not: a run cut off between the two)
+    unfused: list[str] = field(default_factory=list)
 
 
 @dataclass
@@ -121,8 +127,11 @@ class BatchResult:
     cpu_s: float  # CPU time of the worker process during the batch
     worker: WorkerStats
     # stage -> [wall s, CPU s] summed over the batch's labeled frames: read, label, write
-    # (the commit that makes the batch durable included), other (the rest of the task)
+    # (the commit that makes the batch durable included), consensus (a rounds batch's
+    # round consensus), other (the rest of the task)
     stages: dict[str, list[float]] = field(default_factory=dict)
+    fused: list[str] = field(default_factory=list)  # rounds whose consensus ran here
+    unfused: list[str] = field(default_factory=list)  # rounds left to the consensus phase
 
 
 _SESSIONS: OrderedDict[tuple[str, int, int], Session] = OrderedDict()
@@ -211,7 +220,9 @@ def _session_model(session: Session, cfg: LabelerConfig, cfg_hash: str) -> Any:
     key = (str(session.path), cfg_hash)
     model = _MODELS.get(key)
     if model is None:
-        model = SessionBackgrounds(session, cfg, keep_frames=4)
+        # every background frame kept decoded (~1.5 MB each at 640x480): a rounds batch
+        # visits every view of the grid
+        model = SessionBackgrounds(session, cfg)
         if not model.per_view:
             model.describe()  # build or load the session-wide model now (BadInput if it fails)
         _MODELS[key] = model
@@ -224,6 +235,7 @@ def _session_model(session: Session, cfg: LabelerConfig, cfg_hash: str) -> Any:
 def prepare_session(job: SessionJob) -> Prepared:
     """Load (or build and cache) the session's background model, start the run, and list
     the object frames whose label in the run is not current."""
+    from labeler import round_consensus as rc
     from labeler import run as runmod
 
     t0 = time.perf_counter()
@@ -243,9 +255,16 @@ def prepare_session(job: SessionJob) -> Prepared:
             current += 1
         else:
             todo.append(capture.key)
+    unfused = []
+    if rc.skip_reason(session, cfg) is None:
+        busy = {p for p, _ in todo}
+        unfused = [
+            p for p in session.round_passes()
+            if p not in busy and not rc.marker_is_current(session, p, cfg, run_dir)
+        ]  # fmt: skip
     return Prepared(
         job.session, todo, current, model.describe().get("sha256", "per-view"),
-        time.perf_counter() - t0, _worker_stats(),
+        time.perf_counter() - t0, _worker_stats(), unfused,
     )  # fmt: skip
 
 
@@ -255,7 +274,10 @@ def label_batch(batch: Batch) -> BatchResult:
     is reported "bad" and the batch goes on; without it, the error ends the batch. The
     batch's labels are staged in one DurableGroup and committed together at the end (three
     filesystem syncs per batch instead of six fsyncs per label); a worker killed before the
-    commit leaves temp files only, and its frames are labeled again."""
+    commit leaves temp files only, and its frames are labeled again. A rounds batch holds
+    each round's labels in memory until the round is labeled, then runs its consensus
+    with them (_fuse_round): the round's final labels and its marker are committed at once,
+    written once, and no label or depth image is read back."""
     from datasets.atomic import DurableGroup
     from labeler import run as runmod
 
@@ -269,16 +291,31 @@ def label_batch(batch: Batch) -> BatchResult:
     model = _session_model(session, cfg, job.config_hash)
     run_dir = session.labels_root() / job.run
     outcomes: list[FrameOutcome] = []
+    fused: dict[bool | None, list[str]] = {True: [], False: [], None: []}
     stages: dict[str, list[float]] = {k: [0.0, 0.0] for k in ("read", "label", "write")}
     group = DurableGroup(run_dir)
+    this_round: list[tuple[Any, FrameOutcome]] = []
     try:
-        for pass_name, view in batch.frames:
+        for i, (pass_name, view) in enumerate(batch.frames):
             capture = session.get(pass_name, view)
-            result = runmod.label_capture(session, capture, model, cfg, run_dir, group=group)
+            result = runmod.label_capture(
+                session, capture, model, cfg, run_dir, group=group, hold=batch.rounds
+            )
             for k, (wall, cpu) in result.stages.items():
                 stages[k][0] += wall
                 stages[k][1] += cpu
             outcomes.append(_outcome(result, batch.skip_bad))
+            this_round.append((result, outcomes[-1]))
+            following = batch.frames[i + 1][0] if i + 1 < len(batch.frames) else None
+            if batch.rounds and following != pass_name:
+                w0, c1 = time.perf_counter(), time.process_time()
+                ran = _fuse_round(session, pass_name, this_round, model, cfg, run_dir, group)
+                fused[ran].append(pass_name)
+                acc = stages.setdefault("consensus", [0.0, 0.0])
+                acc[0] += time.perf_counter() - w0
+                acc[1] += time.process_time() - c1
+            if following != pass_name:
+                this_round = []
         w0, c1 = time.perf_counter(), time.process_time()
         group.commit()
     except BadInput:
@@ -295,8 +332,44 @@ def label_batch(batch: Batch) -> BatchResult:
         cpu_s - sum(v[1] for v in stages.values()),
     ]
     return BatchResult(
-        job.session, batch.index, outcomes, seconds, cpu_s, _worker_stats(), stages
+        job.session, batch.index, outcomes, seconds, cpu_s, _worker_stats(), stages,
+        fused[True], fused[False],
     )  # fmt: skip
+
+
+def _fuse_round(
+    session: Session,
+    pass_name: str,
+    labeled: list[tuple[Any, FrameOutcome]],
+    model: Any,
+    cfg: LabelerConfig,
+    run_dir: Path,
+    group: Any,
+) -> bool | None:
+    """The consensus of a round whose frames to do this batch has labeled and holds
+    (labeled: their CaptureResults and outcomes), staged in `group` with the round's
+    marker; each outcome's verdict becomes the one after the consensus. A round with an
+    unreadable frame, or whose other views' labels cannot be read, gets its per-view labels
+    (consensus pending) and False: the driver's consensus phase, or the next run, finishes
+    it. A round whose marker is current and that has nothing new is left alone (None)."""
+    from labeler import round_consensus as rc
+
+    held = {(r.pass_name, r.view): r.held for r, _ in labeled if r.held is not None}
+    if not held and rc.marker_is_current(session, pass_name, cfg, run_dir):
+        return None
+    if all(o.status != "bad" for _, o in labeled):
+        try:
+            rc.finish_round(session, pass_name, model, cfg, run_dir, held=held, group=group)
+        except LabelError:
+            pass  # nothing staged yet: the views are written as labeled, below
+        else:
+            for r, o in labeled:
+                if r.held is not None:
+                    o.accepted, o.reason = bool(r.held.doc["accepted"]), r.held.doc["reason"]
+            return True
+    for files in held.values():
+        files.write(group)
+    return False
 
 
 def finish_round(rj: RoundJob) -> RoundDone:

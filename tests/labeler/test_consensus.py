@@ -133,22 +133,22 @@ def test_label_records_the_consensus_and_resumes_a_round_cut_off_mid_way(sim_ses
         assert (s.labels_root() / "full" / p / MARKER).is_file()
 
     # a second run whose consensus dies after rewriting two labels of the first round
-    import labeler.round_consensus as rc
+    import labeler.label_files as lf
 
-    real = rc.atomic_write_json
+    real = lf.atomic_write_bytes
     calls = {"n": 0}
 
-    def dying(path, obj):
-        if path.name == "label.json":
+    def dying(path, data):
+        if path.name == "label.json" and b'"pending": true' not in data:  # the consensus's
             calls["n"] += 1
             if calls["n"] == 3:
                 raise KeyboardInterrupt  # the process is gone from here on
-        real(path, obj)
+        real(path, data)
 
-    monkeypatch.setattr(rc, "atomic_write_json", dying)
+    monkeypatch.setattr(lf, "atomic_write_bytes", dying)
     with pytest.raises(KeyboardInterrupt):
         label_session(sim_session, run="cut", config=cfg, overlays=False)
-    monkeypatch.setattr(rc, "atomic_write_json", real)
+    monkeypatch.setattr(lf, "atomic_write_bytes", real)
     first = s.round_passes()[0]
     assert not (s.labels_root() / "cut" / first / MARKER).exists()
     written = {

@@ -129,10 +129,10 @@ def test_pool_labels_everything_then_skips_everything(archive):
     assert (s.labeled, s.skipped, s.recovered, len(s.bad)) == (20, 0, 0, 0)
     assert s.accepted + s.rejected == 20
     assert s.accepted >= 14, s.rejected_reasons  # simulated frames: most are labelable
-    # the wall time and frames/s are the whole relabel's: the round consensus after the
-    # batches included
-    assert 0 < s.consensus_s < s.wall_s and s.fps == pytest.approx(20 / s.wall_s, rel=1e-3)
-    assert s.label_s + s.consensus_s < s.wall_s
+    # each batch holds whole rounds and fuses them: every round's consensus ran in the
+    # batches (a stage of their time), none was left for a phase after them
+    assert sum(v["rounds"] for v in s.consensus.values()) == 4 and s.consensus_s == 0
+    assert s.stages_ms["consensus"] > 0 and s.fps == pytest.approx(20 / s.wall_s, rel=1e-3)
     assert_run_complete(archive, "r1")
     # workers ran with one compute thread
     assert s.worker_memory and all(
@@ -154,9 +154,9 @@ def test_pool_labels_everything_then_skips_everything(archive):
 
 
 def test_the_workers_round_consensus_equals_label_sessions(archive):
-    """relabel fuses each round on a worker (a task per round, once the batches are back):
-    the same masks, confidence maps and verdicts as `robolabel label`, which fuses each
-    round in its own process as soon as the round's views are labeled."""
+    """relabel fuses each round in its batch, on labels held in memory: the same masks,
+    confidence maps and verdicts as `robolabel label`, which writes each view's label,
+    then reads the round's back for the consensus and rewrites them."""
     from labeler.run import label_session
 
     s = relabel([archive], run="pool", workers=2, batch_size=3)
@@ -207,6 +207,14 @@ def test_corrupt_frame_is_reported_and_the_rest_labeled(archive):
         for c in sess.object_captures():
             if (sess.path, c.key) != (s0.path, victim.key):
                 assert label_json(sess, "c", c.key).is_file()
+                # the victim's round is not whole: its views keep their per-view labels;
+                # every other round was fused in its batch
+                rec = json.loads(label_json(sess, "c", c.key).read_text())["consensus"]
+                whole = (sess.path, c.pass_name) != (s0.path, victim.pass_name)
+                assert rec["ran"] is whole and rec.get("pending") is (not whole or None)
+    assert s.consensus[str(s0.path)]["why_unfused"] == {
+        victim.pass_name: "bad inputs in the session"
+    }
     assert tmp_files(archive) == []
 
 
@@ -278,15 +286,42 @@ def test_cli_relabel(archive):
     r = cli.invoke(app, ["relabel", str(archive), "--run", "cli", "--workers", "1"])
     assert r.exit_code == 0, r.output
     assert "labeled" in r.output and "20" in r.output
-    # the round consensus after the batches has a bar of its own, and its time is shown
-    bar = [line for line in r.output.splitlines() if line.startswith("round consensus")]
-    assert bar and "rounds" in bar[-1], r.output
-    assert "of it, round consensus" in r.output
+    # the rounds were fused in the batches: a stage of the time table
+    assert "rounds fused (round consensus)" in r.output and "consensus " in r.output, r.output
     assert_run_complete(archive, "cli")
     r = cli.invoke(app, ["relabel", str(archive), "--scheduler", "tcp://x:1", "--local-cluster"])
     assert r.exit_code != 0
     r = cli.invoke(app, ["relabel", str(archive / "nope")])
     assert r.exit_code == 1 and "nope" in r.output
+
+
+def test_rounds_left_per_view_get_their_consensus_after_the_batches(archive, monkeypatch):
+    """A run whose labels are per-view only, their consensus pending (`robolabel label` cut
+    off between the two steps, here: its consensus step left out): relabel labels nothing,
+    fuses each round in a task of its own after the batches (with its progress bar), and
+    gives the labels of a whole `robolabel label`."""
+    from labeler import run as runmod
+
+    with monkeypatch.context() as m:
+        m.setattr(runmod, "finish_rounds", lambda *a, **k: {"rounds": 0})
+        for sess in sessions_of(archive):
+            runmod.label_session(sess.path, run="cut", overlays=False)
+    assert not list(archive.rglob("cut/*/consensus.json"))
+    r = cli.invoke(app, ["relabel", str(archive), "--run", "cut", "--workers", "2"])
+    assert r.exit_code == 0, r.output
+    bar = [line for line in r.output.splitlines() if line.startswith("round consensus")]
+    assert bar and "4/4" in bar[-1], r.output
+    assert "of it, rounds fused after the batches" in r.output
+    summary = json.loads((archive / "s0" / "labels" / "cut" / SUMMARY_JSON).read_text())
+    assert (summary["labeled"], summary["skipped"]) == (0, 20)
+    assert sum(v["rounds"] for v in summary["consensus"].values()) == 4
+    for sess in sessions_of(archive):
+        runmod.label_session(sess.path, run="whole", overlays=False)
+        for c in sess.object_captures():
+            cut, whole = sess.label_dir("cut", c), sess.label_dir("whole", c)
+            assert (cut / "mask.png").read_bytes() == (whole / "mask.png").read_bytes()
+            a, b = (_strip(json.loads((d / "label.json").read_text())) for d in (cut, whole))
+            assert a == b, cut
 
 
 # ---- a whole run killed and restarted (a real subprocess) --------------------------------
@@ -302,8 +337,8 @@ def test_killed_run_restarted_labels_only_what_is_missing(archive):
     p = subprocess.Popen(cmd, cwd=ROOT, env=env, start_new_session=True,
                          stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)  # fmt: skip
     deadline = time.time() + 120
-    try:
-        while time.time() < deadline and len(list(archive.rglob("kr/**/label.json"))) < 2:
+    try:  # until a round is whole: its labels and its consensus marker, committed at once
+        while time.time() < deadline and not list(archive.rglob("kr/*/consensus.json")):
             assert p.poll() is None, p.stderr.read().decode()[-2000:]
             time.sleep(0.01)
     finally:
@@ -315,16 +350,21 @@ def test_killed_run_restarted_labels_only_what_is_missing(archive):
             time.sleep(0.05)
         except ProcessLookupError:
             break
-    # whatever was written is whole; its per-view labeling time identifies the labeling
-    done = {q: json.loads(q.read_text())["timing_ms"] for q in archive.rglob("kr/**/label.json")}
-    assert 2 <= len(done) < total, (len(done), total)
+    # whatever was written is whole. A round is current when its marker is there (a kill
+    # between the renames of a round's commit leaves labels without it: labeled again);
+    # the per-view labeling time of a label identifies its labeling
+    done = {
+        q: json.loads(q.read_text())["timing_ms"]
+        for q in archive.rglob("kr/**/label.json")
+        if (q.parent.parent / "consensus.json").is_file()
+    }
+    assert 5 <= len(done) < total, (len(done), total)
     r = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]
     assert_run_complete(archive, "kr")
     summary = json.loads((archive / "s0" / "labels" / "kr" / SUMMARY_JSON).read_text())
     assert (summary["skipped"], summary["labeled"]) == (len(done), total - len(done)), summary
-    # the frames labeled before the kill were not labeled again (the round consensus then
-    # rewrote their label.json, keeping the per-view record)
+    # the frames labeled before the kill were not labeled again
     assert {q: json.loads(q.read_text())["timing_ms"] for q in done} == done
     assert all(json.loads(q.read_text())["consensus"]["ran"] for q in done)
 
@@ -410,18 +450,22 @@ def test_bench_relabel_cli(tmp_path):
     for run in rep["runs"].values():
         assert run["labeled"] == 75 and run["fps"] > 0 and run["memory"]
         # the stages of a run add up to its workers' time: CPU per frame within rounding
-        assert set(run["stages_ms"]) == {"read", "label", "write", "other"}
+        assert set(run["stages_ms"]) == {"read", "label", "write", "consensus", "other"}
         assert sum(run["stages_cpu_ms"].values()) == pytest.approx(run["cpu_ms_per_frame"], abs=0.5)
-        assert min(run["stages_ms"][k] for k in ("read", "label", "write")) > 0
+        assert min(run["stages_ms"][k] for k in ("read", "label", "write", "consensus")) > 0
     assert rep["stages_ms"] == rep["runs"]["pool-1"]["stages_ms"]
     assert len(rep["runs"]["pool-2"]["memory"]) == 2
     assert rep["projection"]["seconds"] > 0
-    # the projection counts the round consensus that follows the batches
+    # the round consensus runs in the batches (a fresh run leaves no round for a phase
+    # after them): the projection's rate is the batches' steady rate
     for run in rep["runs"].values():
-        assert run["consensus_s"] > 0 and run["steady_fps_with_consensus"] < run["label_fps"]
+        assert run["consensus_s"] == 0
+        assert run["steady_fps_with_consensus"] == pytest.approx(run["label_fps"], abs=0.02)
+        assert run["consensus_ms_per_frame"] == run["stages_ms"]["consensus"]
     proj = rep["projection"]
     assert proj["at_fps"] == max(r["steady_fps_with_consensus"] for r in rep["runs"].values())
-    assert proj["at_fps"] < proj["batches_fps"] and proj["consensus_ms_per_frame"] > 0
+    assert proj["at_fps"] == pytest.approx(proj["batches_fps"], abs=0.02)
+    assert proj["consensus_ms_per_frame"] > 0
     # the bench's runs are gone, the archive stays for the next bench
     assert not list(tmp_path.rglob("labels/bench-*/*"))
 
