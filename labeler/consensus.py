@@ -163,35 +163,61 @@ def _votes(
     T_box_world: np.ndarray,
     voxel: float,
     cfg: ConsensusConfig,
+    share: float | None = None,
+    drop: bool = True,
 ) -> tuple[np.ndarray, np.ndarray]:
     """(object votes, free votes), each (N,) float32 weighted, of (N, 3) box-frame voxel
-    centers (see the module docstring, step 2)."""
+    centers (see the module docstring, step 2). share: the free share the caller's
+    occupancy test allows (default cfg.free_share). A voxel that cannot be occupied any
+    more, even if every view still to come voted object, is dropped from the views after
+    (most of a region is air that the first views call free; dropped once a fifth of the
+    voxels can be): its object votes are returned as -1. The votes of the other voxels are
+    the sums over all views, added in the same order as without the drop. On the hull
+    round of `bench speed`: 16.0 -> 11.9 ms for the coarse grid's 32,400 voxels. drop
+    False: every voxel through every view (the check of the drop)."""
+    share = cfg.free_share if share is None else share
     pos = np.zeros(len(points), np.float32)
     free = np.zeros(len(points), np.float32)
     T_world_box = invert(T_box_world)
-    for v, m in zip(views, masks, strict=True):
-        idx, _, z = _project(points, v.T_camera_world @ T_world_box, K)
+    # the most object votes the views after view k can still add
+    most = max(1.0, cfg.see_through_weight)
+    ahead = np.cumsum([most * v.weight for v in views][::-1])[::-1].tolist()[1:] + [0.0]
+    alive: np.ndarray | None = None  # indices of the voxels still undecided (None: all)
+    pts = points
+    for k, (v, m) in enumerate(zip(views, masks, strict=True)):
+        idx, _, z = _project(pts, v.T_camera_world @ T_world_box, K)
         seen = _seen(idx)
-        if seen is None:
-            continue
-        j = idx[seen]
-        zs = z[seen]
-        mk = np.take(m, j)
-        d = np.take(v.depth, j)
-        tol = _tolerance(zs, voxel, cfg)
-        has = d > 0
-        before = has & (zs < d - tol)  # in front of the measured surface
-        on = has & ~before & (zs < d + tol)  # on it (behind it: hidden, no vote)
-        if v.background_depth is not None:
-            b = np.take(v.background_depth, j)
-            moved = has & ((b <= 0) | (d < b - (tol - 0.87 * voxel)))
-        else:
-            moved = has
-        f = (~mk & (~has | before | on)) | (mk & moved & before)
-        p = (mk & (on | ~has)).astype(np.float32)
-        p += cfg.see_through_weight * (mk & ~moved & before)
-        free[seen] += v.weight * f
-        pos[seen] += v.weight * p
+        if seen is not None:
+            j = idx[seen]
+            zs = z[seen]
+            mk = np.take(m, j)
+            d = np.take(v.depth, j)
+            tol = _tolerance(zs, voxel, cfg)
+            has = d > 0
+            before = has & (zs < d - tol)  # in front of the measured surface
+            on = has & ~before & (zs < d + tol)  # on it (behind it: hidden, no vote)
+            if v.background_depth is not None:
+                b = np.take(v.background_depth, j)
+                moved = has & ((b <= 0) | (d < b - (tol - 0.87 * voxel)))
+            else:
+                moved = has
+            f = (~mk & (~has | before | on)) | (mk & moved & before)
+            p = (mk & (on | ~has)).astype(np.float32)
+            p += cfg.see_through_weight * (mk & ~moved & before)
+            at = seen if alive is None else alive[seen]
+            free[at] += v.weight * f
+            pos[at] += v.weight * p
+        if drop and k + 1 < len(views):
+            pa, fa = (pos, free) if alive is None else (pos[alive], free[alive])
+            reach = pa + np.float32(ahead[k])
+            dead = (reach < cfg.min_support - 1e-3) | (fa * (1.0 - share) > share * reach + 1e-3)
+            if np.count_nonzero(dead) > 0.2 * len(dead):
+                alive = np.flatnonzero(~dead) if alive is None else alive[~dead]
+                pts = points[alive]
+    if alive is not None:
+        dropped = np.ones(len(points), bool)
+        dropped[alive] = False
+        pos[dropped] = -1.0
     return pos, free
 
 
@@ -254,8 +280,9 @@ def _region(
     r = max(int(np.ceil(0.6 * cv * K.fx / max(z_typ, 0.1))), 1)
     kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
     masks = [_dilated(v.mask, kernel, r) for v in views]
-    pos, free = _votes(pts, views, masks, K, T_box_world, cv, cfg)
-    occ = (pos >= cfg.min_support) & (free <= max(cfg.free_share, 0.5) * (pos + free))
+    share = max(cfg.free_share, 0.5)
+    pos, free = _votes(pts, views, masks, K, T_box_world, cv, cfg, share)
+    occ = (pos >= cfg.min_support) & (free <= share * (pos + free))
     if not occ.any():
         return None
     p = pts[occ]

@@ -338,6 +338,30 @@ def test_a_transparent_objects_blotched_views_are_closed_where_the_hull_agrees(
         assert (m & ~v.mask & ~t).sum() <= 0.01 * t.sum()  # what it adds is the bottle
 
 
+def test_the_carving_drops_only_voxels_that_cannot_be_occupied(water_bottle_round):
+    """_votes drops a voxel from the later views once no view could make it occupied: the
+    occupancy is that of every voxel through every view, and every voxel kept has the same
+    votes, bit for bit."""
+    from labeler.consensus import _grid, _votes
+
+    s, model, views, _truth = water_bottle_round
+    cfg = LabelerConfig().consensus
+    T_box_world = model.T_workcell_world
+    lo, hi = model.keep_box
+    masks = [v.mask for v in views]
+    for voxel, share in ((cfg.coarse_voxel_m, 0.5), (cfg.voxel_m, cfg.free_share)):
+        pts, _ = _grid(np.asarray(lo), np.asarray(hi), voxel)
+        fast = _votes(pts, views, masks, s.intrinsics, T_box_world, voxel, cfg, share)
+        full = _votes(pts, views, masks, s.intrinsics, T_box_world, voxel, cfg, share, False)
+        dropped = fast[0] < 0
+        assert 0.2 * len(pts) < dropped.sum() < len(pts), dropped.sum()  # it does drop
+        kept = ~dropped
+        assert np.array_equal(fast[0][kept], full[0][kept])
+        assert np.array_equal(fast[1][kept], full[1][kept])
+        occ = [(p >= cfg.min_support) & (f <= share * (p + f)) for p, f in (fast, full)]
+        assert np.array_equal(occ[0], occ[1]) and occ[1].any()
+
+
 def test_gap_closing_keeps_a_notch_the_hull_carved_open():
     """A U-shaped mask with a blotch in one arm: the closing would bridge the notch too,
     but the hull (what no view sees through) has no voxel there, so the notch stays."""
