@@ -14,9 +14,11 @@ batch of labels durable at once (label.json still only once its PNGs are on disk
 touched. The batch relabeler (labeler.batch) calls the same functions.
 
 When a session's rounds have camera poses, each round's labels then get the round
-consensus (labeler.round_consensus, `finish_rounds`): label_session runs it as soon as a
-round's views are labeled, the batch relabeler once its batches are back; a label rewritten
-by a consensus that was cut off is not current (see label_is_current).
+consensus (labeler.round_consensus, `finish_rounds`): label_session runs it on the written
+labels as soon as a round's views are labeled; the batch relabeler labels a round's views
+with hold=True (build_label: files in memory, LabelFiles) and fuses them before anything
+is written. A label rewritten by a consensus that was cut off is not current (see
+label_is_current).
 """
 
 from __future__ import annotations
