@@ -149,7 +149,7 @@ def _measure_session(
     from labeler.background import load_background_model
     from labeler.config import LabelerConfig, config_hash
     from labeler.label import label_frame
-    from labeler.run import input_hashes, write_label
+    from labeler.run import build_label, input_hashes
     from labeler.session_backgrounds import SessionBackgrounds
 
     s = Session.open(Path(session))
@@ -207,7 +207,7 @@ def _measure_session(
             )  # fmt: skip
             rounds.setdefault(c.pass_name, []).append((view, (t2 - t0) * 1000, (c2 - c0) * 1000))
         prov = {"config_hash": config_hash(cfg), "inputs": input_hashes(s, c, bgs)}
-        write_label(s, c, label, out, prov, group=group, depth=frame.depth)  # as a relabel does
+        build_label(s, c, label, out, prov, depth=frame.depth).write(group)  # as a relabel does
         t3, c3 = time.perf_counter(), time.process_time()
         r = {
             "read": (t1 - t0) * 1000,

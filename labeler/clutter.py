@@ -40,7 +40,7 @@ from datasets.session import BACKGROUND, Capture, Session, view_dir
 from labeler.config import LABELER_VERSION, LabelerConfig, config_hash, method_digest
 from labeler.label import Label, label_frame
 from labeler.roi import project_roi
-from labeler.run import CaptureResult, write_label
+from labeler.run import CaptureResult, build_label
 from labeler.session_backgrounds import SessionBackgrounds
 from robot_io.types import RGBDFrame
 
@@ -343,7 +343,7 @@ def label_clutter_round(
             "config_hash": digest,
             "inputs": v.inputs,
         }
-        write_label(
+        build_label(
             session,
             v.capture,
             label,
@@ -352,7 +352,7 @@ def label_clutter_round(
             objects=v.objects,
             extra={"clutter": v.record},
             depth=v.frame.depth,
-        )
+        ).write()
         if on_label is not None:
             on_label(v.capture, v.frame, label)
         r = by_view[v.capture.view]

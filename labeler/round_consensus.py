@@ -7,7 +7,7 @@ views' labels (labeler.consensus) and rewrite them.
 
 Two orders, each keeping every visible label.json whole and the run resumable:
 - `robolabel label`: each view's per-view label is written as labeled (labeler.run.
-  write_label); finish_round removes the round's marker (labels/<run>/<pass>/consensus.json),
+  build_label, LabelFiles.write); finish_round removes the round's marker (labels/<run>/<pass>/consensus.json),
   reads the round's labels, rewrites each view's mask.png and label.json (atomically,
   label.json last, with a "consensus" record: pixels before/after, agreement) and writes the
   marker last. A label of a round whose marker is missing is not current (labeler.run.

@@ -253,24 +253,6 @@ def build_label(
     return LabelFiles(session.label_dir(run_dir.name, capture), doc, files, label.mask, depth)
 
 
-def write_label(
-    session: Session,
-    capture: Capture,
-    label: Label,
-    run_dir: Path,
-    provenance: dict[str, Any],
-    *,
-    objects: list[dict[str, Any]] | None = None,
-    extra: dict[str, Any] | None = None,
-    group: DurableGroup | None = None,
-    depth: np.ndarray | None = None,
-) -> None:
-    """build_label, then its files written (or staged in `group`: LabelFiles.write)."""
-    build_label(
-        session, capture, label, run_dir, provenance, objects=objects, extra=extra, depth=depth
-    ).write(group)
-
-
 def consensus_record(session: Session, config: LabelerConfig) -> dict[str, Any]:
     """label.json's "consensus" as the per-view label is written: skipped and why, or
     pending (labeler.round_consensus.finish_round replaces it with its figures)."""
@@ -295,7 +277,7 @@ def label_capture(
     backgrounds: the session's background frames and models (each background frame is
     decoded once per session, not once per round, and each model built once).
     on_label(capture, frame, label): called after a label is written (overlays).
-    group: stage the label's files in it (see write_label); the caller commits it.
+    group: stage the label's files in it (LabelFiles.write); the caller commits it.
     hold: write nothing; the label's files are result.held, for the caller to correct (the
     round consensus) and write."""
     t0 = time.perf_counter()
