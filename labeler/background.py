@@ -32,8 +32,8 @@ from robot_io.poses import invert
 FACES = ("xmin", "ymin", "zmin", "xmax", "ymax", "zmax")
 MIN_VOXEL_POINTS = 3  # a fused-model voxel needs this many frame points (drops flying pixels)
 CACHE_DIR = "cache"
-CACHE_FORMAT = 4  # 2: fused models carry their voxels' mean colours; 3: the projector offset
-# (4: a view's model carries the session's)
+CACHE_FORMAT = 5  # 2: fused models carry their voxels' mean colours; 3: the projector offset
+# (4: a view's model carries the session's; 5: the field built from the float32 points)
 
 
 @dataclass
@@ -233,6 +233,9 @@ def _finish(
     colors: np.ndarray | None = None,
 ) -> BackgroundModel:
     c3 = config.pipeline3d
+    # the model is its float32 points, as the cache stores them and the sha256 hashes them:
+    # a model built now labels exactly as the same model loaded from the cache
+    points = np.asarray(points, np.float32).astype(np.float64)
     kb = keep_box(interior, config)
     lo = interior[0] - c3.field_margin_m
     hi = interior[1] + c3.field_margin_m

@@ -109,7 +109,10 @@ def test_background_model_is_cached_in_the_session(sim_session):
     assert len(cached) == 1
     m2 = load_background_model(s, cfg)
     assert m2.sha256 == m1.sha256 and np.array_equal(m2.field.steps, m1.field.steps)
-    assert np.array_equal(m2.points, m1.points.astype(np.float32))  # stored as float32
+    # the points are stored as float32, and the model built is already those points: a
+    # model fresh from its build labels exactly as the same model loaded from the cache
+    assert m1.points.dtype == m2.points.dtype == np.float64
+    assert np.array_equal(m2.points, m1.points)
     for name in ("T_world_workcell", "interior", "keep_box"):
         assert np.array_equal(getattr(m2, name), getattr(m1, name)), name
     assert m2.source == {**m1.source} and m2.field.voxel == m1.field.voxel
