@@ -465,19 +465,15 @@ class Session:
         color = decode_png(
             self.read_bytes(capture, "color", verify), self.path / capture.files["color"], "color"
         )
-        units = decode_png(
-            self.read_bytes(capture, "depth", verify), self.path / capture.files["depth"], "depth"
-        )
         K = self.intrinsics
-        if color.shape[:2] != (K.height, K.width) or units.shape != (K.height, K.width):
+        if color.shape[:2] != (K.height, K.width):
             raise SessionError(
                 f"{self.path / capture.files['color']}: expected {K.width}x{K.height} as in "
-                f"session.json, got color {color.shape[1]}x{color.shape[0]}, "
-                f"depth {units.shape[1]}x{units.shape[0]}"
+                f"session.json, got {color.shape[1]}x{color.shape[0]}"
             )
         return RGBDFrame(
             color=color,
-            depth=png16_to_depth(units, self.depth_scale),
+            depth=self.read_depth(capture, verify),
             intrinsics=K,
             T_world_camera=capture.T_world_camera,
             timestamp=float(capture.extra.get("timestamp", capture.time)),
@@ -488,8 +484,8 @@ class Session:
         )
 
     def read_depth(self, capture: Capture, verify: bool = True) -> np.ndarray:
-        """The capture's depth image in meters (float32, 0 = no return), its colour left
-        undecoded (a colour PNG takes ~2x a depth PNG to decode)."""
+        """The capture's depth image in meters (float32, 0 = no return), alone: its colour
+        left undecoded (a colour PNG takes ~2x a depth PNG to decode)."""
         units = decode_png(
             self.read_bytes(capture, "depth", verify), self.path / capture.files["depth"], "depth"
         )
