@@ -319,6 +319,9 @@ def label_batch(batch: Batch) -> BatchResult:
         w0, c1 = time.perf_counter(), time.process_time()
         group.commit()
     except BadInput:
+        for result, _ in this_round:  # a rounds batch: its round is not whole
+            if result.held is not None:
+                result.held.write(group)  # per-view labels, consensus pending
         group.commit()  # the frames before it keep their labels
         raise
     except BaseException:

@@ -198,6 +198,12 @@ def test_corrupt_frame_is_reported_and_the_rest_labeled(archive):
     assert r.exit_code == 1, r.output
     assert str(color) in r.output.replace("\n", "") and "--skip-bad" in r.output
     assert "Traceback" not in r.output
+    # the views of its round labeled before it keep their (per-view) labels
+    before = [c for c in s0.captures(victim.pass_name) if c.view < victim.view]
+    assert before
+    for c in before:
+        rec = json.loads(label_json(s0, "c", c.key).read_text())
+        assert rec["consensus"] == {"ran": False, "pending": True}, rec["consensus"]
     s = relabel([archive], run="c", workers=2, skip_bad=True, batch_size=4)
     assert len(s.bad) == 1 and s.bad[0]["file"] == str(color)
     assert s.bad[0]["frame"] == f"{victim.pass_name}/{view_dir(victim.view)}"
