@@ -7,11 +7,12 @@ views' labels (labeler.consensus) and rewrite them.
 
 Two orders, each keeping every visible label.json whole and the run resumable:
 - `robolabel label`: each view's per-view label is written as labeled (labeler.run.
-  build_label, LabelFiles.write); finish_round removes the round's marker (labels/<run>/<pass>/consensus.json),
-  reads the round's labels, rewrites each view's mask.png and label.json (atomically,
-  label.json last, with a "consensus" record: pixels before/after, agreement) and writes the
-  marker last. A label of a round whose marker is missing is not current (labeler.run.
-  label_is_current), so a run killed mid-consensus relabels that round whole.
+  build_label, LabelFiles.write); finish_round removes the round's marker
+  (labels/<run>/<pass>/consensus.json), reads the round's labels, rewrites each view's
+  mask.png and label.json (atomically, label.json last, with a "consensus" record: pixels
+  before/after, agreement) and writes the marker last. A label of a round whose marker is
+  missing is not current (labeler.run.label_is_current), so a run killed mid-consensus
+  relabels that round whole.
 - the batch relabeler: the round's labels are held in memory (`held`), corrected, and staged
   with the marker in one DurableGroup: the caller's commit makes the round's final labels
   visible at once, and none is written twice.
