@@ -28,7 +28,7 @@ import re
 import time
 from collections import Counter
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -38,7 +38,7 @@ import numpy as np
 from datasets.atomic import DurableGroup, atomic_write_json
 from datasets.errors import SessionError
 from datasets.labels import VALID_DEPTH, valid_depth_record
-from datasets.png import encode_png, write_png
+from datasets.png import encode_png, read_png, write_png
 from datasets.session import BACKGROUND, Capture, Session
 from labeler.config import LABELER_VERSION, LabelerConfig, config_hash, method_digest
 from labeler.errors import LabelError
@@ -394,11 +394,23 @@ def label_session(
     summary = RunSummary(session.path, run, run_dir)
     sheets = OverlaySheets(run_dir / OVERLAYS) if overlays else None
     depths: dict[tuple[str, int], np.ndarray] = {}  # this round's decoded depth images
+    # a round's contact-sheet tiles (thumbnails) wait for its consensus: a sheet shows the
+    # labels as the run holds them
+    tiles: dict[str, list[tuple[Capture, np.ndarray, Label]]] = {}
 
     def on_label(capture: Capture, frame: Any, label: Label) -> None:
         depths[capture.key] = frame.depth
         if sheets is not None:
-            sheets.add(capture, frame, label)
+            tiles.setdefault(capture.pass_name, []).append(
+                (capture, sheets.thumbnail(frame), label)
+            )
+
+    def flush(passes: list[str]) -> None:
+        if sheets is None:
+            return
+        for pass_name in passes:
+            for capture, small, label in tiles.pop(pass_name, []):
+                sheets.add_tile(capture, small, _as_written(session, run_dir, capture, label))
 
     why = skip_reason(session, config)
     consensus: dict[str, Any] = (
@@ -429,10 +441,13 @@ def label_session(
                               passes=[capture.pass_name], depths=depths))  # fmt: skip
         if last:
             depths.clear()
+            if why is not None or marker_is_current(session, capture.pass_name, config, run_dir):
+                flush([capture.pass_name])
         if on_frame is not None:
             on_frame(result, i, len(captures))
     if why is None:  # rounds whose captures were not contiguous in the journal (a resume)
         add(finish_rounds(session, backgrounds, config, run_dir, summary.results))
+    flush(list(tiles))
     summary.consensus = consensus
     if sheets is not None:
         summary.overlays = sheets.write()
@@ -480,12 +495,30 @@ def finish_rounds(
     }
 
 
+def _as_written(session: Session, run_dir: Path, capture: Capture, label: Label) -> Label:
+    """The label as the run holds it once its round's consensus ran: the verdict from its
+    label.json, the mask from its mask.png where the consensus changed it."""
+    path = label_path(session, capture, run_dir)
+    if label.mask is None or not path.is_file():
+        return label
+    rec = json.loads(path.read_text())
+    mask = label.mask
+    st = rec.get("consensus") or {}
+    if st.get("added") or st.get("removed"):
+        mask = read_png(path.parent / "mask.png", "mask")
+    return replace(
+        label, mask=mask, accepted=rec["accepted"], quality=rec["quality"], reason=rec["reason"]
+    )
+
+
 OVERLAYS = "overlays"
 
 
 class OverlaySheets:
     """One contact sheet per pass: every view's frame with its mask tinted over it (red
-    border and caption when rejected), written to labels/<run>/overlays/<pass>.png."""
+    border and caption when rejected), written to labels/<run>/overlays/<pass>.png.
+    label_session adds a round's tiles once its consensus ran, with the labels as the run
+    holds them (_as_written)."""
 
     TILE_WIDTH = 256
 
@@ -493,10 +526,18 @@ class OverlaySheets:
         self.folder = folder
         self.tiles: dict[str, list[tuple[int, np.ndarray, str]]] = {}
 
-    def add(self, capture: Capture, frame: Any, label: Label) -> None:
-        from datasets.overlay import REJECTED_RGB, frame_border, overlay, thumbnail
+    def thumbnail(self, frame: Any) -> np.ndarray:
+        from datasets.overlay import thumbnail
 
-        small = thumbnail(frame.color, self.TILE_WIDTH)
+        return thumbnail(frame.color, self.TILE_WIDTH)
+
+    def add(self, capture: Capture, frame: Any, label: Label) -> None:
+        self.add_tile(capture, self.thumbnail(frame), label)
+
+    def add_tile(self, capture: Capture, small: np.ndarray, label: Label) -> None:
+        """The tile of a frame whose thumbnail (self.thumbnail) is `small`."""
+        from datasets.overlay import REJECTED_RGB, frame_border, overlay
+
         if label.mask is not None:
             h, w = small.shape[:2]
             m = cv2.resize(label.mask, (w, h), interpolation=cv2.INTER_NEAREST)

@@ -362,6 +362,35 @@ def test_the_carving_drops_only_voxels_that_cannot_be_occupied(water_bottle_roun
         assert np.array_equal(occ[0], occ[1]) and occ[1].any()
 
 
+def test_the_contact_sheet_shows_the_labels_after_the_consensus(water_bottle_round, monkeypatch):
+    """A round's tiles wait for its consensus: each shows the verdict and the mask the run
+    holds, not the per-view label that the consensus then rewrote."""
+    from labeler.run import OverlaySheets
+
+    shown = {}
+    real = OverlaySheets.add_tile
+
+    def spy(self, capture, small, label):
+        mask = None if label.mask is None else int(np.count_nonzero(label.mask))
+        shown[capture.key] = (bool(label.accepted), mask)
+        real(self, capture, small, label)
+
+    monkeypatch.setattr(OverlaySheets, "add_tile", spy)
+    s = Session.open(water_bottle_round[0].path)  # its blotched views get closed
+    summary = label_session(s.path, run="sheets", overlays=True)
+    changed = 0
+    for c in s.object_captures():
+        folder = s.label_dir("sheets", c)
+        rec = json.loads((folder / "label.json").read_text())
+        has_mask = (folder / "mask.png").is_file()
+        mask = int(np.count_nonzero(read_png(folder / "mask.png", "mask"))) if has_mask else None
+        assert shown[c.key] == (rec["accepted"], mask), c.key
+        st = rec["consensus"]
+        changed += bool(st.get("confirmed") or st.get("added") != st.get("removed"))
+    assert changed, "no view changed by its round: the check would see nothing"
+    assert len(list(summary.overlays.glob("*.png"))) == len(s.round_passes())
+
+
 def test_gap_closing_keeps_a_notch_the_hull_carved_open():
     """A U-shaped mask with a blotch in one arm: the closing would bridge the notch too,
     but the hull (what no view sees through) has no voxel there, so the notch stays."""
