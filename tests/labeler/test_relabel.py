@@ -489,11 +489,12 @@ def test_bench_relabel_cli(tmp_path):
     # after them): the projection's rate is the batches' steady rate
     for run in rep["runs"].values():
         assert run["consensus_s"] == 0
-        assert run["steady_fps_with_consensus"] == pytest.approx(run["label_fps"], abs=0.02)
+        # the same rate, each rounded from its own figures (label_s to the ms, fps to 0.01)
+        assert run["steady_fps_with_consensus"] == pytest.approx(run["label_fps"], rel=2e-3)
         assert run["consensus_ms_per_frame"] == run["stages_ms"]["consensus"]
     proj = rep["projection"]
     assert proj["at_fps"] == max(r["steady_fps_with_consensus"] for r in rep["runs"].values())
-    assert proj["at_fps"] == pytest.approx(proj["batches_fps"], abs=0.02)
+    assert proj["at_fps"] == pytest.approx(proj["batches_fps"], rel=2e-3)
     assert proj["consensus_ms_per_frame"] > 0
     # the bench's runs are gone, the archive stays for the next bench
     assert not list(tmp_path.rglob("labels/bench-*/*"))
