@@ -6,10 +6,9 @@ the variables are set in the parent's environment while the pool lives (`thread_
 own libraries are loaded already and ignore them); the initializer then sets OpenCV to one
 thread and ignores SIGINT (the parent shuts the pool down). Dask's nanny sets the same
 variables before it spawns a worker (distributed.nanny.pre-spawn-environ), and both paths
-call `limit_threads()` in the task itself, which also pins glibc's malloc thresholds
-(`pin_malloc_reuse`): freed frame buffers are reused instead of mapped afresh with their
-page faults, in a pool worker and in a Dask worker alike (whose nanny sets
-MALLOC_TRIM_THRESHOLD_, which cost this workload 30% more CPU per frame).
+call `limit_threads()` in the task itself. The nanny also sets MALLOC_TRIM_THRESHOLD_, which
+costs this workload 30% more CPU per frame (see `_restore_malloc_reuse`); the task undoes
+that in the worker, so a LocalCluster or any `dask worker` runs at the pool's speed.
 """
 
 from __future__ import annotations
@@ -41,19 +40,21 @@ def limit_threads() -> None:
     import cv2
 
     cv2.setNumThreads(1)
-    pin_malloc_reuse()
+    _restore_malloc_reuse()
     _LIMITED = True
 
 
-def pin_malloc_reuse() -> bool:
-    """Pin glibc's malloc thresholds where its dynamic tuning ends (mmap above 32 MiB, trim
-    above 64 MiB), so that a frame's image-sized arrays come from memory the last frame
-    freed, not from fresh mappings with their page faults. Dask's nanny starts workers with
-    MALLOC_TRIM_THRESHOLD_=65536, which turns the dynamic tuning off: every such array
-    became a fresh mmap, +30% CPU per frame. Without it, the dynamic tuning still hands
-    freed memory back at the heap's top, and the next frame faults it in again: pinned,
-    a pool worker spends 11-12% less CPU per frame (3 paired relabels of 150 frames, one
-    worker: 42.2/47.6, 37.0/41.7, 35.4/40.1 ms). False where there is no glibc."""
+MALLOC_ENV = ("MALLOC_TRIM_THRESHOLD_", "MALLOC_MMAP_THRESHOLD_", "MALLOC_TOP_PAD_")
+
+
+def _restore_malloc_reuse() -> bool:
+    """Dask's nanny starts workers with MALLOC_TRIM_THRESHOLD_=65536 (to hand freed memory
+    back to the OS). Setting any glibc malloc threshold turns off glibc's dynamic mmap
+    threshold, so every image-sized array of every frame becomes a fresh mmap with its page
+    faults: +30% CPU per frame here. When one is set, put back what the dynamic tuning
+    reaches (mmap above 32 MiB, trim above 64 MiB), so freed frame buffers are reused."""
+    if not any(k in os.environ for k in MALLOC_ENV):
+        return False
     try:
         import ctypes
 

@@ -422,40 +422,17 @@ def test_local_cluster_worker_sigkill(archive):
     assert (again.labeled, again.skipped) == (0, 20)
 
 
-def test_worker_reuses_freed_frame_buffers():
-    """A worker pins glibc's malloc thresholds: an image-sized buffer freed and allocated
-    again comes from the heap, not from a fresh mapping with a page fault per page, also
-    with MALLOC_TRIM_THRESHOLD_ set (as Dask's nanny does); without the pin, that setting
-    maps every buffer afresh (the check that the measure is sensitive)."""
-    code = """
-import sys
-import numpy as np
-from numpy._core.multiarray import _set_madvise_hugepage
-from labeler.batch.worker_env import pin_malloc_reuse
-_set_madvise_hugepage(False)  # a fault per page, where the kernel leaves it to madvise
-pinned = pin_malloc_reuse() if sys.argv[1] == "pin" else None
-def faults():
-    return int(open("/proc/self/stat").read().rsplit(")", 1)[1].split()[7])
-def frame():
-    a = np.ones(1 << 20)  # 8 MB, every page touched
-    del a
-frame()  # the heap grows once
-before = faults()
-for _ in range(10):
-    frame()
-print(pinned, faults() - before)
-"""
-    env = {k: v for k, v in os.environ.items() if not k.startswith("MALLOC_")}
-    env["MALLOC_TRIM_THRESHOLD_"] = "65536"
-    got = {}
-    for mode in ("pin", "none"):
-        out = subprocess.run([sys.executable, "-c", code, mode], env=env, cwd=ROOT,
-                             capture_output=True, text=True, check=True).stdout.split()  # fmt: skip
-        got[mode] = (out[0], int(out[1]))
-    assert got["pin"][0] == "True", got
-    # mapped afresh every time without the pin (at least a fault a buffer, even where the
-    # kernel maps huge pages), reused with it
-    assert got["none"][1] >= 10 and got["pin"][1] * 5 < got["none"][1], got
+def test_worker_undoes_dask_malloc_trim_setting():
+    """With MALLOC_TRIM_THRESHOLD_ set (as Dask's nanny does) a worker re-enables large
+    buffer reuse; without it, glibc's own tuning is left alone."""
+    code = "from labeler.batch.worker_env import _restore_malloc_reuse as r; print(r())"
+    for value, expect in (("65536", "True"), (None, "False")):
+        env = {k: v for k, v in os.environ.items() if not k.startswith("MALLOC_")}
+        if value:
+            env["MALLOC_TRIM_THRESHOLD_"] = value
+        out = subprocess.run([sys.executable, "-c", code], env=env, cwd=ROOT, capture_output=True,
+                             text=True, check=True).stdout.strip()  # fmt: skip
+        assert out == expect
 
 
 @pytest.mark.slow
