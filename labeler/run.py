@@ -439,15 +439,13 @@ def label_session(
         if last and why is None:  # the round's views are labeled: its consensus, now
             add(finish_rounds(session, backgrounds, config, run_dir, summary.results,
                               passes=[capture.pass_name], depths=depths))  # fmt: skip
-        if last:
+        if last:  # the round's labels are as the run keeps them (its consensus ran)
             depths.clear()
-            if why is not None or marker_is_current(session, capture.pass_name, config, run_dir):
-                flush([capture.pass_name])
+            flush([capture.pass_name])
         if on_frame is not None:
             on_frame(result, i, len(captures))
     if why is None:  # rounds whose captures were not contiguous in the journal (a resume)
         add(finish_rounds(session, backgrounds, config, run_dir, summary.results))
-    flush(list(tiles))
     summary.consensus = consensus
     if sheets is not None:
         summary.overlays = sheets.write()
