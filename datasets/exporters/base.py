@@ -40,6 +40,7 @@ import numpy as np
 from datasets.atomic import atomic_write_json, make_durable, write_ahead
 from datasets.errors import SessionError
 from datasets.labels import LabeledFrame, open_run, valid_depth_counts
+from datasets.malloc import reuse_freed_buffers
 from datasets.png import PNG_SIGNATURE, decode_png
 from datasets.session import Session, iter_sessions, view_dir
 
@@ -613,11 +614,15 @@ def run_export(
     progress: Progress | None = None,
     fmt: str = "",
 ) -> ExportResult:
-    """Plan, then stream every accepted frame through the format's writer into `out`."""
+    """Plan, then stream every accepted frame through the format's writer into `out`.
+
+    The process keeps the memory a frame freed for the next one (datasets.malloc): on one
+    core a BOP export spent about a third of its CPU faulting fresh pages in without it."""
     out = Path(out)
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
         raise SessionError(f"{out} already exists and is not empty; choose a new --out")
     plan = make_plan(sessions, options)
+    reuse_freed_buffers()
     out.mkdir(parents=True, exist_ok=True)
     writer = writer_factory(out, plan.objects, options)
     progress = progress or NoProgress()

@@ -18,6 +18,8 @@ import os
 import signal
 from collections.abc import Iterator
 
+from datasets.malloc import MALLOC_ENV, reuse_freed_buffers
+
 THREAD_ENV = {
     "OMP_NUM_THREADS": "1",
     "OPENBLAS_NUM_THREADS": "1",
@@ -44,27 +46,16 @@ def limit_threads() -> None:
     _LIMITED = True
 
 
-MALLOC_ENV = ("MALLOC_TRIM_THRESHOLD_", "MALLOC_MMAP_THRESHOLD_", "MALLOC_TOP_PAD_")
-
-
 def _restore_malloc_reuse() -> bool:
     """Dask's nanny starts workers with MALLOC_TRIM_THRESHOLD_=65536 (to hand freed memory
-    back to the OS). Setting any glibc malloc threshold turns off glibc's dynamic mmap
-    threshold, so every image-sized array of every frame becomes a fresh mmap with its page
-    faults: +30% CPU per frame here. When one is set, put back what the dynamic tuning
-    reaches (mmap above 32 MiB, trim above 64 MiB), so freed frame buffers are reused."""
+    back to the OS), which turns glibc's dynamic mmap threshold off: every image-sized
+    array of every frame became a fresh mmap with its page faults, +30% CPU per frame here.
+    When one is set, pin the thresholds where the dynamic tuning ends (datasets.malloc).
+    Without one, glibc's own tuning is left alone (pinned in every worker, a relabel's CPU
+    per frame did not change beyond the machine's noise)."""
     if not any(k in os.environ for k in MALLOC_ENV):
         return False
-    try:
-        import ctypes
-
-        libc = ctypes.CDLL("libc.so.6")
-    except (OSError, AttributeError):
-        return False
-    M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3
-    return bool(libc.mallopt(M_MMAP_THRESHOLD, 32 << 20)) and bool(
-        libc.mallopt(M_TRIM_THRESHOLD, 64 << 20)
-    )
+    return reuse_freed_buffers()
 
 
 def pool_worker_init() -> None:
