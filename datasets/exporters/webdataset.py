@@ -40,6 +40,7 @@ from datasets.exporters import register_exporter
 from datasets.exporters.base import ExportOptions, ObjectTable, Sample, discard, publish, tmp_name
 
 MTIME = 1_700_000_000  # fixed member time: deterministic shards
+COPY_BUFSIZE = 4 << 20  # a member in one write (tarfile copies 16 kB at a time by default)
 
 
 def _png(data: bytes) -> np.ndarray:
@@ -90,7 +91,9 @@ class WebDatasetWriter:
         d.mkdir(parents=True, exist_ok=True)
         self._final = d / f"shard-{index:06d}.tar"
         self._tmp = tmp_name(self._final)
-        self._tar = tarfile.open(self._tmp, "w", format=tarfile.USTAR_FORMAT)  # noqa: SIM115 - closed in close_shard
+        self._tar = tarfile.open(  # noqa: SIM115 - closed in close_shard
+            self._tmp, "w", format=tarfile.USTAR_FORMAT, copybufsize=COPY_BUFSIZE
+        )
         self._n = 0
 
     def write(self, prepared: tuple[str, list[tuple[str, bytes]]]) -> None:
