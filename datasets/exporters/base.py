@@ -498,17 +498,58 @@ def tmp_name(path: Path) -> Path:
     return path.with_name(f".{path.name}.tmp-{os.getpid()}")
 
 
-def publish(tmp: Path, final: Path) -> None:
-    """Rename a finished temporary shard (file or folder) to its final name, durably: its
-    files made durable first (one filesystem sync for a whole shard folder where Linux has
-    syncfs, rather than an fsync per image), then the rename."""
+def _shard_paths(tmp: Path) -> list[Path]:
+    """A temporary shard and, for a folder, every file and folder in it."""
     paths = [tmp]
     if tmp.is_dir():
         for d, _, files in os.walk(tmp):
             paths += [Path(d) / f for f in files] + [Path(d)]
-    make_durable(tmp.parent, paths)
+    return paths
+
+
+def publish(tmp: Path, final: Path) -> None:
+    """Rename a finished temporary shard (file or folder) to its final name once its files
+    are durable (one filesystem sync for a whole shard folder where Linux has syncfs,
+    rather than an fsync per image): a shard under its final name is whole after a power
+    loss. The renames themselves are made durable once, by run_export before index.json,
+    not one sync per shard: a rename lost to a power loss leaves a temporary folder and no
+    index."""
+    make_durable(tmp.parent, _shard_paths(tmp))
     os.replace(tmp, final)
-    make_durable(final.parent, [final.parent])
+
+
+class PendingShards:
+    """Finished temporary shards published together once they hold `frames` frames: one
+    filesystem sync for several small shards (BOP's scenes, one per round) instead of one
+    each, which waits for the disk to flush its cache every time. Call publish() at the
+    end of the export, discard() when it fails."""
+
+    def __init__(self, frames: int):
+        self.frames = frames
+        self._shards: list[tuple[Path, Path, int]] = []
+
+    @property
+    def finals(self) -> list[Path]:
+        return [final for _, final, _ in self._shards]
+
+    def add(self, tmp: Path, final: Path, frames: int) -> None:
+        self._shards.append((tmp, final, frames))
+        if sum(n for _, _, n in self._shards) >= self.frames:
+            self.publish()
+
+    def publish(self) -> None:
+        if not self._shards:
+            return
+        paths = [p for tmp, _, _ in self._shards for p in _shard_paths(tmp)]
+        make_durable(self._shards[0][0].parent, paths)
+        for tmp, final, _ in self._shards:
+            os.replace(tmp, final)
+        self._shards = []
+
+    def discard(self) -> None:
+        for tmp, _, _ in self._shards:
+            discard(tmp)
+        self._shards = []
 
 
 def discard(tmp: Path | None) -> None:
@@ -655,5 +696,9 @@ def run_export(
         "seconds": round(time.perf_counter() - t0, 3),
     }
     writer.finish(index)
+    # every shard's rename (publish) on disk before the index that lists the shards
+    renamed = {(out / sh["path"]).parent for info in splits.values() for sh in info["shards"]}
+    if renamed:
+        make_durable(out, sorted(renamed))
     atomic_write_json(out / INDEX, index)
     return ExportResult(out, index)

@@ -1,7 +1,9 @@
 """BOP (scene-wise) format: OUT/<split>/<scene_id:06d>/ as bop_toolkit reads it.
 
 A BOP scene is one round (one placement; a round longer than --shard-size is cut into
-several scenes). Per scene:
+several scenes). Finished scenes keep a temporary name until together they hold
+--shard-size frames (or the export ends), then are made durable with one filesystem sync
+and renamed (base.PendingShards). Per scene:
 
     rgb/{im_id:06d}.png                 8-bit RGB (the session's PNG, passed through)
     depth/{im_id:06d}.png               16-bit; depth in mm = value * depth_scale
@@ -51,7 +53,14 @@ import numpy as np
 
 from datasets.atomic import atomic_write_json
 from datasets.exporters import register_exporter
-from datasets.exporters.base import ExportOptions, ObjectTable, Sample, discard, publish, tmp_name
+from datasets.exporters.base import (
+    ExportOptions,
+    ObjectTable,
+    PendingShards,
+    Sample,
+    discard,
+    tmp_name,
+)
 from datasets.exporters.coco import categories, coco_info, instances
 from datasets.png import encode_png
 from robot_io.poses import invert
@@ -100,6 +109,7 @@ class BOPWriter:
         self._final: Path | None = None
         self._scene_id = 0
         self._camera: dict[str, Any] | None = None
+        self._pending = PendingShards(options.shard_size)
         self._reset()
 
     def _reset(self) -> None:
@@ -180,8 +190,10 @@ class BOPWriter:
     def open_shard(self, split: str, index: int) -> None:
         d = self.out / split
         d.mkdir(parents=True, exist_ok=True)
-        existing = [int(p.name) for p in d.iterdir() if p.is_dir() and p.name.isdigit()]
-        self._scene_id = max(existing, default=-1) + 1
+        existing = [p.name for p in d.iterdir() if p.is_dir()] + [
+            p.name for p in self._pending.finals if p.parent == d
+        ]
+        self._scene_id = max((int(n) for n in existing if n.isdigit()), default=-1) + 1
         self._final = d / f"{self._scene_id:06d}"
         self._tmp = tmp_name(self._final)
         for sub in ("rgb", "depth", "mask_visib"):
@@ -256,7 +268,7 @@ class BOPWriter:
         }
         (t / "scene_gt_coco.json").write_text(json.dumps(coco))
         first = next(iter(self._source.values()))
-        publish(t, self._final)
+        self._pending.add(t, self._final, len(self._cam))
         rec = {
             "path": str(self._final.relative_to(self.out)),
             "scene_id": self._scene_id,
@@ -271,8 +283,10 @@ class BOPWriter:
     def abort_shard(self) -> None:
         discard(self._tmp)
         self._tmp = None
+        self._pending.discard()
 
     def finish(self, index: dict[str, Any]) -> None:
+        self._pending.publish()
         if self._camera is not None:
             atomic_write_json(self.out / "camera.json", self._camera)
         index["bop"] = {

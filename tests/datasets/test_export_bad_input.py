@@ -260,21 +260,16 @@ def test_png_layout_catches_a_corrupt_mask_it_does_not_decode(tmp_path):
     assert r.frames == 1 and str(mask) in r.skipped[0]["reason"]
 
 
-@pytest.mark.parametrize("syncfs", [True, False], ids=["syncfs", "fsync-each"])
-@pytest.mark.parametrize("fmt", FORMATS)
-def test_shards_are_renamed_after_a_sync_and_the_index_after_every_rename(
-    tmp_path, monkeypatch, fmt, syncfs
-):
-    """What a power loss may keep: a shard under its final name only once its files were
-    synced (with the per-file fallback: each of them), and index.json only once every
-    shard's rename was synced. The write-ahead thread is off: the promise needs no help."""
+def _record_syncs(monkeypatch, syncfs: bool) -> list[tuple[str, str, str]]:
+    """Record every rename ("rename", src, dst) and sync ("sync", path or ALL, "") the
+    export makes, in order; the write-ahead thread is off (the promise needs no help)."""
     import contextlib
 
     import datasets.atomic as atomic
     import datasets.exporters.base as base
 
     monkeypatch.setattr(base, "write_ahead", lambda out: contextlib.nullcontext())
-    ops: list[tuple[str, str]] = []  # ("rename", src) / ("sync", path or ALL)
+    ops: list[tuple[str, str, str]] = []
     real_replace, real_fsync, real_syncfs = os.replace, os.fsync, atomic._syncfs()
 
     def replace(src, dst):
@@ -293,6 +288,18 @@ def test_shards_are_renamed_after_a_sync_and_the_index_after_every_rename(
     monkeypatch.setattr(os, "replace", replace)
     monkeypatch.setattr(os, "fsync", fsync)
     monkeypatch.setattr(atomic, "_syncfs", recording_syncfs)
+    return ops
+
+
+@pytest.mark.parametrize("syncfs", [True, False], ids=["syncfs", "fsync-each"])
+@pytest.mark.parametrize("fmt", FORMATS)
+def test_shards_are_renamed_after_a_sync_and_the_index_after_every_rename(
+    tmp_path, monkeypatch, fmt, syncfs
+):
+    """What a power loss may keep: a shard under its final name only once its files were
+    synced (with the per-file fallback: each of them), and index.json only once every
+    shard's rename was synced. The write-ahead thread is off: the promise needs no help."""
+    ops = _record_syncs(monkeypatch, syncfs)
     s = write_synthetic_session(tmp_path / "s", rounds=3, views=2)
     out = tmp_path / "o"
     export([s], fmt, out, ExportOptions(shard_size=2))
@@ -317,3 +324,21 @@ def test_shards_are_renamed_after_a_sync_and_the_index_after_every_rename(
     assert "ALL" in after or split in after, (
         "index.json renamed before the shard renames were synced"
     )
+
+
+def test_bop_scenes_share_a_sync_until_they_hold_shard_size_frames(tmp_path, monkeypatch):
+    """BOP writes one scene per round (2 frames here). With --shard-size 4 the first two
+    scenes are renamed after one sync together, the third at the export's end: a sync per
+    group of scenes, not per scene, and never a rename before its files' sync."""
+    ops = _record_syncs(monkeypatch, syncfs=True)
+    s = write_synthetic_session(tmp_path / "s", rounds=3, views=2)
+    out = tmp_path / "o"
+    export([s], "bop", out, ExportOptions(shard_size=4))
+    split = str(out / "train")
+    seen = [
+        "sync" if op[0] == "sync" else Path(op[2]).name
+        for op in ops
+        if op == ("sync", "ALL", "") or (op[0] == "rename" and str(Path(op[2]).parent) == split)
+    ]
+    assert seen == ["sync", "000000", "000001", "sync", "000002", "sync"], ops
+    assert sorted(p.name for p in (out / "train").iterdir()) == ["000000", "000001", "000002"]
