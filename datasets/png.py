@@ -362,4 +362,6 @@ def depth_to_png16(depth_m: np.ndarray, depth_scale: float) -> np.ndarray:
 
 
 def png16_to_depth(units: np.ndarray, depth_scale: float) -> np.ndarray:
-    return (units.astype(np.float32) * np.float32(depth_scale)).astype(np.float32)
+    depth = units.astype(np.float32)
+    depth *= np.float32(depth_scale)  # in place: the same float32 product, one array less
+    return depth
