@@ -13,7 +13,8 @@ its own files only), so its timing is one core's and its peak RSS is its own:
               hdf5 runs in its default png layout (the session's PNG bytes copied, no pixel
               work) and as "hdf5 array" (decoded pixels, LZF; "rgb=none": rgb unfiltered).
 - write_fps:  frames/s of the format's writer alone, on frames already in memory (encoding,
-              compression, RLE, file writes; the session's PNG reads and decodes excluded).
+              compression, RLE, file writes; the session's PNG reads and decodes excluded),
+              in a process whose malloc keeps freed memory as an export's does.
 - cpu_fps, write_cpu_fps: the same per second of the child's CPU time (time.process_time),
               which other load on the machine changes far less than the wall-clock rates.
 - memory:     peak RSS during the export (the peak is reset after the imports, so it is the
@@ -340,7 +341,9 @@ def child_write(
     from datasets.exporters import ExportOptions, get_exporter
     from datasets.exporters.base import Sample, make_plan
     from datasets.labels import open_run
+    from datasets.malloc import reuse_freed_buffers
 
+    reuse_freed_buffers()  # as run_export does for every export
     options = ExportOptions(shard_size=frames, format_options=format_options or {})
     plan = make_plan([Path(session)], options)
     unit = plan.splits["train"][0]
