@@ -1,9 +1,12 @@
-"""Pose helpers. Poses are 4x4 float64 homogeneous matrices named T_<to>_<from>."""
+"""Pose helpers. Poses are 4x4 float64 homogeneous matrices named T_<to>_<from>.
+
+scipy's Rotation is imported where it is used: scipy.spatial takes ~0.45 s to import, half
+of every robolabel command's start and of every relabel worker's, and the labeler does not
+need it."""
 
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 
 def make_pose(R: np.ndarray | None = None, t: np.ndarray | None = None) -> np.ndarray:
@@ -24,12 +27,16 @@ def invert(T: np.ndarray) -> np.ndarray:
 
 def from_xyz_rotvec(p: np.ndarray | list[float]) -> np.ndarray:
     """UR-style pose vector [x, y, z, rx, ry, rz] (axis-angle) -> (4, 4) pose."""
+    from scipy.spatial.transform import Rotation
+
     p = np.asarray(p, dtype=np.float64)
     return make_pose(Rotation.from_rotvec(p[3:6]).as_matrix(), p[:3])
 
 
 def to_xyz_rotvec(T: np.ndarray) -> np.ndarray:
     """(4, 4) pose -> UR-style pose vector [x, y, z, rx, ry, rz]."""
+    from scipy.spatial.transform import Rotation
+
     return np.concatenate([T[:3, 3], Rotation.from_matrix(T[:3, :3]).as_rotvec()])
 
 
@@ -63,6 +70,8 @@ def translation_distance(T_a: np.ndarray, T_b: np.ndarray) -> float:
 
 def small_perturbation(rng: np.random.Generator, sigma_t: float, sigma_r: float) -> np.ndarray:
     """A random rigid motion with Gaussian translation (m) and rotation (rad) per axis."""
+    from scipy.spatial.transform import Rotation
+
     return make_pose(
         Rotation.from_rotvec(rng.normal(0.0, sigma_r, 3)).as_matrix(), rng.normal(0.0, sigma_t, 3)
     )
