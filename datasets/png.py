@@ -2,7 +2,7 @@
 (8-bit masks, confidence), encoded fast and decoded with checks.
 
 Colour and depth are written with every row filtered Up, which `decode_png` undoes after
-zlib-ng's inflate faster than libpng decodes the adaptive filters other writers choose;
+libdeflate's inflate faster than libpng decodes the adaptive filters other writers choose;
 masks and confidence maps are written unfiltered and read back the same way. Any other
 PNG (a real dataset's, an archive written before) goes to libpng or OpenCV. A damaged
 file is refused with a SessionError naming it, never decoded to other pixels.
@@ -84,7 +84,7 @@ def encode_png(image: np.ndarray, compression: int = 1) -> bytes:
     """Lossless PNG bytes of uint8 (H, W), (H, W, 3) RGB, or uint16 (H, W) images.
 
     Color and depth have every row filtered Up (each byte minus the one above it), which
-    _decode_up_filtered undoes with one numpy add per row after zlib-ng's inflate. Against
+    _decode_up_filtered undoes with one numpy add per row after libdeflate's inflate. Against
     the adaptive filters written before (libpng's choice, decoded by libpng), measured on
     640x480 frames: color decodes in 3.9 ms against 4.9 (sim) and 4.0 against 6.2 (APC
     2016 frames), depth in 2.4 against 4.0 and 1.8 against 4.3; a frame in 0.7x (sim) and
@@ -193,7 +193,7 @@ def _png_idat(data: bytes) -> list[memoryview] | None:
 
 
 def _joined(parts: list[memoryview]) -> memoryview | np.ndarray:
-    """The parts as one buffer for zlib-ng: the one part itself, or this thread's scratch."""
+    """The parts as one buffer to inflate: the one part itself, or this thread's scratch."""
     if len(parts) == 1:
         return parts[0]
     stream = _scratch_bytes("stream", sum(len(p) for p in parts))
@@ -253,9 +253,22 @@ def _unfilter_up(rows: np.ndarray, out: np.ndarray) -> bool:
     return True
 
 
+def _inflate(stream: memoryview | np.ndarray, out: np.ndarray) -> np.ndarray:
+    """The zlib stream inflated into `out` (its size known from the IHDR), the adler32
+    checked: libdeflate, which inflates a whole buffer at once, faster than zlib-ng's
+    streaming inflate (640x480 frames of the bench archive, one core: colour 2.65 against
+    3.01 ms, depth 1.15 against 1.47); zlib-ng where imagecodecs has no libdeflate.
+    Raises for a corrupt stream or one longer than `out`."""
+    import imagecodecs
+
+    if imagecodecs.DEFLATE.available:
+        return imagecodecs.deflate_decode(stream, out=out)
+    return imagecodecs.zlibng_decode(stream, out=out)
+
+
 def _decode_up_filtered(data: bytes, expect: str) -> np.ndarray | None:
     """Color (8-bit RGB), depth (16-bit gray), mask and confidence (8-bit gray) PNGs whose
-    rows are all filtered None or Up, as encode_png writes them: zlib-ng inflates the IDAT
+    rows are all filtered None or Up, as encode_png writes them: _inflate inflates the IDAT
     stream (it must give exactly the scanlines the IHDR sizes) and _unfilter_up undoes the
     filter, faster than libpng (figures in encode_png; a 640x480 mask in 0.11 ms against
     libpng's 0.85). None for any other PNG, for damaged bytes and without
@@ -273,10 +286,8 @@ def _decode_up_filtered(data: bytes, expect: str) -> np.ndarray | None:
     if parts is None or not _starts_none_or_up(parts, row_bytes):
         return None
     try:
-        import imagecodecs
-
-        raw = imagecodecs.zlibng_decode(_joined(parts), out=_scratch_bytes("rows", size))
-    except Exception:  # no imagecodecs, or a corrupt or too long stream (ZlibngError)
+        raw = _inflate(_joined(parts), _scratch_bytes("rows", size))
+    except Exception:  # no imagecodecs, or a corrupt or too long stream (DeflateError)
         return None
     if len(raw) != size:
         return None

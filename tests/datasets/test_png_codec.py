@@ -1,6 +1,6 @@
 """PNG reads through imagecodecs give OpenCV's pixels, and label PNGs round-trip.
 
-decode_png takes its own Up-filter decoder (zlib-ng's inflate and a numpy add per row) for
+decode_png takes its own Up-filter decoder (libdeflate's inflate and a numpy add per row) for
 the color, depth and label PNGs that encode_png writes, imagecodecs' libpng decoder for the other kinds
 it returns as they are (faster on camera frames, see datasets/png.py) and OpenCV for
 everything else; all must give the same arrays on real frames (APC 2016, a RealSense-like
@@ -264,3 +264,24 @@ def test_any_flipped_byte_gives_the_pixels_or_an_error_never_others(expect):
                 assert str(e).startswith("x/f.png: "), str(e)
             else:
                 assert np.array_equal(got, image), i
+
+
+@pytest.mark.parametrize("expect", ["color", "depth", "mask"])
+def test_without_libdeflate_zlib_ng_inflates_the_same_pixels(expect, monkeypatch):
+    """Where imagecodecs has no libdeflate, the Up decoder inflates with zlib-ng: the same
+    pixels, and a wrong adler32 still refused."""
+    import types
+
+    import imagecodecs
+
+    image = _random_frame(5, expect, 48, 64, depth_top=4000)
+    good = encode_png(image)
+    used = []
+    real = imagecodecs.zlibng_decode
+    monkeypatch.setattr(imagecodecs, "DEFLATE", types.SimpleNamespace(available=False))
+    monkeypatch.setattr(
+        imagecodecs, "zlibng_decode", lambda *a, **k: used.append(1) or real(*a, **k)
+    )
+    assert np.array_equal(_decode_up_filtered(good, expect), image) and used
+    adler = _flipped(good, good.rindex(b"IEND") - 9)  # the last byte of the zlib stream
+    assert _decode_up_filtered(adler, expect) is None
