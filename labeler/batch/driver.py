@@ -1,13 +1,14 @@
 """`relabel`: open the sessions, lock their runs, submit prepare and batch tasks to an
-executor (whole rounds per batch where rounds get a consensus: the batch fuses them), then a
-consensus task per round no batch fused, resubmit what a dead worker lost, count the
-outcomes into a Summary."""
+executor (whole rounds per batch where rounds get a consensus: the batch fuses them; one
+batch per worker in flight, a worker kept on one session: pick_session), then a consensus
+task per round no batch fused, resubmit what a dead worker lost, count the outcomes into a
+Summary."""
 
 from __future__ import annotations
 
 import queue
 import time
-from collections import Counter
+from collections import Counter, deque
 from collections.abc import Callable
 from concurrent.futures import CancelledError
 from dataclasses import dataclass
@@ -274,9 +275,24 @@ def _drive(
     memory: dict[str, dict[str, Any]] = {}
     done_q: queue.SimpleQueue[Any] = queue.SimpleQueue()
     pending: dict[Any, _Task] = {}
+    queued: dict[str, deque[_Task]] = {}  # per session: its label batches not sent yet
 
     def submit(task: _Task) -> None:
         pending[executor.submit(task.fn, task.arg, done_q.put)] = task
+
+    def send_batches(prefer: str | None) -> None:
+        """One task per worker in flight, so the worker that just finished one is the one
+        that takes the next, a batch of the session it worked on (`prefer`; pick_session)."""
+        while len(pending) < executor.workers:
+            left = {k: len(q) for k, q in queued.items() if q}
+            busy = Counter(t.session for t in pending.values())
+            session = pick_session(left, busy, prefer)
+            if session is None:
+                return
+            submit(queued[session].popleft())
+            if counts.first_batch_sent is None:
+                counts.first_batch_sent = time.perf_counter()
+            prefer = None  # a slot left free besides the finished worker's: no one's session
 
     def note_worker(w: WorkerStats, is_batch: bool) -> None:
         # first/last: peak RSS during the worker's first and last labeling batch (the
@@ -305,7 +321,8 @@ def _drive(
             job = SessionJob(str(s.path), run, cfg_dict, chash)
             submit(_Task(prepare_session, job, str(s.path)))
         n_prepare = len(sessions)
-        while pending:
+        while pending or any(queued.values()):
+            send_batches(None)  # slots a retry, a cancelled or a skipped task left free
             try:
                 fut = done_q.get(timeout=0.25)
             except queue.Empty:
@@ -356,12 +373,12 @@ def _drive(
                 else:  # whole rounds: each gets its consensus in its batch
                     rec["unfused"].update(value.unfused)
                     chunks = round_batches(value.todo, batch_size)
+                batches = queued.setdefault(task.session, deque())
                 for i, chunk in enumerate(chunks):
                     frames = tuple((p, v) for p, v in chunk)
                     b = Batch(job, frames, skip_bad, i, rounds="skipped" not in rec)
-                    submit(_Task(label_batch, b, task.session, len(frames)))
-                    if counts.first_batch_sent is None:
-                        counts.first_batch_sent = time.perf_counter()
+                    batches.append(_Task(label_batch, b, task.session, len(frames)))
+                send_batches(task.session)  # the worker that prepared it has its model
                 progress.prepared(value, counts)
                 continue
             last_batch = time.perf_counter()
@@ -397,6 +414,7 @@ def _drive(
                     counts.rejected += 1
                     ps["rejected"] += 1
                     reasons[reason_key(o.reason)] += 1
+            send_batches(task.session)
             progress.batch_done(value, counts)
     except BaseException:
         executor.cancel(list(pending))
@@ -435,6 +453,21 @@ def _drive(
         per_session=per_session,
         consensus=consensus,
     )
+
+
+def pick_session(left: dict[str, int], busy: Counter[str], prefer: str | None) -> str | None:
+    """The session whose next batch a free worker gets. `prefer`, the session the worker
+    just labeled or prepared, while it has batches left: the worker holds its background
+    frames and model decoded (~0.23 s to load per session and worker at 640x480, ~6 ms a
+    frame over a 75-frame session shared by two workers). Else the session with the most
+    batches left (`left`) that no other worker is labeling (`busy`: its tasks in flight),
+    so that sessions are shared between workers only at the end; None when none is left."""
+    if prefer is not None and left.get(prefer, 0) > 0:
+        return prefer
+    live = [k for k, n in left.items() if n > 0]
+    if not live:
+        return None
+    return max(live, key=lambda k: (busy[k] == 0, left[k]))
 
 
 def round_batches(todo: list[tuple[str, int]], batch_size: int) -> list[list[tuple[str, int]]]:

@@ -12,6 +12,7 @@ import signal
 import subprocess
 import sys
 import time
+from collections import Counter
 from pathlib import Path
 
 import pytest
@@ -21,6 +22,7 @@ from collector.runner import collect_sim_session
 from datasets.session import Session, view_dir
 from labeler.background import load_background_model
 from labeler.batch import SUMMARY_JSON, NoProgress, relabel
+from labeler.batch.driver import pick_session
 from labeler.batch.run_lock import LOCK_FILE, RunLock
 from labeler.config import LabelerConfig, config_hash
 from labeler.errors import LabelError
@@ -502,3 +504,17 @@ def test_unreachable_scheduler_is_one_line_and_writes_nothing(archive):
     r = cli.invoke(app, ["relabel", str(archive), "--run", "x", "--scheduler", "tcp://127.0.0.1:9"])
     assert r.exit_code == 1 and "dask scheduler" in r.output and "Traceback" not in r.output
     assert not list(archive.rglob("labels"))  # after the connect timeout (15 s)
+
+
+def test_a_free_worker_keeps_its_session_and_shares_one_only_at_the_end():
+    """pick_session: the session the worker just labeled while it has batches left; else
+    the one with the most left that no other worker labels; a busy one only when no other
+    is left; None when nothing is."""
+    busy = Counter({"a": 1})  # another worker labels session a
+    assert pick_session({"a": 3, "b": 1, "c": 2}, busy, prefer="b") == "b"
+    assert pick_session({"a": 3, "b": 0, "c": 2}, busy, prefer="b") == "c"
+    assert pick_session({"a": 3, "c": 2}, busy, prefer=None) == "c"
+    assert pick_session({"a": 3, "c": 2}, Counter(), prefer=None) == "a"
+    assert pick_session({"a": 3, "b": 0}, busy, prefer="b") == "a"  # the tail: shared
+    assert pick_session({"a": 0}, busy, prefer="a") is None
+    assert pick_session({}, Counter(), prefer=None) is None
