@@ -155,6 +155,7 @@ class Session:
         self.meta = meta
         self._captures = captures
         self.events = events or []  # journal lines that are not captures, in order
+        self._clutter: tuple[tuple[str, ...], bool] | None = None  # has_clutter_rounds
 
     # ---- opening -------------------------------------------------------------------------
 
@@ -393,6 +394,7 @@ class Session:
         clutter: for a clutter round, {"new": the object added, "background": the pass it
         was added to (the previous round, or "background" for the first)}; `objects` then
         lists everything in the workcell, k-th = mask value k."""
+        self._clutter = None
         record = {"round": pass_name, "objects": objects, "note": note}
         if clutter is not None:
             record["clutter"] = clutter
@@ -406,6 +408,15 @@ class Session:
             return None
         c = info.get("clutter")
         return c if isinstance(c, dict) else None
+
+    def has_clutter_rounds(self) -> bool:
+        """Whether any object round was collected with --clutter (its round.json says so).
+        Read once per set of rounds (write_round forgets it): the labeler asks for every
+        frame, and reading every round.json took 0.4 ms a time on a 5-round session."""
+        passes = tuple(self.round_passes())
+        if self._clutter is None or self._clutter[0] != passes:
+            self._clutter = (passes, any(self.clutter_round(p) is not None for p in passes))
+        return self._clutter[1]
 
     def round_info(self, pass_name: str) -> dict[str, Any]:
         p = self.path / "rounds" / pass_name / "round.json"

@@ -54,7 +54,7 @@ GONE_SHARE = 0.5  # an earlier instance that lost this share of its pixels so is
 
 def is_clutter_session(session: Session) -> bool:
     """Whether the session's rounds were collected with --clutter (round.json records it)."""
-    return any(session.clutter_round(p) is not None for p in session.round_passes())
+    return session.has_clutter_rounds()
 
 
 @dataclass

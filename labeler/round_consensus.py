@@ -52,7 +52,7 @@ def skip_reason(session: Session, config: LabelerConfig) -> str | None:
         return "the session has no camera poses: its views cannot be placed in one frame"
     if session.workcell_pose is None:
         return "the session has no workcell pose: no interior box to carve"
-    if any(session.clutter_round(p) is not None for p in session.round_passes()):
+    if session.has_clutter_rounds():
         return "a clutter session: its rounds get instance labels (labeler.clutter)"
     return None
 

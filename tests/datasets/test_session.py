@@ -211,3 +211,15 @@ def test_atomic_write_on_a_real_enospc(tmp_path):
     with pytest.raises(DiskFullError, match=r"disk full writing .*x\.png \(5 bytes"):
         atomic_write_bytes(target, b"hello")
     assert not target.exists() and not os.path.lexists(tmp)
+
+
+def test_has_clutter_rounds_follows_the_rounds_written(tmp_path):
+    """The answer is kept between calls, and a round written (or rewritten) since is read."""
+    from benchmarks.export import write_synthetic_session
+
+    s = Session.open(write_synthetic_session(tmp_path / "s", rounds=2, views=1))
+    assert not s.has_clutter_rounds()
+    s.write_round("round-001", [{"name": "box"}, {"name": "bottle"}],
+                  clutter={"new": "bottle", "background": "round-000"})  # fmt: skip
+    assert s.has_clutter_rounds()
+    assert Session.open(s.path).has_clutter_rounds()
