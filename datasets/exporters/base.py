@@ -3,10 +3,12 @@ read lazily from the session, the streaming driver, and shard atomicity.
 
 Streaming: the driver walks one split at a time, one round at a time, one frame at a time;
 a writer holds at most one open shard (its per-shard metadata), never the whole export. A
-shard is written under a temporary name (`.NAME.tmp-PID`) and renamed when complete, so a
-crash or an error leaves complete shards or none; index.json is written last. While the
-export runs, a thread writes its dirty pages to disk (datasets.atomic.write_ahead), so a
-shard's closing sync waits for its last writes, not for the whole shard.
+shard is written under a temporary name (`.NAME.tmp-PID`) and renamed when complete and
+durable (publish; BOP's scenes, one per round, in groups of --shard-size frames:
+PendingShards), so a crash, a power loss or an error leaves complete shards or none; the
+renames are synced once, then index.json is written last. While the export runs, a thread
+writes its dirty pages to disk (datasets.atomic.write_ahead), so a shard's closing sync
+waits for its last writes, not for the whole shard.
 
 Split by round: a round is one placement of the objects, so all frames of a round go to the
 same split (no placement is seen in both train and val). Rounds are ordered by the sha256 of
