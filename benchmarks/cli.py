@@ -15,12 +15,16 @@ def bench_export_cmd(
         str, typer.Option("--memory-frames", help="Two archive sizes for the peak-RSS runs.")
     ] = "60,600",
     shard_size: Annotated[int, typer.Option("--shard-size", help="Frames per shard.")] = 50,
+    runs: Annotated[
+        int, typer.Option("--runs", help="Runs per format; the rates are their median.")
+    ] = 3,
     as_json: Annotated[bool, typer.Option("--json", help="Print JSON.")] = False,
 ) -> None:
     """Export throughput per format on one core at 640x480, and peak memory.
 
-    Frames/s of the whole export and of the writer alone, and peak RSS for two archive
-    sizes (memory must not grow with the frame count)."""
+    Frames/s of the whole export and of the writer alone (the median of --runs runs, the
+    formats in turn), and peak RSS for two archive sizes (memory must not grow with the
+    frame count)."""
     from benchmarks.export import bench_export
 
     try:
@@ -29,7 +33,11 @@ def bench_export_cmd(
         raise typer.BadParameter(
             "expected two frame counts like 60,600", param_hint="--memory-frames"
         ) from None
-    result = bench_export(frames=frames, memory_frames=(small, large), shard_size=shard_size)
+    if runs < 1:
+        raise typer.BadParameter(f"expected at least 1, got {runs}", param_hint="--runs")
+    result = bench_export(
+        frames=frames, memory_frames=(small, large), shard_size=shard_size, runs=runs
+    )
     if as_json:
         typer.echo(json.dumps(result, indent=2))
         return
@@ -37,7 +45,8 @@ def bench_export_cmd(
     from rich.table import Table
 
     table = Table("format", "fps (export)", "target", "fps (writer)", "bytes/frame", title=(
-        f"export, one core, {result['width']}x{result['height']}: {result['input']}"))  # fmt: skip
+        f"export, one core, {result['width']}x{result['height']}, median of {runs} runs: "
+        f"{result['input']}"))  # fmt: skip
     targets, met = result["target"]["formats_fps"], result["target"]["met_formats_fps"]
     for name, r in result["formats"].items():
         want = "" if name not in targets else (

@@ -10,6 +10,8 @@ its own files only), so its timing is one core's and its peak RSS is its own:
 
 - fps:        frames/s of the whole export (read + check the session files, decode where the
               format stores pixels, encode, write shards): what `robolabel export` achieves.
+              Every rate is the median of --runs runs, the formats taken in turn each
+              round (one run moved by 20 % from one to the next here); fps_runs lists them.
               hdf5 runs in its default png layout (the session's PNG bytes copied, no pixel
               work) and as "hdf5 array" (decoded pixels, LZF; "rgb=none": rgb unfiltered).
 - write_fps:  frames/s of the format's writer alone, on frames already in memory (encoding,
@@ -394,6 +396,10 @@ def _run_child(func: str, **kwargs: Any) -> dict[str, Any]:
     return json.loads(r.stdout.strip().splitlines()[-1])
 
 
+def _median(values: Any) -> float:
+    return round(float(np.median(list(values))), 1)
+
+
 def bench_export(
     frames: int = 150,
     memory_frames: tuple[int, int] = (60, 600),
@@ -402,10 +408,12 @@ def bench_export(
     height: int = 480,
     formats: tuple[str, ...] = FORMATS,
     workdir: Path | None = None,
+    runs: int = 3,
 ) -> dict[str, Any]:
-    """frames/s per format (whole export and writer alone) on one core, and peak RSS of the
-    export for two archive sizes (memory_frames), with shards of `shard_size` frames. Frame
-    counts are rounded up to whole rounds (15 frames for the APC scene)."""
+    """frames/s per format (whole export and writer alone) on one core, the median of
+    `runs` runs (fps_runs: each run's), and peak RSS of the export for two archive sizes
+    (memory_frames), with shards of `shard_size` frames. Frame counts are rounded up to
+    whole rounds (15 frames for the APC scene)."""
     tmp = Path(tempfile.mkdtemp(prefix="bench-export-", dir=workdir))
     try:
         small = tmp / "small"
@@ -425,7 +433,7 @@ def bench_export(
         many.mkdir()
         for i in range(max(1, large_n // small_n)):
             shutil.copytree(sizes[small_n], many / f"s{i:03d}")
-        runs = [(f"{small_n} frames, 1 session", sizes[small_n]), (f"{large_n} frames, 1 session", sizes[large_n]),
+        memory_runs = [(f"{small_n} frames, 1 session", sizes[small_n]), (f"{large_n} frames, 1 session", sizes[large_n]),
                 (f"{large_n} frames, {max(1, large_n // small_n)} sessions", many)]  # fmt: skip
         report: dict[str, Any] = {
             "width": width,
@@ -440,25 +448,33 @@ def bench_export(
         if "hdf5" in formats:  # the default png layout, then the array layout (lzf, no rgb filter)
             at = [v[0] for v in variants].index("hdf5") + 1
             variants[at:at] = [(name, "hdf5", fo) for name, fo in HDF5_VARIANTS.items()]
+        # `runs` rounds over the variants in turn, so that the machine's drift touches all
+        # of them alike; each figure is the median of its runs
+        got: dict[str, list[tuple[dict, dict]]] = {name: [] for name, _, _ in variants}
+        for _ in range(runs):
+            for name, fmt, fo in variants:
+                e = _run_child("child_export", session=str(sizes[frames]), fmt=fmt,
+                               out=str(tmp / "o"), shard_size=shard_size, format_options=fo)  # fmt: skip
+                w = _run_child("child_write", session=str(small), fmt=fmt, out=str(tmp / "w"),
+                               frames=frames, format_options=fo)  # fmt: skip
+                got[name].append((e, w))
+                shutil.rmtree(tmp / "o")
+                shutil.rmtree(tmp / "w")
         for name, fmt, fo in variants:
-            e = _run_child("child_export", session=str(sizes[frames]), fmt=fmt, out=str(tmp / "o"),
-                           shard_size=shard_size, format_options=fo)  # fmt: skip
-            w = _run_child("child_write", session=str(small), fmt=fmt, out=str(tmp / "w"), frames=frames,
-                           format_options=fo)  # fmt: skip
+            es, ws = [e for e, _ in got[name]], [w for _, w in got[name]]
             report["formats"][name] = {
-                "frames": e["frames"],
-                "fps": round(e["fps"], 1),
-                "write_fps": round(w["write_fps"], 1),
-                "cpu_fps": round(e["cpu_fps"], 1),
-                "write_cpu_fps": round(w["write_cpu_fps"], 1),
-                "bytes_per_frame": int(e["bytes_per_frame"]),
+                "frames": es[0]["frames"],
+                "fps": _median(e["fps"] for e in es),
+                "write_fps": _median(w["write_fps"] for w in ws),
+                "cpu_fps": _median(e["cpu_fps"] for e in es),
+                "write_cpu_fps": _median(w["write_cpu_fps"] for w in ws),
+                "bytes_per_frame": int(es[0]["bytes_per_frame"]),
+                "fps_runs": [round(e["fps"], 1) for e in es],
             }
-            shutil.rmtree(tmp / "o")
-            shutil.rmtree(tmp / "w")
             if fo:
                 continue
             report["memory"][name] = mem = {}
-            for label, path in runs:
+            for label, path in memory_runs:
                 m = _run_child("child_export", session=str(path), fmt=fmt, out=str(tmp / "m"),
                                shard_size=shard_size)  # fmt: skip
                 shutil.rmtree(tmp / "m")

@@ -25,6 +25,8 @@ def test_bench_export_json_small():
             "15,30",
             "--shard-size",
             "4",
+            "--runs",
+            "2",
         ],
     )
     assert r.exit_code == 0, r.output
@@ -36,6 +38,8 @@ def test_bench_export_json_small():
     for name, f in result["formats"].items():
         assert f["frames"] == 15, name
         assert f["fps"] > 0 and f["write_fps"] > 0
+        assert len(f["fps_runs"]) == 2, name  # the median of two: their mean (each rounded)
+        assert abs(f["fps"] - sum(f["fps_runs"]) / 2) <= 0.1, name
         assert 100_000 < f["bytes_per_frame"] < 3_000_000  # a 640x480 RGB-D frame and its labels
     for name, runs in result["memory"].items():
         assert [v["frames"] for v in runs.values()] == [15, 30, 30], name
