@@ -660,7 +660,8 @@ def run_export(
     """Plan, then stream every accepted frame through the format's writer into `out`.
 
     The process keeps the memory a frame freed for the next one (datasets.malloc): on one
-    core a BOP export spent about a third of its CPU faulting fresh pages in without it."""
+    core, a BOP export's CPU per frame fell by a third with it (fresh pages faulted in,
+    the heap trimmed and grown again: 13.6 % of perf's samples were page faults alone)."""
     out = Path(out)
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
         raise SessionError(f"{out} already exists and is not empty; choose a new --out")
