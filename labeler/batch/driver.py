@@ -1,6 +1,7 @@
 """`relabel`: open the sessions, lock their runs, submit prepare and batch tasks to an
-executor (whole rounds per batch where rounds get a consensus: the batch fuses them; one
-batch per worker in flight, a worker kept on one session: pick_session), then a consensus
+executor (whole rounds per batch where rounds get a consensus: the batch fuses them; the
+executor's `depth` of batches per worker in flight, a worker kept on one session:
+pick_session), then a consensus
 task per round no batch fused, resubmit what a dead worker lost, count the outcomes into a
 Summary."""
 
@@ -277,22 +278,25 @@ def _drive(
     pending: dict[Any, _Task] = {}
     queued: dict[str, deque[_Task]] = {}  # per session: its label batches not sent yet
 
-    def submit(task: _Task) -> None:
-        pending[executor.submit(task.fn, task.arg, done_q.put)] = task
+    def submit(task: _Task, worker: str | None = None) -> None:
+        pending[executor.submit(task.fn, task.arg, done_q.put, worker)] = task
 
-    def send_batches(prefer: str | None) -> None:
-        """One task per worker in flight, so the worker that just finished one is the one
-        that takes the next, a batch of the session it worked on (`prefer`; pick_session)."""
-        while len(pending) < executor.workers:
+    def send_batches(prefer: str | None, worker: str | None = None) -> None:
+        """`executor.depth` tasks per worker in flight. The slot a worker's finished task
+        left takes a batch of the session it worked on (`prefer`; pick_session), sent to
+        that worker (`worker`, where the executor can say which it was; a pool's free
+        worker is the one that finished)."""
+        while len(pending) < executor.workers * executor.depth:
             left = {k: len(q) for k, q in queued.items() if q}
             busy = Counter(t.session for t in pending.values())
             session = pick_session(left, busy, prefer)
             if session is None:
                 return
-            submit(queued[session].popleft())
+            submit(queued[session].popleft(), worker)
             if counts.first_batch_sent is None:
                 counts.first_batch_sent = time.perf_counter()
-            prefer = None  # a slot left free besides the finished worker's: no one's session
+            # a slot left free besides the finished worker's: no one's session or worker
+            prefer = worker = None
 
     def note_worker(w: WorkerStats, is_batch: bool) -> None:
         # first/last: peak RSS during the worker's first and last labeling batch (the
@@ -331,6 +335,7 @@ def _drive(
             task = pending.pop(fut)
             try:
                 value = executor.result(fut)
+                where = executor.worker_of(fut)
             except WorkerLost:
                 if task.attempts >= MAX_ATTEMPTS:
                     raise LabelError(
@@ -378,7 +383,7 @@ def _drive(
                     frames = tuple((p, v) for p, v in chunk)
                     b = Batch(job, frames, skip_bad, i, rounds="skipped" not in rec)
                     batches.append(_Task(label_batch, b, task.session, len(frames)))
-                send_batches(task.session)  # the worker that prepared it has its model
+                send_batches(task.session, where)  # the worker that prepared it has its model
                 progress.prepared(value, counts)
                 continue
             last_batch = time.perf_counter()
@@ -414,7 +419,7 @@ def _drive(
                     counts.rejected += 1
                     ps["rejected"] += 1
                     reasons[reason_key(o.reason)] += 1
-            send_batches(task.session)
+            send_batches(task.session, where)
             progress.batch_done(value, counts)
     except BaseException:
         executor.cancel(list(pending))

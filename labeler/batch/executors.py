@@ -4,8 +4,9 @@ Why a ProcessPoolExecutor (spawn) by default rather than a LocalCluster: the sam
 (see `robolabel bench relabel`) with less around it: no scheduler, no nanny processes, no
 ports or worker folders, about a second less start-up. `spawn` (not fork) because the parent
 has already initialised OpenMP, Open3D and OpenCV thread pools, which a forked child inherits
-broken. Both have submit(fn, arg, done) / result(fut) / cancel / close; a dead worker shows
-as WorkerLost (pool) or is rescheduled by Dask itself.
+broken. Both have submit(fn, arg, done, worker) / result(fut) / worker_of(fut) / cancel /
+close and `depth`, the tasks the driver keeps in flight per worker; a dead worker shows as
+WorkerLost (pool) or is rescheduled by Dask itself.
 """
 
 from __future__ import annotations
@@ -33,6 +34,9 @@ class ProcessPool:
     driver resubmits what did not finish."""
 
     kind = "processes"
+    # one task per worker in flight: a worker asks for its next task the moment it is free
+    # (about 1 ms), and the worker that just finished is then the one that takes it
+    depth = 1
 
     def __init__(self, workers: int):
         self.workers = workers
@@ -48,7 +52,14 @@ class ProcessPool:
         self._pool = self._new_pool()
         self.restarts += 1
 
-    def submit(self, fn: Callable[[Any], Any], arg: Any, done: Callable[[Any], None]) -> Any:
+    def submit(
+        self,
+        fn: Callable[[Any], Any],
+        arg: Any,
+        done: Callable[[Any], None],
+        worker: str | None = None,
+    ) -> Any:
+        """worker: ignored (a pool's free worker takes the task)."""
         try:
             fut = self._pool.submit(fn, arg)
         except BrokenProcessPool:
@@ -66,6 +77,9 @@ class ProcessPool:
                 self._replace()
             raise WorkerLost(str(e) or "a worker process of the pool died") from None
 
+    def worker_of(self, fut: Any) -> str | None:
+        return None
+
     def cancel(self, futures: list[Any]) -> None:
         """Drop the queued batches and wait for the running ones (a second or so): no
         worker may go on writing into the run after relabel returns."""
@@ -82,6 +96,10 @@ class DaskExecutor:
     times, then KilledWorker)."""
 
     kind = "dask"
+    # two tasks per worker in flight: the next one waits on the worker, so the worker does
+    # not idle through the round trip of a result and a new task via the scheduler (16 ms
+    # a task on a LocalCluster here, against 1 ms for the pool)
+    depth = 2
 
     def __init__(self, address: str | None = None, workers: int | None = None):
         import logging
@@ -90,6 +108,7 @@ class DaskExecutor:
 
         self.cluster = None
         self.restarts = 0
+        self._ran_on: dict[str, str] = {}
         if address is None:
             import dask
 
@@ -130,8 +149,22 @@ class DaskExecutor:
             info = self.client.scheduler_info()
             self.workers = sum(int(w.get("nthreads", 1)) for w in info["workers"].values())
 
-    def submit(self, fn: Callable[[Any], Any], arg: Any, done: Callable[[Any], None]) -> Any:
-        fut = self.client.submit(fn, arg, pure=False)
+    def submit(
+        self,
+        fn: Callable[[Any], Any],
+        arg: Any,
+        done: Callable[[Any], None],
+        worker: str | None = None,
+    ) -> Any:
+        """worker: the address of the worker that should run the task (the one that holds the
+        session's model decoded: worker_of its last task); another may take it if that one
+        is gone."""
+        if worker is None:
+            fut = self.client.submit(_on_worker, fn, arg, pure=False)
+        else:
+            fut = self.client.submit(
+                _on_worker, fn, arg, pure=False, workers=[worker], allow_other_workers=True
+            )
         fut.add_done_callback(done)
         return fut
 
@@ -139,12 +172,18 @@ class DaskExecutor:
         from distributed import KilledWorker
 
         try:
-            return fut.result()
+            address, value = fut.result()
         except KilledWorker as e:
             raise LabelError(
                 f"a task killed {MAX_ATTEMPTS} Dask workers in a row ({e}); the frames it "
                 "held are listed in the worker logs"
             ) from None
+        self._ran_on[fut.key] = address
+        return value
+
+    def worker_of(self, fut: Any) -> str | None:
+        """The address of the worker that ran a task whose result was taken."""
+        return self._ran_on.pop(fut.key, None)
 
     def cancel(self, futures: list[Any]) -> None:
         """Cancel the tasks not yet done. A batch already running on a worker of an external
@@ -158,3 +197,10 @@ class DaskExecutor:
         if self.cluster is not None:
             with contextlib.suppress(Exception):
                 self.cluster.close()
+
+
+def _on_worker(fn: Callable[[Any], Any], arg: Any) -> tuple[str, Any]:
+    """Run a task on a Dask worker: (the worker's address, fn(arg))."""
+    from distributed import get_worker
+
+    return get_worker().address, fn(arg)

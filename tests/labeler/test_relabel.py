@@ -7,6 +7,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import queue
 import shutil
 import signal
 import subprocess
@@ -422,6 +423,30 @@ def test_local_cluster_worker_sigkill(archive):
     assert_run_complete(archive, "dk")
     again = relabel([archive], run="dk", workers=2, local_cluster=True)
     assert (again.labeled, again.skipped) == (0, 20)
+
+
+def test_dask_runs_a_task_on_the_worker_it_is_sent_to():
+    """DaskExecutor.submit(..., worker): the task runs on that worker, and worker_of names the
+    worker that ran it (the driver sends a session's next batch where its model is decoded,
+    two tasks per worker in flight)."""
+    from labeler.batch.executors import DaskExecutor
+
+    ex = DaskExecutor(None, 2)
+    try:
+        assert ex.depth == 2
+        done: queue.SimpleQueue = queue.SimpleQueue()
+        addresses = sorted(ex.client.scheduler_info()["workers"])
+        assert len(addresses) == 2
+        pid_of = {}
+        for a in addresses:
+            futs = [ex.submit(lambda _: os.getpid(), None, done.put, a) for _ in range(6)]
+            pids = {ex.result(f) for f in futs}
+            assert len(pids) == 1, (a, pids)
+            assert {ex.worker_of(f) for f in futs} == {a}
+            pid_of[a] = pids.pop()
+        assert len(set(pid_of.values())) == 2
+    finally:
+        ex.close()
 
 
 def test_worker_undoes_dask_malloc_trim_setting():
