@@ -229,6 +229,10 @@ class ConsensusConfig:
     noise_k: float = 2.5
     vote_step: int = 4  # surface votes on every n-th pixel first, then near what changed
     neighbours: int = 6  # the views nearest a view's camera vote on its surface points
+    # ... in a round with a voxel hull, only on the pixels with depth within this many
+    # pixels of the view's mask or the hull's image (the object is there; the rest of the
+    # crop is the surfaces around it: a tenth of the votes in the hull round of `bench speed`)
+    hull_vote_px: int = 8
     crop_margin_px: int = 24  # around the object's image in a view
     decisive: float = 0.7  # share of the votes that overrules a view's own mask
     min_change_px: int = 20

@@ -22,7 +22,8 @@ return, a hole in the mask) the others supply it. The steps:
    with `min_support` object votes and free votes at most `free_share` of its votes.
 3. project back, per view, on every `vote_step`-th pixel of the view's crop first and then
    on every pixel near a sample whose decision changed: a pixel with depth (that moved
-   toward the camera where the view says object) has its surface point projected into the
+   toward the camera where the view says object; in a round with a voxel hull, one within
+   `hull_vote_px` of the view's mask or the hull's image) has its surface point projected into the
    `neighbours` nearest views, which vote with their masks where they see the point (not
    where their own surface hides it); a pixel without depth has points along its ray tested
    the same way (an object the sensor sees: edges, a thin object edge-on) or takes the
@@ -573,7 +574,9 @@ def _ray_votes(
 @dataclass
 class _Back:
     """One view's step 3 in progress: its consensus over the crop (cons, starting as its
-    own mask), which crop pixels have a depth that decides (has), the vote grid (sampled),
+    own mask), which crop pixels have a depth that decides (has) and which of them get the
+    surface vote (votes: in a hull round, those near the mask or the hull's image), the vote
+    grid (sampled),
     the rays' camera-z range and region (None: the hull's image decides)."""
 
     out: np.ndarray
@@ -581,6 +584,7 @@ class _Back:
     zn: np.ndarray | None
     own: np.ndarray | None = None
     has: np.ndarray | None = None
+    votes: np.ndarray | None = None  # the pixels of `has` whose surface points are voted on
     cons: np.ndarray | None = None
     sampled: np.ndarray | None = None
     near_far: tuple[float, float] | None = None
@@ -622,6 +626,13 @@ def _back_start(
         bg = v.background_depth[b.crop]
         tol = _tolerance(d, 0.0, cfg)
         b.has &= ~(b.own & (bg > 0) & (d >= bg - tol))
+    b.votes = b.has
+    if zn is not None and cfg.hull_vote_px > 0:
+        # a round with a hull: the pixels with depth far from both the view's mask and the
+        # hull's image are the surfaces around the object, which no vote turns into it
+        r = int(cfg.hull_vote_px)
+        near = (b.own | (zn[b.crop] > 0)).astype(np.uint8)
+        b.votes = b.has & (cv2.dilate(near, np.ones((2 * r + 1, 2 * r + 1), np.uint8)) > 0)
     b.cons = b.own.copy()
     s = max(int(cfg.vote_step), 1)
     b.sampled = np.zeros_like(b.has)
@@ -680,9 +691,9 @@ def _project_back(
         return out
 
     # pixels with depth: their surface points, on the grid first, then near what changed
-    items = [(i, b, b.has & b.sampled) for i, b in live]
+    items = [(i, b, b.votes & b.sampled) for i, b in live]
     surface(items)
-    surface(near_changes(items, lambda b: b.has))
+    surface(near_changes(items, lambda b: b.votes))
     # pixels without depth: their rays, the same way
     items = [(i, b, ~b.has & b.sampled) for i, b in live if b.near_far is not None]
     ray(items)

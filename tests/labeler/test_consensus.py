@@ -338,6 +338,40 @@ def test_a_transparent_objects_blotched_views_are_closed_where_the_hull_agrees(
         assert (m & ~v.mask & ~t).sum() <= 0.01 * t.sum()  # what it adds is the bottle
 
 
+def test_a_hull_round_votes_only_near_the_object_and_labels_the_same(
+    water_bottle_round, monkeypatch
+):
+    """hull_vote_px: in a round with a voxel hull the surface vote skips the pixels with
+    depth far from the view's mask and the hull's image (the surfaces around the object):
+    the masks are those of a vote over the whole crop, from a fraction of the votes."""
+    import labeler.consensus as consensus
+
+    s, model, views, _truth = water_bottle_round
+    voted: list[int] = []
+    real = consensus._surface_votes
+
+    def counting(views_, tasks, *args):
+        voted.append(sum(int(np.count_nonzero(w)) for _, _, w in tasks))
+        return real(views_, tasks, *args)
+
+    monkeypatch.setattr(consensus, "_surface_votes", counting)
+    runs = {}
+    for px in (LabelerConfig().consensus.hull_vote_px, 0):
+        cfg = LabelerConfig().consensus
+        cfg.hull_vote_px = px
+        voted.clear()
+        result = round_consensus(
+            views, s.intrinsics, np.linalg.inv(model.T_workcell_world), model.keep_box, cfg
+        )
+        runs[px] = (result, sum(voted))
+    (near, n_near), (everywhere, n_all) = runs[LabelerConfig().consensus.hull_vote_px], runs[0]
+    assert near.round_stats["without_depth"] == "voxel hull"
+    for a, b in zip(near.masks, everywhere.masks, strict=True):
+        assert np.array_equal(a, b)
+    assert np.allclose(near.agreement, everywhere.agreement, atol=0.01)
+    assert n_near < 0.5 * n_all, (n_near, n_all)
+
+
 def test_the_carving_drops_only_voxels_that_cannot_be_occupied(water_bottle_round):
     """_votes drops a voxel from the later views once no view could make it occupied: the
     occupancy is that of every voxel through every view, and every voxel kept has the same
