@@ -330,20 +330,20 @@ def _render(
     centers z-buffered and splatted with a square of the voxel's image size."""
     H, W = K.height, K.width
     far = np.float32(1e3)
-    zimg = np.full(H * W, far, np.float32)
+    zimg = np.zeros((H, W), np.float32)
     idx, _, z = _project(centers, T_camera_box, K)
     ok = idx >= 0
-    if ok.any():
-        np.minimum.at(zimg, idx[ok], z[ok].astype(np.float32))
-        zmin = float(z[ok].min())
-    else:
-        return np.zeros((H, W), np.float32)
-    r = max(int(np.ceil(0.5 * voxel * K.fx / max(zmin, 0.05))), 1)
-    zimg = zimg.reshape(H, W)
-    rows, cols = np.divmod(idx[ok], W)  # the splat, only around the pixels hit
+    if not ok.any():
+        return zimg
+    idx, z = idx[ok], z[ok].astype(np.float32)
+    r = max(int(np.ceil(0.5 * voxel * K.fx / max(float(z.min()), 0.05))), 1)
+    rows, cols = np.divmod(idx, W)  # the z-buffer and splat only around the pixels hit
     box = _grown((rows.min(), rows.max(), cols.min(), cols.max()), r, (H, W))
-    zimg[box] = cv2.erode(zimg[box], np.ones((2 * r + 1, 2 * r + 1), np.uint8))
-    zimg[zimg >= far] = 0.0
+    sub = np.full((box[0].stop - box[0].start, box[1].stop - box[1].start), far, np.float32)
+    np.minimum.at(sub.reshape(-1), (rows - box[0].start) * sub.shape[1] + cols - box[1].start, z)
+    sub = cv2.erode(sub, np.ones((2 * r + 1, 2 * r + 1), np.uint8))  # beyond the box: far
+    sub[sub >= far] = 0.0
+    zimg[box] = sub
     return zimg
 
 
@@ -762,9 +762,12 @@ def _close_gaps(
         return mask
     r = int(np.ceil(gap_m * K.fx / max(float(np.median(z)), 0.05)))
     k = np.ones((2 * r + 1, 2 * r + 1), np.uint8)  # a square: OpenCV runs it as two 1-D passes
-    closed = fill_holes(cv2.morphologyEx(m.astype(np.uint8), cv2.MORPH_CLOSE, k) > 0)
+    # the closing adds pixels up to r from the mask and looks r further: in the box 2r
+    # around the mask (clipped to the crop) it is the crop's, fill_holes' border included
+    box = _grown(_bounds(m), 2 * r, m.shape)  # m has pixels: z holds some
+    closed = fill_holes(cv2.morphologyEx(m[box].astype(np.uint8), cv2.MORPH_CLOSE, k) > 0)
     out = mask.copy()
-    out[crop] |= closed & (zn > 0)
+    out[crop][box] |= closed & (zn[box] > 0)
     return out
 
 

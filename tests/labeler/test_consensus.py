@@ -307,6 +307,30 @@ def test_the_fast_projection_and_dilation_agree_with_the_plain_ones():
     assert not _dilated(np.zeros((48, 64), bool), kernel, 3).any()
 
 
+def test_the_hull_render_in_a_box_is_the_whole_image_one():
+    """_render z-buffers and splats only in the box around the pixels the voxels hit: the
+    same depth image as a z-buffer and erosion of the whole image, at the image's edges too."""
+    import cv2
+
+    from labeler.consensus import _project, _render
+    from robot_io.types import Intrinsics
+
+    K = Intrinsics(width=64, height=48, fx=60.0, fy=61.0, cx=31.5, cy=24.2)
+    rng = np.random.default_rng(5)
+    for center in ((0.0, 0.0), (-0.26, -0.19), (0.26, 0.19)):  # in the middle, at two corners
+        pts = np.column_stack([rng.normal(center, 0.04, (600, 2)), rng.uniform(0.4, 0.6, 600)])
+        pts = pts.astype(np.float32)
+        idx, _, z = _project(pts, np.eye(4), K)
+        ok = idx >= 0
+        assert ok.sum() > 50
+        whole = np.full(64 * 48, np.float32(1e3))
+        np.minimum.at(whole, idx[ok], z[ok])
+        r = max(int(np.ceil(0.5 * 0.01 * K.fx / float(z[ok].min()))), 1)
+        whole = cv2.erode(whole.reshape(48, 64), np.ones((2 * r + 1, 2 * r + 1), np.uint8))
+        whole[whole >= 1e3] = 0.0
+        assert np.array_equal(_render(pts, np.eye(4), K, 0.01), whole)
+
+
 @pytest.fixture(scope="module")
 def water_bottle_round(tmp_path_factory):
     """A transparent bottle lying in the bin (seed 1): the low views see it against the
@@ -423,6 +447,33 @@ def test_the_contact_sheet_shows_the_labels_after_the_consensus(water_bottle_rou
         changed += bool(st.get("confirmed") or st.get("added") != st.get("removed"))
     assert changed, "no view changed by its round: the check would see nothing"
     assert len(list(summary.overlays.glob("*.png"))) == len(s.round_passes())
+
+
+def test_gap_closing_in_a_box_around_the_mask_is_the_whole_crops():
+    """_close_gaps closes only in the box 2r around the mask: the pixels a closing of the
+    whole crop (and fill_holes over it) adds, with the mask in the middle and at the edges."""
+    import cv2
+
+    from labeler.consensus import _close_gaps
+    from labeler.fuse import fill_holes
+    from robot_io.types import Intrinsics
+
+    K = Intrinsics(width=200, height=120, fx=300.0, fy=300.0, cx=99.5, cy=59.5)
+    rng = np.random.default_rng(7)
+    crop = np.s_[5:115, 10:190]
+    for rows, cols in ((np.s_[40:80], np.s_[70:130]), (np.s_[5:40], np.s_[10:60]),
+                       (np.s_[90:115], np.s_[150:190])):  # fmt: skip
+        mask = np.zeros((120, 200), bool)
+        mask[rows, cols] = rng.random(mask[rows, cols].shape) > 0.35  # blotched
+        hull = np.zeros((120, 200), np.float32)
+        hull[rows, cols] = 0.5
+        r = int(np.ceil(0.015 * K.fx / 0.5))
+        k = np.ones((2 * r + 1, 2 * r + 1), np.uint8)
+        m = mask[crop].astype(np.uint8)
+        want = mask.copy()
+        want[crop] |= fill_holes(cv2.morphologyEx(m, cv2.MORPH_CLOSE, k) > 0) & (hull[crop] > 0)
+        got = _close_gaps(mask, hull, crop, K, 0.015)
+        assert np.array_equal(got, want) and (got & ~mask).sum() > 100
 
 
 def test_gap_closing_keeps_a_notch_the_hull_carved_open():
