@@ -217,7 +217,10 @@ class ConsensusConfig:
     ray_samples: int = 96
     voxel_m: float = 0.006  # the carving grid (only around the object; pixels without depth)
     region_margin_m: float = 0.02  # the grid: the box of the views' object points grown by this
-    coarse_voxel_m: float = 0.01  # ... or, without any, a coarse hull of the masks
+    # ... or, without any, a coarse hull of the masks (its box and cells: where the fine
+    # voxels are carved; they lie on one lattice over the interior, so a coarser hull
+    # carves the same fine one, only more of it)
+    coarse_voxel_m: float = 0.02
     min_support: float = 1.5  # object votes (view weights) a voxel needs ...
     free_share: float = 0.3  # ... and free votes at most this share of its votes
     depth_tol_m: float = 0.002  # a voxel this close to a measured surface is on it

@@ -10,9 +10,11 @@ return, a hole in the mask) the others supply it. The steps:
 
 1. region: the box around the views' object points (mask pixels with depth, 2nd to 98th
    percentile, grown by `region_margin_m`); for an object mostly without depth, a coarse
-   visual hull (1 cm voxels, masks dilated) over the interior box.
-2. carve (an object mostly without depth): every voxel (`voxel_m`) of the region is
-   projected into every view and collects weighted votes (the view's weight: its quality).
+   visual hull (`coarse_voxel_m`, masks dilated) over the interior box: its box, and its
+   cells.
+2. carve (an object mostly without depth): every voxel (`voxel_m`, on one lattice over the
+   interior) of the region that lies in or beside a cell of the coarse hull is projected
+   into every view and collects weighted votes (the view's weight: its quality).
    A view votes *free* where its mask says background and the voxel lies on or in front of
    the measured surface, or where no depth returned, and where its mask says object but the
    voxel lies in front of a depth that moved toward the camera (free space before the
@@ -222,6 +224,17 @@ def _votes(
     return pos, free
 
 
+def _on_lattice(
+    a: np.ndarray, b: np.ndarray, origin: np.ndarray, voxel: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """The box [a, b] grown to whole voxels of the lattice that starts at `origin` (the
+    interior's corner): the voxels are those of the one grid over the interior, whatever
+    box around the object step 1 found, so a coarser step 1 carves the same hull."""
+    n0 = np.floor((a - origin) / voxel + 1e-6)
+    n1 = np.ceil((b - origin) / voxel - 1e-6)
+    return origin + n0 * voxel, origin + np.maximum(n1, n0 + 1) * voxel
+
+
 def _occupied(pos: np.ndarray, free: np.ndarray, cfg: ConsensusConfig) -> np.ndarray:
     return (pos >= cfg.min_support) & (free <= cfg.free_share * (pos + free))
 
@@ -261,25 +274,27 @@ def _region(
     hi: np.ndarray,
     cfg: ConsensusConfig,
     seen: bool,
-) -> tuple[np.ndarray, np.ndarray] | None:
-    """Step 1: (lo, hi) of the fine grid (box frame): around the views' object points (2nd
-    to 98th percentile, grown by region_margin_m) when the sensor sees the object (`seen`:
-    most mask pixels have depth); else the coarse hull of the masks dilated by a coarse
-    voxel's image; None when there is no object at all."""
+) -> tuple[np.ndarray, np.ndarray, np.ndarray | None] | None:
+    """Step 1: (lo, hi) of the fine grid (box frame) and the coarse hull's cells: around
+    the views' object points (2nd to 98th percentile, grown by region_margin_m; no cells)
+    when the sensor sees the object (`seen`: most mask pixels have depth); else the box of
+    the coarse hull of the masks dilated by a coarse voxel's image, and that hull's
+    occupied cells ((nx, ny, nz) bool over the interior [lo, hi], `coarse_voxel_m`); None
+    when there is no object at all."""
     m = cfg.region_margin_m
     if seen and len(points_world) >= 20:
         p = points_world @ T_box_world[:3, :3].T.astype(np.float32) + T_box_world[:3, 3]
         a, b = np.percentile(p, [2, 98], axis=0)
         rlo, rhi = np.maximum(a - m, lo), np.minimum(b + m, hi)
-        return (rlo, rhi) if np.all(rhi > rlo) else None
+        return (rlo, rhi, None) if np.all(rhi > rlo) else None
     cv = cfg.coarse_voxel_m
-    pts, _ = _grid(lo, hi, cv)
+    pts, shape = _grid(lo, hi, cv)
     # the views' typical depth (a median over every 4th row and column is as good)
     sub = [v.depth[::4, ::4] for v in views]
     depths = [float(np.median(d[d > 0])) for d in sub if d.any()]
     z_typ = float(np.median(depths)) if depths else 0.5
     r = max(int(np.ceil(0.6 * cv * K.fx / max(z_typ, 0.1))), 1)
-    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+    kernel = np.ones((2 * r + 1, 2 * r + 1), np.uint8)  # a voxel's square image
     masks = [_dilated(v.mask, kernel, r) for v in views]
     share = max(cfg.free_share, 0.5)
     pos, free = _votes(pts, views, masks, K, T_box_world, cv, cfg, share)
@@ -287,7 +302,24 @@ def _region(
     if not occ.any():
         return None
     p = pts[occ]
-    return np.maximum(p.min(0) - cv, lo), np.minimum(p.max(0) + cv, hi)
+    return np.maximum(p.min(0) - cv, lo), np.minimum(p.max(0) + cv, hi), occ.reshape(shape)
+
+
+def _near_cells(points: np.ndarray, cells: np.ndarray, origin: np.ndarray, cv: float):
+    """(N,) bool: which (N, 3) box-frame points lie in an occupied coarse cell (`cells`,
+    the grid of `cv` from `origin`) or one of its 26 neighbours. The fine hull lies inside
+    the coarse one (carved with masks dilated by a coarse voxel's image, and a laxer free
+    share), a cell's width taken for the difference of the grids."""
+    grown = np.zeros_like(cells)
+    padded = np.pad(cells, 1)
+    nx, ny, nz = cells.shape
+    for dx in range(3):
+        for dy in range(3):
+            for dz in range(3):
+                grown |= padded[dx : dx + nx, dy : dy + ny, dz : dz + nz]
+    ijk = np.floor((points - origin.astype(np.float32)) / np.float32(cv)).astype(np.int64)
+    ijk = np.clip(ijk, 0, np.array(cells.shape) - 1)
+    return grown[ijk[:, 0], ijk[:, 1], ijk[:, 2]]
 
 
 def _bounds(mask: np.ndarray) -> tuple[int, int, int, int] | None:
@@ -804,7 +836,7 @@ def round_consensus(
         region = None  # a round most of whose views failed: no consensus to trust
     use_rays = cfg.rays and seen
     voxel = cfg.voxel_m
-    occ_n = 0
+    occ_n = carved_n = 0
     if region is None:
         projected = empty.projected
         hull_share = [0.0] * len(views)
@@ -812,21 +844,24 @@ def round_consensus(
         hulls = [None] * len(views)
         grid_shape: tuple[int, ...] = (0, 0, 0)
     else:
-        flo, fhi = region
+        flo, fhi, cells = region
         T_world_box_ = np.asarray(T_world_box, np.float64)
         corners = box_corners(flo, fhi) @ T_world_box_[:3, :3].T + T_world_box_[:3, 3]
         corners = corners.astype(np.float32)
         centers = None
         grid_shape = (0, 0, 0)
         if cfg.hull and not use_rays:
-            pts, grid_shape = _grid(flo, fhi, voxel)
+            pts, grid_shape = _grid(*_on_lattice(flo, fhi, lo, voxel), voxel)
+            if cells is not None:  # only the coarse hull's cells are carved finely
+                pts = pts[_near_cells(pts, cells, lo, cfg.coarse_voxel_m)]
+            carved_n = len(pts)
             masks = [v.mask for v in views]
             pos, free = _votes(pts, views, masks, K, T_box_world, voxel, cfg)
             occ_flat = _occupied(pos, free, cfg)
             occ_n = int(occ_flat.sum())
             centers = pts[occ_flat]
         back = _project_back(
-            views, centers, region, corners, K, T_box_world, voxel, rays, cfg, use_rays
+            views, centers, (flo, fhi), corners, K, T_box_world, voxel, rays, cfg, use_rays
         )
         projected = [b[0] for b in back]
         hull_share = [b[1] for b in back]
@@ -878,6 +913,7 @@ def round_consensus(
         "accepted_views": accepted,
         "voxel_m": voxel,
         "grid": list(grid_shape),
+        "carved_voxels": carved_n,
         "occupied_voxels": occ_n,
         "without_depth": "rays" if use_rays else "voxel hull",
         "depth_share": round(depth_share, 3),
