@@ -818,11 +818,6 @@ def round_consensus(
     T_box_world = invert(np.asarray(T_world_box, np.float64))
     lo, hi = np.asarray(box[0], np.float64), np.asarray(box[1], np.float64)
     H, W = K.height, K.width
-    empty = ConsensusResult(
-        [v.mask.copy() for v in views],
-        [np.zeros((H, W), bool) for _ in views],
-        [],
-    )
     rays = _rays(K)
     obj_world = _object_points(views, K, rays)
     # an object the sensor sees (most mask pixels with depth): its pixels without depth
@@ -838,7 +833,7 @@ def round_consensus(
     voxel = cfg.voxel_m
     occ_n = carved_n = 0
     if region is None:
-        projected = empty.projected
+        projected = [np.zeros((H, W), bool) for _ in views]
         hull_share = [0.0] * len(views)
         crops = [None] * len(views)
         hulls = [None] * len(views)
