@@ -357,16 +357,17 @@ def _render(
     T_camera_box: np.ndarray,
     K: Intrinsics,
     voxel: float,
-) -> np.ndarray:
+) -> tuple[np.ndarray, tuple[int, int, int, int] | None]:
     """(H, W) float32 depth of the nearest occupied voxel at each pixel (0 = none): voxel
-    centers z-buffered and splatted with a square of the voxel's image size."""
+    centers z-buffered and splatted with a square of the voxel's image size; and the
+    bounds of its pixels (_bounds; None without any)."""
     H, W = K.height, K.width
     far = np.float32(1e3)
     zimg = np.zeros((H, W), np.float32)
     idx, _, z = _project(centers, T_camera_box, K)
     ok = idx >= 0
     if not ok.any():
-        return zimg
+        return zimg, None
     idx, z = idx[ok], z[ok].astype(np.float32)
     r = max(int(np.ceil(0.5 * voxel * K.fx / max(float(z.min()), 0.05))), 1)
     rows, cols = np.divmod(idx, W)  # the z-buffer and splat only around the pixels hit
@@ -376,20 +377,21 @@ def _render(
     sub = cv2.erode(sub, np.ones((2 * r + 1, 2 * r + 1), np.uint8))  # beyond the box: far
     sub[sub >= far] = 0.0
     zimg[box] = sub
-    return zimg
+    y0, y1, x0, x1 = _bounds(sub > 0)  # never None: it holds the pixels hit
+    return zimg, (y0 + box[0].start, y1 + box[0].start, x0 + box[1].start, x1 + box[1].start)
 
 
 def _crop_of(
     views: list[ConsensusView],
     i: int,
     K: Intrinsics,
-    hull_depth: np.ndarray | None,
+    hull_bounds: tuple[int, int, int, int] | None,
     points_world: np.ndarray,
     margin: int,
 ) -> tuple[slice, slice] | None:
     """The pixels of view i where the object can be: the box around its own mask, the
-    hull's image and the region's (8, 3) world corners seen from view i."""
-    boxes = [_bounds(views[i].mask), None if hull_depth is None else _bounds(hull_depth > 0)]
+    hull's image (its bounds) and the region's (8, 3) world corners seen from view i."""
+    boxes = [_bounds(views[i].mask), hull_bounds]
     boxes = [b for b in boxes if b is not None]
     if len(points_world):  # the region's corners (world frame)
         _, uv, z = _project(points_world, views[i].T_camera_world, K, with_uv=True)
@@ -643,10 +645,12 @@ def _back_start(
         cz = cz[:, 2] + v.T_camera_world[2, 3]
         if np.all(cz > 0.02):
             near_far = (float(cz.min()), float(cz.max()))
-    zn = None
+    zn = hull_bounds = None
     if centers is not None:
-        zn = _render(centers, T_camera_box, K, voxel) if len(centers) else np.zeros_like(v.depth)
-    b = _Back(v.mask.copy(), _crop_of(views, i, K, zn, corners, cfg.crop_margin_px), zn)
+        zn = np.zeros_like(v.depth)
+        if len(centers):
+            zn, hull_bounds = _render(centers, T_camera_box, K, voxel)
+    b = _Back(v.mask.copy(), _crop_of(views, i, K, hull_bounds, corners, cfg.crop_margin_px), zn)
     if b.crop is None:
         return b
     b.own = v.mask[b.crop]

@@ -328,7 +328,10 @@ def test_the_hull_render_in_a_box_is_the_whole_image_one():
         r = max(int(np.ceil(0.5 * 0.01 * K.fx / float(z[ok].min()))), 1)
         whole = cv2.erode(whole.reshape(48, 64), np.ones((2 * r + 1, 2 * r + 1), np.uint8))
         whole[whole >= 1e3] = 0.0
-        assert np.array_equal(_render(pts, np.eye(4), K, 0.01), whole)
+        got, bounds = _render(pts, np.eye(4), K, 0.01)
+        assert np.array_equal(got, whole)
+        rows, cols = np.nonzero(whole)
+        assert bounds == (rows.min(), rows.max(), cols.min(), cols.max())
 
 
 @pytest.fixture(scope="module")
