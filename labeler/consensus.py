@@ -289,8 +289,9 @@ def _region(
         return (rlo, rhi, None) if np.all(rhi > rlo) else None
     cv = cfg.coarse_voxel_m
     pts, shape = _grid(lo, hi, cv)
-    # the views' typical depth (a median over every 4th row and column is as good)
-    sub = [v.depth[::4, ::4] for v in views]
+    # the views' typical depth, which sizes the dilation (a median over every 16th row and
+    # column is as good: the coarse hull only bounds where the fine one is carved)
+    sub = [v.depth[::16, ::16] for v in views]
     depths = [float(np.median(d[d > 0])) for d in sub if d.any()]
     z_typ = float(np.median(depths)) if depths else 0.5
     r = max(int(np.ceil(0.6 * cv * K.fx / max(z_typ, 0.1))), 1)
