@@ -159,12 +159,8 @@ class DaskExecutor:
         """worker: the address of the worker that should run the task (the one that holds the
         session's model decoded: worker_of its last task); another may take it if that one
         is gone."""
-        if worker is None:
-            fut = self.client.submit(_on_worker, fn, arg, pure=False)
-        else:
-            fut = self.client.submit(
-                _on_worker, fn, arg, pure=False, workers=[worker], allow_other_workers=True
-            )
+        pin = {} if worker is None else {"workers": [worker], "allow_other_workers": True}
+        fut = self.client.submit(_on_worker, fn, arg, pure=False, **pin)
         fut.add_done_callback(done)
         return fut
 
