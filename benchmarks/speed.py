@@ -20,7 +20,8 @@ after frame, per frame in wall and CPU time:
                session, on its views' masks and depth images in memory, as `robolabel label`
                runs it; its share of the round's labeling time (read + label_frame of its
                views), by wall clock and by CPU time: the median over the rounds, and by
-               CPU each round's share and their mean;
+               CPU each round's share, their mean and the largest; each round's consensus
+               time is the median of CONSENSUS_RUNS runs (after one untimed run);
 - reference:   `reference_frames` frames of each session (spread evenly over it) again, through the
                straightforward method in the same process: full-resolution ECC (one level,
                640 px), every pipeline at full resolution on the whole frame, and the
@@ -128,6 +129,9 @@ def reference_label(
     if roi is not None:
         r2.mask &= roi
     return fuse(r2, r3, roi, config.fuse, compensated=unseen is not None, moved=moved).mask
+
+
+CONSENSUS_RUNS = 3  # runs of each round's consensus; its time is their median
 
 
 def _median(values: list[float]) -> float:
@@ -243,15 +247,21 @@ def _measure_session(
     shutil.rmtree(out, ignore_errors=True)
     T_world_box = np.linalg.inv(model.T_workcell_world)
     cons, cons_cpu, share, share_cpu, views = [], [], [], [], []
-    for pass_name, members in rounds.items():
-        if len(members) < len(s.captures(pass_name)):
-            continue  # a round cut by --frames: not whole
-        t0, c0 = time.perf_counter(), time.process_time()
-        round_consensus(
-            [m[0] for m in members], s.intrinsics, T_world_box, model.keep_box, cfg.consensus
-        )
-        cons.append((time.perf_counter() - t0) * 1000)
-        cons_cpu.append((time.process_time() - c0) * 1000)
+    # whole rounds only (--frames may cut the last); one untimed run first (the first call
+    # builds the rays cache and pages the code in), then each round's time is the median
+    # of CONSENSUS_RUNS runs
+    whole = [m for p, m in rounds.items() if len(m) >= len(s.captures(p))]
+    for k, members in enumerate(whole):
+        runs = []
+        for _ in range(CONSENSUS_RUNS + (k == 0)):
+            t0, c0 = time.perf_counter(), time.process_time()
+            round_consensus(
+                [m[0] for m in members], s.intrinsics, T_world_box, model.keep_box, cfg.consensus
+            )
+            runs.append(((time.perf_counter() - t0) * 1000, (time.process_time() - c0) * 1000))
+        runs = runs[1:] if k == 0 else runs
+        cons.append(_median([r[0] for r in runs]))
+        cons_cpu.append(_median([r[1] for r in runs]))
         share.append(cons[-1] / sum(m[1] for m in members))
         share_cpu.append(cons_cpu[-1] / sum(m[2] for m in members))
         views.append(len(members))
@@ -262,9 +272,10 @@ def _measure_session(
         "consensus_round_cpu_ms": _median(cons_cpu) if cons else None,
         "consensus_share": _median(share) if share else None,
         "consensus_share_cpu": _median(share_cpu) if share else None,
-        # each round's CPU share (the median above is over these), and their mean
+        # each round's CPU share (the median above is over these), their mean and the most
         "consensus_round_shares_cpu": [round(x, 4) for x in share_cpu],
         "consensus_share_cpu_mean": float(np.mean(share_cpu)) if share else None,
+        "consensus_share_cpu_max": float(np.max(share_cpu)) if share else None,
         "width": int(s.intrinsics.width),
         "height": int(s.intrinsics.height),
         "model_points": int(len(model.points)),
@@ -429,5 +440,8 @@ def bench_speed(
     if r.get("consensus_share_cpu") is not None:
         r["targets"]["consensus <= 20% of a round's labeling (CPU)"] = (
             r["consensus_share_cpu"] <= 0.20
+        )
+        r["targets"]["consensus <= 20% of every round's labeling (CPU)"] = (
+            r["consensus_share_cpu_max"] <= 0.20
         )
     return r

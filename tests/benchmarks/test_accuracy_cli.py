@@ -68,6 +68,9 @@ def test_bench_speed_tiny():
     assert r["consensus_rounds"] == 1 and r["consensus_views_per_round"] == 5
     assert r["consensus_round_cpu_ms"] > 0 and r["consensus_share_cpu"] > 0
     assert "consensus <= 20% of a round's labeling (CPU)" in r["targets"]
+    # the most of the rounds' shares (the list is rounded to 4 places)
+    assert abs(r["consensus_share_cpu_max"] - max(r["consensus_round_shares_cpu"])) < 1e-4
+    assert "consensus <= 20% of every round's labeling (CPU)" in r["targets"]
 
 
 @pytest.mark.slow  # two own-rig sessions, each view's model built from its own frame: ~1 min
