@@ -25,12 +25,12 @@ return, a hole in the mask) the others supply it. The steps:
 3. project back, per view, on every `vote_step`-th pixel of the view's crop first and then
    on every pixel near a sample whose decision changed: a pixel with depth (that moved
    toward the camera where the view says object; in a round with a voxel hull, one within
-   `hull_vote_px` of the view's mask or the hull's image) has its surface point projected into the
-   `neighbours` nearest views, which vote with their masks where they see the point (not
-   where their own surface hides it); a pixel without depth has points along its ray tested
-   the same way (an object the sensor sees: edges, a thin object edge-on) or takes the
-   carved voxels' image (an object without depth return). The view's own mask counts as one
-   vote and stays unless a `decisive` share of the votes is against it.
+   `hull_vote_px` of the view's mask or the hull's image) has its surface point projected
+   into the `neighbours` nearest views, which vote with their masks where they see the
+   point (not where their own surface hides it); a pixel without depth has points along its
+   ray tested the same way (an object the sensor sees: edges, a thin object edge-on) or
+   takes the carved voxels' image (an object without depth return). The view's own mask
+   counts as one vote and stays unless a `decisive` share of the votes is against it.
 4. correct: where the consensus and the view's mask disagree over a region (not the one- or
    two-pixel band along the edges), the consensus wins; a view its own quality accepted
    gives way only to wider, larger disagreements, a rejected view that holds little of the
