@@ -264,7 +264,8 @@ class ConsensusConfig:
     edge_px: float = 0.5
     # ... and a view its own score rejected for weak evidence (quality at least
     # confirm_min_quality) that agrees with the consensus at confirm_agreement or more is
-    # confirmed by the round: accepted, its quality raised to that agreement
+    # confirmed by the round: accepted, its quality raised to that agreement (a mask from
+    # (4 edge_px / (1 - confirm_agreement))^2 = 400 px on: round_consensus.confirmable)
     confirm_agreement: float = 0.9
     confirm_min_quality: float = 0.3
     rejected_weight: float = 0.3  # vote weight of a view its quality rejected (accepted: 1)

@@ -99,6 +99,19 @@ def edge_allowance(pixels: int, edge_px: float) -> float:
     return max(0.5, 1.0 - edge_px * 4.0 * math.sqrt(pixels) / pixels)
 
 
+def confirmable(pixels: int, edge_px: float, confirm_agreement: float) -> bool:
+    """Whether the round can vouch for a mask of `pixels` (one its own score rejected): only
+    when an outline edge_px off moves its IoU (4 sqrt(n) of its n pixels on the edge) by
+    less than the margin a confirmation leaves, 1 - confirm_agreement: from
+    (4 edge_px / (1 - confirm_agreement))^2 pixels on (400 at 0.5 px and 0.9). A smaller
+    mask agrees with the consensus within its own outline error, good or not. pixels <= 0
+    (not known): confirmable."""
+    margin = 1.0 - confirm_agreement
+    if pixels <= 0 or edge_px <= 0:
+        return True
+    return margin > 0 and pixels >= round((4.0 * edge_px / margin) ** 2, 6)
+
+
 def consensus_quality(
     quality: float,
     accepted: bool,
@@ -114,7 +127,8 @@ def consensus_quality(
     score rejected for weak evidence (not bad input, not an empty mask: quality at least
     confirm_min_quality) whose mask the round's consensus confirms (agreement at least
     confirm_agreement) is accepted, its quality raised to that agreement: the other views
-    saw the same object there. Any other rejected view stays rejected, and a view the round
+    saw the same object there; but not a mask too small for its agreement to tell
+    (confirmable). Any other rejected view stays rejected, and a view the round
     did not judge (judged False: no consensus to compare with) keeps its own verdict.
     pixels: the view's mask pixels; the agreement is read against what an outline
     consensus.edge_px off would leave a compact mask of that size (edge_allowance)."""
@@ -129,6 +143,7 @@ def consensus_quality(
         and (reason or "").startswith(LOW_QUALITY)
         and quality >= c.confirm_min_quality
         and agreement >= c.confirm_agreement
+        and confirmable(pixels, c.edge_px, c.confirm_agreement)
     ):
         return max(q, round(float(agreement), 4)), True, None, factor
     if accepted and q < config.quality.min_quality:

@@ -272,6 +272,23 @@ def test_a_small_view_is_not_judged_by_a_pixel_of_outline():
     assert not consensus_quality(1.0, True, None, 0.75, plain, True, 250)[1]
 
 
+def test_the_round_does_not_vouch_for_a_mask_too_small_to_tell():
+    """A rejected view is confirmed only when half a pixel of outline moves its IoU by less
+    than the confirmation's margin (0.1): from 400 px on. An eraser of 163 px that agrees
+    at 0.875 (0.99 against its outline allowance) stays rejected; the same agreement on
+    a mask of 5,000 px confirms it."""
+    from labeler.round_consensus import confirmable
+
+    cfg = LabelerConfig()
+    weak = "low quality 0.59 < 0.8: the mask changes a lot with the thresholds (weak evidence)"
+    assert not confirmable(399, 0.5, 0.9) and confirmable(400, 0.5, 0.9)
+    assert confirmable(0, 0.5, 0.9) and confirmable(10, 0.0, 0.9)  # unknown size, no allowance
+    q, acc, why, _ = consensus_quality(0.59, False, weak, 0.875, cfg, True, 163)
+    assert not acc and why == weak
+    q, acc, why, _ = consensus_quality(0.59, False, weak, 0.95, cfg, True, 5_000)
+    assert acc and why is None
+
+
 def test_the_fast_projection_and_dilation_agree_with_the_plain_ones():
     """The consensus projects through one 3x4 matrix and dilates only around a mask: the same
     pixels as Intrinsics.project (rounded) and a whole-image dilation."""
