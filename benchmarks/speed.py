@@ -250,16 +250,20 @@ def _measure_session(
     # whole rounds only (--frames may cut the last); one untimed run first (the first call
     # builds the rays cache and pages the code in), then each round's time is the median
     # of CONSENSUS_RUNS runs
-    whole = [m for p, m in rounds.items() if len(m) >= len(s.captures(p))]
-    for k, members in enumerate(whole):
+    whole = [members for p, members in rounds.items() if len(members) >= len(s.captures(p))]
+
+    def consensus_of(members: list[tuple[Any, float, float]]) -> None:
+        views_ = [m[0] for m in members]
+        round_consensus(views_, s.intrinsics, T_world_box, model.keep_box, cfg.consensus)
+
+    if whole:
+        consensus_of(whole[0])  # untimed
+    for members in whole:
         runs = []
-        for _ in range(CONSENSUS_RUNS + (k == 0)):
+        for _ in range(CONSENSUS_RUNS):
             t0, c0 = time.perf_counter(), time.process_time()
-            round_consensus(
-                [m[0] for m in members], s.intrinsics, T_world_box, model.keep_box, cfg.consensus
-            )
+            consensus_of(members)
             runs.append(((time.perf_counter() - t0) * 1000, (time.process_time() - c0) * 1000))
-        runs = runs[1:] if k == 0 else runs
         cons.append(_median([r[0] for r in runs]))
         cons_cpu.append(_median([r[1] for r in runs]))
         share.append(cons[-1] / sum(m[1] for m in members))
