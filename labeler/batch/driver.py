@@ -1,9 +1,8 @@
 """`relabel`: open the sessions, lock their runs, submit prepare and batch tasks to an
 executor (whole rounds per batch where rounds get a consensus: the batch fuses them; the
 executor's `depth` of batches per worker in flight, a worker kept on one session:
-pick_session), then a consensus
-task per round no batch fused, resubmit what a dead worker lost, count the outcomes into a
-Summary."""
+pick_session), then a consensus task per round no batch fused, resubmit what a dead worker
+lost, count the outcomes into a Summary."""
 
 from __future__ import annotations
 
