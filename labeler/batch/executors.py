@@ -117,8 +117,11 @@ class DaskExecutor:
             # needs the GIL): 4-6% of the CPU per frame here, for a dashboard nobody reads;
             # the event-loop tick, system and memory monitors wake every worker 50+ times a
             # second: slower ticks give the labeling thread that CPU back (measured once on
-            # 600 frames: 44.2 -> 42.6 ms CPU per frame)
+            # 600 frames: 44.2 -> 42.6 ms CPU per frame); no work stealing: the driver
+            # balances the workers itself (a free slot takes the next batch), and a stolen
+            # batch lands on a worker without its session's model decoded
             quiet = {
+                "distributed.scheduler.work-stealing": False,
                 "distributed.worker.profile.enabled": False,
                 "distributed.admin.tick.interval": "1000ms",
                 "distributed.admin.system-monitor.interval": "5000ms",
@@ -157,8 +160,8 @@ class DaskExecutor:
         worker: str | None = None,
     ) -> Any:
         """worker: the address of the worker that should run the task (the one that holds the
-        session's model decoded: worker_of its last task); another may take it if that one
-        is gone."""
+        session's model decoded: worker_of its last task); another takes it if that one is
+        gone, or (on a scheduler that steals work, not this class's LocalCluster) is busy."""
         pin = {} if worker is None else {"workers": [worker], "allow_other_workers": True}
         fut = self.client.submit(_on_worker, fn, arg, pure=False, **pin)
         fut.add_done_callback(done)

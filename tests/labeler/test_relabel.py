@@ -428,8 +428,14 @@ def test_local_cluster_worker_sigkill(archive):
 def test_dask_runs_a_task_on_the_worker_it_is_sent_to():
     """DaskExecutor.submit(..., worker): the task runs on that worker, and worker_of names the
     worker that ran it (the driver sends a session's next batch where its model is decoded,
-    two tasks per worker in flight)."""
+    two tasks per worker in flight). Eight 50 ms tasks queue on one worker while the other
+    idles: a scheduler that steals work moves some of them (it did, in CI); the executor's
+    LocalCluster does not steal."""
     from labeler.batch.executors import DaskExecutor
+
+    def pid_after_a_while(_):  # defined here: sent to the workers by value
+        time.sleep(0.05)
+        return os.getpid()
 
     ex = DaskExecutor(None, 2)
     try:
@@ -439,7 +445,7 @@ def test_dask_runs_a_task_on_the_worker_it_is_sent_to():
         assert len(addresses) == 2
         pid_of = {}
         for a in addresses:
-            futs = [ex.submit(lambda _: os.getpid(), None, done.put, a) for _ in range(6)]
+            futs = [ex.submit(pid_after_a_while, None, done.put, a) for _ in range(8)]
             pids = {ex.result(f) for f in futs}
             assert len(pids) == 1, (a, pids)
             assert {ex.worker_of(f) for f in futs} == {a}
