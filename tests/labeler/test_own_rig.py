@@ -14,11 +14,11 @@ and label with both pipelines:
 from __future__ import annotations
 
 import json
-import shutil
 from pathlib import Path
 
 import cv2
 import numpy as np
+import pytest
 from typer.testing import CliRunner
 
 from benchmarks.accuracy import iou_f
@@ -33,48 +33,93 @@ from robot_io.sim.conditions import SENSOR_CONDITIONS
 ARC = Path(__file__).resolve().parents[1] / "data" / "arc2017-suction"
 
 
-def _region(r: list, shape: tuple[int, int]) -> np.ndarray:
+def _region(r: list, shape: tuple[int, int], scale: int = 1) -> np.ndarray:
     z = np.zeros(shape, np.uint8)
     if isinstance(r[0], list):
-        cv2.fillPoly(z, [np.array(r, np.int32)], 1)
+        cv2.fillPoly(z, [np.array(r, np.int32) * scale], 1)
     else:
-        z[r[1] : r[3], r[0] : r[2]] = 1
+        z[r[1] * scale : r[3] * scale, r[0] * scale : r[2] * scale] = 1
     return z > 0
 
 
-def test_arc2017_pair_labels_the_items_and_not_the_tote(tmp_path):
+def _label_arc_pair(tmp_path: Path, scale: int = 1):
+    """The ARC pair imported and labeled as a user does it, at `scale` times its resolution
+    (colour resampled bilinearly, depth by the nearest pixel, K scaled): the label frame and
+    the share of each hand-drawn region the mask covers (items, empty)."""
     rig = tmp_path / "rig"
     (rig / "background").mkdir(parents=True)
-    for kind in ("color", "depth"):
-        shutil.copy(ARC / f"test-image.{kind}.png", rig / f"tote.{kind}.png")
-        shutil.copy(ARC / f"test-background.{kind}.png", rig / "background" / f"tote.{kind}.png")
+    for src, dst in (
+        ("test-image", rig / "tote"),
+        ("test-background", rig / "background" / "tote"),
+    ):
+        color = cv2.imread(str(ARC / f"{src}.color.png"))
+        depth = cv2.imread(str(ARC / f"{src}.depth.png"), cv2.IMREAD_UNCHANGED)
+        if scale != 1:
+            color = cv2.resize(color, None, fx=scale, fy=scale, interpolation=cv2.INTER_LINEAR)
+            depth = cv2.resize(depth, None, fx=scale, fy=scale, interpolation=cv2.INTER_NEAREST)
+        cv2.imwrite(f"{dst}.color.png", color)
+        cv2.imwrite(f"{dst}.depth.png", depth)
+    K = np.loadtxt(ARC / "test-camera-intrinsics.txt")
+    K[:2, :2] *= scale
+    K[:2, 2] = (K[:2, 2] + 0.5) * scale - 0.5  # pixel centres
+    np.savetxt(tmp_path / "K.txt", K)
     runner = CliRunner()
     out = tmp_path / "session"
     result = runner.invoke(app, [
         "import", "images", str(rig), "--out", str(out),
-        "--camera", str(ARC / "test-camera-intrinsics.txt"), "--depth-scale", "0.0001",
+        "--camera", str(tmp_path / "K.txt"), "--depth-scale", "0.0001",
     ])  # fmt: skip
     assert result.exit_code == 0, result.output
     session = Session.open(out)
     assert session.workcell_pose is None and not session.camera_poses_known
     result = runner.invoke(app, ["label", str(out), "--run", "r"])
     assert result.exit_code == 0, result.output
-    # the summary line wraps at the console width, where the run path ends: read it whole
-    assert "1 accepted" in " ".join(result.output.split())
     lf = next(open_run(session, "r").frames())
+    mask = lf.mask() > 0
+    regions = json.loads((ARC / "regions.json").read_text())
+    covered = {
+        group: {k: float(mask[_region(r, mask.shape, scale)].mean()) for k, r in rs.items()}
+        for group, rs in regions.items()
+        if group in ("items", "empty")
+    }
+    return lf, result.output, covered
+
+
+def test_arc2017_pair_labels_the_items_and_not_the_tote(tmp_path):
+    lf, output, covered = _label_arc_pair(tmp_path)
+    # the summary line wraps at the console width, where the run path ends: read it whole
+    assert "1 accepted" in " ".join(output.split())
     assert lf.accepted, lf.label["reason"]
     pipelines = lf.label["stats"]["pipelines"]
     assert pipelines["2d"]["ran"] and pipelines["3d"]["ran"]
     assert pipelines["3d"]["frame"] == "camera"
     assert lf.label["stats"]["roi"]["from"] == "background surface"
-    mask = lf.mask() > 0
-    regions = json.loads((ARC / "regions.json").read_text())
-    covered = {k: float(mask[_region(r, mask.shape)].mean()) for k, r in regions["items"].items()}
-    assert min(covered.values()) >= 0.5, covered
-    assert np.mean(list(covered.values())) >= 0.85, covered
-    spilled = {k: float(mask[_region(r, mask.shape)].mean()) for k, r in regions["empty"].items()}
-    assert max(spilled.values()) <= 0.05, spilled
-    assert (out / "labels" / "r" / "overlays" / "round-000.png").is_file()
+    items, empty = covered["items"], covered["empty"]
+    assert min(items.values()) >= 0.5, items
+    assert np.mean(list(items.values())) >= 0.85, items
+    assert max(empty.values()) <= 0.05, empty
+    assert (tmp_path / "session" / "labels" / "r" / "overlays" / "round-000.png").is_file()
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="issue 10, open: at 1280 x 960 the same pair loses its items (rejected as "
+    "fragmented). The depth noise measured on a full tote is the items' heights (b 0.053, "
+    "five times the far side's spread); at this resolution the 5 x 5 median keeps more of "
+    "the noise (median_noise_factor 3.3) and the two together raise the depth threshold "
+    "over the items. Measuring b on the far side of the difference alone labels this pair "
+    "at both resolutions, but then labels the far tote wall, whose handle recesses moved "
+    "between the frames (+-40 mm), which the larger estimate had hidden",
+)
+def test_arc2017_pair_at_twice_its_resolution_labels_as_at_its_own(tmp_path):
+    """A camera of another resolution (a 1280 x 720 stereo sensor) sees the same scene: the
+    pair upsampled twice must label as the original does."""
+    lf, _, covered = _label_arc_pair(tmp_path, scale=2)
+    assert lf.accepted, lf.label["reason"]
+    items, empty = covered["items"], covered["empty"]
+    assert min(items.values()) >= 0.5, items
+    assert np.mean(list(items.values())) >= 0.85, items
+    assert max(empty.values()) <= 0.05, empty
 
 
 def test_simulated_pair_without_poses_labels_like_the_truth(sim_session, tmp_path):
