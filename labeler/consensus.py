@@ -311,13 +311,9 @@ def _near_cells(points: np.ndarray, cells: np.ndarray, origin: np.ndarray, cv: f
     the grid of `cv` from `origin`) or one of its 26 neighbours. The fine hull lies inside
     the coarse one (carved with masks dilated by a coarse voxel's image, and a laxer free
     share), a cell's width taken for the difference of the grids."""
-    grown = np.zeros_like(cells)
-    padded = np.pad(cells, 1)
-    nx, ny, nz = cells.shape
-    for dx in range(3):
-        for dy in range(3):
-            for dz in range(3):
-                grown |= padded[dx : dx + nx, dy : dy + ny, dz : dz + nz]
+    from scipy.ndimage import binary_dilation
+
+    grown = binary_dilation(cells, structure=np.ones((3, 3, 3), bool))
     ijk = np.floor((points - origin.astype(np.float32)) / np.float32(cv)).astype(np.int64)
     ijk = np.clip(ijk, 0, np.array(cells.shape) - 1)
     return grown[ijk[:, 0], ijk[:, 1], ijk[:, 2]]
