@@ -558,11 +558,11 @@ def background_residuals(
     this arm's repeatability."""
     from labeler.pipeline3d import background_residual, camera_points
 
-    step = max(int(config.fuse.coarse_step), 1)
     S = model.field.T_voxel_model
     near = min(2.5 * config.pipeline3d.fg_distance_m, 0.9 * model.field.clamp)
     out = []
     for depth, K_full, T_world_camera in depths:
+        step = config.fuse.coarse_step(depth.shape[1])
         K = K_full.scaled(step)
         cam, _, _ = camera_points(np.ascontiguousarray(depth[::step, ::step]), K)
         T = S @ model.T_workcell_world @ T_world_camera

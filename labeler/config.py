@@ -177,10 +177,18 @@ class FuseConfig:
     large_move_m: float = 0.01
     min_component_frac: float = 0.0002
     fill_holes: bool = True
-    coarse_step: int = 4  # the coarse pass sees every coarse_step-th pixel of each row/column
+    # the coarse pass sees the frame subsampled to about this width (every 4th pixel of a
+    # 640 px frame, every 8th of a 1280 px one): the frame-wide statistics it measures (gain,
+    # colour thresholds, how much depth noise the 5x5 median keeps) then sample the scene
+    # alike at any sensor resolution
+    coarse_width_px: int = 160
     crop_margin_px: int = 16  # full-resolution margin around the coarse mask's bounding box
     open_px: int = 0  # opening of the per-pixel decision (an opening erases 2 px slivers)
     median_px: int = 1  # median filter radius of the per-pixel decision (0 on the coarse pass)
+
+    def coarse_step(self, width: int) -> int:
+        """The coarse pass's subsampling step for a frame `width` pixels wide."""
+        return max(1, int(width / max(self.coarse_width_px, 1) + 0.5))
 
 
 @dataclass

@@ -12,8 +12,8 @@ The steps, each a function below:
    cannot make keeps the arm's pose unless the background evidently moved;
 4. background_for_2d: after a background motion, the background frame re-projected along
    it (so 2D compares like with like), and the depth noise measured against it;
-5. coarse pass: 3D, 2D and fusion on the frame subsampled by `fuse.coarse_step`, which also
-   measures the frame-wide statistics (gain, thresholds);
+5. coarse pass: 3D, 2D and fusion on the frame subsampled to `fuse.coarse_width_px`, which
+   also measures the frame-wide statistics (gain, thresholds);
 6. fine pass: the same at full resolution on the crop around what the coarse pass found;
 7. quality: the score and the reason of a rejection.
 
@@ -144,7 +144,7 @@ class Frames:
     full: RGBDFrame
     step: int
     coarse: RGBDFrame
-    icp: SubsampledFrame | None  # denser points for ICP (every 2nd pixel), made on demand
+    icp: SubsampledFrame | None  # denser points for ICP (twice the coarse), made on demand
 
     @classmethod
     def of(cls, frame: RGBDFrame, step: int) -> Frames:
@@ -154,7 +154,7 @@ class Frames:
             frame.intrinsics.scaled(step),
             frame.T_world_camera,
         )
-        return cls(frame, step, coarse, SubsampledFrame(frame, 2) if step > 2 else None)
+        return cls(frame, step, coarse, SubsampledFrame(frame, step // 2) if step > 2 else None)
 
     def align(
         self, model: BackgroundModel, cfg: LabelerConfig, force_icp: bool = False
@@ -443,7 +443,7 @@ def label_frame(
     object may be, instead of the workcell's image (labeler.clutter: the workcell interior
     when the background frame is a cluttered round, whose surface is not the workcell's).
 
-    Coarse to fine: every stage runs once on the frame subsampled by `fuse.coarse_step`
+    Coarse to fine: every stage runs once on the frame subsampled to `fuse.coarse_width_px`
     (which also measures the frame-wide statistics: gain, thresholds, noise), then again at
     full resolution on the crop around what the coarse pass found, so that full-resolution
     work is spent where the object is."""
@@ -477,7 +477,8 @@ def label_frame(
             "T_world_workcell and the camera pose (T_world_camera)",
             stats, clock.ms,
         )  # fmt: skip
-    frames = Frames.of(frame, max(int(cfg.fuse.coarse_step), 1))
+    frames = Frames.of(frame, cfg.fuse.coarse_step(W))
+    stats["coarse_step"] = frames.step
 
     def icp_failed(a: Aligned3D) -> Label:
         assert model is not None and a.failure is not None

@@ -18,7 +18,6 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-import pytest
 from typer.testing import CliRunner
 
 from benchmarks.accuracy import iou_f
@@ -101,20 +100,15 @@ def test_arc2017_pair_labels_the_items_and_not_the_tote(tmp_path):
     assert (tmp_path / "session" / "labels" / "r" / "overlays" / "round-000.png").is_file()
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="issue 10, open: at 1280 x 960 the same pair loses its items (rejected as "
-    "fragmented). The depth noise measured on a full tote is the items' heights (b 0.053, "
-    "five times the far side's spread); at this resolution the 5 x 5 median keeps more of "
-    "the noise (median_noise_factor 3.3) and the two together raise the depth threshold "
-    "over the items. Measuring b on the far side of the difference alone labels this pair "
-    "at both resolutions, but then labels the far tote wall, whose handle recesses moved "
-    "between the frames (+-40 mm), which the larger estimate had hidden",
-)
 def test_arc2017_pair_at_twice_its_resolution_labels_as_at_its_own(tmp_path):
     """A camera of another resolution (a 1280 x 720 stereo sensor) sees the same scene: the
-    pair upsampled twice must label as the original does."""
+    pair upsampled twice must label as the original does. It did not while the coarse pass
+    took every 4th pixel at any resolution: at 1280 x 960 it measured the depth noise the
+    5x5 median keeps on pixels 2 (not 4) native pixels apart, found it 3.3 times what
+    independent noise leaves, and the depth threshold rose over the items (rejected as
+    fragmented, the item cores covered 0.12)."""
     lf, _, covered = _label_arc_pair(tmp_path, scale=2)
+    assert lf.label["stats"]["coarse_step"] == 8
     assert lf.accepted, lf.label["reason"]
     items, empty = covered["items"], covered["empty"]
     assert min(items.values()) >= 0.5, items
