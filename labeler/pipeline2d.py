@@ -591,7 +591,12 @@ def pipeline2d(
     # beyond that (median_noise_factor: a stereo sensor's noise is correlated over blobs),
     # on the whole view (a crop is mostly object: its statistics would measure the object)
     if measured:
-        calm = (chroma_score < 0.5) & (value_score < 0.5)
+        # calm: a colour change under half the floors. Not of the measured thresholds: a
+        # full tote's items raise those, and the items' own shape then counted as noise
+        # (the ARC pair cut by 3 rows measured a factor of 2.4 and lost every item)
+        calm = (chroma * np.float32(1.0 / cfg.chroma_min) < 0.5) & (
+            d[2] * np.float32(1.0 / cfg.value_min) < 0.5
+        )
         glob.median_factor = median_noise_factor(diff, med, den, z, calm)
     sigma = (np.float32(cfg.depth_noise_a) + np.float32(b_eff) * z * z) * np.float32(
         np.sqrt(2.0) * 1.25 * glob.median_factor
