@@ -18,6 +18,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import pytest
 from typer.testing import CliRunner
 
 from benchmarks.accuracy import iou_f
@@ -41,10 +42,16 @@ def _region(r: list, shape: tuple[int, int], scale: int = 1) -> np.ndarray:
     return z > 0
 
 
-def _label_arc_pair(tmp_path: Path, scale: int = 1):
+def _label_arc_pair(tmp_path: Path, scale: int = 1, cut_rows: int = 0, turn: bool = False):
     """The ARC pair imported and labeled as a user does it, at `scale` times its resolution
-    (colour resampled bilinearly, depth by the nearest pixel, K scaled): the label frame and
-    the share of each hand-drawn region the mask covers (items, empty)."""
+    (colour resampled bilinearly, depth by the nearest pixel, K scaled), with `cut_rows`
+    rows cut off its top, turned 180 degrees (`turn`): the label frame and the share of
+    each hand-drawn region the mask covers (items, empty), the regions moved alike."""
+
+    def moved(img: np.ndarray) -> np.ndarray:
+        img = img[cut_rows:]
+        return np.ascontiguousarray(img[::-1, ::-1] if turn else img)
+
     rig = tmp_path / "rig"
     (rig / "background").mkdir(parents=True)
     for src, dst in (
@@ -56,11 +63,15 @@ def _label_arc_pair(tmp_path: Path, scale: int = 1):
         if scale != 1:
             color = cv2.resize(color, None, fx=scale, fy=scale, interpolation=cv2.INTER_LINEAR)
             depth = cv2.resize(depth, None, fx=scale, fy=scale, interpolation=cv2.INTER_NEAREST)
-        cv2.imwrite(f"{dst}.color.png", color)
-        cv2.imwrite(f"{dst}.depth.png", depth)
+        cv2.imwrite(f"{dst}.color.png", moved(color))
+        cv2.imwrite(f"{dst}.depth.png", moved(depth))
     K = np.loadtxt(ARC / "test-camera-intrinsics.txt")
     K[:2, :2] *= scale
     K[:2, 2] = (K[:2, 2] + 0.5) * scale - 0.5  # pixel centres
+    K[1, 2] -= cut_rows
+    shape = (480 * scale, 640 * scale)
+    if turn:
+        K[0, 2], K[1, 2] = shape[1] - 1 - K[0, 2], shape[0] - cut_rows - 1 - K[1, 2]
     np.savetxt(tmp_path / "K.txt", K)
     runner = CliRunner()
     out = tmp_path / "session"
@@ -77,7 +88,7 @@ def _label_arc_pair(tmp_path: Path, scale: int = 1):
     mask = lf.mask() > 0
     regions = json.loads((ARC / "regions.json").read_text())
     covered = {
-        group: {k: float(mask[_region(r, mask.shape, scale)].mean()) for k, r in rs.items()}
+        group: {k: float(mask[moved(_region(r, shape, scale))].mean()) for k, r in rs.items()}
         for group, rs in regions.items()
         if group in ("items", "empty")
     }
@@ -109,6 +120,22 @@ def test_arc2017_pair_at_twice_its_resolution_labels_as_at_its_own(tmp_path):
     fragmented, the item cores covered 0.12)."""
     lf, _, covered = _label_arc_pair(tmp_path, scale=2)
     assert lf.label["stats"]["coarse_step"] == 8
+    assert lf.accepted, lf.label["reason"]
+    items, empty = covered["items"], covered["empty"]
+    assert min(items.values()) >= 0.5, items
+    assert np.mean(list(items.values())) >= 0.85, items
+    assert max(empty.values()) <= 0.05, empty
+
+
+@pytest.mark.parametrize(("cut_rows", "turn"), [(3, False), (0, True)])
+def test_arc2017_pair_cut_or_turned_labels_as_it_is(tmp_path, cut_rows, turn):
+    """The same pair framed 3 rows lower, or from a camera mounted the other way round:
+    the coarse pass then samples other pixels of the scene, and the labels must not depend
+    on which. They did: the items raised the measured value threshold (0.49, 0.36 against
+    the floor's 0.1), counted as calm colour and their shape as depth noise the 5x5 median
+    keeps (a factor of 2.4, 3.2), and the depth threshold rose over the items (rejected,
+    the item cores covered 0.08 and 0.22)."""
+    lf, _, covered = _label_arc_pair(tmp_path, cut_rows=cut_rows, turn=turn)
     assert lf.accepted, lf.label["reason"]
     items, empty = covered["items"], covered["empty"]
     assert min(items.values()) >= 0.5, items
