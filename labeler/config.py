@@ -203,6 +203,11 @@ class QualityConfig:
     agreement_floor: float = 0.5  # 2D/3D agreement IoU that maps to a score of 0
     stability_floor: float = 0.5  # threshold-stability IoU that maps to a score of 0 ...
     stability_full: float = 0.8  # ... and to 1
+    # the image registration's fit (the background frame's correlation with the frame where
+    # nothing changed, over what the sensor's noise allows: 1 = as good as the noise lets
+    # it be) that maps to a score of 0 (half the texture explained) ...
+    registration_floor: float = 0.5
+    registration_full: float = 0.8  # ... and to 1
 
 
 @dataclass

@@ -44,7 +44,13 @@ from labeler.passes import (
     subsample,
     upsample,
 )
-from labeler.pipeline2d import gray, measure_depth_noise, register_ecc
+from labeler.pipeline2d import (
+    fit_on_unchanged_depth,
+    gray,
+    measure_depth_noise,
+    register_ecc,
+    unchanged_depth,
+)
 from labeler.pipeline3d import (
     Aligned3D,
     Result3D,
@@ -166,8 +172,22 @@ Registration = tuple[np.ndarray, float, bool, str]  # warp (2, 3), correlation, 
 
 
 def register(frame: RGBDFrame, background: RGBDFrame, cfg: LabelerConfig) -> Registration:
-    """Step 3: ECC registration, background(W x) ~ frame(x)."""
-    return register_ecc(gray(frame.color), gray(background.color), cfg.pipeline2d)
+    """Step 3: ECC registration, background(W x) ~ frame(x). Its fit is the better of
+    register_ecc's and the fit over the surfaces whose depth did not change (a full tote
+    leaves the colour alone no good guess at those: its fit fell to 0.6-0.7 on a real
+    pair whose labels were right, at a 10-20 % brighter exposure or with a thing placed
+    outside the tote, and the frame was rejected)."""
+    fg, bg = gray(frame.color), gray(background.color)
+    warp, fit, ok, note = register_ecc(fg, bg, cfg.pipeline2d)
+    if not ok or fit >= cfg.quality.registration_full:
+        return warp, fit, ok, note  # failed, or fit enough not to lower the frame's quality
+    same = unchanged_depth(frame.depth, background.depth)
+    if same is not None:
+        by_depth = fit_on_unchanged_depth(fg, bg, warp, same)
+        if by_depth > fit:
+            fit = by_depth
+            note = "; ".join(x for x in (note, "fit where the depth did not change") if x)
+    return warp, fit, ok, note
 
 
 def registration_says_moved(registration: Registration, cfg: LabelerConfig) -> bool:

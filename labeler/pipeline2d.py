@@ -226,6 +226,12 @@ def unchanged_fit(
     m = unchanged_mask(d, change_threshold(fn, bn, d))
     if int(np.count_nonzero(m)) / m.size < 0.2:
         return 0.0
+    return _fit_over(f, b, m)
+
+
+def _fit_over(f: np.ndarray, b: np.ndarray, m: np.ndarray) -> float:
+    """The correlation of two (h, w) float32 images over the pixels `m`, divided by the
+    correlation the sensor's noise allows on that much texture (at most 1)."""
     fm, bm = f[m], b[m]
     a, c = fm - fm.mean(), bm - bm.mean()
     va, vc = float((a * a).mean()), float((c * c).mean())
@@ -234,6 +240,30 @@ def unchanged_fit(
     signal = max(vc - nc, 1e-6)
     ceiling = signal / np.sqrt((signal + na) * (signal + nc))
     return float(min(cc / max(ceiling, 1e-3), 1.0))
+
+
+def fit_on_unchanged_depth(
+    frame_gray: np.ndarray, bg_gray: np.ndarray, warp: np.ndarray, same: np.ndarray
+) -> float:
+    """unchanged_fit over the surfaces whose depth did not change (`same`, (H, W) bool, see
+    unchanged_depth) instead of the colour's guess at them: the pixels that changed are
+    told from the noise by depth, which a full tote does not confuse (its items fill most
+    of the view, a neighbouring tote appears, the world outside changes: the colour's
+    robust spread then takes part of that for noise). At 160 px wide, over the 4 x 4 blocks
+    all of whose pixels are in `same`; 0 when they are under 10 % of the image."""
+    H, W = frame_gray.shape
+    w = min(160, W)
+    h = max(int(round(H * w / W)), 8)
+    m = cv2.resize(same.astype(np.float32), (w, h), interpolation=cv2.INTER_AREA) > 0.999
+    if int(np.count_nonzero(m)) < 0.1 * m.size:
+        return 0.0
+    f = cv2.resize(frame_gray, (w, h), interpolation=cv2.INTER_AREA).astype(np.float32)
+    b = cv2.resize(bg_gray, (w, h), interpolation=cv2.INTER_AREA).astype(np.float32)
+    M = np.asarray(warp, np.float32).copy()
+    M[:, 2] *= w / W
+    b = cv2.warpAffine(b, M, (w, h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                       borderMode=cv2.BORDER_REPLICATE)  # fmt: skip
+    return _fit_over(f, b, m)
 
 
 def change_threshold(fn: np.ndarray, bn: np.ndarray, d: np.ndarray) -> float:
@@ -379,6 +409,43 @@ def measure_depth_noise(
         return 0.0, n
     diff = (d[m] - e[m]) / (e[m] * e[m])
     return robust_spread(diff)[1] / np.sqrt(2.0), n
+
+
+def unchanged_depth(depth: np.ndarray, bg_depth: np.ndarray, step: int = 7) -> np.ndarray | None:
+    """(H, W) bool: the pixels whose depth did not change against the background frame's,
+    within 3 spreads of the noise of (frame - background) / z^2 about its mode. Objects
+    only ever come nearer, so the side of the mode where the frame lies farther holds the
+    noise alone, however much of the view they fill: its spread is measured there (on a
+    pixel subsample). None with under 200 samples."""
+    d = depth[::step, ::step]
+    e = bg_depth[::step, ::step]
+    m = (d > 0) & (e > 0)
+    if int(np.count_nonzero(m)) < 200:
+        return None
+    diff = (d[m] - e[m]) / (e[m] * e[m])
+    c = half_sample_mode(diff)
+    far = diff[diff > c] - c
+    ties = (
+        int(np.count_nonzero(diff == c)) // 2
+    )  # of the samples at the mode, half are its far side
+    if far.size + ties < 100:
+        return None
+    s = 1.4826 * float(np.median(np.concatenate([np.zeros(ties, far.dtype), far])))
+    both = (depth > 0) & (bg_depth > 0)
+    z2 = np.square(bg_depth)
+    return both & (np.abs(depth - bg_depth - np.float32(c) * z2) < np.float32(3.0 * s) * z2)
+
+
+def half_sample_mode(x: np.ndarray) -> float:
+    """The densest point of a sample (Bickel's half-sample mode: the shortest interval that
+    holds half of the values, again within it, down to 3): the noise peak of a difference
+    that objects pull to one side, where a median drifts towards them."""
+    x = np.sort(np.asarray(x).ravel())
+    while x.size > 3:
+        half = (x.size + 1) // 2
+        i = int(np.argmin(x[half - 1 :] - x[: x.size - half + 1]))
+        x = x[i : i + half]
+    return float(x.mean()) if x.size else 0.0
 
 
 # the 5x5 median of depth noise independent from pixel to pixel has a quarter of its spread

@@ -6,7 +6,8 @@ The score is the product of factors that each fall when one way of failing shows
 - agreement: where the 3D pipeline is sure of foreground, 2D should see a change too (a
   failed registration or ICP shows as disagreement); pixels where 2D had no background to
   compare with (silenced: a re-projected background's unseen pixels) count in neither;
-- registration: ECC correlation; ICP fitness and RMSE when it ran;
+- registration: the image registration's fit (labeler.label.register); ICP fitness and
+  RMSE when it ran;
 - fragmentation: the mask should be one or few components, not confetti;
 - boundary confidence: the mean per-pixel confidence along the mask's edge;
 - stability: the IoU of the masks made with looser and stricter thresholds (a mask that
@@ -81,7 +82,9 @@ def score_frame(
         ns = int(np.count_nonzero(sure3))
         agree = int(np.count_nonzero(sure3 & change2)) / ns if ns > 20 else 1.0
         factors["agreement"] = _ramp(agree, cfg.agreement_floor, 0.85)
-        factors["registration"] = _ramp(float(r2.stats.get("ecc_cc", 0.0)), 0.5, 0.8)
+        factors["registration"] = _ramp(
+            float(r2.stats.get("ecc_cc", 0.0)), cfg.registration_floor, cfg.registration_full
+        )
     if r3.stats.get("icp_ran") and r3.failure is None and not r3.stats.get("pose_kept"):
         fit = float(r3.stats.get("icp_fitness", 0.0))
         factors["icp"] = _ramp(fit, 0.4, 0.7)
