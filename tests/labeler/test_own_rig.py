@@ -42,11 +42,15 @@ def _region(r: list, shape: tuple[int, int], scale: int = 1) -> np.ndarray:
     return z > 0
 
 
-def _label_arc_pair(tmp_path: Path, scale: int = 1, cut_rows: int = 0, turn: bool = False):
+def _label_arc_pair(
+    tmp_path: Path, scale: int = 1, cut_rows: int = 0, turn: bool = False, edit=None
+):
     """The ARC pair imported and labeled as a user does it, at `scale` times its resolution
     (colour resampled bilinearly, depth by the nearest pixel, K scaled), with `cut_rows`
-    rows cut off its top, turned 180 degrees (`turn`): the label frame and the share of
-    each hand-drawn region the mask covers (items, empty), the regions moved alike."""
+    rows cut off its top, turned 180 degrees (`turn`), its (BGR colour, depth units) changed
+    by `edit(src, color, depth)` (src: "test-image" or "test-background"): the label frame
+    and the share of each hand-drawn region the mask covers (items, empty), the regions
+    moved alike."""
 
     def moved(img: np.ndarray) -> np.ndarray:
         img = img[cut_rows:]
@@ -63,6 +67,8 @@ def _label_arc_pair(tmp_path: Path, scale: int = 1, cut_rows: int = 0, turn: boo
         if scale != 1:
             color = cv2.resize(color, None, fx=scale, fy=scale, interpolation=cv2.INTER_LINEAR)
             depth = cv2.resize(depth, None, fx=scale, fy=scale, interpolation=cv2.INTER_NEAREST)
+        if edit is not None:
+            color, depth = edit(src, color, depth)
         cv2.imwrite(f"{dst}.color.png", moved(color))
         cv2.imwrite(f"{dst}.depth.png", moved(depth))
     K = np.loadtxt(ARC / "test-camera-intrinsics.txt")
@@ -141,6 +147,50 @@ def test_arc2017_pair_cut_or_turned_labels_as_it_is(tmp_path, cut_rows, turn):
     assert min(items.values()) >= 0.5, items
     assert np.mean(list(items.values())) >= 0.85, items
     assert max(empty.values()) <= 0.05, empty
+
+
+def _brighter(src, color, depth):
+    """The frame's exposure 20 % longer (an auto-exposure after dark items came in)."""
+    if src == "test-image":
+        color = np.clip(color.astype(np.float32) * 1.2, 0, 255).astype(np.uint8)
+    return color, depth
+
+
+def _thing_outside(src, color, depth):
+    """A blue box 8 cm tall on the floor left of the tote, in the frame only."""
+    if src == "test-image":
+        color, depth = color.copy(), depth.copy()
+        color[150:260, 10:80] = (220, 160, 40)
+        box = depth[150:260, 10:80]
+        box[box > 0] -= 800  # 0.1 mm units
+    return color, depth
+
+
+def _background_off(src, color, depth):
+    """The background frame taken 2 px right and 1 px down of the frame's viewpoint."""
+    if src == "test-background":
+        M = np.float32([[1, 0, 2], [0, 1, 1]])
+        h, w = depth.shape
+        color = cv2.warpAffine(color, M, (w, h), flags=cv2.INTER_LINEAR,
+                               borderMode=cv2.BORDER_REPLICATE)  # fmt: skip
+        depth = cv2.warpAffine(depth, M, (w, h), flags=cv2.INTER_NEAREST,
+                               borderMode=cv2.BORDER_REPLICATE)  # fmt: skip
+    return color, depth
+
+
+@pytest.mark.parametrize("edit", [_brighter, _thing_outside, _background_off])
+def test_arc2017_pair_changed_as_on_another_day_labels_as_it_is(tmp_path, edit):
+    """What changes between two real captures besides the items: the labels stay, and the
+    frame is not rejected for its registration. It was, for each of these, the labels
+    right: on a full tote the colour alone cannot tell which pixels did not change (its
+    robust spread takes part of the change for noise), and the registration's fit fell to
+    0.62-0.71; over the surfaces whose depth did not change it is 0.80-0.88."""
+    lf, _, covered = _label_arc_pair(tmp_path, edit=edit)
+    assert lf.accepted, lf.label["reason"]
+    items, empty = covered["items"], covered["empty"]
+    assert min(items.values()) >= 0.5, items
+    assert np.mean(list(items.values())) >= 0.85, items
+    assert max(empty.values()) <= 0.05, empty  # the box outside lies in "floor outside, left"
 
 
 def test_simulated_pair_without_poses_labels_like_the_truth(sim_session, tmp_path):
