@@ -1,12 +1,13 @@
 """The depth noise the 2D pipeline's 5x5 median keeps, measured on the view
-(labeler.pipeline2d.median_noise_factor), not assumed independent from pixel to pixel."""
+(labeler.pipeline2d.median_noise_factor), not assumed independent from pixel to pixel; the
+pixels whose depth did not change, told by the noise alone (unchanged_depth)."""
 
 from __future__ import annotations
 
 import cv2
 import numpy as np
 
-from labeler.pipeline2d import median_noise_factor
+from labeler.pipeline2d import median_noise_factor, unchanged_depth
 
 
 def _factor(diff: np.ndarray, calm: np.ndarray | None = None) -> float:
@@ -37,3 +38,24 @@ def test_a_view_full_of_objects_measures_its_background_not_its_objects():
     diff[objects] += 0.03 + 0.0004 * xx[objects] + 0.0002 * yy[objects]
     assert _factor(diff, calm=~objects) < 1.1
     assert _factor(diff) > 2.5  # measured on everything, the objects' shape passes for noise
+
+
+def test_unchanged_depth_finds_the_background_of_a_view_full_of_objects():
+    """Three quarters of the view came nearer (objects 1-8 cm tall): the pixels whose depth
+    did not change are found by the noise on the side objects never reach, as a symmetric
+    spread (which the objects' heights would set) could not."""
+    rng = np.random.default_rng(3)
+    H, W = 240, 320
+    bg = np.full((H, W), 0.6, np.float32)
+    sigma = 0.004 * 0.6**2  # b = 0.004
+    frame = bg + rng.normal(0, sigma, (H, W)).astype(np.float32)
+    yy, xx = np.mgrid[:H, :W]
+    objects = (xx > 40) & (yy > 20)  # 78 % of the view
+    frame[objects] -= (0.01 + 0.07 * rng.random((H, W)).astype(np.float32))[objects]
+    same = unchanged_depth(frame, bg)
+    assert same is not None
+    assert same[~objects].mean() > 0.97  # 3 spreads keep nearly all of the background ...
+    assert same[objects].mean() < 0.01  # ... and none of the objects
+    # a spread of the whole difference would take the objects' heights for noise
+    spread = 1.4826 * np.median(np.abs((frame - bg) - np.median(frame - bg)))
+    assert spread > 5 * sigma
