@@ -425,9 +425,8 @@ def unchanged_depth(depth: np.ndarray, bg_depth: np.ndarray, step: int = 7) -> n
     diff = (d[m] - e[m]) / (e[m] * e[m])
     c = half_sample_mode(diff)
     far = diff[diff > c] - c
-    ties = (
-        int(np.count_nonzero(diff == c)) // 2
-    )  # of the samples at the mode, half are its far side
+    # of the samples at the mode itself, half count as its far side
+    ties = int(np.count_nonzero(diff == c)) // 2
     if far.size + ties < 100:
         return None
     s = 1.4826 * float(np.median(np.concatenate([np.zeros(ties, far.dtype), far])))
