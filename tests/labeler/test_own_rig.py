@@ -5,7 +5,10 @@ view, the workcell the recess under the image center within the background's own
 and label with both pipelines:
 - the real ARC 2017 SR300 pair (tests/data/arc2017-suction), imported and labeled with the
   commands a user runs: every hand-drawn item core covered, nothing of the empty tote's
-  walls or of the world outside the tote (a neighbouring tote appeared there);
+  walls or of the world outside the tote (a neighbouring tote appeared there); and alike
+  as another rig or another day would give it: at twice its resolution, cut by 3 rows,
+  turned 180 degrees, 20 % brighter, with a box placed outside the tote, with its
+  background frame 2 px off;
 - a simulated pair exported the same way (intrinsics only) against the simulator's truth,
   one from a stereo sensor (depth noise correlated over blobs, a planar bias), one whose
   shelf moved between the frames, one with changes on the shelf face around the bin.
