@@ -209,6 +209,23 @@ def unchanged_fit(
     on that much texture (a plain floor correlates poorly even when perfectly aligned).
     At 160 px wide; 0 when less than 20 % of the image is unchanged. resized: the two images
     already resized as here (float32), by width (register_ecc's pyramid level)."""
+    f, b = _registered_at_160(frame_gray, bg_gray, warp, resized)
+    fn, bn = _robust_normalized(f), _robust_normalized(b)
+    d = np.abs(fn - bn)
+    m = unchanged_mask(d, change_threshold(fn, bn, d))
+    if int(np.count_nonzero(m)) / m.size < 0.2:
+        return 0.0
+    return _fit_over(f, b, m)
+
+
+def _registered_at_160(
+    frame_gray: np.ndarray,
+    bg_gray: np.ndarray,
+    warp: np.ndarray,
+    resized: dict[int, tuple[np.ndarray, np.ndarray]] | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The frame and the background warped onto it, both at 160 px wide (float32); resized:
+    the two images already at that width, by width."""
     H, W = frame_gray.shape
     w = min(160, W)
     h = max(int(round(H * w / W)), 8)
@@ -221,12 +238,7 @@ def unchanged_fit(
     M[:, 2] *= w / W
     b = cv2.warpAffine(b, M, (w, h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
                        borderMode=cv2.BORDER_REPLICATE)  # fmt: skip
-    fn, bn = _robust_normalized(f), _robust_normalized(b)
-    d = np.abs(fn - bn)
-    m = unchanged_mask(d, change_threshold(fn, bn, d))
-    if int(np.count_nonzero(m)) / m.size < 0.2:
-        return 0.0
-    return _fit_over(f, b, m)
+    return f, b
 
 
 def _fit_over(f: np.ndarray, b: np.ndarray, m: np.ndarray) -> float:
@@ -249,20 +261,12 @@ def fit_on_unchanged_depth(
     unchanged_depth) instead of the colour's guess at them: the pixels that changed are
     told from the noise by depth, which a full tote does not confuse (its items fill most
     of the view, a neighbouring tote appears, the world outside changes: the colour's
-    robust spread then takes part of that for noise). At 160 px wide, over the 4 x 4 blocks
-    all of whose pixels are in `same`; 0 when they are under 10 % of the image."""
-    H, W = frame_gray.shape
-    w = min(160, W)
-    h = max(int(round(H * w / W)), 8)
-    m = cv2.resize(same.astype(np.float32), (w, h), interpolation=cv2.INTER_AREA) > 0.999
+    robust spread then takes part of that for noise). At 160 px wide, over the pixels all
+    of whose full-resolution pixels are in `same`; 0 when they are under 10 % of the image."""
+    f, b = _registered_at_160(frame_gray, bg_gray, warp)
+    m = cv2.resize(same.astype(np.float32), f.shape[::-1], interpolation=cv2.INTER_AREA) > 0.999
     if int(np.count_nonzero(m)) < 0.1 * m.size:
         return 0.0
-    f = cv2.resize(frame_gray, (w, h), interpolation=cv2.INTER_AREA).astype(np.float32)
-    b = cv2.resize(bg_gray, (w, h), interpolation=cv2.INTER_AREA).astype(np.float32)
-    M = np.asarray(warp, np.float32).copy()
-    M[:, 2] *= w / W
-    b = cv2.warpAffine(b, M, (w, h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
-                       borderMode=cv2.BORDER_REPLICATE)  # fmt: skip
     return _fit_over(f, b, m)
 
 
