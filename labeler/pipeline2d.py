@@ -405,14 +405,24 @@ def measure_depth_noise(
 ) -> tuple[float, int]:
     """b of sigma(z) = b z^2 from frame - background depth on a pixel subsample (robust:
     the object and edges are outliers). Returns (b, samples)."""
+    diff, n = _depth_difference_sample(depth, bg_depth, step)
+    if diff is None:
+        return 0.0, n
+    return robust_spread(diff)[1] / np.sqrt(2.0), n
+
+
+def _depth_difference_sample(
+    depth: np.ndarray, bg_depth: np.ndarray, step: int
+) -> tuple[np.ndarray | None, int]:
+    """(frame - background depth) / z^2 on every step-th pixel where both have depth, and
+    the sample's size (None with under 200 samples: too few to measure the noise on)."""
     d = depth[::step, ::step]
     e = bg_depth[::step, ::step]
     m = (d > 0) & (e > 0)
     n = int(np.count_nonzero(m))
     if n < 200:
-        return 0.0, n
-    diff = (d[m] - e[m]) / (e[m] * e[m])
-    return robust_spread(diff)[1] / np.sqrt(2.0), n
+        return None, n
+    return (d[m] - e[m]) / (e[m] * e[m]), n
 
 
 def unchanged_depth(depth: np.ndarray, bg_depth: np.ndarray, step: int = 7) -> np.ndarray | None:
@@ -421,19 +431,16 @@ def unchanged_depth(depth: np.ndarray, bg_depth: np.ndarray, step: int = 7) -> n
     only ever come nearer, so the side of the mode where the frame lies farther holds the
     noise alone, however much of the view they fill: its spread is measured there (on a
     pixel subsample). None with under 200 samples."""
-    d = depth[::step, ::step]
-    e = bg_depth[::step, ::step]
-    m = (d > 0) & (e > 0)
-    if int(np.count_nonzero(m)) < 200:
+    diff, _ = _depth_difference_sample(depth, bg_depth, step)
+    if diff is None:
         return None
-    diff = (d[m] - e[m]) / (e[m] * e[m])
     c = half_sample_mode(diff)
     far = diff[diff > c] - c
     # of the samples at the mode itself, half count as its far side
     ties = int(np.count_nonzero(diff == c)) // 2
     if far.size + ties < 100:
         return None
-    s = 1.4826 * float(np.median(np.concatenate([np.zeros(ties, far.dtype), far])))
+    s = 1.4826 * median(np.concatenate([np.zeros(ties, far.dtype), far]), overwrite=True)
     both = (depth > 0) & (bg_depth > 0)
     z2 = np.square(bg_depth)
     return both & (np.abs(depth - bg_depth - np.float32(c) * z2) < np.float32(3.0 * s) * z2)
