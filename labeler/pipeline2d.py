@@ -671,8 +671,8 @@ def pipeline2d(
         # calm: a colour change under half the floors. Not of the measured thresholds: a
         # full tote's items raise those, and the items' own shape then counted as noise
         # (the ARC pair cut by 3 rows measured a factor of 2.4 and lost every item)
-        calm = (chroma * np.float32(1.0 / cfg.chroma_min) < 0.5) & (
-            d[2] * np.float32(1.0 / cfg.value_min) < 0.5
+        calm = (chroma < np.float32(0.5 * cfg.chroma_min)) & (
+            d[2] < np.float32(0.5 * cfg.value_min)
         )
         glob.median_factor = median_noise_factor(diff, med, den, z, calm)
     sigma = (np.float32(cfg.depth_noise_a) + np.float32(b_eff) * z * z) * np.float32(
