@@ -46,17 +46,23 @@ def _region(r: list, shape: tuple[int, int], scale: int = 1) -> np.ndarray:
 
 
 def _label_arc_pair(
-    tmp_path: Path, scale: int = 1, cut_rows: int = 0, turn: bool = False, edit=None
+    tmp_path: Path,
+    scale: int = 1,
+    cut_rows: int = 0,
+    turn: bool = False,
+    edit=None,
+    rows: int | None = None,
 ):
     """The ARC pair imported and labeled as a user does it, at `scale` times its resolution
     (colour resampled bilinearly, depth by the nearest pixel, K scaled), with `cut_rows`
-    rows cut off its top, turned 180 degrees (`turn`), its (BGR colour, depth units) changed
+    rows cut off its top (and only `rows` rows kept below them, when given), turned 180
+    degrees (`turn`), its (BGR colour, depth units) changed
     by `edit(src, color, depth)` (src: "test-image" or "test-background"): the label frame
     and the share of each hand-drawn region the mask covers (items, empty), the regions
     moved alike."""
 
     def moved(img: np.ndarray) -> np.ndarray:
-        img = img[cut_rows:]
+        img = img[cut_rows:] if rows is None else img[cut_rows : cut_rows + rows]
         return np.ascontiguousarray(img[::-1, ::-1] if turn else img)
 
     rig = tmp_path / "rig"
@@ -80,7 +86,8 @@ def _label_arc_pair(
     K[1, 2] -= cut_rows
     shape = (480 * scale, 640 * scale)
     if turn:
-        K[0, 2], K[1, 2] = shape[1] - 1 - K[0, 2], shape[0] - cut_rows - 1 - K[1, 2]
+        kept = shape[0] - cut_rows if rows is None else rows
+        K[0, 2], K[1, 2] = shape[1] - 1 - K[0, 2], kept - 1 - K[1, 2]
     np.savetxt(tmp_path / "K.txt", K)
     runner = CliRunner()
     out = tmp_path / "session"
@@ -145,6 +152,26 @@ def test_arc2017_pair_cut_or_turned_labels_as_it_is(tmp_path, cut_rows, turn):
     keeps (a factor of 2.4, 3.2), and the depth threshold rose over the items (rejected,
     the item cores covered 0.08 and 0.22)."""
     lf, _, covered = _label_arc_pair(tmp_path, cut_rows=cut_rows, turn=turn)
+    assert lf.accepted, lf.label["reason"]
+    items, empty = covered["items"], covered["empty"]
+    assert min(items.values()) >= 0.5, items
+    assert np.mean(list(items.values())) >= 0.85, items
+    assert max(empty.values()) <= 0.05, empty
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="issue 10, not met: the depth noise is measured as the spread of frame - "
+    "background over the whole view, and a view that the items fill more of measures them "
+    "(b 0.074 here against 0.053 for the whole pair); the depth threshold rises over the "
+    "thinner items and the frame is rejected as unstable (0.77 < 0.8). Measured on the "
+    "far side of its mode alone, b is 0.009-0.010 in every framing tried, but the far tote wall, whose "
+    "depth the sensor read up to 3 cm off between the two captures, is then labeled",
+)
+def test_arc2017_pair_framed_16_9_labels_as_it_is(tmp_path):
+    """The same pair seen by a 16:9 sensor (rows 60-420 kept): less of the empty far wall
+    and of the floor in view, the items a larger share of it."""
+    lf, _, covered = _label_arc_pair(tmp_path, cut_rows=60, rows=360)
     assert lf.accepted, lf.label["reason"]
     items, empty = covered["items"], covered["empty"]
     assert min(items.values()) >= 0.5, items
