@@ -34,6 +34,7 @@ import numpy as np
 from labeler.background import BackgroundModel
 from labeler.compensate import compensate_background, fill_from_model
 from labeler.config import LabelerConfig
+from labeler.depth_noise import far_side_noise, local_noise_map, unchanged_depth
 from labeler.passes import (
     PassResult,
     Scene,
@@ -44,13 +45,7 @@ from labeler.passes import (
     subsample,
     upsample,
 )
-from labeler.pipeline2d import (
-    fit_on_unchanged_depth,
-    gray,
-    measure_depth_noise,
-    register_ecc,
-    unchanged_depth,
-)
+from labeler.pipeline2d import fit_on_unchanged_depth, gray, register_ecc
 from labeler.pipeline3d import (
     Aligned3D,
     Result3D,
@@ -340,13 +335,17 @@ def registration_stats(bg: Background2D | None) -> dict[str, Any] | None:
     }
 
 
-def measured_noise(frame: RGBDFrame, bg: Background2D | None, cfg: LabelerConfig):
-    """(a, b) of the depth noise, b measured against the (motion-compensated) background."""
-    noise_b = None
-    if bg is not None:
-        b, n = measure_depth_noise(frame.depth, bg.depth)
-        noise_b = b if n >= 200 and b > 0 else None
-    return _noise(cfg, noise_b)
+def measured_noise(
+    frame: RGBDFrame, bg: Background2D | None, cfg: LabelerConfig
+) -> tuple[tuple[float, float], np.ndarray | None]:
+    """(a, b) of the depth noise, b measured against the (motion-compensated) background
+    on the far side of the difference, and the (H, W) map of b where regions are noisier
+    (labeler.depth_noise; None: b everywhere)."""
+    if bg is None:
+        return _noise(cfg, None), None
+    b, center, n = far_side_noise(frame.depth, bg.depth)
+    noise = _noise(cfg, b if n >= 200 and b > 0 else None)
+    return noise, local_noise_map(frame.depth, bg.depth, noise[1], center)
 
 
 # ---- steps 5-6: the coarse and the fine pass ------------------------------------------------
@@ -372,6 +371,7 @@ def coarse_pass(
         f.intrinsics.scaled(step),
         image_px=(H * W) // (step * step),
         roi=None if roi_full is None else subsample(roi_full, step),
+        noise_b=None if scene.noise_map is None else subsample(scene.noise_map, step),
     )
     if bg is not None:
         warp = bg.registration[0]
@@ -412,6 +412,7 @@ def fine_pass(
         K.cropped(x0, y0, x1, y1),
         image_px=K.width * K.height,
         glob=None if coarse.r2 is None else coarse.r2.glob,
+        noise_b=None if scene.noise_map is None else scene.noise_map[crop],
     )
     if roi_full is None and scene.model is not None:
         roi_full = project_roi(scene.model, f.T_world_camera, K, scene.T_corr)
@@ -542,12 +543,19 @@ def label_frame(
         assert registration is not None
         bg = background_for_2d(frames, background_frame, model, T_corr, registration, cfg, clock)
     # a rendered background is no second sensor frame: the depth noise is not measured on it
-    noise = measured_noise(frame, None if rendered else bg, cfg)
+    noise, noise_map = measured_noise(frame, None if rendered else bg, cfg)
     stats["depth_noise_b"] = round(noise[1], 6)
+    if noise_map is not None:  # where the sensor re-read the surface: b raised there
+        raised = noise_map > np.float32(1.001 * noise[1])
+        stats["depth_noise_local"] = {
+            "raised_share": round(float(np.count_nonzero(raised)) / raised.size, 4),
+            "b_max": round(float(noise_map.max()), 6),
+        }
     scene = Scene(
         model, frame.T_world_camera, T_corr, {} if a3 is None else a3.stats, noise,
         compensated=bg is not None and bg.compensated, moved=moved,
         registration=registration_stats(bg), rendered=rendered, misfit=misfit,
+        noise_map=noise_map,
         projector_offset_m=None if model is None or rendered
         else model.source.get("projector", {}).get("offset_m"),
     )  # fmt: skip
@@ -684,7 +692,10 @@ def left_in_background(
     a = align_view(
         subsample(bg.depth, step), K, scene.T_model_camera, scene.model, scene.T_corr, {}
     )
-    bg3 = decide3d(a, scene.model, cfg.pipeline3d, scene.noise, make_mask=False)
+    bg3 = decide3d(
+        a, scene.model, cfg.pipeline3d, scene.noise, make_mask=False,
+        noise_map=None if scene.noise_map is None else subsample(scene.noise_map, step),
+    )  # fmt: skip
     gone |= r2.behind & (bg3.evidence > 0)
     if coarse.roi is not None:
         gone &= coarse.roi

@@ -51,6 +51,9 @@ class Scene:
     # the depth sensor's projector offset along x measured on the background pass (m; None:
     # not measured, no shadows explained: labeler.projector_shadows)
     projector_offset_m: float | None = None
+    # (H, W) b of sigma(z) = a + b z^2 per pixel where regions are noisier than noise[1]
+    # (labeler.depth_noise.local_noise_map; None: noise[1] everywhere)
+    noise_map: np.ndarray | None = None
 
     @property
     def T_model_camera(self) -> np.ndarray:
@@ -66,7 +69,8 @@ class View:
     pixels the background says nothing about; roi: (h, w) bool, the workcell's image (None:
     the projection of the model's interior box, computed here);
     image_px: the whole frame's pixel count in this view's pixels; glob: frame-wide 2D
-    statistics (measured on this view when None)."""
+    statistics (measured on this view when None); noise_b: (h, w) the scene's noise map
+    on this view's pixels (None: the scene's b everywhere)."""
 
     color: np.ndarray
     depth: np.ndarray
@@ -77,6 +81,7 @@ class View:
     roi: np.ndarray | None = None
     image_px: int | None = None
     glob: Global2D | None = None
+    noise_b: np.ndarray | None = None
 
 
 @dataclass
@@ -108,7 +113,7 @@ def run_pass(
             )
         r3 = decide3d(
             a, model, cfg.pipeline3d, scene.noise, view.image_px, make_mask=not coarse,
-            misfit_m=scene.misfit,
+            misfit_m=scene.misfit, noise_map=view.noise_b,
         )  # fmt: skip
     roi = view.roi
     if roi is None and model is not None and not model.interior_from_background:
@@ -125,6 +130,7 @@ def run_pass(
         projector=None if scene.projector_offset_m is None
         else (scene.projector_offset_m, view.K.fx, view.K.cx),
         known=None if view.unseen is None or not scene.rendered else ~view.unseen,
+        noise_map=view.noise_b,
     )  # fmt: skip
     if view.unseen is not None:
         r2.silence(view.unseen)

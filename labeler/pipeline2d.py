@@ -258,7 +258,7 @@ def fit_on_unchanged_depth(
     frame_gray: np.ndarray, bg_gray: np.ndarray, warp: np.ndarray, same: np.ndarray
 ) -> float:
     """unchanged_fit over the surfaces whose depth did not change (`same`, (H, W) bool, see
-    unchanged_depth) instead of the colour's guess at them: the pixels that changed are
+    labeler.depth_noise.unchanged_depth) instead of the colour's guess at them: the pixels that changed are
     told from the noise by depth, which a full tote does not confuse (its items fill most
     of the view, a neighbouring tote appears, the world outside changes: the colour's
     robust spread then takes part of that for noise). At 160 px wide, over the pixels all
@@ -400,64 +400,6 @@ def depth_edges(depth: np.ndarray, grow: int) -> np.ndarray:
     return edge
 
 
-def measure_depth_noise(
-    depth: np.ndarray, bg_depth: np.ndarray, step: int = 7
-) -> tuple[float, int]:
-    """b of sigma(z) = b z^2 from frame - background depth on a pixel subsample (robust:
-    the object and edges are outliers). Returns (b, samples)."""
-    diff, n = _depth_difference_sample(depth, bg_depth, step)
-    if diff is None:
-        return 0.0, n
-    return robust_spread(diff)[1] / np.sqrt(2.0), n
-
-
-def _depth_difference_sample(
-    depth: np.ndarray, bg_depth: np.ndarray, step: int
-) -> tuple[np.ndarray | None, int]:
-    """(frame - background depth) / z^2 on every step-th pixel where both have depth, and
-    the sample's size (None with under 200 samples: too few to measure the noise on)."""
-    d = depth[::step, ::step]
-    e = bg_depth[::step, ::step]
-    m = (d > 0) & (e > 0)
-    n = int(np.count_nonzero(m))
-    if n < 200:
-        return None, n
-    return (d[m] - e[m]) / (e[m] * e[m]), n
-
-
-def unchanged_depth(depth: np.ndarray, bg_depth: np.ndarray, step: int = 7) -> np.ndarray | None:
-    """(H, W) bool: the pixels whose depth did not change against the background frame's,
-    within 3 spreads of the noise of (frame - background) / z^2 about its mode. Objects
-    only ever come nearer, so the side of the mode where the frame lies farther holds the
-    noise alone, however much of the view they fill: its spread is measured there (on a
-    pixel subsample). None with under 200 samples."""
-    diff, _ = _depth_difference_sample(depth, bg_depth, step)
-    if diff is None:
-        return None
-    c = half_sample_mode(diff)
-    far = diff[diff > c] - c
-    # of the samples at the mode itself, half count as its far side
-    ties = int(np.count_nonzero(diff == c)) // 2
-    if far.size + ties < 100:
-        return None
-    s = 1.4826 * median(np.concatenate([np.zeros(ties, far.dtype), far]), overwrite=True)
-    both = (depth > 0) & (bg_depth > 0)
-    z2 = np.square(bg_depth)
-    return both & (np.abs(depth - bg_depth - np.float32(c) * z2) < np.float32(3.0 * s) * z2)
-
-
-def half_sample_mode(x: np.ndarray) -> float:
-    """The densest point of a sample (Bickel's half-sample mode: the shortest interval that
-    holds half of the values, again within it, down to 3): the noise peak of a difference
-    that objects pull to one side, where a median drifts towards them."""
-    x = np.sort(np.asarray(x).ravel())
-    while x.size > 3:
-        half = (x.size + 1) // 2
-        i = int(np.argmin(x[half - 1 :] - x[: x.size - half + 1]))
-        x = x[i : i + half]
-    return float(x.mean()) if x.size else 0.0
-
-
 # the 5x5 median of depth noise independent from pixel to pixel has a quarter of its spread
 # (1.25 / sqrt(25)); noise correlated over more than the window keeps up to all of it
 MEDIAN_IID_REDUCTION = 0.25
@@ -572,6 +514,7 @@ def pipeline2d(
     use_depth: bool = True,
     known: np.ndarray | None = None,
     projector: tuple[float, float, float] | None = None,
+    noise_map: np.ndarray | None = None,
 ) -> Result2D:
     """The 2D change of a view (a whole frame, a subsampled frame or a crop) against the
     background (resampled with M, see warp_background). `glob`: frame-wide statistics
@@ -583,7 +526,8 @@ def pipeline2d(
     background colour is known (a rendered background's seen pixels; None: all): the
     frame-wide statistics are measured there only. projector: (offset_m, fx, cx) of the
     depth sensor's projector and of this view: new holes in its shadow of the frame's
-    surfaces are not vanished depth (labeler.projector_shadows)."""
+    surfaces are not vanished depth (labeler.projector_shadows). noise_map: (H, W) b per
+    pixel where regions are noisier than noise_b (labeler.depth_noise)."""
     timing: dict[str, float] = {}
     t1 = time.perf_counter()
     H, W = depth.shape
@@ -654,7 +598,9 @@ def pipeline2d(
     fvalid = depth > 0
     bvalid = bgd > 0
     both = fvalid & bvalid
-    b_eff = max(float(glob.noise_b), cfg.depth_noise_b)
+    b_eff = np.float32(max(float(glob.noise_b), cfg.depth_noise_b))
+    if noise_map is not None:
+        b_eff = np.maximum(noise_map, b_eff)
     diff = cv2.subtract(bgd, depth)
     diff[~both] = 0.0
     k = 5
@@ -675,7 +621,7 @@ def pipeline2d(
             d[2] < np.float32(0.5 * cfg.value_min)
         )
         glob.median_factor = median_noise_factor(diff, med, den, z, calm)
-    sigma = (np.float32(cfg.depth_noise_a) + np.float32(b_eff) * z * z) * np.float32(
+    sigma = (np.float32(cfg.depth_noise_a) + b_eff * z * z) * np.float32(
         np.sqrt(2.0) * 1.25 * glob.median_factor
     )
     sigma /= cv2.sqrt(cv2.max(den, 1.0))
@@ -740,4 +686,4 @@ def pipeline2d(
     return result
 
 
-__all__ = ["Result2D", "Global2D", "pipeline2d", "register_ecc", "measure_depth_noise"]
+__all__ = ["Result2D", "Global2D", "pipeline2d", "register_ecc"]

@@ -434,19 +434,21 @@ def decide3d(
     image_px: int | None = None,
     make_mask: bool = True,
     misfit_m: float = 0.0,
+    noise_map: np.ndarray | None = None,
 ) -> Result3D:
     """Foreground points: inside the keep box and farther from the model than
     max(fg_distance_m, noise_k * sigma(z)) + misfit_m (how much farther this frame's
     background points sit from the model than the background pass's did: a pre-scanned
     model's own error, a pose error); then the mask (densified, cleaned). image_px: the full
     frame's pixel count in this view's pixels (component sizes are fractions of it; default:
-    this view's size)."""
+    this view's size). noise_map: (H, W) b per pixel instead of noise[1] (None: noise[1])."""
     t3 = time.perf_counter()
     H, W = a.shape
     S = model.field.T_voxel_model
+    b = noise[1] if noise_map is None else noise_map.ravel()[a.idx]
     thr = np.maximum(
         np.float32(cfg.fg_distance_m),
-        np.float32(cfg.noise_k) * depth_sigma(a.z, noise[0], noise[1]).astype(np.float32),
+        np.float32(cfg.noise_k) * depth_sigma(a.z, noise[0], b).astype(np.float32),
     )
     if misfit_m > 0:
         thr += np.float32(misfit_m)

@@ -1,13 +1,16 @@
 """The depth noise the 2D pipeline's 5x5 median keeps, measured on the view
 (labeler.pipeline2d.median_noise_factor), not assumed independent from pixel to pixel; the
-pixels whose depth did not change, told by the noise alone (unchanged_depth)."""
+noise measured where objects never are, on the far side of the difference, for the view and
+region by region (labeler.depth_noise); the pixels whose depth did not change, told by that
+noise alone (unchanged_depth)."""
 
 from __future__ import annotations
 
 import cv2
 import numpy as np
 
-from labeler.pipeline2d import median_noise_factor, unchanged_depth
+from labeler.depth_noise import far_side_noise, local_noise_map, unchanged_depth
+from labeler.pipeline2d import median_noise_factor
 
 
 def _factor(diff: np.ndarray, calm: np.ndarray | None = None) -> float:
@@ -59,3 +62,61 @@ def test_unchanged_depth_finds_the_background_of_a_view_full_of_objects():
     # a spread of the whole difference would take the objects' heights for noise
     spread = 1.4826 * np.median(np.abs((frame - bg) - np.median(frame - bg)))
     assert spread > 5 * sigma
+
+
+def _plane_with_noise(rng, b: float, H: int = 240, W: int = 320):
+    bg = np.full((H, W), 0.6, np.float32)
+    frame = bg + rng.normal(0, b * 0.6**2, (H, W)).astype(np.float32)
+    return frame, bg
+
+
+def test_far_side_noise_measures_the_sensor_in_a_view_the_objects_fill():
+    """Objects only bring depth nearer: the far side of the difference measures the noise
+    whatever share of the view they fill (here 78 %, 1-8 cm tall). b of one frame's
+    difference against a noise-free background is the difference's own spread / sqrt(2)."""
+    rng = np.random.default_rng(4)
+    frame, bg = _plane_with_noise(rng, 0.004)
+    yy, xx = np.mgrid[: frame.shape[0], : frame.shape[1]]
+    objects = (xx > 40) & (yy > 20)
+    frame[objects] -= (0.01 + 0.07 * rng.random(frame.shape).astype(np.float32))[objects]
+    b, center, n = far_side_noise(frame, bg)
+    assert n > 1000 and abs(center) < 0.002
+    assert 0.85 < b * np.sqrt(2.0) / 0.004 < 1.15, b
+
+
+def test_the_noise_map_raises_b_where_the_sensor_reread_a_surface_and_nowhere_else():
+    """A wall re-read a few noise spreads off, nearer in its middle and farther on its sides
+    (what the SR300 did to the far wall of the ARC tote once items filled its view, 2-6
+    times its b): b is raised over the whole re-read span, its nearer middle included (it
+    has no far side of its own: the regions beside it raise it), and nowhere else. Noise
+    alone gives no map."""
+    rng = np.random.default_rng(5)
+    frame, bg = _plane_with_noise(rng, 0.002, 480, 640)
+    b, mode, _ = far_side_noise(frame, bg)
+    assert local_noise_map(frame, bg, b, mode) is None
+    yy, xx = np.mgrid[:480, :640]
+    wall = yy < 96
+    off = np.abs(xx - 320)
+    reread = np.where(off < 64, 0.004, np.where(off < 192, -0.004, 0.0)).astype(np.float32)
+    frame[wall] -= reread[wall]  # 4 mm nearer over 128 px, farther over 128 px each side
+    b, mode, _ = far_side_noise(frame, bg)
+    noise_map = local_noise_map(frame, bg, b, mode)
+    assert noise_map is not None and noise_map.shape == frame.shape
+    assert noise_map[:64, 128:512].min() > 2 * b, noise_map[:64, 128:512].min() / b
+    assert np.allclose(noise_map[300:], np.float32(b))
+
+
+def test_a_transparent_object_seen_through_leaves_the_noise_map_alone():
+    """Refraction sends a transparent object's readings to another surface, tens of noise
+    spreads beyond the background (the simulator's bottle: 16-250 times): that is the
+    object's evidence, and no region around it is raised, however re-read its rim looks."""
+    rng = np.random.default_rng(6)
+    frame, bg = _plane_with_noise(rng, 0.002, 480, 640)
+    yy, xx = np.mgrid[:480, :640]
+    bottle = (np.abs(xx - 320) < 40) & (yy > 200) & (yy < 400)
+    frame[bottle] += (0.05 + 0.15 * rng.random((480, 640)).astype(np.float32))[bottle]
+    rim = (np.abs(xx - 320) >= 40) & (np.abs(xx - 320) < 48) & (yy > 200) & (yy < 400)
+    frame[rim] += 0.01  # mixed pixels at its rim: a few spreads farther
+    b, center, _ = far_side_noise(frame, bg)
+    noise_map = local_noise_map(frame, bg, b, center)
+    assert noise_map is None or np.allclose(noise_map[150:450, 200:440], np.float32(b))

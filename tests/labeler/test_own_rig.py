@@ -59,7 +59,7 @@ def _label_arc_pair(
     degrees (`turn`), its (BGR colour, depth units) changed
     by `edit(src, color, depth)` (src: "test-image" or "test-background"): the label frame
     and the share of each hand-drawn region the mask covers (items, empty), the regions
-    moved alike."""
+    moved alike (those cut off left out)."""
 
     def moved(img: np.ndarray) -> np.ndarray:
         img = img[cut_rows:] if rows is None else img[cut_rows : cut_rows + rows]
@@ -103,8 +103,12 @@ def _label_arc_pair(
     lf = next(open_run(session, "r").frames())
     mask = lf.mask() > 0
     regions = json.loads((ARC / "regions.json").read_text())
-    covered = {
-        group: {k: float(mask[moved(_region(r, shape, scale))].mean()) for k, r in rs.items()}
+    covered = {  # of the regions left in the framing
+        group: {
+            k: float(mask[m].mean())
+            for k, r in rs.items()
+            if (m := moved(_region(r, shape, scale))).any()
+        }
         for group, rs in regions.items()
         if group in ("items", "empty")
     }
@@ -159,19 +163,17 @@ def test_arc2017_pair_cut_or_turned_labels_as_it_is(tmp_path, cut_rows, turn):
     assert max(empty.values()) <= 0.05, empty
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="issue 10, not met: the depth noise is measured as the spread of frame - "
-    "background over the whole view, and a view that the items fill more of measures them "
-    "(b 0.074 here against 0.053 for the whole pair); the depth threshold rises over the "
-    "thinner items and the frame is rejected as unstable (0.77 < 0.8). Measured on the "
-    "far side of its mode alone, b is 0.009-0.010 in every framing tried, but the far tote wall, whose "
-    "depth the sensor read up to 3 cm off between the two captures, is then labeled",
-)
-def test_arc2017_pair_framed_16_9_labels_as_it_is(tmp_path):
-    """The same pair seen by a 16:9 sensor (rows 60-420 kept): less of the empty far wall
-    and of the floor in view, the items a larger share of it."""
-    lf, _, covered = _label_arc_pair(tmp_path, cut_rows=60, rows=360)
+@pytest.mark.parametrize("cut_rows", [60, 90])
+def test_arc2017_pair_framed_16_9_labels_as_it_is(tmp_path, cut_rows):
+    """The same pair seen by a 16:9 sensor (360 rows kept): less of the empty tote in view,
+    the items a larger share of it. While the depth noise was the spread of frame -
+    background over the whole view, it measured the items (b 0.074-0.077 against 0.053 for
+    the whole pair): rows 60-420 were rejected as unstable, rows 90-450 lost every item
+    (the 3D threshold rose above them). Measured on the far side of the difference, b is
+    0.008-0.010 in every framing; the far tote wall, which the sensor read 2-3 cm off
+    between the two captures, gets its own (labeler.depth_noise)."""
+    lf, _, covered = _label_arc_pair(tmp_path, cut_rows=cut_rows, rows=360)
+    assert 0.007 < lf.label["stats"]["depth_noise_b"] < 0.012
     assert lf.accepted, lf.label["reason"]
     items, empty = covered["items"], covered["empty"]
     assert min(items.values()) >= 0.5, items

@@ -1,0 +1,149 @@
+"""The depth noise of a frame against its background frame, measured where only noise can be:
+on the far side of the difference. Placed objects only ever bring depth nearer, so where the
+frame reads farther than the background (beyond the difference's mode) there is the
+sensor's noise alone, however much of the view the objects fill.
+
+- `far_side_noise`: b of sigma(z) = b z^2 for the whole view.
+- `local_noise_map`: b per pixel where a region's own noise is well above the view's. A
+  sensor re-reads some surfaces differently from one capture to the next (an SR300 read the
+  far wall of the ARC tote 2-3 cm off, nearer in its middle and farther at its sides, once
+  items filled its view): a change there is no object.
+- `unchanged_depth`: the pixels whose depth did not change, told by that noise alone.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+# the map's regions: this many across the image (64 px at 640 wide), each sampled on every
+# other pixel, and the far-side samples a region needs for a figure of its own
+REGIONS_ACROSS = 10
+MIN_FAR_SAMPLES = 100
+# a region's noise counts where it is this many times the view's: the spread of 100 samples
+# is known to ~15 % (of noise correlated over blobs, less well), so a region twice as noisy
+# is the sensor's, not the sampling's
+LOCAL_EXCESS = 2.0
+# ... and up to this many: a reading farther still is another surface, seen through a
+# transparent object or in a shiny one (the simulator's bottle refracts its readings 16-250
+# times the view's b beyond the background; the SR300's re-read far wall in the ARC pair
+# lay 2-6 times it off). That is an object's evidence: nothing within a region of it is raised
+SEEN_THROUGH = 10.0
+
+
+def half_sample_mode(x: np.ndarray) -> float:
+    """The densest point of a sample (Bickel's half-sample mode: the shortest interval that
+    holds half of the values, again within it, down to 3): the noise peak of a difference
+    that objects pull to one side, where a median drifts towards them."""
+    x = np.sort(np.asarray(x).ravel())
+    while x.size > 3:
+        half = (x.size + 1) // 2
+        i = int(np.argmin(x[half - 1 :] - x[: x.size - half + 1]))
+        x = x[i : i + half]
+    return float(x.mean()) if x.size else 0.0
+
+
+def depth_difference_sample(
+    depth: np.ndarray, bg_depth: np.ndarray, step: int
+) -> tuple[np.ndarray | None, int]:
+    """(frame - background depth) / z^2 on every step-th pixel where both have depth, and
+    the sample's size (None with under 200 samples: too few to measure the noise on)."""
+    d = depth[::step, ::step]
+    e = bg_depth[::step, ::step]
+    m = (d > 0) & (e > 0)
+    n = int(np.count_nonzero(m))
+    if n < 200:
+        return None, n
+    return (d[m] - e[m]) / (e[m] * e[m]), n
+
+
+def far_side_spread(diff: np.ndarray) -> tuple[float, float, int]:
+    """(mode, spread, samples) of a difference sample: the spread 1.4826 x the median of
+    the values beyond the mode (of the samples at the mode itself, half count as beyond),
+    from how many samples."""
+    c = half_sample_mode(diff)
+    far = diff[diff > c] - c
+    ties = int(np.count_nonzero(diff == c)) // 2
+    n = far.size + ties
+    if n == 0:
+        return c, 0.0, 0
+    return c, 1.4826 * float(np.median(np.concatenate([np.zeros(ties, far.dtype), far]))), n
+
+
+def far_side_noise(
+    depth: np.ndarray, bg_depth: np.ndarray, step: int = 7
+) -> tuple[float, float, int]:
+    """(b, mode, samples): b of sigma(z) = b z^2 of the frame's depth, from the far side of
+    (frame - background) / z^2 about its mode, on a pixel subsample (the difference of two
+    frames has sqrt(2) times one frame's noise). b 0 with under 100 far-side samples."""
+    diff, n = depth_difference_sample(depth, bg_depth, step)
+    if diff is None:
+        return 0.0, 0.0, n
+    c, s, n_far = far_side_spread(diff)
+    return (s / np.sqrt(2.0) if n_far >= 100 else 0.0), c, n
+
+
+def unchanged_depth(depth: np.ndarray, bg_depth: np.ndarray, step: int = 7) -> np.ndarray | None:
+    """(H, W) bool: the pixels whose depth did not change against the background frame's,
+    within 3 far-side spreads of the difference's mode. None with under 200 samples, or
+    under 100 on the far side."""
+    diff, _ = depth_difference_sample(depth, bg_depth, step)
+    if diff is None:
+        return None
+    c, s, n_far = far_side_spread(diff)
+    if n_far < 100:
+        return None
+    both = (depth > 0) & (bg_depth > 0)
+    z2 = np.square(bg_depth)
+    return both & (np.abs(depth - bg_depth - np.float32(c) * z2) < np.float32(3.0 * s) * z2)
+
+
+def _region_far_medians(diff: np.ndarray, size: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per size x size region of `diff` (the far side > 0, anything else <= 0): the median
+    of its far-side values and their count, (gh, gw) each (one sort for all regions)."""
+    h, w = diff.shape
+    gh, gw = -(-h // size), -(-w // size)
+    pad = np.full((gh * size, gw * size), -1.0, np.float32)
+    pad[:h, :w] = diff
+    regions = pad.reshape(gh, size, gw, size).swapaxes(1, 2).reshape(gh * gw, size * size)
+    n = np.count_nonzero(regions > 0, axis=1)
+    regions.sort(axis=1)  # the far-side values last, ascending
+    at = np.minimum(size * size - n + n // 2, size * size - 1)
+    med = np.take_along_axis(regions, at[:, None], axis=1)[:, 0]
+    return med.reshape(gh, gw), n.reshape(gh, gw)
+
+
+def local_noise_map(
+    depth: np.ndarray, bg_depth: np.ndarray, b: float, mode: float
+) -> np.ndarray | None:
+    """(H, W) float32 b per pixel: the view's b, raised to a region's own far-side noise
+    where that is over LOCAL_EXCESS times it, and so around such a region by one region's
+    width (the nearer half of a surface read off has no far side to show it), except within
+    a region of one seen through (over SEEN_THROUGH times). mode: of the view's difference
+    (far_side_noise). None where no region is raised: b everywhere."""
+    H, W = depth.shape
+    if b <= 0:
+        return None
+    step = max(1, int(W / 320 + 0.5))
+    d = depth[::step, ::step]
+    e = bg_depth[::step, ::step]
+    size = max(4, int(d.shape[1] / REGIONS_ACROSS + 0.5))
+    both = (d > 0) & (e > 0)
+    z2 = np.square(e, where=both, out=np.ones_like(e))
+    diff = np.where(both, (d - e) / z2 - np.float32(mode), np.float32(-1.0))
+    med, n = _region_far_medians(diff, size)
+    spread = np.float32(1.4826 / np.sqrt(2.0)) * med
+    raised = (n >= MIN_FAR_SAMPLES) & (spread > LOCAL_EXCESS * b)
+    k3 = np.ones((3, 3), np.uint8)
+    seen_through = (n >= MIN_FAR_SAMPLES) & (spread > SEEN_THROUGH * b)
+    near_optics = cv2.dilate(seen_through.astype(np.uint8), k3) > 0
+    raised &= ~near_optics
+    if not raised.any():
+        return None
+    grid = np.where(raised, spread, np.float32(b)).astype(np.float32)
+    grid = cv2.dilate(grid, k3)
+    grid[near_optics] = np.float32(b)
+    # each region's value at its centre, bilinear between
+    gh, gw = grid.shape
+    up = cv2.resize(grid, (gw * size * step, gh * size * step), interpolation=cv2.INTER_LINEAR)
+    return np.ascontiguousarray(up[:H, :W])
