@@ -174,14 +174,24 @@ def register(frame: RGBDFrame, background: RGBDFrame, cfg: LabelerConfig) -> Reg
     outside the tote, and the frame was rejected)."""
     fg, bg = gray(frame.color), gray(background.color)
     warp, fit, ok, note = register_ecc(fg, bg, cfg.pipeline2d)
-    if not ok or fit >= cfg.quality.registration_full:
-        return warp, fit, ok, note  # failed, or fit enough not to lower the frame's quality
+    if ok and fit >= cfg.quality.registration_full:
+        return warp, fit, ok, note  # fit enough not to lower the frame's quality
     same = unchanged_depth(frame.depth, background.depth)
-    if same is not None:
-        by_depth = fit_on_unchanged_depth(fg, bg, warp, same)
-        if by_depth > fit:
-            fit = by_depth
-            note = "; ".join(x for x in (note, "fit where the depth did not change") if x)
+    if same is None:
+        return warp, fit, ok, note
+    if not ok:
+        # ECC found nothing that holds (a full tote leaves it little of the background):
+        # the arm's pose (no warp) stands when it explains the surfaces whose depth did not
+        # change, as register_ecc lets it explain the pixels whose colour did not
+        eye = np.eye(2, 3, dtype=np.float32)
+        by_depth = fit_on_unchanged_depth(fg, bg, eye, same)
+        if by_depth >= cfg.pipeline2d.ecc_min_cc:
+            return eye, by_depth, True, f"{note}; no warp explains the unchanged depth"
+        return warp, fit, ok, note
+    by_depth = fit_on_unchanged_depth(fg, bg, warp, same)
+    if by_depth > fit:
+        fit = by_depth
+        note = "; ".join(x for x in (note, "fit where the depth did not change") if x)
     return warp, fit, ok, note
 
 

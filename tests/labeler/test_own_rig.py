@@ -163,7 +163,7 @@ def test_arc2017_pair_cut_or_turned_labels_as_it_is(tmp_path, cut_rows, turn):
     assert max(empty.values()) <= 0.05, empty
 
 
-@pytest.mark.parametrize("cut_rows", [60, 90])
+@pytest.mark.parametrize("cut_rows", [60, 90, 120])
 def test_arc2017_pair_framed_16_9_labels_as_it_is(tmp_path, cut_rows):
     """The same pair seen by a 16:9 sensor (360 rows kept): less of the empty tote in view,
     the items a larger share of it. While the depth noise was the spread of frame -
@@ -171,7 +171,10 @@ def test_arc2017_pair_framed_16_9_labels_as_it_is(tmp_path, cut_rows):
     the whole pair): rows 60-420 were rejected as unstable, rows 90-450 lost every item
     (the 3D threshold rose above them). Measured on the far side of the difference, b is
     0.008-0.010 in every framing; the far tote wall, which the sensor read 2-3 cm off
-    between the two captures, gets its own (labeler.depth_noise)."""
+    between the two captures, gets its own (labeler.depth_noise). Rows 120-480 were also
+    rejected for their registration: ECC's correlation on what the items leave of the
+    background fell under 0.6, while no warp explains the surfaces whose depth did not
+    change (a fit of 0.92)."""
     lf, _, covered = _label_arc_pair(tmp_path, cut_rows=cut_rows, rows=360)
     assert 0.007 < lf.label["stats"]["depth_noise_b"] < 0.012
     assert lf.accepted, lf.label["reason"]
