@@ -98,19 +98,19 @@ def unchanged_depth(depth: np.ndarray, bg_depth: np.ndarray, step: int = 7) -> n
     return both & (np.abs(depth - bg_depth - np.float32(c) * z2) < np.float32(3.0 * s) * z2)
 
 
-def _region_far_medians(diff: np.ndarray, size: int) -> tuple[np.ndarray, np.ndarray]:
-    """Per size x size region of `diff` (the far side > 0, anything else <= 0): the median
-    of its far-side values and their count, (gh, gw) each (one sort for all regions)."""
+def _regions(diff: np.ndarray, size: int) -> np.ndarray:
+    """(gh, gw, size * size): the size x size regions of `diff`, padded with -1."""
     h, w = diff.shape
     gh, gw = -(-h // size), -(-w // size)
     pad = np.full((gh * size, gw * size), -1.0, np.float32)
     pad[:h, :w] = diff
-    regions = pad.reshape(gh, size, gw, size).swapaxes(1, 2).reshape(gh * gw, size * size)
-    n = np.count_nonzero(regions > 0, axis=1)
-    regions.sort(axis=1)  # the far-side values last, ascending
-    at = np.minimum(size * size - n + n // 2, size * size - 1)
-    med = np.take_along_axis(regions, at[:, None], axis=1)[:, 0]
-    return med.reshape(gh, gw), n.reshape(gh, gw)
+    return pad.reshape(gh, size, gw, size).swapaxes(1, 2).reshape(gh, gw, size * size)
+
+
+def _median_over(regions: np.ndarray, n: np.ndarray, limit: float) -> np.ndarray:
+    """(gh, gw) bool: the regions whose median far-side value (the upper middle one of their
+    n values > 0) exceeds `limit`, that is, at least n - n // 2 of them do (no sort)."""
+    return np.count_nonzero(regions > np.float32(limit), axis=2) >= n - n // 2
 
 
 def local_noise_map(
@@ -131,16 +131,27 @@ def local_noise_map(
     both = (d > 0) & (e > 0)
     z2 = np.square(e, where=both, out=np.ones_like(e))
     diff = np.where(both, (d - e) / z2 - np.float32(mode), np.float32(-1.0))
-    med, n = _region_far_medians(diff, size)
-    spread = np.float32(1.4826 / np.sqrt(2.0)) * med
-    raised = (n >= MIN_FAR_SAMPLES) & (spread > LOCAL_EXCESS * b)
+    regions = _regions(diff, size)
+    n = np.count_nonzero(regions > 0, axis=2)
+    enough = n >= MIN_FAR_SAMPLES
+    to_far = np.sqrt(2.0) / 1.4826  # a spread in b's units -> the far-side median
+    raised = enough & _median_over(regions, n, LOCAL_EXCESS * b * to_far)
+    if not raised.any():  # the usual frame: no region needs a figure of its own
+        return None
     k3 = np.ones((3, 3), np.uint8)
-    seen_through = (n >= MIN_FAR_SAMPLES) & (spread > SEEN_THROUGH * b)
+    seen_through = enough & _median_over(regions, n, SEEN_THROUGH * b * to_far)
     near_optics = cv2.dilate(seen_through.astype(np.uint8), k3) > 0
     raised &= ~near_optics
     if not raised.any():
         return None
-    grid = np.where(raised, spread, np.float32(b)).astype(np.float32)
+    # the raised regions' own spread, from the upper middle of their far-side values
+    rows = np.sort(regions[raised], axis=1)
+    k = n[raised]
+    at = np.minimum(rows.shape[1] - k + k // 2, rows.shape[1] - 1)
+    grid = np.full(raised.shape, np.float32(b))
+    grid[raised] = (
+        np.float32(1.4826 / np.sqrt(2.0)) * np.take_along_axis(rows, at[:, None], 1)[:, 0]
+    )
     grid = cv2.dilate(grid, k3)
     grid[near_optics] = np.float32(b)
     # each region's value at its centre, bilinear between
