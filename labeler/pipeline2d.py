@@ -258,11 +258,12 @@ def fit_on_unchanged_depth(
     frame_gray: np.ndarray, bg_gray: np.ndarray, warp: np.ndarray, same: np.ndarray
 ) -> float:
     """unchanged_fit over the surfaces whose depth did not change (`same`, (H, W) bool, see
-    labeler.depth_noise.unchanged_depth) instead of the colour's guess at them: the pixels that changed are
-    told from the noise by depth, which a full tote does not confuse (its items fill most
-    of the view, a neighbouring tote appears, the world outside changes: the colour's
-    robust spread then takes part of that for noise). At 160 px wide, over the pixels all
-    of whose full-resolution pixels are in `same`; 0 when they are under 10 % of the image."""
+    labeler.depth_noise.unchanged_depth) instead of the colour's guess at them: the pixels
+    that changed are told from the noise by depth, which a full tote does not confuse (its
+    items fill most of the view, a neighbouring tote appears, the world outside changes:
+    the colour's robust spread then takes part of that for noise). At 160 px wide, over the
+    pixels all of whose full-resolution pixels are in `same`; 0 when they are under 10 % of
+    the image."""
     f, b = _registered_at_160(frame_gray, bg_gray, warp)
     m = cv2.resize(same.astype(np.float32), f.shape[::-1], interpolation=cv2.INTER_AREA) > 0.999
     if int(np.count_nonzero(m)) < 0.1 * m.size:
