@@ -86,9 +86,8 @@ def reference_label(
     import cv2
 
     from labeler.compensate import compensate_background, fill_from_model
-    from labeler.depth_noise import far_side_noise, local_noise_map
     from labeler.fuse import fuse
-    from labeler.label import _noise
+    from labeler.label import measured_noise
     from labeler.pipeline2d import gray, pipeline2d, register_ecc
     from labeler.pipeline3d import Aligned3D, camera_points, decide3d, run_icp, transform_points
     from labeler.roi import project_roi
@@ -115,9 +114,7 @@ def reference_label(
     dist = np.minimum(dist, clamp).astype(np.float32)
     q = cv2.transform(cam, (model.field.T_voxel_model @ T_model_camera)[:3].astype(np.float32))
     a = Aligned3D(frame.depth.shape, idx, z, q, dist, T_corr, {}, None, {})
-    b, mode, n = far_side_noise(frame.depth, bg_depth)
-    noise = _noise(config, b if n >= 200 and b > 0 else None)
-    noise_map = local_noise_map(frame.depth, bg_depth, noise[1], mode)
+    noise, noise_map = measured_noise(frame.depth, bg_depth, config)
     r3 = decide3d(a, model, config.pipeline3d, noise, noise_map=noise_map)
     reg = {"registered": ok, "ecc_cc": cc, "note": note}
     r2 = pipeline2d(

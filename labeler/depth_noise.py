@@ -16,6 +16,8 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from labeler.pipeline2d import median
+
 # the map's regions: this many across the image (64 px at 640 wide), each sampled on every
 # other pixel, and the far-side samples a region needs for a figure of its own
 REGIONS_ACROSS = 10
@@ -67,7 +69,8 @@ def far_side_spread(diff: np.ndarray) -> tuple[float, float, int]:
     n = far.size + ties
     if n == 0:
         return c, 0.0, 0
-    return c, 1.4826 * float(np.median(np.concatenate([np.zeros(ties, far.dtype), far]))), n
+    sample = np.concatenate([np.zeros(ties, far.dtype), far])
+    return c, 1.4826 * median(sample, overwrite=True), n
 
 
 def far_side_noise(

@@ -346,16 +346,16 @@ def registration_stats(bg: Background2D | None) -> dict[str, Any] | None:
 
 
 def measured_noise(
-    frame: RGBDFrame, bg: Background2D | None, cfg: LabelerConfig
+    depth: np.ndarray, bg_depth: np.ndarray | None, cfg: LabelerConfig
 ) -> tuple[tuple[float, float], np.ndarray | None]:
     """(a, b) of the depth noise, b measured against the (motion-compensated) background
-    on the far side of the difference, and the (H, W) map of b where regions are noisier
-    (labeler.depth_noise; None: b everywhere)."""
-    if bg is None:
+    depth on the far side of the difference, and the (H, W) map of b where regions are
+    noisier (labeler.depth_noise; None: b everywhere). bg_depth None: the configured b."""
+    if bg_depth is None:
         return _noise(cfg, None), None
-    b, center, n = far_side_noise(frame.depth, bg.depth)
-    noise = _noise(cfg, b if n >= 200 and b > 0 else None)
-    return noise, local_noise_map(frame.depth, bg.depth, noise[1], center)
+    b, mode, _ = far_side_noise(depth, bg_depth)  # b 0: too few samples to measure
+    noise = _noise(cfg, b if b > 0 else None)
+    return noise, local_noise_map(depth, bg_depth, noise[1], mode)
 
 
 # ---- steps 5-6: the coarse and the fine pass ------------------------------------------------
@@ -553,7 +553,9 @@ def label_frame(
         assert registration is not None
         bg = background_for_2d(frames, background_frame, model, T_corr, registration, cfg, clock)
     # a rendered background is no second sensor frame: the depth noise is not measured on it
-    noise, noise_map = measured_noise(frame, None if rendered else bg, cfg)
+    noise, noise_map = measured_noise(
+        frame.depth, None if rendered or bg is None else bg.depth, cfg
+    )
     stats["depth_noise_b"] = round(noise[1], 6)
     if noise_map is not None:  # where the sensor re-read the surface: b raised there
         raised = noise_map > np.float32(1.001 * noise[1])
