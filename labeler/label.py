@@ -389,6 +389,8 @@ def coarse_pass(
         M = np.hstack([warp[:, :2], (warp[:, 2] / step)[:, None]]).astype(np.float32)
         view.M = None if np.abs(M - np.eye(2, 3, dtype=np.float32)).max() < 1e-3 else M
         view.unseen = None if bg.unseen is None else subsample(bg.unseen, step)
+        if not scene.rendered:  # the background in both: where the colour noise shows
+            view.still = unchanged_depth(view.depth, view.background[1], step=2)
     return run_pass(
         view, scene, coarse_config(cfg), with_stability=False, coarse=True, aligned=aligned
     )

@@ -70,7 +70,9 @@ class View:
     the projection of the model's interior box, computed here);
     image_px: the whole frame's pixel count in this view's pixels; glob: frame-wide 2D
     statistics (measured on this view when None); noise_b: (h, w) the scene's noise map
-    on this view's pixels (None: the scene's b everywhere)."""
+    on this view's pixels (None: the scene's b everywhere); still: (h, w) bool pixels whose
+    depth did not change against the background's, where the frame-wide colour statistics
+    are measured (None: every pixel)."""
 
     color: np.ndarray
     depth: np.ndarray
@@ -82,6 +84,7 @@ class View:
     image_px: int | None = None
     glob: Global2D | None = None
     noise_b: np.ndarray | None = None
+    still: np.ndarray | None = None
 
 
 @dataclass
@@ -130,7 +133,7 @@ def run_pass(
         projector=None if scene.projector_offset_m is None
         else (scene.projector_offset_m, view.K.fx, view.K.cx),
         known=None if view.unseen is None or not scene.rendered else ~view.unseen,
-        noise_map=view.noise_b,
+        noise_map=view.noise_b, still=view.still,
     )  # fmt: skip
     if view.unseen is not None:
         r2.silence(view.unseen)

@@ -429,6 +429,11 @@ def median_noise_factor(
     return max(1.0, kept / MEDIAN_IID_REDUCTION)
 
 
+# the share of a view whose depth did not change (the background in both frames) that is
+# enough to measure the colour statistics on: under it they are measured on every pixel
+STILL_MIN_SHARE = 0.1
+
+
 @dataclass
 class Global2D:
     """Frame-wide photometric statistics, measured once (on the coarse pass) and reused on
@@ -516,6 +521,7 @@ def pipeline2d(
     known: np.ndarray | None = None,
     projector: tuple[float, float, float] | None = None,
     noise_map: np.ndarray | None = None,
+    still: np.ndarray | None = None,
 ) -> Result2D:
     """The 2D change of a view (a whole frame, a subsampled frame or a crop) against the
     background (resampled with M, see warp_background). `glob`: frame-wide statistics
@@ -538,8 +544,13 @@ def pipeline2d(
     t2 = time.perf_counter()
     timing["warp"] = (t2 - t1) * 1000
     measured = glob is None
+    where = known
+    if measured and still is not None:
+        on = still if known is None else still & known
+        if np.count_nonzero(on) >= STILL_MIN_SHARE * on.size:
+            where = on
     if glob is None:
-        gain, lmed = measure_gain(color, bgc, step=3 if color.shape[1] <= 320 else 6, known=known)
+        gain, lmed = measure_gain(color, bgc, step=3 if color.shape[1] <= 320 else 6, known=where)
         glob = Global2D(gain, lmed, 1.0, 1.0, float(noise_b))
 
     # ---- colour: chromaticity and log brightness against the background's local range ----
@@ -570,8 +581,8 @@ def pipeline2d(
         # thresholds: color_k robust spreads of this view's cues (a changed light raises them)
         sub = (slice(1, None, 4), slice(1, None, 4))
         cs, ls = chroma[sub], d[2][sub]
-        if known is not None:
-            cs, ls = cs[known[sub]], ls[known[sub]]
+        if where is not None:
+            cs, ls = cs[where[sub]], ls[where[sub]]
         glob.sig_c = robust_spread(cs)[1]
         glob.sig_v = robust_spread(ls)[1]
         glob.thr_c = max(cfg.color_k * glob.sig_c, cfg.chroma_min)

@@ -115,6 +115,16 @@ def _label_arc_pair(
     return lf, result.output, covered
 
 
+def _assert_items_and_not_the_tote(covered: dict[str, dict[str, float]]) -> None:
+    """Every item core at least half covered, 0.96 of them on average, and no empty region
+    over 5 %. The means of these tests are 0.968-0.988 since the colour thresholds are
+    measured where the depth did not change (0.957-0.971 before: two of them under 0.96)."""
+    items, empty = covered["items"], covered["empty"]
+    assert min(items.values()) >= 0.5, items
+    assert np.mean(list(items.values())) >= 0.96, items
+    assert max(empty.values()) <= 0.05, empty
+
+
 def test_arc2017_pair_labels_the_items_and_not_the_tote(tmp_path):
     lf, output, covered = _label_arc_pair(tmp_path)
     # the summary line wraps at the console width, where the run path ends: read it whole
@@ -124,10 +134,7 @@ def test_arc2017_pair_labels_the_items_and_not_the_tote(tmp_path):
     assert pipelines["2d"]["ran"] and pipelines["3d"]["ran"]
     assert pipelines["3d"]["frame"] == "camera"
     assert lf.label["stats"]["roi"]["from"] == "background surface"
-    items, empty = covered["items"], covered["empty"]
-    assert min(items.values()) >= 0.5, items
-    assert np.mean(list(items.values())) >= 0.85, items
-    assert max(empty.values()) <= 0.05, empty
+    _assert_items_and_not_the_tote(covered)
     assert (tmp_path / "session" / "labels" / "r" / "overlays" / "round-000.png").is_file()
 
 
@@ -141,10 +148,7 @@ def test_arc2017_pair_at_twice_its_resolution_labels_as_at_its_own(tmp_path):
     lf, _, covered = _label_arc_pair(tmp_path, scale=2)
     assert lf.label["stats"]["coarse_step"] == 8
     assert lf.accepted, lf.label["reason"]
-    items, empty = covered["items"], covered["empty"]
-    assert min(items.values()) >= 0.5, items
-    assert np.mean(list(items.values())) >= 0.85, items
-    assert max(empty.values()) <= 0.05, empty
+    _assert_items_and_not_the_tote(covered)
 
 
 @pytest.mark.parametrize(("cut_rows", "turn"), [(3, False), (0, True)])
@@ -157,10 +161,7 @@ def test_arc2017_pair_cut_or_turned_labels_as_it_is(tmp_path, cut_rows, turn):
     the item cores covered 0.08 and 0.22)."""
     lf, _, covered = _label_arc_pair(tmp_path, cut_rows=cut_rows, turn=turn)
     assert lf.accepted, lf.label["reason"]
-    items, empty = covered["items"], covered["empty"]
-    assert min(items.values()) >= 0.5, items
-    assert np.mean(list(items.values())) >= 0.85, items
-    assert max(empty.values()) <= 0.05, empty
+    _assert_items_and_not_the_tote(covered)
 
 
 @pytest.mark.parametrize("cut_rows", [60, 90, 120])
@@ -178,10 +179,7 @@ def test_arc2017_pair_framed_16_9_labels_as_it_is(tmp_path, cut_rows):
     lf, _, covered = _label_arc_pair(tmp_path, cut_rows=cut_rows, rows=360)
     assert 0.007 < lf.label["stats"]["depth_noise_b"] < 0.012
     assert lf.accepted, lf.label["reason"]
-    items, empty = covered["items"], covered["empty"]
-    assert min(items.values()) >= 0.5, items
-    assert np.mean(list(items.values())) >= 0.85, items
-    assert max(empty.values()) <= 0.05, empty
+    _assert_items_and_not_the_tote(covered)
 
 
 def _brighter(src, color, depth):
@@ -222,10 +220,7 @@ def test_arc2017_pair_changed_as_on_another_day_labels_as_it_is(tmp_path, edit):
     0.62-0.71; over the surfaces whose depth did not change it is 0.80-0.88."""
     lf, _, covered = _label_arc_pair(tmp_path, edit=edit)
     assert lf.accepted, lf.label["reason"]
-    items, empty = covered["items"], covered["empty"]
-    assert min(items.values()) >= 0.5, items
-    assert np.mean(list(items.values())) >= 0.85, items
-    assert max(empty.values()) <= 0.05, empty  # the box outside lies in "floor outside, left"
+    _assert_items_and_not_the_tote(covered)  # the box outside lies in "floor outside, left"
 
 
 def test_simulated_pair_without_poses_labels_like_the_truth(sim_session, tmp_path):
