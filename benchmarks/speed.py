@@ -100,7 +100,9 @@ def reference_label(
         T_corr = T if failure is None else T_corr
     moved = float(np.linalg.norm(T_corr[:3, 3]))
     if moved > config.fuse.moved_m:
-        bg_color, bg_depth, unseen, hidden = compensate_background(background, frame, model, T_corr)
+        bg_color, bg_depth, unseen, hidden, _ = compensate_background(
+            background, frame, model, T_corr
+        )
         bg_color, bg_depth, unseen = fill_from_model(
             bg_color, bg_depth, unseen, frame, model, T_corr
         )

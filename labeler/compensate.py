@@ -17,15 +17,19 @@ from robot_io.types import RGBDFrame
 
 
 def compensate_background(
-    background: RGBDFrame, frame: RGBDFrame, model: BackgroundModel, T_corr: np.ndarray
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    background: RGBDFrame,
+    frame: RGBDFrame,
+    model: BackgroundModel,
+    T_corr: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """The background frame as it would look after the workcell moved by the ICP correction
     (T_corr maps the frame's points onto the model, so the workcell moved by inv(T_corr)):
     each background pixel's point is moved and projected into the frame's camera; the
     background image is resampled along that flow (backward map x - flow(x)). Returns the
     color, the depth, (H, W) bool `unseen`: frame pixels no background point maps to, and
     (H, W) bool `hidden`: frame pixels whose resampled surface lies behind a nearer moved
-    background point (hidden_behind)."""
+    background point (hidden_behind), and (H, W) bool `uncovered`: the frame pixels no
+    background point lands on (a part of `unseen`, which also holds the depth steps)."""
     K = background.intrinsics
     H, W = K.height, K.width
     cam, _, _ = camera_points(background.depth, K)
@@ -99,6 +103,7 @@ def compensate_background(
     # where the background itself had no depth, there was no point to move: not "unseen"
     covered |= (background.depth == 0).astype(np.uint8)
     unseen = 1 - covered
+    uncovered = unseen > 0
     # next to depth discontinuities the flow of the near and the far side differ and the
     # backward map mixes them: no reliable background there either
     dz = depth.copy()
@@ -116,7 +121,60 @@ def compensate_background(
     jump[:-1] |= jy
     jump |= depth_steps(depth)
     unseen = cv2.dilate(unseen | jump, np.ones((3, 3), np.uint8)) > 0
-    return color, depth, unseen, hidden_behind(depth, p[:, 2], u, v, frame.depth)
+    return color, depth, unseen, hidden_behind(depth, p[:, 2], u, v, frame.depth), uncovered
+
+
+# how far (px at 640 wide) from the farther side a surface uncovered behind an occluding
+# edge is filled: the strip a 4 cm motion uncovers behind a 5 cm lip seen from 0.5 m
+BEHIND_EDGE_PX = 16
+
+
+def fill_behind_edges(
+    color: np.ndarray, depth: np.ndarray, uncovered: np.ndarray, width: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The pixels the motion uncovered behind an occluding edge (the floor strip behind a
+    bin's lip when the bin moved), given the colour and depth of the nearest pixel on the
+    strip's farther side, up to BEHIND_EDGE_PX from it, where that lies a step
+    (_step_tolerance) beyond what `depth` has there (nothing, or a fill that mixed the two
+    sides): what continues behind an occluder is the surface behind it. For a model of this
+    view's background frame alone, which never saw the strip either: its rendering mixed
+    the lip and the floor there (a band the 2D pipeline took for a change). A surface the
+    motion only stretched keeps its fill (its far side is the surface itself). The farther
+    side: the pixels with depth around the region within a step of the farthest of them
+    nearby. Regions that touch the image border (the view moved over surfaces out of the
+    frame) are left alone. Returns color, depth and (H, W) bool `filled`."""
+    H, W = depth.shape
+    filled = np.zeros((H, W), bool)
+    if not uncovered.any():
+        return color, depth, filled
+    n, lab = cv2.connectedComponents(uncovered.view(np.uint8), connectivity=8)
+    border = np.unique(np.concatenate([lab[0], lab[-1], lab[:, 0], lab[:, -1]]))
+    inner = uncovered & ~np.isin(lab, border)
+    if not inner.any():
+        return color, depth, filled
+    r = max(int(round(BEHIND_EDGE_PX * width / 640)), 1)
+    ring = (cv2.dilate(inner.view(np.uint8), np.ones((3, 3), np.uint8)) > 0) & ~uncovered
+    ring &= depth > 0
+    ring_z = np.where(ring, depth, 0).astype(np.float32)
+    far_z = cv2.dilate(ring_z, cv2.getStructuringElement(cv2.MORPH_RECT, (2 * r + 1,) * 2))
+    far = ring & (ring_z >= far_z - _step_tolerance(far_z))
+    if not far.any():
+        return color, depth, filled
+    dist, nearest = cv2.distanceTransformWithLabels(
+        (~far).view(np.uint8), cv2.DIST_L2, 5, labelType=cv2.DIST_LABEL_PIXEL
+    )
+    cand = inner & (dist <= r)
+    # labels number the far-side pixels in raster order, from 1
+    src = np.flatnonzero(far)[nearest[cand] - 1]
+    z_far = depth.ravel()[src]
+    z_now = depth[cand]
+    beyond = (z_now <= 0) | (z_far > z_now + _step_tolerance(z_now))
+    filled[cand] = beyond
+    src = src[beyond]
+    color, depth = color.copy(), depth.copy()
+    color[filled] = color.reshape(-1, color.shape[-1])[src]
+    depth[filled] = depth.ravel()[src]
+    return color, depth, filled
 
 
 def _step_tolerance(z: np.ndarray) -> np.ndarray:

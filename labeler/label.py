@@ -32,7 +32,7 @@ import cv2
 import numpy as np
 
 from labeler.background import BackgroundModel
-from labeler.compensate import compensate_background, fill_from_model
+from labeler.compensate import compensate_background, fill_behind_edges, fill_from_model
 from labeler.config import LabelerConfig
 from labeler.depth_noise import far_side_noise, local_noise_map, unchanged_depth
 from labeler.passes import (
@@ -297,6 +297,9 @@ class Background2D:
     registration: Registration
     filled_px: int = 0
     hidden_px: int = 0
+    # (H, W) bool pixels the background's model never saw though the 2D pipeline has a
+    # background there (compensate.fill_behind_edges; None: none)
+    model_blind: np.ndarray | None = None
 
 
 def background_for_2d(
@@ -314,13 +317,23 @@ def background_for_2d(
         unseen = getattr(background, "unseen", None)
         return Background2D(background.color, background.depth, unseen, False, registration)
     tc = time.perf_counter()
-    c, d, unseen, hidden = compensate_background(background, frames.full, model, T_corr)
+    c, d, unseen, hidden, uncovered = compensate_background(background, frames.full, model, T_corr)
     registration = register_ecc(gray(frames.full.color), gray(c), cfg.pipeline2d)
     before = int(unseen.sum())
     c, d, unseen = fill_from_model(c, d, unseen, frames.full, model, T_corr)
     filled = before - int(unseen.sum())
+    behind = None
+    if model.of_one_view:
+        # a model of this view's background frame alone never saw what the motion uncovered
+        # behind an edge (its rendering mixes the two sides there): the farther side's
+        # surface stands in, and the model is blind there (a background pass's model fills
+        # such a strip from the other views)
+        c, d, behind = fill_behind_edges(c, d, uncovered, frames.full.intrinsics.width)
+        unseen = unseen & ~behind
     clock.since("compensate", tc)
-    return Background2D(c, d, unseen | hidden, True, registration, filled, int(hidden.sum()))
+    return Background2D(
+        c, d, unseen | hidden, True, registration, filled, int(hidden.sum()), model_blind=behind
+    )
 
 
 def registration_stats(bg: Background2D | None) -> dict[str, Any] | None:
@@ -338,6 +351,11 @@ def registration_stats(bg: Background2D | None) -> dict[str, Any] | None:
                 "unseen_px": int(bg.unseen.sum()),
                 "filled_from_model_px": bg.filled_px,
                 "hidden_px": bg.hidden_px,
+                **(
+                    {"filled_behind_edges_px": int(bg.model_blind.sum())}
+                    if bg.model_blind is not None
+                    else {}
+                ),
             }
             if bg.compensated and bg.unseen is not None
             else {}
@@ -389,6 +407,7 @@ def coarse_pass(
         M = np.hstack([warp[:, :2], (warp[:, 2] / step)[:, None]]).astype(np.float32)
         view.M = None if np.abs(M - np.eye(2, 3, dtype=np.float32)).max() < 1e-3 else M
         view.unseen = None if bg.unseen is None else subsample(bg.unseen, step)
+        view.model_blind = None if bg.model_blind is None else subsample(bg.model_blind, step)
         if not scene.rendered:  # the background in both: where the colour noise shows
             view.still = unchanged_depth(view.depth, view.background[1], step=2)
     return run_pass(
@@ -437,6 +456,7 @@ def fine_pass(
             np.float32
         )
         view.unseen = None if bg.unseen is None else bg.unseen[crop]
+        view.model_blind = None if bg.model_blind is None else bg.model_blind[crop]
     return run_pass(view, scene, cfg)
 
 

@@ -72,7 +72,8 @@ class View:
     statistics (measured on this view when None); noise_b: (h, w) the scene's noise map
     on this view's pixels (None: the scene's b everywhere); still: (h, w) bool pixels whose
     depth did not change against the background's, where the frame-wide colour statistics
-    are measured (None: every pixel)."""
+    are measured (None: every pixel); model_blind: (h, w) bool pixels the background model
+    never saw where the 2D pipeline has a background (None: none)."""
 
     color: np.ndarray
     depth: np.ndarray
@@ -85,6 +86,7 @@ class View:
     glob: Global2D | None = None
     noise_b: np.ndarray | None = None
     still: np.ndarray | None = None
+    model_blind: np.ndarray | None = None
 
 
 @dataclass
@@ -135,12 +137,15 @@ def run_pass(
         known=None if view.unseen is None or not scene.rendered else ~view.unseen,
         noise_map=view.noise_b, still=view.still,
     )  # fmt: skip
+    blind3d = view.model_blind
     if view.unseen is not None:
         r2.silence(view.unseen)
         if model is not None and model.of_one_view:
             # a model of this view's background frame alone sees what that frame saw: where
             # the re-projected frame says nothing (the border a motion uncovers), nor does it
-            r3.silence(view.unseen)
+            blind3d = view.unseen if blind3d is None else view.unseen | blind3d
+    if blind3d is not None:
+        r3.silence(blind3d)
     if roi is not None:
         r2.mask &= roi
     fused = fuse(

@@ -68,11 +68,41 @@ def test_the_re_projection_knows_a_near_edge_that_moved_over_a_far_surface():
     frame = RGBDFrame(color, moved, K, np.eye(4))
     workcell = SimpleNamespace(T_world_workcell=np.eye(4), T_workcell_world=np.eye(4))
     T_corr = make_pose(t=[0.0, 0.02, 0.0])  # the workcell moved by its inverse: 2 cm up
-    c, d, unseen, hidden = compensate_background(background, frame, workcell, T_corr)
+    c, d, unseen, hidden, _ = compensate_background(background, frame, workcell, T_corr)
     band = np.s_[20:22, 8:56]  # the lip now starts at row 20; the map shows the wall at 20-21
     assert (d[band] > 0.9).all(), "the backward map was expected to show the far wall here"
     assert hidden[band].all()
     assert not hidden[:20].any() and not hidden[22:].any()
     # a frame that sees the far wall there (a thin object lying on it) keeps the pixels
-    _, _, _, kept = compensate_background(background, background, workcell, T_corr)
+    _, _, _, kept, _ = compensate_background(background, background, workcell, T_corr)
     assert not kept.any()
+
+
+def test_a_strip_uncovered_behind_a_lip_takes_the_floor_behind_it():
+    """Own rig (a model of the view's background frame alone): the floor strip a motion
+    uncovered behind a lip takes the colour and depth of the floor next to it, not of the
+    lip, nor a mix of the two; a surface the motion only stretched keeps the fill it has
+    (its far side is itself), and a region at the image border is left alone."""
+    from labeler.compensate import fill_behind_edges
+
+    H, W = 240, 320  # BEHIND_EDGE_PX: 8 px at this width
+    depth = np.full((H, W), 0.7, np.float32)  # the floor
+    color = np.zeros((H, W, 3), np.uint8)
+    color[..., 1] = (np.arange(W) % 200).astype(np.uint8)[None, :]  # its texture along x
+    depth[80:] = 0.5  # the lip, nearer
+    color[80:] = (200, 0, 0)
+    uncovered = np.zeros((H, W), bool)
+    uncovered[74:80, 20:140] = True  # the strip behind the lip, 6 px
+    depth[74:80, 20:140] = 0.6  # ... where a fill mixed the two sides
+    color[74:80, 20:140] = (100, 50, 0)
+    uncovered[30:33, 40:60] = True  # holes in the stretched floor, filled with the floor
+    uncovered[:5, 100:120] = True  # at the border
+    c, d, filled = fill_behind_edges(color, depth, uncovered, W)
+    assert filled[74:80, 20:140].all()
+    assert not filled[30:33].any() and not filled[:5].any()
+    assert np.allclose(d[74:80, 20:140], 0.7)
+    # each pixel of the strip takes the floor pixel nearest to it (away from its ends: the
+    # one above it), so the texture continues
+    assert (c[74:80, 20:140, 0] == 0).all()
+    assert (c[74:80, 30:130, 1] == color[73, 30:130, 1]).all()
+    assert np.array_equal(c[~filled], color[~filled]) and np.array_equal(d[~filled], depth[~filled])
