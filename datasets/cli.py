@@ -41,6 +41,15 @@ def import_cmd(
             "default: the camera file's, else 0.001.",
         ),
     ] = None,
+    depth_range: Annotated[
+        tuple[float, float] | None,
+        typer.Option(
+            "--depth-range",
+            metavar="MIN MAX",
+            help="images: meters where the first frame's median depth must lie (a check of "
+            "the depth unit; default 0.1 5). The session stores depth up to 6.55 m.",
+        ),
+    ] = None,
 ) -> None:
     """Import another archive as a session (apc2016 scenes, or images: PNG pairs).
 
@@ -67,6 +76,10 @@ def import_cmd(
         if fmt != "images":
             raise SessionError(f"--depth-scale applies to the images format; {fmt} has its own")
         options["depth_scale"] = depth_scale
+    if depth_range is not None:
+        if fmt != "images":
+            raise SessionError(f"--depth-range applies to the images format; {fmt} has its own")
+        options["depth_range"] = tuple(depth_range)
     if camera is not None:  # the folder need not hold a camera file of its own
         from datasets.importers.images import import_images
 

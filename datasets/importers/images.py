@@ -20,6 +20,9 @@ Frames sorted by NAME become views 0, 1, ...; all of them form one object round
 "camera_poses": false: the labeler then treats every view on its own (a camera-frame
 background model from that view's background frame, the workcell the recess under the
 image center within the background's surface) and exports carry no usable object poses.
+The first frame's median depth must lie within DEPTH_RANGE_M (`depth_range`): a depth unit
+off by a power of ten is refused, naming the file and the scale that fits, before anything
+is written.
 """
 
 from __future__ import annotations
@@ -50,6 +53,9 @@ CAMERA_FILES = (
 )
 POSE_FILES = ("poses.json", "poses.yaml", "poses.yml")
 DEFAULT_IMAGE_DEPTH_SCALE = 0.001
+# where the median depth of a view lies for an RGB-D camera looking into a workcell (m): a
+# depth unit off by a power of ten puts a tote 0.6 m away at 6 m or 6 cm
+DEPTH_RANGE_M = (0.1, 5.0)
 
 
 def _load_mapping(path: Path) -> dict[str, Any]:
@@ -198,6 +204,30 @@ def _read(color: Path, depth: Path, K: Intrinsics, scale: float, pose: np.ndarra
     return RGBDFrame(color=c, depth=png16_to_depth(units, scale), intrinsics=K, T_world_camera=pose)
 
 
+def check_depth_unit(depth: Path, scale: float, depth_range: tuple[float, float]) -> None:
+    """Refuse a depth PNG whose median depth at `scale` meters per unit lies outside
+    depth_range (m), naming the file and the power of ten of the scale that would put it
+    inside (a wrong unit labels nothing, with reasons that do not say why)."""
+    units = read_png(depth, "depth")
+    valid = units[units > 0]
+    if valid.size == 0:
+        return
+    z = float(np.median(valid)) * scale
+    lo, hi = depth_range
+    if lo <= z <= hi:
+        return
+    fits = [scale * 10.0**k for k in range(-3, 4) if lo <= z * 10.0**k <= hi]
+    hint = ""
+    if fits:
+        best = min(fits, key=lambda x: abs(np.log(z * x / scale / 0.7)))
+        hint = f" --depth-scale {best:g} puts it at {z * best / scale:.2f} m;"
+    raise SessionError(
+        f"{depth}: median depth {z:.3g} m at {scale:g} m per unit, outside {lo:g}-{hi:g} m "
+        f"where a camera looking into a workcell sees it: is the depth unit right?{hint} "
+        "--depth-range MIN MAX accepts another range"
+    )
+
+
 def import_images(
     src: Path,
     out: Path,
@@ -205,11 +235,13 @@ def import_images(
     objects: list[str] | None = None,
     camera: Path | None = None,
     depth_scale: float | None = None,
+    depth_range: tuple[float, float] = DEPTH_RANGE_M,
 ) -> Path:
     """Import a folder of color/depth PNG pairs as the session `out`; return `out`.
     camera: the camera file to use instead of the one in SRC (a camera.json/yaml, or a
     plain-text 3x3 K, `.txt`); depth_scale: meters per unit of the depth PNGs (instead of
-    the camera file's, default 0.001)."""
+    the camera file's, default 0.001); depth_range: (m) where the first frame's median
+    depth must lie (check_depth_unit), nothing written otherwise."""
     src, out = Path(src), Path(out)
     cam_path = Path(camera) if camera is not None else _first(src, CAMERA_FILES)
     if cam_path is None:
@@ -236,6 +268,8 @@ def import_images(
     if not scale > 0:
         raise SessionError(f"{cam_path}: depth_scale must be > 0 meters per unit, got {scale}")
     names = sorted(pairs)
+    if pairs[names[0]][1].is_file():  # (a missing one is named when the frames are read)
+        check_depth_unit(pairs[names[0]][1], scale, depth_range)
     poses = _poses(src, names, None)
     bg_dir = (
         Path(background)

@@ -73,7 +73,9 @@ def test_subfolder_layout_with_poses(tmp_path):
     T[:3, 3] = [0.5, -0.1, 0.9]
     (src / "poses.json").write_text(json.dumps({"a": T.tolist()}))
     assert detect_format(src) == "images"
-    s = Session.open(import_archive("images", src, tmp_path / "s"))
+    with pytest.raises(SessionError, match="depth unit"):  # 7 m: not a view into a workcell
+        import_archive("images", src, tmp_path / "s")
+    s = Session.open(import_archive("images", src, tmp_path / "s", depth_range=(0.1, 10)))
     f = s.read_frame(s.get("round-000", 0))
     np.testing.assert_allclose(f.T_world_camera, T)
     # 7 m does not fit the session's 16-bit 0.1 mm units (6.5535 m): it becomes "no return".
@@ -141,3 +143,34 @@ def test_cli_objects_option(tmp_path):
         "mug",
         "cup",
     ]
+
+
+def test_a_wrong_depth_unit_is_refused_naming_the_file_and_the_unit(tmp_path):
+    """Depth in mm read as cm puts a tote 0.6 m away at 6 m: the import refuses it, naming
+    the depth file and the scale that fits, and writes nothing; --depth-range accepts a
+    scene that does lie farther."""
+    rng = np.random.default_rng(3)
+    src = tmp_path / "rig"
+    src.mkdir()
+    (src / "camera.json").write_text(json.dumps(
+        {"width": W, "height": H, "K": [[30, 0, 19.5], [0, 30, 14.5], [0, 0, 1]]}
+    ))  # fmt: skip
+    write_pair(src, "v0", rng, flat=True, depth_mm=np.full((H, W), 600, np.uint16))
+    out = tmp_path / "s"
+    with pytest.raises(
+        SessionError, match=r"v0\.depth\.png: median depth 6 m .*--depth-scale 0\.001"
+    ):
+        import_archive("images", src, out, depth_scale=0.01)
+    assert not out.exists()
+    r = CliRunner().invoke(
+        app, ["import", "images", str(src), "--out", str(out), "--depth-scale", "0.01"]
+    )
+    assert r.exit_code != 0 and "depth unit" in r.output and not out.exists()
+    r = CliRunner().invoke(app, [
+        "import", "images", str(src), "--out", str(out), "--depth-scale", "0.01",
+        "--depth-range", "0.1", "10",
+    ])  # fmt: skip
+    assert r.exit_code == 0, r.output
+    depth = Session.open(out).read_depth(Session.open(out).get("round-000", 0))
+    np.testing.assert_allclose(depth, 6.0, atol=1e-3)
+    assert import_archive("images", src, tmp_path / "s2")  # the camera file's 0.001: 0.6 m
