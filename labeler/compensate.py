@@ -17,19 +17,17 @@ from robot_io.types import RGBDFrame
 
 
 def compensate_background(
-    background: RGBDFrame,
-    frame: RGBDFrame,
-    model: BackgroundModel,
-    T_corr: np.ndarray,
+    background: RGBDFrame, frame: RGBDFrame, model: BackgroundModel, T_corr: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """The background frame as it would look after the workcell moved by the ICP correction
     (T_corr maps the frame's points onto the model, so the workcell moved by inv(T_corr)):
     each background pixel's point is moved and projected into the frame's camera; the
     background image is resampled along that flow (backward map x - flow(x)). Returns the
-    color, the depth, (H, W) bool `unseen`: frame pixels no background point maps to, and
-    (H, W) bool `hidden`: frame pixels whose resampled surface lies behind a nearer moved
-    background point (hidden_behind), and (H, W) bool `uncovered`: the frame pixels no
-    background point lands on (a part of `unseen`, which also holds the depth steps)."""
+    color, the depth, (H, W) bool `unseen`: frame pixels the background says nothing about
+    (no background point maps to them, or they lie beside a depth step), (H, W) bool
+    `hidden`: frame pixels whose resampled surface lies behind a nearer moved background
+    point (hidden_behind), and (H, W) bool `uncovered`: the frame pixels no background point
+    maps to (fill_behind_edges)."""
     K = background.intrinsics
     H, W = K.height, K.width
     cam, _, _ = camera_points(background.depth, K)
