@@ -145,7 +145,7 @@ def fill_behind_edges(
     filled = np.zeros((H, W), bool)
     if not uncovered.any():
         return color, depth, filled
-    n, lab = cv2.connectedComponents(uncovered.view(np.uint8), connectivity=8)
+    _, lab = cv2.connectedComponents(uncovered.view(np.uint8), connectivity=8)
     border = np.unique(np.concatenate([lab[0], lab[-1], lab[:, 0], lab[:, -1]]))
     inner = uncovered & ~np.isin(lab, border)
     if not inner.any():

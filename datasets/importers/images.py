@@ -56,6 +56,9 @@ DEFAULT_IMAGE_DEPTH_SCALE = 0.001
 # where the median depth of a view lies for an RGB-D camera looking into a workcell (m): a
 # depth unit off by a power of ten puts a tote 0.6 m away at 6 m or 6 cm
 DEPTH_RANGE_M = (0.1, 5.0)
+# of the scales a power of ten apart that fit the range, the hint names the one that puts
+# the median nearest this (m, by ratio): a tote seen from an arm
+TYPICAL_DEPTH_M = 0.7
 
 
 def _load_mapping(path: Path) -> dict[str, Any]:
@@ -219,7 +222,7 @@ def check_depth_unit(depth: Path, scale: float, depth_range: tuple[float, float]
     fits = [scale * 10.0**k for k in range(-3, 4) if lo <= z * 10.0**k <= hi]
     hint = ""
     if fits:
-        best = min(fits, key=lambda x: abs(np.log(z * x / scale / 0.7)))
+        best = min(fits, key=lambda x: abs(np.log(z * x / scale / TYPICAL_DEPTH_M)))
         hint = f" --depth-scale {best:g} puts it at {z * best / scale:.2f} m;"
     raise SessionError(
         f"{depth}: median depth {z:.3g} m at {scale:g} m per unit, outside {lo:g}-{hi:g} m "
