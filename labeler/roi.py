@@ -8,8 +8,8 @@ tote, a person, cables, the rack) never become labels.
   surface the camera looks at (the connected valid-depth region under the image center,
   split from the rest of the world at depth discontinuities, with its holes filled), and
   within it the recess under the image center (`recess_roi`): a tote or a bin is a cavity
-  deeper than its rim, and the shelf face or bench around it, where a cable may hang or a
-  box appear, is not in it.
+  with its rim nearer on every side, and the shelf face or bench around it, where a cable
+  may hang or a box appear, is not in it.
 """
 
 from __future__ import annotations
@@ -35,12 +35,11 @@ SURFACE_JUMP_M = 0.01
 # gaps in the background surface narrower than this (px at 640 wide) are bridged: streaks
 # of missing depth along a wall are part of the workcell, not a way out of it
 SURFACE_GAP_PX = 15
-# the recess: pixels at least RECESS_M deeper than the nearest surface within a window
-# RECESS_WINDOW of the image width around them (a grey-level opening: the rim bridged over
-# the opening, which must be narrower than the window); RECESS_GROW_PX (at 640 wide) more
-# around it, for objects that stand out of the opening. Found on a 1/RECESS_STEP image.
+# the recess: pixels with a surface at least RECESS_M nearer on every side of them (in each
+# of the four image quadrants around them: `enclosing_depth`), 3 cm standing for a rim
+# above a floor well beyond the sensor's noise; RECESS_GROW_PX (at 640 wide) more around
+# it, for objects that stand out of the opening. Found on a 1/RECESS_STEP image.
 RECESS_M = 0.03
-RECESS_WINDOW = 0.6
 RECESS_GROW_PX = 16
 RECESS_STEP = 8
 
@@ -137,19 +136,20 @@ def surface_roi(depth: np.ndarray) -> np.ndarray | None:
 def recess_roi(depth: np.ndarray) -> np.ndarray | None:
     """(H, W) bool: the cavity under the image center in a background depth image (m, 0 =
     no return), grown by RECESS_GROW_PX, its holes filled; None when the view shows none (a
-    flat surface: nothing narrows the workcell down)."""
+    flat or tilted surface: nothing narrows the workcell down).
+
+    A cavity's pixels have their rim nearer on every side (`enclosing_depth`), however much
+    of the view the cavity fills and wherever the image cuts it: a window of a set share of
+    the image could not bridge a tote that fills the view, and counted the far side of a
+    tilted table as a recess."""
     H, W = depth.shape
     s = RECESS_STEP
     d = depth[s // 2 :: s, s // 2 :: s].copy()
     valid = d > 0
     if not valid.any():
         return None
-    d[~valid] = float(d[valid].max())  # a hole does not bridge the rim over the opening
-    k = max(3, int(RECESS_WINDOW * d.shape[1]) | 1)
-    kernel = np.ones((k, k), np.uint8)
-    rim = cv2.dilate(cv2.erode(d, kernel, borderType=cv2.BORDER_REPLICATE), kernel,
-                     borderType=cv2.BORDER_REPLICATE)  # fmt: skip
-    deep = ((d - rim > RECESS_M) & valid).astype(np.uint8)
+    d[~valid] = float(d[valid].max())  # a hole is no nearer surface
+    deep = ((d - enclosing_depth(d) > RECESS_M) & valid).astype(np.uint8)
     n, lab = cv2.connectedComponents(deep, connectivity=8)
     h, w = deep.shape
     central = np.bincount(lab[h // 4 : 3 * h // 4, w // 4 : 3 * w // 4].ravel(), minlength=n)
@@ -160,6 +160,21 @@ def recess_roi(depth: np.ndarray) -> np.ndarray | None:
     grow = 2 * max(int(round(RECESS_GROW_PX * W / 640 / s)), 1) + 1
     m = cv2.dilate(m, np.ones((grow, grow), np.uint8))
     return _fill_enclosed(cv2.resize(m, (W, H), interpolation=cv2.INTER_NEAREST) > 0)
+
+
+def enclosing_depth(d: np.ndarray) -> np.ndarray:
+    """(h, w): for each pixel, the farthest of the four nearest depths of the image parts
+    above-left, above-right, below-left and below-right of it (its own row and column in
+    each): a surface nearer than this lies on every side of the pixel. (A grey-level opening
+    whose window outgrows the image, the image's outside seeing nothing.)"""
+    out = None
+    for flip in ((), (0,), (1,), (0, 1)):
+        a = np.flip(d, flip) if flip else d
+        m = np.minimum.accumulate(np.minimum.accumulate(a, axis=0), axis=1)
+        m = np.flip(m, flip) if flip else m
+        out = m if out is None else np.maximum(out, m)
+    assert out is not None
+    return out
 
 
 def _fill_enclosed(mask: np.ndarray) -> np.ndarray:

@@ -139,6 +139,22 @@ def test_the_recess_under_the_image_center_is_the_workcell():
     assert roi.sum() < 1.3 * 240 * 320  # the opening grown by 16 px, not the face
 
 
+def test_a_tilted_table_is_no_recess_and_a_tote_filling_the_view_is_one():
+    """The far side of a tilted plane is deeper than its near side, but nothing nearer lies
+    beyond it (a window of 0.6 of the image width took 37 % of such a view for a recess);
+    a tote that fills the view and runs out of it at the bottom has its walls on both sides
+    of every floor pixel (that window could not bridge it: its near floor fell out)."""
+    from labeler.roi import recess_roi
+
+    rows = np.linspace(0.5, 0.9, 480, dtype=np.float32)[:, None]
+    assert recess_roi(np.repeat(rows, 640, axis=1)) is None
+    tote = np.full((480, 640), 0.9, np.float32)  # the floor, 30 cm below the rim ...
+    tote[:, :40] = tote[:, 600:] = tote[:30] = 0.6  # ... walls left, right and far
+    roi = recess_roi(tote)
+    assert roi is not None and roi[30:, 40:600].all()  # to the bottom edge, which cuts it
+    assert not roi[:, :20].any() and not roi[:, 620:].any()
+
+
 def test_an_aligned_frame_is_on_the_model_within_the_trigger_or_just_above_it_when_icp_did_most():
     cfg = Pipeline3DConfig()  # icp_settled_factor 1.25
     trigger = 0.002

@@ -182,6 +182,31 @@ def test_arc2017_pair_framed_16_9_labels_as_it_is(tmp_path, cut_rows):
     _assert_items_and_not_the_tote(covered)
 
 
+@pytest.mark.parametrize("cols", [(80, 560), (100, 640), (0, 540)])
+def test_arc2017_tote_filling_the_view_is_the_workcell_to_its_edges(cols):
+    """The workcell's image from the background frame alone (labeler.roi.surface_roi) when
+    the framing cuts the sides of the view and the tote fills it: every item's place is in
+    it and the world outside is not. While the recess was what a window of 0.6 of the image
+    width bridged, the tote's near floor (where the image cuts it) fell out in the first two
+    framings: the yellow box there lay outside the workcell (covered 0.00 and 0.01)."""
+    from labeler.roi import surface_roi
+
+    c0, c1 = cols
+    depth = cv2.imread(str(ARC / "test-background.depth.png"), cv2.IMREAD_UNCHANGED)
+    roi = surface_roi(np.ascontiguousarray(depth[:, c0:c1]).astype(np.float32) * 1e-4)
+    assert roi is not None
+    regions = json.loads((ARC / "regions.json").read_text())
+
+    def share(name):  # of the region left in the framing
+        r = {**regions["items"], **regions["empty"]}[name]
+        return float(roi[m].mean()) if (m := _region(r, (480, 640))[:, c0:c1]).any() else 0.0
+
+    items = {k: share(k) for k in regions["items"]}
+    assert min(items.values()) >= 0.95, items
+    assert share("floor outside, left") <= 0.02
+    assert share("neighbouring tote") <= 0.25  # its box holds some of our tote's rim
+
+
 def _brighter(src, color, depth):
     """The frame's exposure 20 % longer (an auto-exposure after dark items came in)."""
     if src == "test-image":
