@@ -712,9 +712,12 @@ def left_in_background(
 ) -> str | None:
     """The reason when the background frame holds something the frame does not: a region
     where the frame's depth lies farther than the background frame's (nothing placed makes
-    depth recede) and either the frame's points there are off the model (the model was fused
-    with the thing in it) or the background frame's are (it was not). A transparent object
-    also makes depth recede, but both frames agree with the model there."""
+    depth recede), the background frame's depth there lies nearer than the surface around
+    it (stood_there), and either the frame's points there are off the model (the model was
+    fused with the thing in it) or the background frame's are (it was not). A transparent
+    object also makes depth recede, but where the frame sees through it both frames agree
+    with the model, and where its refraction reads beyond the workcell's surface the
+    background frame shows that surface continuing."""
     r2 = coarse.r2
     if r2 is None or r2.behind is None or bg is None or scene.model is None:
         return None
@@ -723,9 +726,8 @@ def left_in_background(
         # to reach the limit (the usual frame: the background frame's points are not needed)
         return None
     gone = r2.behind & (coarse.r3.evidence > 0)
-    a = align_view(
-        subsample(bg.depth, step), K, scene.T_model_camera, scene.model, scene.T_corr, {}
-    )
+    bg_depth = subsample(bg.depth, step)
+    a = align_view(bg_depth, K, scene.T_model_camera, scene.model, scene.T_corr, {})
     bg3 = decide3d(
         a, scene.model, cfg.pipeline3d, scene.noise, make_mask=False,
         noise_map=None if scene.noise_map is None else subsample(scene.noise_map, step),
@@ -733,6 +735,7 @@ def left_in_background(
     gone |= r2.behind & (bg3.evidence > 0)
     if coarse.roi is not None:
         gone &= coarse.roi
+    gone &= stood_there(gone, bg_depth, scene.noise, cfg)
     gone = cv2.morphologyEx(gone.astype(np.uint8), cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
     n, _, st, _ = cv2.connectedComponentsWithStats(gone, connectivity=8)
     largest = int(st[1:, cv2.CC_STAT_AREA].max()) if n > 1 else 0
@@ -743,6 +746,42 @@ def left_in_background(
         " of the image lies in front of the frame's depth there): was an object left in the "
         "workcell during the background pass?"
     )
+
+
+def stood_there(
+    region: np.ndarray, bg_depth: np.ndarray, noise: tuple[float, float], cfg: LabelerConfig
+) -> np.ndarray:
+    """(h, w) bool: the pixels of `region` where the background frame's depth lies nearer
+    than the surface around their part of it (the plane through the background depth on a
+    2 px ring around each connected part, fitted in inverse depth, which is linear in the
+    image along any plane) by more than noise_k depth sigmas (fg_distance_m at least): a
+    thing stood there in the background pass. Where the background continues the surface
+    around, nothing did, and a frame reading farther there sees through or into something
+    placed (a transparent object's refraction: the simulator's water bottle read 6 cm and
+    more behind the bin's floor, and 0.5-0.8 % of a view looked like something left in the
+    background pass)."""
+    out = np.zeros(region.shape, bool)
+    n, lab = cv2.connectedComponents(region.astype(np.uint8), connectivity=8)
+    a, b = noise
+    c3 = cfg.pipeline3d
+    grow = np.ones((5, 5), np.uint8)
+    for i in range(1, n):
+        part = lab == i
+        ring = (cv2.dilate(part.view(np.uint8), grow) > 0) & ~region & (bg_depth > 0)
+        inside = part & (bg_depth > 0)
+        if np.count_nonzero(ring) < 3 or not inside.any():
+            out |= part  # no surface around to compare with: it may have stood there
+            continue
+        v, u = np.nonzero(ring)
+        A = np.column_stack([u, v, np.ones_like(u)]).astype(np.float64)
+        coef = np.linalg.lstsq(A, 1.0 / bg_depth[ring].astype(np.float64), rcond=None)[0]
+        v, u = np.nonzero(inside)
+        w = coef[0] * u + coef[1] * v + coef[2]
+        z_around = np.where(w > 0, 1.0 / np.maximum(w, 1e-9), np.inf)
+        z = bg_depth[inside].astype(np.float64)
+        tol = np.maximum(c3.fg_distance_m, c3.noise_k * (a + b * z * z))
+        out[v, u] = z < z_around - tol
+    return out
 
 
 def _pipelines(

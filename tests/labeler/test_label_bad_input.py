@@ -170,3 +170,22 @@ def test_workcell_behind_the_camera(frames):
     )
     label = label_frame(frame, bg, behind, cfg)
     assert not label.accepted and "behind the camera" in label.reason
+
+
+def test_a_receding_depth_where_the_background_continues_its_surface_left_nothing():
+    """What a removed object uncovers lay behind it: the background frame showed the object
+    there, nearer than the surface around. A transparent object's refraction reads beyond
+    a surface the background frame shows continuing: the simulator's water bottle, read
+    6 cm behind the bin's floor, made 0.5-0.8 % of a view look like something left in the
+    background pass (the frame was rejected)."""
+    from labeler.config import LabelerConfig
+    from labeler.label import stood_there
+
+    rows = np.linspace(0.6, 0.9, 60, dtype=np.float32)[:, None]
+    bg = np.repeat(rows, 80, axis=1)  # the background frame: a floor seen obliquely ...
+    bg[10:20, 10:20] -= 0.1  # ... with a box left on it
+    region = np.zeros((60, 80), bool)  # where the frame's depth receded: the box gone ...
+    region[10:20, 10:20] = region[30:45, 40:55] = True  # ... and a glass read behind
+    there = stood_there(region, bg, (0.001, 0.002), LabelerConfig())
+    assert there[10:20, 10:20].all()
+    assert not there[30:45, 40:55].any()
