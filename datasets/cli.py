@@ -51,10 +51,10 @@ def import_cmd(
         ),
     ] = None,
 ) -> None:
-    """Import another archive as a session (apc2016 scenes, or images: PNG pairs).
+    """Import another archive as a session (apc2016 scenes, or images: image pairs).
 
-    apc2016: an APC 2016 scene folder (or a folder of scenes); images: a folder of
-    color/depth PNG pairs with a camera.json."""
+    apc2016: an APC 2016 scene folder (or a folder of scenes); images: a folder of color
+    (PNG or JPEG) and 16-bit depth PNG pairs with a camera.json."""
     from datasets.errors import SessionError
     from datasets.importers import import_archive
     from datasets.session import Session

@@ -1,4 +1,4 @@
-"""Importer of a plain folder of color/depth PNG pairs, for users with their own rigs.
+"""Importer of a plain folder of color/depth image pairs, for users with their own rigs.
 
     SRC/camera.json (or camera.yaml, intrinsics.json, intrinsics.yaml; or camera.txt /
         intrinsics.txt holding just the 3x3 K, the size taken from the images), or any camera file
@@ -10,7 +10,9 @@
                   "workcell": {"kind": "shelf_bin" | "tote", "id": .., "size": [w, d, h],
                                "T_world_workcell": 4x4}   (none stored when not given)
     SRC/color/NAME.png + SRC/depth/NAME.png     or   SRC/NAME.color.png + SRC/NAME.depth.png
-        color: 8-bit RGB(A) PNG; depth: 16-bit PNG registered to the color camera, 0 = no return
+        color: 8-bit RGB(A) PNG, or JPEG (NAME.jpg / NAME.color.jpg, also .jpeg: stored in
+        the session as PNG, its compression artefacts and all); depth: 16-bit PNG registered
+        to the color camera, 0 = no return
     SRC/poses.json (or .yaml), optional: {"NAME": 4x4 T_world_camera (camera-to-world, m)}
     SRC/background/, optional: the empty workcell from the same viewpoints, same layout,
         paired with the object frames by NAME (its own poses.json, else the frame's pose)
@@ -129,18 +131,49 @@ def read_camera(path: Path) -> tuple[Intrinsics, dict[str, Any]]:
     return intr, d
 
 
+COLOR_SUFFIXES = (".png", ".jpg", ".jpeg")
+
+
 def frame_files(folder: Path) -> dict[str, tuple[Path, Path]]:
-    """NAME -> (color path, depth path) of a folder in either layout. A color image without
-    its depth image keeps the depth path (the read reports it missing)."""
+    """NAME -> (color path, depth path) of a folder in either layout, the color image a
+    PNG or a JPEG. A color image without its depth image keeps the depth path (the read
+    reports it missing)."""
     folder = Path(folder)
     pairs: dict[str, tuple[Path, Path]] = {}
     if (folder / "color").is_dir():
-        for p in sorted((folder / "color").glob("*.png")):
-            pairs[p.stem] = (p, folder / "depth" / p.name)
-    for p in sorted(folder.glob("*.color.png")):
-        name = p.name[: -len(".color.png")]
-        pairs[name] = (p, folder / f"{name}.depth.png")
+        for p in sorted((folder / "color").iterdir()):
+            if p.suffix.lower() in COLOR_SUFFIXES:
+                _add(pairs, p.stem, p, folder / "depth" / f"{p.stem}.png")
+    for p in sorted(folder.iterdir()):
+        stem, suffix = p.name.rsplit(".", 1)[0] if "." in p.name else p.name, p.suffix.lower()
+        if suffix in COLOR_SUFFIXES and stem.endswith(".color"):
+            name = stem[: -len(".color")]
+            _add(pairs, name, p, folder / f"{name}.depth.png")
     return pairs
+
+
+def _add(pairs: dict[str, tuple[Path, Path]], name: str, color: Path, depth: Path) -> None:
+    if name in pairs and pairs[name][0] != color:
+        raise SessionError(
+            f"{color}: frame {name!r} has two color images ({pairs[name][0].name} too)"
+        )
+    pairs[name] = (color, depth)
+
+
+def read_color(path: Path) -> np.ndarray:
+    """(H, W, 3) uint8 RGB of a color PNG or JPEG; a SessionError naming an unreadable one."""
+    if path.suffix.lower() == ".png":
+        return read_png(path, "color")
+    import cv2
+
+    try:
+        data = np.fromfile(path, np.uint8)
+    except FileNotFoundError:
+        raise SessionError(f"{path}: file is missing") from None
+    bgr = cv2.imdecode(data, cv2.IMREAD_COLOR) if data.size else None
+    if bgr is None:
+        raise SessionError(f"{path}: not a readable JPEG (damaged or truncated?)")
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
 
 
 def _poses(
@@ -197,7 +230,7 @@ def _workcell(wc: dict[str, Any], cam_path: Path) -> dict[str, Any]:
 def _read(color: Path, depth: Path, K: Intrinsics, scale: float, pose: np.ndarray) -> RGBDFrame:
     if not depth.is_file():
         raise SessionError(f"{depth}: depth file is missing (its color image {color.name} exists)")
-    c = read_png(color, "color")
+    c = read_color(color)
     units = read_png(depth, "depth")
     for path, img in ((color, c), (depth, units)):
         if img.shape[:2] != (K.height, K.width):
@@ -240,7 +273,7 @@ def import_images(
     depth_scale: float | None = None,
     depth_range: tuple[float, float] = DEPTH_RANGE_M,
 ) -> Path:
-    """Import a folder of color/depth PNG pairs as the session `out`; return `out`.
+    """Import a folder of color/depth image pairs as the session `out`; return `out`.
     camera: the camera file to use instead of the one in SRC (a camera.json/yaml, or a
     plain-text 3x3 K, `.txt`); depth_scale: meters per unit of the depth PNGs (instead of
     the camera file's, default 0.001); depth_range: (m) where the first frame's median
@@ -257,9 +290,10 @@ def import_images(
     if not pairs:
         raise SessionError(
             f"{src}: expected color/NAME.png + depth/NAME.png or NAME.color.png + NAME.depth.png"
+            " (the color image may be a .jpg)"
         )
     if cam_path.suffix == ".txt":
-        first = read_png(pairs[sorted(pairs)[0]][0], "color")
+        first = read_color(pairs[sorted(pairs)[0]][0])
         K, cam = read_k_text(cam_path, first.shape[1], first.shape[0]), {}
     else:
         K, cam = read_camera(cam_path)
@@ -338,7 +372,9 @@ def import_images(
 
 @register_importer("images")
 class ImagesImporter:
-    description = "folder of color/depth PNG pairs + camera.json|yaml (+ poses, background/)"
+    description = (
+        "folder of color (PNG or JPEG) / depth PNG pairs + camera.json|yaml (+ poses, background/)"
+    )
 
     def detect(self, src: Path) -> bool:
         src = Path(src)

@@ -174,3 +174,38 @@ def test_a_wrong_depth_unit_is_refused_naming_the_file_and_the_unit(tmp_path):
     depth = Session.open(out).read_depth(Session.open(out).get("round-000", 0))
     np.testing.assert_allclose(depth, 6.0, atol=1e-3)
     assert import_archive("images", src, tmp_path / "s2")  # the camera file's 0.001: 0.6 m
+
+
+def test_jpeg_color_images_import_beside_png_depth(tmp_path):
+    """Many rigs and datasets keep their colour as JPEG: both layouts take NAME.jpg /
+    NAME.color.jpg (or .jpeg) beside the depth PNG; the session holds the decoded pixels;
+    a damaged JPEG is named, nothing written; a frame with two colour images is refused."""
+    rng = np.random.default_rng(5)
+    src = tmp_path / "rig"
+    src.mkdir()
+    (src / "camera.json").write_text(
+        json.dumps({"width": W, "height": H, "fx": 30, "fy": 30, "cx": 20, "cy": 15})
+    )
+    smooth = cv2.GaussianBlur(rng.integers(0, 256, (H, W, 3), dtype=np.uint8), (0, 0), 2)
+    depth = np.full((H, W), 700, np.uint16)
+    (src / "color").mkdir()
+    (src / "depth").mkdir()
+    cv2.imwrite(str(src / "color" / "a.jpg"), cv2.cvtColor(smooth, cv2.COLOR_RGB2BGR))
+    cv2.imwrite(str(src / "depth" / "a.png"), depth)
+    bg = src / "background"
+    bg.mkdir()
+    cv2.imwrite(str(bg / "a.color.jpeg"), cv2.cvtColor(smooth, cv2.COLOR_RGB2BGR))
+    cv2.imwrite(str(bg / "a.depth.png"), depth)
+    s = Session.open(import_archive("images", src, tmp_path / "s"))
+    f, b = s.read_frame(s.get("round-000", 0)), s.read_frame(s.background(0))
+    assert f.color.shape == (H, W, 3) and f.color.dtype == np.uint8
+    assert np.abs(f.color.astype(int) - smooth).mean() < 4  # JPEG's loss, nothing more
+    np.testing.assert_array_equal(f.color, b.color)
+    np.testing.assert_allclose(f.depth, 0.7, atol=1e-4)
+    (src / "color" / "a.jpg").write_bytes(b"\xff\xd8\xff\xe0 not a jpeg")
+    with pytest.raises(SessionError, match=r"a\.jpg: not a readable JPEG"):
+        import_archive("images", src, tmp_path / "s2")
+    assert not (tmp_path / "s2").exists()
+    cv2.imwrite(str(src / "color" / "a.png"), cv2.cvtColor(smooth, cv2.COLOR_RGB2BGR))
+    with pytest.raises(SessionError, match="two color images"):
+        import_archive("images", src, tmp_path / "s3")
