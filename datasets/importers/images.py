@@ -10,6 +10,7 @@
                   "workcell": {"kind": "shelf_bin" | "tote", "id": .., "size": [w, d, h],
                                "T_world_workcell": 4x4}   (none stored when not given)
     SRC/color/NAME.png + SRC/depth/NAME.png     or   SRC/NAME.color.png + SRC/NAME.depth.png
+        (rgb/ for color/ too)
         color: 8-bit RGB(A) PNG, or JPEG (NAME.jpg / NAME.color.jpg, also .jpeg: stored in
         the session as PNG, its compression artefacts and all); depth: 16-bit PNG registered
         to the color camera, 0 = no return
@@ -132,6 +133,7 @@ def read_camera(path: Path) -> tuple[Intrinsics, dict[str, Any]]:
 
 
 COLOR_SUFFIXES = (".png", ".jpg", ".jpeg")
+COLOR_FOLDERS = ("color", "rgb")  # beside depth/: the second as BOP and TUM RGB-D name it
 
 
 def frame_files(folder: Path) -> dict[str, tuple[Path, Path]]:
@@ -140,10 +142,11 @@ def frame_files(folder: Path) -> dict[str, tuple[Path, Path]]:
     reports it missing)."""
     folder = Path(folder)
     pairs: dict[str, tuple[Path, Path]] = {}
-    if (folder / "color").is_dir():
-        for p in sorted((folder / "color").iterdir()):
-            if p.suffix.lower() in COLOR_SUFFIXES:
-                _add(pairs, p.stem, p, folder / "depth" / f"{p.stem}.png")
+    for sub in COLOR_FOLDERS:
+        if (folder / sub).is_dir():
+            for p in sorted((folder / sub).iterdir()):
+                if p.suffix.lower() in COLOR_SUFFIXES:
+                    _add(pairs, p.stem, p, folder / "depth" / f"{p.stem}.png")
     for p in sorted(folder.iterdir()):
         stem, suffix = p.name.rsplit(".", 1)[0] if "." in p.name else p.name, p.suffix.lower()
         if suffix in COLOR_SUFFIXES and stem.endswith(".color"):
@@ -290,7 +293,7 @@ def import_images(
     if not pairs:
         raise SessionError(
             f"{src}: expected color/NAME.png + depth/NAME.png or NAME.color.png + NAME.depth.png"
-            " (the color image may be a .jpg)"
+            " (rgb/ for color/; the color image may be a .jpg)"
         )
     if cam_path.suffix == ".txt":
         first = read_color(pairs[sorted(pairs)[0]][0])

@@ -178,7 +178,7 @@ def test_a_wrong_depth_unit_is_refused_naming_the_file_and_the_unit(tmp_path):
 
 def test_jpeg_color_images_import_beside_png_depth(tmp_path):
     """Many rigs and datasets keep their colour as JPEG: both layouts take NAME.jpg /
-    NAME.color.jpg (or .jpeg) beside the depth PNG; the session holds the decoded pixels;
+    NAME.color.jpg (or .jpeg) beside the depth PNG, and rgb/ for color/; the session holds the decoded pixels;
     a damaged JPEG is named, nothing written; a frame with two colour images is refused."""
     rng = np.random.default_rng(5)
     src = tmp_path / "rig"
@@ -188,9 +188,9 @@ def test_jpeg_color_images_import_beside_png_depth(tmp_path):
     )
     smooth = cv2.GaussianBlur(rng.integers(0, 256, (H, W, 3), dtype=np.uint8), (0, 0), 2)
     depth = np.full((H, W), 700, np.uint16)
-    (src / "color").mkdir()
+    (src / "rgb").mkdir()  # as BOP and TUM RGB-D name it
     (src / "depth").mkdir()
-    cv2.imwrite(str(src / "color" / "a.jpg"), cv2.cvtColor(smooth, cv2.COLOR_RGB2BGR))
+    cv2.imwrite(str(src / "rgb" / "a.jpg"), cv2.cvtColor(smooth, cv2.COLOR_RGB2BGR))
     cv2.imwrite(str(src / "depth" / "a.png"), depth)
     bg = src / "background"
     bg.mkdir()
@@ -202,10 +202,11 @@ def test_jpeg_color_images_import_beside_png_depth(tmp_path):
     assert np.abs(f.color.astype(int) - smooth).mean() < 4  # JPEG's loss, nothing more
     np.testing.assert_array_equal(f.color, b.color)
     np.testing.assert_allclose(f.depth, 0.7, atol=1e-4)
-    (src / "color" / "a.jpg").write_bytes(b"\xff\xd8\xff\xe0 not a jpeg")
+    (src / "rgb" / "a.jpg").write_bytes(b"\xff\xd8\xff\xe0 not a jpeg")
     with pytest.raises(SessionError, match=r"a\.jpg: not a readable JPEG"):
         import_archive("images", src, tmp_path / "s2")
     assert not (tmp_path / "s2").exists()
+    (src / "color").mkdir()
     cv2.imwrite(str(src / "color" / "a.png"), cv2.cvtColor(smooth, cv2.COLOR_RGB2BGR))
     with pytest.raises(SessionError, match="two color images"):
         import_archive("images", src, tmp_path / "s3")
