@@ -5,6 +5,8 @@
     given as `camera` (e.g. one written by `robolabel calibrate intrinsics`)
         {"width": 640, "height": 480, "fx": .., "fy": .., "cx": .., "cy": ..}   or "K": 3x3
         "dist": [k1, k2, p1, p2, k3]   optional lens distortion (OpenCV order; default none)
+        (also ROS's camera_info YAML or a CameraInfo message, camera_info.yaml, and
+        pyrealsense2's intrinsics: ppx, ppy, coeffs)
         "depth_scale": 0.001        meters per unit of the depth PNGs (default 0.001 = mm)
         optional: "model", "serial", "objects": ["name", ...] (placed in the frames),
                   "workcell": {"kind": "shelf_bin" | "tote", "id": .., "size": [w, d, h],
@@ -53,8 +55,13 @@ CAMERA_FILES = (
     "intrinsics.json",
     "intrinsics.yaml",
     "intrinsics.yml",
+    "camera_info.yaml",
+    "camera_info.yml",
+    "camera_info.json",
 )
 POSE_FILES = ("poses.json", "poses.yaml", "poses.yml")
+# distortion models (ROS's names, pyrealsense2's) whose coefficients are OpenCV's k1 k2 p1 p2 k3
+OPENCV_DISTORTION = ("plumb_bob", "rational_polynomial", "brown_conrady")
 DEFAULT_IMAGE_DEPTH_SCALE = 0.001
 # where the median depth of a view lies for an RGB-D camera looking into a workcell (m): a
 # depth unit off by a power of ten puts a tote 0.6 m away at 6 m or 6 cm
@@ -110,9 +117,41 @@ def read_k_text(path: Path, width: int, height: int) -> Intrinsics:
     return Intrinsics.from_K(K, width, height)
 
 
+def _as_robolabel_camera(d: dict[str, Any], path: Path) -> dict[str, Any]:
+    """The camera file's keys as robolabel's, from the other layouts a rig leaves: ROS's
+    camera_info YAML (image_width, image_height, camera_matrix.data, distortion_coefficients
+    .data), a CameraInfo message (K or k as 9 numbers, D or d), pyrealsense2's intrinsics
+    (ppx, ppy, coeffs with its model)."""
+    d = dict(d)
+    if "width" not in d and "image_width" in d:
+        d["width"], d["height"] = d["image_width"], d.get("image_height")
+    for key in ("camera_matrix", "k"):
+        if "K" not in d and key in d:
+            d["K"] = d[key]["data"] if isinstance(d[key], dict) else d[key]
+    if "K" in d and np.size(d["K"]) == 9:
+        d["K"] = np.reshape(np.asarray(d["K"], dtype=np.float64), (3, 3)).tolist()
+    if "cx" not in d and "ppx" in d:
+        d["cx"], d["cy"] = d["ppx"], d.get("ppy")
+    key = next((k for k in ("distortion_coefficients", "D", "d", "coeffs") if k in d), None)
+    if "dist" not in d and key is not None:
+        dist = [float(v) for v in (d[key]["data"] if isinstance(d[key], dict) else d[key])]
+        model = str(d.get("distortion_model", d.get("model", "plumb_bob"))).lower()
+        if any(dist):
+            # OpenCV's k1 k2 p1 p2 k3 (rational_polynomial adds k4 k5 k6: only when 0)
+            if model not in OPENCV_DISTORTION or any(dist[5:]):
+                raise SessionError(
+                    f"{path}: distortion model {model!r} with these coefficients is not "
+                    "OpenCV's k1 k2 p1 p2 k3; give 'dist' in that order, or undistort the "
+                    "images first"
+                )
+            d["dist"] = (dist + [0.0] * 5)[:5]
+    return d
+
+
 def read_camera(path: Path) -> tuple[Intrinsics, dict[str, Any]]:
-    """Intrinsics and the rest of a camera.json / intrinsics.yaml."""
-    d = _load_mapping(path)
+    """Intrinsics and the rest of a camera.json / intrinsics.yaml (or the layouts of
+    _as_robolabel_camera)."""
+    d = _as_robolabel_camera(_load_mapping(path), path)
     try:
         w, h = int(d["width"]), int(d["height"])
         if "K" in d:

@@ -210,3 +210,52 @@ def test_jpeg_color_images_import_beside_png_depth(tmp_path):
     cv2.imwrite(str(src / "color" / "a.png"), cv2.cvtColor(smooth, cv2.COLOR_RGB2BGR))
     with pytest.raises(SessionError, match="two color images"):
         import_archive("images", src, tmp_path / "s3")
+
+
+@pytest.mark.parametrize(
+    ("name", "text"),
+    [
+        (  # ROS camera_calibration / camera_info_manager
+            "camera_info.yaml",
+            "image_width: 40\nimage_height: 30\ncamera_name: rgb\ncamera_matrix:\n  rows: 3\n"
+            "  cols: 3\n  data: [30.5, 0, 19.5, 0, 31, 14.5, 0, 0, 1]\n"
+            "distortion_model: plumb_bob\ndistortion_coefficients:\n  rows: 1\n  cols: 5\n"
+            "  data: [0.1, -0.2, 0.001, 0.002, 0.05]\n",
+        ),
+        (  # a sensor_msgs/CameraInfo message (ROS 2 spells its keys in lower case)
+            "camera_info.json",
+            json.dumps({"width": 40, "height": 30, "k": [30.5, 0, 19.5, 0, 31, 14.5, 0, 0, 1],
+                        "d": [0.1, -0.2, 0.001, 0.002, 0.05], "distortion_model": "plumb_bob"}),
+        ),
+        (  # pyrealsense2's rs2_intrinsics, as a script dumps it
+            "intrinsics.json",
+            json.dumps({"width": 40, "height": 30, "fx": 30.5, "fy": 31, "ppx": 19.5,
+                        "ppy": 14.5, "model": "brown_conrady",
+                        "coeffs": [0.1, -0.2, 0.001, 0.002, 0.05]}),
+        ),
+    ],
+)  # fmt: skip
+def test_camera_files_of_ros_and_librealsense(tmp_path, name, text):
+    src = tmp_path / "rig"
+    write_pair(src, "a", np.random.default_rng(6), flat=True,
+               depth_mm=np.full((H, W), 700, np.uint16))  # fmt: skip
+    (src / name).write_text(text)
+    s = Session.open(import_archive("images", src, tmp_path / "s"))
+    assert s.intrinsics.K.tolist() == [[30.5, 0, 19.5], [0, 31, 14.5], [0, 0, 1]]
+    np.testing.assert_allclose(s.intrinsics.dist, [0.1, -0.2, 0.001, 0.002, 0.05])
+
+
+def test_a_distortion_model_other_than_opencvs_is_refused(tmp_path):
+    src = tmp_path / "rig"
+    write_pair(src, "a", np.random.default_rng(7), flat=True,
+               depth_mm=np.full((H, W), 700, np.uint16))  # fmt: skip
+    (src / "intrinsics.json").write_text(json.dumps({
+        "width": W, "height": H, "fx": 30, "fy": 30, "ppx": 20, "ppy": 15,
+        "model": "inverse_brown_conrady", "coeffs": [0.1, 0, 0, 0, 0]}))  # fmt: skip
+    with pytest.raises(SessionError, match="inverse_brown_conrady.*not OpenCV's"):
+        import_archive("images", src, tmp_path / "s")
+    (src / "intrinsics.json").write_text(json.dumps({
+        "width": W, "height": H, "fx": 30, "fy": 30, "ppx": 20, "ppy": 15,
+        "model": "inverse_brown_conrady", "coeffs": [0, 0, 0, 0, 0]}))  # fmt: skip
+    s = Session.open(import_archive("images", src, tmp_path / "s"))  # zeros: no distortion
+    assert not s.intrinsics.distorted
