@@ -2,7 +2,8 @@
 
 The score is the product of factors that each fall when one way of failing shows:
 - 3D support: of the fused mask's valid-depth pixels, how many the 3D pipeline or a 2D cue
-  that shading cannot fake supports (a mask made of brightness changes alone is suspect);
+  that shading cannot fake supports (a mask made of brightness changes alone is suspect),
+  when they are a tenth of the mask (SUPPORT_DEPTH_SHARE);
 - agreement: where the 3D pipeline is sure of foreground, 2D should see a change too (a
   failed registration or ICP shows as disagreement); pixels where 2D had no background to
   compare with (silenced: a re-projected background's unseen pixels) count in neither;
@@ -26,6 +27,10 @@ import numpy as np
 from labeler.config import QualityConfig
 from labeler.pipeline2d import Result2D
 from labeler.pipeline3d import Result3D
+
+# the support factor needs depth in this share of the mask: below it the mask is an object
+# the depth sensor does not see, and its few pixels with depth lie along its edge
+SUPPORT_DEPTH_SHARE = 0.1
 
 # the start of every reason this score gives (the other reasons name the input or the step)
 LOW_QUALITY = "low quality"
@@ -77,7 +82,10 @@ def score_frame(
         heard = ~r2.silenced if r2.silenced is not None else np.ones_like(valid)
         nv = int(np.count_nonzero(valid & heard))
         supported = int(np.count_nonzero(valid & heard & (pos3 | strong2)))
-        factors["support"] = _ramp(supported / nv, 0.6, 0.9) if nv > 20 else 1.0
+        # judged on the mask's pixels with depth, when it has some: an object without an
+        # IR return (black foam) has a few at its edge, which alone decided its support
+        judged = nv > max(20, SUPPORT_DEPTH_SHARE * n)
+        factors["support"] = _ramp(supported / nv, 0.6, 0.9) if judged else 1.0
         sure3 = (r3.evidence > 0.5) & r3.mask & heard
         ns = int(np.count_nonzero(sure3))
         agree = int(np.count_nonzero(sure3 & change2)) / ns if ns > 20 else 1.0
