@@ -354,8 +354,10 @@ def bench_speed_cmd(
     ] = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print JSON.")] = False,
 ) -> None:
-    """Labeler frames/s per core at 640x480 per stage, whole and end to end (with the
-    write), on nominal and background-moved frames, beside the reference on the same frames."""
+    """Labeler frames/s per core at 640x480: per stage, whole and end to end.
+
+    End to end includes the write; on nominal and background-moved frames, beside the
+    reference on the same frames."""
     from rich.console import Console
     from rich.table import Table
 
@@ -619,10 +621,11 @@ def bench_calibration_cmd(
     ] = True,
     as_json: Annotated[bool, typer.Option("--json", help="Print JSON.")] = False,
 ) -> None:
-    """Calibrate a simulated rig and score it against its truth: intrinsics, hand-eye (every
-    method), workcell pose, and the fused IoU of a session collected with the calibrated
-    files beside the same session collected with the truth (and with the nominal values of
-    an uncalibrated rig)."""
+    """Calibrate a simulated rig and score it against its truth.
+
+    Intrinsics, hand-eye (every method), workcell pose, and the fused IoU of a session
+    collected with the calibrated files beside the same session collected with the truth
+    (and with the nominal values of an uncalibrated rig)."""
     from rich.console import Console
     from rich.table import Table
 

@@ -79,8 +79,10 @@ def bench_sim(
     frames: Annotated[int, typer.Option(help="Frames to render.")] = 30,
     as_json: Annotated[bool, typer.Option("--json", help="Print JSON.")] = False,
 ) -> None:
-    """Cost of one simulated 640x480 RGB-D frame (render + sensor model) on one core, and
-    what each real-sensor condition adds to a whole read."""
+    """Cost of one simulated 640x480 RGB-D frame on one core.
+
+    The render and the sensor model, and what each real-sensor condition adds to a whole
+    read."""
     from robot_io.sim.bench import bench_sim_frames
 
     result = bench_sim_frames(frames=frames)
