@@ -336,6 +336,50 @@ def print_accuracy(result, console) -> None:
         console.print("[green]all accuracy targets met[/]")
 
 
+@bench.command("real-pair")
+def bench_real_pair_cmd(
+    framings: Annotated[
+        str | None,
+        typer.Option(help="Comma list of framings (default: all; an unknown name lists them)."),
+    ] = None,
+    as_json: Annotated[bool, typer.Option("--json", help="Print JSON.")] = False,
+) -> None:
+    """Label the real ARC 2017 tote pair as a user would, in the framings another rig gives.
+
+    The pair in tests/data/arc2017-suction (an SR300, intrinsics only) imported and labeled
+    with the default config, cut to 16:9 or to narrower columns, scaled, turned, brighter,
+    with a box outside the tote, its background 2 px off: per framing the share of the
+    hand-drawn item cores the mask covers (every item must be found) and the largest share
+    of an empty region (tote walls, neighbouring tote, floor outside) it covers."""
+    from rich.table import Table
+
+    from benchmarks.real_pair import FRAMINGS, bench_real_pair
+
+    chosen = None
+    if framings:
+        known = {f.name: f for f in FRAMINGS}
+        names = [n.strip() for n in framings.split(",")]
+        for n in names:
+            if n not in known:
+                raise typer.BadParameter(
+                    f"unknown framing {n!r}; known: {', '.join(known)}", param_hint="--framings"
+                )
+        chosen = [known[n] for n in names]
+    console, result = _run_with_status("bench real-pair ...", as_json, lambda p: bench_real_pair(
+        chosen, progress=p))  # fmt: skip
+    if as_json:
+        return
+    table = Table("framing", "accepted", "item cores: mean", "min", "empty: max", "(where)",
+                  "reason", title="bench real-pair: the ARC 2017 SR300 tote pair, default config")  # fmt: skip
+    for name, f in result.to_dict()["framings"].items():
+        table.add_row(
+            name, "yes" if f["accepted"] else "no", f"{f['items_mean']:.3f}",
+            f"{f['items_min']:.3f}", f"{f['empty_max']:.3f}", f["empty_worst"] or "",
+            f["reason"] or "",
+        )  # fmt: skip
+    console.print(table)
+
+
 @bench.command("speed")
 def bench_speed_cmd(
     frames: Annotated[int, typer.Option(help="Object frames to label.")] = 60,

@@ -26,6 +26,14 @@ from typer.testing import CliRunner
 
 from benchmarks.accuracy import iou_f
 from benchmarks.own_rig import label_as_own_rig
+from benchmarks.real_pair import (
+    ARC,
+    DEPTH_SCALE,
+    Framing,
+    background_off,
+    brighter,
+    thing_outside,
+)
 from collector.runner import collect_sim_session
 from datasets.labels import open_run
 from datasets.session import Session
@@ -33,67 +41,19 @@ from labeler.run import label_session
 from robolabel import app
 from robot_io.sim.conditions import SENSOR_CONDITIONS
 
-ARC = Path(__file__).resolve().parents[1] / "data" / "arc2017-suction"
 
-
-def _region(r: list, shape: tuple[int, int], scale: int = 1) -> np.ndarray:
-    z = np.zeros(shape, np.uint8)
-    if isinstance(r[0], list):
-        cv2.fillPoly(z, [np.array(r, np.int32) * scale], 1)
-    else:
-        z[r[1] * scale : r[3] * scale, r[0] * scale : r[2] * scale] = 1
-    return z > 0
-
-
-def _label_arc_pair(
-    tmp_path: Path,
-    scale: int = 1,
-    cut_rows: int = 0,
-    turn: bool = False,
-    edit=None,
-    rows: int | None = None,
-):
-    """The ARC pair imported and labeled as a user does it, at `scale` times its resolution
-    (colour resampled bilinearly, depth by the nearest pixel, K scaled), with `cut_rows`
-    rows cut off its top (and only `rows` rows kept below them, when given), turned 180
-    degrees (`turn`), its (BGR colour, depth units) changed
-    by `edit(src, color, depth)` (src: "test-image" or "test-background"): the label frame
-    and the share of each hand-drawn region the mask covers (items, empty), the regions
-    moved alike (those cut off left out)."""
-
-    def moved(img: np.ndarray) -> np.ndarray:
-        img = img[cut_rows:] if rows is None else img[cut_rows : cut_rows + rows]
-        return np.ascontiguousarray(img[::-1, ::-1] if turn else img)
-
-    rig = tmp_path / "rig"
-    (rig / "background").mkdir(parents=True)
-    for src, dst in (
-        ("test-image", rig / "tote"),
-        ("test-background", rig / "background" / "tote"),
-    ):
-        color = cv2.imread(str(ARC / f"{src}.color.png"))
-        depth = cv2.imread(str(ARC / f"{src}.depth.png"), cv2.IMREAD_UNCHANGED)
-        if scale != 1:
-            color = cv2.resize(color, None, fx=scale, fy=scale, interpolation=cv2.INTER_LINEAR)
-            depth = cv2.resize(depth, None, fx=scale, fy=scale, interpolation=cv2.INTER_NEAREST)
-        if edit is not None:
-            color, depth = edit(src, color, depth)
-        cv2.imwrite(f"{dst}.color.png", moved(color))
-        cv2.imwrite(f"{dst}.depth.png", moved(depth))
-    K = np.loadtxt(ARC / "test-camera-intrinsics.txt")
-    K[:2, :2] *= scale
-    K[:2, 2] = (K[:2, 2] + 0.5) * scale - 0.5  # pixel centres
-    K[1, 2] -= cut_rows
-    shape = (480 * scale, 640 * scale)
-    if turn:
-        kept = shape[0] - cut_rows if rows is None else rows
-        K[0, 2], K[1, 2] = shape[1] - 1 - K[0, 2], kept - 1 - K[1, 2]
-    np.savetxt(tmp_path / "K.txt", K)
+def _label_arc_pair(tmp_path: Path, framing: Framing | None = None):
+    """The ARC pair in `framing` (benchmarks.real_pair: scaled, cut, turned, edited; the
+    whole pair by default) imported and labeled with the commands a user runs: the label
+    frame, the label command's output and the share of each hand-drawn region the mask
+    covers (items, empty; those cut off left out)."""
+    framing = framing or Framing("whole pair")
+    rig = framing.write_rig(tmp_path)
     runner = CliRunner()
     out = tmp_path / "session"
     result = runner.invoke(app, [
         "import", "images", str(rig), "--out", str(out),
-        "--camera", str(tmp_path / "K.txt"), "--depth-scale", "0.0001",
+        "--camera", str(tmp_path / "K.txt"), "--depth-scale", str(DEPTH_SCALE),
     ])  # fmt: skip
     assert result.exit_code == 0, result.output
     session = Session.open(out)
@@ -102,15 +62,9 @@ def _label_arc_pair(
     assert result.exit_code == 0, result.output
     lf = next(open_run(session, "r").frames())
     mask = lf.mask() > 0
-    regions = json.loads((ARC / "regions.json").read_text())
-    covered = {  # of the regions left in the framing
-        group: {
-            k: float(mask[m].mean())
-            for k, r in rs.items()
-            if (m := moved(_region(r, shape, scale))).any()
-        }
-        for group, rs in regions.items()
-        if group in ("items", "empty")
+    covered = {
+        group: {k: float(mask[m].mean()) for k, m in rs.items()}
+        for group, rs in framing.regions().items()
     }
     return lf, result.output, covered
 
@@ -145,7 +99,7 @@ def test_arc2017_pair_at_twice_its_resolution_labels_as_at_its_own(tmp_path):
     5x5 median keeps on pixels 2 (not 4) native pixels apart, found it 3.3 times what
     independent noise leaves, and the depth threshold rose over the items (rejected as
     fragmented, the item cores covered 0.12)."""
-    lf, _, covered = _label_arc_pair(tmp_path, scale=2)
+    lf, _, covered = _label_arc_pair(tmp_path, Framing("2x", scale=2))
     assert lf.label["stats"]["coarse_step"] == 8
     assert lf.accepted, lf.label["reason"]
     _assert_items_and_not_the_tote(covered)
@@ -159,7 +113,8 @@ def test_arc2017_pair_cut_or_turned_labels_as_it_is(tmp_path, cut_rows, turn):
     the floor's 0.1), counted as calm colour and their shape as depth noise the 5x5 median
     keeps (a factor of 2.4, 3.2), and the depth threshold rose over the items (rejected,
     the item cores covered 0.08 and 0.22)."""
-    lf, _, covered = _label_arc_pair(tmp_path, cut_rows=cut_rows, turn=turn)
+    rows = (cut_rows, 480) if cut_rows else None
+    lf, _, covered = _label_arc_pair(tmp_path, Framing("", rows=rows, turn=turn))
     assert lf.accepted, lf.label["reason"]
     _assert_items_and_not_the_tote(covered)
 
@@ -176,7 +131,7 @@ def test_arc2017_pair_framed_16_9_labels_as_it_is(tmp_path, cut_rows):
     rejected for their registration: ECC's correlation on what the items leave of the
     background fell under 0.6, while no warp explains the surfaces whose depth did not
     change (a fit of 0.92)."""
-    lf, _, covered = _label_arc_pair(tmp_path, cut_rows=cut_rows, rows=360)
+    lf, _, covered = _label_arc_pair(tmp_path, Framing("", rows=(cut_rows, cut_rows + 360)))
     assert 0.007 < lf.label["stats"]["depth_noise_b"] < 0.012
     assert lf.accepted, lf.label["reason"]
     _assert_items_and_not_the_tote(covered)
@@ -191,59 +146,26 @@ def test_arc2017_tote_filling_the_view_is_the_workcell_to_its_edges(cols):
     framings: the yellow box there lay outside the workcell (covered 0.00 and 0.01)."""
     from labeler.roi import surface_roi
 
-    c0, c1 = cols
+    framing = Framing("", cols=cols)
     depth = cv2.imread(str(ARC / "test-background.depth.png"), cv2.IMREAD_UNCHANGED)
-    roi = surface_roi(np.ascontiguousarray(depth[:, c0:c1]).astype(np.float32) * 1e-4)
+    roi = surface_roi(framing.frame(depth).astype(np.float32) * DEPTH_SCALE)
     assert roi is not None
-    regions = json.loads((ARC / "regions.json").read_text())
-
-    def share(name):  # of the region left in the framing
-        r = {**regions["items"], **regions["empty"]}[name]
-        return float(roi[m].mean()) if (m := _region(r, (480, 640))[:, c0:c1]).any() else 0.0
-
-    items = {k: share(k) for k in regions["items"]}
+    regions = framing.regions()
+    items = {k: float(roi[m].mean()) for k, m in regions["items"].items()}
     assert min(items.values()) >= 0.95, items
-    assert share("floor outside, left") <= 0.02
-    assert share("neighbouring tote") <= 0.25  # its box holds some of our tote's rim
+    empty = {k: float(roi[m].mean()) for k, m in regions["empty"].items()}
+    assert empty.get("floor outside, left", 0.0) <= 0.02
+    assert empty["neighbouring tote"] <= 0.25  # its box holds some of our tote's rim
 
 
-def _brighter(src, color, depth):
-    """The frame's exposure 20 % longer (an auto-exposure after dark items came in)."""
-    if src == "test-image":
-        color = np.clip(color.astype(np.float32) * 1.2, 0, 255).astype(np.uint8)
-    return color, depth
-
-
-def _thing_outside(src, color, depth):
-    """A blue box 8 cm tall on the floor left of the tote, in the frame only."""
-    if src == "test-image":
-        color, depth = color.copy(), depth.copy()
-        color[150:260, 10:80] = (220, 160, 40)
-        box = depth[150:260, 10:80]
-        box[box > 0] -= 800  # 0.1 mm units
-    return color, depth
-
-
-def _background_off(src, color, depth):
-    """The background frame taken 2 px right and 1 px down of the frame's viewpoint."""
-    if src == "test-background":
-        M = np.float32([[1, 0, 2], [0, 1, 1]])
-        h, w = depth.shape
-        color = cv2.warpAffine(color, M, (w, h), flags=cv2.INTER_LINEAR,
-                               borderMode=cv2.BORDER_REPLICATE)  # fmt: skip
-        depth = cv2.warpAffine(depth, M, (w, h), flags=cv2.INTER_NEAREST,
-                               borderMode=cv2.BORDER_REPLICATE)  # fmt: skip
-    return color, depth
-
-
-@pytest.mark.parametrize("edit", [_brighter, _thing_outside, _background_off])
+@pytest.mark.parametrize("edit", [brighter, thing_outside, background_off])
 def test_arc2017_pair_changed_as_on_another_day_labels_as_it_is(tmp_path, edit):
     """What changes between two real captures besides the items: the labels stay, and the
     frame is not rejected for its registration. It was, for each of these, the labels
     right: on a full tote the colour alone cannot tell which pixels did not change (its
     robust spread takes part of the change for noise), and the registration's fit fell to
     0.62-0.71; over the surfaces whose depth did not change it is 0.80-0.88."""
-    lf, _, covered = _label_arc_pair(tmp_path, edit=edit)
+    lf, _, covered = _label_arc_pair(tmp_path, Framing("", edit=edit))
     assert lf.accepted, lf.label["reason"]
     _assert_items_and_not_the_tote(covered)  # the box outside lies in "floor outside, left"
 

@@ -1,0 +1,241 @@
+"""`robolabel bench real-pair`: the real ARC 2017 SR300 pair (tests/data/arc2017-suction: an
+empty red tote, then the same tote full of items, intrinsics only, the world outside the tote
+changed) labeled as a user would label it (`import images`, then `label`, the default
+config), in the framings and conditions another rig would give: cut to 16:9 or to narrower
+columns, scaled to another resolution, turned 180 degrees, a brighter exposure, a box placed
+outside the tote, the background frame taken 2 px off.
+
+Each framing is scored against coarse regions drawn by hand on the pair
+(regions.json): the share of each item's core the mask covers (all must be found), and the
+share of each empty region (the tote's walls, the neighbouring tote, the floor outside)
+it covers (almost none may be); regions the framing cuts off are left out. Whether the
+frame is accepted, and the reason when not, are the labeler's own. This is the one real
+own-rig pair the project has: a measurement, not a tuning set (the config is the default).
+"""
+
+from __future__ import annotations
+
+import json
+import tempfile
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+ARC = Path(__file__).resolve().parents[1] / "tests" / "data" / "arc2017-suction"
+SIZE = (480, 640)  # the pair's rows, columns
+DEPTH_SCALE = 0.0001  # m per unit of its depth PNGs
+OBJECT, BACKGROUND = "test-image", "test-background"
+
+Edit = Callable[[str, np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]
+
+
+def brighter(src: str, color: np.ndarray, depth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The frame's exposure 20 % longer (an auto-exposure after dark items came in)."""
+    if src == OBJECT:
+        color = np.clip(color.astype(np.float32) * 1.2, 0, 255).astype(np.uint8)
+    return color, depth
+
+
+def thing_outside(src: str, color: np.ndarray, depth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """A blue box 8 cm tall on the floor left of the tote, in the frame only."""
+    if src == OBJECT:
+        color, depth = color.copy(), depth.copy()
+        color[150:260, 10:80] = (220, 160, 40)
+        box = depth[150:260, 10:80]
+        box[box > 0] -= 800  # 0.1 mm units
+    return color, depth
+
+
+def background_off(src: str, color: np.ndarray, depth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The background frame taken 2 px right and 1 px down of the frame's viewpoint."""
+    if src == BACKGROUND:
+        M = np.float32([[1, 0, 2], [0, 1, 1]])
+        h, w = depth.shape
+        color = cv2.warpAffine(color, M, (w, h), flags=cv2.INTER_LINEAR,
+                               borderMode=cv2.BORDER_REPLICATE)  # fmt: skip
+        depth = cv2.warpAffine(depth, M, (w, h), flags=cv2.INTER_NEAREST,
+                               borderMode=cv2.BORDER_REPLICATE)  # fmt: skip
+    return color, depth
+
+
+@dataclass(frozen=True)
+class Framing:
+    """The pair resampled by `scale` (colour bilinearly, depth by the nearest pixel), its
+    `edit(src, BGR colour, depth units)` applied, then `rows` and `cols` (of the scaled
+    image; None: all) kept and the result turned 180 degrees when `turn`."""
+
+    name: str
+    scale: float = 1.0
+    rows: tuple[int, int] | None = None
+    cols: tuple[int, int] | None = None
+    turn: bool = False
+    edit: Edit | None = None
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        """The scaled image's (rows, columns), before the cut."""
+        return round(SIZE[0] * self.scale), round(SIZE[1] * self.scale)
+
+    def frame(self, img: np.ndarray) -> np.ndarray:
+        """An image of the scaled pair (or a region mask) cut and turned as the framing."""
+        r0, r1 = self.rows or (0, img.shape[0])
+        c0, c1 = self.cols or (0, img.shape[1])
+        img = img[r0:r1, c0:c1]
+        return np.ascontiguousarray(img[::-1, ::-1] if self.turn else img)
+
+    def write_rig(self, folder: Path) -> Path:
+        """The framing as the folder a user brings to `import images` (tote.color.png /
+        tote.depth.png, background/tote.*), and its 3x3 K in K.txt beside it: the path of
+        the rig folder."""
+        rig = folder / "rig"
+        (rig / "background").mkdir(parents=True)
+        for src, dst in ((OBJECT, rig / "tote"), (BACKGROUND, rig / "background" / "tote")):
+            color = cv2.imread(str(ARC / f"{src}.color.png"))
+            depth = cv2.imread(str(ARC / f"{src}.depth.png"), cv2.IMREAD_UNCHANGED)
+            if self.scale != 1:
+                size = self.shape[::-1]
+                color = cv2.resize(color, size, interpolation=cv2.INTER_LINEAR)
+                depth = cv2.resize(depth, size, interpolation=cv2.INTER_NEAREST)
+            if self.edit is not None:
+                color, depth = self.edit(src, color, depth)
+            cv2.imwrite(f"{dst}.color.png", self.frame(color))
+            cv2.imwrite(f"{dst}.depth.png", self.frame(depth))
+        K = np.loadtxt(ARC / "test-camera-intrinsics.txt")
+        K[:2, :2] *= self.scale
+        K[:2, 2] = (K[:2, 2] + 0.5) * self.scale - 0.5  # pixel centres
+        rows = self.rows or (0, self.shape[0])
+        cols = self.cols or (0, self.shape[1])
+        K[0, 2] -= cols[0]
+        K[1, 2] -= rows[0]
+        if self.turn:
+            K[0, 2] = cols[1] - cols[0] - 1 - K[0, 2]
+            K[1, 2] = rows[1] - rows[0] - 1 - K[1, 2]
+        np.savetxt(folder / "K.txt", K)
+        return rig
+
+    def regions(self) -> dict[str, dict[str, np.ndarray]]:
+        """The hand-drawn regions (group "items" or "empty" -> name -> (H, W) bool), in the
+        framing; those it cuts off left out."""
+        drawn = json.loads((ARC / "regions.json").read_text())
+        out: dict[str, dict[str, np.ndarray]] = {}
+        for group in ("items", "empty"):
+            out[group] = {}
+            for name, r in drawn[group].items():
+                m = self.frame(region_mask(r, self.shape, self.scale))
+                if m.any():
+                    out[group][name] = m
+        return out
+
+
+def region_mask(r: list, shape: tuple[int, int], scale: float = 1.0) -> np.ndarray:
+    """(H, W) bool of a drawn region: a box [x0, y0, x1, y1] or a polygon [[x, y], ...], in
+    the pair's pixels, scaled."""
+    z = np.zeros(shape, np.uint8)
+    if isinstance(r[0], list):
+        cv2.fillPoly(z, [np.round(np.array(r, np.float64) * scale).astype(np.int32)], 1)
+    else:
+        x0, y0, x1, y1 = (int(round(v * scale)) for v in r)
+        z[y0:y1, x0:x1] = 1
+    return z > 0
+
+
+FRAMINGS = [
+    Framing("whole pair"),
+    Framing("rows 60-420 (16:9)", rows=(60, 420)),
+    Framing("rows 90-450 (16:9)", rows=(90, 450)),
+    Framing("rows 120-480 (16:9)", rows=(120, 480)),
+    Framing("rows 3-480", rows=(3, 480)),
+    Framing("columns 0-540", cols=(0, 540)),
+    Framing("columns 80-560", cols=(80, 560)),
+    Framing("columns 100-640", cols=(100, 640)),
+    Framing("rows 40-440, columns 40-600", rows=(40, 440), cols=(40, 600)),
+    Framing("0.5x", scale=0.5),
+    Framing("1.5x", scale=1.5),
+    Framing("2x", scale=2.0),
+    Framing("turned 180 deg", turn=True),
+    Framing("frame 20 % brighter", edit=brighter),
+    Framing("a box outside the tote", edit=thing_outside),
+    Framing("background 2 px off", edit=background_off),
+]
+
+
+@dataclass
+class FramingScore:
+    name: str
+    accepted: bool
+    reason: str | None
+    items: dict[str, float]  # each item core's share covered
+    empty: dict[str, float]  # each empty region's share covered
+    stats: dict[str, Any] = field(default_factory=dict)
+
+    def to_dict(self) -> dict[str, Any]:
+        items = list(self.items.values())
+        worst = max(self.empty, key=self.empty.get) if self.empty else None
+        if worst is not None and self.empty[worst] == 0.0:
+            worst = None  # nothing of the empty regions labeled
+        return {
+            "accepted": self.accepted,
+            "reason": self.reason,
+            "items_mean": float(np.mean(items)),
+            "items_min": float(np.min(items)),
+            "empty_max": self.empty[worst] if worst else 0.0,
+            "empty_worst": worst,
+            "items": self.items,
+            "empty": self.empty,
+            **self.stats,
+        }
+
+
+def label_framing(framing: Framing, folder: Path) -> FramingScore:
+    """Import and label one framing as a user would (the default config); its scores."""
+    from datasets.importers.images import import_images
+    from datasets.labels import open_run
+    from datasets.session import Session
+    from labeler.run import label_session
+
+    rig = framing.write_rig(folder)
+    out = import_images(rig, folder / "session", camera=folder / "K.txt", depth_scale=DEPTH_SCALE)
+    label_session(out, run="bench", overlays=False)
+    session = Session.open(out)
+    lf = next(open_run(session, "bench").frames())
+    K = session.intrinsics
+    mask = lf.mask() > 0 if lf.has_mask else np.zeros((K.height, K.width), bool)
+    regions = framing.regions()
+    share = {g: {k: float(mask[m].mean()) for k, m in rs.items()} for g, rs in regions.items()}
+    stats = lf.label.get("stats", {})
+    return FramingScore(
+        framing.name, bool(lf.accepted), lf.label.get("reason"), share["items"], share["empty"],
+        {"quality": lf.label.get("quality"), "coarse_step": stats.get("coarse_step")},
+    )  # fmt: skip
+
+
+@dataclass
+class RealPairResult:
+    scores: list[FramingScore]
+
+    def to_dict(self) -> dict[str, Any]:
+        framings = {s.name: s.to_dict() for s in self.scores}
+        return {
+            "pair": "arc2017-suction",
+            "framings": framings,
+            "accepted": sum(s.accepted for s in self.scores),
+            "items_mean": float(np.mean([f["items_mean"] for f in framings.values()])),
+        }
+
+
+def bench_real_pair(
+    framings: list[Framing] | None = None,
+    progress: Callable[[str], None] | None = None,
+    workdir: Path | None = None,
+) -> RealPairResult:
+    scores = []
+    with tempfile.TemporaryDirectory(prefix="robolabel-real-pair-", dir=workdir) as tmp:
+        for i, framing in enumerate(framings or FRAMINGS):
+            if progress:
+                progress(f"{framing.name}: import and label")
+            scores.append(label_framing(framing, Path(tmp) / f"f{i}"))
+    return RealPairResult(scores)

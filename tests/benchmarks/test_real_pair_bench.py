@@ -1,0 +1,57 @@
+"""`robolabel bench real-pair`: the real ARC pair's framings through the CLI, and the
+framings' geometry (the regions move with the pixels)."""
+
+from __future__ import annotations
+
+import json
+
+import cv2
+import numpy as np
+from typer.testing import CliRunner
+
+from benchmarks.real_pair import ARC, FRAMINGS, Framing
+from robolabel import app
+
+
+def test_bench_real_pair_json_and_table():
+    runner = CliRunner()
+    result = runner.invoke(
+        app, ["bench", "real-pair", "--framings", "whole pair,columns 0-540", "--json"]
+    )
+    assert result.exit_code == 0, result.output
+    data = json.loads(result.stdout)
+    assert list(data["framings"]) == ["whole pair", "columns 0-540"]
+    whole = data["framings"]["whole pair"]
+    assert whole["accepted"] and whole["items_min"] >= 0.5 and whole["empty_max"] <= 0.05
+    assert set(whole["items"]) >= {"yellow box", "wine glass in a bag"}
+    assert "floor outside, left" in whole["empty"]
+    result = runner.invoke(app, ["bench", "real-pair", "--framings", "whole pair"])
+    assert result.exit_code == 0 and "whole pair" in " ".join(result.output.split())
+    result = runner.invoke(app, ["bench", "real-pair", "--framings", "fisheye"])
+    assert result.exit_code != 0 and "known: whole pair" in " ".join(result.output.split())
+
+
+def test_a_framing_moves_the_regions_and_the_camera_with_the_pixels(tmp_path):
+    """Scaled, cut and turned: a region's mask still covers the same pixels of the scene,
+    and K projects the scene pixel's ray (in the turned camera's frame) where it went."""
+    color = cv2.imread(str(ARC / "test-image.color.png"))
+    whole = Framing("whole pair").regions()["items"]["yellow box"]
+    mean = color[whole].mean(axis=0)
+    for f in (Framing("t", scale=2.0, rows=(100, 960), turn=True), Framing("c", cols=(80, 560))):
+        rig = f.write_rig(tmp_path / f.name)
+        framed = cv2.imread(str(rig / "tote.color.png"))
+        box = f.regions()["items"]["yellow box"]
+        assert framed.shape[:2] == box.shape
+        assert np.abs(framed[box].mean(axis=0) - mean).max() < 3  # the same pixels
+        K0 = np.loadtxt(ARC / "test-camera-intrinsics.txt")
+        K = np.loadtxt(tmp_path / f.name / "K.txt")
+        ray = np.linalg.inv(K0) @ [300.0, 470.0, 1.0]  # the scene's pixel (300, 470) ...
+        if f.turn:  # a camera turned about its axis sees the ray turned the other way
+            ray *= [-1.0, -1.0, 1.0]
+        u, v, w = K @ ray
+        r0, c0 = (f.rows or (0,))[0], (f.cols or (0,))[0]
+        x, y = (300 + 0.5) * f.scale - 0.5 - c0, (470 + 0.5) * f.scale - 0.5 - r0
+        if f.turn:
+            x, y = framed.shape[1] - 1 - x, framed.shape[0] - 1 - y
+        assert np.allclose([u / w, v / w], [x, y], atol=1e-6)  # ... lands where it went
+    assert len({f.name for f in FRAMINGS}) == len(FRAMINGS)
