@@ -54,7 +54,9 @@ def import_cmd(
     """Import another archive as a session (apc2016 scenes, or images: image pairs).
 
     apc2016: an APC 2016 scene folder (or a folder of scenes); images: a folder of color
-    (PNG or JPEG) and 16-bit depth PNG pairs with a camera.json."""
+    (PNG or JPEG) and 16-bit depth PNG pairs with a camera file (camera.json or .yaml,
+    ROS's camera_info.yaml, a 3x3 K in camera.txt; datasets/importers/images.py lists the
+    layouts)."""
     from datasets.errors import SessionError
     from datasets.importers import import_archive
     from datasets.session import Session
