@@ -130,6 +130,13 @@ class Framing:
                     out[group][name] = m
         return out
 
+    def covered(self, mask: np.ndarray) -> dict[str, dict[str, float]]:
+        """The share of each region (group -> name) that `mask` ((H, W) bool, in the
+        framing) covers."""
+        return {
+            g: {k: float(mask[m].mean()) for k, m in rs.items()} for g, rs in self.regions().items()
+        }
+
 
 def region_mask(r: list, shape: tuple[int, int], scale: float = 1.0) -> np.ndarray:
     """(H, W) bool of a drawn region: a box [x0, y0, x1, y1] or a polygon [[x, y], ...], in
@@ -204,8 +211,7 @@ def label_framing(framing: Framing, folder: Path) -> FramingScore:
     lf = next(open_run(session, "bench").frames())
     K = session.intrinsics
     mask = lf.mask() > 0 if lf.has_mask else np.zeros((K.height, K.width), bool)
-    regions = framing.regions()
-    share = {g: {k: float(mask[m].mean()) for k, m in rs.items()} for g, rs in regions.items()}
+    share = framing.covered(mask)
     stats = lf.label.get("stats", {})
     return FramingScore(
         framing.name, bool(lf.accepted), lf.label.get("reason"), share["items"], share["empty"],

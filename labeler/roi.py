@@ -167,14 +167,12 @@ def enclosing_depth(d: np.ndarray) -> np.ndarray:
     above-left, above-right, below-left and below-right of it (its own row and column in
     each): a surface nearer than this lies on every side of the pixel. (A grey-level opening
     whose window outgrows the image, the image's outside seeing nothing.)"""
-    out = None
-    for flip in ((), (0,), (1,), (0, 1)):
-        a = np.flip(d, flip) if flip else d
-        m = np.minimum.accumulate(np.minimum.accumulate(a, axis=0), axis=1)
-        m = np.flip(m, flip) if flip else m
-        out = m if out is None else np.maximum(out, m)
-    assert out is not None
-    return out
+
+    def nearest_up_left(a: np.ndarray) -> np.ndarray:
+        return np.minimum.accumulate(np.minimum.accumulate(a, axis=0), axis=1)
+
+    quadrants = ((), (0,), (1,), (0, 1))  # the axes flipped to turn each into the up-left one
+    return np.maximum.reduce([np.flip(nearest_up_left(np.flip(d, f)), f) for f in quadrants])
 
 
 def _fill_enclosed(mask: np.ndarray) -> np.ndarray:

@@ -187,9 +187,8 @@ def frame_files(folder: Path) -> dict[str, tuple[Path, Path]]:
                 if p.suffix.lower() in COLOR_SUFFIXES:
                     _add(pairs, p.stem, p, folder / "depth" / f"{p.stem}.png")
     for p in sorted(folder.iterdir()):
-        stem, suffix = p.name.rsplit(".", 1)[0] if "." in p.name else p.name, p.suffix.lower()
-        if suffix in COLOR_SUFFIXES and stem.endswith(".color"):
-            name = stem[: -len(".color")]
+        if p.suffix.lower() in COLOR_SUFFIXES and p.stem.endswith(".color"):
+            name = p.stem[: -len(".color")]
             _add(pairs, name, p, folder / f"{name}.depth.png")
     return pairs
 

@@ -61,12 +61,7 @@ def _label_arc_pair(tmp_path: Path, framing: Framing | None = None):
     result = runner.invoke(app, ["label", str(out), "--run", "r"])
     assert result.exit_code == 0, result.output
     lf = next(open_run(session, "r").frames())
-    mask = lf.mask() > 0
-    covered = {
-        group: {k: float(mask[m].mean()) for k, m in rs.items()}
-        for group, rs in framing.regions().items()
-    }
-    return lf, result.output, covered
+    return lf, result.output, framing.covered(lf.mask() > 0)
 
 
 def _assert_items_and_not_the_tote(covered: dict[str, dict[str, float]]) -> None:
@@ -150,10 +145,9 @@ def test_arc2017_tote_filling_the_view_is_the_workcell_to_its_edges(cols):
     depth = cv2.imread(str(ARC / "test-background.depth.png"), cv2.IMREAD_UNCHANGED)
     roi = surface_roi(framing.frame(depth).astype(np.float32) * DEPTH_SCALE)
     assert roi is not None
-    regions = framing.regions()
-    items = {k: float(roi[m].mean()) for k, m in regions["items"].items()}
+    covered = framing.covered(roi)
+    items, empty = covered["items"], covered["empty"]
     assert min(items.values()) >= 0.95, items
-    empty = {k: float(roi[m].mean()) for k, m in regions["empty"].items()}
     assert empty.get("floor outside, left", 0.0) <= 0.02
     assert empty["neighbouring tote"] <= 0.25  # its box holds some of our tote's rim
 
