@@ -138,7 +138,8 @@ def _project(
         u = np.floor(q[:, 0] / zf).astype(np.int32)
         v = np.floor(q[:, 1] / zf).astype(np.int32)
         uv = np.stack([u, v], axis=1) if with_uv else None
-    inside = front & (u >= 0) & (u < K.width) & (v >= 0) & (v < K.height)
+    # 0 <= u < width in one comparison: a negative column read as unsigned is beyond it
+    inside = front & (u.view(np.uint32) < K.width) & (v.view(np.uint32) < K.height)
     idx = np.where(inside, v * K.width + u, -1)
     return idx, uv, z
 
@@ -403,11 +404,32 @@ def _crop_of(
     return _grown(union, margin, (K.height, K.width))
 
 
-def _neighbours(views: list[ConsensusView], i: int, n: int) -> list[int]:
-    """The n other views whose cameras stand nearest view i's (similar sight lines)."""
+def _neighbours(views: list[ConsensusView], which: list[int], n: int) -> list[list[int]]:
+    """For each view i of `which`, the n other views whose cameras stand nearest view i's
+    (similar sight lines), nearest first."""
     c = np.array([v.T_world_camera[:3, 3] for v in views])
-    order = np.argsort(np.linalg.norm(c - c[i], axis=1))
-    return [int(j) for j in order if j != i][:n]
+    out = []
+    for i in which:
+        order = np.argsort(np.linalg.norm(c - c[i], axis=1))
+        out.append([int(j) for j in order if j != i][:n])
+    return out
+
+
+def _pixels(crop: tuple[slice, slice], where: np.ndarray, width: int) -> np.ndarray:
+    """(n,) flat indices in the whole image of the pixels `where` ((h, w) bool over the
+    crop), in row-major order: the pixels' values are then one take from each image (three
+    boolean selections over the crop took five times as long)."""
+    at = np.flatnonzero(where)
+    w = where.shape[1]
+    return (at // w + crop[0].start) * width + at % w + crop[1].start
+
+
+def _in_box(points: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """(N,) bool: which (N, 1, 3) float32 points lie in the box [lo, hi] (bounds included,
+    compared in float32): OpenCV's inRange, twenty times faster than numpy's six
+    comparisons and their reduction."""
+    bounds = [tuple(float(x) for x in np.asarray(b, np.float32)) for b in (lo, hi)]
+    return cv2.inRange(points, *bounds).ravel() > 0
 
 
 def _to_world(points: np.ndarray, v: ConsensusView) -> np.ndarray:
@@ -465,7 +487,7 @@ def _neighbour_votes(
     points) of the round at once: each view projects the points of every source it is a
     neighbour of in one call, and each source adds its neighbours' votes in their order
     (nearest first), as one view at a time would."""
-    ranked = [_neighbours(views, i, cfg.neighbours) for i, _ in sources]
+    ranked = _neighbours(views, [i for i, _ in sources], cfg.neighbours)
     by_target: dict[int, list[int]] = {}
     for t, nbrs in enumerate(ranked):
         if len(sources[t][1]):
@@ -520,11 +542,12 @@ def _surface_votes(
     sources, votes, owns = [], [], []
     for i, crop, where in tasks:
         v = views[i]
-        d = v.depth[crop][where]
-        own = v.mask[crop][where]
+        at = _pixels(crop, where, v.mask.shape[1])
+        d = np.take(v.depth, at)
+        own = np.take(v.mask, at)
         owns.append(own)
         votes.append((v.weight * own.astype(np.float32), v.weight * (~own).astype(np.float32)))
-        sources.append((i, _to_world(rays[crop][where] * d[:, None], v)))
+        sources.append((i, _to_world(np.take(rays.reshape(-1, 3), at, axis=0) * d[:, None], v)))
     _neighbour_votes(views, sources, K, cfg, _surface_increment, votes)
     out = []
     for own, (so, sb) in zip(owns, votes, strict=True):
@@ -565,19 +588,19 @@ def _ray_votes(
     sources, votes, rts = [], [], []
     for i, crop, where, (near, far), region in tasks:
         v = views[i]
-        own = v.mask[crop][where]
+        at = _pixels(crop, where, v.mask.shape[1])
+        own = np.take(v.mask, at)
         zs_ = np.arange(near, far, cfg.ray_step_m, dtype=np.float32)[: cfg.ray_samples]
         if len(own) == 0 or len(zs_) == 0:
             rts.append(_RayTask(own, 0, None))
             sources.append((i, np.zeros((0, 3), np.float32)))
             votes.append((np.zeros(0, np.float32), np.zeros(0, np.float32)))
             continue
-        r = rays[crop][where]  # (n, 3), z = 1
+        r = np.take(rays.reshape(-1, 3), at, axis=0)  # (n, 3), z = 1
         pts = (r[:, None, :] * zs_[None, :, None]).reshape(-1, 3)  # (n * S, 3) camera frame
         T_box_camera, lo, hi = region
         pb = cv2.transform(pts.reshape(-1, 1, 3), T_box_camera[:3].astype(np.float32))
-        inside = np.all((pb >= lo.astype(np.float32)) & (pb <= hi.astype(np.float32)), axis=2)
-        inside = inside.ravel()
+        inside = _in_box(pb, lo, hi)
         pw = _to_world(pts[inside], v)
         rts.append(_RayTask(own, len(zs_), inside))
         sources.append((i, pw))
@@ -644,9 +667,10 @@ def _back_start(
             near_far = (float(cz.min()), float(cz.max()))
     zn = hull_bounds = None
     if centers is not None:
-        zn = np.zeros_like(v.depth)
         if len(centers):
             zn, hull_bounds = _render(centers, T_camera_box, K, voxel)
+        else:
+            zn = np.zeros_like(v.depth)
     b = _Back(v.mask.copy(), _crop_of(views, i, K, hull_bounds, corners, cfg.crop_margin_px), zn)
     if b.crop is None:
         return b
@@ -737,7 +761,7 @@ def _project_back(
             out.append((b.out, 0.0, None, b.zn))
             continue
         if b.near_far is None and b.zn is not None:
-            b.cons[~b.has] = b.zn[b.crop][~b.has] > 0
+            np.copyto(b.cons, b.zn[b.crop] > 0, where=~b.has)
         b.out[b.crop] = b.cons
         n = np.count_nonzero(b.cons)
         out.append((b.out, float(np.count_nonzero(b.cons & ~b.has) / max(n, 1)), b.crop, b.zn))
