@@ -133,6 +133,18 @@ def test_config_file(tmp_path):
         load_config(p)
 
 
+def test_config_hash_follows_every_change_of_a_config():
+    """config_hash keeps the hashes it made (by the config's repr): a config changed in
+    place, down to a nested list, hashes anew, and as the JSON says."""
+    cfg = LabelerConfig()
+    first = config_hash(cfg)
+    cfg.pipeline3d.icp_max_corr_m[-1] = 0.009
+    canon = json.dumps(cfg.to_dict(), sort_keys=True, separators=(",", ":"), default=str)
+    assert config_hash(cfg) == hashlib.sha256(canon.encode()).hexdigest() != first
+    cfg.pipeline3d.icp_max_corr_m[-1] = LabelerConfig().pipeline3d.icp_max_corr_m[-1]
+    assert config_hash(cfg) == first == config_hash(LabelerConfig())
+
+
 def test_a_background_depth_read_alone_is_the_frames_depth(sim_session):
     """SessionBackgrounds.depth (the round consensus's, which decodes no colour when the
     frame is not kept) gives the decoded frame's depth, kept or not."""
