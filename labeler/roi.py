@@ -102,8 +102,10 @@ def surface_roi(depth: np.ndarray) -> np.ndarray | None:
     Neighbouring pixels are joined unless the depth jumps between them (SURFACE_JUMP_*);
     the component holding most of the central half of the image is the workcell; gaps of up
     to SURFACE_GAP_PX are bridged and enclosed holes (no return, occluding edges inside the
-    workcell) filled. Where the view shows a recess under its center (`recess_roi`), only
-    the recess is kept."""
+    workcell) filled. Where the view shows a recess under its center (`recess_roi`), the
+    workcell is the recess but for the other surfaces in it (beyond the rim, a neighbouring
+    tote, SURFACE_GAP_PX squared or larger): its holes, depth steps and small islands are
+    the workcell's wherever they lie, also where they run out of the image."""
     H, W = depth.shape
     z = depth
     valid = z > 0
@@ -116,21 +118,29 @@ def surface_roi(depth: np.ndarray) -> np.ndarray | None:
     edge[:, :-1] |= jx
     edge[1:] |= jy
     edge[:-1] |= jy
-    n, lab, _, _ = cv2.connectedComponentsWithStats(
+    n, lab, st, _ = cv2.connectedComponentsWithStats(
         (valid & ~edge).astype(np.uint8), connectivity=4
     )
     central = np.bincount(lab[H // 4 : 3 * H // 4, W // 4 : 3 * W // 4].ravel(), minlength=n)
     central[0] = 0
     if n <= 1 or central.max() == 0:
         return None
-    m = (lab == int(np.argmax(central))).astype(np.uint8)
+    main = int(np.argmax(central))
+    m = (lab == main).astype(np.uint8)
     gap = max(int(round(SURFACE_GAP_PX * W / 640)), 1) | 1
     m = cv2.morphologyEx(
         m, cv2.MORPH_CLOSE, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (gap, gap))
     )
     surface = _fill_enclosed(m > 0)
     recess = recess_roi(depth)
-    return surface if recess is None else surface & recess
+    if recess is None:
+        return surface
+    # in a recess, only another surface of its own (a neighbouring tote's, the floor beyond
+    # the rim) is not the workcell: the lost returns, depth steps and islands a wall breaks
+    # into are, also where they run out of the image and no closing or filling encloses them
+    big = st[:, cv2.CC_STAT_AREA] >= gap * gap
+    big[[0, main]] = False
+    return recess & (surface | ~big[lab])
 
 
 def recess_roi(depth: np.ndarray) -> np.ndarray | None:

@@ -152,6 +152,24 @@ def test_arc2017_tote_filling_the_view_is_the_workcell_to_its_edges(cols):
     assert empty["neighbouring tote"] <= 0.25  # its box holds some of our tote's rim
 
 
+def test_arc2017_lost_returns_running_out_of_the_view_are_the_workcells():
+    """Cut to rows 120-480, the tote's far corner runs out of the top of the view with its
+    streaks of lost returns (the SR300 loses the walls beside the corner's depth step): the
+    wall there broke into holes, steps and islands that no closing joins and no filling
+    encloses, and a third of the foil box's place fell out of the workcell (covered 0.67).
+    In a recess only another surface of its own is not the workcell."""
+    from labeler.roi import surface_roi
+
+    framing = Framing("", rows=(120, 480))
+    depth = cv2.imread(str(ARC / "test-background.depth.png"), cv2.IMREAD_UNCHANGED)
+    roi = surface_roi(framing.frame(depth).astype(np.float32) * DEPTH_SCALE)
+    assert roi is not None
+    covered = framing.covered(roi)
+    assert min(covered["items"].values()) >= 0.95, covered["items"]
+    assert covered["empty"]["floor outside, left"] <= 0.02
+    assert covered["empty"]["neighbouring tote"] <= 0.25
+
+
 @pytest.mark.parametrize("edit", [brighter, thing_outside, background_off])
 def test_arc2017_pair_changed_as_on_another_day_labels_as_it_is(tmp_path, edit):
     """What changes between two real captures besides the items: the labels stay, and the
