@@ -2,8 +2,9 @@
 empty red tote, then the same tote full of items, intrinsics only, the world outside the tote
 changed) labeled as a user would label it (`import images`, then `label`, the default
 config), in the framings and conditions another rig would give: cut to 16:9 or to narrower
-columns, scaled to another resolution, turned 180 degrees, a brighter exposure, a box placed
-outside the tote, the background frame taken 2 px off.
+columns, scaled to another resolution, turned by 90 or 180 degrees (a camera mounted on its
+side or upside down), a brighter exposure, a box placed outside the tote, the background
+frame taken 2 px off.
 
 Each framing is scored against coarse regions drawn by hand on the pair
 (regions.json): the share of each item's core the mask covers (all must be found), and the
@@ -66,13 +67,14 @@ def background_off(src: str, color: np.ndarray, depth: np.ndarray) -> tuple[np.n
 class Framing:
     """The pair resampled by `scale` (colour bilinearly, depth by the nearest pixel), its
     `edit(src, BGR colour, depth units)` applied, then `rows` and `cols` (of the scaled
-    image; None: all) kept and the result turned 180 degrees when `turn`."""
+    image; None: all) kept and the result turned `turns` quarter turns clockwise (a camera
+    mounted on its side: 1; upside down: 2)."""
 
     name: str
     scale: float = 1.0
     rows: tuple[int, int] | None = None
     cols: tuple[int, int] | None = None
-    turn: bool = False
+    turns: int = 0
     edit: Edit | None = None
 
     @property
@@ -84,8 +86,7 @@ class Framing:
         """An image of the scaled pair (or a region mask) cut and turned as the framing."""
         r0, r1 = self.rows or (0, img.shape[0])
         c0, c1 = self.cols or (0, img.shape[1])
-        img = img[r0:r1, c0:c1]
-        return np.ascontiguousarray(img[::-1, ::-1] if self.turn else img)
+        return np.ascontiguousarray(np.rot90(img[r0:r1, c0:c1], -self.turns))
 
     def write_rig(self, folder: Path) -> Path:
         """The framing as the folder a user brings to `import images` (tote.color.png /
@@ -111,9 +112,10 @@ class Framing:
         cols = self.cols or (0, self.shape[1])
         K[0, 2] -= cols[0]
         K[1, 2] -= rows[0]
-        if self.turn:
-            K[0, 2] = cols[1] - cols[0] - 1 - K[0, 2]
-            K[1, 2] = rows[1] - rows[0] - 1 - K[1, 2]
+        w, h = cols[1] - cols[0], rows[1] - rows[0]
+        for _ in range(self.turns % 4):  # a clockwise quarter turn: (x, y) -> (h - 1 - y, x)
+            K[0, 0], K[1, 1], K[0, 2], K[1, 2] = K[1, 1], K[0, 0], h - 1 - K[1, 2], K[0, 2]
+            w, h = h, w
         np.savetxt(folder / "K.txt", K)
         return rig
 
@@ -163,7 +165,8 @@ FRAMINGS = [
     Framing("0.5x", scale=0.5),
     Framing("1.5x", scale=1.5),
     Framing("2x", scale=2.0),
-    Framing("turned 180 deg", turn=True),
+    Framing("turned 90 deg", turns=1),
+    Framing("turned 180 deg", turns=2),
     Framing("frame 20 % brighter", edit=brighter),
     Framing("a box outside the tote", edit=thing_outside),
     Framing("background 2 px off", edit=background_off),

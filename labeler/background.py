@@ -32,8 +32,9 @@ from robot_io.poses import invert
 FACES = ("xmin", "ymin", "zmin", "xmax", "ymax", "zmax")
 MIN_VOXEL_POINTS = 3  # a fused-model voxel needs this many frame points (drops flying pixels)
 CACHE_DIR = "cache"
-CACHE_FORMAT = 5  # 2: fused models carry their voxels' mean colours; 3: the projector offset
-# (4: a view's model carries the session's; 5: the field built from the float32 points)
+CACHE_FORMAT = 6  # 2: fused models carry their voxels' mean colours; 3: the projector offset
+# (4: a view's model carries the session's; 5: the field built from the float32 points; 6: no
+# projector offset beyond projector_shadows.MAX_OFFSET_M)
 
 
 @dataclass

@@ -31,6 +31,12 @@ MIN_INVERSE_STEP = 0.1
 MIN_RUN_PX = 2
 # a projector is measured from at least this many runs, this share of them on one side
 MIN_RUNS, MIN_SHARE = 40, 0.8
+# ... and explains them with an offset no larger than this (m): a depth sensor's projector
+# sits in its housing beside its camera (RealSense D400 and Kinect-class sensors: 2-8 cm).
+# One-sided runs that need more are another cause's: on the ARC tote pair turned by 90 deg
+# (the SR300's baseline then vertical) 44 row runs, 86 % on one side, asked for 0.23-0.62 m,
+# and their bands erased the lost-return cue of a black mesh cup (covered 1.00 -> 0.44)
+MAX_OFFSET_M = 0.15
 # the band is widened by this factor over the measured offset (the median run: half the
 # bands are wider), and by one pixel (projector_candidates)
 REACH = 1.25
@@ -70,8 +76,9 @@ def measure_projector_offset(
     depths: Sequence[np.ndarray], fx: float
 ) -> tuple[float | None, dict[str, Any]]:
     """The projector's offset along the camera's x axis (m), measured on background frames'
-    holes beside their depth edges; None when they do not show one projector side. Also
-    the evidence: how many runs, the share on the majority side."""
+    holes beside their depth edges; None when they do not show one projector side, or ask
+    for an offset beyond MAX_OFFSET_M. Also the evidence: how many runs, the share on the
+    majority side (and the implausible offset, when that was the reason)."""
     runs = np.concatenate([hole_run_offsets(d, fx) for d in depths]) if depths else np.zeros(0)
     pos = int((runs > 0).sum())
     share = max(pos, len(runs) - pos) / len(runs) if len(runs) else 0.0
@@ -79,7 +86,10 @@ def measure_projector_offset(
     if len(runs) < MIN_RUNS or share < MIN_SHARE:
         return None, evidence
     side = runs[runs > 0] if 2 * pos > len(runs) else runs[runs < 0]
-    return round(float(np.median(side)), 5), evidence
+    offset = round(float(np.median(side)), 5)
+    if abs(offset) > MAX_OFFSET_M:
+        return None, {**evidence, "implausible_offset_m": offset}
+    return offset, evidence
 
 
 def projector_shadow(

@@ -37,7 +37,8 @@ def test_a_framing_moves_the_regions_and_the_camera_with_the_pixels(tmp_path):
     color = cv2.imread(str(ARC / "test-image.color.png"))
     whole = Framing("whole pair").regions()["items"]["yellow box"]
     mean = color[whole].mean(axis=0)
-    for f in (Framing("t", scale=2.0, rows=(100, 960), turn=True), Framing("c", cols=(80, 560))):
+    framings = [Framing(f"t{n}", scale=2.0, rows=(100, 960), turns=n) for n in (1, 2, 3)]
+    for f in [*framings, Framing("c", cols=(80, 560))]:
         rig = f.write_rig(tmp_path / f.name)
         framed = cv2.imread(str(rig / "tote.color.png"))
         box = f.regions()["items"]["yellow box"]
@@ -46,12 +47,13 @@ def test_a_framing_moves_the_regions_and_the_camera_with_the_pixels(tmp_path):
         K0 = np.loadtxt(ARC / "test-camera-intrinsics.txt")
         K = np.loadtxt(tmp_path / f.name / "K.txt")
         ray = np.linalg.inv(K0) @ [300.0, 470.0, 1.0]  # the scene's pixel (300, 470) ...
-        if f.turn:  # a camera turned about its axis sees the ray turned the other way
-            ray *= [-1.0, -1.0, 1.0]
-        u, v, w = K @ ray
         r0, c0 = (f.rows or (0,))[0], (f.cols or (0,))[0]
         x, y = (300 + 0.5) * f.scale - 0.5 - c0, (470 + 0.5) * f.scale - 0.5 - r0
-        if f.turn:
-            x, y = framed.shape[1] - 1 - x, framed.shape[0] - 1 - y
+        h = ((f.rows or (0, f.shape[0]))[1] - r0, (f.cols or (0, f.shape[1]))[1] - c0)
+        for _ in range(f.turns):  # the image turned a quarter clockwise, the camera with it
+            ray = np.array([-ray[1], ray[0], ray[2]])
+            x, y = h[0] - 1 - y, x
+            h = h[::-1]
+        u, v, w = K @ ray
         assert np.allclose([u / w, v / w], [x, y], atol=1e-6)  # ... lands where it went
     assert len({f.name for f in FRAMINGS}) == len(FRAMINGS)

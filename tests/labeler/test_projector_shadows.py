@@ -60,6 +60,21 @@ def test_holes_on_both_sides_of_edges_are_no_projector():
     assert measure_projector_offset([np.full((H, W), FLOOR, np.float32)], F)[0] is None
 
 
+def test_one_sided_holes_that_ask_for_a_projector_beyond_the_sensor_are_none():
+    """The real ARC tote background turned by 90 deg (the SR300's baseline then vertical):
+    44 hole runs along its rows, 86 % on one side, would need a projector 0.23-0.62 m from
+    the camera. Taken for one, its bands erased a black mesh cup's lost-return cue."""
+    import cv2
+
+    arc = Path(__file__).resolve().parents[1] / "data" / "arc2017-suction"
+    depth = cv2.imread(str(arc / "test-background.depth.png"), cv2.IMREAD_UNCHANGED)
+    K = np.loadtxt(arc / "test-camera-intrinsics.txt")
+    turned = np.ascontiguousarray(np.rot90(depth, -1)).astype(np.float32) * 1e-4
+    measured, evidence = measure_projector_offset([turned], K[1, 1])
+    assert measured is None and evidence["share"] >= 0.8 and evidence["runs"] >= 40
+    assert abs(evidence["implausible_offset_m"]) > 0.15
+
+
 def test_the_band_an_object_casts_is_shadow_and_a_no_return_object_is_not():
     offset = 0.04
     bg = np.full((H, W), FLOOR, np.float32)
