@@ -3,8 +3,9 @@ empty red tote, then the same tote full of items, intrinsics only, the world out
 changed) labeled as a user would label it (`import images`, then `label`, the default
 config), in the framings and conditions another rig would give: cut to 16:9 or to narrower
 columns, scaled to another resolution, turned by 90 or 180 degrees (a camera mounted on its
-side or upside down), a brighter exposure, a box placed outside the tote, the background
-frame taken 2 px off.
+side or upside down), seen through a lens with barrel distortion (its coefficients in the
+camera file), a brighter exposure, a box placed outside the tote, the background frame taken
+2 px off.
 
 Each framing is scored against coarse regions drawn by hand on the pair
 (regions.json): the share of each item's core the mask covers (all must be found), and the
@@ -68,7 +69,8 @@ class Framing:
     """The pair resampled by `scale` (colour bilinearly, depth by the nearest pixel), its
     `edit(src, BGR colour, depth units)` applied, then `rows` and `cols` (of the scaled
     image; None: all) kept and the result turned `turns` quarter turns clockwise (a camera
-    mounted on its side: 1; upside down: 2)."""
+    mounted on its side: 1; upside down: 2); with `dist` (OpenCV's k1 k2 p1 p2 k3) the
+    framed pair as a lens with that distortion shows it, its camera file saying so."""
 
     name: str
     scale: float = 1.0
@@ -76,17 +78,52 @@ class Framing:
     cols: tuple[int, int] | None = None
     turns: int = 0
     edit: Edit | None = None
+    dist: tuple[float, float, float, float, float] | None = None
 
     @property
     def shape(self) -> tuple[int, int]:
         """The scaled image's (rows, columns), before the cut."""
         return round(SIZE[0] * self.scale), round(SIZE[1] * self.scale)
 
-    def frame(self, img: np.ndarray) -> np.ndarray:
-        """An image of the scaled pair (or a region mask) cut and turned as the framing."""
+    def frame(self, img: np.ndarray, linear: bool = False) -> np.ndarray:
+        """An image of the scaled pair (or a region mask) cut, turned and distorted as the
+        framing (resampled bilinearly when `linear`, else by the nearest pixel)."""
         r0, r1 = self.rows or (0, img.shape[0])
         c0, c1 = self.cols or (0, img.shape[1])
-        return np.ascontiguousarray(np.rot90(img[r0:r1, c0:c1], -self.turns))
+        img = np.ascontiguousarray(np.rot90(img[r0:r1, c0:c1], -self.turns))
+        if self.dist is None:
+            return img
+        # each pixel of the distorted image shows the undistorted ray through it
+        h, w = img.shape[:2]
+        u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+        K = self.K()
+        pts = cv2.undistortPoints(np.stack([u, v], -1).reshape(-1, 1, 2), K, np.array(self.dist))
+        src = pts.reshape(h, w, 2) * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]
+        flags = cv2.INTER_LINEAR if linear else cv2.INTER_NEAREST
+        maps = src.astype(np.float32)
+        out = cv2.remap(img.astype(np.uint8) if img.dtype == bool else img, maps[..., 0],
+                        maps[..., 1], flags, borderMode=cv2.BORDER_CONSTANT)  # fmt: skip
+        return out > 0 if img.dtype == bool else out
+
+    def K(self) -> np.ndarray:
+        """The framed pair's 3x3 camera matrix (scaled, cut and turned with the pixels)."""
+        K = np.loadtxt(ARC / "test-camera-intrinsics.txt")
+        K[:2, :2] *= self.scale
+        K[:2, 2] = (K[:2, 2] + 0.5) * self.scale - 0.5  # pixel centres
+        rows = self.rows or (0, self.shape[0])
+        cols = self.cols or (0, self.shape[1])
+        K[0, 2] -= cols[0]
+        K[1, 2] -= rows[0]
+        w, h = cols[1] - cols[0], rows[1] - rows[0]
+        for _ in range(self.turns % 4):  # a clockwise quarter turn: (x, y) -> (h - 1 - y, x)
+            K[0, 0], K[1, 1], K[0, 2], K[1, 2] = K[1, 1], K[0, 0], h - 1 - K[1, 2], K[0, 2]
+            w, h = h, w
+        return K
+
+    def camera_file(self, folder: Path) -> Path:
+        """The camera file write_rig wrote: K.txt (a 3x3 K), or camera.json with the lens
+        distortion."""
+        return folder / ("K.txt" if self.dist is None else "camera.json")
 
     def write_rig(self, folder: Path) -> Path:
         """The framing as the folder a user brings to `import images` (tote.color.png /
@@ -103,20 +140,14 @@ class Framing:
                 depth = cv2.resize(depth, size, interpolation=cv2.INTER_NEAREST)
             if self.edit is not None:
                 color, depth = self.edit(src, color, depth)
-            cv2.imwrite(f"{dst}.color.png", self.frame(color))
+            cv2.imwrite(f"{dst}.color.png", self.frame(color, linear=True))
             cv2.imwrite(f"{dst}.depth.png", self.frame(depth))
-        K = np.loadtxt(ARC / "test-camera-intrinsics.txt")
-        K[:2, :2] *= self.scale
-        K[:2, 2] = (K[:2, 2] + 0.5) * self.scale - 0.5  # pixel centres
-        rows = self.rows or (0, self.shape[0])
-        cols = self.cols or (0, self.shape[1])
-        K[0, 2] -= cols[0]
-        K[1, 2] -= rows[0]
-        w, h = cols[1] - cols[0], rows[1] - rows[0]
-        for _ in range(self.turns % 4):  # a clockwise quarter turn: (x, y) -> (h - 1 - y, x)
-            K[0, 0], K[1, 1], K[0, 2], K[1, 2] = K[1, 1], K[0, 0], h - 1 - K[1, 2], K[0, 2]
-            w, h = h, w
+        K = self.K()
         np.savetxt(folder / "K.txt", K)
+        if self.dist is not None:
+            h, w = self.frame(np.zeros(self.shape, bool)).shape
+            camera = {"width": w, "height": h, "K": K.tolist(), "dist": list(self.dist)}
+            (folder / "camera.json").write_text(json.dumps(camera))
         return rig
 
     def regions(self) -> dict[str, dict[str, np.ndarray]]:
@@ -167,6 +198,7 @@ FRAMINGS = [
     Framing("2x", scale=2.0),
     Framing("turned 90 deg", turns=1),
     Framing("turned 180 deg", turns=2),
+    Framing("lens distortion", dist=(-0.25, 0.1, 0.0, 0.0, 0.0)),
     Framing("frame 20 % brighter", edit=brighter),
     Framing("a box outside the tote", edit=thing_outside),
     Framing("background 2 px off", edit=background_off),
@@ -208,7 +240,8 @@ def label_framing(framing: Framing, folder: Path) -> FramingScore:
     from labeler.run import label_session
 
     rig = framing.write_rig(folder)
-    out = import_images(rig, folder / "session", camera=folder / "K.txt", depth_scale=DEPTH_SCALE)
+    camera = framing.camera_file(folder)
+    out = import_images(rig, folder / "session", camera=camera, depth_scale=DEPTH_SCALE)
     label_session(out, run="bench", overlays=False)
     session = Session.open(out)
     lf = next(open_run(session, "bench").frames())

@@ -57,3 +57,25 @@ def test_a_framing_moves_the_regions_and_the_camera_with_the_pixels(tmp_path):
         u, v, w = K @ ray
         assert np.allclose([u / w, v / w], [x, y], atol=1e-6)  # ... lands where it went
     assert len({f.name for f in FRAMINGS}) == len(FRAMINGS)
+
+
+def test_a_framing_through_a_lens_moves_the_pixels_as_its_camera_file_says(tmp_path):
+    """With barrel distortion the same pixels are the yellow box's, and they lie where the
+    camera file's K and dist project their rays (cv2.projectPoints)."""
+    color = cv2.imread(str(ARC / "test-image.color.png"))
+    whole = Framing("whole pair").regions()["items"]["yellow box"]
+    f = Framing("d", dist=(-0.25, 0.1, 0.0, 0.0, 0.0))
+    rig = f.write_rig(tmp_path)
+    camera = json.loads(f.camera_file(tmp_path).read_text())
+    assert camera["dist"] == [-0.25, 0.1, 0.0, 0.0, 0.0] and camera["width"] == 640
+    framed = cv2.imread(str(rig / "tote.color.png"))
+    box = f.regions()["items"]["yellow box"]
+    assert np.abs(framed[box].mean(axis=0) - color[whole].mean(axis=0)).max() < 3
+    K0 = np.loadtxt(ARC / "test-camera-intrinsics.txt")
+    ys, xs = np.nonzero(whole)
+    ray = np.linalg.inv(K0) @ [xs.mean(), ys.mean(), 1.0]
+    uv, _ = cv2.projectPoints(ray[None], np.zeros(3), np.zeros(3), np.array(camera["K"]),
+                              np.array(camera["dist"]))  # fmt: skip
+    ys, xs = np.nonzero(box)
+    assert np.hypot(*(uv.ravel() - [xs.mean(), ys.mean()])) < 1.5  # px (the box's own warp)
+    assert np.hypot(*(uv.ravel() - ray[:2] * K0[0, 0] - K0[:2, 2])) > 5  # it moved (8 px)
