@@ -7,7 +7,7 @@ and label with both pipelines:
   commands a user runs: every hand-drawn item core covered, nothing of the empty tote's
   walls or of the world outside the tote (a neighbouring tote appeared there); and alike
   as another rig or another day would give it: at twice its resolution, cut by 3 rows,
-  turned 180 degrees, 20 % brighter, with a box placed outside the tote, with its
+  turned 90 or 180 degrees, 20 % brighter, with a box placed outside the tote, with its
   background frame 2 px off;
 - a simulated pair exported the same way (intrinsics only) against the simulator's truth,
   one from a stereo sensor (depth noise correlated over blobs, a planar bias), one whose
@@ -53,7 +53,7 @@ def _label_arc_pair(tmp_path: Path, framing: Framing | None = None):
     out = tmp_path / "session"
     result = runner.invoke(app, [
         "import", "images", str(rig), "--out", str(out),
-        "--camera", str(tmp_path / "K.txt"), "--depth-scale", str(DEPTH_SCALE),
+        "--camera", str(framing.camera_file(tmp_path)), "--depth-scale", str(DEPTH_SCALE),
     ])  # fmt: skip
     assert result.exit_code == 0, result.output
     session = Session.open(out)
@@ -100,16 +100,18 @@ def test_arc2017_pair_at_twice_its_resolution_labels_as_at_its_own(tmp_path):
     _assert_items_and_not_the_tote(covered)
 
 
-@pytest.mark.parametrize(("cut_rows", "turn"), [(3, False), (0, True)])
-def test_arc2017_pair_cut_or_turned_labels_as_it_is(tmp_path, cut_rows, turn):
+@pytest.mark.parametrize(("cut_rows", "turns"), [(3, 0), (0, 2), (0, 1)])
+def test_arc2017_pair_cut_or_turned_labels_as_it_is(tmp_path, cut_rows, turns):
     """The same pair framed 3 rows lower, or from a camera mounted the other way round:
     the coarse pass then samples other pixels of the scene, and the labels must not depend
     on which. They did: the items raised the measured value threshold (0.49, 0.36 against
     the floor's 0.1), counted as calm colour and their shape as depth noise the 5x5 median
     keeps (a factor of 2.4, 3.2), and the depth threshold rose over the items (rejected,
-    the item cores covered 0.08 and 0.22)."""
+    the item cores covered 0.08 and 0.22). Mounted on its side (turned 90 deg), the
+    sensor's holes along image rows were taken for a projector 0.53 m away and erased the
+    black mesh cup's lost-return cue (covered 0.44)."""
     rows = (cut_rows, 480) if cut_rows else None
-    lf, _, covered = _label_arc_pair(tmp_path, Framing("", rows=rows, turn=turn))
+    lf, _, covered = _label_arc_pair(tmp_path, Framing("", rows=rows, turns=turns))
     assert lf.accepted, lf.label["reason"]
     _assert_items_and_not_the_tote(covered)
 
