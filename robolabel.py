@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import importlib
+import inspect
 import json
 import shutil
 from collections import Counter
@@ -42,8 +43,36 @@ OUR_ERRORS = (RobotIOError, CalibrationError, SessionError, LabelError, Training
 err_console = Console(stderr=True, highlight=False)
 
 
+def reflowed(help_text: str) -> str:
+    """A command's help with the line breaks inside its paragraphs joined, but before an
+    "Example" line: Typer's Rich help keeps a docstring's own breaks and wraps its lines
+    again at the terminal's width, so that a paragraph of 90-column lines read ragged at 80."""
+    paragraphs = inspect.cleandoc(help_text).split("\n\n")
+    out = []
+    for paragraph in paragraphs:
+        lines = paragraph.split("\n")
+        text = lines[0]
+        for line in lines[1:]:
+            text += ("\n" if line.startswith("Example") else " ") + line.strip()
+        out.append(text)
+    return "\n\n".join(out)
+
+
+def _reflow_tree(command: click.Command) -> None:
+    if command.help:
+        command.help = reflowed(command.help)
+    for sub in getattr(command, "commands", {}).values():
+        _reflow_tree(sub)
+
+
 class _Group(TyperGroup):
-    """Root group: our packages' errors become one red line and a non-zero exit."""
+    """Root group: every command's help reflowed (`reflowed`); our packages' errors become
+    one red line and a non-zero exit."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        for command in self.commands.values():
+            _reflow_tree(command)
 
     def invoke(self, ctx: click.Context) -> Any:
         try:

@@ -91,3 +91,20 @@ def test_session_errors_are_one_red_line(tmp_path):
     assert result.exit_code == 1
     assert "Traceback" not in result.output
     assert len(result.output.strip().splitlines()) == 1
+
+
+def test_help_paragraphs_wrap_at_the_terminal_not_at_the_docstring():
+    """Typer's Rich help keeps a docstring's own line breaks and wraps again at the
+    terminal: every command's help has its paragraphs joined (an "Example" line apart)."""
+    from robolabel import reflowed
+
+    text = "Say it.\n\nOne line\n    and its rest.\nExample: robolabel x\n\nLast."
+    assert reflowed(text) == "Say it.\n\nOne line and its rest.\nExample: robolabel x\n\nLast."
+    group = typer.main.get_command(app)
+    for path in all_commands():
+        cmd = group
+        for name in path:
+            cmd = cmd.commands[name]
+        for paragraph in (cmd.help or "").split("\n\n"):
+            lines = paragraph.split("\n")
+            assert all(line.startswith("Example") for line in lines[1:]), (path, paragraph)
