@@ -4,8 +4,8 @@ changed) labeled as a user would label it (`import images`, then `label`, the de
 config), in the framings and conditions another rig would give: cut to 16:9 or to narrower
 columns, scaled to another resolution, turned by 90 or 180 degrees (a camera mounted on its
 side or upside down), seen through a lens with barrel distortion (its coefficients in the
-camera file), a brighter exposure, a box placed outside the tote, the background frame taken
-2 px off.
+camera file), a brighter exposure, a box outside the tote in the frame or in the background
+frame only, the background frame taken 2 px off.
 
 Each framing is scored against coarse regions drawn by hand on the pair
 (regions.json): the share of each item's core the mask covers (all must be found), and the
@@ -50,6 +50,12 @@ def thing_outside(src: str, color: np.ndarray, depth: np.ndarray) -> tuple[np.nd
         box = depth[150:260, 10:80]
         box[box > 0] -= 800  # 0.1 mm units
     return color, depth
+
+
+def thing_gone(src: str, color: np.ndarray, depth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The same box in the background frame only: it stood left of the tote during the
+    background pass and is gone from the frame."""
+    return thing_outside(OBJECT if src == BACKGROUND else BACKGROUND, color, depth)
 
 
 def background_off(src: str, color: np.ndarray, depth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -201,6 +207,7 @@ FRAMINGS = [
     Framing("lens distortion", dist=(-0.25, 0.1, 0.0, 0.0, 0.0)),
     Framing("frame 20 % brighter", edit=brighter),
     Framing("a box outside the tote", edit=thing_outside),
+    Framing("a box outside the tote gone", edit=thing_gone),
     Framing("background 2 px off", edit=background_off),
 ]
 

@@ -32,6 +32,7 @@ from benchmarks.real_pair import (
     Framing,
     background_off,
     brighter,
+    thing_gone,
     thing_outside,
 )
 from collector.runner import collect_sim_session
@@ -172,13 +173,14 @@ def test_arc2017_lost_returns_running_out_of_the_view_are_the_workcells():
     assert covered["empty"]["neighbouring tote"] <= 0.25
 
 
-@pytest.mark.parametrize("edit", [brighter, thing_outside, background_off])
+@pytest.mark.parametrize("edit", [brighter, thing_outside, thing_gone, background_off])
 def test_arc2017_pair_changed_as_on_another_day_labels_as_it_is(tmp_path, edit):
     """What changes between two real captures besides the items: the labels stay, and the
-    frame is not rejected for its registration. It was, for each of these, the labels
-    right: on a full tote the colour alone cannot tell which pixels did not change (its
-    robust spread takes part of the change for noise), and the registration's fit fell to
-    0.62-0.71; over the surfaces whose depth did not change it is 0.80-0.88."""
+    frame is not rejected for its registration. It was, for the first, second and last of
+    these, the labels right: on a full tote the colour alone cannot tell which pixels did
+    not change (its robust spread takes part of the change for noise), and the
+    registration's fit fell to 0.62-0.71; over the surfaces whose depth did not change it
+    is 0.80-0.88. A box gone from outside the tote is not 'left in the background pass'."""
     lf, _, covered = _label_arc_pair(tmp_path, Framing("", edit=edit))
     assert lf.accepted, lf.label["reason"]
     _assert_items_and_not_the_tote(covered)  # the box outside lies in "floor outside, left"
