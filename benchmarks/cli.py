@@ -347,8 +347,9 @@ def bench_real_pair_cmd(
     """Label the real ARC 2017 tote pair as a user would, in the framings another rig gives.
 
     The pair in tests/data/arc2017-suction (an SR300, intrinsics only) imported and labeled
-    with the default config, cut to 16:9 or to narrower columns, scaled, turned, brighter,
-    with a box outside the tote, its background 2 px off: per framing the share of the
+    with the default config, cut to 16:9 or to narrower columns, scaled, turned, through a
+    distorting lens, brighter, with a box outside the tote in either frame, its background
+    2 px off: per framing the share of the
     hand-drawn item cores the mask covers (every item must be found) and the largest share
     of an empty region (tote walls, neighbouring tote, floor outside) it covers."""
     from rich.table import Table

@@ -21,6 +21,7 @@ import json
 import tempfile
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from functools import cached_property
 from pathlib import Path
 from typing import Any
 
@@ -91,36 +92,50 @@ class Framing:
         """The scaled image's (rows, columns), before the cut."""
         return round(SIZE[0] * self.scale), round(SIZE[1] * self.scale)
 
+    @property
+    def cut(self) -> tuple[tuple[int, int], tuple[int, int]]:
+        """The rows and the columns of the scaled image the framing keeps."""
+        return self.rows or (0, self.shape[0]), self.cols or (0, self.shape[1])
+
+    @property
+    def framed_shape(self) -> tuple[int, int]:
+        """The framed pair's (rows, columns): cut, then turned."""
+        (r0, r1), (c0, c1) = self.cut
+        return (r1 - r0, c1 - c0) if self.turns % 2 == 0 else (c1 - c0, r1 - r0)
+
     def frame(self, img: np.ndarray, linear: bool = False) -> np.ndarray:
         """An image of the scaled pair (or a region mask) cut, turned and distorted as the
         framing (resampled bilinearly when `linear`, else by the nearest pixel)."""
-        r0, r1 = self.rows or (0, img.shape[0])
-        c0, c1 = self.cols or (0, img.shape[1])
+        (r0, r1), (c0, c1) = self.cut
         img = np.ascontiguousarray(np.rot90(img[r0:r1, c0:c1], -self.turns))
         if self.dist is None:
             return img
-        # each pixel of the distorted image shows the undistorted ray through it
-        h, w = img.shape[:2]
+        flags = cv2.INTER_LINEAR if linear else cv2.INTER_NEAREST
+        map_x, map_y = self._lens_maps
+        out = cv2.remap(img.astype(np.uint8) if img.dtype == bool else img, map_x, map_y,
+                        flags, borderMode=cv2.BORDER_CONSTANT)  # fmt: skip
+        return out > 0 if img.dtype == bool else out
+
+    @cached_property
+    def _lens_maps(self) -> tuple[np.ndarray, np.ndarray]:
+        """(x, y) float32 maps of the lens: each pixel of the distorted image shows the
+        undistorted ray through it (made once: frame() resamples every image and region)."""
+        h, w = self.framed_shape
         u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
         K = self.K()
         pts = cv2.undistortPoints(np.stack([u, v], -1).reshape(-1, 1, 2), K, np.array(self.dist))
-        src = pts.reshape(h, w, 2) * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]
-        flags = cv2.INTER_LINEAR if linear else cv2.INTER_NEAREST
-        maps = src.astype(np.float32)
-        out = cv2.remap(img.astype(np.uint8) if img.dtype == bool else img, maps[..., 0],
-                        maps[..., 1], flags, borderMode=cv2.BORDER_CONSTANT)  # fmt: skip
-        return out > 0 if img.dtype == bool else out
+        src = (pts.reshape(h, w, 2) * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]).astype(np.float32)
+        return src[..., 0], src[..., 1]
 
     def K(self) -> np.ndarray:
         """The framed pair's 3x3 camera matrix (scaled, cut and turned with the pixels)."""
         K = np.loadtxt(ARC / "test-camera-intrinsics.txt")
         K[:2, :2] *= self.scale
         K[:2, 2] = (K[:2, 2] + 0.5) * self.scale - 0.5  # pixel centres
-        rows = self.rows or (0, self.shape[0])
-        cols = self.cols or (0, self.shape[1])
-        K[0, 2] -= cols[0]
-        K[1, 2] -= rows[0]
-        w, h = cols[1] - cols[0], rows[1] - rows[0]
+        (r0, r1), (c0, c1) = self.cut
+        K[0, 2] -= c0
+        K[1, 2] -= r0
+        w, h = c1 - c0, r1 - r0
         for _ in range(self.turns % 4):  # a clockwise quarter turn: (x, y) -> (h - 1 - y, x)
             K[0, 0], K[1, 1], K[0, 2], K[1, 2] = K[1, 1], K[0, 0], h - 1 - K[1, 2], K[0, 2]
             w, h = h, w
@@ -133,8 +148,8 @@ class Framing:
 
     def write_rig(self, folder: Path) -> Path:
         """The framing as the folder a user brings to `import images` (tote.color.png /
-        tote.depth.png, background/tote.*), and its 3x3 K in K.txt beside it: the path of
-        the rig folder."""
+        tote.depth.png, background/tote.*), and its camera file beside it (camera_file): the
+        path of the rig folder."""
         rig = folder / "rig"
         (rig / "background").mkdir(parents=True)
         for src, dst in ((OBJECT, rig / "tote"), (BACKGROUND, rig / "background" / "tote")):
@@ -151,7 +166,7 @@ class Framing:
         K = self.K()
         np.savetxt(folder / "K.txt", K)
         if self.dist is not None:
-            h, w = self.frame(np.zeros(self.shape, bool)).shape
+            h, w = self.framed_shape
             camera = {"width": w, "height": h, "K": K.tolist(), "dist": list(self.dist)}
             (folder / "camera.json").write_text(json.dumps(camera))
         return rig
