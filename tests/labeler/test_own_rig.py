@@ -135,42 +135,34 @@ def test_arc2017_pair_framed_16_9_labels_as_it_is(tmp_path, cut_rows):
     _assert_items_and_not_the_tote(covered)
 
 
-@pytest.mark.parametrize("cols", [(80, 560), (100, 640), (0, 540)])
-def test_arc2017_tote_filling_the_view_is_the_workcell_to_its_edges(cols):
+@pytest.mark.parametrize(
+    "framing",
+    [Framing("", cols=c) for c in ((80, 560), (100, 640), (0, 540))]
+    + [Framing("", rows=(120, 480))],
+    ids=["cols 80-560", "cols 100-640", "cols 0-540", "rows 120-480"],
+)
+def test_arc2017_tote_filling_the_view_is_the_workcell_to_its_edges(framing):
     """The workcell's image from the background frame alone (labeler.roi.surface_roi) when
-    the framing cuts the sides of the view and the tote fills it: every item's place is in
-    it and the world outside is not. While the recess was what a window of 0.6 of the image
-    width bridged, the tote's near floor (where the image cuts it) fell out in the first two
-    framings: the yellow box there lay outside the workcell (covered 0.00 and 0.01)."""
+    the framing cuts the view and the tote runs out of it: every item's place is in it and
+    the world outside is not. While the recess was what a window of 0.6 of the image width
+    bridged, the tote's near floor (where the image cuts it) fell out of the first two
+    framings: the yellow box there lay outside the workcell (covered 0.00 and 0.01). Cut to
+    rows 120-480, the tote's far corner runs out of the top of the view with its streaks of
+    lost returns (the SR300 loses the walls beside the corner's depth step): the wall there
+    broke into holes, steps and islands that no closing joins and no filling encloses, and
+    a third of the foil box's place fell out (covered 0.67), until in a recess only another
+    surface of its own was not the workcell."""
     from labeler.roi import surface_roi
 
-    framing = Framing("", cols=cols)
     depth = cv2.imread(str(ARC / "test-background.depth.png"), cv2.IMREAD_UNCHANGED)
     roi = surface_roi(framing.frame(depth).astype(np.float32) * DEPTH_SCALE)
     assert roi is not None
     covered = framing.covered(roi)
     items, empty = covered["items"], covered["empty"]
     assert min(items.values()) >= 0.95, items
-    assert empty.get("floor outside, left", 0.0) <= 0.02
+    floor = empty.get("floor outside, left")  # cut off only by columns 100-640
+    assert (floor is None and framing.cols == (100, 640)) or floor <= 0.02
     assert empty["neighbouring tote"] <= 0.25  # its box holds some of our tote's rim
-
-
-def test_arc2017_lost_returns_running_out_of_the_view_are_the_workcells():
-    """Cut to rows 120-480, the tote's far corner runs out of the top of the view with its
-    streaks of lost returns (the SR300 loses the walls beside the corner's depth step): the
-    wall there broke into holes, steps and islands that no closing joins and no filling
-    encloses, and a third of the foil box's place fell out of the workcell (covered 0.67).
-    In a recess only another surface of its own is not the workcell."""
-    from labeler.roi import surface_roi
-
-    framing = Framing("", rows=(120, 480))
-    depth = cv2.imread(str(ARC / "test-background.depth.png"), cv2.IMREAD_UNCHANGED)
-    roi = surface_roi(framing.frame(depth).astype(np.float32) * DEPTH_SCALE)
-    assert roi is not None
-    covered = framing.covered(roi)
-    assert min(covered["items"].values()) >= 0.95, covered["items"]
-    assert covered["empty"]["floor outside, left"] <= 0.02
-    assert covered["empty"]["neighbouring tote"] <= 0.25
 
 
 @pytest.mark.parametrize("edit", [brighter, thing_outside, thing_gone, background_off])
