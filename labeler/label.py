@@ -45,7 +45,7 @@ from labeler.passes import (
     subsample,
     upsample,
 )
-from labeler.pipeline2d import fit_on_unchanged_depth, gray, register_ecc
+from labeler.pipeline2d import EdgePeak, edge_peak, fit_on_unchanged_depth, gray, register_ecc
 from labeler.pipeline3d import (
     Aligned3D,
     Result3D,
@@ -171,7 +171,10 @@ def register(frame: RGBDFrame, background: RGBDFrame, cfg: LabelerConfig) -> Reg
     register_ecc's and the fit over the surfaces whose depth did not change (a full tote
     leaves the colour alone no good guess at those: its fit fell to 0.6-0.7 on a real
     pair whose labels were right, at a 10-20 % brighter exposure or with a thing placed
-    outside the tote, and the frame was rejected)."""
+    outside the tote, and the frame was rejected). When both stay low, the warp is still
+    trusted (the fit taken as registration_full) if the edges of those surfaces line up
+    best at it (pipeline2d.edge_peak): a full tote cut to narrower columns leaves mostly
+    plain walls, whose shading the pixel correlations follow and its edges do not."""
     fg, bg = gray(frame.color), gray(background.color)
     warp, fit, ok, note = register_ecc(fg, bg, cfg.pipeline2d)
     if ok and fit >= cfg.quality.registration_full:
@@ -187,12 +190,27 @@ def register(frame: RGBDFrame, background: RGBDFrame, cfg: LabelerConfig) -> Reg
         by_depth = fit_on_unchanged_depth(fg, bg, eye, same)
         if by_depth >= cfg.pipeline2d.ecc_min_cc:
             return eye, by_depth, True, f"{note}; no warp explains the unchanged depth"
+        edges = edge_peak(fg, bg, eye, same)
+        if edges is not None and edges.confirmed:
+            return eye, cfg.quality.registration_full, True, f"{note}; {_edges_note(edges)}"
         return warp, fit, ok, note
     by_depth = fit_on_unchanged_depth(fg, bg, warp, same)
     if by_depth > fit:
         fit = by_depth
         note = "; ".join(x for x in (note, "fit where the depth did not change") if x)
+    if fit < cfg.quality.registration_full:
+        edges = edge_peak(fg, bg, warp, same)
+        if edges is not None and edges.confirmed:
+            fit = cfg.quality.registration_full
+            note = "; ".join(x for x in (note, _edges_note(edges)) if x)
     return warp, fit, ok, note
+
+
+def _edges_note(edges: EdgePeak) -> str:
+    return (
+        f"the edges where the depth did not change line up best at this warp (correlation "
+        f"{edges.at_warp:.2f}, at most {edges.elsewhere:.2f} 2 px or more off it)"
+    )
 
 
 def registration_says_moved(registration: Registration, cfg: LabelerConfig) -> bool:

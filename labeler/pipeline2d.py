@@ -271,6 +271,83 @@ def fit_on_unchanged_depth(
     return _fit_over(f, b, m)
 
 
+# edge_peak: the width the edges are compared at, and the reach of the shifts tried there
+# (4 px at 320 = 8 px at 640); the warp is confirmed when the edges' correlation there is at
+# least EDGE_PEAK_MIN (half the edge energy of the unchanged surfaces lines up: the right
+# pose gave 0.57-0.89 on the real ARC pair in 18 framings and 0.96-0.99 in the simulator, a
+# background of the neighbouring viewpoint, 6-25 cm away, at most 0.43) and EDGE_PEAK_MARGIN
+# times that of every shift of 2 px or more there (a surface whose edges run along one
+# direction correlates as well shifted along it: that direction is not pinned down)
+EDGE_PEAK_WIDTH, EDGE_PEAK_REACH = 320, 4
+EDGE_PEAK_MIN, EDGE_PEAK_MARGIN = 0.5, 1.03
+
+
+@dataclass
+class EdgePeak:
+    """edge_peak's verdict: the edges' correlation at the warp and at the best other shift."""
+
+    at_warp: float
+    elsewhere: float
+    # where the edges line up best: the background's content this far (x, y; full-resolution
+    # px) right and down of where the warp puts it; (0, 0) at the warp
+    best_shift_px: tuple[float, float]
+
+    @property
+    def confirmed(self) -> bool:
+        return (
+            self.best_shift_px == (0.0, 0.0)
+            and self.at_warp >= EDGE_PEAK_MIN
+            and self.at_warp >= EDGE_PEAK_MARGIN * self.elsewhere
+        )
+
+
+def edge_peak(
+    frame_gray: np.ndarray, bg_gray: np.ndarray, warp: np.ndarray, same: np.ndarray
+) -> EdgePeak | None:
+    """Whether the edges of the surfaces whose depth did not change (`same`, see
+    labeler.depth_noise.unchanged_depth) line up best at `warp`: the correlation of the
+    two images' gradient vectors over those surfaces, at the warp and at every other shift
+    within EDGE_PEAK_REACH. The correlations over the pixels (unchanged_fit,
+    fit_on_unchanged_depth) count every pixel alike, and a full tote leaves mostly plain
+    walls unchanged, whose shading a lamp or a reflection moves: on the real ARC pair cut
+    to narrower columns they fell to 0.56-0.73 at the right pose, the 2 px a colour
+    correlation cannot tell apart. The edges (the tote's rim, its corners, the floor
+    outside) move with the view alone: a sharp peak at the warp is what a wrong one lacks.
+    None when under 5 % of the image is unchanged at the compared width."""
+    H, W = frame_gray.shape
+    w = min(EDGE_PEAK_WIDTH, W)
+    h = max(int(round(H * w / W)), 8)
+    R = EDGE_PEAK_REACH
+    if h <= 4 * R or w <= 4 * R:
+        return None
+    f = cv2.resize(frame_gray, (w, h), interpolation=cv2.INTER_AREA).astype(np.float32)
+    b = cv2.resize(bg_gray, (w, h), interpolation=cv2.INTER_AREA).astype(np.float32)
+    M = np.asarray(warp, np.float32).copy()
+    M[:, 2] *= w / W
+    b = cv2.warpAffine(b, M, (w, h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                       borderMode=cv2.BORDER_REPLICATE)  # fmt: skip
+    m = cv2.resize(same.astype(np.float32), (w, h), interpolation=cv2.INTER_AREA) > 0.5
+    inner = m[R:-R, R:-R].astype(np.float32)  # every shift within R keeps these in the image
+    if float(inner.mean()) < 0.05:
+        return None
+    fx, fy = (cv2.Sobel(f, cv2.CV_32F, *d) for d in ((1, 0), (0, 1)))
+    bx, by = (cv2.Sobel(b, cv2.CV_32F, *d) for d in ((1, 0), (0, 1)))
+    tx, ty = fx[R:-R, R:-R] * inner, fy[R:-R, R:-R] * inner
+    # every shift at once: (2R + 1, 2R + 1) sums over the unchanged pixels, [R, R] at the warp
+    dot = cv2.matchTemplate(bx, tx, cv2.TM_CCORR) + cv2.matchTemplate(by, ty, cv2.TM_CCORR)
+    energy_b = cv2.matchTemplate(bx * bx + by * by, inner, cv2.TM_CCORR)
+    energy_f = float((tx * tx + ty * ty).sum())
+    cc = dot / np.sqrt(np.maximum(energy_b * energy_f, 1e-12))
+    iy, ix = np.unravel_index(int(np.argmax(cc)), cc.shape)
+    ring = np.ones_like(cc, bool)
+    ring[R - 1 : R + 2, R - 1 : R + 2] = False  # the shifts of 2 px or more (at width w)
+    return EdgePeak(
+        round(float(cc[R, R]), 4),
+        round(float(cc[ring].max()), 4),
+        (float(ix - R) * W / w, float(iy - R) * W / w),
+    )
+
+
 def change_threshold(fn: np.ndarray, bn: np.ndarray, d: np.ndarray) -> float:
     """3 robust spreads of the difference d = |fn - bn| of two normalised images; 3 x their
     combined noise when that spread is 0 (most pixels exactly equal: a rendered scene)."""

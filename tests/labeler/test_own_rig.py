@@ -6,8 +6,8 @@ and label with both pipelines:
 - the real ARC 2017 SR300 pair (tests/data/arc2017-suction), imported and labeled with the
   commands a user runs: every hand-drawn item core covered, nothing of the empty tote's
   walls or of the world outside the tote (a neighbouring tote appeared there); and alike
-  as another rig or another day would give it: at twice its resolution, cut by 3 rows,
-  turned 90 or 180 degrees, 20 % brighter, with a box placed outside the tote, with its
+  as another rig or another day would give it: at twice its resolution, cut by 3 rows or
+  to narrower columns, turned 90 or 180 degrees, 20 % brighter, with a box placed outside the tote, with its
   background frame 2 px off;
 - a simulated pair exported the same way (intrinsics only) against the simulator's truth,
   one from a stereo sensor (depth noise correlated over blobs, a planar bias), one whose
@@ -132,6 +132,35 @@ def test_arc2017_pair_framed_16_9_labels_as_it_is(tmp_path, cut_rows):
     lf, _, covered = _label_arc_pair(tmp_path, Framing("", rows=(cut_rows, cut_rows + 360)))
     assert 0.007 < lf.label["stats"]["depth_noise_b"] < 0.012
     assert lf.accepted, lf.label["reason"]
+    _assert_items_and_not_the_tote(covered)
+
+
+@pytest.mark.parametrize(
+    "cols",
+    [
+        pytest.param(
+            (80, 560),
+            marks=pytest.mark.xfail(
+                strict=True,
+                reason="the far tote wall's nearer middle, which the SR300 re-read 4 cm "
+                "nearer, is 7.5 % labeled: its regions lie beyond the reach of the noisier "
+                "ones beside it (labeler.depth_noise.local_noise_map)",
+            ),
+        ),
+        (100, 640),
+    ],
+    ids=["cols 80-560", "cols 100-640"],
+)
+def test_arc2017_pair_cut_to_narrower_columns_labels_as_it_is(tmp_path, cols):
+    """A narrower sensor's view of the same tote: the full tote fills most of it and the
+    floor outside is cut away, so what did not change is mostly plain wall, whose shading
+    the pixel correlations follow. Their fit fell to 0.56-0.73 at the right pose and the
+    frame was rejected for its registration (items covered 0.74 by 3D alone in columns
+    100-640, two of them missed); the edges of the surfaces whose depth did not change
+    peak at the pose (labeler.pipeline2d.edge_peak) and confirm it."""
+    lf, _, covered = _label_arc_pair(tmp_path, Framing("", cols=cols))
+    assert lf.accepted, lf.label["reason"]
+    assert "edges where the depth did not change" in lf.label["stats"]["pipeline2d"]["note"]
     _assert_items_and_not_the_tote(covered)
 
 
