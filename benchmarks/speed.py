@@ -88,8 +88,9 @@ def reference_label(
     from labeler.compensate import compensate_background, fill_from_model
     from labeler.fuse import fuse
     from labeler.label import measured_noise
-    from labeler.pipeline2d import gray, pipeline2d, register_ecc
+    from labeler.pipeline2d import pipeline2d
     from labeler.pipeline3d import Aligned3D, camera_points, decide3d, run_icp, transform_points
+    from labeler.registration import gray, register_ecc
     from labeler.roi import project_roi
 
     T_model_camera = model.T_workcell_world @ frame.T_world_camera

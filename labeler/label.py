@@ -45,7 +45,6 @@ from labeler.passes import (
     subsample,
     upsample,
 )
-from labeler.pipeline2d import EdgePeak, edge_peak, fit_on_unchanged_depth, gray, register_ecc
 from labeler.pipeline3d import (
     Aligned3D,
     Result3D,
@@ -57,6 +56,13 @@ from labeler.pipeline3d import (
 )
 from labeler.prescanned import RenderedBackground
 from labeler.quality import score_frame
+from labeler.registration import (
+    Registration,
+    gray,
+    register,
+    register_ecc,
+    registration_says_moved,
+)
 from labeler.roi import project_roi, surface_roi
 from robot_io.types import Intrinsics, RGBDFrame
 
@@ -161,63 +167,6 @@ class Frames:
         self, model: BackgroundModel, cfg: LabelerConfig, force_icp: bool = False
     ) -> Aligned3D:
         return align3d(self.coarse, model, cfg.pipeline3d, force_icp=force_icp, icp_frame=self.icp)
-
-
-Registration = tuple[np.ndarray, float, bool, str]  # warp (2, 3), correlation, ok, note
-
-
-def register(frame: RGBDFrame, background: RGBDFrame, cfg: LabelerConfig) -> Registration:
-    """Step 3: ECC registration, background(W x) ~ frame(x). Its fit is the better of
-    register_ecc's and the fit over the surfaces whose depth did not change (a full tote
-    leaves the colour alone no good guess at those: its fit fell to 0.6-0.7 on a real
-    pair whose labels were right, at a 10-20 % brighter exposure or with a thing placed
-    outside the tote, and the frame was rejected). When both stay low, the warp is still
-    trusted (the fit taken as registration_full) if the edges of those surfaces line up
-    best at it (pipeline2d.edge_peak): a full tote cut to narrower columns leaves mostly
-    plain walls, whose shading the pixel correlations follow and its edges do not."""
-    fg, bg = gray(frame.color), gray(background.color)
-    warp, fit, ok, note = register_ecc(fg, bg, cfg.pipeline2d)
-    if ok and fit >= cfg.quality.registration_full:
-        return warp, fit, ok, note  # fit enough not to lower the frame's quality
-    same = unchanged_depth(frame.depth, background.depth)
-    if same is None:
-        return warp, fit, ok, note
-    if not ok:
-        # ECC found nothing that holds (a full tote leaves it little of the background):
-        # the arm's pose (no warp) stands when it explains the surfaces whose depth did not
-        # change, as register_ecc lets it explain the pixels whose colour did not
-        eye = np.eye(2, 3, dtype=np.float32)
-        by_depth = fit_on_unchanged_depth(fg, bg, eye, same)
-        if by_depth >= cfg.pipeline2d.ecc_min_cc:
-            return eye, by_depth, True, f"{note}; no warp explains the unchanged depth"
-        edges = edge_peak(fg, bg, eye, same)
-        if edges is not None and edges.confirmed:
-            return eye, cfg.quality.registration_full, True, f"{note}; {_edges_note(edges)}"
-        return warp, fit, ok, note
-    by_depth = fit_on_unchanged_depth(fg, bg, warp, same)
-    if by_depth > fit:
-        fit = by_depth
-        note = "; ".join(x for x in (note, "fit where the depth did not change") if x)
-    if fit < cfg.quality.registration_full:
-        edges = edge_peak(fg, bg, warp, same)
-        if edges is not None and edges.confirmed:
-            fit = cfg.quality.registration_full
-            note = "; ".join(x for x in (note, _edges_note(edges)) if x)
-    return warp, fit, ok, note
-
-
-def _edges_note(edges: EdgePeak) -> str:
-    return (
-        f"the edges where the depth did not change line up best at this warp (correlation "
-        f"{edges.at_warp:.2f}, at most {edges.elsewhere:.2f} 2 px or more off it)"
-    )
-
-
-def registration_says_moved(registration: Registration, cfg: LabelerConfig) -> bool:
-    """A large (or failed) image registration shift: the background moved."""
-    warp, _, ok, _ = registration
-    shift = float(np.hypot(warp[0, 2], warp[1, 2]))
-    return not ok or shift > cfg.pipeline3d.icp_trigger_shift_px
 
 
 def background_evidently_moved(

@@ -7,7 +7,7 @@ The score is the product of factors that each fall when one way of failing shows
 - agreement: where the 3D pipeline is sure of foreground, 2D should see a change too (a
   failed registration or ICP shows as disagreement); pixels where 2D had no background to
   compare with (silenced: a re-projected background's unseen pixels) count in neither;
-- registration: the image registration's fit (labeler.label.register); ICP fitness and
+- registration: the image registration's fit (labeler.registration.register); ICP fitness and
   RMSE when it ran;
 - fragmentation: the mask should be one or few components, not confetti;
 - boundary confidence: the mean per-pixel confidence along the mask's edge;

@@ -157,7 +157,7 @@ def test_arc2017_pair_cut_to_narrower_columns_labels_as_it_is(tmp_path, cols):
     the pixel correlations follow. Their fit fell to 0.56-0.73 at the right pose and the
     frame was rejected for its registration (items covered 0.74 by 3D alone in columns
     100-640, two of them missed); the edges of the surfaces whose depth did not change
-    peak at the pose (labeler.pipeline2d.edge_peak) and confirm it."""
+    peak at the pose (labeler.registration.edge_peak) and confirm it."""
     lf, _, covered = _label_arc_pair(tmp_path, Framing("", cols=cols))
     assert lf.accepted, lf.label["reason"]
     assert "edges where the depth did not change" in lf.label["stats"]["pipeline2d"]["note"]

@@ -1,6 +1,6 @@
 """Registration to the background frame: where a full tote leaves the pixel correlations
 too little, the edges of the surfaces whose depth did not change say whether the warp is
-right (labeler.pipeline2d.edge_peak)."""
+right (labeler.registration.edge_peak)."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import numpy as np
 from benchmarks.real_pair import ARC, BACKGROUND, DEPTH_SCALE, OBJECT, Framing, background_off
 from datasets.session import Session
 from labeler.depth_noise import unchanged_depth
-from labeler.pipeline2d import edge_peak, gray
+from labeler.registration import edge_peak, gray
 
 EYE = np.eye(2, 3, dtype=np.float32)
 
