@@ -18,9 +18,13 @@ import numpy as np
 
 from labeler.pipeline2d import median
 
-# the map's regions: this many across the image (64 px at 640 wide), each sampled on every
-# other pixel, and the far-side samples a region needs for a figure of its own
-REGIONS_ACROSS = 10
+# the map's regions: each spans this angle of the view (0.104 rad, 6 degrees: 64 px, a tenth
+# of the width, of the 640 px views of the SR300 and of the simulator, fx 615-617), sampled
+# about 320 px across, so that a view cut narrower or turned on its side maps the same
+# surface with regions of the same size (a tenth of its width would shrink them: the ARC
+# tote cut to columns 80-560 then left the far wall's re-read middle out of the map's reach);
+# and the far-side samples a region needs for a figure of its own
+REGION_RAD = 0.104
 MIN_FAR_SAMPLES = 100
 # a region's noise counts where it is this many times the view's: the spread of 100 samples
 # is known to ~15 % (of noise correlated over blobs, less well), so a region twice as noisy
@@ -117,20 +121,21 @@ def _median_over(regions: np.ndarray, n: np.ndarray, limit: float) -> np.ndarray
 
 
 def local_noise_map(
-    depth: np.ndarray, bg_depth: np.ndarray, b: float, mode: float
+    depth: np.ndarray, bg_depth: np.ndarray, b: float, mode: float, fx: float
 ) -> np.ndarray | None:
     """(H, W) float32 b per pixel: the view's b, raised to a region's own far-side noise
     where that is over LOCAL_EXCESS times it, and so around such a region by one region's
     width (the nearer half of a surface read off has no far side to show it), except within
     a region of one seen through (over SEEN_THROUGH times). mode: of the view's difference
-    (far_side_noise). None where no region is raised: b everywhere."""
+    (far_side_noise); fx: the focal length in pixels (the regions' size, REGION_RAD). None
+    where no region is raised: b everywhere."""
     H, W = depth.shape
     if b <= 0:
         return None
     step = max(1, int(W / 320 + 0.5))
     d = depth[::step, ::step]
     e = bg_depth[::step, ::step]
-    size = max(4, int(d.shape[1] / REGIONS_ACROSS + 0.5))
+    size = max(4, int(fx / step * REGION_RAD + 0.5))
     both = (d > 0) & (e > 0)
     z2 = np.square(e, where=both, out=np.ones_like(e))
     diff = np.where(both, (d - e) / z2 - np.float32(mode), np.float32(-1.0))

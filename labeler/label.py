@@ -331,7 +331,7 @@ def registration_stats(bg: Background2D | None) -> dict[str, Any] | None:
 
 
 def measured_noise(
-    depth: np.ndarray, bg_depth: np.ndarray | None, cfg: LabelerConfig
+    depth: np.ndarray, bg_depth: np.ndarray | None, fx: float, cfg: LabelerConfig
 ) -> tuple[tuple[float, float], np.ndarray | None]:
     """(a, b) of the depth noise, b measured against the (motion-compensated) background
     depth on the far side of the difference, and the (H, W) map of b where regions are
@@ -340,7 +340,7 @@ def measured_noise(
         return _noise(cfg, None), None
     b, mode, _ = far_side_noise(depth, bg_depth)  # b 0: too few samples to measure
     noise = _noise(cfg, b if b > 0 else None)
-    return noise, local_noise_map(depth, bg_depth, noise[1], mode)
+    return noise, local_noise_map(depth, bg_depth, noise[1], mode, fx)
 
 
 # ---- steps 5-6: the coarse and the fine pass ------------------------------------------------
@@ -543,7 +543,7 @@ def label_frame(
         bg = background_for_2d(frames, background_frame, model, T_corr, registration, cfg, clock)
     # a rendered background is no second sensor frame: the depth noise is not measured on it
     noise, noise_map = measured_noise(
-        frame.depth, None if rendered or bg is None else bg.depth, cfg
+        frame.depth, None if rendered or bg is None else bg.depth, frame.intrinsics.fx, cfg
     )
     stats["depth_noise_b"] = round(noise[1], 6)
     if noise_map is not None:  # where the sensor re-read the surface: b raised there

@@ -12,6 +12,8 @@ import numpy as np
 from labeler.depth_noise import far_side_noise, local_noise_map, unchanged_depth
 from labeler.pipeline2d import median_noise_factor
 
+FX = 615.0  # the focal length (px) of the 640 x 480 views below, as the simulator's
+
 
 def _factor(diff: np.ndarray, calm: np.ndarray | None = None) -> float:
     diff = diff.astype(np.float32)
@@ -93,14 +95,14 @@ def test_the_noise_map_raises_b_where_the_sensor_reread_a_surface_and_nowhere_el
     rng = np.random.default_rng(5)
     frame, bg = _plane_with_noise(rng, 0.002, 480, 640)
     b, mode, _ = far_side_noise(frame, bg)
-    assert local_noise_map(frame, bg, b, mode) is None
+    assert local_noise_map(frame, bg, b, mode, FX) is None
     yy, xx = np.mgrid[:480, :640]
     wall = yy < 96
     off = np.abs(xx - 320)
     reread = np.where(off < 64, 0.004, np.where(off < 192, -0.004, 0.0)).astype(np.float32)
     frame[wall] -= reread[wall]  # 4 mm nearer over 128 px, farther over 128 px each side
     b, mode, _ = far_side_noise(frame, bg)
-    noise_map = local_noise_map(frame, bg, b, mode)
+    noise_map = local_noise_map(frame, bg, b, mode, FX)
     assert noise_map is not None and noise_map.shape == frame.shape
     assert noise_map[:64, 128:512].min() > 2 * b, noise_map[:64, 128:512].min() / b
     assert np.allclose(noise_map[300:], np.float32(b))
@@ -118,5 +120,5 @@ def test_a_transparent_object_seen_through_leaves_the_noise_map_alone():
     rim = (np.abs(xx - 320) >= 40) & (np.abs(xx - 320) < 48) & (yy > 200) & (yy < 400)
     frame[rim] += 0.01  # mixed pixels at its rim: a few spreads farther
     b, center, _ = far_side_noise(frame, bg)
-    noise_map = local_noise_map(frame, bg, b, center)
+    noise_map = local_noise_map(frame, bg, b, center, FX)
     assert noise_map is None or np.allclose(noise_map[150:450, 200:440], np.float32(b))

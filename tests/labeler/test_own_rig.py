@@ -135,29 +135,18 @@ def test_arc2017_pair_framed_16_9_labels_as_it_is(tmp_path, cut_rows):
     _assert_items_and_not_the_tote(covered)
 
 
-@pytest.mark.parametrize(
-    "cols",
-    [
-        pytest.param(
-            (80, 560),
-            marks=pytest.mark.xfail(
-                strict=True,
-                reason="the far tote wall's nearer middle, which the SR300 re-read 4 cm "
-                "nearer, is 7.5 % labeled: its regions lie beyond the reach of the noisier "
-                "ones beside it (labeler.depth_noise.local_noise_map)",
-            ),
-        ),
-        (100, 640),
-    ],
-    ids=["cols 80-560", "cols 100-640"],
-)
+@pytest.mark.parametrize("cols", [(80, 560), (100, 640)], ids=["cols 80-560", "cols 100-640"])
 def test_arc2017_pair_cut_to_narrower_columns_labels_as_it_is(tmp_path, cols):
     """A narrower sensor's view of the same tote: the full tote fills most of it and the
     floor outside is cut away, so what did not change is mostly plain wall, whose shading
     the pixel correlations follow. Their fit fell to 0.56-0.73 at the right pose and the
     frame was rejected for its registration (items covered 0.74 by 3D alone in columns
     100-640, two of them missed); the edges of the surfaces whose depth did not change
-    peak at the pose (labeler.registration.edge_peak) and confirm it."""
+    peak at the pose (labeler.registration.edge_peak) and confirm it. Accepted, columns
+    80-560 labeled 7.5 % of the far tote wall, the middle the SR300 re-read 4 cm nearer,
+    while the depth noise map's regions were a tenth of the image's width: narrower than
+    in the whole view, they left that middle out of the reach of the noisier sides (its
+    regions now span an angle of the view, labeler.depth_noise.REGION_RAD)."""
     lf, _, covered = _label_arc_pair(tmp_path, Framing("", cols=cols))
     assert lf.accepted, lf.label["reason"]
     assert "edges where the depth did not change" in lf.label["stats"]["pipeline2d"]["note"]
