@@ -348,10 +348,10 @@ def bench_real_pair_cmd(
 
     The pair in tests/data/arc2017-suction (an SR300, intrinsics only) imported and labeled
     with the default config, cut to 16:9 or to narrower columns, scaled, turned, through a
-    distorting lens, brighter, with a box outside the tote in either frame, its background
-    2 px off: per framing the share of the
-    hand-drawn item cores the mask covers (every item must be found) and the largest share
-    of an empty region (tote walls, neighbouring tote, floor outside) it covers."""
+    distorting lens, brighter, noisier, in half the light, with a box outside the tote in
+    either frame, its background 2 px off: per framing the share of the hand-drawn item
+    cores the mask covers (every item must be found) and the largest share of an empty
+    region (tote walls, neighbouring tote, floor outside) it covers."""
     from rich.table import Table
 
     from benchmarks.real_pair import FRAMINGS, bench_real_pair

@@ -4,7 +4,7 @@ changed) labeled as a user would label it (`import images`, then `label`, the de
 config), in the framings and conditions another rig would give: cut to 16:9 or to narrower
 columns, scaled to another resolution, turned by 90 or 180 degrees (a camera mounted on its
 side or upside down), seen through a lens with barrel distortion (its coefficients in the
-camera file), a brighter exposure, a box outside the tote in the frame or in the background
+camera file), a brighter exposure, a noisier colour sensor, half the light, a box outside the tote in the frame or in the background
 frame only, the background frame taken 2 px off.
 
 Each framing is scored against coarse regions drawn by hand on the pair
@@ -41,6 +41,24 @@ def brighter(src: str, color: np.ndarray, depth: np.ndarray) -> tuple[np.ndarray
     if src == OBJECT:
         color = np.clip(color.astype(np.float32) * 1.2, 0, 255).astype(np.uint8)
     return color, depth
+
+
+def _with_noise(src: str, color: np.ndarray, sd: float) -> np.ndarray:
+    """`color` with Gaussian noise of `sd` grey levels, seeded per frame (each frame its own)."""
+    rng = np.random.default_rng(1 if src == OBJECT else 2)
+    noisy = color.astype(np.float32) + rng.normal(0.0, sd, color.shape).astype(np.float32)
+    return np.clip(noisy + 0.5, 0, 255).astype(np.uint8)
+
+
+def noisier(src: str, color: np.ndarray, depth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """A noisier colour sensor: noise of sd 4 grey levels on both frames (the SR300's own
+    is about 1-2)."""
+    return _with_noise(src, color, 4.0), depth
+
+
+def dimmer(src: str, color: np.ndarray, depth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """A dimmer workcell: both frames at half the light, the sensor's noise (sd 2) on top."""
+    return _with_noise(src, (color * np.float32(0.5)).astype(np.uint8), 2.0), depth
 
 
 def thing_outside(src: str, color: np.ndarray, depth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -221,6 +239,8 @@ FRAMINGS = [
     Framing("turned 180 deg", turns=2),
     Framing("lens distortion", dist=(-0.25, 0.1, 0.0, 0.0, 0.0)),
     Framing("frame 20 % brighter", edit=brighter),
+    Framing("colour noise sd 4", edit=noisier),
+    Framing("half the light", edit=dimmer),
     Framing("a box outside the tote", edit=thing_outside),
     Framing("a box outside the tote gone", edit=thing_gone),
     Framing("background 2 px off", edit=background_off),

@@ -112,6 +112,20 @@ def robust_spread(
     return c, s
 
 
+def cue_spread(x: np.ndarray) -> float:
+    """robust_spread's sigma of a colour cue's sample. A cue is 0 where the frame lies within
+    the background's range around the pixel (tolerance_px), and where those zeros are over
+    half of what the clipping keeps, the clipping closes in on them and the spread falls to
+    0: a noisier sensor's noise widens that range (the real ARC pair with noise of sd 4
+    added to both frames: 27 % zeros), the thresholds fell to their floors and the empty
+    tote's walls were labeled. The spread is then that of the values that are not 0."""
+    s = robust_spread(x)[1]
+    if s > 0:
+        return s
+    moved = x[x > 0]
+    return robust_spread(moved)[1] if moved.size >= 50 else 0.0
+
+
 def depth_edges(depth: np.ndarray, grow: int) -> np.ndarray:
     """(H, W) bool: pixels within `grow` px of a depth discontinuity of `depth` (a jump of
     more than 1 cm + 2 % of the range across a 3 x 3 neighbourhood, or to no return)."""
@@ -306,8 +320,8 @@ def pipeline2d(
         cs, ls = chroma[sub], d[2][sub]
         if where is not None:
             cs, ls = cs[where[sub]], ls[where[sub]]
-        glob.sig_c = robust_spread(cs)[1]
-        glob.sig_v = robust_spread(ls)[1]
+        glob.sig_c = cue_spread(cs)
+        glob.sig_v = cue_spread(ls)
         glob.thr_c = max(cfg.color_k * glob.sig_c, cfg.chroma_min)
         glob.thr_v = max(cfg.color_k * glob.sig_v, cfg.value_min)
     chroma_score = chroma * np.float32(1.0 / glob.thr_c)

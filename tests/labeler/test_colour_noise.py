@@ -60,3 +60,17 @@ def test_a_full_view_keeps_the_thresholds_its_background_sets(monkeypatch):
     monkeypatch.setattr(pipeline2d, "STILL_MIN_SHARE", 2.0)  # never enough still pixels
     c_all, v_all = _thresholds(0.85)
     assert c_all > 2 * c_one, (c_all, c_one)
+
+
+def test_a_cue_mostly_within_the_backgrounds_range_keeps_its_spread():
+    """A colour cue is 0 where the frame lies within the background's range around the
+    pixel; a noisier sensor makes that most of a sample. Its spread is then that of the
+    values that are not 0 (the clipping of robust_spread closes in on the zeros and gives
+    0, and the thresholds fell to their floors)."""
+    rng = np.random.default_rng(4)
+    tail = np.abs(rng.normal(0, 0.05, 400)).astype(np.float32)
+    sample = np.concatenate([np.zeros(600, np.float32), tail])
+    assert pipeline2d.robust_spread(sample)[1] == 0.0
+    assert abs(pipeline2d.cue_spread(sample) - pipeline2d.robust_spread(tail)[1]) < 1e-9
+    assert pipeline2d.cue_spread(tail) == pipeline2d.robust_spread(tail)[1]
+    assert pipeline2d.cue_spread(np.zeros(600, np.float32)) == 0.0

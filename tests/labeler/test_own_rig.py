@@ -7,7 +7,8 @@ and label with both pipelines:
   commands a user runs: every hand-drawn item core covered, nothing of the empty tote's
   walls or of the world outside the tote (a neighbouring tote appeared there); and alike
   as another rig or another day would give it: at twice its resolution, cut by 3 rows or
-  to narrower columns, turned 90 or 180 degrees, 20 % brighter, with a box placed outside the tote, with its
+  to narrower columns, turned 90 or 180 degrees, from a noisier sensor or in half the
+  light, 20 % brighter, with a box placed outside the tote (or gone from there), with its
   background frame 2 px off;
 - a simulated pair exported the same way (intrinsics only) against the simulator's truth,
   one from a stereo sensor (depth noise correlated over blobs, a planar bias), one whose
@@ -32,6 +33,8 @@ from benchmarks.real_pair import (
     Framing,
     background_off,
     brighter,
+    dimmer,
+    noisier,
     thing_gone,
     thing_outside,
 )
@@ -181,6 +184,20 @@ def test_arc2017_tote_filling_the_view_is_the_workcell_to_its_edges(framing):
     floor = empty.get("floor outside, left")  # cut off only by columns 100-640
     assert (floor is None and framing.cols == (100, 640)) or floor <= 0.02
     assert empty["neighbouring tote"] <= 0.25  # its box holds some of our tote's rim
+
+
+@pytest.mark.parametrize("edit", [noisier, dimmer])
+def test_arc2017_pair_from_a_noisier_sensor_or_in_dimmer_light_labels_as_it_is(tmp_path, edit):
+    """Another sensor's colour noise (sd 4 grey levels on both frames), or the workcell at
+    half the light (the sensor's noise, sd 2, on top): the colour thresholds are measured
+    from the pair, so they follow the noise. They did not: the colour cues are 0 where the
+    frame lies within the background's range around the pixel, the noise widened that
+    range, and the robust spread closed in on the zeros (labeler.pipeline2d.cue_spread):
+    the thresholds fell to their floors and 75 % of the right tote wall was labeled (the
+    noisier pair was rejected, the mask half the image; the dimmer one was accepted so)."""
+    lf, _, covered = _label_arc_pair(tmp_path, Framing("", edit=edit))
+    assert lf.accepted, lf.label["reason"]
+    _assert_items_and_not_the_tote(covered)
 
 
 @pytest.mark.parametrize("edit", [brighter, thing_outside, thing_gone, background_off])
