@@ -144,7 +144,7 @@ def unchanged_fit(
     on that much texture (a plain floor correlates poorly even when perfectly aligned).
     At 160 px wide; 0 when less than 20 % of the image is unchanged. resized: the two images
     already resized as here (float32), by width (register_ecc's pyramid level)."""
-    f, b = _registered_at_160(frame_gray, bg_gray, warp, resized)
+    f, b = _registered_at(frame_gray, bg_gray, warp, resized)
     fn, bn = _robust_normalized(f), _robust_normalized(b)
     d = np.abs(fn - bn)
     m = unchanged_mask(d, change_threshold(fn, bn, d))
@@ -153,16 +153,17 @@ def unchanged_fit(
     return _fit_over(f, b, m)
 
 
-def _registered_at_160(
+def _registered_at(
     frame_gray: np.ndarray,
     bg_gray: np.ndarray,
     warp: np.ndarray,
     resized: dict[int, tuple[np.ndarray, np.ndarray]] | None = None,
+    width: int = 160,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """The frame and the background warped onto it, both at 160 px wide (float32); resized:
-    the two images already at that width, by width."""
+    """The frame and the background warped onto it, both at `width` px wide (at most the
+    frame's; float32); resized: the two images already at that width, by width."""
     H, W = frame_gray.shape
-    w = min(160, W)
+    w = min(width, W)
     h = max(int(round(H * w / W)), 8)
     if resized is not None and w in resized:
         f, b = resized[w]
@@ -199,7 +200,7 @@ def fit_on_unchanged_depth(
     the colour's robust spread then takes part of that for noise). At 160 px wide, over the
     pixels all of whose full-resolution pixels are in `same`; 0 when they are under 10 % of
     the image."""
-    f, b = _registered_at_160(frame_gray, bg_gray, warp)
+    f, b = _registered_at(frame_gray, bg_gray, warp)
     m = cv2.resize(same.astype(np.float32), f.shape[::-1], interpolation=cv2.INTER_AREA) > 0.999
     if int(np.count_nonzero(m)) < 0.1 * m.size:
         return 0.0
@@ -249,18 +250,12 @@ def edge_peak(
     correlation cannot tell apart. The edges (the tote's rim, its corners, the floor
     outside) move with the view alone: a sharp peak at the warp is what a wrong one lacks.
     None when under 5 % of the image is unchanged at the compared width."""
-    H, W = frame_gray.shape
-    w = min(EDGE_PEAK_WIDTH, W)
-    h = max(int(round(H * w / W)), 8)
     R = EDGE_PEAK_REACH
+    f, b = _registered_at(frame_gray, bg_gray, warp, width=EDGE_PEAK_WIDTH)
+    h, w = f.shape
     if h <= 4 * R or w <= 4 * R:
         return None
-    f = cv2.resize(frame_gray, (w, h), interpolation=cv2.INTER_AREA).astype(np.float32)
-    b = cv2.resize(bg_gray, (w, h), interpolation=cv2.INTER_AREA).astype(np.float32)
-    M = np.asarray(warp, np.float32).copy()
-    M[:, 2] *= w / W
-    b = cv2.warpAffine(b, M, (w, h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
-                       borderMode=cv2.BORDER_REPLICATE)  # fmt: skip
+    W = frame_gray.shape[1]
     m = cv2.resize(same.astype(np.float32), (w, h), interpolation=cv2.INTER_AREA) > 0.5
     inner = m[R:-R, R:-R].astype(np.float32)  # every shift within R keeps these in the image
     if float(inner.mean()) < 0.05:
