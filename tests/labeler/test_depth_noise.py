@@ -108,6 +108,27 @@ def test_the_noise_map_raises_b_where_the_sensor_reread_a_surface_and_nowhere_el
     assert np.allclose(noise_map[300:], np.float32(b))
 
 
+def test_the_noise_map_of_a_view_cut_narrower_maps_the_same_surface_alike():
+    """The same re-read wall seen by a narrower sensor (columns 80-560 of the view): its
+    regions span the same angle of the view (REGION_RAD), so the re-read span is raised as
+    in the whole view. While they were a tenth of the image's width (48 px here, 64 in the
+    whole view) the middle of the span fell out of their reach (b there not raised)."""
+    rng = np.random.default_rng(5)
+    frame, bg = _plane_with_noise(rng, 0.002, 480, 640)
+    yy, xx = np.mgrid[:480, :640]
+    wall = yy < 96
+    off = np.abs(xx - 320)
+    reread = np.where(off < 96, 0.004, np.where(off < 192, -0.004, 0.0)).astype(np.float32)
+    frame[wall] -= reread[wall]  # 4 mm nearer over 192 px, farther over 96 px each side
+    for x0, x1 in ((0, 640), (80, 560)):
+        f, g = frame[:, x0:x1], bg[:, x0:x1]
+        b, mode, _ = far_side_noise(f, g)
+        noise_map = local_noise_map(f, g, b, mode, FX)
+        assert noise_map is not None
+        span = noise_map[:64, 128 - x0 : 512 - x0]
+        assert span.min() > 2 * b, ((x0, x1), span.min() / b)
+
+
 def test_a_transparent_object_seen_through_leaves_the_noise_map_alone():
     """Refraction sends a transparent object's readings to another surface, tens of noise
     spreads beyond the background (the simulator's bottle: 16-250 times): that is the
