@@ -210,8 +210,8 @@ def fit_on_unchanged_depth(
 # edge_peak: the width the edges are compared at, and the reach of the shifts tried there
 # (4 px at 320 = 8 px at 640); the warp is confirmed when the edges' correlation there is at
 # least EDGE_PEAK_MIN (half the edge energy of the unchanged surfaces lines up: the right
-# pose gave 0.57-0.89 on the real ARC pair in 18 framings and 0.96-0.99 in the simulator, a
-# background of the neighbouring viewpoint, 6-25 cm away, at most 0.43) and EDGE_PEAK_MARGIN
+# pose gave 0.56-0.88 on the real ARC pair in 18 framings and 0.91-0.99 in the simulator, the
+# background of another viewpoint, 6-27 cm away, at most 0.43) and EDGE_PEAK_MARGIN
 # times that of every shift of 2 px or more there (a surface whose edges run along one
 # direction correlates as well shifted along it: that direction is not pinned down)
 EDGE_PEAK_WIDTH, EDGE_PEAK_REACH = 320, 4
