@@ -4,8 +4,8 @@ changed) labeled as a user would label it (`import images`, then `label`, the de
 config), in the framings and conditions another rig would give: cut to 16:9 or to narrower
 columns, scaled to another resolution, turned by 90 or 180 degrees (a camera mounted on its
 side or upside down), seen through a lens with barrel distortion (its coefficients in the
-camera file), a brighter exposure, a noisier colour sensor, half the light, a box outside the tote in the frame or in the background
-frame only, the background frame taken 2 px off.
+camera file), a brighter exposure, a noisier colour sensor, half the light, a box outside
+the tote in the frame or in the background frame only, the background frame taken 2 px off.
 
 Each framing is scored against coarse regions drawn by hand on the pair
 (regions.json): the share of each item's core the mask covers (all must be found), and the

@@ -211,9 +211,9 @@ def fit_on_unchanged_depth(
 # (4 px at 320 = 8 px at 640); the warp is confirmed when the edges' correlation there is at
 # least EDGE_PEAK_MIN (half the edge energy of the unchanged surfaces lines up: the right
 # pose gave 0.56-0.88 on the real ARC pair in 18 framings and 0.91-0.99 in the simulator, the
-# background of another viewpoint, 6-27 cm away, at most 0.43) and EDGE_PEAK_MARGIN
-# times that of every shift of 2 px or more there (a surface whose edges run along one
-# direction correlates as well shifted along it: that direction is not pinned down)
+# background of another viewpoint, 6-27 cm away, at most 0.43) and EDGE_PEAK_MARGIN times
+# that of every shift of 2 px or more there (4 px at 640; a surface whose edges run along
+# one direction correlates as well shifted along it: that direction is not pinned down)
 EDGE_PEAK_WIDTH, EDGE_PEAK_REACH = 320, 4
 EDGE_PEAK_MIN, EDGE_PEAK_MARGIN = 0.5, 1.03
 
@@ -223,7 +223,8 @@ class EdgePeak:
     """edge_peak's verdict: the edges' correlation at the warp and at the best other shift."""
 
     at_warp: float
-    elsewhere: float
+    elsewhere: float  # the best of the shifts `elsewhere_px` or more off the warp
+    elsewhere_px: float  # full-resolution px: 2 px at the compared width
     # where the edges line up best: the background's content this far (x, y; full-resolution
     # px) right and down of where the warp puts it; (0, 0) at the warp
     best_shift_px: tuple[float, float]
@@ -274,6 +275,7 @@ def edge_peak(
     return EdgePeak(
         round(float(cc[R, R]), 4),
         round(float(cc[ring].max()), 4),
+        2.0 * W / w,
         (float(ix - R) * W / w, float(iy - R) * W / w),
     )
 
@@ -414,7 +416,8 @@ def register(frame: RGBDFrame, background: RGBDFrame, cfg: LabelerConfig) -> Reg
 def _edges_note(edges: EdgePeak) -> str:
     return (
         f"the edges where the depth did not change line up best at this warp (correlation "
-        f"{edges.at_warp:.2f}, at most {edges.elsewhere:.2f} 2 px or more off it)"
+        f"{edges.at_warp:.2f} there, at most {edges.elsewhere:.2f} {edges.elsewhere_px:.0f} px "
+        "or more off it)"
     )
 
 
