@@ -151,7 +151,8 @@ def recess_roi(depth: np.ndarray) -> np.ndarray | None:
     A cavity's pixels have their rim nearer on every side (`enclosing_depth`), however much
     of the view the cavity fills and wherever the image cuts it: a window of a set share of
     the image could not bridge a tote that fills the view, and counted the far side of a
-    tilted table as a recess."""
+    tilted table as a recess. Pixels without a return that reach the image border are the
+    cavity's where their nearest return is (a band of lost depth along the border)."""
     H, W = depth.shape
     s = RECESS_STEP
     d = depth[s // 2 :: s, s // 2 :: s].copy()
@@ -159,7 +160,17 @@ def recess_roi(depth: np.ndarray) -> np.ndarray | None:
     if not valid.any():
         return None
     d[~valid] = float(d[valid].max())  # a hole is no nearer surface
-    deep = ((d - enclosing_depth(d) > RECESS_M) & valid).astype(np.uint8)
+    deep = (d - enclosing_depth(d) > RECESS_M) & valid
+    band = _border_holes(valid)
+    if band.any():
+        # where the returns are lost out to the image border (a stereo camera's band on the
+        # left, a depth field narrower than the colour one), the recess goes on as far as
+        # its nearest return: a floor runs out of the image, a rim stays a rim
+        _, nearest = cv2.distanceTransformWithLabels(
+            valid.view(np.uint8) ^ 1, cv2.DIST_L2, 5, labelType=cv2.DIST_LABEL_PIXEL
+        )
+        deep[band] = deep[valid][nearest[band] - 1]  # labels number the returns in raster order
+    deep = deep.view(np.uint8)
     n, lab = cv2.connectedComponents(deep, connectivity=8)
     h, w = deep.shape
     central = np.bincount(lab[h // 4 : 3 * h // 4, w // 4 : 3 * w // 4].ravel(), minlength=n)
@@ -183,6 +194,15 @@ def enclosing_depth(d: np.ndarray) -> np.ndarray:
 
     quadrants = ((), (0,), (1,), (0, 1))  # the axes flipped to turn each into the up-left one
     return np.maximum.reduce([np.flip(nearest_up_left(np.flip(d, f)), f) for f in quadrants])
+
+
+def _border_holes(valid: np.ndarray) -> np.ndarray:
+    """(h, w) bool: the pixels without a return that reach the image border through others
+    without one."""
+    _, lab = cv2.connectedComponents((~valid).view(np.uint8), connectivity=4)
+    edge = np.unique(np.concatenate([lab[0], lab[-1], lab[:, 0], lab[:, -1]]))
+    edge = edge[edge > 0]
+    return np.isin(lab, edge) if edge.size else np.zeros_like(valid)
 
 
 def _fill_enclosed(mask: np.ndarray) -> np.ndarray:

@@ -11,13 +11,14 @@ with the arm's repeatability error) while the collector records the reported pos
 labeler sees a realistic pose error. `frame.T_world_camera` is left None, like a real camera.
 
 A real sensor's harder effects are options, all off by default: IR projector shadows
-(projector_offset_m, robot_io.sim.projector), spatially correlated depth noise and planar
-bias (depth_correlated_sigma_m, depth_bias_m; robot_io.sim.sensor), auto-exposure and white
-balance drift (exposure_drift, robot_io.sim.exposure), a person's or the arm's shadow
-(local_shadow, robot_io.sim.shadows), things outside the workcell that change between
-passes (outside_changes, robot_io.sim.outside), lens distortion (dist), and, with an arm
-that still settles (SimArm settle_m), motion during the exposure_s exposure
-(robot_io.sim.motion).
+(projector_offset_m, robot_io.sim.projector), an active stereo camera's band of no depth
+along the image side its second imager does not see (stereo_band_m, also there), spatially
+correlated depth noise and planar bias (depth_correlated_sigma_m, depth_bias_m;
+robot_io.sim.sensor), auto-exposure and white balance drift (exposure_drift,
+robot_io.sim.exposure), a person's or the arm's shadow (local_shadow, robot_io.sim.shadows),
+things outside the workcell that change between passes (outside_changes,
+robot_io.sim.outside), lens distortion (dist), and, with an arm that still settles (SimArm
+settle_m), motion during the exposure_s exposure (robot_io.sim.motion).
 """
 
 from __future__ import annotations
@@ -35,7 +36,7 @@ from robot_io.errors import RobotIOError
 from robot_io.sim import exposure
 from robot_io.sim.board import SimBoard
 from robot_io.sim.motion import settle_blur
-from robot_io.sim.projector import projector_shadow
+from robot_io.sim.projector import projector_shadow, second_imager_band
 from robot_io.sim.sensor import SensorModel, SensorParams
 from robot_io.sim.world import SimWorld, _camera_dirs
 from robot_io.types import Intrinsics, RGBDFrame, WorkcellSpec
@@ -59,15 +60,18 @@ class SimCameraConfig:
     (robot_io.sim.shadows). outside_changes: things outside the workcell that appear, move
     and disappear between passes (robot_io.sim.outside). projector_offset_m: the IR
     projector's offset along the camera's x axis (0 = no projector shadows;
-    robot_io.sim.projector). exposure_drift: 0 = fixed exposure and white balance, 1 =
-    auto-exposure/white-balance drift of the magnitudes of robot_io.sim.exposure. exposure_s:
-    exposure time, which matters only while a SimArm still settles (robot_io.sim.motion).
-    threads: ray-casting threads (1 = one core, 0 = all). analytic_workcell: intersect the
-    workcell's faces exactly in numpy (fast) instead of ray casting them too (reference; see
-    robot_io.sim.world). full_masks: also give each object's full silhouette (ground_truth
-    "full", clutter sessions: the amodal masks occlusion is measured against). The remaining
-    fields tune the sensor model (see SensorParams;
-    depth_correlated_sigma_m and depth_bias_m: stereo noise and bias, 0 = off).
+    robot_io.sim.projector). stereo_band_m: the second imager's offset along the camera's x
+    axis, for the band of no depth along the image side it does not see (0 = none; > 0: the
+    D400's band on the left; robot_io.sim.projector.second_imager_band). exposure_drift: 0 =
+    fixed exposure and white balance, 1 = auto-exposure/white-balance drift of the
+    magnitudes of robot_io.sim.exposure. exposure_s: exposure time, which matters only while
+    a SimArm still settles (robot_io.sim.motion). threads: ray-casting threads (1 = one
+    core, 0 = all). analytic_workcell: intersect the workcell's faces exactly in numpy
+    (fast) instead of ray casting them too (reference; see robot_io.sim.world). full_masks:
+    also give each object's full silhouette (ground_truth "full", clutter sessions: the
+    amodal masks occlusion is measured against). The remaining fields tune the sensor model
+    (see SensorParams; depth_correlated_sigma_m and depth_bias_m: stereo noise and bias, 0 =
+    off).
 
     Calibration truth (all None by default): board: a board.json path (or its contents)
     of a ChArUco board to lay in the workcell, board_pose: its (4, 4) T_workcell_board
@@ -94,6 +98,7 @@ class SimCameraConfig:
     local_shadow: float = 0.0
     outside_changes: bool = False
     projector_offset_m: float = 0.0
+    stereo_band_m: float = 0.0
     exposure_drift: float = 0.0
     exposure_s: float = 0.02
     min_range: float = 0.2
@@ -274,6 +279,8 @@ class SimCamera(Camera):
             color = r.color if lut is None else cv2.LUT(r.color, lut)
         if shadow is not None:
             depth[shadow] = 0.0
+        if c.stereo_band_m != 0:
+            depth[second_imager_band(r.depth, K, c.stereo_band_m)] = 0.0
         self.frames_read += 1
         truth = {"mask": gt.instance, "depth": gt.depth}
         if c.full_masks:

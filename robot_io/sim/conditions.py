@@ -42,4 +42,7 @@ SENSOR_CONDITIONS: dict[str, dict[str, dict[str, Any]]] = {
     "lens distortion": {"camera": {"dist": LENS_DIST}},
     # robot_io.sim.arm / robot_io.sim.motion: 1 mm residual oscillation at 8 Hz, 20 ms exposure
     "arm settling": {"arm": {"settle_m": 0.001}},
+    # robot_io.sim.projector.second_imager_band: a D435's 50 mm baseline, so no depth in the
+    # left f * b / z px of every frame (61 px at 0.5 m), the background pass's too
+    "stereo band": {"camera": {"stereo_band_m": 0.05}},
 }

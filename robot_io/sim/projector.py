@@ -16,6 +16,11 @@ through). Candidates come from the exact depth image (robot_io.projector: some p
 further along the row, toward the projector, lies in front of the pixel's segment to it).
 Occluders outside the camera's view (beyond the image's edge) are not seen this way; next
 to a camera nothing is there.
+
+An active stereo camera loses one more strip (`second_imager_band`): along the image side
+away from its second imager, a surface at z falls outside that imager's view within
+f * offset / z pixels of the edge (the D400's invalid band on the left of every depth
+image: 49 px at 0.5 m for a 40 mm baseline at f = 615 px, wider for nearer surfaces).
 """
 
 from __future__ import annotations
@@ -49,3 +54,17 @@ def projector_shadow(
     blocked = world.segments_blocked(T_world_camera, start, np.broadcast_to(proj, P.shape))
     shadow[idx[blocked]] = True
     return shadow.reshape(H, W)
+
+
+def second_imager_band(depth: np.ndarray, K: Intrinsics, offset_m: float) -> np.ndarray:
+    """(H, W) bool: pixels with depth (z, m) whose surface point the second imager at
+    (offset_m, 0, 0) in the camera frame, with the same lens and image size, sees outside
+    its image: u - f * offset / z < -0.5 (offset > 0, a band on the left), or beyond the
+    last column (offset < 0, on the right)."""
+    H, W = depth.shape
+    if offset_m == 0:
+        return np.zeros((H, W), bool)
+    u = np.arange(W, dtype=np.float64)[None, :]
+    with np.errstate(divide="ignore"):
+        u2 = u - K.fx * offset_m / np.where(depth > 0, depth, np.inf)
+    return (depth > 0) & ((u2 < -0.5) | (u2 > W - 0.5))

@@ -186,6 +186,30 @@ def test_arc2017_tote_filling_the_view_is_the_workcell_to_its_edges(framing):
     assert empty["neighbouring tote"] <= 0.25  # its box holds some of our tote's rim
 
 
+@pytest.mark.parametrize("sides", [{"bottom": 30}, {"top": 40, "bottom": 40, "left": 40, "right": 40},
+                                   {"left": 80}], ids=["bottom 30", "every side 40", "left 80"])  # fmt: skip
+def test_arc2017_returns_lost_out_to_the_image_border_stay_the_workcell(sides):
+    """A band of no depth along the image border (a stereo camera's band on the left, a depth
+    field narrower than the colour one): the tote runs on into it as far as its nearest
+    return, so the yellow box at the bottom edge stays in the workcell, and the floor and
+    the neighbouring tote outside stay out. The recess stopped where the returns did: the
+    yellow box was 0.39 in the workcell with 30 px lost at the bottom, 0.04 with 40 px lost
+    on every side."""
+    from labeler.roi import surface_roi
+
+    depth = cv2.imread(str(ARC / "test-background.depth.png"), cv2.IMREAD_UNCHANGED)
+    for side, px in sides.items():
+        edge = {"top": np.s_[:px], "bottom": np.s_[-px:], "left": np.s_[:, :px],
+                "right": np.s_[:, -px:]}[side]  # fmt: skip
+        depth[edge] = 0
+    roi = surface_roi(depth.astype(np.float32) * DEPTH_SCALE)
+    assert roi is not None
+    covered = Framing("").covered(roi)
+    assert min(covered["items"].values()) >= 0.95, covered["items"]
+    assert covered["empty"]["floor outside, left"] <= 0.02
+    assert covered["empty"]["neighbouring tote"] <= 0.25
+
+
 @pytest.mark.parametrize("edit", [noisier, dimmer])
 def test_arc2017_pair_from_a_noisier_sensor_or_in_dimmer_light_labels_as_it_is(tmp_path, edit):
     """Another sensor's colour noise (sd 4 grey levels on both frames), or the workcell at

@@ -1,8 +1,9 @@
 """The simulator's real-sensor effects: each does what its docstring says, and nothing when off.
 
-IR projector shadows, correlated stereo noise and planar bias, auto-exposure and white
-balance drift, a local shadow, changes outside the workcell, the workcell displaced by a
-range, lens distortion, and a capture while the arm settles.
+IR projector shadows, the band a stereo camera's second imager does not see, correlated
+stereo noise and planar bias, auto-exposure and white balance drift, a local shadow, changes
+outside the workcell, the workcell displaced by a range, lens distortion, and a capture
+while the arm settles.
 """
 
 from __future__ import annotations
@@ -99,6 +100,37 @@ def test_projector_shadow_matches_casting_every_pixel():
     assert ref.sum() > 1000
     assert not (fast.ravel() & ~ref).any()  # nothing shadowed that the projector sees
     assert (ref & ~fast.ravel()).sum() <= 0.002 * ref.sum()  # at most a stray pixel missed
+
+
+@pytest.mark.parametrize("offset", [0.05, -0.05])
+def test_stereo_band_is_what_the_second_imager_cannot_see(offset):
+    """No depth along the image side away from the second imager, f b / z px wide on each
+    row: each pixel's point projected into an imager offset by b sees it outside its image,
+    the last pixel inside it sees it in. Nothing else changes, and nothing without it."""
+    plain = _camera("tote", view=3, noise=False)
+    cam = _camera("tote", view=3, noise=False, stereo_band_m=offset)
+    for c in (plain, cam):
+        c.world.place(SCENES["tote"], rng=np.random.default_rng(5))
+    ref, frame = plain.read(), cam.read()
+    z = frame.ground_truth["depth"]
+    band = (frame.depth == 0) & (ref.depth > 0)
+    assert np.array_equal(frame.depth[~band], ref.depth[~band])
+    assert np.array_equal(frame.color, ref.color)
+    K, W = cam.intrinsics, z.shape[1]
+    u = np.arange(W, dtype=np.float64)[None, :]
+    with np.errstate(divide="ignore"):
+        u2 = u - K.fx * offset / np.where(z > 0, z, np.inf)  # the column in the other imager
+    assert np.array_equal(band, (z > 0) & ((u2 < -0.5) | (u2 > W - 0.5)))
+    side = band[:, : W // 2] if offset > 0 else band[:, W // 2 :]
+    assert band.sum() == side.sum() > 0.05 * z.size  # one side only: 61 px at 0.5 m
+    widths = []
+    for v in range(0, z.shape[0], 8):  # each row's band starts at the edge, f b / z wide
+        runs = list(_runs(band[v] if offset > 0 else band[v, ::-1]))
+        if runs:
+            s, e = runs[0]
+            assert s == 0
+            widths.append(e / (K.fx * abs(offset) / z[v, e - 1 if offset > 0 else W - e]))
+    assert len(widths) > 20 and 0.95 < np.median(widths) < 1.05, widths
 
 
 # ---------------------------------------------------------------- stereo noise and bias
