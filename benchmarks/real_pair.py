@@ -5,7 +5,8 @@ config), in the framings and conditions another rig would give: cut to 16:9 or t
 columns, scaled to another resolution, turned by 90 or 180 degrees (a camera mounted on its
 side or upside down), seen through a lens with barrel distortion (its coefficients in the
 camera file), a brighter exposure, a noisier colour sensor, half the light, a box outside
-the tote in the frame or in the background frame only, the background frame taken 2 px off.
+the tote in the frame or in the background frame only, the background frame taken 2 px off,
+a shadow over half of the frame, no depth along the image's lower edge, a grey tote.
 
 Each framing is scored against coarse regions drawn by hand on the pair
 (regions.json): the share of each item's core the mask covers (all must be found), and the
@@ -87,6 +88,54 @@ def background_off(src: str, color: np.ndarray, depth: np.ndarray) -> tuple[np.n
         depth = cv2.warpAffine(depth, M, (w, h), flags=cv2.INTER_NEAREST,
                                borderMode=cv2.BORDER_REPLICATE)  # fmt: skip
     return color, depth
+
+
+def _shadow(color: np.ndarray, light: float, axis: int) -> np.ndarray:
+    """`color` with a soft shadow over its second half along `axis` (1: the right half, 0:
+    the lower half): the light falls to `light` of it over 15 % of the image from the middle
+    on (a person or the arm between the lamp and the tote)."""
+    n = color.shape[axis]
+    ramp = np.clip((np.arange(n) / n - 0.5) / 0.15, 0.0, 1.0)
+    gain = (1.0 - (1.0 - light) * ramp).astype(np.float32)
+    gain = gain[None, :, None] if axis == 1 else gain[:, None, None]
+    return np.clip(color * gain, 0, 255).astype(np.uint8)
+
+
+def shadow_right(src: str, color: np.ndarray, depth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The frame's right half in a shadow, at 0.4 of the light."""
+    return (_shadow(color, 0.4, 1) if src == OBJECT else color), depth
+
+
+def shadow_below(src: str, color: np.ndarray, depth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The frame's lower half in a shadow, at 0.6 of the light."""
+    return (_shadow(color, 0.6, 0) if src == OBJECT else color), depth
+
+
+def no_depth_below(src: str, color: np.ndarray, depth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """No depth in the lowest 30 rows of both frames (a depth camera whose field is narrower
+    than the colour camera's it is registered to)."""
+    depth = depth.copy()
+    depth[-30:] = 0
+    return color, depth
+
+
+def grey_tote(src: str, color: np.ndarray, depth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """A grey tote: the saturated reds of both frames (the tote, and the red of the items)
+    blended into their grey, smoothly by hue and saturation so that both frames change
+    alike."""
+    hsv = cv2.cvtColor(color, cv2.COLOR_BGR2HSV).astype(np.float32)
+    hue, sat = hsv[..., 0], hsv[..., 1]
+    red = np.clip((sat - 60) / 60, 0, 1) * np.clip(1 - np.minimum(hue, 180 - hue) / 15, 0, 1)
+    grey = cv2.cvtColor(color, cv2.COLOR_BGR2GRAY).astype(np.float32)[..., None]
+    out = color * (1 - red[..., None]) + grey * red[..., None]
+    return np.clip(out, 0, 255).astype(np.uint8), depth
+
+
+def grey_tote_no_depth_below(
+    src: str, color: np.ndarray, depth: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """A grey tote, no depth in the lowest 30 rows (grey_tote, no_depth_below)."""
+    return no_depth_below(src, *grey_tote(src, color, depth))
 
 
 @dataclass(frozen=True)
@@ -244,6 +293,11 @@ FRAMINGS = [
     Framing("a box outside the tote", edit=thing_outside),
     Framing("a box outside the tote gone", edit=thing_gone),
     Framing("background 2 px off", edit=background_off),
+    Framing("a shadow over the right half", edit=shadow_right),
+    Framing("a shadow over the lower half", edit=shadow_below),
+    Framing("no depth in the lowest 30 rows", edit=no_depth_below),
+    Framing("a grey tote", edit=grey_tote),
+    Framing("a grey tote, no depth in the lowest 30 rows", edit=grey_tote_no_depth_below),
 ]
 
 

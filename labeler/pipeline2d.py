@@ -113,17 +113,17 @@ def robust_spread(
 
 
 def cue_spread(x: np.ndarray) -> float:
-    """robust_spread's sigma of a colour cue's sample. A cue is 0 where the frame lies within
-    the background's range around the pixel (tolerance_px), and where those zeros are over
-    half of what the clipping keeps, the clipping closes in on them and the spread falls to
-    0: a noisier sensor's noise widens that range (the real ARC pair with noise of sd 4
-    added to both frames: 27 % zeros), the thresholds fell to their floors and the empty
-    tote's walls were labeled. The spread is then that of the values that are not 0."""
-    s = robust_spread(x)[1]
-    if s > 0:
-        return s
+    """robust_spread's sigma of a colour cue's values that are not 0. A cue is 0 where the
+    frame lies within the background's range around the pixel (tolerance_px), and those
+    zeros take over the clipping: where they are over half of what it keeps, the spread
+    fell to 0 (a noisier sensor's noise widens that range: the real ARC pair with noise of
+    sd 4 added to both frames, 27 % zeros; the thresholds fell to their floors and the empty
+    tote's walls were labeled), and below that it still moved with their share (the ARC
+    pair with its right half in a shadow: 0.029 against 0.052 in the light, though the
+    values above 0 spread alike, 0.049 and 0.061: the far wall in the light was labeled).
+    The spread of all values when fewer than 50 are not 0."""
     moved = x[x > 0]
-    return robust_spread(moved)[1] if moved.size >= 50 else 0.0
+    return robust_spread(moved if moved.size >= 50 else x)[1]
 
 
 def depth_edges(depth: np.ndarray, grow: int) -> np.ndarray:

@@ -395,11 +395,13 @@ def register(frame: RGBDFrame, background: RGBDFrame, cfg: LabelerConfig) -> Reg
         # change, as register_ecc lets it explain the pixels whose colour did not
         eye = np.eye(2, 3, dtype=np.float32)
         by_depth = fit_on_unchanged_depth(fg, bg, eye, same)
+        if by_depth < cfg.quality.registration_full:
+            # (a shadow over part of the view lowers every pixel correlation, the edges stay)
+            edges = edge_peak(fg, bg, eye, same)
+            if edges is not None and edges.confirmed:
+                return eye, cfg.quality.registration_full, True, f"{note}; {_edges_note(edges)}"
         if by_depth >= cfg.pipeline2d.ecc_min_cc:
             return eye, by_depth, True, f"{note}; no warp explains the unchanged depth"
-        edges = edge_peak(fg, bg, eye, same)
-        if edges is not None and edges.confirmed:
-            return eye, cfg.quality.registration_full, True, f"{note}; {_edges_note(edges)}"
         return warp, fit, ok, note
     by_depth = fit_on_unchanged_depth(fg, bg, warp, same)
     if by_depth > fit:

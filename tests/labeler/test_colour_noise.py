@@ -64,9 +64,11 @@ def test_a_full_view_keeps_the_thresholds_its_background_sets(monkeypatch):
 
 def test_a_cue_mostly_within_the_backgrounds_range_keeps_its_spread():
     """A colour cue is 0 where the frame lies within the background's range around the
-    pixel; a noisier sensor makes that most of a sample. Its spread is then that of the
-    values that are not 0 (the clipping of robust_spread closes in on the zeros and gives
-    0, and the thresholds fell to their floors)."""
+    pixel; a noisier sensor makes that most of a sample, a shadow over part of the view
+    more or less of it. Its spread is that of the values that are not 0, whatever their
+    share: robust_spread's clipping closes in on the zeros, 0 from half of the sample on
+    (the thresholds fell to their floors), and below that it moves with their share (here
+    +6, +15 and -21 % at 10, 20 and 30 % zeros)."""
     rng = np.random.default_rng(4)
     tail = np.abs(rng.normal(0, 0.05, 400)).astype(np.float32)
     sample = np.concatenate([np.zeros(600, np.float32), tail])
@@ -74,3 +76,8 @@ def test_a_cue_mostly_within_the_backgrounds_range_keeps_its_spread():
     assert abs(pipeline2d.cue_spread(sample) - pipeline2d.robust_spread(tail)[1]) < 1e-9
     assert pipeline2d.cue_spread(tail) == pipeline2d.robust_spread(tail)[1]
     assert pipeline2d.cue_spread(np.zeros(600, np.float32)) == 0.0
+    tail = np.abs(rng.normal(0, 0.05, 1000)).astype(np.float32)
+    spread = pipeline2d.robust_spread(tail)[1]
+    for share in (0.1, 0.2, 0.3, 0.45):
+        zeros = np.zeros(int(share / (1 - share) * tail.size), np.float32)
+        assert pipeline2d.cue_spread(np.concatenate([zeros, tail])) == spread, share

@@ -34,7 +34,10 @@ from benchmarks.real_pair import (
     background_off,
     brighter,
     dimmer,
+    grey_tote_no_depth_below,
     noisier,
+    shadow_below,
+    shadow_right,
     thing_gone,
     thing_outside,
 )
@@ -210,6 +213,19 @@ def test_arc2017_returns_lost_out_to_the_image_border_stay_the_workcell(sides):
     assert covered["empty"]["neighbouring tote"] <= 0.25
 
 
+def test_arc2017_grey_tote_item_where_neither_frame_has_depth_is_labeled(tmp_path):
+    """The tote grey (its red blended into grey in both frames) and no depth in the lowest
+    30 rows of either: the yellow box at the bottom edge is seen by colour alone, in the
+    workcell since the recess runs on into the band. It was 0.26 covered while the
+    workcell stopped where the returns did. (On the red tote the colour alone does not
+    find it: that tote's reflections set the colour threshold above the yellow box's
+    change; bench real-pair's "no depth in the lowest 30 rows".)"""
+    lf, _, covered = _label_arc_pair(tmp_path, Framing("", edit=grey_tote_no_depth_below))
+    assert lf.accepted, lf.label["reason"]
+    assert covered["items"]["yellow box"] >= 0.6, covered["items"]
+    assert max(covered["empty"].values()) <= 0.05, covered["empty"]
+
+
 @pytest.mark.parametrize("edit", [noisier, dimmer])
 def test_arc2017_pair_from_a_noisier_sensor_or_in_dimmer_light_labels_as_it_is(tmp_path, edit):
     """Another sensor's colour noise (sd 4 grey levels on both frames), or the workcell at
@@ -219,6 +235,19 @@ def test_arc2017_pair_from_a_noisier_sensor_or_in_dimmer_light_labels_as_it_is(t
     range, and the robust spread closed in on the zeros (labeler.pipeline2d.cue_spread):
     the thresholds fell to their floors and 75 % of the right tote wall was labeled (the
     noisier pair was rejected, the mask half the image; the dimmer one was accepted so)."""
+    lf, _, covered = _label_arc_pair(tmp_path, Framing("", edit=edit))
+    assert lf.accepted, lf.label["reason"]
+    _assert_items_and_not_the_tote(covered)
+
+
+@pytest.mark.parametrize("edit", [shadow_right, shadow_below])
+def test_arc2017_pair_with_a_shadow_over_half_the_frame_labels_as_it_is(tmp_path, edit):
+    """A person's or the arm's shadow over the right half of the frame (0.4 of the light)
+    or its lower half (0.6). Under the right one the colour spread measured 0.029 against
+    0.052 in the light (its zeros, labeler.pipeline2d.cue_spread) and 11 % of the far tote
+    wall in the light was labeled; under the lower one every pixel correlation with the
+    background fell (ECC 0.52, the unchanged surfaces 0.68) and the frame was rejected for
+    its registration, though the edges of those surfaces line up at no warp."""
     lf, _, covered = _label_arc_pair(tmp_path, Framing("", edit=edit))
     assert lf.accepted, lf.label["reason"]
     _assert_items_and_not_the_tote(covered)

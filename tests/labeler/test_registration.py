@@ -7,7 +7,15 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from benchmarks.real_pair import ARC, BACKGROUND, DEPTH_SCALE, OBJECT, Framing, background_off
+from benchmarks.real_pair import (
+    ARC,
+    BACKGROUND,
+    DEPTH_SCALE,
+    OBJECT,
+    Framing,
+    background_off,
+    shadow_below,
+)
 from datasets.session import Session
 from labeler.depth_noise import unchanged_depth
 from labeler.registration import edge_peak, gray
@@ -69,3 +77,27 @@ def test_edges_find_a_background_taken_two_pixels_off():
     peak = edge_peak(fg, bg, EYE, unchanged_depth(fd, bd))
     assert peak is not None and not peak.confirmed
     assert peak.best_shift_px[0] == 2.0 and peak.at_warp < peak.elsewhere
+
+
+def test_a_shadow_over_half_the_frame_keeps_its_registration():
+    """The frame's lower half in a shadow (0.6 of the light): ECC's correlation (0.52) and
+    the fit over the unchanged surfaces (0.68) fall, the edges still line up at no warp, so
+    the registration counts in full. The fit stood at 0.68, the quality's registration
+    factor at 0.61, and the frame was rejected."""
+    from labeler.config import LabelerConfig
+    from labeler.registration import register
+    from robot_io.types import Intrinsics, RGBDFrame
+
+    cfg = LabelerConfig()
+    K = Intrinsics(640, 480, 615.0, 615.0, 319.5, 239.5)
+    frames = []
+    for src in (OBJECT, BACKGROUND):
+        color = cv2.imread(str(ARC / f"{src}.color.png"))
+        depth = cv2.imread(str(ARC / f"{src}.depth.png"), cv2.IMREAD_UNCHANGED)
+        color, depth = shadow_below(src, color, depth)
+        rgb = cv2.cvtColor(color, cv2.COLOR_BGR2RGB)
+        frames.append(RGBDFrame(rgb, depth * np.float32(DEPTH_SCALE), K, np.eye(4)))
+    warp, fit, ok, note = register(frames[0], frames[1], cfg)
+    assert ok and np.array_equal(warp, EYE)
+    assert fit == cfg.quality.registration_full, note
+    assert "edges" in note, note
