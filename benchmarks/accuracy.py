@@ -5,14 +5,14 @@ repeatability error, depth noise doubled, and the real-sensor conditions of
 robot_io.sim.conditions: IR projector shadows, correlated stereo noise and planar bias,
 auto-exposure and white balance drift, a local shadow, changes outside the workcell, the
 workcell displaced, lens distortion, capture while the arm settles, a stereo camera's band
-without depth) a shelf-bin session is collected in the simulator with one round per
-benchmark object (every category: thin, no depth, dark/specular, deformable, small,
-textured, plain) over the five-view grid subset, then labeled. Every object frame is scored
-three ways against the simulator's exact mask (2D pipeline alone, 3D pipeline alone, fused):
-IoU and F-score. Rows: all frames, per category (over every condition), per condition (over
-every object). The quality score is scored too: of the frames whose fused IoU < 0.8, the
-share it rejects; of those with IoU >= 0.9, the share it rejects by mistake.
-"""
+without depth, a range scale that drifts between the passes) a shelf-bin session is
+collected in the simulator with one round per benchmark object (every category: thin, no
+depth, dark/specular, deformable, small, textured, plain) over the five-view grid subset,
+then labeled. Every object frame is scored three ways against the simulator's exact mask (2D
+pipeline alone, 3D pipeline alone, fused): IoU and F-score. Rows: all frames, per category
+(over every condition), per condition (over every object). The quality score is scored too:
+of the frames whose fused IoU < 0.8, the share it rejects; of those with IoU >= 0.9, the
+share it rejects by mistake."""
 
 from __future__ import annotations
 

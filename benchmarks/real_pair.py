@@ -6,7 +6,8 @@ columns, scaled to another resolution, turned by 90 or 180 degrees (a camera mou
 side or upside down), seen through a lens with barrel distortion (its coefficients in the
 camera file), a brighter exposure, a noisier colour sensor, half the light, a box outside
 the tote in the frame or in the background frame only, the background frame taken 2 px off,
-a shadow over half of the frame, no depth along the image's lower edge, a grey tote.
+a shadow over half of the frame, no depth along the image's lower edge, the frame's depth
+scaled by 0.99 or 1.02 (a range scale that drifted between the passes), a grey tote.
 
 Each framing is scored against coarse regions drawn by hand on the pair
 (regions.json): the share of each item's core the mask covers (all must be found), and the
@@ -117,6 +118,23 @@ def no_depth_below(src: str, color: np.ndarray, depth: np.ndarray) -> tuple[np.n
     depth = depth.copy()
     depth[-30:] = 0
     return color, depth
+
+
+def _frame_depth_scaled(src: str, depth: np.ndarray, scale: float) -> np.ndarray:
+    if src != OBJECT:
+        return depth
+    return np.clip(depth.astype(np.float32) * np.float32(scale) + 0.5, 0, 65535).astype(np.uint16)
+
+
+def depth_nearer(src: str, color: np.ndarray, depth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The frame's depth 1 % nearer than the background's (a depth sensor's range scale that
+    drifted with its temperature between the passes: 6 mm at 0.6 m)."""
+    return color, _frame_depth_scaled(src, depth, 0.99)
+
+
+def depth_farther(src: str, color: np.ndarray, depth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The frame's depth 2 % farther than the background's."""
+    return color, _frame_depth_scaled(src, depth, 1.02)
 
 
 def grey_tote(src: str, color: np.ndarray, depth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -296,6 +314,8 @@ FRAMINGS = [
     Framing("a shadow over the right half", edit=shadow_right),
     Framing("a shadow over the lower half", edit=shadow_below),
     Framing("no depth in the lowest 30 rows", edit=no_depth_below),
+    Framing("the frame's depth 1 % nearer", edit=depth_nearer),
+    Framing("the frame's depth 2 % farther", edit=depth_farther),
     Framing("a grey tote", edit=grey_tote),
     Framing("a grey tote, no depth in the lowest 30 rows", edit=grey_tote_no_depth_below),
 ]

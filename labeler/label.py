@@ -9,7 +9,10 @@ The steps, each a function below:
 2. register: the image registration to the background frame (ECC);
 3. align: the frame's points (subsampled) against the background model at the arm's pose,
    ICP when the residual or the registration says the background moved; an alignment ICP
-   cannot make keeps the arm's pose unless the background evidently moved;
+   cannot make keeps the arm's pose unless the background evidently moved; then it is
+   tried once more with the frame's depth rescaled by its range drift against the
+   background frame (frame_range_drift: a sensor's range scale, which no rigid motion
+   fits), and the frame fails if that does not fit either;
 4. background_for_2d: after a background motion, the background frame re-projected along
    it (so 2D compares like with like), and the depth noise measured against it;
 5. coarse pass: 3D, 2D and fusion on the frame subsampled to `fuse.coarse_width_px`, which
@@ -24,6 +27,7 @@ an all-zero depth image or an ICP that did not converge give accepted=False and 
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass, field
 from typing import Any
@@ -45,6 +49,7 @@ from labeler.passes import (
     subsample,
     upsample,
 )
+from labeler.pipeline2d import range_drift
 from labeler.pipeline3d import (
     Aligned3D,
     Result3D,
@@ -211,6 +216,15 @@ def model_misfit(a3: Aligned3D, model: BackgroundModel, cfg: LabelerConfig) -> f
     if not np.isfinite(res):
         return 0.0
     return max(0.0, res - model.residual_floor(cfg.pipeline3d))
+
+
+def frame_range_drift(depth: np.ndarray, background: RGBDFrame, step: int) -> float:
+    """pipeline2d.range_drift of a (subsampled by `step`) frame depth against the background
+    frame's, pixel for pixel (the view's own background frame, not moved)."""
+    bgd = subsample(background.depth, step)
+    both = (depth > 0) & (bgd > 0)
+    diff = np.where(both, bgd - depth, np.float32(0.0)).astype(np.float32, copy=False)
+    return range_drift(diff, bgd, both)
 
 
 def align(
@@ -528,6 +542,17 @@ def label_frame(
     if model is not None:
         t = time.perf_counter()
         a3 = align(frames, model, registration, background_frame, cfg)
+        if a3.failure is not None and background_frame is not None and not rendered:
+            # a range scale that drifted between the passes moves every surface along its
+            # ray by a share of its range, which no rigid motion fits: taken out, once
+            drift = frame_range_drift(frames.coarse.depth, background_frame, frames.step)
+            if drift != 0.0:
+                frame = dataclasses.replace(
+                    frame, depth=frame.depth * np.float32(1.0 / (1.0 - drift))
+                )
+                frames = Frames.of(frame, frames.step)
+                a3 = align(frames, model, registration, background_frame, cfg)
+                stats["range_drift_3d"] = round(drift, 5)
         clock.since("align3d", t)
         if a3.failure is not None:
             return icp_failed(a3)

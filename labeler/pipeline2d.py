@@ -138,6 +138,26 @@ def depth_edges(depth: np.ndarray, grow: int) -> np.ndarray:
     return edge
 
 
+# A depth sensor's range scale drifts with its temperature (a stereo or structured-light
+# camera warming up between the passes): the same surfaces then read a share of their range
+# nearer or farther in the frame. Differences within RANGE_DRIFT_MAX of the range (objects
+# stand out by more) on RANGE_DRIFT_MIN_SHARE of the view or more measure that share.
+RANGE_DRIFT_MAX = 0.03
+RANGE_DRIFT_MIN_SHARE = 0.1
+
+
+def range_drift(diff: np.ndarray, bgd: np.ndarray, both: np.ndarray) -> float:
+    """The median of (background - frame depth) / background depth over the pixels with depth
+    in both that differ by under RANGE_DRIFT_MAX of the range: how much nearer (> 0) the
+    frame reads the surfaces that did not change, per metre; 0 when those pixels are under
+    RANGE_DRIFT_MIN_SHARE of the view. The ARC pair with the frame's depth scaled by 0.99:
+    0.0097 (as it is: 0.00017); the walls that read 6 mm nearer were labeled."""
+    near = both & (cv2.absdiff(diff, 0) < np.float32(RANGE_DRIFT_MAX) * bgd)
+    if int(np.count_nonzero(near)) < RANGE_DRIFT_MIN_SHARE * near.size:
+        return 0.0
+    return median(diff[near] / bgd[near], overwrite=True)
+
+
 # the 5x5 median of depth noise independent from pixel to pixel has a quarter of its spread
 # (1.25 / sqrt(25)); noise correlated over more than the window keeps up to all of it
 MEDIAN_IID_REDUCTION = 0.25
@@ -174,7 +194,8 @@ STILL_MIN_SHARE = 0.1
 @dataclass
 class Global2D:
     """Frame-wide photometric statistics, measured once (on the coarse pass) and reused on
-    crops: per-channel gain, median log-brightness offset, colour thresholds, depth noise."""
+    crops: per-channel gain, median log-brightness offset, colour thresholds, depth noise,
+    the drift of the depth's range scale."""
 
     gain: np.ndarray
     lmed: float
@@ -184,6 +205,7 @@ class Global2D:
     sig_c: float = 0.0
     sig_v: float = 0.0
     median_factor: float = 1.0  # median_noise_factor of the whole view
+    range_drift: float = 0.0  # range_drift of the whole view
 
 
 def warp_background(
@@ -352,6 +374,11 @@ def pipeline2d(
         b_eff = np.maximum(noise_map, b_eff)
     diff = cv2.subtract(bgd, depth)
     diff[~both] = 0.0
+    if measured:
+        glob.range_drift = range_drift(diff, bgd, both)
+    if glob.range_drift != 0.0:
+        diff -= np.float32(glob.range_drift) * bgd
+        diff[~both] = 0.0
     k = 5
     den = cv2.boxFilter(both.astype(np.float32), -1, (k, k), normalize=False)
     # a 5x5 median, not a mean: it smooths the noise as well but does not smear an object's
@@ -414,6 +441,7 @@ def pipeline2d(
         "value_threshold": round(glob.thr_v, 5),
         "depth_noise_b": round(float(glob.noise_b), 6),
         "median_noise_factor": round(float(glob.median_factor), 3),
+        "range_drift": round(float(glob.range_drift), 5),
         "pixels": int(np.count_nonzero(mask)),
     }
     if shadow_px is not None:  # the projector measured on the background pass, its shadow here

@@ -12,13 +12,13 @@ labeler sees a realistic pose error. `frame.T_world_camera` is left None, like a
 
 A real sensor's harder effects are options, all off by default: IR projector shadows
 (projector_offset_m, robot_io.sim.projector), an active stereo camera's band of no depth
-along the image side its second imager does not see (stereo_band_m, also there), spatially
-correlated depth noise and planar bias (depth_correlated_sigma_m, depth_bias_m;
-robot_io.sim.sensor), auto-exposure and white balance drift (exposure_drift,
-robot_io.sim.exposure), a person's or the arm's shadow (local_shadow, robot_io.sim.shadows),
-things outside the workcell that change between passes (outside_changes,
-robot_io.sim.outside), lens distortion (dist), and, with an arm that still settles (SimArm
-settle_m), motion during the exposure_s exposure (robot_io.sim.motion).
+along the image side its second imager does not see (stereo_band_m, also there), a range
+scale that drifts between the passes (range_drift), spatially correlated depth noise and
+planar bias (depth_correlated_sigma_m, depth_bias_m; robot_io.sim.sensor), auto-exposure and
+white balance drift (exposure_drift, robot_io.sim.exposure), a person's or the arm's shadow
+(local_shadow, robot_io.sim.shadows), things outside the workcell that change between passes
+(outside_changes, robot_io.sim.outside), lens distortion (dist), and, with an arm that still
+settles (SimArm settle_m), motion during the exposure_s exposure (robot_io.sim.motion).
 """
 
 from __future__ import annotations
@@ -62,15 +62,18 @@ class SimCameraConfig:
     projector's offset along the camera's x axis (0 = no projector shadows;
     robot_io.sim.projector). stereo_band_m: the second imager's offset along the camera's x
     axis, for the band of no depth along the image side it does not see (0 = none; > 0: the
-    D400's band on the left; robot_io.sim.projector.second_imager_band). exposure_drift: 0 =
-    fixed exposure and white balance, 1 = auto-exposure/white-balance drift of the
-    magnitudes of robot_io.sim.exposure. exposure_s: exposure time, which matters only while
-    a SimArm still settles (robot_io.sim.motion). threads: ray-casting threads (1 = one
-    core, 0 = all). analytic_workcell: intersect the workcell's faces exactly in numpy
-    (fast) instead of ray casting them too (reference; see robot_io.sim.world). full_masks:
-    also give each object's full silhouette (ground_truth "full", clutter sessions: the
-    amodal masks occlusion is measured against). The remaining fields tune the sensor model
-    (see SensorParams; depth_correlated_sigma_m and depth_bias_m: stereo noise and bias, 0 =
+    D400's band on the left; robot_io.sim.projector.second_imager_band). range_drift: the
+    share of the range by which object rounds read depth farther or nearer than the
+    background pass (0 = none; a [lo, hi] pair = drawn per round, either sign; a sensor's
+    range scale that drifts as it warms up). exposure_drift: 0 = fixed exposure and white
+    balance, 1 = auto-exposure/white-balance drift of the magnitudes of
+    robot_io.sim.exposure. exposure_s: exposure time, which matters only while a SimArm
+    still settles (robot_io.sim.motion). threads: ray-casting threads (1 = one core, 0 =
+    all). analytic_workcell: intersect the workcell's faces exactly in numpy (fast) instead
+    of ray casting them too (reference; see robot_io.sim.world). full_masks: also give each
+    object's full silhouette (ground_truth "full", clutter sessions: the amodal masks
+    occlusion is measured against). The remaining fields tune the sensor model (see
+    SensorParams; depth_correlated_sigma_m and depth_bias_m: stereo noise and bias, 0 =
     off).
 
     Calibration truth (all None by default): board: a board.json path (or its contents)
@@ -99,6 +102,7 @@ class SimCameraConfig:
     outside_changes: bool = False
     projector_offset_m: float = 0.0
     stereo_band_m: float = 0.0
+    range_drift: float | tuple[float, float] = 0.0
     exposure_drift: float = 0.0
     exposure_s: float = 0.02
     min_range: float = 0.2
@@ -244,6 +248,19 @@ class SimCamera(Camera):
         gain, wb = exposure.jitter(self._rng, s, *self._pass_exposure[1])
         return exposure.lut(gain, tuple(wb))
 
+    def range_drift(self) -> float:
+        """The share of its range by which this pass reads every depth farther (< 0:
+        nearer): 0 in the background pass; in a round, drawn per round from (seed, round)
+        within the range_drift magnitudes, either sign (a sensor warming up between
+        the passes)."""
+        d = self.config.range_drift
+        lo, hi = (d, d) if np.isscalar(d) else d
+        if hi == 0 or self.world.pass_kind != "round":
+            return 0.0
+        index = -1 if self.world.pass_index is None else int(self.world.pass_index)
+        rng = np.random.default_rng([self.config.seed, 0xD1F7, index + 1])
+        return float(rng.choice([-1.0, 1.0]) * rng.uniform(lo, hi))
+
     def _exposure_poses(self) -> tuple[np.ndarray, np.ndarray] | None:
         """(T_world_camera at the exposure's start, at its end) while the arm settles."""
         arm = self._arm
@@ -281,6 +298,9 @@ class SimCamera(Camera):
             depth[shadow] = 0.0
         if c.stereo_band_m != 0:
             depth[second_imager_band(r.depth, K, c.stereo_band_m)] = 0.0
+        drift = self.range_drift()
+        if drift:
+            depth *= np.float32(1.0 + drift)
         self.frames_read += 1
         truth = {"mask": gt.instance, "depth": gt.depth}
         if c.full_masks:

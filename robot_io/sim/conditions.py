@@ -45,4 +45,7 @@ SENSOR_CONDITIONS: dict[str, dict[str, dict[str, Any]]] = {
     # robot_io.sim.projector.second_imager_band: a D435's 50 mm baseline, so no depth in the
     # left f * b / z px of every frame (61 px at 0.5 m), the background pass's too
     "stereo band": {"camera": {"stereo_band_m": 0.05}},
+    # robot_io.sim.camera.range_drift: the object rounds' depth 0.5-1.5 % farther or nearer
+    # than the background pass's (6 mm at 0.6 m for 1 %: a sensor warming up)
+    "range drift": {"camera": {"range_drift": (0.005, 0.015)}},
 }

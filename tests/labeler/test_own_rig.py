@@ -33,6 +33,8 @@ from benchmarks.real_pair import (
     Framing,
     background_off,
     brighter,
+    depth_farther,
+    depth_nearer,
     dimmer,
     grey_tote_no_depth_below,
     noisier,
@@ -224,6 +226,19 @@ def test_arc2017_grey_tote_item_where_neither_frame_has_depth_is_labeled(tmp_pat
     assert lf.accepted, lf.label["reason"]
     assert covered["items"]["yellow box"] >= 0.6, covered["items"]
     assert max(covered["empty"].values()) <= 0.05, covered["empty"]
+
+
+@pytest.mark.parametrize("edit", [depth_nearer, depth_farther])
+def test_arc2017_pair_whose_depth_scale_drifted_between_the_passes_labels_as_it_is(tmp_path, edit):
+    """The frame's depth 1 % nearer or 2 % farther than the background's (a sensor's range
+    scale drifts with its temperature): the drift is measured on the surfaces that did not
+    change (labeler.pipeline2d.range_drift) and taken out of the depth cue. The walls,
+    6-12 mm off, were labeled: 9.6 % of the right one, 15 % of the far one."""
+    lf, _, covered = _label_arc_pair(tmp_path, Framing("", edit=edit))
+    assert lf.accepted, lf.label["reason"]
+    drift = lf.label["stats"]["pipeline2d"]["range_drift"]
+    assert abs(drift - (0.01 if edit is depth_nearer else -0.02)) < 0.003, drift
+    _assert_items_and_not_the_tote(covered)
 
 
 @pytest.mark.parametrize("edit", [noisier, dimmer])

@@ -1,9 +1,9 @@
 """The simulator's real-sensor effects: each does what its docstring says, and nothing when off.
 
-IR projector shadows, the band a stereo camera's second imager does not see, correlated
-stereo noise and planar bias, auto-exposure and white balance drift, a local shadow, changes
-outside the workcell, the workcell displaced by a range, lens distortion, and a capture
-while the arm settles.
+IR projector shadows, the band a stereo camera's second imager does not see, a range scale
+that drifts between the passes, correlated stereo noise and planar bias, auto-exposure and
+white balance drift, a local shadow, changes outside the workcell, the workcell displaced by
+a range, lens distortion, and a capture while the arm settles.
 """
 
 from __future__ import annotations
@@ -131,6 +131,27 @@ def test_stereo_band_is_what_the_second_imager_cannot_see(offset):
             assert s == 0
             widths.append(e / (K.fx * abs(offset) / z[v, e - 1 if offset > 0 else W - e]))
     assert len(widths) > 20 and 0.95 < np.median(widths) < 1.05, widths
+
+
+def test_range_drift_scales_each_rounds_depth_and_not_the_background_pass():
+    """The object rounds read every depth a share of its range farther or nearer, drawn per
+    round within the magnitudes (either sign), the background pass as it is."""
+    plain = _camera("tote", view=3, noise=False)
+    cam = _camera("tote", view=3, noise=False, range_drift=(0.005, 0.015))
+    assert np.array_equal(cam.read().depth, plain.read().depth)  # the background pass
+    drifts = []
+    for index in range(6):
+        for c in (plain, cam):
+            c.world.begin_pass("round", index)
+        ref, frame = plain.read(), cam.read()
+        valid = ref.depth > 0
+        assert np.array_equal(frame.depth > 0, valid)
+        ratio = frame.depth[valid] / ref.depth[valid]
+        assert np.ptp(ratio) < 1e-5  # one share of the range over the whole image
+        drifts.append(float(ratio.mean()) - 1.0)
+        assert 0.005 - 1e-5 <= abs(drifts[-1]) <= 0.015 + 1e-5
+        assert abs(drifts[-1] - cam.range_drift()) < 1e-5
+    assert min(drifts) < 0 < max(drifts) and len(set(np.round(drifts, 6))) == 6
 
 
 # ---------------------------------------------------------------- stereo noise and bias
