@@ -336,11 +336,29 @@ def print_accuracy(result, console) -> None:
         console.print("[green]all accuracy targets met[/]")
 
 
+def split_names(spec: str, known: list[str]) -> list[str]:
+    """The names of a comma list, where a known name may hold commas itself ("rows 40-440,
+    columns 40-600"): at each place the longest known name that runs to the next comma or to
+    the end. Raises ValueError with the first piece that is none (quoted)."""
+    names, rest = [], spec.strip()
+    while rest:
+        fits = [n for n in known if rest == n or rest.startswith(n + ",")]
+        name = max(fits, key=len) if fits else rest.split(",")[0].strip()
+        if not fits:
+            raise ValueError(repr(name))
+        names.append(name)
+        rest = rest[len(name) :].lstrip(",").strip()
+    return names
+
+
 @bench.command("real-pair")
 def bench_real_pair_cmd(
     framings: Annotated[
         str | None,
-        typer.Option(help="Comma list of framings (default: all; an unknown name lists them)."),
+        typer.Option(
+            help="Comma list of framings (a name keeps its own commas; default: all; an "
+            "unknown name lists them)."
+        ),
     ] = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print JSON.")] = False,
 ) -> None:
@@ -349,9 +367,10 @@ def bench_real_pair_cmd(
     The pair in tests/data/arc2017-suction (an SR300, intrinsics only) imported and labeled
     with the default config, cut to 16:9 or to narrower columns, scaled, turned, through a
     distorting lens, brighter, noisier, in half the light, with a box outside the tote in
-    either frame, its background 2 px off: per framing the share of the hand-drawn item
-    cores the mask covers (every item must be found) and the largest share of an empty
-    region (tote walls, neighbouring tote, floor outside) it covers."""
+    either frame, its background 2 px off, a shadow over half the frame, no depth along its
+    lower edge, the frame's depth 1-2 % off, a grey tote: per framing the share of the
+    hand-drawn item cores the mask covers (every item must be found) and the largest share
+    of an empty region (tote walls, neighbouring tote, floor outside) it covers."""
     from rich.table import Table
 
     from benchmarks.real_pair import FRAMINGS, bench_real_pair
@@ -359,13 +378,12 @@ def bench_real_pair_cmd(
     chosen = None
     if framings:
         known = {f.name: f for f in FRAMINGS}
-        names = [n.strip() for n in framings.split(",")]
-        for n in names:
-            if n not in known:
-                raise typer.BadParameter(
-                    f"unknown framing {n!r}; known: {', '.join(known)}", param_hint="--framings"
-                )
-        chosen = [known[n] for n in names]
+        try:
+            chosen = [known[n] for n in split_names(framings, list(known))]
+        except ValueError as e:
+            raise typer.BadParameter(
+                f"unknown framing {e}; known: {', '.join(known)}", param_hint="--framings"
+            ) from None
     console, result = _run_with_status("bench real-pair ...", as_json, lambda p: bench_real_pair(
         chosen, progress=p))  # fmt: skip
     if as_json:

@@ -7,6 +7,7 @@ import json
 
 import cv2
 import numpy as np
+import pytest
 from typer.testing import CliRunner
 
 from benchmarks.real_pair import ARC, FRAMINGS, Framing
@@ -29,6 +30,20 @@ def test_bench_real_pair_json_and_table():
     assert result.exit_code == 0 and "whole pair" in " ".join(result.output.split())
     result = runner.invoke(app, ["bench", "real-pair", "--framings", "fisheye"])
     assert result.exit_code != 0 and "known: whole pair" in " ".join(result.output.split())
+
+
+def test_framings_are_picked_by_name_commas_and_all():
+    """Two framings' names hold a comma: the comma list still picks each whole."""
+    from benchmarks.cli import split_names
+
+    known = [f.name for f in FRAMINGS]
+    spec = "rows 40-440, columns 40-600,whole pair, a grey tote, no depth in the lowest 30 rows"
+    assert split_names(spec, known) == [
+        "rows 40-440, columns 40-600", "whole pair", "a grey tote, no depth in the lowest 30 rows"
+    ]  # fmt: skip
+    assert split_names("a grey tote", known) == ["a grey tote"]
+    with pytest.raises(ValueError, match="'fisheye'"):
+        split_names("whole pair,fisheye,2x", known)
 
 
 def test_a_framing_moves_the_regions_and_the_camera_with_the_pixels(tmp_path):
