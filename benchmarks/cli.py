@@ -343,9 +343,9 @@ def split_names(spec: str, known: list[str]) -> list[str]:
     names, rest = [], spec.strip()
     while rest:
         fits = [n for n in known if rest == n or rest.startswith(n + ",")]
-        name = max(fits, key=len) if fits else rest.split(",")[0].strip()
         if not fits:
-            raise ValueError(repr(name))
+            raise ValueError(repr(rest.split(",")[0].strip()))
+        name = max(fits, key=len)
         names.append(name)
         rest = rest[len(name) :].lstrip(",").strip()
     return names

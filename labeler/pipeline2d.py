@@ -150,8 +150,9 @@ def range_drift(diff: np.ndarray, bgd: np.ndarray, both: np.ndarray) -> float:
     """The median of (background - frame depth) / background depth over the pixels with depth
     in both that differ by under RANGE_DRIFT_MAX of the range: how much nearer (> 0) the
     frame reads the surfaces that did not change, as a share of their range; 0 when those
-    pixels are under RANGE_DRIFT_MIN_SHARE of the view. The ARC pair with the frame's depth scaled by 0.99:
-    0.0097 (as it is: 0.00017); the walls that read 6 mm nearer were labeled."""
+    pixels are under RANGE_DRIFT_MIN_SHARE of the view. The ARC pair with the frame's depth
+    scaled by 0.99: 0.0097 (as it is: 0.00017); the walls that read 6 mm nearer were
+    labeled."""
     near = both & (cv2.absdiff(diff, 0) < np.float32(RANGE_DRIFT_MAX) * bgd)
     if int(np.count_nonzero(near)) < RANGE_DRIFT_MIN_SHARE * near.size:
         return 0.0

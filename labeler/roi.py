@@ -161,7 +161,7 @@ def recess_roi(depth: np.ndarray) -> np.ndarray | None:
         return None
     d[~valid] = float(d[valid].max())  # a hole is no nearer surface
     deep = (d - enclosing_depth(d) > RECESS_M) & valid
-    band = _border_holes(valid)
+    band = ~_fill_enclosed(valid)  # the holes that reach the image border
     if band.any():
         # where the returns are lost out to the image border (a stereo camera's band on the
         # left, a depth field narrower than the colour one), the recess goes on as far as
@@ -194,15 +194,6 @@ def enclosing_depth(d: np.ndarray) -> np.ndarray:
 
     quadrants = ((), (0,), (1,), (0, 1))  # the axes flipped to turn each into the up-left one
     return np.maximum.reduce([np.flip(nearest_up_left(np.flip(d, f)), f) for f in quadrants])
-
-
-def _border_holes(valid: np.ndarray) -> np.ndarray:
-    """(h, w) bool: the pixels without a return that reach the image border through others
-    without one."""
-    _, lab = cv2.connectedComponents((~valid).view(np.uint8), connectivity=4)
-    edge = np.unique(np.concatenate([lab[0], lab[-1], lab[:, 0], lab[:, -1]]))
-    edge = edge[edge > 0]
-    return np.isin(lab, edge) if edge.size else np.zeros_like(valid)
 
 
 def _fill_enclosed(mask: np.ndarray) -> np.ndarray:

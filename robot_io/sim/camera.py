@@ -38,7 +38,7 @@ from robot_io.sim.board import SimBoard
 from robot_io.sim.motion import settle_blur
 from robot_io.sim.projector import projector_shadow, second_imager_band
 from robot_io.sim.sensor import SensorModel, SensorParams
-from robot_io.sim.world import SimWorld, _camera_dirs
+from robot_io.sim.world import SimWorld, _camera_dirs, _magnitude
 from robot_io.types import Intrinsics, RGBDFrame, WorkcellSpec
 
 
@@ -254,12 +254,12 @@ class SimCamera(Camera):
         within the range_drift magnitudes, either sign (a sensor warming up between
         the passes)."""
         d = self.config.range_drift
-        lo, hi = (d, d) if np.isscalar(d) else d
-        if hi == 0 or self.world.pass_kind != "round":
+        if np.max(d) == 0 or self.world.pass_kind != "round":
             return 0.0
         index = -1 if self.world.pass_index is None else int(self.world.pass_index)
         rng = np.random.default_rng([self.config.seed, 0xD1F7, index + 1])
-        return float(rng.choice([-1.0, 1.0]) * rng.uniform(lo, hi))
+        sign = rng.choice([-1.0, 1.0])
+        return float(sign * _magnitude(d, rng))
 
     def _exposure_poses(self) -> tuple[np.ndarray, np.ndarray] | None:
         """(T_world_camera at the exposure's start, at its end) while the arm settles."""
