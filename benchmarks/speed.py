@@ -117,7 +117,7 @@ def reference_label(
     dist = np.minimum(dist, clamp).astype(np.float32)
     q = cv2.transform(cam, (model.field.T_voxel_model @ T_model_camera)[:3].astype(np.float32))
     a = Aligned3D(frame.depth.shape, idx, z, q, dist, T_corr, {}, None, {})
-    noise, noise_map = measured_noise(frame.depth, bg_depth, frame.intrinsics.fx, config)
+    noise, noise_map = measured_noise(frame.depth, (bg_depth,), frame.intrinsics.fx, config)
     r3 = decide3d(a, model, config.pipeline3d, noise, noise_map=noise_map)
     reg = {"registered": ok, "ecc_cc": cc, "note": note}
     r2 = pipeline2d(

@@ -8,13 +8,15 @@ The steps, each a function below:
    frame of another resolution or camera) is rejected with its reason;
 2. register: the image registration to the background frame (ECC);
 3. align: the frame's points (subsampled) against the background model at the arm's pose,
-   ICP when the residual or the registration says the background moved; an alignment ICP
-   cannot make keeps the arm's pose unless the background evidently moved; then it is
-   tried once more with the frame's depth rescaled by its range drift against the
-   background frame (frame_range_drift: a sensor's range scale, which no rigid motion
-   fits), and the frame fails if that does not fit either;
+   ICP when the residual or the registration says the background moved. A range scale
+   that drifted against the background frame (frame_range_drift) is taken out of the
+   frame's depth first when the rescaled frame fits the model without ICP
+   (drift_explains). An alignment ICP cannot make keeps the arm's pose unless the
+   background evidently moved; then it is tried once more with the frame's depth rescaled
+   by its drift, and the frame fails if that does not fit either;
 4. background_for_2d: after a background motion, the background frame re-projected along
-   it (so 2D compares like with like), and the depth noise measured against it;
+   it (so 2D compares like with like), and the depth noise measured against it (and
+   against it as the image registration resamples it: measured_noise);
 5. coarse pass: 3D, 2D and fusion on the frame subsampled to `fuse.coarse_width_px`, which
    also measures the frame-wide statistics (gain, thresholds);
 6. fine pass: the same at full resolution on the crop around what the coarse pass found;
@@ -49,7 +51,7 @@ from labeler.passes import (
     subsample,
     upsample,
 )
-from labeler.pipeline2d import range_drift
+from labeler.pipeline2d import range_drift, warp_depth
 from labeler.pipeline3d import (
     Aligned3D,
     Result3D,
@@ -227,6 +229,31 @@ def frame_range_drift(depth: np.ndarray, background: RGBDFrame, step: int) -> fl
     return range_drift(diff, bgd, both)
 
 
+# a drift of the range scale below 0.2 % (1-2 mm at a tote's 0.5-1 m, the depth noise of a
+# single pixel there) is left to the depth cues' thresholds; above it the frame's depth is
+# rescaled before the alignment
+RANGE_DRIFT_RESCALE = 0.002
+
+
+def _rescaled(frame: RGBDFrame, frames: Frames, drift: float) -> tuple[RGBDFrame, Frames]:
+    """The frame with its depth rescaled by 1 / (1 - drift): as the background pass read it."""
+    frame = dataclasses.replace(frame, depth=frame.depth * np.float32(1.0 / (1.0 - drift)))
+    return frame, Frames.of(frame, frames.step)
+
+
+def drift_explains(
+    frame: RGBDFrame, frames: Frames, drift: float, model: BackgroundModel, cfg: LabelerConfig
+) -> tuple[RGBDFrame, Frames, Aligned3D] | None:
+    """The frame rescaled by its range drift and its alignment at the arm's pose, when that
+    fits the model as a still background does (its residual within the ICP trigger); None
+    when it does not."""
+    frame, frames = _rescaled(frame, frames, drift)
+    off = dataclasses.replace(cfg, pipeline3d=dataclasses.replace(cfg.pipeline3d, icp="off"))
+    a3 = frames.align(model, off)
+    fits = a3.failure is None and a3.stats["residual_m"] <= a3.stats["icp_trigger_m"]
+    return (frame, frames, a3) if fits else None
+
+
 def align(
     frames: Frames,
     model: BackgroundModel,
@@ -281,6 +308,20 @@ class Background2D:
     # (H, W) bool pixels the background's model never saw though the 2D pipeline has a
     # background there (compensate.fill_behind_edges; None: none)
     model_blind: np.ndarray | None = None
+
+    def registered_depth(self) -> np.ndarray:
+        """The depth the 2D pipeline compares the frame's with: resampled along the image
+        registration onto the frame's pixels."""
+        M = self.registration[0]
+        if np.abs(M - np.eye(2, 3, dtype=np.float32)).max() < 1e-3:
+            return self.depth
+        h, w = self.depth.shape
+        return warp_depth(self.depth, M, (w, h))
+
+    def depths(self) -> tuple[np.ndarray, ...]:
+        """The depth as it is and, when the registration moves it, as registered."""
+        registered = self.registered_depth()
+        return (self.depth,) if registered is self.depth else (self.depth, registered)
 
 
 def background_for_2d(
@@ -345,16 +386,31 @@ def registration_stats(bg: Background2D | None) -> dict[str, Any] | None:
 
 
 def measured_noise(
-    depth: np.ndarray, bg_depth: np.ndarray | None, fx: float, cfg: LabelerConfig
+    depth: np.ndarray, bg_depths: tuple[np.ndarray, ...], fx: float, cfg: LabelerConfig
 ) -> tuple[tuple[float, float], np.ndarray | None]:
     """(a, b) of the depth noise, b measured against the (motion-compensated) background
     depth on the far side of the difference, and the (H, W) map of b where regions are
-    noisier (labeler.depth_noise; None: b everywhere). bg_depth None: the configured b."""
-    if bg_depth is None:
+    noisier (labeler.depth_noise; None: b everywhere). No bg_depths: the configured b.
+
+    Several bg_depths (the background as it is and as the image registration resamples it,
+    when that is not the identity): a misregistration only adds to the difference (under a
+    camera a few mm off, the floor and walls seen at a slant read 1 cm off; an affine warp
+    aligns the surface it fits, not the others), so b and each pixel's map take the lowest
+    reading."""
+    if not bg_depths:
         return _noise(cfg, None), None
-    b, mode, _ = far_side_noise(depth, bg_depth)  # b 0: too few samples to measure
-    noise = _noise(cfg, b if b > 0 else None)
-    return noise, local_noise_map(depth, bg_depth, noise[1], mode, fx)
+    readings = []
+    for bg_depth in bg_depths:
+        b, mode, _ = far_side_noise(depth, bg_depth)  # b 0: too few samples to measure
+        noise = _noise(cfg, b if b > 0 else None)
+        readings.append((noise, local_noise_map(depth, bg_depth, noise[1], mode, fx)))
+    if len(readings) == 1:
+        return readings[0]
+    noise = min((n for n, _ in readings), key=lambda n: n[1])
+    if any(m is None for _, m in readings):  # one reading has no region above its b
+        return noise, None
+    m = np.minimum(readings[0][1], readings[1][1])
+    return noise, m if float(m.max()) > noise[1] else None
 
 
 # ---- steps 5-6: the coarse and the fine pass ------------------------------------------------
@@ -390,7 +446,10 @@ def coarse_pass(
         view.unseen = None if bg.unseen is None else subsample(bg.unseen, step)
         view.model_blind = None if bg.model_blind is None else subsample(bg.model_blind, step)
         if not scene.rendered:  # the background in both: where the colour noise shows
-            view.still = unchanged_depth(view.depth, view.background[1], step=2)
+            h, w = view.depth.shape
+            view.still = unchanged_depth(
+                view.depth, warp_depth(view.background[1], view.M, (w, h)), step=2
+            )
     return run_pass(
         view, scene, coarse_config(cfg), with_stability=False, coarse=True, aligned=aligned
     )
@@ -541,18 +600,28 @@ def label_frame(
     a3 = None
     if model is not None:
         t = time.perf_counter()
-        a3 = align(frames, model, registration, background_frame, cfg)
-        if a3.failure is not None and background_frame is not None and not rendered:
-            # a range scale that drifted between the passes moves every surface along its
-            # ray by a share of its range, which no rigid motion fits: taken out, once
+        drift = 0.0
+        if background_frame is not None and not rendered:
             drift = frame_range_drift(frames.coarse.depth, background_frame, frames.step)
-            if drift != 0.0:
-                frame = dataclasses.replace(
-                    frame, depth=frame.depth * np.float32(1.0 / (1.0 - drift))
-                )
-                frames = Frames.of(frame, frames.step)
-                a3 = align(frames, model, registration, background_frame, cfg)
+        if abs(drift) >= RANGE_DRIFT_RESCALE and not (
+            registration is not None and registration_says_moved(registration, cfg)
+        ):
+            # a range scale that drifted between the passes moves every surface along its
+            # ray by a share of its range, and ICP would take it for a motion (a scale
+            # about the camera is nearly a shift along the optical axis): taken out first
+            # when the rescaled frame fits the model at the arm's pose, so that the drift
+            # explains it all (a workcell that moved leaves a residual ICP must take)
+            explained = drift_explains(frame, frames, drift, model, cfg)
+            if explained is not None:
+                frame, frames, a3 = explained
                 stats["range_drift_3d"] = round(drift, 5)
+        if a3 is None:
+            a3 = align(frames, model, registration, background_frame, cfg)
+        if a3.failure is not None and drift != 0.0 and "range_drift_3d" not in stats:
+            # ... and when ICP found no rigid motion that fits
+            frame, frames = _rescaled(frame, frames, drift)
+            a3 = align(frames, model, registration, background_frame, cfg)
+            stats["range_drift_3d"] = round(drift, 5)
         clock.since("align3d", t)
         if a3.failure is not None:
             return icp_failed(a3)
@@ -568,7 +637,7 @@ def label_frame(
         bg = background_for_2d(frames, background_frame, model, T_corr, registration, cfg, clock)
     # a rendered background is no second sensor frame: the depth noise is not measured on it
     noise, noise_map = measured_noise(
-        frame.depth, None if rendered or bg is None else bg.depth, frame.intrinsics.fx, cfg
+        frame.depth, () if rendered or bg is None else bg.depths(), frame.intrinsics.fx, cfg
     )
     stats["depth_noise_b"] = round(noise[1], 6)
     if noise_map is not None:  # where the sensor re-read the surface: b raised there

@@ -216,14 +216,20 @@ def warp_background(
     view -> background-image pixels; None = same pixels, same size)."""
     if M is None:
         return bg_color, bg_depth
-    W, H = size
     flags = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
-    bgc = cv2.warpAffine(bg_color, M, (W, H), flags=flags, borderMode=cv2.BORDER_REPLICATE)
-    bgd = cv2.warpAffine(
-        bg_depth, M, (W, H), flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP,
+    bgc = cv2.warpAffine(bg_color, M, size, flags=flags, borderMode=cv2.BORDER_REPLICATE)
+    return bgc, warp_depth(bg_depth, M, size)
+
+
+def warp_depth(bg_depth: np.ndarray, M: np.ndarray | None, size: tuple[int, int]) -> np.ndarray:
+    """warp_background's depth: nearest neighbour (a depth step is not blended), 0 (no
+    depth) beyond the background image."""
+    if M is None:
+        return bg_depth
+    return cv2.warpAffine(
+        bg_depth, M, size, flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP,
         borderMode=cv2.BORDER_CONSTANT, borderValue=0,
     )  # fmt: skip
-    return bgc, bgd
 
 
 def _channels(img: np.ndarray, gain: np.ndarray | None = None) -> tuple[list, np.ndarray]:

@@ -9,7 +9,9 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from labeler.config import LabelerConfig
 from labeler.depth_noise import far_side_noise, local_noise_map, unchanged_depth
+from labeler.label import measured_noise
 from labeler.pipeline2d import median_noise_factor
 
 FX = 615.0  # the focal length (px) of the 640 x 480 views below, as the simulator's
@@ -143,3 +145,32 @@ def test_a_transparent_object_seen_through_leaves_the_noise_map_alone():
     b, center, _ = far_side_noise(frame, bg)
     noise_map = local_noise_map(frame, bg, b, center, FX)
     assert noise_map is None or np.allclose(noise_map[150:450, 200:440], np.float32(b))
+
+
+def test_a_background_frame_off_by_a_few_pixels_is_measured_where_it_is_registered():
+    """A wall over a floor seen at a slant, whose background frame was captured 6 px off (a
+    camera 2-3 mm off): against the background as it is, the floor reads 7 mm farther and
+    its regions pass for noise several times the sensor's; measured also against the
+    background as the image registration resamples it, every region takes the lower
+    reading."""
+    rng = np.random.default_rng(5)
+    H, W = 480, 640
+    yy = np.mgrid[:H, :W][0].astype(np.float32)
+    # a wall at 1 m above a floor from 1 m at mid-height to 0.4 m at the bottom
+    scene = np.where(yy < H / 2, 1.0, 1.0 - 1.2 * (yy - H / 2) / H).astype(np.float32)
+    b = 0.004
+
+    def read(z):
+        return z + rng.normal(0, 1, (H, W)).astype(np.float32) * np.float32(b) * z**2
+
+    frame = read(scene)
+    bg = read(np.roll(scene, -6, axis=0))  # bg[y] shows what the frame sees at y + 6
+    bg[-6:] = 0
+    registered = np.roll(bg, 6, axis=0)
+    registered[:6] = 0
+    config = LabelerConfig()
+    (_, b_as_is), map_as_is = measured_noise(frame, (bg,), FX, config)
+    assert map_as_is is not None and map_as_is.max() > 3 * b
+    (_, b_both), map_both = measured_noise(frame, (bg, registered), FX, config)
+    assert abs(b_both - b) < 0.3 * b
+    assert map_both is None or map_both.max() < 1.5 * b

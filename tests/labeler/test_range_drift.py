@@ -1,8 +1,8 @@
 """A depth sensor's range scale that drifted between the background pass and the round (it
 warmed up): every surface reads a share of its range nearer or farther. The share is
 measured on the surfaces that did not change (labeler.pipeline2d.range_drift); the 2D depth
-cue takes it out, and when ICP cannot fit what no rigid motion explains, the frame's depth
-is rescaled by it and aligned again."""
+cue takes it out, and the frame's depth is rescaled by it before the alignment (ICP would
+take it for a motion along the optical axis)."""
 
 from __future__ import annotations
 
@@ -32,10 +32,12 @@ def test_range_drift_is_the_share_of_the_range_the_unchanged_surfaces_moved():
     assert range_drift(bgd - depth, bgd, both) == 0.0
 
 
-def test_a_round_whose_depth_drifted_is_aligned_and_labeled(tmp_path):
+def test_a_round_whose_depth_drifted_is_rescaled_before_it_is_aligned(tmp_path):
     """Each round's depth 1.4 % farther or nearer than the background pass's (8 mm at
-    0.6 m): ICP found no rigid motion that fits ("the aligned frame is still 3 mm off the
-    model") and the frames were rejected, their masks the 3D pipeline's alone."""
+    0.6 m). Rescaled only when ICP failed, the frames whose drift ICP took for a 7 mm motion
+    kept a 3D mask of IoU 0.0-0.74 (the frame that ICP could not fit, "the aligned frame is
+    still 3 mm off the model", was rejected before that); rescaled first, every frame's
+    3D mask is 0.88 or more and ICP has nothing left to fit."""
     path = collect_sim_session(
         tmp_path / "s", workcell="shelf_bin", rounds=1, grid="five", seed=3,
         objects=["cracker_box", "tea_box"], camera_options={"range_drift": (0.014, 0.014)},
@@ -43,16 +45,35 @@ def test_a_round_whose_depth_drifted_is_aligned_and_labeled(tmp_path):
     session = Session.open(path)
     config = LabelerConfig()
     model = load_background_model(session, config)
-    realigned = []
+    for c in session.object_captures():
+        label = label_frame(
+            session.read_frame(c),
+            session.read_frame(session.background(c.view)),
+            model,
+            config,
+            single_masks=True,
+        )
+        assert label.accepted, (c.key, label.reason)
+        drift = label.stats.get("range_drift_3d")
+        assert drift is not None and abs(abs(drift) - 0.014) < 0.002, (c.key, drift)
+        assert label.stats["background_moved_m"] == 0.0, c.key
+        gt = session.read_gt_mask(c) > 0
+        assert iou_f(label.mask3d > 0, gt)[0] >= 0.85, c.key
+        assert iou_f(label.mask > 0, gt)[0] >= 0.95, c.key
+
+
+def test_a_still_sensor_is_not_rescaled(tmp_path):
+    """The same session without a drift: no frame's depth is rescaled (what the unchanged
+    surfaces measure stays under RANGE_DRIFT_RESCALE)."""
+    path = collect_sim_session(
+        tmp_path / "s", workcell="shelf_bin", rounds=1, grid="five", seed=3,
+        objects=["cracker_box"],
+    )  # fmt: skip
+    session = Session.open(path)
+    config = LabelerConfig()
+    model = load_background_model(session, config)
     for c in session.object_captures():
         label = label_frame(
             session.read_frame(c), session.read_frame(session.background(c.view)), model, config
         )
-        assert label.accepted, (c.key, label.reason)
-        drift = label.stats.get("range_drift_3d")
-        if drift is not None:  # else the rigid fit took it (mostly along the optical axis)
-            assert abs(abs(drift) - 0.014) < 0.002, drift
-            realigned.append(c.key)
-        assert iou_f(label.mask > 0, session.read_gt_mask(c) > 0)[0] >= 0.95, c.key
-    # 4 of round-001's 5 frames (the drift's sign that ICP cannot take up as a motion)
-    assert len(realigned) >= 3, realigned
+        assert "range_drift_3d" not in label.stats, (c.key, label.stats["range_drift_3d"])
