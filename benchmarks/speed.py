@@ -86,8 +86,8 @@ def reference_label(
     import cv2
 
     from labeler.compensate import compensate_background, fill_from_model
+    from labeler.depth_noise import measured_noise
     from labeler.fuse import fuse
-    from labeler.label import measured_noise
     from labeler.pipeline2d import pipeline2d
     from labeler.pipeline3d import Aligned3D, camera_points, decide3d, run_icp, transform_points
     from labeler.registration import gray, register_ecc

@@ -9,6 +9,8 @@ sensor's noise alone, however much of the view the objects fill.
   far wall of the ARC tote 2-3 cm off, nearer in its middle and farther at its sides, once
   items filled its view): a change there is no object.
 - `unchanged_depth`: the pixels whose depth did not change, told by that noise alone.
+- `measured_noise`: the (a, b) of a frame and its map, as label_frame uses them
+  (`noise_model`: the configured a and b, with b measured where it can be).
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from labeler.config import LabelerConfig
 from labeler.pipeline2d import median
 
 # the map's regions: each spans this angle of the view (0.104 rad, 6 degrees: 64 px, a tenth
@@ -166,3 +169,40 @@ def local_noise_map(
     gh, gw = grid.shape
     up = cv2.resize(grid, (gw * size * step, gh * size * step), interpolation=cv2.INTER_LINEAR)
     return np.ascontiguousarray(up[:H, :W])
+
+
+def noise_model(cfg: LabelerConfig, measured_b: float | None) -> tuple[float, float]:
+    """(a, b) of the depth noise sigma(z) = a + b z^2: b measured when possible (never below
+    half the configured value), else the configured value."""
+    b = cfg.pipeline2d.depth_noise_b
+    if measured_b is not None:
+        b = max(measured_b, 0.5 * b)
+    return cfg.pipeline2d.depth_noise_a, b
+
+
+def measured_noise(
+    depth: np.ndarray, bg_depths: tuple[np.ndarray, ...], fx: float, cfg: LabelerConfig
+) -> tuple[tuple[float, float], np.ndarray | None]:
+    """(a, b) of the depth noise, b measured against the (motion-compensated) background
+    depth on the far side of the difference, and the (H, W) map of b where regions are
+    noisier (labeler.depth_noise; None: b everywhere). No bg_depths: the configured b.
+
+    Several bg_depths (the background as it is and as the image registration resamples it,
+    when that is not the identity): a misregistration only adds to the difference (under a
+    camera a few mm off, the floor and walls seen at a slant read 1 cm off; an affine warp
+    aligns the surface it fits, not the others), so b and each pixel's map take the lowest
+    reading."""
+    if not bg_depths:
+        return noise_model(cfg, None), None
+    readings = []
+    for bg_depth in bg_depths:
+        b, mode, _ = far_side_noise(depth, bg_depth)  # b 0: too few samples to measure
+        noise = noise_model(cfg, b if b > 0 else None)
+        readings.append((noise, local_noise_map(depth, bg_depth, noise[1], mode, fx)))
+    if len(readings) == 1:
+        return readings[0]
+    noise = min((n for n, _ in readings), key=lambda n: n[1])
+    if any(m is None for _, m in readings):  # one reading has no region above its b
+        return noise, None
+    m = np.minimum(readings[0][1], readings[1][1])
+    return noise, m if float(m.max()) > noise[1] else None

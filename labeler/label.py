@@ -3,20 +3,18 @@
     label = label_frame(frame, background_frame, model, config)
     label.mask (H, W) uint8   label.confidence (H, W) uint8   label.accepted, .quality, .reason
 
-The steps, each a function below:
+The steps, each a function:
 1. check_inputs: a frame that cannot be labeled at all (no pose, no depth, a background
    frame of another resolution or camera) is rejected with its reason;
-2. register: the image registration to the background frame (ECC);
-3. align: the frame's points (subsampled) against the background model at the arm's pose,
-   ICP when the residual or the registration says the background moved. A range scale
-   that drifted against the background frame (frame_range_drift) is taken out of the
-   frame's depth first when the rescaled frame fits the model without ICP
-   (drift_explains). An alignment ICP cannot make keeps the arm's pose unless the
-   background evidently moved; then it is tried once more with the frame's depth rescaled
-   by its drift, and the frame fails if that does not fit either;
+2. register (labeler.registration): the image registration to the background frame (ECC);
+3. align_frame (labeler.alignment): the frame's points (subsampled) against the background
+   model at the arm's pose, ICP when the residual or the registration says the background
+   moved; a range scale that drifted against the background frame is taken out of the
+   frame's depth first when that alone fits the model; an alignment ICP cannot make keeps
+   the arm's pose unless the background evidently moved, and the frame fails then;
 4. background_for_2d: after a background motion, the background frame re-projected along
    it (so 2D compares like with like), and the depth noise measured against it (and
-   against it as the image registration resamples it: measured_noise);
+   against it as the image registration resamples it: labeler.depth_noise.measured_noise);
 5. coarse pass: 3D, 2D and fusion on the frame subsampled to `fuse.coarse_width_px`, which
    also measures the frame-wide statistics (gain, thresholds);
 6. fine pass: the same at full resolution on the crop around what the coarse pass found;
@@ -29,33 +27,31 @@ an all-zero depth image or an ICP that did not converge give accepted=False and 
 
 from __future__ import annotations
 
-import dataclasses
 import time
 from dataclasses import dataclass, field
 from typing import Any
 
-import cv2
 import numpy as np
 
+from labeler.alignment import Frames, align_frame, model_misfit
 from labeler.background import BackgroundModel
 from labeler.compensate import compensate_background, fill_behind_edges, fill_from_model
 from labeler.config import LabelerConfig
-from labeler.depth_noise import far_side_noise, local_noise_map, unchanged_depth
+from labeler.depth_noise import measured_noise, noise_model, unchanged_depth
+from labeler.left_in_background import left_in_background
 from labeler.passes import (
     PassResult,
     Scene,
-    SubsampledFrame,
     View,
     coarse_config,
     run_pass,
     subsample,
     upsample,
 )
-from labeler.pipeline2d import range_drift, warp_depth
+from labeler.pipeline2d import warp_depth
 from labeler.pipeline3d import (
     Aligned3D,
     Result3D,
-    align3d,
     align_view,
     bridged,
     clean_mask,
@@ -68,10 +64,9 @@ from labeler.registration import (
     gray,
     register,
     register_ecc,
-    registration_says_moved,
 )
 from labeler.roi import project_roi, surface_roi
-from robot_io.types import Intrinsics, RGBDFrame
+from robot_io.types import RGBDFrame
 
 
 @dataclass
@@ -112,15 +107,6 @@ class _Clock:
         return {k: round(v, 2) for k, v in self.ms.items()}
 
 
-def _noise(cfg: LabelerConfig, measured_b: float | None) -> tuple[float, float]:
-    """(a, b) of the depth noise sigma(z) = a + b z^2: b measured when possible (never below
-    half the configured value), else the configured value."""
-    b = cfg.pipeline2d.depth_noise_b
-    if measured_b is not None:
-        b = max(measured_b, 0.5 * b)
-    return cfg.pipeline2d.depth_noise_a, b
-
-
 # ---- step 1: inputs -------------------------------------------------------------------------
 
 
@@ -148,143 +134,7 @@ def check_inputs(frame: RGBDFrame, background: RGBDFrame | None) -> str | None:
     return None
 
 
-# ---- steps 2-4: where the frame sits, and what 2D compares against --------------------------
-
-
-@dataclass
-class Frames:
-    """The frame at full resolution and subsampled for the coarse pass (step `step`)."""
-
-    full: RGBDFrame
-    step: int
-    coarse: RGBDFrame
-    icp: SubsampledFrame | None  # denser points for ICP (twice the coarse), made on demand
-
-    @classmethod
-    def of(cls, frame: RGBDFrame, step: int) -> Frames:
-        coarse = RGBDFrame(
-            subsample(frame.color, step),
-            subsample(frame.depth, step),
-            frame.intrinsics.scaled(step),
-            frame.T_world_camera,
-        )
-        return cls(frame, step, coarse, SubsampledFrame(frame, step // 2) if step > 2 else None)
-
-    def align(
-        self, model: BackgroundModel, cfg: LabelerConfig, force_icp: bool = False
-    ) -> Aligned3D:
-        return align3d(self.coarse, model, cfg.pipeline3d, force_icp=force_icp, icp_frame=self.icp)
-
-
-def background_evidently_moved(
-    a3: Aligned3D,
-    model: BackgroundModel,
-    registration: Registration | None,
-    background: RGBDFrame | None,
-    step: int,
-    cfg: LabelerConfig,
-) -> bool:
-    """Whether the background is evidently not where the model (at the arm's pose) says:
-    the image registration succeeded and shows a shift; or the pixels whose depth did not
-    change against the background frame (background in both) lie off the model (fewer than
-    half within fg_distance_m: the camera pose or the model is wrong); or, without a
-    background frame, the residual is icp_reject_factor times what a still background gives.
-    A registration that failed says nothing (a full tote does not correlate with the empty
-    one), and objects never make background pixels lie off the model."""
-    c3 = cfg.pipeline3d
-    if registration is not None and registration[2] and registration_says_moved(registration, cfg):
-        return True
-    if background is not None:
-        bg_z = subsample(background.depth, step).ravel()[a3.idx]
-        a, b = _noise(cfg, None)
-        thr = np.maximum(c3.fg_distance_m, c3.noise_k * (a + b * a3.z * a3.z))
-        same = (bg_z > 0) & (np.abs(a3.z - bg_z) < thr)
-        if int(same.sum()) < 100:
-            return False
-        fit = float(np.mean(a3.dist[same] < c3.fg_distance_m))
-        a3.stats["unchanged_fit"] = round(fit, 3)
-        return fit < 0.5
-    trigger = model.icp_trigger(c3)
-    return a3.stats.get("residual_m", 0.0) > c3.icp_reject_factor * trigger
-
-
-def model_misfit(a3: Aligned3D, model: BackgroundModel, cfg: LabelerConfig) -> float:
-    """How much farther (m) this frame's points near the model sit from it than a still
-    background's did (the mean distance of the points within 15 mm, after the alignment
-    used, minus the model's residual floor): a pre-scanned model's own error, or what is
-    left of a pose error. The 3D threshold grows by it."""
-    used = "residual_after_m" if np.any(a3.T_correction != np.eye(4)) else "residual_m"
-    res = float(a3.stats.get(used, a3.stats.get("residual_m", 0.0)))
-    if not np.isfinite(res):
-        return 0.0
-    return max(0.0, res - model.residual_floor(cfg.pipeline3d))
-
-
-def frame_range_drift(depth: np.ndarray, background: RGBDFrame, step: int) -> float:
-    """pipeline2d.range_drift of a (subsampled by `step`) frame depth against the background
-    frame's, pixel for pixel (the view's own background frame, not moved)."""
-    bgd = subsample(background.depth, step)
-    both = (depth > 0) & (bgd > 0)
-    diff = np.where(both, bgd - depth, np.float32(0.0)).astype(np.float32, copy=False)
-    return range_drift(diff, bgd, both)
-
-
-# a drift of the range scale below 0.2 % (1-2 mm at a tote's 0.5-1 m, the depth noise of a
-# single pixel there) is left to the depth cues' thresholds; above it the frame's depth is
-# rescaled before the alignment
-RANGE_DRIFT_RESCALE = 0.002
-
-
-def _rescaled(frame: RGBDFrame, frames: Frames, drift: float) -> tuple[RGBDFrame, Frames]:
-    """The frame with its depth rescaled by 1 / (1 - drift): as the background pass read it."""
-    frame = dataclasses.replace(frame, depth=frame.depth * np.float32(1.0 / (1.0 - drift)))
-    return frame, Frames.of(frame, frames.step)
-
-
-def drift_explains(
-    frame: RGBDFrame, frames: Frames, drift: float, model: BackgroundModel, cfg: LabelerConfig
-) -> tuple[RGBDFrame, Frames, Aligned3D] | None:
-    """The frame rescaled by its range drift and its alignment at the arm's pose, when that
-    fits the model as a still background does (its residual within the ICP trigger); None
-    when it does not."""
-    frame, frames = _rescaled(frame, frames, drift)
-    off = dataclasses.replace(cfg, pipeline3d=dataclasses.replace(cfg.pipeline3d, icp="off"))
-    a3 = frames.align(model, off)
-    fits = a3.failure is None and a3.stats["residual_m"] <= a3.stats["icp_trigger_m"]
-    return (frame, frames, a3) if fits else None
-
-
-def align(
-    frames: Frames,
-    model: BackgroundModel,
-    registration: Registration | None,
-    background: RGBDFrame | None,
-    cfg: LabelerConfig,
-) -> Aligned3D:
-    """Step 3: the frame against the model at the arm's pose; ICP when the residual says the
-    background moved, or when the image registration does (the 3D residual can miss a
-    workcell that slid along its big surfaces; the image registration cannot).
-
-    ICP only when it helps: an alignment ICP cannot make (too little overlap, a view of
-    mostly one plane that cannot pin the motion down) keeps the arm's pose, unless the
-    background evidently moved (the image registration shows it, or the residual is far
-    above what a still background gives); only then does the frame fail."""
-    a3 = frames.align(model, cfg)
-    if (
-        registration is not None
-        and not a3.stats.get("icp_ran")
-        and cfg.pipeline3d.icp == "auto"
-        and registration_says_moved(registration, cfg)
-    ):
-        a3 = frames.align(model, cfg, force_icp=True)
-    if a3.failure is None:
-        return a3
-    if background_evidently_moved(a3, model, registration, background, frames.step, cfg):
-        return a3
-    a3.stats["icp_refused"] = a3.failure
-    a3.stats["pose_kept"] = True
-    a3.failure = None
-    return a3
+# ---- step 4: what 2D compares against -------------------------------------------------------
 
 
 @dataclass
@@ -383,34 +233,6 @@ def registration_stats(bg: Background2D | None) -> dict[str, Any] | None:
             else {}
         ),
     }
-
-
-def measured_noise(
-    depth: np.ndarray, bg_depths: tuple[np.ndarray, ...], fx: float, cfg: LabelerConfig
-) -> tuple[tuple[float, float], np.ndarray | None]:
-    """(a, b) of the depth noise, b measured against the (motion-compensated) background
-    depth on the far side of the difference, and the (H, W) map of b where regions are
-    noisier (labeler.depth_noise; None: b everywhere). No bg_depths: the configured b.
-
-    Several bg_depths (the background as it is and as the image registration resamples it,
-    when that is not the identity): a misregistration only adds to the difference (under a
-    camera a few mm off, the floor and walls seen at a slant read 1 cm off; an affine warp
-    aligns the surface it fits, not the others), so b and each pixel's map take the lowest
-    reading."""
-    if not bg_depths:
-        return _noise(cfg, None), None
-    readings = []
-    for bg_depth in bg_depths:
-        b, mode, _ = far_side_noise(depth, bg_depth)  # b 0: too few samples to measure
-        noise = _noise(cfg, b if b > 0 else None)
-        readings.append((noise, local_noise_map(depth, bg_depth, noise[1], mode, fx)))
-    if len(readings) == 1:
-        return readings[0]
-    noise = min((n for n, _ in readings), key=lambda n: n[1])
-    if any(m is None for _, m in readings):  # one reading has no region above its b
-        return noise, None
-    m = np.minimum(readings[0][1], readings[1][1])
-    return noise, m if float(m.max()) > noise[1] else None
 
 
 # ---- steps 5-6: the coarse and the fine pass ------------------------------------------------
@@ -575,7 +397,7 @@ def label_frame(
 
     def icp_failed(a: Aligned3D) -> Label:
         assert model is not None and a.failure is not None
-        r3 = decide3d(a, model, cfg.pipeline3d, _noise(cfg, None))
+        r3 = decide3d(a, model, cfg.pipeline3d, noise_model(cfg, None))
         stats["pipeline3d"] = r3.stats
         m = upsample(r3.mask, H, W, frames.step).astype(np.uint8)
         return _rejected(
@@ -600,28 +422,9 @@ def label_frame(
     a3 = None
     if model is not None:
         t = time.perf_counter()
-        drift = 0.0
-        if background_frame is not None and not rendered:
-            drift = frame_range_drift(frames.coarse.depth, background_frame, frames.step)
-        if abs(drift) >= RANGE_DRIFT_RESCALE and not (
-            registration is not None and registration_says_moved(registration, cfg)
-        ):
-            # a range scale that drifted between the passes moves every surface along its
-            # ray by a share of its range, and ICP would take it for a motion (a scale
-            # about the camera is nearly a shift along the optical axis): taken out first
-            # when the rescaled frame fits the model at the arm's pose, so that the drift
-            # explains it all (a workcell that moved leaves a residual ICP must take)
-            explained = drift_explains(frame, frames, drift, model, cfg)
-            if explained is not None:
-                frame, frames, a3 = explained
-                stats["range_drift_3d"] = round(drift, 5)
-        if a3 is None:
-            a3 = align(frames, model, registration, background_frame, cfg)
-        if a3.failure is not None and drift != 0.0 and "range_drift_3d" not in stats:
-            # ... and when ICP found no rigid motion that fits
-            frame, frames = _rescaled(frame, frames, drift)
-            a3 = align(frames, model, registration, background_frame, cfg)
-            stats["range_drift_3d"] = round(drift, 5)
+        frame, frames, a3 = align_frame(
+            frame, frames, model, registration, background_frame, rendered, cfg, stats
+        )
         clock.since("align3d", t)
         if a3.failure is not None:
             return icp_failed(a3)
@@ -686,7 +489,7 @@ def label_frame(
         stats["coarse_retry"] = True
     clock.since("coarse", t)
     bad_background = background_mismatch(bg, rendered) or left_in_background(
-        coarse, bg, scene, K.scaled(step), step, cfg
+        coarse, None if bg is None else bg.depth, scene, K.scaled(step), step, cfg
     )
     mask2d = mask3d = None
     if single_masks:
@@ -756,93 +559,6 @@ def background_mismatch(bg: Background2D | None, rendered: bool) -> str | None:
         f"the background frame does not match this view ({bg.registration[3]}): is it from "
         "another viewpoint, or did the camera move between the two?"
     )
-
-
-# an empty workcell's surface seen in front of the frame's over more than this share of the
-# image: something stood there in the background pass that is gone in the frame
-GONE_FRAC = 0.005
-
-
-def left_in_background(
-    coarse: PassResult,
-    bg: Background2D | None,
-    scene: Scene,
-    K: Intrinsics,
-    step: int,
-    cfg: LabelerConfig,
-) -> str | None:
-    """The reason when the background frame holds something the frame does not: a region
-    where the frame's depth lies farther than the background frame's (nothing placed makes
-    depth recede), the background frame's depth there lies nearer than the surface around
-    it (stood_there), and either the frame's points there are off the model (the model was
-    fused with the thing in it) or the background frame's are (it was not). A transparent
-    object also makes depth recede, but where the frame sees through it both frames agree
-    with the model, and where its refraction reads beyond the workcell's surface the
-    background frame shows that surface continuing."""
-    r2 = coarse.r2
-    if r2 is None or r2.behind is None or bg is None or scene.model is None:
-        return None
-    if np.count_nonzero(r2.behind) < GONE_FRAC * r2.behind.size:
-        # what is gone lies where the depth receded: too few such pixels for any region
-        # to reach the limit (the usual frame: the background frame's points are not needed)
-        return None
-    gone = r2.behind & (coarse.r3.evidence > 0)
-    bg_depth = subsample(bg.depth, step)
-    a = align_view(bg_depth, K, scene.T_model_camera, scene.model, scene.T_corr, {})
-    bg3 = decide3d(
-        a, scene.model, cfg.pipeline3d, scene.noise, make_mask=False,
-        noise_map=None if scene.noise_map is None else subsample(scene.noise_map, step),
-    )  # fmt: skip
-    gone |= r2.behind & (bg3.evidence > 0)
-    if coarse.roi is not None:
-        gone &= coarse.roi
-    gone &= stood_there(gone, bg_depth, scene.noise, cfg)
-    gone = cv2.morphologyEx(gone.astype(np.uint8), cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
-    n, _, st, _ = cv2.connectedComponentsWithStats(gone, connectivity=8)
-    largest = int(st[1:, cv2.CC_STAT_AREA].max()) if n > 1 else 0
-    if largest < GONE_FRAC * gone.size:
-        return None
-    return (
-        f"the background frame shows something that is gone in the frame ({largest / gone.size:.1%}"
-        " of the image lies in front of the frame's depth there): was an object left in the "
-        "workcell during the background pass?"
-    )
-
-
-def stood_there(
-    region: np.ndarray, bg_depth: np.ndarray, noise: tuple[float, float], cfg: LabelerConfig
-) -> np.ndarray:
-    """(h, w) bool: the pixels of `region` where the background frame's depth lies nearer
-    than the surface around their part of it (the plane through the background depth on a
-    2 px ring around each connected part, fitted in inverse depth, which is linear in the
-    image along any plane) by more than noise_k depth sigmas (fg_distance_m at least): a
-    thing stood there in the background pass. Where the background continues the surface
-    around, nothing did, and a frame reading farther there sees through or into something
-    placed (a transparent object's refraction: the simulator's water bottle read 6 cm and
-    more behind the bin's floor, and 0.5-0.8 % of a view looked like something left in the
-    background pass)."""
-    out = np.zeros(region.shape, bool)
-    n, lab = cv2.connectedComponents(region.astype(np.uint8), connectivity=8)
-    a, b = noise
-    c3 = cfg.pipeline3d
-    grow = np.ones((5, 5), np.uint8)
-    for i in range(1, n):
-        part = lab == i
-        ring = (cv2.dilate(part.view(np.uint8), grow) > 0) & ~region & (bg_depth > 0)
-        inside = part & (bg_depth > 0)
-        if np.count_nonzero(ring) < 3 or not inside.any():
-            out |= part  # no surface around to compare with: it may have stood there
-            continue
-        v, u = np.nonzero(ring)
-        A = np.column_stack([u, v, np.ones_like(u)]).astype(np.float64)
-        coef = np.linalg.lstsq(A, 1.0 / bg_depth[ring].astype(np.float64), rcond=None)[0]
-        v, u = np.nonzero(inside)
-        w = coef[0] * u + coef[1] * v + coef[2]
-        z_around = np.where(w > 0, 1.0 / np.maximum(w, 1e-9), np.inf)
-        z = bg_depth[inside].astype(np.float64)
-        tol = np.maximum(c3.fg_distance_m, c3.noise_k * (a + b * z * z))
-        out[v, u] = z < z_around - tol
-    return out
 
 
 def _pipelines(

@@ -10,8 +10,7 @@ import cv2
 import numpy as np
 
 from labeler.config import LabelerConfig
-from labeler.depth_noise import far_side_noise, local_noise_map, unchanged_depth
-from labeler.label import measured_noise
+from labeler.depth_noise import far_side_noise, local_noise_map, measured_noise, unchanged_depth
 from labeler.pipeline2d import median_noise_factor
 
 FX = 615.0  # the focal length (px) of the 640 x 480 views below, as the simulator's

@@ -179,7 +179,7 @@ def test_a_receding_depth_where_the_background_continues_its_surface_left_nothin
     6 cm behind the bin's floor, made 0.5-0.8 % of a view look like something left in the
     background pass (the frame was rejected)."""
     from labeler.config import LabelerConfig
-    from labeler.label import stood_there
+    from labeler.left_in_background import stood_there
 
     rows = np.linspace(0.6, 0.9, 60, dtype=np.float32)[:, None]
     bg = np.repeat(rows, 80, axis=1)  # the background frame: a floor seen obliquely ...
