@@ -268,6 +268,13 @@ def _workcell(wc: dict[str, Any], cam_path: Path) -> dict[str, Any]:
     return out
 
 
+# a depth image of another size than its colour image is the depth camera's own view
+UNREGISTERED = (
+    ": the depth must be registered to the color image, pixel for pixel (pyrealsense2: "
+    "rs.align(rs.stream.color); OpenNI2: IMAGE_REGISTRATION_DEPTH_TO_COLOR)"
+)
+
+
 def _read(color: Path, depth: Path, K: Intrinsics, scale: float, pose: np.ndarray) -> RGBDFrame:
     if not depth.is_file():
         raise SessionError(f"{depth}: depth file is missing (its color image {color.name} exists)")
@@ -276,7 +283,9 @@ def _read(color: Path, depth: Path, K: Intrinsics, scale: float, pose: np.ndarra
     for path, img in ((color, c), (depth, units)):
         if img.shape[:2] != (K.height, K.width):
             raise SessionError(
-                f"{path}: expected {K.width}x{K.height} as in the camera file, got {img.shape[1]}x{img.shape[0]}"
+                f"{path}: expected {K.width}x{K.height} as in the camera file, got "
+                f"{img.shape[1]}x{img.shape[0]}"
+                + (UNREGISTERED if path == depth and c.shape[:2] == (K.height, K.width) else "")
             )
     return RGBDFrame(color=c, depth=png16_to_depth(units, scale), intrinsics=K, T_world_camera=pose)
 

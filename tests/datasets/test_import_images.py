@@ -259,3 +259,24 @@ def test_a_distortion_model_other_than_opencvs_is_refused(tmp_path):
         "model": "inverse_brown_conrady", "coeffs": [0, 0, 0, 0, 0]}))  # fmt: skip
     s = Session.open(import_archive("images", src, tmp_path / "s"))  # zeros: no distortion
     assert not s.intrinsics.distorted
+
+
+def test_a_depth_image_of_its_own_size_is_refused_as_not_registered(tmp_path):
+    """A depth image straight from the depth camera (another size than the colour image):
+    one line that names the file and says what the labeler needs (depth registered to the
+    colour image), nothing written."""
+    rng = np.random.default_rng(4)
+    src = tmp_path / "rig"
+    write_pair(src, "a", rng, flat=True)
+    cv2.imwrite(
+        str(src / "a.depth.png"), rng.integers(500, 900, (H // 2, W // 2)).astype(np.uint16)
+    )
+    (src / "camera.json").write_text(
+        json.dumps({"width": W, "height": H, "fx": 30, "fy": 30, "cx": 20, "cy": 15})
+    )
+    with pytest.raises(
+        SessionError,
+        match=r"a\.depth\.png: expected 40x30 .* got 20x15: the depth must be registered to the color image",
+    ):
+        import_archive("images", src, tmp_path / "s")
+    assert not (tmp_path / "s").exists()
