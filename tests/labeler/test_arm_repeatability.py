@@ -8,10 +8,7 @@ from __future__ import annotations
 
 from benchmarks.accuracy import iou_f
 from collector.runner import collect_sim_session
-from datasets.session import Session
-from labeler.background import load_background_model
-from labeler.config import LabelerConfig
-from labeler.label import label_frame
+from tests.labeler.sim_frames import labeled_frames
 
 
 def test_a_box_seen_from_poses_a_few_mm_off_its_background_frames(tmp_path):
@@ -21,18 +18,7 @@ def test_a_box_seen_from_poses_a_few_mm_off_its_background_frames(tmp_path):
         tmp_path / "s", workcell="shelf_bin", rounds=1, grid="five", seed=2,
         objects=["kraft_box"], arm_options={"repeatability_m": 0.003},
     )  # fmt: skip
-    session = Session.open(path)
-    config = LabelerConfig()
-    model = load_background_model(session, config)
-    for c in session.object_captures():
-        label = label_frame(
-            session.read_frame(c),
-            session.read_frame(session.background(c.view)),
-            model,
-            config,
-            single_masks=True,
-        )
-        gt = session.read_gt_mask(c) > 0
+    for c, label, gt in labeled_frames(path, single_masks=True):
         assert label.accepted, (c.key, label.reason)
         assert iou_f(label.mask3d > 0, gt)[0] >= 0.8, c.key
         assert iou_f(label.mask > 0, gt)[0] >= 0.92, c.key

@@ -10,11 +10,8 @@ import numpy as np
 
 from benchmarks.accuracy import iou_f
 from collector.runner import collect_sim_session
-from datasets.session import Session
-from labeler.background import load_background_model
-from labeler.config import LabelerConfig
-from labeler.label import label_frame
 from labeler.pipeline2d import range_drift
+from tests.labeler.sim_frames import labeled_frames
 
 
 def test_range_drift_is_the_share_of_the_range_the_unchanged_surfaces_moved():
@@ -42,22 +39,11 @@ def test_a_round_whose_depth_drifted_is_rescaled_before_it_is_aligned(tmp_path):
         tmp_path / "s", workcell="shelf_bin", rounds=1, grid="five", seed=3,
         objects=["cracker_box", "tea_box"], camera_options={"range_drift": (0.014, 0.014)},
     )  # fmt: skip
-    session = Session.open(path)
-    config = LabelerConfig()
-    model = load_background_model(session, config)
-    for c in session.object_captures():
-        label = label_frame(
-            session.read_frame(c),
-            session.read_frame(session.background(c.view)),
-            model,
-            config,
-            single_masks=True,
-        )
+    for c, label, gt in labeled_frames(path, single_masks=True):
         assert label.accepted, (c.key, label.reason)
         drift = label.stats.get("range_drift_3d")
         assert drift is not None and abs(abs(drift) - 0.014) < 0.002, (c.key, drift)
         assert label.stats["background_moved_m"] == 0.0, c.key
-        gt = session.read_gt_mask(c) > 0
         assert iou_f(label.mask3d > 0, gt)[0] >= 0.85, c.key
         assert iou_f(label.mask > 0, gt)[0] >= 0.95, c.key
 
@@ -69,11 +55,5 @@ def test_a_still_sensor_is_not_rescaled(tmp_path):
         tmp_path / "s", workcell="shelf_bin", rounds=1, grid="five", seed=3,
         objects=["cracker_box"],
     )  # fmt: skip
-    session = Session.open(path)
-    config = LabelerConfig()
-    model = load_background_model(session, config)
-    for c in session.object_captures():
-        label = label_frame(
-            session.read_frame(c), session.read_frame(session.background(c.view)), model, config
-        )
+    for c, label, _ in labeled_frames(path):
         assert "range_drift_3d" not in label.stats, (c.key, label.stats["range_drift_3d"])
