@@ -368,9 +368,11 @@ def bench_real_pair_cmd(
     with the default config, cut to 16:9 or to narrower columns, scaled, turned, through a
     distorting lens, brighter, noisier, in half the light, with a box outside the tote in
     either frame, its background 2 px off, a shadow over half the frame, no depth along its
-    lower edge, the frame's depth 1-2 % off, a grey tote: per framing the share of the
-    hand-drawn item cores the mask covers (every item must be found) and the largest share
-    of an empty region (tote walls, neighbouring tote, floor outside) it covers."""
+    lower edge, the frame's depth 1-2 % off, a grey tote, its depth in whole millimetres (as
+    OpenNI2 gives it) or in a structured-light sensor's disparity steps: per framing the
+    share of the hand-drawn item cores the mask covers (every item must be found) and the
+    largest share of an empty region (tote walls, neighbouring tote, floor outside) it
+    covers."""
     from rich.table import Table
 
     from benchmarks.real_pair import FRAMINGS, bench_real_pair

@@ -137,6 +137,33 @@ def depth_farther(src: str, color: np.ndarray, depth: np.ndarray) -> tuple[np.nd
     return color, _frame_depth_scaled(src, depth, 1.02)
 
 
+def _units(z_m: np.ndarray, depth: np.ndarray) -> np.ndarray:
+    """Depths in metres back to the pair's 0.1 mm units, 0 where `depth` had none."""
+    return np.where(depth > 0, np.clip(np.rint(z_m * 1e4), 0, 65535), 0).astype(np.uint16)
+
+
+def whole_mm(src: str, color: np.ndarray, depth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Both frames' depth in whole millimetres, as OpenNI2 gives it (PIXEL_FORMAT_DEPTH_1_MM);
+    the SR300 pair is in 0.1 mm."""
+    return color, _units(np.rint(depth.astype(np.float64) * 0.1) * 1e-3, depth)
+
+
+# a structured-light sensor of the Kinect v1 class: focal length x baseline (580 px x 75 mm)
+# and the sub-pixel step of its disparity (1/8 px): depth steps of 2.9 mm x z^2 (1 mm at 0.6 m)
+DISPARITY_FB_PX_M = 43.5
+DISPARITY_STEP_PX = 0.125
+
+
+def disparity_steps(
+    src: str, color: np.ndarray, depth: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Both frames' depth read through a structured-light sensor's disparity, quantised in
+    its sub-pixel steps."""
+    z = np.maximum(depth.astype(np.float64) * 1e-4, 1e-3)
+    d = np.rint(DISPARITY_FB_PX_M / z / DISPARITY_STEP_PX) * DISPARITY_STEP_PX
+    return color, _units(DISPARITY_FB_PX_M / np.maximum(d, DISPARITY_STEP_PX), depth)
+
+
 def grey_tote(src: str, color: np.ndarray, depth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """A grey tote: the saturated reds of both frames (the tote, and the red of the items)
     blended into their grey, smoothly by hue and saturation so that both frames change
@@ -318,6 +345,8 @@ FRAMINGS = [
     Framing("the frame's depth 2 % farther", edit=depth_farther),
     Framing("a grey tote", edit=grey_tote),
     Framing("a grey tote, no depth in the lowest 30 rows", edit=grey_tote_no_depth_below),
+    Framing("depth in whole millimetres", edit=whole_mm),
+    Framing("depth in disparity steps", edit=disparity_steps),
 ]
 
 

@@ -36,12 +36,14 @@ from benchmarks.real_pair import (
     depth_farther,
     depth_nearer,
     dimmer,
+    disparity_steps,
     grey_tote_no_depth_below,
     noisier,
     shadow_below,
     shadow_right,
     thing_gone,
     thing_outside,
+    whole_mm,
 )
 from collector.runner import collect_sim_session
 from datasets.labels import open_run
@@ -279,6 +281,16 @@ def test_arc2017_pair_changed_as_on_another_day_labels_as_it_is(tmp_path, edit):
     lf, _, covered = _label_arc_pair(tmp_path, Framing("", edit=edit))
     assert lf.accepted, lf.label["reason"]
     _assert_items_and_not_the_tote(covered)  # the box outside lies in "floor outside, left"
+
+
+@pytest.mark.parametrize("edit", [whole_mm, disparity_steps])
+def test_arc2017_pair_in_another_sensors_depth_steps_labels_as_it_is(tmp_path, edit):
+    """The pair's depth (0.1 mm units) in whole millimetres, as OpenNI2 gives it, or in the
+    1/8 px disparity steps of a Kinect-class structured-light sensor (1 mm at 0.6 m):
+    labeled as the pair is, every item found and the tote's walls and the outside left."""
+    lf, _, covered = _label_arc_pair(tmp_path, Framing("", edit=edit))
+    assert lf.accepted, lf.label["reason"]
+    _assert_items_and_not_the_tote(covered)
 
 
 def test_simulated_pair_without_poses_labels_like_the_truth(sim_session, tmp_path):
