@@ -15,6 +15,8 @@ sensor's noise alone, however much of the view the objects fill.
 
 from __future__ import annotations
 
+import functools
+
 import cv2
 import numpy as np
 
@@ -185,7 +187,7 @@ def measured_noise(
 ) -> tuple[tuple[float, float], np.ndarray | None]:
     """(a, b) of the depth noise, b measured against the (motion-compensated) background
     depth on the far side of the difference, and the (H, W) map of b where regions are
-    noisier (labeler.depth_noise; None: b everywhere). No bg_depths: the configured b.
+    noisier (local_noise_map; None: b everywhere). No bg_depths: the configured b.
 
     Several bg_depths (the background as it is and as the image registration resamples it,
     when that is not the identity): a misregistration only adds to the difference (under a
@@ -204,5 +206,5 @@ def measured_noise(
     noise = min((n for n, _ in readings), key=lambda n: n[1])
     if any(m is None for _, m in readings):  # one reading has no region above its b
         return noise, None
-    m = np.minimum(readings[0][1], readings[1][1])
+    m = functools.reduce(np.minimum, [each for _, each in readings])
     return noise, m if float(m.max()) > noise[1] else None
