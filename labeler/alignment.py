@@ -176,6 +176,7 @@ def align_frame(
     """Step 3 of label_frame: the frame (its depth rescaled by its range drift where that
     was taken out, stats["range_drift_3d"]) and its alignment to the model."""
     a3 = None
+    rescaled = False
     drift = 0.0
     if background_frame is not None and not rendered:
         drift = frame_range_drift(frames.coarse.depth, background_frame, frames.step)
@@ -190,12 +191,14 @@ def align_frame(
         explained = drift_explains(frame, frames, drift, model, cfg)
         if explained is not None:
             frame, frames, a3 = explained
-            stats["range_drift_3d"] = round(drift, 5)
+            rescaled = True
     if a3 is None:
         a3 = align(frames, model, registration, background_frame, cfg)
-    if a3.failure is not None and drift != 0.0 and "range_drift_3d" not in stats:
+    if a3.failure is not None and drift != 0.0 and not rescaled:
         # ... and when ICP found no rigid motion that fits
         frame, frames = _rescaled(frame, frames, drift)
         a3 = align(frames, model, registration, background_frame, cfg)
+        rescaled = True
+    if rescaled:
         stats["range_drift_3d"] = round(drift, 5)
     return frame, frames, a3

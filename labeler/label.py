@@ -137,6 +137,12 @@ def check_inputs(frame: RGBDFrame, background: RGBDFrame | None) -> str | None:
 # ---- step 4: what 2D compares against -------------------------------------------------------
 
 
+def moving_warp(M: np.ndarray) -> np.ndarray | None:
+    """The registration's warp M (2, 3), or None where it is the identity to within 1e-3
+    (the passes then compare pixel for pixel)."""
+    return None if np.abs(M - np.eye(2, 3, dtype=np.float32)).max() < 1e-3 else M
+
+
 @dataclass
 class Background2D:
     """Step 4: what the 2D pipeline compares against. color (H, W, 3) / depth (H, W): the
@@ -162,8 +168,8 @@ class Background2D:
     def registered_depth(self) -> np.ndarray:
         """The depth the 2D pipeline compares the frame's with: resampled along the image
         registration onto the frame's pixels."""
-        M = self.registration[0]
-        if np.abs(M - np.eye(2, 3, dtype=np.float32)).max() < 1e-3:
+        M = moving_warp(self.registration[0])
+        if M is None:
             return self.depth
         h, w = self.depth.shape
         return warp_depth(self.depth, M, (w, h))
@@ -264,7 +270,7 @@ def coarse_pass(
         warp = bg.registration[0]
         view.background = (subsample(bg.color, step), subsample(bg.depth, step))
         M = np.hstack([warp[:, :2], (warp[:, 2] / step)[:, None]]).astype(np.float32)
-        view.M = None if np.abs(M - np.eye(2, 3, dtype=np.float32)).max() < 1e-3 else M
+        view.M = moving_warp(M)
         view.unseen = None if bg.unseen is None else subsample(bg.unseen, step)
         view.model_blind = None if bg.model_blind is None else subsample(bg.model_blind, step)
         if not scene.rendered:  # the background in both: where the colour noise shows
